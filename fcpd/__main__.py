@@ -1,0 +1,5 @@
+import sys
+
+from fcpd.cli import main
+
+sys.exit(main())

@@ -1,0 +1,134 @@
+"""The ``fcpd`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+from fcpd import __version__
+from fcpd.config import ConfigError, FcpdConfig, load_config, load_default_config
+
+DESCRIPTION = """\
+fcpd holds the extrusion force of a force-controlled FFF printer at a reference with a
+four-gain PID, and tunes those gains while the part prints: every window (10 s) deploys one
+controller, its force RMSE is its cost, and a Gaussian-process model with expected
+improvement picks the next one.
+"""
+
+EPILOG = """\
+commands:
+  fcpd --simulate [options]   tune a simulated printer printing the tower (same as
+                              `fcpd simulate`); no hardware needed
+  fcpd check-config FILE      validate a config file and name every problem
+
+examples:
+  fcpd --simulate                                  # embedded defaults: 0.3 N, 60 windows
+  fcpd --simulate --reference 0.2 --windows 30 --seed 7
+  fcpd --simulate --json | jq .reduction_pct
+  fcpd check-config configs/simulate.toml
+"""
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="fcpd", description=DESCRIPTION, epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"fcpd {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    sim = sub.add_parser(
+        "simulate", help="tune a simulated printer (also: fcpd --simulate)",
+        description="Run the real daemon (loop, tuner, records) against a simulated printer "
+        "printing the tower, on virtual time unless --realtime.",
+    )
+    sim.add_argument("--config", metavar="FILE",
+                     help="TOML config (default: the embedded configs/simulate.toml)")
+    sim.add_argument("--reference", type=_positive_float, metavar="N",
+                     help="reference force F_r in newtons (config: control.reference_n)")
+    sim.add_argument("--windows", type=_positive_int, metavar="N",
+                     help="number of tuning windows (config: sim.windows)")
+    sim.add_argument("--seed", type=int, metavar="N", help="random seed (config: sim.seed)")
+    sim.add_argument("--realtime", action="store_true",
+                     help="run on the real clock, as on a printer (10 s per window)")
+    sim.add_argument("--json", action="store_true",
+                     help="print the summary as one JSON object on stdout")
+    sim.add_argument("--out", metavar="DIR",
+                     help="parent folder for the run folder "
+                     "(default: run.out_dir or $XDG_STATE_HOME/fcpd/runs)")
+
+    chk = sub.add_parser("check-config", help="validate a config file",
+                         description="Validate a TOML config; exit 0 if valid, 2 if not.")
+    chk.add_argument("file", metavar="FILE")
+    return parser
+
+
+def _simulate_config(args: argparse.Namespace) -> FcpdConfig:
+    cfg = load_config(args.config) if args.config else load_default_config()
+    overrides: dict[str, dict[str, Any]] = {"control": {}, "sim": {}}
+    if args.reference is not None:
+        overrides["control"]["reference_n"] = args.reference
+    if args.windows is not None:
+        overrides["sim"]["windows"] = args.windows
+    if args.seed is not None:
+        overrides["sim"]["seed"] = args.seed
+    if args.realtime:
+        overrides["sim"]["realtime"] = True
+    return cfg.with_overrides(overrides)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``fcpd`` console script."""
+    args_in = list(sys.argv[1:] if argv is None else argv)
+    # `fcpd --simulate ...` is the documented spelling; it is the `simulate` command.
+    if "--simulate" in args_in:
+        args_in.remove("--simulate")
+        args_in.insert(0, "simulate")
+    parser = build_parser()
+    args = parser.parse_args(args_in)
+
+    if args.command == "check-config":
+        try:
+            load_config(args.file)
+        except ConfigError as exc:
+            print(exc, file=sys.stderr)
+            return 2
+        print(f"{args.file}: OK")
+        return 0
+
+    if args.command == "simulate":
+        from fcpd.logs import configure_logging
+        from fcpd.simulate import run_simulation
+
+        try:
+            cfg = _simulate_config(args)
+        except ConfigError as exc:
+            print(exc, file=sys.stderr)
+            return 2
+        configure_logging(cfg.log)
+        summary = run_simulation(cfg, args.out, args.json)
+        # 130: the shell's code for "stopped by Ctrl-C"; what was done is kept.
+        return 130 if summary["interrupted"] else 0
+
+    parser.print_help()
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,294 @@
+"""Configuration: pydantic v2 models loaded from TOML.
+
+Every section forbids unknown keys, every number carries its bounds, and every error names
+the file, the section and the field (:class:`ConfigError`). The daemon only ever holds the
+parsed models, never raw dictionaries.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Any, Literal, Self
+
+import tomli_w
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class GainsConfig(_Section):
+    """A gain set in the controller's units (see docs/controller.md)."""
+
+    kp: float = Field(ge=0, le=1000, description="(mm³/s)/N")
+    ki: float = Field(ge=0, le=1000, description="(mm³/s)/(N·s)")
+    kd: float = Field(ge=0, le=1000, description="(mm³/s)/(N/ms)")
+    kdd: float = Field(ge=0, le=1000, description="(mm³/s)/(N/ms)")
+
+
+class ControlConfig(_Section):
+    """The fixed-rate PID loop."""
+
+    # 1 kHz matches an ADS1220-class sensor and leaves the 5-8 ms actuator+sensor delay
+    # well resolved; 100 Hz is the slowest rate at which the corners are still controllable.
+    rate_hz: float = Field(default=1000.0, ge=100.0, le=2000.0)
+    reference_n: float = Field(default=0.3, gt=0.0, le=5.0)
+    u_max_mm3_s: float = Field(default=12.0, gt=0.0, le=100.0)
+    slew_mm3_s2: float = Field(default=5000.0, gt=0.0, le=1e6)
+    fast_tau_s: float = Field(default=0.003, gt=0.0, le=1.0)
+    slow_tau_s: float = Field(default=0.050, gt=0.0, le=10.0)
+    # Kd and Kdd multiply the force derivative in N/ms, so that the paper's bounds
+    # (0-100) span useful controllers: derivative in N/s times 1e-3.
+    derivative_scale: float = Field(default=1e-3, gt=0.0, le=1.0)
+
+    @model_validator(mode="after")
+    def _slow_after_fast(self) -> Self:
+        if self.slow_tau_s <= self.fast_tau_s:
+            raise ValueError(
+                f"slow_tau_s: must be longer than fast_tau_s ({self.fast_tau_s})"
+                f" (got {self.slow_tau_s})"
+            )
+        return self
+
+
+class WindowConfig(_Section):
+    """How the print is cut into scored windows, one controller each."""
+
+    duration_s: float = Field(default=10.0, ge=1.0, le=600.0)
+    # The first second after a swap still carries the previous controller's state; scoring
+    # it would blame the new gains for the old ones.
+    settle_s: float = Field(default=1.0, ge=0.0, le=60.0)
+    # The force rises from zero when a print starts; that transient is not the first
+    # controller's fault, so the first window opens only after this warm-up.
+    warmup_s: float = Field(default=2.0, ge=0.0, le=600.0)
+
+    @model_validator(mode="after")
+    def _settle_inside(self) -> Self:
+        if self.settle_s >= self.duration_s:
+            raise ValueError(
+                f"settle_s: must be shorter than duration_s ({self.duration_s})"
+                f" (got {self.settle_s})"
+            )
+        return self
+
+
+class BoundsConfig(_Section):
+    """Search box for each gain: [low, high]."""
+
+    kp: tuple[float, float] = (0.0, 50.0)
+    ki: tuple[float, float] = (0.0, 50.0)
+    kd: tuple[float, float] = (0.0, 100.0)
+    kdd: tuple[float, float] = (0.0, 100.0)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Self:
+        for name in ("kp", "ki", "kd", "kdd"):
+            low, high = getattr(self, name)
+            if not 0.0 <= low < high:
+                raise ValueError(f"{name}: need 0 <= low < high (got [{low}, {high}])")
+        return self
+
+
+class TunerConfig(_Section):
+    """Continuous Bayesian optimisation of the four gains."""
+
+    enabled: bool = True
+    # EI's ξ, in units of the modelled cost, ln(RMSE): 1e-3 asks for a 0.1 % improvement.
+    xi: float = Field(default=1e-3, ge=0.0, le=1.0)
+    initial: Literal["manual", "random"] = "manual"
+    manual_gains: GainsConfig = GainsConfig(kp=50.0, ki=50.0, kd=0.0, kdd=0.0)
+    # Space-filling windows after the first controller, before the GP takes over.
+    n_initial: int = Field(default=4, ge=1, le=50)
+    n_restarts: int = Field(default=2, ge=0, le=20)
+    n_candidates: int = Field(default=2048, ge=64, le=100_000)
+    bounds: BoundsConfig = BoundsConfig()
+
+
+class PlantConfig(_Section):
+    """Lumped extruder model ("compress, then flow out"); see docs/plant-model.md."""
+
+    filament_diameter_mm: float = Field(default=1.75, gt=0, le=5)
+    layer_height_mm: float = Field(default=0.05, gt=0, le=2)
+    n: float = Field(default=0.40, gt=0, le=2)
+    m: float = Field(default=1.05, ge=0, le=3)
+    c_n: float = Field(default=0.23, gt=0, le=100)
+    q_ref_mm3_s: float = Field(default=2.25, gt=0, le=100)
+    f_fric_n: float = Field(default=0.02, ge=0, le=10)
+    v_ref_mm_s: float = Field(default=100.0, gt=0, le=1000)
+    v0_mm_s: float = Field(default=2.0, gt=0, le=100)
+    k_ref_n_mm: float = Field(default=20.0, gt=0, le=10_000)
+    f_ref_n: float = Field(default=0.25, gt=0, le=100)
+    f_k0_n: float = Field(default=0.02, ge=0, le=100)
+    gamma: float = Field(default=0.33, ge=0, le=3)
+    # Slow viscoelastic compliance in series with the fast spring: the "slower filament
+    # extrusion system" that the paper's second derivative exists for. 0 disables it.
+    slow_compliance_mm3_n: float = Field(default=0.06, ge=0, le=100)
+    slow_tau_s: float = Field(default=1.0, gt=0, le=100)
+    substeps: int = Field(default=2, ge=1, le=16)
+
+
+class ActuatorConfig(_Section):
+    """The filament drive as the plant sees it."""
+
+    u_max_mm3_s: float = Field(default=12.0, gt=0, le=100)
+    slew_mm3_s2: float = Field(default=5000.0, gt=0, le=1e6)
+    delay_s: float = Field(default=0.005, ge=0, le=0.5)
+    ripple_tooth_frac: float = Field(default=0.02, ge=0, le=0.5)
+    ripple_tooth_mm: float = Field(default=0.92, gt=0, le=100)
+    ripple_ecc_frac: float = Field(default=0.03, ge=0, le=0.5)
+    ripple_ecc_mm: float = Field(default=23.0, gt=0, le=1000)
+
+
+class SensorConfig(_Section):
+    """The force sensor: delay, ADC filter, sample-and-hold, noise, drift, quantisation."""
+
+    delay_s: float = Field(default=0.002, ge=0, le=0.5)
+    adc_tau_s: float = Field(default=0.001, ge=0, le=1)
+    # 0: the ADC converts at the control rate (no extra sample-and-hold).
+    adc_rate_hz: float = Field(default=0.0, ge=0, le=100_000)
+    noise_rms_n: float = Field(default=0.003, ge=0, le=10)
+    drift_per_window_n: float = Field(default=0.005, ge=0, le=10)
+    lsb_n: float = Field(default=0.0001, ge=0, le=1)
+
+
+class MotionConfig(_Section):
+    """The tower: a hollow square contour printed layer after layer."""
+
+    side_mm: float = Field(default=30.0, gt=0, le=1000)
+    speed_mm_s: float = Field(default=100.0, gt=0, le=1000)
+    accel_mm_s2: float = Field(default=2000.0, gt=0, le=100_000)
+    corner_speed_mm_s: float = Field(default=5.0, ge=0, le=1000)
+    seam_dwell_s: float = Field(default=0.020, ge=0, le=10)
+
+    @model_validator(mode="after")
+    def _corner_below_speed(self) -> Self:
+        if self.corner_speed_mm_s >= self.speed_mm_s:
+            raise ValueError(
+                f"corner_speed_mm_s: must be below speed_mm_s ({self.speed_mm_s})"
+                f" (got {self.corner_speed_mm_s})"
+            )
+        return self
+
+
+class SimConfig(_Section):
+    """The simulated printer behind the simulated HAL."""
+
+    seed: int = Field(default=1, ge=0, le=2**32 - 1)
+    windows: int = Field(default=60, ge=1, le=100_000)
+    realtime: bool = False
+    plant: PlantConfig = PlantConfig()
+    actuator: ActuatorConfig = ActuatorConfig()
+    sensor: SensorConfig = SensorConfig()
+    motion: MotionConfig = MotionConfig()
+
+
+class RunConfig(_Section):
+    """Where a run's records go. Empty: $XDG_STATE_HOME/fcpd/runs (~/.local/state/...)."""
+
+    out_dir: str = ""
+
+
+class LogConfig(_Section):
+    level: Literal["debug", "info", "warning", "error"] = "info"
+    # auto: human-readable on a TTY, JSON lines otherwise (journald, pipes, CI).
+    format: Literal["auto", "json", "console"] = "auto"
+
+
+class FcpdConfig(_Section):
+    """The whole daemon configuration, one TOML file."""
+
+    control: ControlConfig = ControlConfig()
+    window: WindowConfig = WindowConfig()
+    tuner: TunerConfig = TunerConfig()
+    sim: SimConfig = SimConfig()
+    run: RunConfig = RunConfig()
+    log: LogConfig = LogConfig()
+
+    def with_overrides(
+        self, overrides: dict[str, dict[str, Any]], source: str = "command line"
+    ) -> FcpdConfig:
+        """Return a re-validated copy with ``{section: {field: value}}`` replaced."""
+        data = self.model_dump()
+        for section, fields in overrides.items():
+            data[section].update(fields)
+        try:
+            return FcpdConfig.model_validate(data)
+        except ValidationError as exc:
+            raise ConfigError(_format_errors(source, exc)) from exc
+
+
+class ConfigError(Exception):
+    """A configuration file could not be read or is invalid; the message names the file,
+    the section and the field of every problem."""
+
+
+DEFAULT_CONFIG_NAME = "simulate.toml"
+
+
+def _format_errors(source: str, err: ValidationError) -> str:
+    """One line per problem: ``[section] field: what is wrong (got value)``."""
+    lines = [f"{source}: {err.error_count()} error(s) in configuration"]
+    for e in err.errors():
+        loc = [str(p) for p in e["loc"]]
+        msg = e["msg"].removeprefix("Value error, ")
+        if e["type"] == "value_error":
+            # A check across fields, raised by the section; its message starts "field: ".
+            section_loc, (field, _, msg) = loc, msg.partition(": ")
+        else:
+            section_loc, field = loc[:-1], loc[-1]
+        section = ".".join(section_loc) or "top level"
+        if e["type"] == "extra_forbidden":
+            lines.append(f"  [{section}] {field}: unknown key (check the spelling)")
+            continue
+        value = e.get("input")
+        quiet = isinstance(value, dict) or e["type"] == "value_error"
+        shown = "" if quiet else f" (got {value!r})"
+        lines.append(f"  [{section}] {field}: {msg}{shown}")
+    return "\n".join(lines)
+
+
+def parse_config(text: str, source: str) -> FcpdConfig:
+    """Parse TOML text into a validated config; ``source`` names it in errors."""
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from exc
+    try:
+        return FcpdConfig.model_validate(raw)
+    except ValidationError as exc:
+        raise ConfigError(_format_errors(source, exc)) from exc
+
+
+def load_config(path: str | Path) -> FcpdConfig:
+    """Load and validate a TOML config file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read: {exc.strerror}") from exc
+    return parse_config(text, str(p))
+
+
+def default_config_text() -> str:
+    """The embedded ``configs/simulate.toml``, as shipped in the package."""
+    packaged = resources.files("fcpd") / "_configs" / DEFAULT_CONFIG_NAME
+    if packaged.is_file():
+        return packaged.read_text(encoding="utf-8")
+    # Editable installs and source checkouts read the file from the repository itself.
+    repo_copy = Path(__file__).resolve().parent.parent / "configs" / DEFAULT_CONFIG_NAME
+    return repo_copy.read_text(encoding="utf-8")
+
+
+def load_default_config() -> FcpdConfig:
+    """The embedded default configuration for ``fcpd --simulate``."""
+    return parse_config(default_config_text(), f"<embedded {DEFAULT_CONFIG_NAME}>")
+
+
+def dump_config(cfg: FcpdConfig) -> str:
+    """Serialise a config back to TOML (what a run folder stores as ``config.toml``)."""
+    return tomli_w.dumps(cfg.model_dump(mode="json"))

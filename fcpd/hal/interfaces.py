@@ -1,0 +1,54 @@
+"""The three hardware interfaces the control loop depends on.
+
+Drivers (real links in :mod:`fcpd.drivers`, the simulated printer in :mod:`fcpd.hal.sim`)
+implement these. The control loop is the only caller of :meth:`FeedDrive.send`.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+from fcpd.hal.types import ForceSample, MotionState
+
+
+class SensorClosedError(Exception):
+    """Raised by :meth:`ForceSensor.read` when the sensor will deliver no more samples."""
+
+
+class ForceSensor(ABC):
+    """A stream of force samples at the sensor's own sample rate.
+
+    The sensor's sample clock paces the control loop: each sample is one control tick.
+    """
+
+    @property
+    @abstractmethod
+    def period_s(self) -> float:
+        """Nominal sample period in seconds."""
+
+    @abstractmethod
+    async def read(self) -> ForceSample:
+        """Wait for and return the next sample. Raises :class:`SensorClosedError` at end."""
+
+    async def close(self) -> None:  # noqa: B027 - optional hook, nothing to do by default
+        """Release the link; safe to call twice."""
+
+
+class FeedDrive(ABC):
+    """The filament drive, commanded in volumetric flow."""
+
+    @abstractmethod
+    async def send(self, q_mm3_s: float, t_s: float) -> None:
+        """Command a feed of ``q_mm3_s`` (mm³/s of filament) as of monotonic time ``t_s``."""
+
+    async def stop(self) -> None:
+        """Command zero feed. Safe to call at any time and more than once."""
+        await self.send(0.0, float("nan"))
+
+
+class MotionMonitor(ABC):
+    """Follows the motion system; :meth:`state` never blocks."""
+
+    @abstractmethod
+    def state(self) -> MotionState:
+        """The latest known motion state."""

@@ -1,0 +1,164 @@
+"""The simulated printer behind the HAL interfaces.
+
+Two pacing modes share one plant:
+
+* **virtual time** (default): each :meth:`read` advances a :class:`VirtualClock` by one
+  sample period and steps the plant; nothing waits on real time, so a 10-minute print takes
+  seconds and the same seed gives the same trace;
+* **real time**: a sample-clock thread sleeps to absolute ``perf_counter`` deadlines, steps
+  the plant and hands each sample to the event loop through ``call_soon_threadsafe`` (a
+  self-pipe write, so the loop wakes on I/O readiness, which epoll does not round to whole
+  milliseconds the way it rounds timer timeouts). This is how a real sensor paces the loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import threading
+import time
+
+import numpy as np
+
+from fcpd.config import SimConfig
+from fcpd.hal.clock import Clock, MonotonicClock, VirtualClock
+from fcpd.hal.interfaces import FeedDrive, ForceSensor, MotionMonitor, SensorClosedError
+from fcpd.hal.sim.motion import TowerMotion
+from fcpd.hal.sim.plant import ExtruderPlant
+from fcpd.hal.sim.sensor import SensorModel
+from fcpd.hal.types import ForceSample, MotionState
+
+# In virtual time the loop never really waits; hand control back to the event loop this
+# often so signals (Ctrl-C) and other tasks still run.
+_YIELD_EVERY_N = 1000
+
+
+class SimulatedPrinter:
+    """Plant + tower motion + sensor model, exposed as the three HAL interfaces."""
+
+    def __init__(self, cfg: SimConfig, rate_hz: float, realtime: bool = False) -> None:
+        self.cfg = cfg
+        self.period_s = 1.0 / rate_hz
+        self.realtime = realtime
+        rng = np.random.default_rng(cfg.seed)
+        phases = (float(rng.uniform(0, 2 * math.pi)), float(rng.uniform(0, 2 * math.pi)))
+        self.motion_model = TowerMotion(cfg.motion)
+        self.plant = ExtruderPlant(
+            cfg.plant, cfg.actuator, self.motion_model, self.period_s, ripple_phases=phases
+        )
+        self.sensor_model = SensorModel(cfg.sensor, self.period_s, rng)
+        self.clock: Clock = MonotonicClock() if realtime else VirtualClock()
+        self.command_mm3_s = 0.0
+        self.seq = 0
+        self.sensor = _SimSensor(self)
+        self.feed = _SimFeed(self)
+        self.motion = _SimMotion(self)
+        self._t0_s = self.clock.now_s()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._queue: asyncio.Queue[ForceSample] | None = None
+        self.missed_samples = 0
+
+    # -- one sample period ------------------------------------------------------------
+    def _tick(self) -> ForceSample:
+        true_f = self.plant.step(self.command_mm3_s)
+        measured = self.sensor_model.measure(true_f)
+        self.seq += 1
+        return ForceSample(t_s=self._t0_s + self.plant.t_s, seq=self.seq, force_n=measured)
+
+    # -- real-time sample clock -------------------------------------------------------
+    def start(self, loop: asyncio.AbstractEventLoop, queue_size: int = 64) -> None:
+        """Start the real-time sample-clock thread (real-time mode only)."""
+        if not self.realtime or self._thread is not None:
+            return
+        self._queue = asyncio.Queue(maxsize=queue_size)
+        self._t0_s = time.perf_counter()
+        self._thread = threading.Thread(
+            target=self._run_clock, args=(loop,), name="fcpd-sim-sample-clock", daemon=True
+        )
+        self._thread.start()
+
+    def _run_clock(self, loop: asyncio.AbstractEventLoop) -> None:
+        deadline = self._t0_s
+        while not self._stop.is_set():
+            deadline += self.period_s
+            delay = deadline - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            sample = self._tick()
+            with contextlib.suppress(RuntimeError):  # loop already closed at shutdown
+                loop.call_soon_threadsafe(self._deliver, sample)
+
+    def _deliver(self, sample: ForceSample) -> None:
+        assert self._queue is not None
+        if self._queue.full():
+            # A bounded buffer: the oldest sample is worthless to a controller anyway.
+            self._queue.get_nowait()
+            self.missed_samples += 1
+        self._queue.put_nowait(sample)
+
+    def close(self) -> None:
+        """Stop the sample clock; safe to call twice."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+            self._thread = None
+
+
+class _SimSensor(ForceSensor):
+    def __init__(self, printer: SimulatedPrinter) -> None:
+        self._p = printer
+        self._closed = False
+
+    @property
+    def period_s(self) -> float:
+        return self._p.period_s
+
+    async def read(self) -> ForceSample:
+        p = self._p
+        if self._closed:
+            raise SensorClosedError("simulated sensor closed")
+        if p.realtime:
+            if p._queue is None:
+                p.start(asyncio.get_running_loop())
+            assert p._queue is not None
+            return await p._queue.get()
+        sample = p._tick()
+        assert isinstance(p.clock, VirtualClock)
+        p.clock.advance_to(sample.t_s)
+        if sample.seq % _YIELD_EVERY_N == 0:
+            await asyncio.sleep(0)
+        return sample
+
+    async def close(self) -> None:
+        self._closed = True
+        self._p.close()
+
+
+class _SimFeed(FeedDrive):
+    def __init__(self, printer: SimulatedPrinter) -> None:
+        self._p = printer
+
+    async def send(self, q_mm3_s: float, t_s: float) -> None:
+        # A float assignment is atomic under the GIL, so the sample-clock thread sees
+        # either the old or the new command, never a torn one.
+        self._p.command_mm3_s = q_mm3_s
+
+
+class _SimMotion(MotionMonitor):
+    def __init__(self, printer: SimulatedPrinter) -> None:
+        self._p = printer
+
+    def state(self) -> MotionState:
+        p = self._p
+        t = p.plant.t_s
+        x, y, layer = p.motion_model.position_at(t)
+        return MotionState(
+            t_s=p._t0_s + t,
+            printing=True,
+            head_speed_mm_s=p.motion_model.speed_at(t),
+            x_mm=x,
+            y_mm=y,
+            layer=layer,
+        )

@@ -1,0 +1,48 @@
+"""structlog set-up: JSON lines when the stream is not a TTY (journald, pipes, CI), readable
+lines on a TTY."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from typing import Any, TextIO
+
+import structlog
+
+from fcpd.config import LogConfig
+
+
+class _CurrentStderr:
+    """Whatever ``sys.stderr`` is at the time of writing (it may be replaced after set-up)."""
+
+    def write(self, text: str) -> int:
+        return sys.stderr.write(text)
+
+    def flush(self) -> None:
+        sys.stderr.flush()
+
+    def isatty(self) -> bool:
+        return sys.stderr.isatty()
+
+
+def configure_logging(cfg: LogConfig, stream: TextIO | None = None) -> None:
+    """Route structlog to ``stream`` (the current stderr by default) at the configured level."""
+    out: Any = stream or _CurrentStderr()
+    use_json = cfg.format == "json" or (cfg.format == "auto" and not out.isatty())
+    renderer: structlog.typing.Processor = (
+        structlog.processors.JSONRenderer()
+        if use_json
+        else structlog.dev.ConsoleRenderer(colors=out.isatty())
+    )
+    structlog.configure(
+        processors=[
+            structlog.processors.add_log_level,
+            structlog.processors.TimeStamper(fmt="iso", utc=True),
+            renderer,
+        ],
+        wrapper_class=structlog.make_filtering_bound_logger(
+            logging.getLevelNamesMapping()[cfg.level.upper()]
+        ),
+        logger_factory=structlog.PrintLoggerFactory(out),
+        cache_logger_on_first_use=False,
+    )

@@ -1,0 +1,1 @@
+"""The control loop: the four-gain PID, the fixed-rate control task and windowing."""

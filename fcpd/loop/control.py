@@ -1,0 +1,165 @@
+"""The control task: one PID step per force sample, windows cut at gain swaps.
+
+Pacing. The force sensor's own sample clock paces the loop: every sample is one tick, and
+the loop does nothing between samples. A real sensor delivers samples through I/O readiness,
+which the event loop does not round to whole milliseconds the way it rounds timer timeouts
+(see docs/timing.md). Sensors hand over the *latest* sample; samples the loop could not take
+in time show up as gaps in the sequence numbers and are counted as missed cycles, never
+replayed in a burst.
+
+Gains. The loop is the only writer of feed commands. New gains arrive from the tuner through
+:meth:`ControlLoop.propose`; they are swapped in at the next tick, and that tick opens the
+next window. Until then the previous controller keeps running, so the loop is never without
+a controller.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from dataclasses import dataclass
+
+import structlog
+
+from fcpd.config import ControlConfig, WindowConfig
+from fcpd.hal.clock import Clock
+from fcpd.hal.interfaces import FeedDrive, ForceSensor, MotionMonitor, SensorClosedError
+from fcpd.loop.gains import Gains
+from fcpd.loop.pid import DualDerivativePid
+from fcpd.loop.window import WindowAccumulator, WindowRecord
+
+log = structlog.get_logger("fcpd.loop")
+
+
+@dataclass(slots=True)
+class LoopStats:
+    """Counters the loop keeps for status and benchmarks."""
+
+    ticks_n: int = 0
+    missed_cycles_n: int = 0
+    windows_n: int = 0
+    last_t_s: float = 0.0
+
+
+class ControlLoop:
+    """Runs the PID on every force sample and emits a :class:`WindowRecord` per window.
+
+    ``wait_for_gains`` makes the loop wait, at each window end, until the tuner has
+    proposed the next gains. Simulation on virtual time sets it, so the tuner's answer
+    lands on the same tick whatever the machine's speed (determinism); on real time it is
+    off and the previous controller keeps running while the tuner computes.
+    """
+
+    def __init__(
+        self,
+        control: ControlConfig,
+        window: WindowConfig,
+        sensor: ForceSensor,
+        feed: FeedDrive,
+        motion: MotionMonitor,
+        clock: Clock,
+        initial_gains: Gains,
+        *,
+        wait_for_gains: bool,
+        max_windows: int | None = None,
+    ) -> None:
+        self.control = control
+        self.window = window
+        self.sensor = sensor
+        self.feed = feed
+        self.motion = motion
+        self.clock = clock
+        self.reference_n = control.reference_n
+        self.pid = DualDerivativePid(control, initial_gains, sensor.period_s)
+        self.wait_for_gains = wait_for_gains
+        self.max_windows = max_windows
+        # None marks the end of the stream (put by the daemon once the loop has stopped).
+        self.windows: asyncio.Queue[WindowRecord | None] = asyncio.Queue()
+        self.stats = LoopStats()
+        self._pending: Gains | None = initial_gains
+        self._gains_ready = asyncio.Event()
+        self._stop = asyncio.Event()
+        self._acc: WindowAccumulator | None = None
+
+    @property
+    def gains(self) -> Gains:
+        """The gains in force now."""
+        return self.pid.gains
+
+    def propose(self, gains: Gains) -> None:
+        """Deploy ``gains`` from the next tick on; that tick opens a new window."""
+        self._pending = gains
+        self._gains_ready.set()
+
+    def request_stop(self) -> None:
+        """Ask the loop to stop at its next tick (the window in progress is kept as partial)."""
+        self._stop.set()
+        self._gains_ready.set()
+
+    async def run(self) -> None:
+        """Control until stopped, the window budget is spent or the sensor closes.
+
+        Always ends with a zero feed command.
+        """
+        try:
+            await self._run()
+        finally:
+            await self.feed.stop()
+            if self._acc is not None:
+                rec = self._acc.finish(status="partial")
+                self._acc = None
+                self.windows.put_nowait(rec)
+
+    async def _run(self) -> None:
+        ref = self.reference_n
+        pid = self.pid
+        read = self.sensor.read
+        send = self.feed.send
+        motion_state = self.motion.state
+        stats = self.stats
+        stop = self._stop
+        last_seq: int | None = None
+        t_first_window_s: float | None = None
+        while not stop.is_set():
+            try:
+                sample = await read()
+            except SensorClosedError:
+                log.info("sensor closed, stopping loop")
+                return
+            t = sample.t_s
+            if last_seq is not None and sample.seq != last_seq + 1:
+                missed = sample.seq - last_seq - 1
+                stats.missed_cycles_n += missed
+                if self._acc is not None:
+                    self._acc.missed_cycles_n += missed
+            last_seq = sample.seq
+            stats.ticks_n += 1
+            stats.last_t_s = t
+            if t_first_window_s is None:
+                t_first_window_s = t + self.window.warmup_s
+
+            if self._pending is not None and t >= t_first_window_s:
+                pid.set_gains(self._pending)
+                self._pending = None
+                self._acc = WindowAccumulator(
+                    stats.windows_n + 1, pid.gains, ref, t,
+                    self.window.duration_s, self.window.settle_s, self.sensor.period_s,
+                )
+
+            u = pid.step(ref, sample.force_n)
+            await send(u, t)
+
+            acc = self._acc
+            if acc is None:
+                continue
+            m = motion_state()
+            acc.add(t, sample.force_n, u, m.head_speed_mm_s, m.printing, m.layer)
+            if acc.done(t):
+                self._acc = None
+                stats.windows_n += 1
+                self.windows.put_nowait(acc.finish())
+                if self.max_windows is not None and stats.windows_n >= self.max_windows:
+                    return
+                if self.wait_for_gains:
+                    self._gains_ready.clear()
+                    if self._pending is None:
+                        await self._gains_ready.wait()

@@ -1,0 +1,82 @@
+"""The dual-derivative PID of the paper, made concrete.
+
+    u = Kp·e + I − s·Kd·d/dt LPF_fast(F_m) − s·Kdd·d/dt LPF_slow(F_m),  dI/dt = Ki·e
+
+with e = F_r − F_m. Both derivatives act on the *measurement*, so changing the reference
+gives no derivative kick. The integral is stored as the term ``I = ∫Ki·e dt`` rather than
+``∫e``, so a gain swap leaves it continuous (bumpless). The output is clamped to
+[0, u_max] (the drive does not pull filament back while printing) and slew-limited.
+Anti-windup by conditional integration: while the output is saturated and the error would
+push it further, the integral grows only up to the value that just reaches the limit.
+"""
+
+from __future__ import annotations
+
+import math
+
+from fcpd.config import ControlConfig
+from fcpd.loop.gains import Gains
+
+
+class DualDerivativePid:
+    """Discrete PID with two filtered measurement derivatives, clamp, slew and anti-windup."""
+
+    def __init__(self, cfg: ControlConfig, gains: Gains, period_s: float) -> None:
+        self.u_max = cfg.u_max_mm3_s
+        self.du_max = cfg.slew_mm3_s2 * period_s
+        self.period_s = period_s
+        self.scale = cfg.derivative_scale
+        self.a_fast = 1.0 - math.exp(-period_s / cfg.fast_tau_s)
+        self.a_slow = 1.0 - math.exp(-period_s / cfg.slow_tau_s)
+        self.gains = gains
+        self.integral = 0.0
+        self.u = 0.0
+        self._fast: float | None = None
+        self._slow = 0.0
+        self.d_fast_n_s = 0.0
+        self.d_slow_n_s = 0.0
+
+    def set_gains(self, gains: Gains) -> None:
+        """Swap gains bumplessly: the integral term and the filter states carry over."""
+        self.gains = gains
+
+    def reset(self, u: float = 0.0) -> None:
+        """Forget all state (after a stop), starting again from output ``u``."""
+        self.integral = 0.0
+        self.u = u
+        self._fast = None
+
+    def step(self, reference_n: float, measured_n: float) -> float:
+        """One control period: return the new feed command in mm³/s."""
+        g = self.gains
+        if self._fast is None:  # first sample: start the filters at rest on it
+            self._fast = self._slow = measured_n
+        prev_fast, prev_slow = self._fast, self._slow
+        fast = prev_fast + self.a_fast * (measured_n - prev_fast)
+        slow = prev_slow + self.a_slow * (measured_n - prev_slow)
+        self._fast, self._slow = fast, slow
+        d_fast = (fast - prev_fast) / self.period_s
+        d_slow = (slow - prev_slow) / self.period_s
+        self.d_fast_n_s, self.d_slow_n_s = d_fast, d_slow
+
+        e = reference_n - measured_n
+        pd = g.kp * e - self.scale * (g.kd * d_fast + g.kdd * d_slow)
+        candidate_i = self.integral + g.ki * e * self.period_s
+        raw = pd + candidate_i
+        # Conditional integration: the integral may grow only as far as the output limit
+        # (never past it, never back from where it already was), so it cannot wind up.
+        if raw > self.u_max and e > 0:
+            self.integral = max(self.integral, self.u_max - pd)
+        elif raw < 0.0 and e < 0:
+            self.integral = min(self.integral, -pd)
+        else:
+            self.integral = candidate_i
+        raw = pd + self.integral
+        u = min(max(raw, 0.0), self.u_max)
+        du = u - self.u
+        if du > self.du_max:
+            u = self.u + self.du_max
+        elif du < -self.du_max:
+            u = self.u - self.du_max
+        self.u = u
+        return u

@@ -1,0 +1,142 @@
+"""Windows: one controller's deployment, scored by the force RMSE over its span.
+
+A window starts when its gains are swapped in and lasts ``duration_s``. The first
+``settle_s`` still carry the previous controller's state and are not scored. The record of a
+finished window is the value the tuner learns from and the store keeps.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+from fcpd.loop.gains import Gains
+
+WindowStatus = Literal["ok", "partial"]
+
+
+@dataclass(frozen=True, slots=True)
+class WindowRecord:
+    """Everything measured while one gain set was deployed."""
+
+    index: int
+    gains: Gains
+    reference_n: float
+    status: WindowStatus
+    t_start_s: float
+    t_end_s: float
+    settle_s: float
+    samples_n: int  # scored samples
+    missed_cycles_n: int
+    rmse_n: float
+    mean_error_n: float
+    max_abs_error_n: float
+    force_min_n: float
+    force_max_n: float
+    force_mean_n: float
+    feed_mean_mm3_s: float
+    head_speed_mean_mm_s: float
+    printing_share: float
+    layer_first: int
+    layer_last: int
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def cost(self) -> float:
+        """The tuner's cost for this window: the force RMSE in N."""
+        return self.rmse_n
+
+    def as_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["gains"] = self.gains.as_dict()
+        return d
+
+
+class WindowAccumulator:
+    """Running statistics of one window, updated once per control tick in O(1)."""
+
+    def __init__(
+        self, index: int, gains: Gains, reference_n: float, t_start_s: float,
+        duration_s: float, settle_s: float, period_s: float,
+    ) -> None:
+        self.index = index
+        self.gains = gains
+        self.reference_n = reference_n
+        self.t_start_s = t_start_s
+        self.period_s = period_s
+        # The window is the half-open span [t_start, t_start + duration): its samples are
+        # t_start, t_start + period, ... Boundaries sit half a period early so that float
+        # round-off in sample times never moves a sample across one.
+        half = 0.5 * period_s
+        self.t_last_s = t_start_s + duration_s - period_s - half
+        self.t_score_s = t_start_s + settle_s - half
+        self.settle_s = settle_s
+        self._t_last_seen_s = t_start_s
+        self.missed_cycles_n = 0
+        self._n = 0
+        self._sum_e = 0.0
+        self._sum_e2 = 0.0
+        self._max_abs_e = 0.0
+        self._f_min = math.inf
+        self._f_max = -math.inf
+        self._sum_f = 0.0
+        self._sum_u = 0.0
+        self._sum_v = 0.0
+        self._n_printing = 0
+        self._layer_first = -1
+        self._layer_last = -1
+
+    def add(
+        self, t_s: float, force_n: float, feed_mm3_s: float, head_speed_mm_s: float,
+        printing: bool, layer: int,
+    ) -> None:
+        self._t_last_seen_s = t_s
+        if t_s < self.t_score_s:
+            return
+        e = self.reference_n - force_n
+        self._n += 1
+        self._sum_e += e
+        self._sum_e2 += e * e
+        ae = -e if e < 0 else e
+        self._max_abs_e = max(self._max_abs_e, ae)
+        self._f_min = min(self._f_min, force_n)
+        self._f_max = max(self._f_max, force_n)
+        self._sum_f += force_n
+        self._sum_u += feed_mm3_s
+        self._sum_v += head_speed_mm_s
+        if printing:
+            self._n_printing += 1
+        if self._layer_first < 0:
+            self._layer_first = layer
+        self._layer_last = layer
+
+    def done(self, t_s: float) -> bool:
+        """True once the sample at ``t_s`` was the window's last."""
+        return t_s >= self.t_last_s
+
+    def finish(self, status: WindowStatus = "ok") -> WindowRecord:
+        """The record of the window, ending one period after its last sample."""
+        n = max(self._n, 1)
+        return WindowRecord(
+            index=self.index,
+            gains=self.gains,
+            reference_n=self.reference_n,
+            status=status,
+            t_start_s=self.t_start_s,
+            t_end_s=self._t_last_seen_s + self.period_s,
+            settle_s=self.settle_s,
+            samples_n=self._n,
+            missed_cycles_n=self.missed_cycles_n,
+            rmse_n=math.sqrt(self._sum_e2 / n) if self._n else math.nan,
+            mean_error_n=self._sum_e / n,
+            max_abs_error_n=self._max_abs_e,
+            force_min_n=self._f_min if self._n else math.nan,
+            force_max_n=self._f_max if self._n else math.nan,
+            force_mean_n=self._sum_f / n,
+            feed_mean_mm3_s=self._sum_u / n,
+            head_speed_mean_mm_s=self._sum_v / n,
+            printing_share=self._n_printing / n,
+            layer_first=self._layer_first,
+            layer_last=self._layer_last,
+        )

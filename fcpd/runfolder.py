@@ -1,0 +1,52 @@
+"""A run's folder: the config used, one JSON line per window, and the summary.
+
+Each window is appended and flushed as it finishes, so an interrupted run keeps every
+window it completed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from fcpd.config import FcpdConfig, dump_config
+from fcpd.loop.window import WindowRecord
+
+
+def default_runs_dir() -> Path:
+    """``$XDG_STATE_HOME/fcpd/runs``, i.e. ``~/.local/state/fcpd/runs`` by default."""
+    state = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    return Path(state) / "fcpd" / "runs"
+
+
+class RunFolder:
+    """Writes one run's records. Methods do blocking file I/O: call them off the event loop
+    (``asyncio.to_thread``) when real time matters."""
+
+    def __init__(self, root: Path, label: str) -> None:
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+        base = root / f"{stamp}-{label}"
+        path, k = base, 1
+        while path.exists():
+            k += 1
+            path = base.with_name(f"{base.name}-{k}")
+        path.mkdir(parents=True)
+        self.path = path
+        self.windows_path = path / "windows.jsonl"
+        self.summary_path = path / "summary.json"
+
+    def write_config(self, cfg: FcpdConfig) -> None:
+        (self.path / "config.toml").write_text(dump_config(cfg), encoding="utf-8")
+
+    def append_window(self, rec: WindowRecord, extra: dict[str, Any]) -> None:
+        line = json.dumps({**rec.as_dict(), **extra}, allow_nan=True)
+        with self.windows_path.open("a", encoding="utf-8") as f:
+            f.write(line + "\n")
+
+    def write_summary(self, summary: dict[str, Any]) -> None:
+        tmp = self.summary_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+        tmp.replace(self.summary_path)

@@ -1,0 +1,151 @@
+"""``fcpd --simulate``: the real daemon against a simulated printer printing the tower."""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+from fcpd import __version__
+from fcpd.config import FcpdConfig
+from fcpd.daemon import Daemon, DaemonResult, Hal, WindowEvent
+from fcpd.hal.sim.printer import SimulatedPrinter
+from fcpd.runfolder import RunFolder, default_runs_dir
+
+
+def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float) -> dict[str, Any]:
+    """The run's summary as plain data (what ``--json`` prints and summary.json holds)."""
+    ok = [r for r in result.records if r.status == "ok"]
+    first = ok[0] if ok else None
+    best = result.best
+    best_rec = ok[best.index] if best is not None and best.index < len(ok) else None
+    initial = first.rmse_n if first else None
+    best_rmse = best_rec.rmse_n if best_rec else None
+    reduction = (
+        100.0 * (1.0 - best_rmse / initial) if initial and best_rmse is not None else None
+    )
+    return {
+        "fcpd_version": __version__,
+        "reference_n": cfg.control.reference_n,
+        "seed": cfg.sim.seed,
+        "windows": len(ok),
+        "windows_planned": cfg.sim.windows,
+        "interrupted": result.interrupted,
+        "initial_gains": first.gains.as_dict() if first else None,
+        "initial_rmse_n": initial,
+        "best_rmse_n": best_rmse,
+        "best_predicted_rmse_n": best.predicted_cost if best else None,
+        "reduction_pct": reduction,
+        "best_gains": best.gains.as_dict() if best else None,
+        "best_window": best_rec.index if best_rec else None,
+        "missed_cycles": result.stats.missed_cycles_n,
+        "sim_s": result.stats.last_t_s,
+        "wall_s": round(wall_s, 3),
+    }
+
+
+class Display:
+    """The live view: one line per window, a progress bar on a TTY, then the summary."""
+
+    def __init__(self, out: TextIO, planned: int) -> None:
+        self.out = out
+        self.planned = planned
+        self.tty = out.isatty()
+        self.started = time.perf_counter()
+
+    def window(self, ev: WindowEvent) -> None:
+        r, b = ev.record, ev.best
+        best = f"best {b.observed_cost:.4f} N (w{b.index + 1})" if b else ""
+        line = (f"window {r.index:>3}/{self.planned}  {r.gains}  "
+                f"RMSE {r.rmse_n:.4f} N  {best}")
+        if r.status != "ok":
+            line += f"  [{r.status}, not scored]"
+        if self.tty:
+            self.out.write("\r\033[K" + line + "\n" + self._bar(r.index))
+        else:
+            self.out.write(line + "\n")
+        self.out.flush()
+
+    def _bar(self, done: int) -> str:
+        width = 30
+        filled = round(width * done / max(self.planned, 1))
+        elapsed = time.perf_counter() - self.started
+        eta = elapsed / max(done, 1) * (self.planned - done)
+        return f"[{'#' * filled}{'.' * (width - filled)}] {done}/{self.planned}  eta {eta:4.0f} s"
+
+    def summary(self, s: dict[str, Any], run_dir: Path) -> None:
+        w = self.out.write
+        if self.tty:
+            w("\r\033[K")
+        w("\n")
+        if s["interrupted"]:
+            w(f"Interrupted after {s['windows']} of {s['windows_planned']} windows.\n")
+        if s["initial_rmse_n"] is None:
+            w("No window finished; nothing to summarise.\n")
+        else:
+            bg = s["best_gains"]
+            w(f"Reference force      {s['reference_n']:.3f} N\n")
+            w(f"Initial controller   RMSE {s['initial_rmse_n']:.4f} N\n")
+            w(f"Best controller      RMSE {s['best_rmse_n']:.4f} N  (window {s['best_window']},"
+              f" model predicts {s['best_predicted_rmse_n']:.4f} N)\n")
+            w(f"Reduction            {s['reduction_pct']:.1f} %\n")
+            w(f"Best gains           Kp={bg['kp']:.3f} Ki={bg['ki']:.3f} "
+              f"Kd={bg['kd']:.3f} Kdd={bg['kdd']:.3f}\n")
+            w(f"Windows              {s['windows']} ({s['sim_s']:.0f} s printed,"
+              f" {s['wall_s']:.1f} s wall)\n")
+        w(f"Run folder           {run_dir}\n")
+        self.out.flush()
+
+
+async def _simulate(cfg: FcpdConfig, out_root: Path, display: Display) -> dict[str, Any]:
+    sim = cfg.sim
+    printer = SimulatedPrinter(sim, cfg.control.rate_hz, realtime=sim.realtime)
+    label = f"sim-{cfg.control.reference_n:g}N-seed{sim.seed}"
+    folder = await asyncio.to_thread(RunFolder, out_root, label)
+    await asyncio.to_thread(folder.write_config, cfg)
+
+    async def on_window(ev: WindowEvent) -> None:
+        extra = {"best_window": ev.best.index + 1 if ev.best else None,
+                 "next_gains": ev.next_gains.as_dict() if ev.next_gains else None}
+        await asyncio.to_thread(folder.append_window, ev.record, extra)
+        display.window(ev)
+
+    daemon = Daemon(
+        cfg,
+        Hal(printer.sensor, printer.feed, printer.motion, printer.clock),
+        virtual_time=not sim.realtime,
+        max_windows=sim.windows,
+        seed=sim.seed,
+        on_window=on_window,
+    )
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, daemon.request_stop)
+    started = time.perf_counter()
+    try:
+        result = await daemon.run()
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+        printer.close()
+    summary = summarise(result, cfg, time.perf_counter() - started)
+    summary["run_dir"] = str(folder.path)
+    await asyncio.to_thread(folder.write_summary, summary)
+    return summary
+
+
+def run_simulation(cfg: FcpdConfig, out_dir: str | None, json_out: bool) -> dict[str, Any]:
+    """Run a simulated print; print live lines and the summary (or JSON); return it."""
+    root = Path(out_dir or cfg.run.out_dir or default_runs_dir())
+    display = Display(sys.stderr if json_out else sys.stdout, cfg.sim.windows)
+    summary = asyncio.run(_simulate(cfg, root, display))
+    if json_out:
+        import json
+
+        sys.stdout.write(json.dumps(summary) + "\n")
+    else:
+        display.summary(summary, Path(summary["run_dir"]))
+    return summary

@@ -1,0 +1,59 @@
+"""Expected improvement for minimisation, and its maximisation over the unit cube."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import minimize
+from scipy.special import ndtr
+
+from fcpd.tuner.gp import FittedGp
+
+_INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
+
+
+def expected_improvement(
+    mean: np.ndarray, std: np.ndarray, best: float, xi: float
+) -> np.ndarray:
+    """EI of a minimisation: E[max(best − f(x) − ξ, 0)] under f(x) ~ N(mean, std²)."""
+    imp = best - mean - xi
+    z = imp / std
+    ei: np.ndarray = imp * ndtr(z) + std * _INV_SQRT_2PI * np.exp(-0.5 * z * z)
+    return ei
+
+
+def maximise_ei(
+    model: FittedGp,
+    best: float,
+    xi: float,
+    rng: np.random.Generator,
+    n_candidates: int,
+    anchors: np.ndarray,
+    n_polish: int = 5,
+) -> tuple[np.ndarray, float]:
+    """Return the point of [0, 1]^d with the largest EI, and that EI.
+
+    Random candidates cover the cube, a Gaussian cloud around ``anchors`` (the best points
+    so far) covers the basin EI usually prefers; the best few are polished with L-BFGS-B.
+    """
+    dim = anchors.shape[1]
+    uniform = rng.random((n_candidates, dim))
+    local = anchors[rng.integers(0, len(anchors), n_candidates // 4)]
+    local = np.clip(local + rng.normal(0.0, 0.05, local.shape), 0.0, 1.0)
+    cand = np.vstack([uniform, local])
+    mean, std = model.predict(cand)
+    ei = expected_improvement(mean, std, best, xi)
+    order = np.argsort(-ei)[:n_polish]
+
+    def neg_ei(x: np.ndarray) -> float:
+        m, s = model.predict(x.reshape(1, -1))
+        return -float(expected_improvement(m, s, best, xi)[0])
+
+    best_x, best_ei = cand[order[0]], float(ei[order[0]])
+    for i in order:
+        res = minimize(
+            neg_ei, cand[i], method="L-BFGS-B", bounds=[(0.0, 1.0)] * dim,
+            options={"maxiter": 50},
+        )
+        if -res.fun > best_ei:
+            best_x, best_ei = np.clip(res.x, 0.0, 1.0), float(-res.fun)
+    return best_x, best_ei

@@ -1,0 +1,184 @@
+"""Continuous Bayesian optimisation of PID gains: an ask/tell tuner.
+
+Use it with or without the daemon::
+
+    from fcpd.config import TunerConfig
+    from fcpd.tuner import Tuner
+
+    tuner = Tuner(TunerConfig(), seed=1)
+    for _ in range(60):
+        gains = tuner.ask()              # the next controller to deploy
+        rmse_n = run_window(gains)       # your 10 s window, or any cost to minimise
+        tuner.tell(gains, rmse_n)
+    print(tuner.best())                  # incumbent by posterior mean
+
+The GP models ln(cost): window RMSEs span more than an order of magnitude between good and
+unstable controllers, and on a log scale the noise is roughly proportional and a bad window
+does not flatten the model everywhere else. EI's ξ is therefore in ln units (1e-3 ≈ 0.1 %).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from concurrent.futures import Executor
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import qmc
+
+from fcpd.config import TunerConfig
+from fcpd.loop.gains import Gains
+from fcpd.tuner.acquisition import maximise_ei
+from fcpd.tuner.gp import fit_gp
+from fcpd.tuner.space import SearchSpace
+
+# A cost of 0 or below cannot be logged; no real RMSE is that small.
+_MIN_COST = 1e-9
+
+
+@dataclass(frozen=True)
+class Incumbent:
+    """The best controller so far, chosen by the GP's posterior mean at tried points."""
+
+    gains: Gains
+    index: int  # which told observation (0-based)
+    observed_cost: float
+    predicted_cost: float
+
+
+@dataclass(frozen=True)
+class Suggestion:
+    """What one GP step produced (a plain value, so it can cross a process boundary)."""
+
+    x: np.ndarray
+    expected_improvement: float
+    incumbent_index: int
+    incumbent_mean: float
+    theta: np.ndarray
+
+
+def suggest(
+    X: np.ndarray,
+    y: np.ndarray,
+    xi: float,
+    n_candidates: int,
+    n_restarts: int,
+    seed: int,
+    warm_theta: np.ndarray | None,
+) -> Suggestion:
+    """Fit the GP to (X, y) and return the EI-maximising point. Pure and deterministic."""
+    rng = np.random.default_rng(seed)
+    model = fit_gp(X, y, seed, n_restarts, warm_theta)
+    mean_obs, _ = model.predict(X)
+    inc = int(np.argmin(mean_obs))
+    best = float(mean_obs[inc])
+    anchors = X[np.argsort(mean_obs)[:3]]
+    x, ei = maximise_ei(model, best, xi, rng, n_candidates, anchors)
+    return Suggestion(x=x, expected_improvement=ei, incumbent_index=inc,
+                      incumbent_mean=best, theta=model.theta)
+
+
+class Tuner:
+    """Proposes gains (``ask``) and learns from each window's cost (``tell``).
+
+    The first controller is ``cfg.manual_gains`` when ``cfg.initial == "manual"``, else a
+    random point; then ``cfg.n_initial`` Latin-hypercube points; then GP + EI.
+    """
+
+    def __init__(self, cfg: TunerConfig, seed: int, space: SearchSpace | None = None) -> None:
+        self.cfg = cfg
+        self.seed = seed
+        self.space = space or SearchSpace(cfg.bounds)
+        self._rng = np.random.default_rng(seed)
+        design = qmc.LatinHypercube(d=self.space.dim, seed=self._rng).random(cfg.n_initial)
+        first = (
+            self.space.to_unit(Gains(**cfg.manual_gains.model_dump()))
+            if cfg.initial == "manual"
+            else self._rng.random(self.space.dim)
+        )
+        self._design: list[np.ndarray] = [first, *design]
+        self._X: list[np.ndarray] = []
+        self._y: list[float] = []
+        self._costs: list[float] = []
+        self._gains: list[Gains] = []
+        self._theta: np.ndarray | None = None
+        self._incumbent: int | None = None
+        self._incumbent_at_n = -1  # number of observations the incumbent was computed on
+        self._incumbent_mean = math.nan
+        self.last_ei: float | None = None
+
+    # -- data ---------------------------------------------------------------------------
+    @property
+    def n_observations(self) -> int:
+        return len(self._y)
+
+    def tell(self, gains: Gains, cost: float) -> None:
+        """Report the cost of a window run with ``gains``. A non-finite cost is refused."""
+        if not math.isfinite(cost) or cost < 0:
+            raise ValueError(f"cost must be a finite number >= 0, got {cost!r}")
+        self._X.append(self.space.to_unit(gains))
+        self._y.append(math.log(max(cost, _MIN_COST)))
+        self._costs.append(cost)
+        self._gains.append(gains)
+
+    # -- proposals ----------------------------------------------------------------------
+    def _next_design(self) -> Gains | None:
+        k = self.n_observations
+        if k < len(self._design):
+            return self.space.from_unit(self._design[k])
+        return None
+
+    def _suggest_args(self) -> tuple[np.ndarray, np.ndarray, float, int, int, int,
+                                     np.ndarray | None]:
+        return (
+            np.array(self._X), np.array(self._y), self.cfg.xi, self.cfg.n_candidates,
+            self.cfg.n_restarts, self.seed * 100_003 + self.n_observations, self._theta,
+        )
+
+    def _accept(self, s: Suggestion) -> Gains:
+        self._theta = s.theta
+        self._incumbent = s.incumbent_index
+        self._incumbent_at_n = self.n_observations
+        self._incumbent_mean = s.incumbent_mean
+        self.last_ei = s.expected_improvement
+        return self.space.from_unit(s.x)
+
+    def ask(self) -> Gains:
+        """The next gains to deploy (computed inline)."""
+        design = self._next_design()
+        if design is not None:
+            return design
+        return self._accept(suggest(*self._suggest_args()))
+
+    async def ask_async(self, executor: Executor | None) -> Gains:
+        """Like :meth:`ask`, with the GP numerics in ``executor`` (off the event loop)."""
+        design = self._next_design()
+        if design is not None:
+            return design
+        loop = asyncio.get_running_loop()
+        s = await loop.run_in_executor(executor, suggest, *self._suggest_args())
+        return self._accept(s)
+
+    # -- results ------------------------------------------------------------------------
+    def best(self, refit: bool = True) -> Incumbent | None:
+        """The incumbent: the tried gains with the lowest posterior-mean cost.
+
+        With fewer than three observations there is no model yet and the lowest observed
+        cost wins. Without ``refit`` the incumbent of the last GP step is reused when it saw
+        all data told so far; otherwise the GP is fitted again.
+        """
+        n = self.n_observations
+        if n == 0:
+            return None
+        if n < 3:
+            i = int(np.argmin(self._y))
+            return Incumbent(self._gains[i], i, self._costs[i], self._costs[i])
+        if refit or self._incumbent is None or self._incumbent_at_n != n:
+            model = fit_gp(np.array(self._X), np.array(self._y), self.seed, 0, self._theta)
+            mean_obs, _ = model.predict(np.array(self._X))
+            self._incumbent = int(np.argmin(mean_obs))
+            self._incumbent_mean = float(mean_obs[self._incumbent])
+            self._incumbent_at_n = n
+        i = self._incumbent
+        return Incumbent(self._gains[i], i, self._costs[i], math.exp(self._incumbent_mean))

@@ -1,0 +1,78 @@
+"""The GP surrogate: scikit-learn's regressor with a Matern-5/2 ARD kernel plus white noise.
+
+Hyperparameters come from maximising the log marginal likelihood (L-BFGS-B with a bounded
+number of restarts, warm-started from the previous fit). Predictions are made on the
+*latent* function: the white-noise term is left out of the predictive variance, so EI is not
+fooled into exploring where it only sees measurement noise.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import solve_triangular
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import ConstantKernel, Kernel, Matern, WhiteKernel
+
+
+def make_kernel(dim: int) -> Kernel:
+    """constant × Matern(ν=2.5, one length scale per input) + white noise, on [0, 1]^dim."""
+    return ConstantKernel(1.0, (1e-2, 1e2)) * Matern(
+        length_scale=np.full(dim, 0.3), length_scale_bounds=(1e-2, 1e1), nu=2.5
+    ) + WhiteKernel(1e-2, (1e-6, 1.0))
+
+
+@dataclass
+class FittedGp:
+    """A fitted GP with the standardisation of its targets, predicting the latent function."""
+
+    gp: GaussianProcessRegressor
+    y_mean: float
+    y_std: float
+
+    @property
+    def theta(self) -> np.ndarray:
+        """Fitted log-hyperparameters (for warm-starting the next fit)."""
+        return np.asarray(self.gp.kernel_.theta)
+
+    @property
+    def noise_std(self) -> float:
+        """Fitted observation-noise std in the units of y."""
+        return float(np.sqrt(self.gp.kernel_.k2.noise_level)) * self.y_std
+
+    def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Latent posterior mean and std at the rows of ``X``, in the units of y."""
+        gp = self.gp
+        latent = gp.kernel_.k1
+        K_trans = latent(X, gp.X_train_)
+        mean = K_trans @ gp.alpha_
+        v = solve_triangular(gp.L_, K_trans.T, lower=True, check_finite=False)
+        var = latent.diag(X) - np.einsum("ij,ij->j", v, v)
+        std = np.sqrt(np.maximum(var, 1e-18))
+        return mean * self.y_std + self.y_mean, std * self.y_std
+
+
+def fit_gp(
+    X: np.ndarray, y: np.ndarray, seed: int, n_restarts: int, warm_theta: np.ndarray | None
+) -> FittedGp:
+    """Fit the GP to ``X`` (rows in the unit cube) and ``y`` by maximum marginal likelihood."""
+    y_mean = float(np.mean(y))
+    y_std = float(np.std(y)) or 1.0
+    kernel = make_kernel(X.shape[1])
+    if warm_theta is not None and warm_theta.shape == kernel.theta.shape:
+        kernel = kernel.clone_with_theta(warm_theta)
+    gp = GaussianProcessRegressor(
+        kernel=kernel,
+        normalize_y=False,
+        n_restarts_optimizer=n_restarts,
+        random_state=seed,
+        alpha=1e-10,
+    )
+    with warnings.catch_warnings():
+        # A hyperparameter at its bound is expected with few points; the fit is still usable.
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        gp.fit(X, (y - y_mean) / y_std)
+    return FittedGp(gp=gp, y_mean=y_mean, y_std=y_std)

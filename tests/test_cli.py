@@ -1,0 +1,123 @@
+"""The command line, and one end-to-end simulated print through it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from fcpd import __version__
+from fcpd.cli import main
+
+SUMMARY_KEYS = {"initial_rmse_n", "best_rmse_n", "reduction_pct", "best_gains", "best_window",
+                "windows", "wall_s"}
+
+
+def run_json(capsys: pytest.CaptureFixture[str], *args: str) -> dict[str, Any]:
+    assert main(["--simulate", "--json", *args]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert len(out) == 1, "stdout must hold only the JSON summary"
+    summary: dict[str, Any] = json.loads(out[0])
+    return summary
+
+
+def test_version(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        main(["--version"])
+    assert info.value.code == 0
+    assert capsys.readouterr().out.strip() == f"fcpd {__version__}"
+
+
+def test_help_names_the_commands(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = capsys.readouterr().out
+    assert "fcpd --simulate" in text
+    assert "check-config" in text
+
+
+def test_check_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    good = tmp_path / "good.toml"
+    good.write_text("[control]\nreference_n = 0.2\n")
+    assert main(["check-config", str(good)]) == 0
+    assert capsys.readouterr().out.strip() == f"{good}: OK"
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[control]\nreference = 0.2\n")
+    assert main(["check-config", str(bad)]) == 2
+    assert "[control] reference: unknown key" in capsys.readouterr().err
+
+
+def test_simulated_print_cuts_rmse_far_below_the_initial_controller(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    s = run_json(capsys, "--reference", "0.3", "--windows", "12", "--seed", "1",
+                 "--out", str(tmp_path))
+    assert set(s) >= SUMMARY_KEYS
+    assert s["windows"] == 12
+    assert 0.2 <= s["initial_rmse_n"] <= 0.3  # the manual controller: the paper's "before"
+    assert s["reduction_pct"] >= 70.0
+    assert s["best_rmse_n"] < 0.3 * s["initial_rmse_n"]
+    assert set(s["best_gains"]) == {"kp", "ki", "kd", "kdd"}
+    assert 1 <= s["best_window"] <= 12
+
+    run_dir = Path(s["run_dir"])
+    assert run_dir.parent == tmp_path
+    lines = (run_dir / "windows.jsonl").read_text().splitlines()
+    windows = [json.loads(line) for line in lines]
+    assert [w["index"] for w in windows if w["status"] == "ok"] == list(range(1, 13))
+    assert windows[0]["rmse_n"] == s["initial_rmse_n"]
+    assert windows[s["best_window"] - 1]["rmse_n"] == s["best_rmse_n"]
+    assert json.loads((run_dir / "summary.json").read_text()) == s
+    assert "reference_n = 0.3" in (run_dir / "config.toml").read_text()
+
+
+def test_same_seed_gives_identical_summaries(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ("--reference", "0.2", "--windows", "7", "--seed", "5", "--out", str(tmp_path))
+    first, second = run_json(capsys, *args), run_json(capsys, *args)
+    for s in (first, second):
+        s.pop("wall_s")
+        s.pop("run_dir")
+    assert first == second
+    other = run_json(capsys, "--reference", "0.2", "--windows", "7", "--seed", "6",
+                     "--out", str(tmp_path))
+    assert other["initial_rmse_n"] != first["initial_rmse_n"]
+
+
+def test_human_output_has_a_line_per_window_and_a_summary(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["--simulate", "--windows", "3", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert out.count("window ") >= 3
+    for label in ("Initial controller", "Best controller", "Reduction", "Best gains",
+                  "Run folder"):
+        assert label in out
+
+
+def test_bad_option_value_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["--simulate", "--windows", "0"])
+    assert "must be >= 1" in capsys.readouterr().err
+
+
+def test_daemon_leaves_no_task_behind() -> None:
+    import asyncio
+
+    from fcpd.config import FcpdConfig
+    from fcpd.daemon import Daemon, Hal
+    from fcpd.hal.sim.printer import SimulatedPrinter
+
+    cfg = FcpdConfig().with_overrides({"window": {"duration_s": 2.0}})
+
+    async def main() -> None:
+        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+        hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
+        result = await Daemon(cfg, hal, virtual_time=True, max_windows=3, seed=1).run()
+        assert [r.index for r in result.records] == [1, 2, 3]
+        assert asyncio.all_tasks() == {asyncio.current_task()}
+
+    asyncio.run(main())

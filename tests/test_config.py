@@ -1,0 +1,103 @@
+"""Config: the embedded default, TOML loading and errors that name file, section and field."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from fcpd.config import (
+    ConfigError,
+    FcpdConfig,
+    default_config_text,
+    dump_config,
+    load_config,
+    load_default_config,
+    parse_config,
+)
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def test_embedded_default_is_the_repository_file_and_spells_out_the_defaults() -> None:
+    assert default_config_text() == (REPO / "configs" / "simulate.toml").read_text()
+    assert load_default_config() == FcpdConfig()
+
+
+def test_dumped_config_loads_back_identically() -> None:
+    cfg = FcpdConfig().with_overrides({"control": {"reference_n": 0.2}, "sim": {"seed": 9}})
+    assert parse_config(dump_config(cfg), "dumped") == cfg
+
+
+def test_empty_file_means_all_defaults(tmp_path: Path) -> None:
+    path = tmp_path / "empty.toml"
+    path.write_text("")
+    assert load_config(path) == FcpdConfig()
+
+
+BAD_CONFIGS = [
+    ("[control]\nrefrence_n = 0.3\n",
+     "[control] refrence_n: unknown key (check the spelling)"),
+    ("[control]\nrate_hz = 5000\n",
+     "[control] rate_hz: Input should be less than or equal to 2000 (got 5000)"),
+    ("[control]\nreference_n = -0.1\n",
+     "[control] reference_n: Input should be greater than 0 (got -0.1)"),
+    ("[window]\nduration_s = 5\nsettle_s = 6\n",
+     "[window] settle_s: must be shorter than duration_s (5.0) (got 6.0)"),
+    ("[tuner.bounds]\nkp = [10, 5]\n",
+     "[tuner.bounds] kp: need 0 <= low < high (got [10.0, 5.0])"),
+    ("[tuner]\ninitial = \"best\"\n",
+     "[tuner] initial: Input should be 'manual' or 'random' (got 'best')"),
+    ("[sim.plant]\nn = \"abc\"\n",
+     "[sim.plant] n: Input should be a valid number, unable to parse string as a number"
+     " (got 'abc')"),
+    ("[bogus]\nx = 1\n", "[top level] bogus: unknown key (check the spelling)"),
+    ("[sim.motion]\ncorner_speed_mm_s = 200\n",
+     "[sim.motion] corner_speed_mm_s: must be below speed_mm_s (100.0) (got 200.0)"),
+]
+
+
+@pytest.mark.parametrize(("text", "message"), BAD_CONFIGS)
+def test_bad_config_names_file_section_and_field(
+    tmp_path: Path, text: str, message: str
+) -> None:
+    path = tmp_path / "printer.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    lines = str(info.value).splitlines()
+    assert lines[0] == f"{path}: 1 error(s) in configuration"
+    assert lines[1] == "  " + message
+
+
+def test_every_error_is_reported_at_once(tmp_path: Path) -> None:
+    path = tmp_path / "many.toml"
+    path.write_text("[control]\nrate_hz = 1\nfoo = 2\n[window]\nduration_s = 0\n")
+    with pytest.raises(ConfigError, match=r"3 error\(s\)"):
+        load_config(path)
+
+
+def test_invalid_toml_and_missing_file(tmp_path: Path) -> None:
+    path = tmp_path / "broken.toml"
+    path.write_text("[control\n")
+    with pytest.raises(ConfigError, match=r"broken.toml: not valid TOML: .*line 1"):
+        load_config(path)
+    with pytest.raises(ConfigError, match=r"nope.toml: cannot read: No such file"):
+        load_config(tmp_path / "nope.toml")
+
+
+def test_command_line_overrides_are_validated() -> None:
+    with pytest.raises(ConfigError, match=r"(?s)command line: .*\[control\] reference_n"):
+        FcpdConfig().with_overrides({"control": {"reference_n": 9.0}})
+
+
+def test_config_models_are_frozen() -> None:
+    cfg = FcpdConfig()
+    with pytest.raises(Exception, match="frozen"):
+        cfg.control.rate_hz = 10.0  # type: ignore[misc]
+
+
+def test_example_file_is_valid_toml_with_only_known_sections() -> None:
+    raw = tomllib.loads((REPO / "configs" / "simulate.toml").read_text())
+    assert set(raw) <= set(FcpdConfig.model_fields)

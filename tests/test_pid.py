@@ -1,0 +1,103 @@
+"""The dual-derivative PID: proportional/integral action, filtered derivatives on the
+measurement, clamp, slew, anti-windup and bumpless swaps."""
+
+from __future__ import annotations
+
+import pytest
+
+from fcpd.config import ControlConfig
+from fcpd.loop.gains import Gains
+from fcpd.loop.pid import DualDerivativePid
+
+PERIOD_S = 1e-3
+
+
+def make(gains: Gains, **cfg: float) -> DualDerivativePid:
+    base = {"slew_mm3_s2": 1e6}  # slew out of the way unless a test is about it
+    base.update(cfg)
+    return DualDerivativePid(ControlConfig(**base), gains, PERIOD_S)
+
+
+def test_proportional_and_integral_terms() -> None:
+    pid = make(Gains(kp=10.0, ki=100.0, kd=0.0, kdd=0.0))
+    u1 = pid.step(0.3, 0.2)  # e = 0.1
+    assert u1 == pytest.approx(10.0 * 0.1 + 100.0 * 0.1 * PERIOD_S)
+    u2 = pid.step(0.3, 0.2)
+    assert u2 - u1 == pytest.approx(100.0 * 0.1 * PERIOD_S)
+
+
+def test_closed_loop_step_response_settles_without_offset() -> None:
+    """A first-order plant F' = (q − F·4)/0.02 reaches the reference with PI control."""
+    pid = make(Gains(kp=5.0, ki=50.0, kd=0.0, kdd=0.0))
+    force = 0.0
+    for _ in range(3000):
+        u = pid.step(0.3, force)
+        force += PERIOD_S * (u - 4.0 * force) / 0.02
+    assert force == pytest.approx(0.3, abs=1e-4)
+    assert pid.integral == pytest.approx(4.0 * 0.3, rel=1e-3)
+
+
+def test_no_derivative_kick_on_reference_change() -> None:
+    pid = make(Gains(kp=2.0, ki=0.0, kd=100.0, kdd=100.0))
+    for _ in range(200):
+        pid.step(0.2, 0.2)
+    before = pid.step(0.2, 0.2)
+    after = pid.step(0.4, 0.2)  # reference step, measurement unchanged
+    assert after - before == pytest.approx(2.0 * 0.2)
+
+
+def test_derivatives_act_on_measurement_with_fast_and_slow_filters() -> None:
+    pid = make(Gains(kp=0.0, ki=0.0, kd=0.0, kdd=0.0))
+    pid.step(0.0, 0.0)
+    # A ramp of 1 N/s: both filtered derivatives converge to 1 N/s, the fast one sooner.
+    fast_hist, slow_hist = [], []
+    for k in range(1, 400):
+        pid.step(0.0, k * PERIOD_S)
+        fast_hist.append(pid.d_fast_n_s)
+        slow_hist.append(pid.d_slow_n_s)
+    assert fast_hist[20] > slow_hist[20]
+    assert fast_hist[-1] == pytest.approx(1.0, rel=1e-3)
+    assert slow_hist[-1] == pytest.approx(1.0, rel=1e-2)
+    # Kd = 100 on a 1 N/s rise, scaled to N/ms, subtracts 0.1 mm³/s.
+    pid.set_gains(Gains(kp=0.0, ki=0.0, kd=100.0, kdd=0.0))
+    pid.integral = 1.0
+    u = pid.step(0.0, 400 * PERIOD_S)
+    assert u == pytest.approx(1.0 - 0.1, abs=2e-3)
+
+
+def test_output_clamped_to_zero_and_u_max() -> None:
+    pid = make(Gains(kp=1000.0, ki=0.0, kd=0.0, kdd=0.0), u_max_mm3_s=12.0)
+    assert pid.step(1.0, 0.0) == 12.0
+    assert pid.step(0.0, 1.0) == 0.0
+
+
+def test_slew_limit() -> None:
+    pid = make(Gains(kp=1000.0, ki=0.0, kd=0.0, kdd=0.0), slew_mm3_s2=5000.0)
+    outputs = [pid.step(1.0, 0.0) for _ in range(5)]
+    assert outputs == pytest.approx([5.0 * k for k in range(1, 3)] + [12.0] * 3)
+
+
+def test_conditional_integration_prevents_windup() -> None:
+    """Saturate for 10 s with an unreachable reference, then reverse: the output must leave
+    saturation at once, not after unwinding 10 s of integral."""
+    pid = make(Gains(kp=1.0, ki=50.0, kd=0.0, kdd=0.0), u_max_mm3_s=12.0)
+    outputs = [pid.step(1.0, 0.0) for _ in range(10_000)]
+    assert outputs[-1] == 12.0
+    assert sum(u == 12.0 for u in outputs) > 9_000  # saturated for most of the 10 s
+    # The integral stopped where the output saturated (12 − Kp·e), it did not grow on.
+    assert pid.integral == pytest.approx(11.0)
+    steps_to_leave = next(k for k in range(1, 10_000) if pid.step(0.0, 1.0) < 12.0)
+    assert steps_to_leave <= 300  # 12 mm³/s of integral unwinds at Ki·e = 50/s
+
+
+def test_gain_swap_is_bumpless_for_the_integral_term() -> None:
+    pid = make(Gains(kp=5.0, ki=40.0, kd=0.0, kdd=0.0))
+    for _ in range(500):
+        pid.step(0.3, 0.25)
+    integral_before = pid.integral
+    u_before = pid.step(0.3, 0.25)
+    pid.set_gains(Gains(kp=5.0, ki=1.0, kd=0.0, kdd=0.0))
+    u_after = pid.step(0.3, 0.25)
+    # Only the new, smaller Ki·e·dt increment differs; no jump from rescaling ∫e.
+    assert u_after - u_before == pytest.approx(1.0 * 0.05 * PERIOD_S, abs=1e-9)
+    assert pid.integral > integral_before

@@ -1,0 +1,133 @@
+"""GP + EI tuner: EI's formula, the latent GP, the incumbent, and minimisation of functions
+with known minima."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+
+from fcpd.config import BoundsConfig, GainsConfig, TunerConfig
+from fcpd.loop.gains import Gains
+from fcpd.tuner import Tuner
+from fcpd.tuner.acquisition import expected_improvement
+from fcpd.tuner.gp import fit_gp
+from fcpd.tuner.space import SearchSpace
+
+
+def test_expected_improvement_matches_monte_carlo() -> None:
+    rng = np.random.default_rng(0)
+    mean, std, best, xi = np.array([0.2, 0.5, 1.0]), np.array([0.3, 0.1, 0.5]), 0.4, 1e-3
+    draws = rng.normal(mean, std, size=(400_000, 3))
+    mc = np.maximum(best - draws - xi, 0.0).mean(axis=0)
+    assert expected_improvement(mean, std, best, xi) == pytest.approx(mc, rel=0.01)
+
+
+def test_expected_improvement_without_uncertainty_is_the_plain_improvement() -> None:
+    ei = expected_improvement(np.array([0.1, 0.9]), np.array([1e-12, 1e-12]), 0.5, 0.0)
+    assert ei == pytest.approx([0.4, 0.0], abs=1e-9)
+
+
+def test_gp_predicts_latent_function_without_the_noise() -> None:
+    rng = np.random.default_rng(1)
+    X = rng.random((40, 4))
+    truth = np.sin(3 * X[:, 0]) + X[:, 1] ** 2
+    y = truth + rng.normal(0, 0.1, 40)
+    model = fit_gp(X, y, seed=0, n_restarts=2, warm_theta=None)
+    assert model.noise_std == pytest.approx(0.1, rel=0.5)
+    mean, std = model.predict(X)
+    # Latent std at the data is well below the noise level: the noise is not "uncertainty"
+    # about the function that EI should pay to explore.
+    assert np.median(std) < model.noise_std
+    assert np.sqrt(np.mean((mean - truth) ** 2)) < 0.1
+
+
+def test_space_maps_bounds_to_unit_cube_and_back() -> None:
+    space = SearchSpace(BoundsConfig())
+    g = Gains(kp=25.0, ki=0.0, kd=100.0, kdd=50.0)
+    assert space.to_unit(g) == pytest.approx([0.5, 0.0, 1.0, 0.5])
+    assert space.from_unit(space.to_unit(g)) == g
+
+
+def quadratic_cost(space: SearchSpace, centre: np.ndarray, rng: np.random.Generator,
+                   gains: Gains) -> float:
+    x = space.to_unit(gains)
+    return 0.03 * (1.0 + 20.0 * float(np.sum((x - centre) ** 2))) * math.exp(
+        rng.normal(0, 0.02)
+    )
+
+
+def test_tuner_finds_the_minimum_of_a_noisy_bowl() -> None:
+    cfg = TunerConfig(initial="random")
+    tuner = Tuner(cfg, seed=3)
+    centre = np.array([0.4, 0.7, 0.2, 0.1])
+    rng = np.random.default_rng(3)
+    costs = []
+    for _ in range(25):
+        g = tuner.ask()
+        cost = quadratic_cost(tuner.space, centre, rng, g)
+        costs.append(cost)
+        tuner.tell(g, cost)
+    best = tuner.best()
+    assert best is not None
+    true_best = 0.03 * (1.0 + 20.0 * float(np.sum((tuner.space.to_unit(best.gains) - centre) ** 2)))
+    # Within 10 % of the optimum (0.03) after 25 noisy evaluations; the best of 25 random
+    # points is a median 2.8x the optimum on this bowl (200 seeds).
+    assert true_best < 0.033
+    assert min(costs[:5]) > 0.033  # the initial design alone did not get there
+
+
+def test_incumbent_is_chosen_by_posterior_mean_not_the_luckiest_window() -> None:
+    tuner = Tuner(TunerConfig(), seed=0)
+    a = Gains(kp=20.0, ki=30.0, kd=10.0, kdd=0.0)
+    b = Gains(kp=40.0, ki=10.0, kd=80.0, kdd=90.0)
+    for cost in (0.030, 0.031, 0.029, 0.030, 0.030):
+        tuner.tell(a, cost)
+    for cost in (0.040, 0.041, 0.027, 0.039, 0.040):  # one lucky window at B
+        tuner.tell(b, cost)
+    best = tuner.best()
+    assert best is not None
+    assert best.gains == a
+    assert 0.028 < best.predicted_cost < 0.032
+
+
+def test_first_controller_is_the_manual_one_then_design_points_in_bounds() -> None:
+    manual = GainsConfig(kp=12.0, ki=3.0, kd=4.0, kdd=5.0)
+    tuner = Tuner(TunerConfig(manual_gains=manual, n_initial=4), seed=2)
+    first = tuner.ask()
+    assert first == Gains(12.0, 3.0, 4.0, 5.0)
+    tuner.tell(first, 0.2)
+    for _ in range(4):
+        g = tuner.ask()
+        assert 0 <= g.kp <= 50 and 0 <= g.ki <= 50 and 0 <= g.kd <= 100 and 0 <= g.kdd <= 100
+        tuner.tell(g, 0.1)
+
+
+def test_tell_refuses_non_finite_costs() -> None:
+    tuner = Tuner(TunerConfig(), seed=0)
+    with pytest.raises(ValueError, match="finite"):
+        tuner.tell(Gains(1, 1, 1, 1), math.nan)
+    assert tuner.n_observations == 0
+
+
+def _drive(tuner: Tuner, n: int, use_executor: bool) -> list[Gains]:
+    space = tuner.space
+    rng = np.random.default_rng(9)
+    centre = np.array([0.5, 0.5, 0.5, 0.5])
+    out = []
+    with ThreadPoolExecutor(1) as pool:
+        for _ in range(n):
+            g = asyncio.run(tuner.ask_async(pool)) if use_executor else tuner.ask()
+            out.append(g)
+            tuner.tell(g, quadratic_cost(space, centre, rng, g))
+    return out
+
+
+def test_same_seed_same_proposals_inline_or_in_an_executor() -> None:
+    inline = _drive(Tuner(TunerConfig(), seed=4), 8, use_executor=False)
+    again = _drive(Tuner(TunerConfig(), seed=4), 8, use_executor=False)
+    offloaded = _drive(Tuner(TunerConfig(), seed=4), 8, use_executor=True)
+    assert inline == again == offloaded
