@@ -98,7 +98,10 @@ class TunerConfig(_Section):
     """Continuous Bayesian optimisation of the four gains."""
 
     enabled: bool = True
-    # EI's ξ, in units of the modelled cost, ln(RMSE): 1e-3 asks for a 0.1 % improvement.
+    # What the GP models: ln(RMSE) ("log") or the RMSE itself in N ("linear").
+    cost_model: Literal["log", "linear"] = "log"
+    # EI's ξ, in the units of the modelled cost: with "log", 1e-3 asks for a 0.1 %
+    # improvement; with "linear", for 1 mN.
     xi: float = Field(default=1e-3, ge=0.0, le=1.0)
     initial: Literal["manual", "random"] = "manual"
     manual_gains: GainsConfig = GainsConfig(kp=50.0, ki=50.0, kd=0.0, kdd=0.0)

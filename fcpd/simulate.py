@@ -42,7 +42,7 @@ def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float) -> dict[str,
         "best_gains": best.gains.as_dict() if best else None,
         "best_window": best_rec.index if best_rec else None,
         "missed_cycles": result.stats.missed_cycles_n,
-        "sim_s": result.stats.last_t_s,
+        "sim_s": round(result.stats.elapsed_s, 6),
         "wall_s": round(wall_s, 3),
     }
 

@@ -121,3 +121,34 @@ def test_daemon_leaves_no_task_behind() -> None:
         assert asyncio.all_tasks() == {asyncio.current_task()}
 
     asyncio.run(main())
+
+
+def test_ctrl_c_stops_cleanly_and_keeps_what_was_done(tmp_path: Path) -> None:
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fcpd", "--simulate", "--json", "--windows", "200",
+         "--out", str(tmp_path)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    assert proc.stderr is not None
+    deadline = time.monotonic() + 60
+    seen = 0
+    while seen < 3 and time.monotonic() < deadline:  # wait for three finished windows
+        if proc.stderr.readline().startswith("window "):
+            seen += 1
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 130
+    summary = json.loads(out)
+    assert summary["interrupted"] is True
+    assert 3 <= summary["windows"] < 200
+    run_dir = Path(summary["run_dir"])
+    lines = (run_dir / "windows.jsonl").read_text().splitlines()
+    assert len([ln for ln in lines if '"status": "ok"' in ln]) == summary["windows"]
+    assert json.loads((run_dir / "summary.json").read_text()) == summary

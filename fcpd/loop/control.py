@@ -37,7 +37,13 @@ class LoopStats:
     ticks_n: int = 0
     missed_cycles_n: int = 0
     windows_n: int = 0
+    first_t_s: float = 0.0
     last_t_s: float = 0.0
+
+    @property
+    def elapsed_s(self) -> float:
+        """Time covered by the samples seen so far."""
+        return self.last_t_s - self.first_t_s if self.ticks_n else 0.0
 
 
 class ControlLoop:
@@ -135,6 +141,7 @@ class ControlLoop:
             stats.ticks_n += 1
             stats.last_t_s = t
             if t_first_window_s is None:
+                stats.first_t_s = t
                 t_first_window_s = t + self.window.warmup_s
 
             if self._pending is not None and t >= t_first_window_s:

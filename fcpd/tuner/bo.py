@@ -12,9 +12,10 @@ Use it with or without the daemon::
         tuner.tell(gains, rmse_n)
     print(tuner.best())                  # incumbent by posterior mean
 
-The GP models ln(cost): window RMSEs span more than an order of magnitude between good and
-unstable controllers, and on a log scale the noise is roughly proportional and a bad window
-does not flatten the model everywhere else. EI's ξ is therefore in ln units (1e-3 ≈ 0.1 %).
+By default the GP models ln(cost) (``cost_model = "log"``): window RMSEs span more than an
+order of magnitude between good and unstable controllers; on a log scale the window noise is
+roughly constant and one bad window does not flatten the model everywhere else. EI's ξ is in
+the units of the modelled cost (with "log", 1e-3 ≈ a 0.1 % improvement).
 """
 
 from __future__ import annotations
@@ -118,9 +119,15 @@ class Tuner:
         if not math.isfinite(cost) or cost < 0:
             raise ValueError(f"cost must be a finite number >= 0, got {cost!r}")
         self._X.append(self.space.to_unit(gains))
-        self._y.append(math.log(max(cost, _MIN_COST)))
+        self._y.append(self._model_cost(cost))
         self._costs.append(cost)
         self._gains.append(gains)
+
+    def _model_cost(self, cost: float) -> float:
+        return math.log(max(cost, _MIN_COST)) if self.cfg.cost_model == "log" else cost
+
+    def _cost_of_model(self, y: float) -> float:
+        return math.exp(y) if self.cfg.cost_model == "log" else y
 
     # -- proposals ----------------------------------------------------------------------
     def _next_design(self) -> Gains | None:
@@ -181,4 +188,5 @@ class Tuner:
             self._incumbent_mean = float(mean_obs[self._incumbent])
             self._incumbent_at_n = n
         i = self._incumbent
-        return Incumbent(self._gains[i], i, self._costs[i], math.exp(self._incumbent_mean))
+        return Incumbent(self._gains[i], i, self._costs[i],
+                         self._cost_of_model(self._incumbent_mean))
