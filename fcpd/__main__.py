@@ -2,4 +2,6 @@ import sys
 
 from fcpd.cli import main
 
-sys.exit(main())
+# Guarded: the tuner's worker process (forkserver) re-imports the main module.
+if __name__ == "__main__":
+    sys.exit(main())

@@ -61,9 +61,16 @@ class DaemonResult:
 WindowHandler = Callable[[WindowEvent], Awaitable[None]]
 
 
+def _warm_up() -> None:
+    """Runs in the worker at start-up: import the GP stack (≈ 1-2 s) before it is needed."""
+    import fcpd.tuner.bo  # noqa: F401
+
+
 def _worker_pool() -> ProcessPoolExecutor:
     # forkserver: never fork a process that has threads (the sensor clock, the loop).
-    return ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("forkserver"))
+    pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("forkserver"))
+    pool.submit(_warm_up)  # so the first proposal does not wait for the worker to start
+    return pool
 
 
 class Daemon:
@@ -118,7 +125,6 @@ class Daemon:
                 self.loop.propose(next_gains)
             best = self.tuner.best(refit=False) if self.tuner else None
             self.result.best = best
-            log.debug("window", index=rec.index, rmse_n=rec.rmse_n, next=str(next_gains))
             if self._on_window is not None:
                 await self._on_window(WindowEvent(rec, best, next_gains))
 

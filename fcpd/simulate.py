@@ -9,11 +9,15 @@ import time
 from pathlib import Path
 from typing import Any, TextIO
 
+import structlog
+
 from fcpd import __version__
 from fcpd.config import FcpdConfig
 from fcpd.daemon import Daemon, DaemonResult, Hal, WindowEvent
 from fcpd.hal.sim.printer import SimulatedPrinter
 from fcpd.runfolder import RunFolder, default_runs_dir
+
+log = structlog.get_logger("fcpd.simulate")
 
 
 def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float) -> dict[str, Any]:
@@ -100,7 +104,10 @@ class Display:
         self.out.flush()
 
 
-async def _simulate(cfg: FcpdConfig, out_root: Path, display: Display) -> dict[str, Any]:
+async def simulate(
+    cfg: FcpdConfig, out_root: Path, display: Display | None = None
+) -> dict[str, Any]:
+    """Run one simulated print into a new run folder under ``out_root``; return its summary."""
     sim = cfg.sim
     printer = SimulatedPrinter(sim, cfg.control.rate_hz, realtime=sim.realtime)
     label = f"sim-{cfg.control.reference_n:g}N-seed{sim.seed}"
@@ -111,7 +118,8 @@ async def _simulate(cfg: FcpdConfig, out_root: Path, display: Display) -> dict[s
         extra = {"best_window": ev.best.index + 1 if ev.best else None,
                  "next_gains": ev.next_gains.as_dict() if ev.next_gains else None}
         await asyncio.to_thread(folder.append_window, ev.record, extra)
-        display.window(ev)
+        if display is not None:
+            display.window(ev)
 
     daemon = Daemon(
         cfg,
@@ -124,6 +132,8 @@ async def _simulate(cfg: FcpdConfig, out_root: Path, display: Display) -> dict[s
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, daemon.request_stop)
+    log.info("simulation started", reference_n=cfg.control.reference_n, seed=sim.seed,
+             windows=sim.windows, realtime=sim.realtime, run_dir=str(folder.path))
     started = time.perf_counter()
     try:
         result = await daemon.run()
@@ -134,6 +144,9 @@ async def _simulate(cfg: FcpdConfig, out_root: Path, display: Display) -> dict[s
     summary = summarise(result, cfg, time.perf_counter() - started)
     summary["run_dir"] = str(folder.path)
     await asyncio.to_thread(folder.write_summary, summary)
+    log.info("simulation finished", windows=summary["windows"],
+             interrupted=summary["interrupted"], reduction_pct=summary["reduction_pct"],
+             wall_s=summary["wall_s"])
     return summary
 
 
@@ -141,7 +154,7 @@ def run_simulation(cfg: FcpdConfig, out_dir: str | None, json_out: bool) -> dict
     """Run a simulated print; print live lines and the summary (or JSON); return it."""
     root = Path(out_dir or cfg.run.out_dir or default_runs_dir())
     display = Display(sys.stderr if json_out else sys.stdout, cfg.sim.windows)
-    summary = asyncio.run(_simulate(cfg, root, display))
+    summary = asyncio.run(simulate(cfg, root, display))
     if json_out:
         import json
 

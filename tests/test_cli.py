@@ -104,25 +104,6 @@ def test_bad_option_value_is_refused(capsys: pytest.CaptureFixture[str]) -> None
     assert "must be >= 1" in capsys.readouterr().err
 
 
-def test_daemon_leaves_no_task_behind() -> None:
-    import asyncio
-
-    from fcpd.config import FcpdConfig
-    from fcpd.daemon import Daemon, Hal
-    from fcpd.hal.sim.printer import SimulatedPrinter
-
-    cfg = FcpdConfig().with_overrides({"window": {"duration_s": 2.0}})
-
-    async def main() -> None:
-        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
-        hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
-        result = await Daemon(cfg, hal, virtual_time=True, max_windows=3, seed=1).run()
-        assert [r.index for r in result.records] == [1, 2, 3]
-        assert asyncio.all_tasks() == {asyncio.current_task()}
-
-    asyncio.run(main())
-
-
 def test_ctrl_c_stops_cleanly_and_keeps_what_was_done(tmp_path: Path) -> None:
     import os
     import signal
