@@ -111,6 +111,21 @@ class TunerConfig(_Section):
     n_candidates: int = Field(default=2048, ge=64, le=100_000)
     bounds: BoundsConfig = BoundsConfig()
 
+    @model_validator(mode="after")
+    def _manual_inside_bounds(self) -> Self:
+        # The GP sees points of the box only; a first controller outside it would be
+        # recorded at the wrong place.
+        if self.initial == "manual":
+            for name in ("kp", "ki", "kd", "kdd"):
+                low, high = getattr(self.bounds, name)
+                value = getattr(self.manual_gains, name)
+                if not low <= value <= high:
+                    raise ValueError(
+                        f"manual_gains: {name} = {value} is outside bounds.{name}"
+                        f" [{low}, {high}]"
+                    )
+        return self
+
 
 class PlantConfig(_Section):
     """Lumped extruder model ("compress, then flow out"); see docs/plant-model.md."""

@@ -31,6 +31,14 @@ def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float) -> dict[str,
     reduction = (
         100.0 * (1.0 - best_rmse / initial) if initial and best_rmse is not None else None
     )
+    notes = []
+    ki_low, ki_high = cfg.tuner.bounds.ki
+    if best is not None and best.gains.ki <= ki_low + 0.01 * (ki_high - ki_low):
+        notes.append(
+            "Ki is ~0: the best controller holds the force with the integral term built by"
+            " the controllers before it; started cold it leaves an offset until integral"
+            " action builds one (see docs/controller.md, 'Gain swaps and Ki = 0')."
+        )
     return {
         "fcpd_version": __version__,
         "reference_n": cfg.control.reference_n,
@@ -48,6 +56,7 @@ def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float) -> dict[str,
         "missed_cycles": result.stats.missed_cycles_n,
         "sim_s": round(result.stats.elapsed_s, 6),
         "wall_s": round(wall_s, 3),
+        "notes": notes,
     }
 
 
@@ -100,6 +109,8 @@ class Display:
               f"Kd={bg['kd']:.3f} Kdd={bg['kdd']:.3f}\n")
             w(f"Windows              {s['windows']} ({s['sim_s']:.0f} s printed,"
               f" {s['wall_s']:.1f} s wall)\n")
+        for note in s["notes"]:
+            w(f"Note: {note}\n")
         w(f"Run folder           {run_dir}\n")
         self.out.flush()
 

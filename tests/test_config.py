@@ -53,6 +53,8 @@ BAD_CONFIGS = [
      "[sim.plant] n: Input should be a valid number, unable to parse string as a number"
      " (got 'abc')"),
     ("[bogus]\nx = 1\n", "[top level] bogus: unknown key (check the spelling)"),
+    ("[tuner.manual_gains]\nkp = 80\nki = 1\nkd = 0\nkdd = 0\n",
+     "[tuner] manual_gains: kp = 80.0 is outside bounds.kp [0.0, 50.0]"),
     ("[sim.motion]\ncorner_speed_mm_s = 200\n",
      "[sim.motion] corner_speed_mm_s: must be below speed_mm_s (100.0) (got 200.0)"),
 ]
