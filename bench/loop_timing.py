@@ -44,10 +44,10 @@ class TimedFeed(FeedDrive):
         self.inner = inner
         self.late_s: list[float] = []
 
-    async def send(self, q_mm3_s: float, t_s: float) -> None:
+    def send(self, q_mm3_s: float, t_s: float) -> None:
         if not math.isnan(t_s):  # stop() sends NaN
             self.late_s.append(time.perf_counter() - t_s)
-        await self.inner.send(q_mm3_s, t_s)
+        self.inner.send(q_mm3_s, t_s)
 
 
 async def fcpd_loop(rate_hz: float, seconds: float) -> tuple[dict[str, float], int]:

@@ -23,12 +23,12 @@ class _Section(BaseModel):
 
 
 class GainsConfig(_Section):
-    """A gain set in the controller's units (see docs/controller.md)."""
+    """A gain set in the controller's units (see docs/controller.md); a gain left out is 0."""
 
-    kp: float = Field(ge=0, le=1000, description="(mm³/s)/N")
-    ki: float = Field(ge=0, le=1000, description="(mm³/s)/(N·s)")
-    kd: float = Field(ge=0, le=1000, description="(mm³/s)/(N/ms)")
-    kdd: float = Field(ge=0, le=1000, description="(mm³/s)/(N/ms)")
+    kp: float = Field(default=0.0, ge=0, le=1000, description="(mm³/s)/N")
+    ki: float = Field(default=0.0, ge=0, le=1000, description="(mm³/s)/(N·s)")
+    kd: float = Field(default=0.0, ge=0, le=1000, description="(mm³/s)/(N/ms)")
+    kdd: float = Field(default=0.0, ge=0, le=1000, description="(mm³/s)/(N/ms)")
 
 
 class ControlConfig(_Section):
@@ -170,7 +170,7 @@ class SensorConfig(_Section):
     # 0: the ADC converts at the control rate (no extra sample-and-hold).
     adc_rate_hz: float = Field(default=0.0, ge=0, le=100_000)
     noise_rms_n: float = Field(default=0.003, ge=0, le=10)
-    drift_per_window_n: float = Field(default=0.005, ge=0, le=10)
+    drift_per_10s_n: float = Field(default=0.005, ge=0, le=10)
     lsb_n: float = Field(default=0.0001, ge=0, le=1)
 
 
@@ -258,6 +258,9 @@ def _format_errors(source: str, err: ValidationError) -> str:
             # A check across fields, raised by the section; its message starts "field: ".
             section_loc, (field, _, msg) = loc, msg.partition(": ")
         else:
+            # A list element (bounds = [low, high]) is shown as field[i].
+            while len(loc) > 1 and loc[-1].isdigit():
+                loc = [*loc[:-2], f"{loc[-2]}[{loc[-1]}]"]
             section_loc, field = loc[:-1], loc[-1]
         section = ".".join(section_loc) or "top level"
         if e["type"] == "extra_forbidden":
@@ -289,6 +292,8 @@ def load_config(path: str | Path) -> FcpdConfig:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read: {exc.strerror}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start}): is it a TOML file?") from exc
     return parse_config(text, str(p))
 
 

@@ -14,8 +14,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import multiprocessing
+import signal
 from collections.abc import Awaitable, Callable
 from concurrent.futures import Executor, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 
 import structlog
@@ -61,15 +63,26 @@ class DaemonResult:
 WindowHandler = Callable[[WindowEvent], Awaitable[None]]
 
 
-def _warm_up() -> None:
-    """Runs in the worker at start-up: import the GP stack (≈ 1-2 s) before it is needed."""
-    import fcpd.tuner.bo  # noqa: F401
+# After this many tuner failures in a row the print goes on with the best controller so
+# far, untuned, rather than asking a broken tuner again every window.
+MAX_TUNER_FAILURES = 3
+
+
+def _worker_init() -> None:
+    """In the tuner's worker: leave Ctrl-C and SIGTERM to the daemon, which stops cleanly
+    and then shuts the worker down (a terminal's Ctrl-C reaches the whole process group)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    import fcpd.tuner.bo  # noqa: F401 - import the GP stack (1-2 s) before it is needed
 
 
 def _worker_pool() -> ProcessPoolExecutor:
     # forkserver: never fork a process that has threads (the sensor clock, the loop).
-    pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("forkserver"))
-    pool.submit(_warm_up)  # so the first proposal does not wait for the worker to start
+    pool = ProcessPoolExecutor(
+        max_workers=1, mp_context=multiprocessing.get_context("forkserver"),
+        initializer=_worker_init,
+    )
+    pool.submit(int)  # start the worker now, not on the first proposal
     return pool
 
 
@@ -98,6 +111,8 @@ class Daemon:
             wait_for_gains=virtual_time, max_windows=max_windows,
         )
         self._on_window = on_window
+        self._executor: Executor | None = None
+        self.tuner_failures = 0
         self.result = DaemonResult(stats=self.loop.stats)
 
     def request_stop(self) -> None:
@@ -105,34 +120,65 @@ class Daemon:
         self.result.interrupted = True
         self.loop.request_stop()
 
-    async def _next_gains(self, executor: Executor | None) -> Gains:
-        if self.tuner is None:
-            return self.loop.gains
-        if executor is None:
-            return self.tuner.ask()
-        return await self.tuner.ask_async(executor)
+    def _best(self, refit: bool) -> Incumbent | None:
+        if self.tuner is not None:
+            return self.tuner.best(refit=refit)
+        # Not tuning: the best is simply the window with the lowest RMSE.
+        scored = [r for r in self.result.records if r.scored]
+        if not scored:
+            return None
+        i, rec = min(enumerate(scored), key=lambda ir: ir[1].rmse_n)
+        return Incumbent(rec.gains, i, rec.rmse_n, rec.rmse_n)
 
-    async def _tune(self, executor: Executor | None) -> None:
+    def _fallback_gains(self) -> Gains:
+        best = self._best(refit=False)
+        return best.gains if best is not None else self.loop.gains
+
+    async def _next_gains(self) -> Gains:
+        """The tuner's next proposal; on any tuner error, the best controller so far."""
+        tuner = self.tuner
+        if tuner is None or self.tuner_failures >= MAX_TUNER_FAILURES:
+            return self._fallback_gains()
+        try:
+            if self._executor is None:
+                gains = tuner.ask()
+            else:
+                gains = await tuner.ask_async(self._executor)
+        except Exception as exc:
+            self.tuner_failures += 1
+            fallback = self._fallback_gains()
+            log.error("tuner failed; deploying the best controller so far",
+                      error=repr(exc), failures=self.tuner_failures,
+                      gains=str(fallback), giving_up=self.tuner_failures >= MAX_TUNER_FAILURES)
+            if isinstance(exc, BrokenProcessPool) and self._executor is not None:
+                self._executor.shutdown(wait=False, cancel_futures=True)
+                self._executor = _worker_pool()
+            return fallback
+        self.tuner_failures = 0
+        return gains
+
+    async def _tune(self) -> None:
         while (rec := await self.loop.windows.get()) is not None:
             self.result.records.append(rec)
             next_gains: Gains | None = None
-            finished = rec.status == "ok"
+            finished = rec.scored
             if finished and self.tuner is not None:
                 self.tuner.tell(rec.gains, rec.cost)
             more = self.max_windows is None or self.loop.stats.windows_n < self.max_windows
             if finished and more and not self.result.interrupted:
-                next_gains = await self._next_gains(executor)
+                next_gains = await self._next_gains()
                 self.loop.propose(next_gains)
-            best = self.tuner.best(refit=False) if self.tuner else None
+            best = self._best(refit=False)
             self.result.best = best
             if self._on_window is not None:
                 await self._on_window(WindowEvent(rec, best, next_gains))
 
     async def run(self) -> DaemonResult:
         """Run until the window budget is spent, the sensor closes or a stop is requested."""
-        executor = None if self.virtual_time or self.tuner is None else _worker_pool()
+        if not self.virtual_time and self.tuner is not None:
+            self._executor = _worker_pool()
         control = asyncio.create_task(self.loop.run(), name="fcpd-control")
-        tuner = asyncio.create_task(self._tune(executor), name="fcpd-tuner")
+        tuner = asyncio.create_task(self._tune(), name="fcpd-tuner")
         try:
             done, _ = await asyncio.wait({control, tuner}, return_when=asyncio.FIRST_COMPLETED)
             if tuner in done:
@@ -149,8 +195,8 @@ class Daemon:
                 task.cancel()
                 with contextlib.suppress(asyncio.CancelledError):
                     await task
-            if executor is not None:
-                executor.shutdown(wait=False, cancel_futures=True)
-        if self.tuner is not None and self.tuner.n_observations:
-            self.result.best = self.tuner.best(refit=True)
+            if self._executor is not None:
+                self._executor.shutdown(wait=False, cancel_futures=True)
+                self._executor = None
+        self.result.best = self._best(refit=True)
         return self.result

@@ -1,5 +1,5 @@
-"""structlog set-up: JSON lines when the stream is not a TTY (journald, pipes, CI), readable
-lines on a TTY."""
+"""structlog set-up: JSON lines when stdout is not a TTY (journald, pipes, CI), readable
+lines on a TTY. Logs go to stderr, so stdout stays free for output (``--json``)."""
 
 from __future__ import annotations
 
@@ -28,7 +28,9 @@ class _CurrentStderr:
 def configure_logging(cfg: LogConfig, stream: TextIO | None = None) -> None:
     """Route structlog to ``stream`` (the current stderr by default) at the configured level."""
     out: Any = stream or _CurrentStderr()
-    use_json = cfg.format == "json" or (cfg.format == "auto" and not out.isatty())
+    # "auto" follows stdout, as a service manager or a pipe sees the daemon: JSON lines
+    # under systemd/journald or `| jq`, readable text on a terminal.
+    use_json = cfg.format == "json" or (cfg.format == "auto" and not sys.stdout.isatty())
     renderer: structlog.typing.Processor = (
         structlog.processors.JSONRenderer()
         if use_json

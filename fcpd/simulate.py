@@ -22,7 +22,7 @@ log = structlog.get_logger("fcpd.simulate")
 
 def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float) -> dict[str, Any]:
     """The run's summary as plain data (what ``--json`` prints and summary.json holds)."""
-    ok = [r for r in result.records if r.status == "ok"]
+    ok = [r for r in result.records if r.scored]
     first = ok[0] if ok else None
     best = result.best
     best_rec = ok[best.index] if best is not None and best.index < len(ok) else None
@@ -46,6 +46,7 @@ def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float) -> dict[str,
         "windows": len(ok),
         "windows_planned": cfg.sim.windows,
         "interrupted": result.interrupted,
+        "tuned": cfg.tuner.enabled,
         "initial_gains": first.gains.as_dict() if first else None,
         "initial_rmse_n": initial,
         "best_rmse_n": best_rmse,
@@ -102,8 +103,10 @@ class Display:
             bg = s["best_gains"]
             w(f"Reference force      {s['reference_n']:.3f} N\n")
             w(f"Initial controller   RMSE {s['initial_rmse_n']:.4f} N\n")
-            w(f"Best controller      RMSE {s['best_rmse_n']:.4f} N  (window {s['best_window']},"
-              f" model predicts {s['best_predicted_rmse_n']:.4f} N)\n")
+            model = (f", model predicts {s['best_predicted_rmse_n']:.4f} N" if s["tuned"]
+                     else "; tuner disabled")
+            w(f"Best controller      RMSE {s['best_rmse_n']:.4f} N  (window {s['best_window']}"
+              f"{model})\n")
             w(f"Reduction            {s['reduction_pct']:.1f} %\n")
             w(f"Best gains           Kp={bg['kp']:.3f} Ki={bg['ki']:.3f} "
               f"Kd={bg['kd']:.3f} Kdd={bg['kdd']:.3f}\n")
@@ -130,7 +133,8 @@ async def simulate(
                  "next_gains": ev.next_gains.as_dict() if ev.next_gains else None}
         await asyncio.to_thread(folder.append_window, ev.record, extra)
         if display is not None:
-            display.window(ev)
+            # Off the event loop: a slow terminal or pipe must not stall the control loop.
+            await asyncio.to_thread(display.window, ev)
 
     daemon = Daemon(
         cfg,

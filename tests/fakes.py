@@ -51,10 +51,23 @@ class RecordingFeed(FeedDrive):
     def __init__(self) -> None:
         self.commands: list[tuple[float, float]] = []
 
-    async def send(self, q_mm3_s: float, t_s: float) -> None:
+    def send(self, q_mm3_s: float, t_s: float) -> None:
         self.commands.append((t_s, q_mm3_s))
 
 
 class StillMotion(MotionMonitor):
     def state(self) -> MotionState:
         return MotionState(t_s=0.0, printing=True, head_speed_mm_s=100.0)
+
+
+class ClockedFeed(FeedDrive):
+    """Passes commands on and records the clock's time at each send."""
+
+    def __init__(self, clock: VirtualClock, inner: FeedDrive) -> None:
+        self.clock = clock
+        self.inner = inner
+        self.times_s: list[float] = []
+
+    def send(self, q_mm3_s: float, t_s: float) -> None:
+        self.times_s.append(self.clock.now_s())
+        self.inner.send(q_mm3_s, t_s)

@@ -76,13 +76,14 @@ def test_simulated_print_cuts_rmse_far_below_the_initial_controller(
 def test_same_seed_gives_identical_summaries(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    args = ("--reference", "0.2", "--windows", "7", "--seed", "5", "--out", str(tmp_path))
+    # 10 windows: the first controller, 4 design points, then 5 GP proposals.
+    args = ("--reference", "0.2", "--windows", "10", "--seed", "5", "--out", str(tmp_path))
     first, second = run_json(capsys, *args), run_json(capsys, *args)
     for s in (first, second):
         s.pop("wall_s")
         s.pop("run_dir")
     assert first == second
-    other = run_json(capsys, "--reference", "0.2", "--windows", "7", "--seed", "6",
+    other = run_json(capsys, "--reference", "0.2", "--windows", "10", "--seed", "6",
                      "--out", str(tmp_path))
     assert other["initial_rmse_n"] != first["initial_rmse_n"]
 
@@ -133,3 +134,50 @@ def test_ctrl_c_stops_cleanly_and_keeps_what_was_done(tmp_path: Path) -> None:
     lines = (run_dir / "windows.jsonl").read_text().splitlines()
     assert len([ln for ln in lines if '"status": "ok"' in ln]) == summary["windows"]
     assert json.loads((run_dir / "summary.json").read_text()) == summary
+
+
+def test_with_the_tuner_disabled_the_print_runs_the_manual_gains(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = tmp_path / "untuned.toml"
+    cfg.write_text("[tuner]\nenabled = false\n")
+    assert main(["--simulate", "--config", str(cfg), "--windows", "3", "--out",
+                 str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "tuner disabled" in out
+    assert out.count("Kp=50.00 Ki=50.00 Kd=0.00 Kdd=0.00") == 3
+
+
+def test_ctrl_c_in_real_time_reaches_the_whole_process_group_and_still_stops_cleanly(
+    tmp_path: Path,
+) -> None:
+    """A terminal's Ctrl-C goes to every process of the group, the tuner's worker too."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cfg = tmp_path / "fast.toml"
+    cfg.write_text("[window]\nduration_s = 1.0\nsettle_s = 0.1\nwarmup_s = 0.1\n"
+                   "[tuner]\nn_initial = 1\n")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fcpd", "--simulate", "--realtime", "--json", "--config",
+         str(cfg), "--windows", "50", "--out", str(tmp_path)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    assert proc.stderr is not None
+    deadline = time.monotonic() + 60
+    seen = 0
+    while seen < 4 and time.monotonic() < deadline:  # windows 3+ are GP proposals
+        if proc.stderr.readline().startswith("window "):
+            seen += 1
+    time.sleep(0.5)  # likely in the middle of the worker's next proposal
+    os.killpg(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    summary = json.loads(out)
+    assert summary["interrupted"] is True
+    assert summary["windows"] >= 4

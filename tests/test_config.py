@@ -53,8 +53,13 @@ BAD_CONFIGS = [
      "[sim.plant] n: Input should be a valid number, unable to parse string as a number"
      " (got 'abc')"),
     ("[bogus]\nx = 1\n", "[top level] bogus: unknown key (check the spelling)"),
-    ("[tuner.manual_gains]\nkp = 80\nki = 1\nkd = 0\nkdd = 0\n",
+    ("[tuner.bounds]\nki = [0, \"fifty\"]\n",
+     "[tuner.bounds] ki[1]: Input should be a valid number, unable to parse string as a"
+     " number (got 'fifty')"),
+    ("[tuner.manual_gains]\nkp = 80\n",
      "[tuner] manual_gains: kp = 80.0 is outside bounds.kp [0.0, 50.0]"),
+    ("[tuner.manual_gains]\nkp = -1\n",
+     "[tuner.manual_gains] kp: Input should be greater than or equal to 0 (got -1)"),
     ("[sim.motion]\ncorner_speed_mm_s = 200\n",
      "[sim.motion] corner_speed_mm_s: must be below speed_mm_s (100.0) (got 200.0)"),
 ]
@@ -87,6 +92,20 @@ def test_invalid_toml_and_missing_file(tmp_path: Path) -> None:
         load_config(path)
     with pytest.raises(ConfigError, match=r"nope.toml: cannot read: No such file"):
         load_config(tmp_path / "nope.toml")
+
+
+def test_a_binary_file_is_refused_with_a_clear_message(tmp_path: Path) -> None:
+    path = tmp_path / "firmware.bin"
+    path.write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
+    with pytest.raises(ConfigError, match=r"firmware.bin: not UTF-8 text"):
+        load_config(path)
+
+
+def test_gains_left_out_of_manual_gains_are_zero(tmp_path: Path) -> None:
+    path = tmp_path / "g.toml"
+    path.write_text("[tuner.manual_gains]\nkp = 20\nki = 30\n")
+    g = load_config(path).tuner.manual_gains
+    assert (g.kp, g.ki, g.kd, g.kdd) == (20.0, 30.0, 0.0, 0.0)
 
 
 def test_command_line_overrides_are_validated() -> None:

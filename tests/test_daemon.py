@@ -4,10 +4,17 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import math
+import os
+import time
 
 from fcpd.config import FcpdConfig
 from fcpd.daemon import Daemon, Hal
+from fcpd.hal.interfaces import FeedDrive, ForceSensor
 from fcpd.hal.sim.printer import SimulatedPrinter
+from fcpd.hal.types import ForceSample
+from fcpd.loop.control import ControlLoop
+from fcpd.loop.gains import Gains
 
 
 def test_daemon_leaves_no_task_behind() -> None:
@@ -43,10 +50,109 @@ def test_realtime_mode_tunes_with_the_numerics_in_a_worker_process() -> None:
             printer.close()
         ok = [r for r in result.records if r.status == "ok"]
         assert [r.index for r in ok] == [1, 2, 3, 4]
-        assert daemon.tuner is not None and daemon.tuner.last_ei is not None
-        # Each window opens after the previous one ends: the gap is the tuner's answer time.
+        tuner = daemon.tuner
+        assert tuner is not None and tuner.last_suggest_pid not in (None, os.getpid())
+        # Each window opens when the previous one has ended (at once for design points,
+        # after the worker's answer for GP proposals).
         for a, b in itertools.pairwise(ok):
-            assert b.t_start_s >= a.t_end_s
-        assert result.stats.ticks_n > 0.9 * result.stats.elapsed_s * cfg.control.rate_hz
+            assert b.t_start_s >= a.t_end_s - 1e-9
+        # The loop kept its rate while the worker computed (a loaded CI box may drop a few).
+        assert result.stats.missed_cycles_n < 0.02 * result.stats.ticks_n
 
     asyncio.run(main())
+
+
+def test_a_failing_tuner_never_leaves_the_loop_without_a_controller() -> None:
+    cfg = FcpdConfig().with_overrides(
+        {"window": {"duration_s": 1.0, "settle_s": 0.2, "warmup_s": 0.1}}
+    )
+
+    async def main() -> None:
+        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+        hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
+        daemon = Daemon(cfg, hal, virtual_time=True, max_windows=9, seed=1)
+        tuner = daemon.tuner
+        assert tuner is not None
+        calls = {"n": 0}
+        real_ask = tuner.ask
+
+        def flaky_ask() -> Gains:
+            calls["n"] += 1
+            if calls["n"] >= 3:
+                raise RuntimeError("GP blew up")
+            return real_ask()
+
+        tuner.ask = flaky_ask  # type: ignore[method-assign]
+        result = await daemon.run()
+        ok = [r for r in result.records if r.status == "ok"]
+        assert len(ok) == 9  # the print went on
+        assert daemon.tuner_failures == 3  # asked three times, then stopped asking
+        assert calls["n"] == 2 + 3
+        best_early = min(ok[:3], key=lambda r: r.rmse_n).gains
+        assert all(r.gains == best_early for r in ok[3:])
+
+    asyncio.run(main())
+
+
+def test_after_a_stall_the_loop_takes_the_newest_sample_and_counts_the_missed_ones() -> None:
+    """Block the event loop for 30 ms on the real clock: the loop must not replay 30 stale
+    samples in a burst afterwards, it must skip to the newest and count the gap."""
+    cfg = FcpdConfig()
+    late_s: list[float] = []
+
+    class TimedFeed(FeedDrive):
+        def __init__(self, inner: FeedDrive) -> None:
+            self.inner = inner
+
+        def send(self, q_mm3_s: float, t_s: float) -> None:
+            if not math.isnan(t_s):
+                late_s.append(time.perf_counter() - t_s)
+            self.inner.send(q_mm3_s, t_s)
+
+    async def main() -> ControlLoop:
+        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz, realtime=True)
+        loop = ControlLoop(cfg.control, cfg.window, printer.sensor, TimedFeed(printer.feed),
+                           printer.motion, printer.clock, Gains(20, 40, 10, 0),
+                           wait_for_gains=False)
+        task = asyncio.create_task(loop.run())
+        await asyncio.sleep(0.3)
+        time.sleep(0.030)  # noqa: ASYNC251 - the 30 ms stall of the event loop under test
+        await asyncio.sleep(0.3)
+        loop.request_stop()
+        await task
+        printer.close()
+        return loop
+
+    loop = asyncio.run(main())
+    assert loop.stats.missed_cycles_n >= 25
+    # After the stall exactly one command is late by the stall; the next ones are on time
+    # again (a replay would make ~30 commands late by 1-30 ms).
+    assert sum(1 for x in late_s if x > 0.005) <= 3
+
+
+def test_request_stop_works_while_the_sensor_has_stalled() -> None:
+    cfg = FcpdConfig()
+    sent: list[float] = []
+
+    class StalledSensor(ForceSensor):
+        period_s = 1e-3
+
+        async def read(self) -> ForceSample:
+            await asyncio.Event().wait()  # never returns
+            raise AssertionError
+
+    class Feed(FeedDrive):
+        def send(self, q_mm3_s: float, t_s: float) -> None:
+            sent.append(q_mm3_s)
+
+    async def main() -> None:
+        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+        loop = ControlLoop(cfg.control, cfg.window, StalledSensor(), Feed(), printer.motion,
+                           printer.clock, Gains(20, 40, 10, 0), wait_for_gains=True)
+        task = asyncio.create_task(loop.run())
+        await asyncio.sleep(0.01)
+        loop.request_stop()
+        await asyncio.wait_for(task, timeout=1.0)
+
+    asyncio.run(main())
+    assert sent == [0.0]

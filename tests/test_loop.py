@@ -7,12 +7,13 @@ import itertools
 
 import pytest
 
-from fcpd.config import ControlConfig, WindowConfig
+from fcpd.config import ControlConfig, FcpdConfig, WindowConfig
 from fcpd.hal.clock import VirtualClock
+from fcpd.hal.sim.printer import SimulatedPrinter
 from fcpd.loop.control import ControlLoop
 from fcpd.loop.gains import Gains
 from fcpd.loop.window import WindowRecord
-from tests.fakes import RecordingFeed, ScriptedSensor, StillMotion
+from tests.fakes import ClockedFeed, RecordingFeed, ScriptedSensor, StillMotion
 
 PERIOD_S = 1e-3
 G0 = Gains(kp=5.0, ki=10.0, kd=0.0, kdd=0.0)
@@ -55,11 +56,6 @@ def test_loop_ticks_once_per_sample_at_the_sensor_rate() -> None:
 
     assert loop.stats.ticks_n == 3500
     assert loop.stats.missed_cycles_n == 0
-    times = [t for t, _ in feed.commands[:-1]]  # the last command is the stop
-    assert len(times) == 3500
-    gaps = {round(b - a, 9) for a, b in itertools.pairwise(times)}
-    assert gaps == {PERIOD_S}
-    assert feed.commands[-1][1] == 0.0
     ok = [r for r in records if r.status == "ok"]
     assert [r.index for r in ok] == [1, 2, 3]
     for r in ok:
@@ -70,6 +66,23 @@ def test_loop_ticks_once_per_sample_at_the_sensor_rate() -> None:
     assert ok[0].t_start_s == pytest.approx(0.2 + PERIOD_S, abs=PERIOD_S)
     assert [r.gains.kp for r in ok] == [5.0, 6.0, 7.0]
     assert records[-1].status == "partial"
+
+
+def test_one_command_per_period_on_the_simulated_printers_clock() -> None:
+    """The clock the commands are stamped with is the printer's virtual clock, read at
+    send time: one command per 1 ms period, none skipped, none doubled."""
+    cfg = FcpdConfig().with_overrides({"window": {"duration_s": 1.0, "settle_s": 0.1,
+                                                  "warmup_s": 0.1}})
+    printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+    assert isinstance(printer.clock, VirtualClock)
+    feed = ClockedFeed(printer.clock, printer.feed)
+    loop = ControlLoop(cfg.control, cfg.window, printer.sensor, feed, printer.motion,
+                       printer.clock, G0, wait_for_gains=True, max_windows=3)
+    asyncio.run(run_with_tuner(loop))
+    times = feed.times_s[:-1]  # the last command is the stop
+    assert len(times) == loop.stats.ticks_n == 3100  # 0.1 s warm-up + 3 windows of 1 s
+    assert {round(b - a, 9) for a, b in itertools.pairwise(times)} == {PERIOD_S}
+    assert printer.plant.t_s == pytest.approx(times[-1])
 
 
 def test_rmse_is_that_of_the_scored_samples() -> None:

@@ -4,6 +4,8 @@ measurement, clamp, slew, anti-windup and bumpless swaps."""
 from __future__ import annotations
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from fcpd.config import ControlConfig
 from fcpd.loop.gains import Gains
@@ -101,3 +103,36 @@ def test_gain_swap_is_bumpless_for_the_integral_term() -> None:
     # Only the new, smaller Ki·e·dt increment differs; no jump from rescaling ∫e.
     assert u_after - u_before == pytest.approx(1.0 * 0.05 * PERIOD_S, abs=1e-9)
     assert pid.integral > integral_before
+
+
+gain = st.floats(min_value=0.0, max_value=200.0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    gains=st.tuples(gain, gain, gain, gain),
+    forces=st.lists(st.floats(min_value=-1.0, max_value=5.0), min_size=1, max_size=60),
+    periods=st.lists(st.integers(min_value=1, max_value=5), min_size=60, max_size=60),
+)
+def test_output_always_within_clamp_and_slew_whatever_the_input(
+    gains: tuple[float, float, float, float], forces: list[float], periods: list[int]
+) -> None:
+    pid = make(Gains(*gains), u_max_mm3_s=12.0, slew_mm3_s2=5000.0)
+    u_prev = 0.0
+    for force, n in zip(forces, periods, strict=False):
+        u = pid.step(0.3, force, n)
+        assert 0.0 <= u <= 12.0
+        assert abs(u - u_prev) <= 5000.0 * PERIOD_S * n + 1e-9
+        u_prev = u
+
+
+def test_missed_samples_scale_the_derivative_and_integral_by_elapsed_time() -> None:
+    pid_a = make(Gains(kp=0.0, ki=10.0, kd=100.0, kdd=0.0))
+    pid_b = make(Gains(kp=0.0, ki=10.0, kd=100.0, kdd=0.0))
+    for pid in (pid_a, pid_b):
+        pid.step(0.3, 0.2)
+    pid_a.step(0.3, 0.2)
+    pid_a.step(0.3, 0.2)
+    pid_a.step(0.3, 0.2)  # three periods, one tick each
+    pid_b.step(0.3, 0.2, periods=3)  # the same three periods in one late tick
+    assert pid_b.integral == pytest.approx(pid_a.integral)

@@ -66,7 +66,7 @@ def test_constant_feed_through_a_corner_raises_the_force() -> None:
 
 
 def test_sensor_noise_is_what_the_config_says() -> None:
-    cfg = SensorConfig(noise_rms_n=0.003, drift_per_window_n=0.0, lsb_n=0.0)
+    cfg = SensorConfig(noise_rms_n=0.003, drift_per_10s_n=0.0, lsb_n=0.0)
     sensor = SensorModel(cfg, PERIOD_S, np.random.default_rng(3))
     out = np.array([sensor.measure(0.3) for _ in range(20_000)])
     assert out[100:].mean() == pytest.approx(0.3, abs=1e-4)
@@ -75,7 +75,7 @@ def test_sensor_noise_is_what_the_config_says() -> None:
 
 def test_sensor_delay_and_adc_filter_are_what_the_config_says() -> None:
     cfg = SensorConfig(delay_s=0.004, adc_tau_s=0.002, noise_rms_n=0.0,
-                       drift_per_window_n=0.0, lsb_n=0.0)
+                       drift_per_10s_n=0.0, lsb_n=0.0)
     sensor = SensorModel(cfg, PERIOD_S, np.random.default_rng(0))
     out = [sensor.measure(0.0 if k < 10 else 1.0) for k in range(40)]
     # The step enters at sample 10; a 4 ms delay holds the output at 0 through sample 13.
@@ -86,7 +86,7 @@ def test_sensor_delay_and_adc_filter_are_what_the_config_says() -> None:
 
 
 def test_sensor_quantises_to_lsb() -> None:
-    cfg = SensorConfig(lsb_n=0.001, noise_rms_n=0.002, drift_per_window_n=0.0)
+    cfg = SensorConfig(lsb_n=0.001, noise_rms_n=0.002, drift_per_10s_n=0.0)
     sensor = SensorModel(cfg, PERIOD_S, np.random.default_rng(1))
     out = np.array([sensor.measure(0.3) for _ in range(1000)])
     assert np.allclose(np.round(out / 0.001) * 0.001, out, atol=1e-12)
@@ -94,7 +94,7 @@ def test_sensor_quantises_to_lsb() -> None:
 
 def test_sensor_drift_is_a_random_walk_of_the_configured_size() -> None:
     period_s = 0.01
-    cfg = SensorConfig(noise_rms_n=0.0, drift_per_window_n=0.005, lsb_n=0.0, delay_s=0.0,
+    cfg = SensorConfig(noise_rms_n=0.0, drift_per_10s_n=0.005, lsb_n=0.0, delay_s=0.0,
                        adc_tau_s=0.0)
     sensor = SensorModel(cfg, period_s, np.random.default_rng(5))
     out = np.array([sensor.measure(0.0) for _ in range(300 * 1000)])
@@ -123,3 +123,13 @@ def test_tower_side_timing_matches_hand_computation() -> None:
     assert table.max() == pytest.approx(100.0)
     assert motion.speed_at(0.0) < 1.0  # the seam: starting from rest
     assert motion.speed_at(first) == pytest.approx(5.0, abs=0.5)  # first corner
+
+
+def test_slow_adc_holds_each_conversion_noise_and_all() -> None:
+    cfg = SensorConfig(adc_rate_hz=80.0, noise_rms_n=0.003, lsb_n=0.0)
+    sensor = SensorModel(cfg, PERIOD_S, np.random.default_rng(2))
+    out = np.array([sensor.measure(0.3) for _ in range(1000)])
+    changes = np.flatnonzero(np.diff(out)) + 1
+    # An 80 Hz ADC read at 1 kHz: a new value every 1/80 s ≈ 12.5 → 12 or 13 samples.
+    assert set(np.diff(changes)) <= {12, 13}
+    assert len(changes) == pytest.approx(80 - 1, abs=2)

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import asyncio
 import math
-from concurrent.futures import ThreadPoolExecutor
+import multiprocessing
+import os
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -113,21 +115,28 @@ def test_tell_refuses_non_finite_costs() -> None:
     assert tuner.n_observations == 0
 
 
-def _drive(tuner: Tuner, n: int, use_executor: bool) -> list[Gains]:
+def _drive(tuner: Tuner, n: int, pool: Executor | None) -> list[Gains]:
     space = tuner.space
     rng = np.random.default_rng(9)
     centre = np.array([0.5, 0.5, 0.5, 0.5])
     out = []
-    with ThreadPoolExecutor(1) as pool:
-        for _ in range(n):
-            g = asyncio.run(tuner.ask_async(pool)) if use_executor else tuner.ask()
-            out.append(g)
-            tuner.tell(g, quadratic_cost(space, centre, rng, g))
+    for _ in range(n):
+        g = asyncio.run(tuner.ask_async(pool)) if pool is not None else tuner.ask()
+        out.append(g)
+        tuner.tell(g, quadratic_cost(space, centre, rng, g))
     return out
 
 
-def test_same_seed_same_proposals_inline_or_in_an_executor() -> None:
-    inline = _drive(Tuner(TunerConfig(), seed=4), 8, use_executor=False)
-    again = _drive(Tuner(TunerConfig(), seed=4), 8, use_executor=False)
-    offloaded = _drive(Tuner(TunerConfig(), seed=4), 8, use_executor=True)
-    assert inline == again == offloaded
+def test_same_seed_same_proposals_inline_in_a_thread_or_in_a_worker_process() -> None:
+    cfg = TunerConfig(n_initial=2)
+    inline = _drive(Tuner(cfg, seed=4), 6, None)
+    again = _drive(Tuner(cfg, seed=4), 6, None)
+    with ThreadPoolExecutor(1) as threads:
+        in_thread = _drive(Tuner(cfg, seed=4), 6, threads)
+    # The daemon's own worker: a forkserver process.
+    ctx = multiprocessing.get_context("forkserver")
+    with ProcessPoolExecutor(1, mp_context=ctx) as procs:
+        worker = Tuner(cfg, seed=4)
+        in_process = _drive(worker, 6, procs)
+    assert worker.last_suggest_pid not in (None, os.getpid())
+    assert inline == again == in_thread == in_process

@@ -28,22 +28,31 @@ class ForceSensor(ABC):
 
     @abstractmethod
     async def read(self) -> ForceSample:
-        """Wait for and return the next sample. Raises :class:`SensorClosedError` at end."""
+        """Wait for and return the newest sample. Raises :class:`SensorClosedError` at end.
+
+        A sample that arrived while the loop was busy and was overtaken by a newer one is
+        dropped, not queued: the gap in ``seq`` tells the loop it missed cycles.
+        """
 
     async def close(self) -> None:  # noqa: B027 - optional hook, nothing to do by default
         """Release the link; safe to call twice."""
 
 
 class FeedDrive(ABC):
-    """The filament drive, commanded in volumetric flow."""
+    """The filament drive, commanded in volumetric flow.
+
+    ``send`` is synchronous and must never block: a driver queues or writes the command
+    (an asyncio transport's ``write`` is non-blocking) and returns, so the control loop can
+    issue it on the same tick, from whatever callback delivered the sample.
+    """
 
     @abstractmethod
-    async def send(self, q_mm3_s: float, t_s: float) -> None:
+    def send(self, q_mm3_s: float, t_s: float) -> None:
         """Command a feed of ``q_mm3_s`` (mm³/s of filament) as of monotonic time ``t_s``."""
 
-    async def stop(self) -> None:
+    def stop(self) -> None:
         """Command zero feed. Safe to call at any time and more than once."""
-        await self.send(0.0, float("nan"))
+        self.send(0.0, float("nan"))
 
 
 class MotionMonitor(ABC):

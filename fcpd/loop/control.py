@@ -23,6 +23,7 @@ import structlog
 from fcpd.config import ControlConfig, WindowConfig
 from fcpd.hal.clock import Clock
 from fcpd.hal.interfaces import FeedDrive, ForceSensor, MotionMonitor, SensorClosedError
+from fcpd.hal.types import ForceSample
 from fcpd.loop.gains import Gains
 from fcpd.loop.pid import DualDerivativePid
 from fcpd.loop.window import WindowAccumulator, WindowRecord
@@ -85,6 +86,10 @@ class ControlLoop:
         self._gains_ready = asyncio.Event()
         self._stop = asyncio.Event()
         self._acc: WindowAccumulator | None = None
+        self._task: asyncio.Task[None] | None = None
+        self._in_read = False
+        self._last_seq: int | None = None
+        self._t_first_window_s = 0.0
 
     @property
     def gains(self) -> Gains:
@@ -97,76 +102,104 @@ class ControlLoop:
         self._gains_ready.set()
 
     def request_stop(self) -> None:
-        """Ask the loop to stop at its next tick (the window in progress is kept as partial)."""
+        """Stop now: the loop sends zero feed and keeps the window in progress as partial.
+
+        Works even while the loop waits for a sample that never comes (a stalled sensor):
+        the wait is cancelled.
+        """
         self._stop.set()
         self._gains_ready.set()
+        task = self._task
+        if task is not None and not task.done() and self._in_read:
+            task.cancel()
 
     async def run(self) -> None:
         """Control until stopped, the window budget is spent or the sensor closes.
 
         Always ends with a zero feed command.
         """
+        self._task = asyncio.current_task()
         try:
             await self._run()
+        except asyncio.CancelledError:
+            if not self._stop.is_set():
+                raise
+            # Our own request_stop cancelled a read that would not return: not an error.
+            if self._task is not None:
+                self._task.uncancel()
         finally:
-            await self.feed.stop()
+            self.feed.stop()
             if self._acc is not None:
                 rec = self._acc.finish(status="partial")
                 self._acc = None
                 self.windows.put_nowait(rec)
 
-    async def _run(self) -> None:
-        ref = self.reference_n
-        pid = self.pid
-        read = self.sensor.read
-        send = self.feed.send
-        motion_state = self.motion.state
+    def on_sample(self, sample: ForceSample) -> bool:
+        """One control tick for ``sample``: PID step, feed command, window bookkeeping.
+
+        Synchronous and cheap, so a driver may also call it straight from the callback that
+        delivered the sample. Returns True when the tick closed a window.
+        """
         stats = self.stats
+        t = sample.t_s
+        periods = 1
+        if self._last_seq is not None:
+            periods = sample.seq - self._last_seq
+            if periods > 1:
+                stats.missed_cycles_n += periods - 1
+                if self._acc is not None:
+                    self._acc.missed_cycles_n += periods - 1
+        else:
+            stats.first_t_s = t
+            self._t_first_window_s = t + self.window.warmup_s
+        self._last_seq = sample.seq
+        stats.ticks_n += 1
+        stats.last_t_s = t
+
+        pid = self.pid
+        if self._pending is not None and t >= self._t_first_window_s:
+            pid.set_gains(self._pending)
+            self._pending = None
+            self._acc = WindowAccumulator(
+                stats.windows_n + 1, pid.gains, self.reference_n, t,
+                self.window.duration_s, self.window.settle_s, self.sensor.period_s,
+            )
+
+        u = pid.step(self.reference_n, sample.force_n, periods)
+        self.feed.send(u, t)
+
+        acc = self._acc
+        if acc is None:
+            return False
+        m = self.motion.state()
+        acc.add(t, sample.force_n, u, m.head_speed_mm_s, m.printing, m.layer)
+        if not acc.done(t):
+            return False
+        self._acc = None
+        stats.windows_n += 1
+        self.windows.put_nowait(acc.finish())
+        return True
+
+    async def _run(self) -> None:
+        read = self.sensor.read
+        on_sample = self.on_sample
         stop = self._stop
-        last_seq: int | None = None
-        t_first_window_s: float | None = None
         while not stop.is_set():
+            self._in_read = True
             try:
                 sample = await read()
             except SensorClosedError:
                 log.info("sensor closed, stopping loop")
                 return
-            t = sample.t_s
-            if last_seq is not None and sample.seq != last_seq + 1:
-                missed = sample.seq - last_seq - 1
-                stats.missed_cycles_n += missed
-                if self._acc is not None:
-                    self._acc.missed_cycles_n += missed
-            last_seq = sample.seq
-            stats.ticks_n += 1
-            stats.last_t_s = t
-            if t_first_window_s is None:
-                stats.first_t_s = t
-                t_first_window_s = t + self.window.warmup_s
-
-            if self._pending is not None and t >= t_first_window_s:
-                pid.set_gains(self._pending)
-                self._pending = None
-                self._acc = WindowAccumulator(
-                    stats.windows_n + 1, pid.gains, ref, t,
-                    self.window.duration_s, self.window.settle_s, self.sensor.period_s,
-                )
-
-            u = pid.step(ref, sample.force_n)
-            await send(u, t)
-
-            acc = self._acc
-            if acc is None:
+            finally:
+                self._in_read = False
+            if stop.is_set():
+                return
+            if not on_sample(sample):
                 continue
-            m = motion_state()
-            acc.add(t, sample.force_n, u, m.head_speed_mm_s, m.printing, m.layer)
-            if acc.done(t):
-                self._acc = None
-                stats.windows_n += 1
-                self.windows.put_nowait(acc.finish())
-                if self.max_windows is not None and stats.windows_n >= self.max_windows:
-                    return
-                if self.wait_for_gains:
-                    self._gains_ready.clear()
-                    if self._pending is None:
-                        await self._gains_ready.wait()
+            if self.max_windows is not None and self.stats.windows_n >= self.max_windows:
+                return
+            if self.wait_for_gains:
+                self._gains_ready.clear()
+                if self._pending is None:
+                    await self._gains_ready.wait()

@@ -46,22 +46,33 @@ class DualDerivativePid:
         self.u = u
         self._fast = None
 
-    def step(self, reference_n: float, measured_n: float) -> float:
-        """One control period: return the new feed command in mm³/s."""
+    def step(self, reference_n: float, measured_n: float, periods: int = 1) -> float:
+        """One control tick: return the new feed command in mm³/s.
+
+        ``periods`` is the number of sample periods since the previous tick (more than 1
+        after missed samples), so the filters, derivatives and integral use the real
+        elapsed time.
+        """
         g = self.gains
         if self._fast is None:  # first sample: start the filters at rest on it
             self._fast = self._slow = measured_n
+        dt = self.period_s
+        a_fast, a_slow = self.a_fast, self.a_slow
+        if periods != 1:
+            dt *= periods
+            a_fast = 1.0 - (1.0 - a_fast) ** periods
+            a_slow = 1.0 - (1.0 - a_slow) ** periods
         prev_fast, prev_slow = self._fast, self._slow
-        fast = prev_fast + self.a_fast * (measured_n - prev_fast)
-        slow = prev_slow + self.a_slow * (measured_n - prev_slow)
+        fast = prev_fast + a_fast * (measured_n - prev_fast)
+        slow = prev_slow + a_slow * (measured_n - prev_slow)
         self._fast, self._slow = fast, slow
-        d_fast = (fast - prev_fast) / self.period_s
-        d_slow = (slow - prev_slow) / self.period_s
+        d_fast = (fast - prev_fast) / dt
+        d_slow = (slow - prev_slow) / dt
         self.d_fast_n_s, self.d_slow_n_s = d_fast, d_slow
 
         e = reference_n - measured_n
         pd = g.kp * e - self.scale * (g.kd * d_fast + g.kdd * d_slow)
-        candidate_i = self.integral + g.ki * e * self.period_s
+        candidate_i = self.integral + g.ki * e * dt
         raw = pd + candidate_i
         # Conditional integration: the integral may grow only as far as the output limit
         # (never past it, never back from where it already was), so it cannot wind up.
@@ -74,9 +85,10 @@ class DualDerivativePid:
         raw = pd + self.integral
         u = min(max(raw, 0.0), self.u_max)
         du = u - self.u
-        if du > self.du_max:
-            u = self.u + self.du_max
-        elif du < -self.du_max:
-            u = self.u - self.du_max
+        du_max = self.du_max * periods
+        if du > du_max:
+            u = self.u + du_max
+        elif du < -du_max:
+            u = self.u - du_max
         self.u = u
         return u

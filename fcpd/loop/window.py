@@ -43,12 +43,19 @@ class WindowRecord:
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
+    def scored(self) -> bool:
+        """A complete window with samples to score: the tuner learns from these only."""
+        return self.status == "ok" and self.samples_n > 0
+
+    @property
     def cost(self) -> float:
         """The tuner's cost for this window: the force RMSE in N."""
         return self.rmse_n
 
     def as_dict(self) -> dict[str, Any]:
-        d = asdict(self)
+        """Plain data for JSON: NaN (a statistic of no samples) becomes None."""
+        d = {k: (None if isinstance(v, float) and math.isnan(v) else v)
+             for k, v in asdict(self).items()}
         d["gains"] = self.gains.as_dict()
         return d
 
@@ -117,7 +124,7 @@ class WindowAccumulator:
 
     def finish(self, status: WindowStatus = "ok") -> WindowRecord:
         """The record of the window, ending one period after its last sample."""
-        n = max(self._n, 1)
+        n = self._n or math.nan  # statistics of an empty window are NaN, not 0
         return WindowRecord(
             index=self.index,
             gains=self.gains,
@@ -128,7 +135,7 @@ class WindowAccumulator:
             settle_s=self.settle_s,
             samples_n=self._n,
             missed_cycles_n=self.missed_cycles_n,
-            rmse_n=math.sqrt(self._sum_e2 / n) if self._n else math.nan,
+            rmse_n=math.sqrt(self._sum_e2 / n),
             mean_error_n=self._sum_e / n,
             max_abs_error_n=self._max_abs_e,
             force_min_n=self._f_min if self._n else math.nan,

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import os
 from concurrent.futures import Executor
 from dataclasses import dataclass
 
@@ -57,6 +58,7 @@ class Suggestion:
     incumbent_index: int
     incumbent_mean: float
     theta: np.ndarray
+    pid: int  # the process that computed it (the worker's, when off the event loop)
 
 
 def suggest(
@@ -77,7 +79,7 @@ def suggest(
     anchors = X[np.argsort(mean_obs)[:3]]
     x, ei = maximise_ei(model, best, xi, rng, n_candidates, anchors)
     return Suggestion(x=x, expected_improvement=ei, incumbent_index=inc,
-                      incumbent_mean=best, theta=model.theta)
+                      incumbent_mean=best, theta=model.theta, pid=os.getpid())
 
 
 class Tuner:
@@ -108,6 +110,7 @@ class Tuner:
         self._incumbent_at_n = -1  # number of observations the incumbent was computed on
         self._incumbent_mean = math.nan
         self.last_ei: float | None = None
+        self.last_suggest_pid: int | None = None
 
     # -- data ---------------------------------------------------------------------------
     @property
@@ -149,6 +152,7 @@ class Tuner:
         self._incumbent_at_n = self.n_observations
         self._incumbent_mean = s.incumbent_mean
         self.last_ei = s.expected_improvement
+        self.last_suggest_pid = s.pid
         return self.space.from_unit(s.x)
 
     def ask(self) -> Gains:
@@ -171,22 +175,25 @@ class Tuner:
     def best(self, refit: bool = True) -> Incumbent | None:
         """The incumbent: the tried gains with the lowest posterior-mean cost.
 
-        With fewer than three observations there is no model yet and the lowest observed
-        cost wins. Without ``refit`` the incumbent of the last GP step is reused when it saw
-        all data told so far; otherwise the GP is fitted again.
+        ``refit`` fits the GP to all data told so far (tens of ms: keep it off an event
+        loop that controls). Without it nothing is fitted: the incumbent of the last GP step
+        is reused when it saw all data, else the lowest observed cost wins (as it does with
+        fewer than three observations, when there is no model).
         """
         n = self.n_observations
         if n == 0:
             return None
-        if n < 3:
+        fresh = self._incumbent is not None and self._incumbent_at_n == n
+        if n < 3 or (not refit and not fresh):
             i = int(np.argmin(self._y))
             return Incumbent(self._gains[i], i, self._costs[i], self._costs[i])
-        if refit or self._incumbent is None or self._incumbent_at_n != n:
+        if refit:
             model = fit_gp(np.array(self._X), np.array(self._y), self.seed, 0, self._theta)
             mean_obs, _ = model.predict(np.array(self._X))
             self._incumbent = int(np.argmin(mean_obs))
             self._incumbent_mean = float(mean_obs[self._incumbent])
             self._incumbent_at_n = n
-        i = self._incumbent
-        return Incumbent(self._gains[i], i, self._costs[i],
+        inc = self._incumbent
+        assert inc is not None
+        return Incumbent(self._gains[inc], inc, self._costs[inc],
                          self._cost_of_model(self._incumbent_mean))

@@ -57,8 +57,9 @@ class SimulatedPrinter:
         self._t0_s = self.clock.now_s()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
-        self._queue: asyncio.Queue[ForceSample] | None = None
-        self.missed_samples = 0
+        self._loop: asyncio.AbstractEventLoop
+        self._fresh: asyncio.Event | None = None
+        self._latest: ForceSample | None = None
 
     # -- one sample period ------------------------------------------------------------
     def _tick(self) -> ForceSample:
@@ -68,35 +69,40 @@ class SimulatedPrinter:
         return ForceSample(t_s=self._t0_s + self.plant.t_s, seq=self.seq, force_n=measured)
 
     # -- real-time sample clock -------------------------------------------------------
-    def start(self, loop: asyncio.AbstractEventLoop, queue_size: int = 64) -> None:
+    def start(self, loop: asyncio.AbstractEventLoop) -> None:
         """Start the real-time sample-clock thread (real-time mode only)."""
         if not self.realtime or self._thread is not None:
             return
-        self._queue = asyncio.Queue(maxsize=queue_size)
+        self._loop = loop
+        self._fresh = asyncio.Event()
         self._t0_s = time.perf_counter()
         self._thread = threading.Thread(
-            target=self._run_clock, args=(loop,), name="fcpd-sim-sample-clock", daemon=True
+            target=self._run_clock, name="fcpd-sim-sample-clock", daemon=True
         )
         self._thread.start()
 
-    def _run_clock(self, loop: asyncio.AbstractEventLoop) -> None:
+    def _run_clock(self) -> None:
+        period = self.period_s
         deadline = self._t0_s
         while not self._stop.is_set():
-            deadline += self.period_s
+            deadline += period
             delay = deadline - time.perf_counter()
             if delay > 0:
                 time.sleep(delay)
+            # Physics never skips: step the plant for every period that has passed, but
+            # hand over only the newest sample (the older ones are stale for a controller).
             sample = self._tick()
+            while time.perf_counter() - deadline >= period:
+                deadline += period
+                sample = self._tick()
             with contextlib.suppress(RuntimeError):  # loop already closed at shutdown
-                loop.call_soon_threadsafe(self._deliver, sample)
+                self._loop.call_soon_threadsafe(self._deliver, sample)
 
     def _deliver(self, sample: ForceSample) -> None:
-        assert self._queue is not None
-        if self._queue.full():
-            # A bounded buffer: the oldest sample is worthless to a controller anyway.
-            self._queue.get_nowait()
-            self.missed_samples += 1
-        self._queue.put_nowait(sample)
+        # A one-slot mailbox: a sample not yet taken is replaced by the newer one.
+        self._latest = sample
+        assert self._fresh is not None
+        self._fresh.set()
 
     def close(self) -> None:
         """Stop the sample clock; safe to call twice."""
@@ -120,10 +126,13 @@ class _SimSensor(ForceSensor):
         if self._closed:
             raise SensorClosedError("simulated sensor closed")
         if p.realtime:
-            if p._queue is None:
+            if p._fresh is None:
                 p.start(asyncio.get_running_loop())
-            assert p._queue is not None
-            return await p._queue.get()
+            assert p._fresh is not None
+            await p._fresh.wait()
+            p._fresh.clear()
+            assert p._latest is not None
+            return p._latest
         sample = p._tick()
         assert isinstance(p.clock, VirtualClock)
         p.clock.advance_to(sample.t_s)
@@ -140,7 +149,7 @@ class _SimFeed(FeedDrive):
     def __init__(self, printer: SimulatedPrinter) -> None:
         self._p = printer
 
-    async def send(self, q_mm3_s: float, t_s: float) -> None:
+    def send(self, q_mm3_s: float, t_s: float) -> None:
         # A float assignment is atomic under the GIL, so the sample-clock thread sees
         # either the old or the new command, never a torn one.
         self._p.command_mm3_s = q_mm3_s

@@ -24,14 +24,14 @@ class SensorModel:
         self._delay: deque[float] = deque([0.0] * n_delay)
         self._alpha = 1.0 - math.exp(-period_s / cfg.adc_tau_s) if cfg.adc_tau_s > 0 else 1.0
         self._filtered = 0.0
-        # Sample-and-hold: the ADC converts every `_hold_n` periods when slower than the loop.
-        self._hold_n = (
-            max(1, round(1.0 / (cfg.adc_rate_hz * period_s))) if cfg.adc_rate_hz > 0 else 1
-        )
+        # Sample-and-hold: a slower ADC converts once per 1/adc_rate_hz; a phase accumulator
+        # (in sample periods) keeps its average rate exact, with 12- and 13-sample gaps at
+        # 80 Hz read at 1 kHz.
+        self._conv_every = 1.0 / (cfg.adc_rate_hz * period_s) if cfg.adc_rate_hz > 0 else 1.0
+        self._conv_phase = 0.0
         self._held = 0.0
-        self._count = 0
-        # Random-walk zero drift: its std after 10 s is drift_per_window_n.
-        self._drift_step_n = cfg.drift_per_window_n * math.sqrt(period_s / 10.0)
+        # Random-walk zero drift: its std after 10 s is drift_per_10s_n.
+        self._drift_step_n = cfg.drift_per_10s_n * math.sqrt(period_s / 10.0)
         self.drift_n = 0.0
         self._noise: list[float] = []
         self._walk: list[float] = []
@@ -51,15 +51,19 @@ class SensorModel:
         else:
             x = true_force_n
         self._filtered += self._alpha * (x - self._filtered)
-        if self._count % self._hold_n == 0:
-            self._held = self._filtered
-        self._count += 1
         if self._i >= _BLOCK:
             self._refill()
         i = self._i
         self._i = i + 1
         self.drift_n += self._drift_step_n * self._walk[i]
-        y = self._held + self.drift_n + cfg.noise_rms_n * self._noise[i]
+        self._conv_phase -= 1.0
+        if self._conv_phase > -1e-9:
+            # Between conversions of a slower ADC the loop reads the last conversion again,
+            # noise and all (as a controller polling an HX711's register would).
+            return self._held
+        self._conv_phase += self._conv_every
+        y = self._filtered + self.drift_n + cfg.noise_rms_n * self._noise[i]
         if cfg.lsb_n > 0:
             y = round(y / cfg.lsb_n) * cfg.lsb_n
+        self._held = y
         return y
