@@ -45,6 +45,9 @@ class ControlConfig(_Section):
     # Kd and Kdd multiply the force derivative in N/ms, so that the paper's bounds
     # (0-100) span useful controllers: derivative in N/s times 1e-3.
     derivative_scale: float = Field(default=1e-3, gt=0.0, le=1.0)
+    # SCHED_FIFO priority of the thread that runs the control ticks on real time; 0 keeps
+    # the normal scheduler. Needs CAP_SYS_NICE; without it fcpd warns and runs normally.
+    rt_priority: int = Field(default=0, ge=0, le=99)
 
     @model_validator(mode="after")
     def _slow_after_fast(self) -> Self:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import multiprocessing
+import os
 import signal
 from collections.abc import Awaitable, Callable
 from concurrent.futures import Executor, ProcessPoolExecutor
@@ -28,6 +29,7 @@ from fcpd.hal.interfaces import FeedDrive, ForceSensor, MotionMonitor
 from fcpd.loop.control import ControlLoop, LoopStats
 from fcpd.loop.gains import Gains
 from fcpd.loop.window import WindowRecord
+from fcpd.rt import tune_for_realtime
 from fcpd.tuner.bo import Incumbent, Tuner
 
 log = structlog.get_logger("fcpd.daemon")
@@ -68,15 +70,27 @@ WindowHandler = Callable[[WindowEvent], Awaitable[None]]
 MAX_TUNER_FAILURES = 3
 
 
+# The worker's scheduling priority relative to the daemon (higher = yields more readily).
+WORKER_NICE = 10
+
+
 def _worker_init() -> None:
     """In the tuner's worker: leave Ctrl-C and SIGTERM to the daemon, which stops cleanly
-    and then shuts the worker down (a terminal's Ctrl-C reaches the whole process group)."""
+    and then shuts the worker down (a terminal's Ctrl-C reaches the whole process group).
+    Run at a lower priority with a single BLAS thread, so that on a small machine the GP
+    fit never takes the core the control loop needs."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    with contextlib.suppress(OSError):
+        os.nice(WORKER_NICE)
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
     import fcpd.tuner.bo  # noqa: F401 - import the GP stack (1-2 s) before it is needed
 
 
-def _worker_pool() -> ProcessPoolExecutor:
+def worker_pool() -> ProcessPoolExecutor:
+    """The tuner's worker process, as the daemon runs it on real time."""
     # forkserver: never fork a process that has threads (the sensor clock, the loop).
     pool = ProcessPoolExecutor(
         max_workers=1, mp_context=multiprocessing.get_context("forkserver"),
@@ -152,7 +166,7 @@ class Daemon:
                       gains=str(fallback), giving_up=self.tuner_failures >= MAX_TUNER_FAILURES)
             if isinstance(exc, BrokenProcessPool) and self._executor is not None:
                 self._executor.shutdown(wait=False, cancel_futures=True)
-                self._executor = _worker_pool()
+                self._executor = worker_pool()
             return fallback
         self.tuner_failures = 0
         return gains
@@ -175,8 +189,20 @@ class Daemon:
 
     async def run(self) -> DaemonResult:
         """Run until the window budget is spent, the sensor closes or a stop is requested."""
-        if not self.virtual_time and self.tuner is not None:
-            self._executor = _worker_pool()
+        if self.virtual_time:
+            # The GP's matrices are small; on virtual time the fits run inline, and one
+            # BLAS thread beats two there (measured: 60 windows in 12.2 s instead of 15.0 s).
+            from threadpoolctl import threadpool_limits
+
+            with threadpool_limits(1):
+                return await self._run()
+        return await self._run()
+
+    async def _run(self) -> DaemonResult:
+        if not self.virtual_time:
+            tune_for_realtime()
+            if self.tuner is not None:
+                self._executor = worker_pool()
         control = asyncio.create_task(self.loop.run(), name="fcpd-control")
         tuner = asyncio.create_task(self._tune(), name="fcpd-tuner")
         try:

@@ -123,7 +123,8 @@ async def simulate(
 ) -> dict[str, Any]:
     """Run one simulated print into a new run folder under ``out_root``; return its summary."""
     sim = cfg.sim
-    printer = SimulatedPrinter(sim, cfg.control.rate_hz, realtime=sim.realtime)
+    printer = SimulatedPrinter(sim, cfg.control.rate_hz, realtime=sim.realtime,
+                               rt_priority=cfg.control.rt_priority)
     label = f"sim-{cfg.control.reference_n:g}N-seed{sim.seed}"
     folder = await asyncio.to_thread(RunFolder, out_root, label)
     await asyncio.to_thread(folder.write_config, cfg)

@@ -8,6 +8,8 @@ import math
 import os
 import time
 
+import pytest
+
 from fcpd.config import FcpdConfig
 from fcpd.daemon import Daemon, Hal
 from fcpd.hal.interfaces import FeedDrive, ForceSensor
@@ -94,9 +96,13 @@ def test_a_failing_tuner_never_leaves_the_loop_without_a_controller() -> None:
     asyncio.run(main())
 
 
-def test_after_a_stall_the_loop_takes_the_newest_sample_and_counts_the_missed_ones() -> None:
-    """Block the event loop for 30 ms on the real clock: the loop must not replay 30 stale
-    samples in a burst afterwards, it must skip to the newest and count the gap."""
+@pytest.mark.parametrize("push", [False, True], ids=["via event loop", "push mode"])
+def test_a_stalled_event_loop_never_causes_a_burst_of_stale_commands(push: bool) -> None:
+    """Block the event loop for 30 ms on the real clock.
+
+    Via the event loop, samples queue up behind the stall: the loop must then skip to the
+    newest and count the gap, not replay 30 stale samples in a burst. In push mode the
+    ticks run in the sample thread, so the stall (which releases the GIL) costs nothing."""
     cfg = FcpdConfig()
     late_s: list[float] = []
 
@@ -111,6 +117,7 @@ def test_after_a_stall_the_loop_takes_the_newest_sample_and_counts_the_missed_on
 
     async def main() -> ControlLoop:
         printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz, realtime=True)
+        printer.push_enabled = push
         loop = ControlLoop(cfg.control, cfg.window, printer.sensor, TimedFeed(printer.feed),
                            printer.motion, printer.clock, Gains(20, 40, 10, 0),
                            wait_for_gains=False)
@@ -124,10 +131,14 @@ def test_after_a_stall_the_loop_takes_the_newest_sample_and_counts_the_missed_on
         return loop
 
     loop = asyncio.run(main())
-    assert loop.stats.missed_cycles_n >= 25
-    # After the stall exactly one command is late by the stall; the next ones are on time
-    # again (a replay would make ~30 commands late by 1-30 ms).
-    assert sum(1 for x in late_s if x > 0.005) <= 3
+    late = sum(1 for x in late_s if x > 0.005)
+    if push:
+        assert loop.stats.missed_cycles_n <= 3
+        assert late <= 1
+    else:
+        assert loop.stats.missed_cycles_n >= 25
+        # One command is late by the stall; a replay would make ~30 late by 1-30 ms.
+        assert late <= 3
 
 
 def test_request_stop_works_while_the_sensor_has_stalled() -> None:

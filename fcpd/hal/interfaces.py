@@ -7,6 +7,7 @@ implement these. The control loop is the only caller of :meth:`FeedDrive.send`.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 
 from fcpd.hal.types import ForceSample, MotionState
 
@@ -33,6 +34,14 @@ class ForceSensor(ABC):
         A sample that arrived while the loop was busy and was overtaken by a newer one is
         dropped, not queued: the gap in ``seq`` tells the loop it missed cycles.
         """
+
+    def push(self, callback: Callable[[ForceSample], None] | None) -> bool:
+        """Optionally deliver every sample by calling ``callback`` directly from the thread
+        or I/O callback that produced it, skipping the hand-over to the event loop (the
+        lowest-latency path). ``None`` unsubscribes. Returns False when the sensor does not
+        support it (the default); the loop then uses :meth:`read`.
+        """
+        return False
 
     async def close(self) -> None:  # noqa: B027 - optional hook, nothing to do by default
         """Release the link; safe to call twice."""

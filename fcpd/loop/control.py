@@ -16,6 +16,7 @@ a controller.
 from __future__ import annotations
 
 import asyncio
+import threading
 from dataclasses import dataclass
 
 import structlog
@@ -23,12 +24,14 @@ import structlog
 from fcpd.config import ControlConfig, WindowConfig
 from fcpd.hal.clock import Clock
 from fcpd.hal.interfaces import FeedDrive, ForceSensor, MotionMonitor, SensorClosedError
-from fcpd.hal.types import ForceSample
+from fcpd.hal.types import ForceSample, MotionState
 from fcpd.loop.gains import Gains
 from fcpd.loop.pid import DualDerivativePid
 from fcpd.loop.window import WindowAccumulator, WindowRecord
 
 log = structlog.get_logger("fcpd.loop")
+
+MOTION_EVERY_N = 10
 
 
 @dataclass(slots=True)
@@ -88,6 +91,11 @@ class ControlLoop:
         self._acc: WindowAccumulator | None = None
         self._task: asyncio.Task[None] | None = None
         self._in_read = False
+        # Push mode (real time): ticks run in the sensor's thread under this lock.
+        self._push_lock = threading.Lock()
+        self._push_loop: asyncio.AbstractEventLoop | None = None
+        self._halted = False
+        self._motion: MotionState | None = None
         self._last_seq: int | None = None
         self._t_first_window_s = 0.0
 
@@ -116,11 +124,20 @@ class ControlLoop:
     async def run(self) -> None:
         """Control until stopped, the window budget is spent or the sensor closes.
 
-        Always ends with a zero feed command.
+        Pull mode awaits ``sensor.read()`` once per tick on the event loop. If the sensor
+        offers push mode (:meth:`ForceSensor.push`, real time only), each tick instead runs
+        in the thread that produced the sample, with no hand-over to the event loop, and
+        this coroutine just waits for the stop. Always ends with a zero feed command.
         """
         self._task = asyncio.current_task()
         try:
-            await self._run()
+            # Push mode needs the loop set before the first tick arrives from the thread.
+            self._push_loop = asyncio.get_running_loop()
+            if not self.wait_for_gains and self.sensor.push(self._on_pushed):
+                await self._run_pushed()
+            else:
+                self._push_loop = None
+                await self._run()
         except asyncio.CancelledError:
             if not self._stop.is_set():
                 raise
@@ -171,14 +188,45 @@ class ControlLoop:
         acc = self._acc
         if acc is None:
             return False
-        m = self.motion.state()
+        # Motion only tags the window (mean head speed, printing share, layers): reading it
+        # every MOTION_EVERY_N ticks is plenty and keeps the tick cheap.
+        if stats.ticks_n % MOTION_EVERY_N == 0 or self._motion is None:
+            self._motion = self.motion.state()
+        m = self._motion
         acc.add(t, sample.force_n, u, m.head_speed_mm_s, m.printing, m.layer)
         if not acc.done(t):
             return False
         self._acc = None
         stats.windows_n += 1
-        self.windows.put_nowait(acc.finish())
+        rec = acc.finish()
+        if self._push_loop is not None:  # called from the sensor's thread
+            self._push_loop.call_soon_threadsafe(self.windows.put_nowait, rec)
+        else:
+            self.windows.put_nowait(rec)
         return True
+
+    # -- push mode: the sensor calls us from its own thread --------------------------------
+    def _on_pushed(self, sample: ForceSample) -> None:
+        with self._push_lock:
+            if self._halted:
+                return
+            closed = self.on_sample(sample)
+            if closed and self.max_windows is not None and (
+                self.stats.windows_n >= self.max_windows
+            ):
+                self._halted = True
+                assert self._push_loop is not None
+                self._push_loop.call_soon_threadsafe(self._stop.set)
+
+    async def _run_pushed(self) -> None:
+        """Wait while the sensor's thread runs the ticks, until stopped."""
+        try:
+            await self._stop.wait()
+        finally:
+            with self._push_lock:  # no tick runs past this point
+                self._halted = True
+            self.sensor.push(None)
+            self._push_loop = None
 
     async def _run(self) -> None:
         read = self.sensor.read

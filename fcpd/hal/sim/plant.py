@@ -111,33 +111,43 @@ class ExtruderPlant:
         u_act += min(max(u - u_act, -dmax), dmax)
         self.u_act_mm3_s = u_act
 
+        # The hot loop: constants hoisted, the outflow and stiffness laws inlined (the
+        # same formulas as outflow_mm3_s and stiffness_n_mm, which the tests compare).
         h = self._h
-        area = self.area_mm2
-        two_pi = 2.0 * math.pi
         f = self.force_n
         v_slow = self.v_slow_mm3
         fed = self.fed_mm
         t = self.t_s
         c_slow = p.slow_compliance_mm3_n
         inv_tau_slow = 1.0 / p.slow_tau_s
-        a_tooth, l_tooth = act.ripple_tooth_frac, act.ripple_tooth_mm
-        a_ecc, l_ecc = act.ripple_ecc_frac, act.ripple_ecc_mm
+        f_fric, inv_c, v0_sq = p.f_fric_n, 1.0 / p.c_n, p.v0_mm_s * p.v0_mm_s
+        inv_nm = self._inv_nm
+        half_v_exp = 0.5 * self._v_exp  # (V² + V0²)^(e/2) = V_eff^e, without the sqrt
+        q_scale = p.q_ref_mm3_s * p.v_ref_mm_s ** -self._v_exp
+        k_gain = h / self.area_mm2 * p.k_ref_n_mm
+        f_k0, inv_f_ref, gamma = p.f_k0_n, 1.0 / p.f_ref_n, p.gamma
+        fed_per_q = h / self.area_mm2
+        w_tooth = 2.0 * math.pi / act.ripple_tooth_mm
+        w_ecc = 2.0 * math.pi / act.ripple_ecc_mm
+        a_tooth, a_ecc = act.ripple_tooth_frac, act.ripple_ecc_frac
+        phi_tooth, phi_ecc = self._phi_tooth, self._phi_ecc
         speed_at = self.motion.speed_at
+        sin = math.sin
         q_out = 0.0
         for _ in range(p.substeps):
-            ripple = 1.0
-            if a_tooth:
-                ripple += a_tooth * math.sin(two_pi * fed / l_tooth + self._phi_tooth)
-            if a_ecc:
-                ripple += a_ecc * math.sin(two_pi * fed / l_ecc + self._phi_ecc)
-            q_in = u_act * ripple
-            q_out = self.outflow_mm3_s(f, speed_at(t))
-            dv_slow = (c_slow * f - v_slow) * inv_tau_slow if c_slow else 0.0
-            k = p.k_ref_n_mm * ((f + p.f_k0_n) / p.f_ref_n) ** p.gamma
-            f += h * k / area * (q_in - q_out - dv_slow)
+            q_in = u_act * (1.0 + a_tooth * sin(w_tooth * fed + phi_tooth)
+                            + a_ecc * sin(w_ecc * fed + phi_ecc))
+            excess = f - f_fric
+            if excess > 0.0:
+                v = speed_at(t)
+                q_out = q_scale * (excess * inv_c) ** inv_nm * (v * v + v0_sq) ** half_v_exp
+            else:
+                q_out = 0.0
+            dv_slow = (c_slow * f - v_slow) * inv_tau_slow
+            f += k_gain * ((f + f_k0) * inv_f_ref) ** gamma * (q_in - q_out - dv_slow)
             f = max(f, 0.0)
             v_slow += h * dv_slow
-            fed += h * q_in / area
+            fed += fed_per_q * q_in
             t += h
         self.force_n = f
         self.v_slow_mm3 = v_slow

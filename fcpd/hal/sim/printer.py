@@ -18,8 +18,10 @@ import contextlib
 import math
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
+import structlog
 
 from fcpd.config import SimConfig
 from fcpd.hal.clock import Clock, MonotonicClock, VirtualClock
@@ -28,6 +30,9 @@ from fcpd.hal.sim.motion import TowerMotion
 from fcpd.hal.sim.plant import ExtruderPlant
 from fcpd.hal.sim.sensor import SensorModel
 from fcpd.hal.types import ForceSample, MotionState
+from fcpd.rt import set_thread_fifo
+
+log = structlog.get_logger("fcpd.sim")
 
 # In virtual time the loop never really waits; hand control back to the event loop this
 # often so signals (Ctrl-C) and other tasks still run.
@@ -37,7 +42,9 @@ _YIELD_EVERY_N = 1000
 class SimulatedPrinter:
     """Plant + tower motion + sensor model, exposed as the three HAL interfaces."""
 
-    def __init__(self, cfg: SimConfig, rate_hz: float, realtime: bool = False) -> None:
+    def __init__(
+        self, cfg: SimConfig, rate_hz: float, realtime: bool = False, rt_priority: int = 0
+    ) -> None:
         self.cfg = cfg
         self.period_s = 1.0 / rate_hz
         self.realtime = realtime
@@ -60,6 +67,13 @@ class SimulatedPrinter:
         self._loop: asyncio.AbstractEventLoop
         self._fresh: asyncio.Event | None = None
         self._latest: ForceSample | None = None
+        self._push: Callable[[ForceSample], None] | None = None
+        # Push mode (real time): the sample thread runs the control tick itself. On by
+        # default; off, samples go through the event loop (for comparison in benchmarks).
+        self.push_enabled = True
+        # SCHED_FIFO priority of the sample-clock thread (0: the normal scheduler).
+        self.rt_priority = rt_priority
+        self.rt_priority_applied = False
 
     # -- one sample period ------------------------------------------------------------
     def _tick(self) -> ForceSample:
@@ -82,6 +96,12 @@ class SimulatedPrinter:
         self._thread.start()
 
     def _run_clock(self) -> None:
+        if self.rt_priority:
+            self.rt_priority_applied = set_thread_fifo(self.rt_priority)
+            if not self.rt_priority_applied:
+                log.warning("could not set SCHED_FIFO for the control thread (needs"
+                            " CAP_SYS_NICE); running on the normal scheduler",
+                            priority=self.rt_priority)
         period = self.period_s
         deadline = self._t0_s
         while not self._stop.is_set():
@@ -95,6 +115,10 @@ class SimulatedPrinter:
             while time.perf_counter() - deadline >= period:
                 deadline += period
                 sample = self._tick()
+            push = self._push
+            if push is not None:
+                push(sample)  # the control tick runs right here, in this thread
+                continue
             with contextlib.suppress(RuntimeError):  # loop already closed at shutdown
                 self._loop.call_soon_threadsafe(self._deliver, sample)
 
@@ -139,6 +163,15 @@ class _SimSensor(ForceSensor):
         if sample.seq % _YIELD_EVERY_N == 0:
             await asyncio.sleep(0)
         return sample
+
+    def push(self, callback: Callable[[ForceSample], None] | None) -> bool:
+        p = self._p
+        if not (p.realtime and p.push_enabled):
+            return False
+        p._push = callback
+        if callback is not None and p._fresh is None:
+            p.start(asyncio.get_running_loop())
+        return True
 
     async def close(self) -> None:
         self._closed = True

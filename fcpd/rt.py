@@ -1,0 +1,41 @@
+"""Process settings for real-time control, applied when the daemon runs on the real clock."""
+
+from __future__ import annotations
+
+import gc
+import os
+import sys
+
+# When another thread holds the GIL, the control thread waits at most this long for it
+# (CPython's default is 5 ms, five periods at 1 kHz).
+SWITCH_INTERVAL_S = 2e-4
+
+
+def tune_for_realtime() -> None:
+    """Freeze the objects that exist after start-up out of the garbage collector's reach
+    (so a full collection stays short while the loop runs) and shorten the GIL's switch
+    interval. Both are process-wide and cheap; neither changes results."""
+    gc.collect()
+    gc.freeze()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+
+
+def untune() -> None:
+    """Undo :func:`tune_for_realtime` (benchmarks compare with and without)."""
+    gc.unfreeze()
+    sys.setswitchinterval(0.005)
+
+
+def set_thread_fifo(priority: int) -> bool:
+    """Give the calling thread SCHED_FIFO at ``priority`` (1-99); 0 leaves it alone.
+
+    Needs CAP_SYS_NICE (root, or ``AmbientCapabilities=CAP_SYS_NICE`` /
+    ``CPUSchedulingPolicy=fifo`` in a systemd unit). Returns whether it took effect.
+    """
+    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError):
+        return False
+    return True
