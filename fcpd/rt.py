@@ -10,6 +10,10 @@ import sys
 # (CPython's default is 5 ms, five periods at 1 kHz).
 SWITCH_INTERVAL_S = 2e-4
 
+# Timer slack of the thread that sleeps to the sample deadlines (the kernel's default is
+# 50 µs; SCHED_FIFO threads get none).
+TIMER_SLACK_NS = 1_000
+
 
 def tune_for_realtime() -> None:
     """Freeze the objects that exist after start-up out of the garbage collector's reach
@@ -39,3 +43,18 @@ def set_thread_fifo(priority: int) -> bool:
     except (PermissionError, OSError):
         return False
     return True
+
+
+_PR_SET_TIMERSLACK = 29
+
+
+def set_thread_timer_slack(slack_ns: int) -> bool:
+    """Set the calling thread's timer slack (Linux; the default is 50 µs, by which the
+    kernel may defer a sleeping thread's wake-up to batch timers). Needs no privilege."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        return int(libc.prctl(_PR_SET_TIMERSLACK, slack_ns, 0, 0, 0)) == 0
+    except (OSError, AttributeError):
+        return False

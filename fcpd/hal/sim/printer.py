@@ -30,7 +30,7 @@ from fcpd.hal.sim.motion import TowerMotion
 from fcpd.hal.sim.plant import ExtruderPlant
 from fcpd.hal.sim.sensor import SensorModel
 from fcpd.hal.types import ForceSample, MotionState
-from fcpd.rt import set_thread_fifo
+from fcpd.rt import TIMER_SLACK_NS, set_thread_fifo, set_thread_timer_slack
 
 log = structlog.get_logger("fcpd.sim")
 
@@ -96,6 +96,7 @@ class SimulatedPrinter:
         self._thread.start()
 
     def _run_clock(self) -> None:
+        set_thread_timer_slack(TIMER_SLACK_NS)
         if self.rt_priority:
             self.rt_priority_applied = set_thread_fifo(self.rt_priority)
             if not self.rt_priority_applied:
