@@ -68,6 +68,7 @@ def main() -> None:
     def add(title: str, body: str) -> None:
         sections.append((title, body))
         print(f"## {title}\n\n{body}\n", flush=True)
+        write(sections, time.perf_counter() - started)  # a later failure keeps this one
 
     add("Simulation throughput (`python -m bench.sim_throughput`)", sim_throughput.table())
     add("Tuner latency and memory (`python -m bench.tuner_latency`)",
@@ -77,21 +78,23 @@ def main() -> None:
     if args.reduction:
         add("RMSE reduction over seeds (`python -m bench.reduction --seeds 10`)",
             reduction_section())
+    print(f"wrote {OUT}")
+
+
+def write(sections: list[tuple[str, str]], elapsed_s: float) -> None:
     head = (
         "# Benchmarks\n\n"
         "Written by `python -m bench` (add `--reduction` for the RMSE-reduction table);"
         " every figure below comes from that one command.\n\n"
         f"- fcpd {__version__}, {datetime.now(UTC):%Y-%m-%d %H:%M} UTC\n"
         f"- {machine()}\n"
-        f"- total {time.perf_counter() - started:.0f} s\n\n"
+        f"- {elapsed_s:.0f} s so far\n\n"
         "This machine is shared and noisy: comparisons are side by side in one run, and"
         " the loop-timing figures are medians over interleaved rounds. What the figures"
         " mean and what was chosen because of them: docs/timing.md.\n"
     )
     body = "\n".join(f"\n## {t}\n\n{b}\n" for t, b in sections)
     OUT.write_text(head + body, encoding="utf-8")
-    print(f"wrote {OUT}")
-
 
 if __name__ == "__main__":
     main()

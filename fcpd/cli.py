@@ -22,11 +22,15 @@ commands:
   fcpd --simulate [options]   tune a simulated printer printing the tower (same as
                               `fcpd simulate`); no hardware needed
   fcpd check-config FILE      validate a config file and name every problem
+  fcpd trials list|export|import
+                              the trial store: every window of every print
 
 examples:
   fcpd --simulate                                  # embedded defaults: 0.3 N, 60 windows
   fcpd --simulate --reference 0.2 --windows 30 --seed 7
   fcpd --simulate --json | jq .reduction_pct
+  fcpd --simulate --reference 0.2 && fcpd --simulate --reference 0.4 \
+    && fcpd --simulate --reference 0.3 --transfer     # learn 0.3 N from 0.2 and 0.4 N
   fcpd check-config configs/simulate.toml
 """
 
@@ -67,11 +71,30 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--seed", type=int, metavar="N", help="random seed (config: sim.seed)")
     sim.add_argument("--realtime", action="store_true",
                      help="run on the real clock, as on a printer (10 s per window)")
+    sim.add_argument("--transfer", action="store_true",
+                     help="warm-start from earlier prints in the trial store with the same"
+                     " material, nozzle, geometry and temperature (any reference force)")
     sim.add_argument("--json", action="store_true",
                      help="print the summary as one JSON object on stdout")
     sim.add_argument("--out", metavar="DIR",
                      help="parent folder for the run folder "
                      "(default: run.out_dir or $XDG_STATE_HOME/fcpd/runs)")
+
+    tr = sub.add_parser("trials", help="list, export or import stored trials",
+                        description="The trial store: every window of every print.")
+    tr.add_argument("--store", metavar="PATH",
+                    help="SQLite file (default: $XDG_STATE_HOME/fcpd/trials.sqlite)")
+    trs = tr.add_subparsers(dest="trials_command", metavar="ACTION", required=True)
+    tl = trs.add_parser("list", help="one line per trial, newest last")
+    tl.add_argument("--material")
+    tl.add_argument("--geometry")
+    tl.add_argument("--print-id")
+    tl.add_argument("--last", type=_positive_int, metavar="N", help="only the last N")
+    te = trs.add_parser("export", help="write trials as CSV or JSON")
+    te.add_argument("--format", choices=["csv", "json"], default="csv")
+    te.add_argument("-o", "--output", metavar="FILE", help="file to write (default: stdout)")
+    ti = trs.add_parser("import", help="add trials from a CSV or JSON export")
+    ti.add_argument("file", metavar="FILE")
 
     chk = sub.add_parser("check-config", help="validate a config file",
                          description="Validate a TOML config; exit 0 if valid, 2 if not.")
@@ -112,6 +135,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{args.file}: OK")
         return 0
 
+    if args.command == "trials":
+        from fcpd.trials_cli import run_trials
+
+        return run_trials(args)
+
     if args.command == "simulate":
         from fcpd.logs import configure_logging
         from fcpd.simulate import run_simulation
@@ -122,7 +150,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(exc, file=sys.stderr)
             return 2
         configure_logging(cfg.log)
-        summary = run_simulation(cfg, args.out, args.json)
+        summary = run_simulation(cfg, args.out, args.json, args.transfer)
         # 130: the shell's code for "stopped by Ctrl-C"; what was done is kept.
         return 130 if summary["interrupted"] else 0
 

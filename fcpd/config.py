@@ -112,6 +112,9 @@ class TunerConfig(_Section):
     n_initial: int = Field(default=4, ge=1, le=50)
     n_restarts: int = Field(default=2, ge=0, le=20)
     n_candidates: int = Field(default=2048, ge=64, le=100_000)
+    # Transfer learning: at most this many earlier trials (nearest in F_r first) go into the
+    # GP, which keeps each proposal within its time budget.
+    transfer_max_prior: int = Field(default=150, ge=1, le=5000)
     bounds: BoundsConfig = BoundsConfig()
 
     @model_validator(mode="after")
@@ -214,6 +217,25 @@ class RunConfig(_Section):
     out_dir: str = ""
 
 
+class StoreConfig(_Section):
+    """The trial store: every window of every print, for later prints to learn from."""
+
+    enabled: bool = True
+    # Empty: $XDG_STATE_HOME/fcpd/trials.sqlite (~/.local/state/fcpd/trials.sqlite).
+    path: str = ""
+    # Empty: this machine's host name.
+    printer_id: str = ""
+
+
+class ContextConfig(_Section):
+    """What decides whether an earlier print's trials are relevant to this one."""
+
+    material: str = Field(default="LCP", min_length=1, max_length=100)
+    nozzle_mm: float = Field(default=0.4, gt=0, le=10)
+    temperature_c: float = Field(default=300.0, ge=0, le=600)
+    geometry: str = Field(default="tower", min_length=1, max_length=100)
+
+
 class LogConfig(_Section):
     level: Literal["debug", "info", "warning", "error"] = "info"
     # auto: human-readable on a TTY, JSON lines otherwise (journald, pipes, CI).
@@ -228,6 +250,8 @@ class FcpdConfig(_Section):
     tuner: TunerConfig = TunerConfig()
     sim: SimConfig = SimConfig()
     run: RunConfig = RunConfig()
+    store: StoreConfig = StoreConfig()
+    context: ContextConfig = ContextConfig()
     log: LogConfig = LogConfig()
 
     def with_overrides(

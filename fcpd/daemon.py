@@ -16,7 +16,7 @@ import contextlib
 import multiprocessing
 import os
 import signal
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
@@ -30,7 +30,7 @@ from fcpd.loop.control import ControlLoop, LoopStats
 from fcpd.loop.gains import Gains
 from fcpd.loop.window import WindowRecord
 from fcpd.rt import tune_for_realtime
-from fcpd.tuner.bo import Incumbent, Tuner
+from fcpd.tuner.bo import Incumbent, PriorTrial, Tuner
 
 log = structlog.get_logger("fcpd.daemon")
 
@@ -112,12 +112,16 @@ class Daemon:
         max_windows: int | None,
         seed: int,
         on_window: WindowHandler | None = None,
+        prior: Sequence[PriorTrial] = (),
     ) -> None:
         self.cfg = cfg
         self.hal = hal
         self.virtual_time = virtual_time
         self.max_windows = max_windows
-        self.tuner: Tuner | None = Tuner(cfg.tuner, seed) if cfg.tuner.enabled else None
+        self.tuner: Tuner | None = (
+            Tuner(cfg.tuner, seed, reference_n=cfg.control.reference_n, prior=prior)
+            if cfg.tuner.enabled else None
+        )
         manual = Gains(**cfg.tuner.manual_gains.model_dump())
         initial = self.tuner.ask() if self.tuner else manual
         self.loop = ControlLoop(

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import asyncio
+import math
 import signal
+import socket
 import sys
 import time
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -15,9 +18,60 @@ from fcpd import __version__
 from fcpd.config import FcpdConfig
 from fcpd.daemon import Daemon, DaemonResult, Hal, WindowEvent
 from fcpd.hal.sim.printer import SimulatedPrinter
+from fcpd.loop.gains import Gains
+from fcpd.loop.window import WindowRecord
 from fcpd.runfolder import RunFolder, default_runs_dir
+from fcpd.tuner.bo import PriorTrial
+from fcpd.tuner.store import SqliteTrialStore, Trial, default_store_path
 
 log = structlog.get_logger("fcpd.simulate")
+
+
+def open_store(cfg: FcpdConfig) -> SqliteTrialStore:
+    return SqliteTrialStore(cfg.store.path or default_store_path())
+
+
+def trial_of(rec: WindowRecord, cfg: FcpdConfig, print_id: str, printer_id: str) -> Trial:
+    """The stored form of a finished window.
+
+    ``started_at`` is wall-clock time: on real time, now minus the window's length; on
+    virtual time a simulated window has no wall-clock start, so it is the recording time.
+    """
+    now = datetime.now(UTC)
+    if cfg.sim.realtime:
+        now -= timedelta(seconds=rec.t_end_s - rec.t_start_s)
+    ctx = cfg.context
+    g = rec.gains
+    stats = {k: v for k, v in rec.as_dict().items()
+             if k not in ("gains", "reference_n", "status", "index", "extra")}
+    return Trial(
+        print_id=print_id, printer_id=printer_id, window_index=rec.index,
+        material=ctx.material, nozzle_mm=ctx.nozzle_mm, temperature_c=ctx.temperature_c,
+        geometry=ctx.geometry, reference_n=rec.reference_n,
+        kp=g.kp, ki=g.ki, kd=g.kd, kdd=g.kdd,
+        rmse_n=None if math.isnan(rec.rmse_n) else rec.rmse_n,
+        status="ok" if rec.scored else "partial",
+        fcpd_version=__version__,
+        started_at=now.isoformat(timespec="milliseconds"),
+        stats=stats,
+    )
+
+
+# Earlier trials count as the same context within this temperature difference.
+TRANSFER_TEMPERATURE_TOL_C = 5.0
+
+
+def prior_trials(store: SqliteTrialStore, cfg: FcpdConfig) -> list[PriorTrial]:
+    """Scored trials of earlier prints with this print's material, nozzle and geometry, and a
+    temperature within TRANSFER_TEMPERATURE_TOL_C; at any reference force."""
+    ctx = cfg.context
+    return [
+        PriorTrial(Gains(t.kp, t.ki, t.kd, t.kdd), t.reference_n, t.rmse_n / t.reference_n)
+        for t in store.trials(material=ctx.material, nozzle_mm=ctx.nozzle_mm,
+                              geometry=ctx.geometry, status="ok")
+        if t.rmse_n is not None and t.rmse_n > 0
+        and abs(t.temperature_c - ctx.temperature_c) <= TRANSFER_TEMPERATURE_TOL_C
+    ]
 
 
 def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float) -> dict[str, Any]:
@@ -112,16 +166,25 @@ class Display:
               f"Kd={bg['kd']:.3f} Kdd={bg['kdd']:.3f}\n")
             w(f"Windows              {s['windows']} ({s['sim_s']:.0f} s printed,"
               f" {s['wall_s']:.1f} s wall)\n")
+        if s.get("transfer_prior_trials"):
+            refs = ", ".join(f"{r:g}" for r in s["transfer_references_n"])
+            w(f"Transfer             {s['transfer_prior_trials']} earlier trials"
+              f" (F_r = {refs} N)\n")
         for note in s["notes"]:
             w(f"Note: {note}\n")
         w(f"Run folder           {run_dir}\n")
+        if s.get("store"):
+            w(f"Trials stored in     {s['store']}  (fcpd trials list)\n")
         self.out.flush()
 
 
 async def simulate(
-    cfg: FcpdConfig, out_root: Path, display: Display | None = None
+    cfg: FcpdConfig, out_root: Path, display: Display | None = None, transfer: bool = False
 ) -> dict[str, Any]:
-    """Run one simulated print into a new run folder under ``out_root``; return its summary."""
+    """Run one simulated print into a new run folder under ``out_root``; return its summary.
+
+    ``transfer`` warm-starts the tuner from earlier prints in the trial store.
+    """
     sim = cfg.sim
     printer = SimulatedPrinter(sim, cfg.control.rate_hz, realtime=sim.realtime,
                                rt_priority=cfg.control.rt_priority)
@@ -129,10 +192,24 @@ async def simulate(
     folder = await asyncio.to_thread(RunFolder, out_root, label)
     await asyncio.to_thread(folder.write_config, cfg)
 
+    store = await asyncio.to_thread(open_store, cfg) if cfg.store.enabled or transfer else None
+    prior: list[PriorTrial] = []
+    if transfer and store is not None:
+        prior = await asyncio.to_thread(prior_trials, store, cfg)
+        if not prior:
+            log.warning("no earlier trials with this context; tuning without transfer",
+                        store=str(store.path), material=cfg.context.material,
+                        geometry=cfg.context.geometry)
+    print_id = folder.path.name
+    printer_id = cfg.store.printer_id or socket.gethostname()
+
     async def on_window(ev: WindowEvent) -> None:
         extra = {"best_window": ev.best.index + 1 if ev.best else None,
                  "next_gains": ev.next_gains.as_dict() if ev.next_gains else None}
         await asyncio.to_thread(folder.append_window, ev.record, extra)
+        if store is not None and cfg.store.enabled:
+            trial = trial_of(ev.record, cfg, print_id, printer_id)
+            await asyncio.to_thread(store.add, trial)
         if display is not None:
             # Off the event loop: a slow terminal or pipe must not stall the control loop.
             await asyncio.to_thread(display.window, ev)
@@ -144,6 +221,7 @@ async def simulate(
         max_windows=sim.windows,
         seed=sim.seed,
         on_window=on_window,
+        prior=prior,
     )
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -157,8 +235,13 @@ async def simulate(
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
         printer.close()
+        if store is not None:
+            await asyncio.to_thread(store.close)
     summary = summarise(result, cfg, time.perf_counter() - started)
+    summary["transfer_prior_trials"] = daemon.tuner.prior_used if daemon.tuner else 0
+    summary["transfer_references_n"] = sorted({p.reference_n for p in prior})
     summary["run_dir"] = str(folder.path)
+    summary["store"] = str(store.path) if store is not None else None
     await asyncio.to_thread(folder.write_summary, summary)
     log.info("simulation finished", windows=summary["windows"],
              interrupted=summary["interrupted"], reduction_pct=summary["reduction_pct"],
@@ -166,11 +249,13 @@ async def simulate(
     return summary
 
 
-def run_simulation(cfg: FcpdConfig, out_dir: str | None, json_out: bool) -> dict[str, Any]:
+def run_simulation(
+    cfg: FcpdConfig, out_dir: str | None, json_out: bool, transfer: bool = False
+) -> dict[str, Any]:
     """Run a simulated print; print live lines and the summary (or JSON); return it."""
     root = Path(out_dir or cfg.run.out_dir or default_runs_dir())
     display = Display(sys.stderr if json_out else sys.stdout, cfg.sim.windows)
-    summary = asyncio.run(simulate(cfg, root, display))
+    summary = asyncio.run(simulate(cfg, root, display, transfer))
     if json_out:
         import json
 

@@ -21,6 +21,13 @@ def expected_improvement(
     return ei
 
 
+def _lift(x: np.ndarray, context: np.ndarray | None) -> np.ndarray:
+    """Append the fixed context columns (the reference force, in transfer mode)."""
+    if context is None:
+        return x
+    return np.hstack([x, np.broadcast_to(context, (len(x), len(context)))])
+
+
 def maximise_ei(
     model: FittedGp,
     best: float,
@@ -29,23 +36,26 @@ def maximise_ei(
     n_candidates: int,
     anchors: np.ndarray,
     n_polish: int = 5,
+    context: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float]:
     """Return the point of [0, 1]^d with the largest EI, and that EI.
 
     Random candidates cover the cube, a Gaussian cloud around ``anchors`` (the best points
     so far) covers the basin EI usually prefers; the best few are polished with L-BFGS-B.
+    ``context`` holds input columns that are fixed, not searched (the current reference
+    force); the model sees them appended to every candidate.
     """
     dim = anchors.shape[1]
     uniform = rng.random((n_candidates, dim))
     local = anchors[rng.integers(0, len(anchors), n_candidates // 4)]
     local = np.clip(local + rng.normal(0.0, 0.05, local.shape), 0.0, 1.0)
     cand = np.vstack([uniform, local])
-    mean, std = model.predict(cand)
+    mean, std = model.predict(_lift(cand, context))
     ei = expected_improvement(mean, std, best, xi)
     order = np.argsort(-ei)[:n_polish]
 
     def neg_ei(x: np.ndarray) -> float:
-        m, s = model.predict(x.reshape(1, -1))
+        m, s = model.predict(_lift(x.reshape(1, -1), context))
         return -float(expected_improvement(m, s, best, xi)[0])
 
     best_x, best_ei = cand[order[0]], float(ei[order[0]])
@@ -57,3 +67,22 @@ def maximise_ei(
         if -res.fun > best_ei:
             best_x, best_ei = np.clip(res.x, 0.0, 1.0), float(-res.fun)
     return best_x, best_ei
+
+
+def minimise_mean(
+    model: FittedGp, rng: np.random.Generator, n_candidates: int, dim: int,
+    context: np.ndarray | None = None,
+) -> tuple[np.ndarray, float]:
+    """The point of [0, 1]^dim with the lowest posterior mean (the zero-shot choice)."""
+    cand = rng.random((n_candidates, dim))
+    mean, _ = model.predict(_lift(cand, context))
+    i = int(np.argmin(mean))
+
+    def f(x: np.ndarray) -> float:
+        return float(model.predict(_lift(x.reshape(1, -1), context))[0][0])
+
+    res = minimize(f, cand[i], method="L-BFGS-B", bounds=[(0.0, 1.0)] * dim,
+                   options={"maxiter": 50})
+    if res.fun < mean[i]:
+        return np.clip(res.x, 0.0, 1.0), float(res.fun)
+    return cand[i], float(mean[i])

@@ -23,15 +23,17 @@ from __future__ import annotations
 import asyncio
 import math
 import os
+from collections.abc import Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.stats import qmc
 
 from fcpd.config import TunerConfig
 from fcpd.loop.gains import Gains
-from fcpd.tuner.acquisition import maximise_ei
+from fcpd.tuner.acquisition import maximise_ei, minimise_mean
 from fcpd.tuner.gp import fit_gp
 from fcpd.tuner.space import SearchSpace
 
@@ -69,38 +71,96 @@ def suggest(
     n_restarts: int,
     seed: int,
     warm_theta: np.ndarray | None,
+    context: np.ndarray | None = None,
+    n_own: int | None = None,
 ) -> Suggestion:
-    """Fit the GP to (X, y) and return the EI-maximising point. Pure and deterministic."""
+    """Fit the GP to (X, y) and return the EI-maximising point. Pure and deterministic.
+
+    Transfer mode: the last ``n_own`` rows of X are this print's, the others come from
+    earlier prints, and ``context`` (the current reference, scaled) is the trailing input
+    column, held fixed while the gains are searched. With no own row yet the answer is the
+    gains with the best posterior mean at this reference (zero-shot).
+    """
     rng = np.random.default_rng(seed)
     model = fit_gp(X, y, seed, n_restarts, warm_theta)
-    mean_obs, _ = model.predict(X)
+    n_ctx = 0 if context is None else len(context)
+    own = slice(len(X) - (len(X) if n_own is None else n_own), len(X))
+    if own.start == own.stop:
+        x, mean = minimise_mean(model, rng, n_candidates, X.shape[1] - n_ctx, context)
+        return Suggestion(x=x, expected_improvement=0.0, incumbent_index=-1,
+                          incumbent_mean=mean, theta=model.theta, pid=os.getpid())
+    mean_obs, _ = model.predict(X[own])
     inc = int(np.argmin(mean_obs))
     best = float(mean_obs[inc])
-    anchors = X[np.argsort(mean_obs)[:3]]
-    x, ei = maximise_ei(model, best, xi, rng, n_candidates, anchors)
+    gains_cols = X.shape[1] - n_ctx
+    anchors = X[own][np.argsort(mean_obs)[:3], :gains_cols]
+    x, ei = maximise_ei(model, best, xi, rng, n_candidates, anchors, context=context)
     return Suggestion(x=x, expected_improvement=ei, incumbent_index=inc,
                       incumbent_mean=best, theta=model.theta, pid=os.getpid())
+
+
+# The reference force enters the GP scaled by this, so 0-1 N spans the unit interval.
+REFERENCE_SCALE_N = 1.0
+
+
+@dataclass(frozen=True)
+class PriorTrial:
+    """A trial from an earlier print, for transfer learning."""
+
+    gains: Gains
+    reference_n: float
+    cost_norm: float  # RMSE / F_r
 
 
 class Tuner:
     """Proposes gains (``ask``) and learns from each window's cost (``tell``).
 
-    The first controller is ``cfg.manual_gains`` when ``cfg.initial == "manual"``, else a
-    random point; then ``cfg.n_initial`` Latin-hypercube points; then GP + EI.
+    Without a prior: the first controller is ``cfg.manual_gains`` when
+    ``cfg.initial == "manual"``, else a random point; then ``cfg.n_initial`` Latin-hypercube
+    points; then GP + EI.
+
+    With a ``prior`` (transfer learning, as in the paper): F_r becomes a fifth input and the
+    modelled cost is RMSE/F_r, so trials at other references inform this one. The first
+    controller is the one with the best posterior mean at ``reference_n`` (zero-shot); after
+    that, GP + EI with F_r held at ``reference_n``. At most ``cfg.transfer_max_prior`` prior
+    trials are used, the nearest in F_r first, so each proposal stays within its time budget.
     """
 
-    def __init__(self, cfg: TunerConfig, seed: int, space: SearchSpace | None = None) -> None:
+    def __init__(
+        self,
+        cfg: TunerConfig,
+        seed: int,
+        space: SearchSpace | None = None,
+        *,
+        reference_n: float | None = None,
+        prior: Sequence[PriorTrial] = (),
+    ) -> None:
         self.cfg = cfg
         self.seed = seed
         self.space = space or SearchSpace(cfg.bounds)
         self._rng = np.random.default_rng(seed)
-        design = qmc.LatinHypercube(d=self.space.dim, seed=self._rng).random(cfg.n_initial)
-        first = (
-            self.space.to_unit(Gains(**cfg.manual_gains.model_dump()))
-            if cfg.initial == "manual"
-            else self._rng.random(self.space.dim)
-        )
-        self._design: list[np.ndarray] = [first, *design]
+        self.transfer = bool(prior)
+        if self.transfer and reference_n is None:
+            raise ValueError("transfer learning needs the current reference_n")
+        self.reference_n = reference_n
+        self._context = (np.array([min(reference_n / REFERENCE_SCALE_N, 1.0)])
+                         if self.transfer and reference_n is not None else None)
+        chosen = sorted(prior, key=lambda p: abs(p.reference_n - (reference_n or 0.0)))
+        chosen = chosen[: cfg.transfer_max_prior]
+        self.prior_used = len(chosen)
+        self._prior_X = [np.append(self.space.to_unit(p.gains),
+                                   min(p.reference_n / REFERENCE_SCALE_N, 1.0))
+                         for p in chosen]
+        self._prior_y = [self._model_cost(p.cost_norm) for p in chosen]
+        self._design: list[np.ndarray] = []
+        if not self.transfer:
+            design = qmc.LatinHypercube(d=self.space.dim, seed=self._rng).random(cfg.n_initial)
+            first = (
+                self.space.to_unit(Gains(**cfg.manual_gains.model_dump()))
+                if cfg.initial == "manual"
+                else self._rng.random(self.space.dim)
+            )
+            self._design = [first, *design]
         self._X: list[np.ndarray] = []
         self._y: list[float] = []
         self._costs: list[float] = []
@@ -121,8 +181,14 @@ class Tuner:
         """Report the cost of a window run with ``gains``. A non-finite cost is refused."""
         if not math.isfinite(cost) or cost < 0:
             raise ValueError(f"cost must be a finite number >= 0, got {cost!r}")
-        self._X.append(self.space.to_unit(gains))
-        self._y.append(self._model_cost(cost))
+        x = self.space.to_unit(gains)
+        if self._context is not None:
+            assert self.reference_n is not None
+            x = np.append(x, self._context)
+            self._y.append(self._model_cost(cost / self.reference_n))
+        else:
+            self._y.append(self._model_cost(cost))
+        self._X.append(x)
         self._costs.append(cost)
         self._gains.append(gains)
 
@@ -139,11 +205,17 @@ class Tuner:
             return self.space.from_unit(self._design[k])
         return None
 
-    def _suggest_args(self) -> tuple[np.ndarray, np.ndarray, float, int, int, int,
-                                     np.ndarray | None]:
+    def _data(self) -> tuple[np.ndarray, np.ndarray]:
+        """All rows the GP sees: earlier prints' first, then this print's."""
+        X = [*self._prior_X, *self._X]
+        return np.array(X), np.array([*self._prior_y, *self._y])
+
+    def _suggest_args(self) -> tuple[Any, ...]:
+        X, y = self._data()
         return (
-            np.array(self._X), np.array(self._y), self.cfg.xi, self.cfg.n_candidates,
-            self.cfg.n_restarts, self.seed * 100_003 + self.n_observations, self._theta,
+            X, y, self.cfg.xi, self.cfg.n_candidates, self.cfg.n_restarts,
+            self.seed * 100_003 + self.n_observations, self._theta, self._context,
+            self.n_observations if self.transfer else None,
         )
 
     def _accept(self, s: Suggestion) -> Gains:
@@ -183,17 +255,22 @@ class Tuner:
         n = self.n_observations
         if n == 0:
             return None
-        fresh = self._incumbent is not None and self._incumbent_at_n == n
-        if n < 3 or (not refit and not fresh):
+        fresh = self._incumbent is not None and self._incumbent >= 0 and (
+            self._incumbent_at_n == n)
+        if (n < 3 and not self.transfer) or (not refit and not fresh):
             i = int(np.argmin(self._y))
             return Incumbent(self._gains[i], i, self._costs[i], self._costs[i])
         if refit:
-            model = fit_gp(np.array(self._X), np.array(self._y), self.seed, 0, self._theta)
+            X, y = self._data()
+            model = fit_gp(X, y, self.seed, 0, self._theta)
             mean_obs, _ = model.predict(np.array(self._X))
             self._incumbent = int(np.argmin(mean_obs))
             self._incumbent_mean = float(mean_obs[self._incumbent])
             self._incumbent_at_n = n
         inc = self._incumbent
         assert inc is not None
-        return Incumbent(self._gains[inc], inc, self._costs[inc],
-                         self._cost_of_model(self._incumbent_mean))
+        predicted = self._cost_of_model(self._incumbent_mean)
+        if self.transfer:
+            assert self.reference_n is not None
+            predicted *= self.reference_n  # the model's cost is RMSE / F_r
+        return Incumbent(self._gains[inc], inc, self._costs[inc], predicted)

@@ -1,0 +1,80 @@
+"""``fcpd trials``: list, export and import the trial store."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from fcpd.tuner.store import (
+    SqliteTrialStore,
+    StoreError,
+    Trial,
+    default_store_path,
+    export_trials,
+    parse_trials,
+)
+
+
+def _line(t: Trial) -> str:
+    rmse = "   —   " if t.rmse_n is None else f"{t.rmse_n:.4f}"
+    return (f"{t.id:>6}  {t.print_id:<36} w{t.window_index:<4} {t.material}/{t.geometry}"
+            f"  F_r {t.reference_n:.3f} N  Kp={t.kp:.2f} Ki={t.ki:.2f} Kd={t.kd:.2f}"
+            f" Kdd={t.kdd:.2f}  RMSE {rmse} N  {t.status}")
+
+
+def _list(store: SqliteTrialStore, args: argparse.Namespace) -> int:
+    trials = store.trials(material=args.material, geometry=args.geometry,
+                          print_id=args.print_id)
+    if args.last:
+        trials = trials[-args.last:]
+    for t in trials:
+        print(_line(t))
+    print(f"{len(trials)} trial(s) in {store.path}", file=sys.stderr)
+    return 0
+
+
+def _export(store: SqliteTrialStore, args: argparse.Namespace) -> int:
+    text = export_trials(store.trials(), args.format)
+    if args.output:
+        Path(args.output).write_text(text, encoding="utf-8")
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
+def _import(store: SqliteTrialStore, args: argparse.Namespace) -> int:
+    source = Path(args.file)
+    try:
+        text = source.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        print(f"{source}: cannot read: {exc}", file=sys.stderr)
+        return 2
+    # All or nothing: a bad record anywhere means nothing is added.
+    ids = store.add_many(parse_trials(text, str(source)))
+    print(f"imported {len(ids)} trial(s) into {store.path}")
+    return 0
+
+
+ACTIONS = {"list": _list, "export": _export, "import": _import}
+
+
+def run_trials(args: argparse.Namespace) -> int:
+    """Entry point of ``fcpd trials``; returns the exit code."""
+    path = Path(args.store) if args.store else default_store_path()
+    if args.trials_command != "import" and not path.exists():
+        print(f"{path}: no trial store yet (run fcpd --simulate, or pass --store)",
+              file=sys.stderr)
+        return 2
+    try:
+        store = SqliteTrialStore(path)
+    except StoreError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    try:
+        return ACTIONS[args.trials_command](store, args)
+    except StoreError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    finally:
+        store.close()

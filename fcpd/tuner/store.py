@@ -1,0 +1,322 @@
+"""The trial store: every finished window, kept across prints (SQLite).
+
+One row per window ("trial"): which print and printer, the context that decides whether an
+earlier trial is relevant to a new print (material, nozzle, temperature, geometry), the
+reference force, the gains, the raw and normalised cost, the status, the window's
+statistics, the fcpd version and the times.
+
+Durability: WAL mode and ``synchronous = FULL``, one transaction per window, so a crash
+(even kill -9 or a power cut) loses at most the window in progress, and a reader never sees
+half a write. Every method does blocking file I/O: call it off the event loop
+(``asyncio.to_thread``).
+
+The schema carries its version in ``PRAGMA user_version``; :data:`MIGRATIONS` brings an
+older store up to date when it is opened.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import sqlite3
+import threading
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field, fields
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Literal
+
+TrialStatus = Literal["ok", "aborted", "partial"]
+STATUSES = ("ok", "aborted", "partial")
+
+SCHEMA_VERSION = 1
+MIGRATIONS: dict[int, str] = {
+    1: """
+    CREATE TABLE trials (
+        id             INTEGER PRIMARY KEY AUTOINCREMENT,
+        print_id       TEXT    NOT NULL,
+        printer_id     TEXT    NOT NULL,
+        window_index   INTEGER NOT NULL,
+        material       TEXT    NOT NULL,
+        nozzle_mm      REAL    NOT NULL,
+        temperature_c  REAL    NOT NULL,
+        geometry       TEXT    NOT NULL,
+        reference_n    REAL    NOT NULL CHECK (reference_n > 0),
+        kp REAL NOT NULL, ki REAL NOT NULL, kd REAL NOT NULL, kdd REAL NOT NULL,
+        rmse_n         REAL,
+        cost_norm      REAL,
+        status         TEXT    NOT NULL CHECK (status IN ('ok', 'aborted', 'partial')),
+        abort_reason   TEXT    NOT NULL DEFAULT '',
+        stats_json     TEXT    NOT NULL DEFAULT '{}',
+        fcpd_version   TEXT    NOT NULL,
+        started_at     TEXT    NOT NULL,
+        recorded_at    TEXT    NOT NULL,
+        UNIQUE (print_id, window_index)
+    );
+    CREATE INDEX trials_context ON trials (material, nozzle_mm, geometry, reference_n);
+    """,
+}
+
+
+class StoreError(Exception):
+    """The store could not be opened or written, or an import file is invalid; the message
+    says which file and, for imports, which record and field."""
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One finished (or aborted) window, as stored."""
+
+    print_id: str
+    printer_id: str
+    window_index: int
+    material: str
+    nozzle_mm: float
+    temperature_c: float
+    geometry: str
+    reference_n: float
+    kp: float
+    ki: float
+    kd: float
+    kdd: float
+    rmse_n: float | None
+    status: TrialStatus
+    fcpd_version: str
+    started_at: str
+    abort_reason: str = ""
+    stats: dict[str, Any] = field(default_factory=dict)
+    recorded_at: str = ""
+    id: int | None = None
+
+    @property
+    def cost_norm(self) -> float | None:
+        """RMSE / F_r: the cost transfer learning compares across references."""
+        return None if self.rmse_n is None else self.rmse_n / self.reference_n
+
+
+_COLUMNS = [f.name for f in fields(Trial) if f.name not in ("id", "stats")]
+
+
+def _now() -> str:
+    return datetime.now(UTC).isoformat(timespec="milliseconds")
+
+
+def default_store_path() -> Path:
+    """``$XDG_STATE_HOME/fcpd/trials.sqlite`` (``~/.local/state/...``) for a user."""
+    state = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    return Path(state) / "fcpd" / "trials.sqlite"
+
+
+class SqliteTrialStore:
+    """Trials in one SQLite file. Safe to share between processes on one machine."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._lock = threading.Lock()
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            # The daemon calls the store from worker threads (asyncio.to_thread), one call
+            # at a time; the lock below keeps it that way even if callers overlap.
+            self._db = sqlite3.connect(self.path, timeout=10.0, isolation_level=None,
+                                       check_same_thread=False)
+            self._db.row_factory = sqlite3.Row
+            self._db.execute("PRAGMA journal_mode = WAL")
+            self._db.execute("PRAGMA synchronous = FULL")
+            self._migrate()
+        except (OSError, sqlite3.Error) as exc:
+            raise StoreError(f"{self.path}: cannot open the trial store: {exc}") from exc
+
+    def _migrate(self) -> None:
+        version = int(self._db.execute("PRAGMA user_version").fetchone()[0])
+        if version > SCHEMA_VERSION:
+            raise StoreError(f"{self.path}: schema version {version} is newer than this"
+                             f" fcpd understands ({SCHEMA_VERSION}); upgrade fcpd")
+        for v in range(version + 1, SCHEMA_VERSION + 1):
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                for statement in MIGRATIONS[v].split(";"):
+                    if statement.strip():
+                        self._db.execute(statement)
+                self._db.execute(f"PRAGMA user_version = {v}")
+                self._db.execute("COMMIT")
+            except Exception:
+                self._db.execute("ROLLBACK")
+                raise
+
+    @property
+    def schema_version(self) -> int:
+        return int(self._db.execute("PRAGMA user_version").fetchone()[0])
+
+    def add(self, trial: Trial) -> int:
+        """Store one trial in its own transaction; returns its id."""
+        return self.add_many([trial])[0]
+
+    def add_many(self, trials: Sequence[Trial]) -> list[int]:
+        """Store trials all-or-nothing: on any error nothing of them is kept."""
+        rows = [self._row(t) for t in trials]
+        cols = [*_COLUMNS, "cost_norm", "stats_json"]
+        sql = (f"INSERT INTO trials ({', '.join(cols)}) "
+               f"VALUES ({', '.join('?' for _ in cols)})")
+        ids: list[int] = []
+        with self._lock:
+            try:
+                self._db.execute("BEGIN IMMEDIATE")
+                for row in rows:
+                    cur = self._db.execute(sql, [row[c] for c in cols])
+                    ids.append(int(cur.lastrowid or 0))
+                self._db.execute("COMMIT")
+            except sqlite3.Error as exc:
+                self._db.execute("ROLLBACK")
+                raise StoreError(f"{self.path}: trial not stored: {exc}") from exc
+        return ids
+
+    @staticmethod
+    def _row(t: Trial) -> dict[str, Any]:
+        row = {c: getattr(t, c) for c in _COLUMNS}
+        row["recorded_at"] = t.recorded_at or _now()
+        row["cost_norm"] = t.cost_norm
+        row["stats_json"] = json.dumps(t.stats, allow_nan=False, default=str)
+        return row
+
+    def trials(
+        self,
+        *,
+        material: str | None = None,
+        nozzle_mm: float | None = None,
+        geometry: str | None = None,
+        print_id: str | None = None,
+        status: str | None = None,
+        limit: int | None = None,
+    ) -> list[Trial]:
+        """Trials in the order they were recorded, filtered by the given fields."""
+        where, args = [], []
+        for col, value in (("material", material), ("nozzle_mm", nozzle_mm),
+                           ("geometry", geometry), ("print_id", print_id),
+                           ("status", status)):
+            if value is not None:
+                where.append(f"{col} = ?")
+                args.append(value)
+        sql = "SELECT * FROM trials"
+        if where:
+            sql += " WHERE " + " AND ".join(where)
+        sql += " ORDER BY id"
+        if limit is not None:
+            sql += f" LIMIT {int(limit)}"
+        with self._lock:
+            return [self._trial(r) for r in self._db.execute(sql, args)]
+
+    @staticmethod
+    def _trial(r: sqlite3.Row) -> Trial:
+        values = {c: r[c] for c in _COLUMNS}
+        return Trial(**values, stats=json.loads(r["stats_json"]), id=r["id"])
+
+    def close(self) -> None:
+        """Close the connection; safe to call twice."""
+        with self._lock:
+            if self._db is not None:
+                self._db.close()
+                self._db = None  # type: ignore[assignment]
+
+
+# -- export and import ------------------------------------------------------------------
+EXPORT_FIELDS = [*_COLUMNS, "stats"]
+
+
+def export_trials(trials: Iterable[Trial], fmt: Literal["csv", "json"]) -> str:
+    """Trials as CSV (stats as a JSON column) or as a JSON list."""
+    records = []
+    for t in trials:
+        d = asdict(t)
+        d.pop("id")
+        records.append(d)
+    if fmt == "json":
+        return json.dumps(records, indent=2) + "\n"
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=EXPORT_FIELDS, lineterminator="\n")
+    writer.writeheader()
+    for d in records:
+        writer.writerow({**d, "stats": json.dumps(d["stats"]),
+                         "rmse_n": "" if d["rmse_n"] is None else d["rmse_n"]})
+    return buf.getvalue()
+
+
+_FLOATS = ("nozzle_mm", "temperature_c", "reference_n", "kp", "ki", "kd", "kdd")
+_STRINGS = ("print_id", "printer_id", "material", "geometry", "fcpd_version", "started_at")
+
+
+def parse_trials(text: str, source: str) -> list[Trial]:
+    """Parse an export (CSV or JSON, told apart by the first character). Every problem is
+    reported as ``source: record N: field: what is wrong``; nothing is returned on error."""
+    stripped = text.lstrip()
+    if stripped.startswith("["):
+        try:
+            records = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise StoreError(f"{source}: not valid JSON: {exc}") from exc
+        if not all(isinstance(r, dict) for r in records):
+            raise StoreError(f"{source}: expected a JSON list of objects")
+    else:
+        records = list(csv.DictReader(io.StringIO(text)))
+        if not records:
+            raise StoreError(f"{source}: no trials found (expected CSV with a header or JSON)")
+    out, errors = [], []
+    for n, rec in enumerate(records, start=1):
+        try:
+            out.append(_trial_from_record(rec))
+        except ValueError as exc:
+            errors.append(f"  record {n}: {exc}")
+    if errors:
+        raise StoreError(f"{source}: {len(errors)} invalid record(s), nothing imported\n"
+                         + "\n".join(errors[:20]))
+    return out
+
+
+def _trial_from_record(rec: dict[str, Any]) -> Trial:
+    missing = [f for f in (*_FLOATS, *_STRINGS, "window_index", "status") if f not in rec]
+    if missing:
+        raise ValueError(f"missing field(s): {', '.join(missing)}")
+    values: dict[str, Any] = {}
+    for f in _FLOATS:
+        try:
+            values[f] = float(rec[f])
+        except (TypeError, ValueError):
+            raise ValueError(f"{f}: not a number ({rec[f]!r})") from None
+        if not math.isfinite(values[f]):
+            raise ValueError(f"{f}: not finite ({rec[f]!r})")
+    for f in ("kp", "ki", "kd", "kdd", "nozzle_mm"):
+        if values[f] < 0:
+            raise ValueError(f"{f}: must be >= 0 (got {values[f]})")
+    if values["reference_n"] <= 0:
+        raise ValueError(f"reference_n: must be > 0 (got {values['reference_n']})")
+    for f in _STRINGS:
+        values[f] = str(rec[f])
+    try:
+        values["window_index"] = int(rec["window_index"])
+    except (TypeError, ValueError):
+        raise ValueError(f"window_index: not an integer ({rec['window_index']!r})") from None
+    if rec["status"] not in STATUSES:
+        raise ValueError(f"status: must be one of {', '.join(STATUSES)} (got {rec['status']!r})")
+    values["status"] = rec["status"]
+    rmse = rec.get("rmse_n")
+    if rmse in (None, ""):
+        values["rmse_n"] = None
+    else:
+        try:
+            values["rmse_n"] = float(rmse)
+        except (TypeError, ValueError):
+            raise ValueError(f"rmse_n: not a number ({rmse!r})") from None
+        if not math.isfinite(values["rmse_n"]) or values["rmse_n"] < 0:
+            raise ValueError(f"rmse_n: must be a finite number >= 0 (got {rmse!r})")
+    stats = rec.get("stats") or {}
+    if isinstance(stats, str):
+        try:
+            stats = json.loads(stats)
+        except json.JSONDecodeError:
+            raise ValueError("stats: not valid JSON") from None
+    values["stats"] = stats
+    values["abort_reason"] = str(rec.get("abort_reason") or "")
+    values["recorded_at"] = str(rec.get("recorded_at") or "")
+    return Trial(**values)

@@ -1,0 +1,201 @@
+"""The trial store: round trips, crash safety, schema versions, export and import."""
+
+from __future__ import annotations
+
+import json
+import signal
+import sqlite3
+import subprocess
+import sys
+import textwrap
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from fcpd.cli import main
+from fcpd.tuner.store import (
+    SCHEMA_VERSION,
+    SqliteTrialStore,
+    StoreError,
+    Trial,
+    export_trials,
+    parse_trials,
+)
+
+
+def trial(i: int, **kw: object) -> Trial:
+    base = Trial(
+        print_id="print-a", printer_id="printer-1", window_index=i, material="LCP",
+        nozzle_mm=0.4, temperature_c=300.0, geometry="tower", reference_n=0.3,
+        kp=20.0 + i, ki=30.0, kd=10.0, kdd=0.0, rmse_n=0.03 + 0.001 * i, status="ok",
+        fcpd_version="0.1.0", started_at="2026-12-13T05:00:00+00:00",
+        stats={"samples_n": 9000, "force_max_n": 0.41},
+    )
+    return replace(base, **kw)  # type: ignore[arg-type]
+
+
+def same(a: Trial, b: Trial) -> bool:
+    return replace(a, id=None, recorded_at="") == replace(b, id=None, recorded_at="")
+
+
+def test_round_trip_and_filters(tmp_path: Path) -> None:
+    store = SqliteTrialStore(tmp_path / "t.sqlite")
+    written = [trial(1), trial(2, material="PETG"), trial(3, status="partial", rmse_n=None)]
+    ids = store.add_many(written)
+    assert len(set(ids)) == 3
+    back = store.trials()
+    assert all(same(a, b) for a, b in zip(written, back, strict=True))
+    assert [t.window_index for t in store.trials(material="LCP")] == [1, 3]
+    assert back[0].cost_norm == pytest.approx(0.031 / 0.3)
+    assert back[2].cost_norm is None
+    store.close()
+    store.close()  # twice is fine
+
+
+def test_store_is_wal_with_a_schema_version(tmp_path: Path) -> None:
+    store = SqliteTrialStore(tmp_path / "t.sqlite")
+    assert store.schema_version == SCHEMA_VERSION
+    mode = sqlite3.connect(tmp_path / "t.sqlite").execute("PRAGMA journal_mode").fetchone()
+    assert mode[0] == "wal"
+    store.close()
+
+
+def test_a_newer_schema_is_refused_not_overwritten(tmp_path: Path) -> None:
+    path = tmp_path / "future.sqlite"
+    db = sqlite3.connect(path)
+    db.execute("PRAGMA user_version = 99")
+    db.close()
+    with pytest.raises(StoreError, match="schema version 99 is newer"):
+        SqliteTrialStore(path)
+
+
+def test_duplicate_window_is_refused_and_nothing_of_the_batch_is_kept(tmp_path: Path) -> None:
+    store = SqliteTrialStore(tmp_path / "t.sqlite")
+    store.add(trial(1))
+    with pytest.raises(StoreError, match="not stored"):
+        store.add_many([trial(2), trial(1)])
+    assert [t.window_index for t in store.trials()] == [1]
+
+
+WRITER = textwrap.dedent("""
+    import sys
+    from tests.test_store import trial
+    from fcpd.tuner.store import SqliteTrialStore
+    store = SqliteTrialStore(sys.argv[1])
+    i = 0
+    while True:
+        i += 1
+        store.add(trial(i, stats={"pad": "x" * 20000}))
+        print(i, flush=True)
+""")
+
+
+def test_a_writer_killed_mid_write_leaves_a_readable_store(tmp_path: Path) -> None:
+    path = tmp_path / "crash.sqlite"
+    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)],
+                            stdout=subprocess.PIPE, text=True,
+                            cwd=Path(__file__).resolve().parent.parent)
+    assert proc.stdout is not None
+    committed = 0
+    while committed < 40:
+        committed = int(proc.stdout.readline())
+    proc.send_signal(signal.SIGKILL)  # in the middle of the next writes
+    proc.wait()
+    store = SqliteTrialStore(path)
+    trials = store.trials()
+    # Every trial the writer saw committed is there; at most the one in flight is lost.
+    assert len(trials) >= committed
+    assert [t.window_index for t in trials] == list(range(1, len(trials) + 1))
+    ok = sqlite3.connect(path).execute("PRAGMA integrity_check").fetchone()[0]
+    assert ok == "ok"
+
+
+@pytest.mark.parametrize("fmt", ["csv", "json"])
+def test_export_then_import_gives_the_same_trials(tmp_path: Path, fmt: str) -> None:
+    src = SqliteTrialStore(tmp_path / "a.sqlite")
+    src.add_many([trial(1), trial(2, status="aborted", abort_reason="over-force"),
+                  trial(3, status="partial", rmse_n=None)])
+    text = export_trials(src.trials(), fmt)  # type: ignore[arg-type]
+    dst = SqliteTrialStore(tmp_path / "b.sqlite")
+    dst.add_many(parse_trials(text, f"export.{fmt}"))
+    assert all(same(a, b) for a, b in zip(src.trials(), dst.trials(), strict=True))
+
+
+def test_a_bad_import_names_record_and_field_and_stores_nothing(tmp_path: Path) -> None:
+    good = json.loads(export_trials([trial(1), trial(2)], "json"))
+    bad = dict(good[1], kp="fast", status="great")
+    text = json.dumps([good[0], bad])
+    with pytest.raises(StoreError) as info:
+        parse_trials(text, "farm.json")
+    msg = str(info.value)
+    assert msg.startswith("farm.json: 1 invalid record(s), nothing imported")
+    assert "record 2: kp: not a number ('fast')" in msg
+
+
+def test_simulated_print_stores_one_trial_per_window(tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    store_path = tmp_path / "trials.sqlite"
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[store]\npath = "{store_path}"\nprinter_id = "bench-1"\n'
+                   '[context]\nmaterial = "PETG"\n')
+    assert main(["--simulate", "--config", str(cfg), "--windows", "3", "--json",
+                 "--out", str(tmp_path)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    trials = SqliteTrialStore(store_path).trials()
+    ok = [t for t in trials if t.status == "ok"]
+    assert [t.window_index for t in ok] == [1, 2, 3]
+    assert {t.material for t in trials} == {"PETG"}
+    assert {t.printer_id for t in trials} == {"bench-1"}
+    assert {t.print_id for t in trials} == {Path(summary["run_dir"]).name}
+    assert ok[0].rmse_n == summary["initial_rmse_n"]
+
+
+def test_trials_cli_list_export_import(tmp_path: Path,
+                                       capsys: pytest.CaptureFixture[str]) -> None:
+    a, b = tmp_path / "a.sqlite", tmp_path / "b.sqlite"
+    SqliteTrialStore(a).add_many([trial(1), trial(2)])
+    assert main(["trials", "--store", str(a), "list"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 2 and "Kp=21.00" in out[0]
+    export = tmp_path / "x.csv"
+    assert main(["trials", "--store", str(a), "export", "--format", "csv", "-o",
+                 str(export)]) == 0
+    assert main(["trials", "--store", str(b), "import", str(export)]) == 0
+    assert "imported 2 trial(s)" in capsys.readouterr().out
+    broken = tmp_path / "broken.csv"
+    broken.write_text(export.read_text().replace("tower", "tower", 1).replace(",ok,", ",fine,"))
+    assert main(["trials", "--store", str(b), "import", str(broken)]) == 2
+    assert "status: must be one of ok, aborted, partial" in capsys.readouterr().err
+    assert len(SqliteTrialStore(b).trials()) == 2  # nothing more was added
+    assert main(["trials", "--store", str(tmp_path / "none.sqlite"), "list"]) == 2
+
+
+def test_simulate_transfer_warm_starts_from_earlier_prints_in_the_store(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    store = tmp_path / "farm.sqlite"
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[store]\npath = "{store}"\n[window]\nduration_s = 2.0\nsettle_s = 0.5\n')
+    common = ["--simulate", "--config", str(cfg), "--json", "--out", str(tmp_path)]
+    for ref in ("0.2", "0.4"):
+        assert main([*common, "--reference", ref, "--windows", "6"]) == 0
+    capsys.readouterr()
+    assert main([*common, "--reference", "0.3", "--windows", "2", "--transfer"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["transfer_prior_trials"] == 12
+    assert s["transfer_references_n"] == [0.2, 0.4]
+    # The first controller is the model's zero-shot choice, not the manual gains.
+    assert s["initial_gains"] != {"kp": 50.0, "ki": 50.0, "kd": 0.0, "kdd": 0.0}
+
+
+def test_transfer_without_earlier_trials_tunes_as_usual(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[store]\npath = "{tmp_path / "empty.sqlite"}"\n')
+    assert main(["--simulate", "--config", str(cfg), "--json", "--windows", "1",
+                 "--transfer", "--out", str(tmp_path)]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["transfer_prior_trials"] == 0
+    assert s["initial_gains"] == {"kp": 50.0, "ki": 50.0, "kd": 0.0, "kdd": 0.0}
