@@ -179,9 +179,11 @@ class Daemon:
         while (rec := await self.loop.windows.get()) is not None:
             self.result.records.append(rec)
             next_gains: Gains | None = None
-            finished = rec.scored
-            if finished and self.tuner is not None:
+            finished = rec.scored or rec.status == "aborted"
+            if self.tuner is not None and rec.scored:
                 self.tuner.tell(rec.gains, rec.cost)
+            elif self.tuner is not None and rec.status == "aborted":
+                self.tuner.tell_aborted(rec.gains, rec.rmse_n)
             more = self.max_windows is None or self.loop.stats.windows_n < self.max_windows
             if finished and more and not self.result.interrupted:
                 next_gains = await self._next_gains()

@@ -50,7 +50,7 @@ def trial_of(rec: WindowRecord, cfg: FcpdConfig, print_id: str, printer_id: str)
         geometry=ctx.geometry, reference_n=rec.reference_n,
         kp=g.kp, ki=g.ki, kd=g.kd, kdd=g.kdd,
         rmse_n=None if math.isnan(rec.rmse_n) else rec.rmse_n,
-        status="ok" if rec.scored else "partial",
+        status="ok" if rec.scored else ("aborted" if rec.status == "aborted" else "partial"),
         fcpd_version=__version__,
         started_at=now.isoformat(timespec="milliseconds"),
         stats=stats,

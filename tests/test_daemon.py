@@ -167,3 +167,36 @@ def test_request_stop_works_while_the_sensor_has_stalled() -> None:
 
     asyncio.run(main())
     assert sent == [0.0]
+
+
+def test_an_aborted_window_is_told_to_the_tuner_with_the_capped_cost(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from dataclasses import replace
+
+    from fcpd.loop.window import WindowAccumulator
+
+    real_finish = WindowAccumulator.finish
+
+    def finish(self: WindowAccumulator, status: str = "ok") -> object:
+        rec = real_finish(self, status)  # type: ignore[arg-type]
+        return replace(rec, status="aborted") if rec.index == 3 else rec
+
+    monkeypatch.setattr(WindowAccumulator, "finish", finish)
+    cfg = FcpdConfig().with_overrides(
+        {"window": {"duration_s": 1.0, "settle_s": 0.2, "warmup_s": 0.1}}
+    )
+
+    async def main() -> None:
+        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+        hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
+        daemon = Daemon(cfg, hal, virtual_time=True, max_windows=5, seed=1)
+        result = await daemon.run()
+        tuner = daemon.tuner
+        assert tuner is not None
+        assert [r.status for r in result.records] == ["ok", "ok", "aborted", "ok", "ok"]
+        assert tuner.n_observations == 5  # the aborted window was told too
+        worst_before = max(r.rmse_n for r in result.records[:2])
+        assert tuner._costs[2] == pytest.approx(1.5 * worst_before)
+
+    asyncio.run(main())

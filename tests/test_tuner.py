@@ -140,3 +140,19 @@ def test_same_seed_same_proposals_inline_in_a_thread_or_in_a_worker_process() ->
         in_process = _drive(worker, 6, procs)
     assert worker.last_suggest_pid not in (None, os.getpid())
     assert inline == again == in_thread == in_process
+
+
+def test_aborted_windows_get_a_capped_cost_and_steer_the_search_away() -> None:
+    tuner = Tuner(TunerConfig(), seed=5)
+    g_bad = Gains(kp=50.0, ki=0.0, kd=100.0, kdd=100.0)
+    # Nothing complete yet: the RMSE it measured (or 1 N) is all there is.
+    assert tuner.tell_aborted(g_bad, rmse_so_far_n=3.0) == 3.0
+    assert tuner.tell_aborted(g_bad) == 1.0
+    tuner.tell(Gains(20, 30, 10, 0), 0.03)
+    tuner.tell(Gains(10, 10, 10, 10), 0.08)
+    # Then 1.5 × the worst complete window (0.08), whatever the aborted one measured:
+    # a 40 N oscillation must not flatten the model, and aborted costs never feed the cap.
+    for measured in (40.0, 0.01, None, math.inf):
+        assert tuner.tell_aborted(g_bad, rmse_so_far_n=measured) == pytest.approx(0.12)
+    best = tuner.best()
+    assert best is not None and best.gains == Gains(20, 30, 10, 0)

@@ -13,7 +13,9 @@ from typing import Any, Literal
 
 from fcpd.loop.gains import Gains
 
-WindowStatus = Literal["ok", "partial"]
+# ok: complete; partial: cut short by a stop (kept, not scored); aborted: ended early by the
+# safety guard (kept, scored with a capped cost by the tuner).
+WindowStatus = Literal["ok", "partial", "aborted"]
 
 
 @dataclass(frozen=True, slots=True)

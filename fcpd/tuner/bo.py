@@ -164,6 +164,7 @@ class Tuner:
         self._X: list[np.ndarray] = []
         self._y: list[float] = []
         self._costs: list[float] = []
+        self._complete_costs: list[float] = []  # without aborted windows
         self._gains: list[Gains] = []
         self._theta: np.ndarray | None = None
         self._incumbent: int | None = None
@@ -181,6 +182,10 @@ class Tuner:
         """Report the cost of a window run with ``gains``. A non-finite cost is refused."""
         if not math.isfinite(cost) or cost < 0:
             raise ValueError(f"cost must be a finite number >= 0, got {cost!r}")
+        self._complete_costs.append(cost)
+        self._tell(gains, cost)
+
+    def _tell(self, gains: Gains, cost: float) -> None:
         x = self.space.to_unit(gains)
         if self._context is not None:
             assert self.reference_n is not None
@@ -191,6 +196,25 @@ class Tuner:
         self._X.append(x)
         self._costs.append(cost)
         self._gains.append(gains)
+
+    def tell_aborted(self, gains: Gains, rmse_so_far_n: float | None = None) -> float:
+        """Report a window the safety guard ended early (over-force, oscillation).
+
+        Its own RMSE covers only part of a window and may be huge, so it is scored with a
+        capped cost: ``abort_cost_factor`` × the worst *complete* window so far — clearly
+        bad to the GP, never so large that it flattens the model elsewhere. Before any
+        complete window, the RMSE it measured (or 1 N when there is none). Returns the
+        cost told.
+        """
+        worst = max(self._complete_costs, default=0.0)
+        if worst > 0:
+            cost = self.cfg.abort_cost_factor * worst
+        elif rmse_so_far_n is not None and math.isfinite(rmse_so_far_n) and rmse_so_far_n > 0:
+            cost = rmse_so_far_n
+        else:
+            cost = 1.0
+        self._tell(gains, cost)
+        return cost
 
     def _model_cost(self, cost: float) -> float:
         return math.log(max(cost, _MIN_COST)) if self.cfg.cost_model == "log" else cost
