@@ -52,6 +52,7 @@ class WindowEvent:
     record: WindowRecord
     best: Incumbent | None
     next_gains: Gains | None
+    best_window: int | None = None  # the window number the incumbent was deployed in
 
 
 @dataclass
@@ -124,9 +125,12 @@ class Daemon:
         )
         manual = Gains(**cfg.tuner.manual_gains.model_dump())
         initial = self.tuner.ask() if self.tuner else manual
+        # The warm-up always runs the manual controller: it builds the integral term from
+        # a cold start, which a first controller with Ki ≈ 0 (a transfer zero-shot pick, or
+        # a random one) could not do.
         self.loop = ControlLoop(
             cfg.control, cfg.window, hal.sensor, hal.feed, hal.motion, hal.clock, initial,
-            wait_for_gains=virtual_time, max_windows=max_windows,
+            wait_for_gains=virtual_time, max_windows=max_windows, warmup_gains=manual,
         )
         self._on_window = on_window
         self._executor: Executor | None = None
@@ -141,11 +145,13 @@ class Daemon:
     def _best(self, refit: bool) -> Incumbent | None:
         if self.tuner is not None:
             return self.tuner.best(refit=refit)
-        # Not tuning: the best is simply the window with the lowest RMSE.
-        scored = [r for r in self.result.records if r.scored]
-        if not scored:
+        # Not tuning: the best is simply the window with the lowest RMSE (its index counts
+        # the same windows as a tuner's would).
+        told = [r for r in self.result.records if r.scored or r.status == "aborted"]
+        if not any(r.scored for r in told):
             return None
-        i, rec = min(enumerate(scored), key=lambda ir: ir[1].rmse_n)
+        i, rec = min(((i, r) for i, r in enumerate(told) if r.scored),
+                     key=lambda ir: ir[1].rmse_n)
         return Incumbent(rec.gains, i, rec.rmse_n, rec.rmse_n)
 
     def _fallback_gains(self) -> Gains:
@@ -191,7 +197,9 @@ class Daemon:
             best = self._best(refit=False)
             self.result.best = best
             if self._on_window is not None:
-                await self._on_window(WindowEvent(rec, best, next_gains))
+                told = [r for r in self.result.records if r.scored or r.status == "aborted"]
+                best_window = told[best.index].index if best is not None else None
+                await self._on_window(WindowEvent(rec, best, next_gains, best_window))
 
     async def run(self) -> DaemonResult:
         """Run until the window budget is spent, the sensor closes or a stop is requested."""

@@ -15,10 +15,19 @@ SWITCH_INTERVAL_S = 2e-4
 TIMER_SLACK_NS = 1_000
 
 
+# The switch interval before tune_for_realtime (a one-slot holder rather than a global
+# statement); empty while untuned.
+_saved: list[float] = []
+
+
 def tune_for_realtime() -> None:
     """Freeze the objects that exist after start-up out of the garbage collector's reach
     (so a full collection stays short while the loop runs) and shorten the GIL's switch
-    interval. Both are process-wide and cheap; neither changes results."""
+    interval. Process-wide, cheap, and done once: objects made later are collected as
+    usual. Neither changes results."""
+    if _saved:
+        return
+    _saved.append(sys.getswitchinterval())
     gc.collect()
     gc.freeze()
     sys.setswitchinterval(SWITCH_INTERVAL_S)
@@ -26,8 +35,10 @@ def tune_for_realtime() -> None:
 
 def untune() -> None:
     """Undo :func:`tune_for_realtime` (benchmarks compare with and without)."""
+    if not _saved:
+        return
     gc.unfreeze()
-    sys.setswitchinterval(0.005)
+    sys.setswitchinterval(_saved.pop())
 
 
 def set_thread_fifo(priority: int) -> bool:

@@ -22,7 +22,7 @@ from fcpd.loop.gains import Gains
 from fcpd.loop.window import WindowRecord
 from fcpd.runfolder import RunFolder, default_runs_dir
 from fcpd.tuner.bo import PriorTrial
-from fcpd.tuner.store import SqliteTrialStore, Trial, default_store_path
+from fcpd.tuner.store import SqliteTrialStore, StoreError, Trial, default_store_path
 
 log = structlog.get_logger("fcpd.simulate")
 
@@ -77,9 +77,11 @@ def prior_trials(store: SqliteTrialStore, cfg: FcpdConfig) -> list[PriorTrial]:
 def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float) -> dict[str, Any]:
     """The run's summary as plain data (what ``--json`` prints and summary.json holds)."""
     ok = [r for r in result.records if r.scored]
+    told = [r for r in result.records if r.scored or r.status == "aborted"]
     first = ok[0] if ok else None
     best = result.best
-    best_rec = ok[best.index] if best is not None and best.index < len(ok) else None
+    # The incumbent's index counts the windows told to the tuner, aborted ones included.
+    best_rec = told[best.index] if best is not None and best.index < len(told) else None
     initial = first.rmse_n if first else None
     best_rmse = best_rec.rmse_n if best_rec else None
     reduction = (
@@ -126,7 +128,7 @@ class Display:
 
     def window(self, ev: WindowEvent) -> None:
         r, b = ev.record, ev.best
-        best = f"best {b.observed_cost:.4f} N (w{b.index + 1})" if b else ""
+        best = f"best {b.observed_cost:.4f} N (w{ev.best_window})" if b else ""
         line = (f"window {r.index:>3}/{self.planned}  {r.gains}  "
                 f"RMSE {r.rmse_n:.4f} N  {best}")
         if r.status != "ok":
@@ -201,15 +203,22 @@ async def simulate(
                         store=str(store.path), material=cfg.context.material,
                         geometry=cfg.context.geometry)
     print_id = folder.path.name
+    store_failures: list[str] = []
     printer_id = cfg.store.printer_id or socket.gethostname()
 
     async def on_window(ev: WindowEvent) -> None:
-        extra = {"best_window": ev.best.index + 1 if ev.best else None,
+        extra = {"best_window": ev.best_window,
                  "next_gains": ev.next_gains.as_dict() if ev.next_gains else None}
         await asyncio.to_thread(folder.append_window, ev.record, extra)
         if store is not None and cfg.store.enabled:
             trial = trial_of(ev.record, cfg, print_id, printer_id)
-            await asyncio.to_thread(store.add, trial)
+            try:
+                await asyncio.to_thread(store.add, trial)
+            except StoreError as exc:
+                # Losing a record must not stop a print: the run folder still has it.
+                store_failures.append(str(exc))
+                log.error("trial not stored; printing on", error=str(exc),
+                          window=ev.record.index)
         if display is not None:
             # Off the event loop: a slow terminal or pipe must not stall the control loop.
             await asyncio.to_thread(display.window, ev)
@@ -240,6 +249,10 @@ async def simulate(
     summary = summarise(result, cfg, time.perf_counter() - started)
     summary["transfer_prior_trials"] = daemon.tuner.prior_used if daemon.tuner else 0
     summary["transfer_references_n"] = sorted({p.reference_n for p in prior})
+    if store_failures:
+        summary["notes"].append(f"{len(store_failures)} window(s) could not be stored in the"
+                                f" trial store (first: {store_failures[0]}); the run folder"
+                                " has them all.")
     summary["run_dir"] = str(folder.path)
     summary["store"] = str(store.path) if store is not None else None
     await asyncio.to_thread(folder.write_summary, summary)

@@ -37,7 +37,11 @@ def _list(store: SqliteTrialStore, args: argparse.Namespace) -> int:
 def _export(store: SqliteTrialStore, args: argparse.Namespace) -> int:
     text = export_trials(store.trials(), args.format)
     if args.output:
-        Path(args.output).write_text(text, encoding="utf-8")
+        try:
+            Path(args.output).write_text(text, encoding="utf-8")
+        except OSError as exc:
+            print(f"{args.output}: cannot write: {exc.strerror}", file=sys.stderr)
+            return 2
     else:
         sys.stdout.write(text)
     return 0

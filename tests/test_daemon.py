@@ -12,9 +12,9 @@ import pytest
 
 from fcpd.config import FcpdConfig
 from fcpd.daemon import Daemon, Hal
-from fcpd.hal.interfaces import FeedDrive, ForceSensor
+from fcpd.hal.interfaces import FeedDrive, ForceSensor, MotionMonitor
 from fcpd.hal.sim.printer import SimulatedPrinter
-from fcpd.hal.types import ForceSample
+from fcpd.hal.types import ForceSample, MotionState
 from fcpd.loop.control import ControlLoop
 from fcpd.loop.gains import Gains
 
@@ -200,3 +200,39 @@ def test_an_aborted_window_is_told_to_the_tuner_with_the_capped_cost(
         assert tuner._costs[2] == pytest.approx(1.5 * worst_before)
 
     asyncio.run(main())
+
+
+def test_a_failing_tick_in_push_mode_stops_the_feed_and_raises() -> None:
+    cfg = FcpdConfig()
+    sent: list[float] = []
+
+    async def main() -> None:
+        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz, realtime=True)
+
+        class Feed(FeedDrive):
+            def send(self, q_mm3_s: float, t_s: float) -> None:
+                sent.append(q_mm3_s)
+                printer.feed.send(q_mm3_s, t_s)
+
+        class BrokenMotion(MotionMonitor):
+            calls = 0
+
+            def state(self) -> MotionState:
+                BrokenMotion.calls += 1
+                if BrokenMotion.calls > 50:
+                    raise OSError("PLC link gone")
+                return printer.motion.state()
+
+        loop = ControlLoop(cfg.control, cfg.window.model_copy(update={"warmup_s": 0.0}),
+                           printer.sensor, Feed(), BrokenMotion(), printer.clock,
+                           Gains(20, 40, 10, 0), wait_for_gains=False)
+        try:
+            with pytest.raises(RuntimeError, match="control tick failed") as info:
+                await asyncio.wait_for(loop.run(), timeout=5.0)
+            assert isinstance(info.value.__cause__, OSError)
+        finally:
+            printer.close()
+
+    asyncio.run(main())
+    assert sent[-1] == 0.0
+    assert 0.0 in sent[-3:]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 import sqlite3
 import subprocess
@@ -73,7 +74,7 @@ def test_a_newer_schema_is_refused_not_overwritten(tmp_path: Path) -> None:
 def test_duplicate_window_is_refused_and_nothing_of_the_batch_is_kept(tmp_path: Path) -> None:
     store = SqliteTrialStore(tmp_path / "t.sqlite")
     store.add(trial(1))
-    with pytest.raises(StoreError, match="not stored"):
+    with pytest.raises(StoreError, match=r"nothing stored: record 2 \(print-a window 1\)"):
         store.add_many([trial(2), trial(1)])
     assert [t.window_index for t in store.trials()] == [1]
 
@@ -199,3 +200,44 @@ def test_transfer_without_earlier_trials_tunes_as_usual(
     s = json.loads(capsys.readouterr().out)
     assert s["transfer_prior_trials"] == 0
     assert s["initial_gains"] == {"kp": 50.0, "ki": 50.0, "kd": 0.0, "kdd": 0.0}
+
+
+def test_import_rejects_what_json_would_coerce(tmp_path: Path) -> None:
+    good = json.loads(export_trials([trial(1)], "json"))[0]
+    cases = {
+        "kp": (True, "kp: not a number (True)"),
+        "material": (None, "material: must be a non-empty string (got None)"),
+        "window_index": (2.9, "window_index: not an integer (2.9)"),
+        "stats": ([1], "stats: must be an object (got list)"),
+        "rmse_n": (None, "rmse_n: an ok trial needs its RMSE"),
+    }
+    for fieldname, (value, message) in cases.items():
+        with pytest.raises(StoreError, match=re.escape(message)):
+            parse_trials(json.dumps([dict(good, **{fieldname: value})]), "x.json")
+    no_rmse = {k: v for k, v in good.items() if k != "rmse_n"}
+    with pytest.raises(StoreError, match="missing field"):
+        parse_trials(json.dumps([no_rmse]), "x.json")
+    with pytest.raises(StoreError, match="no trials found"):
+        parse_trials("[]", "x.json")
+
+
+def test_a_new_store_opened_by_several_processes_at_once_is_migrated_once(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "shared.sqlite"
+    code = ("import sys; from fcpd.tuner.store import SqliteTrialStore;"
+            " SqliteTrialStore(sys.argv[1])")
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(path)],
+                              stderr=subprocess.PIPE, text=True) for _ in range(4)]
+    errors = [p.communicate()[1] for p in procs]
+    assert all(p.returncode == 0 for p in procs), errors
+    assert SqliteTrialStore(path).schema_version == SCHEMA_VERSION
+
+
+def test_the_store_refuses_an_infinite_cost_and_an_ok_trial_without_one(tmp_path: Path) -> None:
+    store = SqliteTrialStore(tmp_path / "t.sqlite")
+    with pytest.raises(StoreError, match=r"record 1 .*rmse_n must be a finite"):
+        store.add(trial(1, rmse_n=float("inf")))
+    with pytest.raises(StoreError, match="an ok trial needs its rmse_n"):
+        store.add(trial(1, rmse_n=None))
+    assert store.trials() == []

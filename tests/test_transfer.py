@@ -9,7 +9,7 @@ import pytest
 
 from fcpd.config import TunerConfig
 from fcpd.loop.gains import Gains
-from fcpd.tuner.bo import PriorTrial, Tuner
+from fcpd.tuner.bo import REFERENCE_SCALE_N, PriorTrial, Tuner
 from fcpd.tuner.space import SearchSpace
 
 SPACE = SearchSpace(TunerConfig().bounds)
@@ -76,10 +76,19 @@ def test_the_prior_pool_is_capped_nearest_reference_first() -> None:
     prior = [PriorTrial(Gains(10, 10, 10, 10), r, 0.2) for r in (0.1, 0.2, 0.4, 0.9) * 10]
     tuner = Tuner(TunerConfig(transfer_max_prior=20), seed=0, reference_n=0.35, prior=prior)
     assert tuner.prior_used == 20
-    used = sorted({round(float(x[-1]), 3) for x in tuner._prior_X})
+    used = sorted({round(float(x[-1]) * REFERENCE_SCALE_N, 3) for x in tuner._prior_X})
     assert used == [0.2, 0.4]
 
 
 def test_transfer_needs_the_current_reference() -> None:
     with pytest.raises(ValueError, match="reference_n"):
         Tuner(TunerConfig(), seed=0, prior=[PriorTrial(Gains(1, 1, 1, 1), 0.2, 0.1)])
+
+
+def test_a_thin_prior_does_not_send_the_first_window_to_an_arbitrary_corner() -> None:
+    tried = Gains(20.0, 30.0, 10.0, 0.0)
+    for seed in (1, 2, 3):
+        tuner = Tuner(TunerConfig(), seed=seed, reference_n=0.3,
+                      prior=[PriorTrial(tried, 0.2, 0.15)])
+        first = SPACE.to_unit(tuner.ask())
+        assert np.max(np.abs(first - SPACE.to_unit(tried))) <= 0.15 + 1e-9

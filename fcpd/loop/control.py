@@ -53,7 +53,8 @@ class LoopStats:
 class ControlLoop:
     """Runs the PID on every force sample and emits a :class:`WindowRecord` per window.
 
-    ``wait_for_gains`` makes the loop wait, at each window end, until the tuner has
+    ``warmup_gains`` (default: ``initial_gains``) control the print before the first
+    window opens. ``wait_for_gains`` makes the loop wait, at each window end, until the tuner has
     proposed the next gains. Simulation on virtual time sets it, so the tuner's answer
     lands on the same tick whatever the machine's speed (determinism); on real time it is
     off and the previous controller keeps running while the tuner computes.
@@ -71,6 +72,7 @@ class ControlLoop:
         *,
         wait_for_gains: bool,
         max_windows: int | None = None,
+        warmup_gains: Gains | None = None,
     ) -> None:
         self.control = control
         self.window = window
@@ -79,7 +81,9 @@ class ControlLoop:
         self.motion = motion
         self.clock = clock
         self.reference_n = control.reference_n
-        self.pid = DualDerivativePid(control, initial_gains, sensor.period_s)
+        # The warm-up (before the first window) may run its own controller; the first
+        # window then takes over bumplessly, inheriting the integral the warm-up built.
+        self.pid = DualDerivativePid(control, warmup_gains or initial_gains, sensor.period_s)
         self.wait_for_gains = wait_for_gains
         self.max_windows = max_windows
         # None marks the end of the stream (put by the daemon once the loop has stopped).
@@ -95,6 +99,7 @@ class ControlLoop:
         self._push_lock = threading.Lock()
         self._push_loop: asyncio.AbstractEventLoop | None = None
         self._halted = False
+        self._push_error: BaseException | None = None
         self._motion: MotionState | None = None
         self._last_seq: int | None = None
         self._t_first_window_s = 0.0
@@ -106,7 +111,8 @@ class ControlLoop:
 
     def propose(self, gains: Gains) -> None:
         """Deploy ``gains`` from the next tick on; that tick opens a new window."""
-        self._pending = gains
+        with self._push_lock:  # a tick in the sensor's thread reads and clears it
+            self._pending = gains
         self._gains_ready.set()
 
     def request_stop(self) -> None:
@@ -210,13 +216,25 @@ class ControlLoop:
         with self._push_lock:
             if self._halted:
                 return
-            closed = self.on_sample(sample)
+            try:
+                closed = self.on_sample(sample)
+            except BaseException as exc:
+                # A tick that fails must not leave the last command in force: stop the
+                # feed here, in this thread, and hand the error to the event loop.
+                self._halt_in_thread(exc)
+                return
             if closed and self.max_windows is not None and (
                 self.stats.windows_n >= self.max_windows
             ):
-                self._halted = True
-                assert self._push_loop is not None
-                self._push_loop.call_soon_threadsafe(self._stop.set)
+                self._halt_in_thread(None)
+
+    def _halt_in_thread(self, error: BaseException | None) -> None:
+        """Under the push lock: no more ticks, zero feed now, wake the event loop."""
+        self._halted = True
+        self._push_error = error
+        self.feed.stop()
+        assert self._push_loop is not None
+        self._push_loop.call_soon_threadsafe(self._stop.set)
 
     async def _run_pushed(self) -> None:
         """Wait while the sensor's thread runs the ticks, until stopped."""
@@ -227,6 +245,8 @@ class ControlLoop:
                 self._halted = True
             self.sensor.push(None)
             self._push_loop = None
+        if self._push_error is not None:
+            raise RuntimeError("control tick failed in the sensor thread") from self._push_error
 
     async def _run(self) -> None:
         read = self.sensor.read

@@ -68,21 +68,3 @@ def maximise_ei(
             best_x, best_ei = np.clip(res.x, 0.0, 1.0), float(-res.fun)
     return best_x, best_ei
 
-
-def minimise_mean(
-    model: FittedGp, rng: np.random.Generator, n_candidates: int, dim: int,
-    context: np.ndarray | None = None,
-) -> tuple[np.ndarray, float]:
-    """The point of [0, 1]^dim with the lowest posterior mean (the zero-shot choice)."""
-    cand = rng.random((n_candidates, dim))
-    mean, _ = model.predict(_lift(cand, context))
-    i = int(np.argmin(mean))
-
-    def f(x: np.ndarray) -> float:
-        return float(model.predict(_lift(x.reshape(1, -1), context))[0][0])
-
-    res = minimize(f, cand[i], method="L-BFGS-B", bounds=[(0.0, 1.0)] * dim,
-                   options={"maxiter": 50})
-    if res.fun < mean[i]:
-        return np.clip(res.x, 0.0, 1.0), float(res.fun)
-    return cand[i], float(mean[i])

@@ -29,13 +29,18 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.optimize import minimize
 from scipy.stats import qmc
 
 from fcpd.config import TunerConfig
 from fcpd.loop.gains import Gains
-from fcpd.tuner.acquisition import maximise_ei, minimise_mean
+from fcpd.tuner.acquisition import maximise_ei
 from fcpd.tuner.gp import fit_gp
 from fcpd.tuner.space import SearchSpace
+
+# Zero-shot: how far (in the unit cube) the first controller may move from the best
+# controller an earlier print ran.
+ZERO_SHOT_STEP = 0.15
 
 # A cost of 0 or below cannot be logged; no real RMSE is that small.
 _MIN_COST = 1e-9
@@ -86,9 +91,26 @@ def suggest(
     n_ctx = 0 if context is None else len(context)
     own = slice(len(X) - (len(X) if n_own is None else n_own), len(X))
     if own.start == own.stop:
-        x, mean = minimise_mean(model, rng, n_candidates, X.shape[1] - n_ctx, context)
+        # Zero-shot: among controllers some earlier print actually ran, the one the model
+        # expects to be best at this reference. Restricting to tried gains keeps a thin or
+        # flat prior from sending the first window to an arbitrary corner of the box.
+        assert context is not None
+        tried = np.unique(X[:, : X.shape[1] - n_ctx], axis=0)
+        mean, _ = model.predict(np.hstack([tried, np.broadcast_to(context,
+                                                                   (len(tried), n_ctx))]))
+        i = int(np.argmin(mean))
+        # Then let the model interpolate, but only within a short step of that controller.
+        x, best_mean = tried[i], float(mean[i])
+        step = ZERO_SHOT_STEP
+        res = minimize(
+            lambda z: float(model.predict(np.append(z, context).reshape(1, -1))[0][0]),
+            x, method="L-BFGS-B", options={"maxiter": 50},
+            bounds=[(max(0.0, v - step), min(1.0, v + step)) for v in x],
+        )
+        if res.fun < best_mean:
+            x, best_mean = np.asarray(res.x), float(res.fun)
         return Suggestion(x=x, expected_improvement=0.0, incumbent_index=-1,
-                          incumbent_mean=mean, theta=model.theta, pid=os.getpid())
+                          incumbent_mean=best_mean, theta=model.theta, pid=os.getpid())
     mean_obs, _ = model.predict(X[own])
     inc = int(np.argmin(mean_obs))
     best = float(mean_obs[inc])
@@ -99,8 +121,9 @@ def suggest(
                       incumbent_mean=best, theta=model.theta, pid=os.getpid())
 
 
-# The reference force enters the GP scaled by this, so 0-1 N spans the unit interval.
-REFERENCE_SCALE_N = 1.0
+# The reference force enters the GP scaled by the largest reference the config allows
+# (control.reference_n <= 5 N), so every allowed F_r keeps its own place on [0, 1].
+REFERENCE_SCALE_N = 5.0
 
 
 @dataclass(frozen=True)
@@ -145,8 +168,10 @@ class Tuner:
         self.reference_n = reference_n
         self._context = (np.array([min(reference_n / REFERENCE_SCALE_N, 1.0)])
                          if self.transfer and reference_n is not None else None)
-        chosen = sorted(prior, key=lambda p: abs(p.reference_n - (reference_n or 0.0)))
-        chosen = chosen[: cfg.transfer_max_prior]
+        # Nearest in F_r first; among equals, the newest (prior is oldest first).
+        order = sorted(range(len(prior)),
+                       key=lambda i: (abs(prior[i].reference_n - (reference_n or 0.0)), -i))
+        chosen = [prior[i] for i in order[: cfg.transfer_max_prior]]
         self.prior_used = len(chosen)
         self._prior_X = [np.append(self.space.to_unit(p.gains),
                                    min(p.reference_n / REFERENCE_SCALE_N, 1.0))

@@ -130,21 +130,24 @@ class SqliteTrialStore:
             raise StoreError(f"{self.path}: cannot open the trial store: {exc}") from exc
 
     def _migrate(self) -> None:
-        version = int(self._db.execute("PRAGMA user_version").fetchone()[0])
-        if version > SCHEMA_VERSION:
-            raise StoreError(f"{self.path}: schema version {version} is newer than this"
-                             f" fcpd understands ({SCHEMA_VERSION}); upgrade fcpd")
-        for v in range(version + 1, SCHEMA_VERSION + 1):
-            self._db.execute("BEGIN IMMEDIATE")
-            try:
+        # Under the write lock, and reading the version only once holding it, so several
+        # daemons opening a new store at once migrate it exactly once.
+        self._db.execute("BEGIN IMMEDIATE")
+        try:
+            version = int(self._db.execute("PRAGMA user_version").fetchone()[0])
+            if version > SCHEMA_VERSION:
+                raise StoreError(f"{self.path}: schema version {version} is newer than this"
+                                 f" fcpd understands ({SCHEMA_VERSION}); upgrade fcpd")
+            for v in range(version + 1, SCHEMA_VERSION + 1):
                 for statement in MIGRATIONS[v].split(";"):
                     if statement.strip():
                         self._db.execute(statement)
                 self._db.execute(f"PRAGMA user_version = {v}")
-                self._db.execute("COMMIT")
-            except Exception:
+            self._db.execute("COMMIT")
+        except BaseException:
+            if self._db.in_transaction:
                 self._db.execute("ROLLBACK")
-                raise
+            raise
 
     @property
     def schema_version(self) -> int:
@@ -155,26 +158,41 @@ class SqliteTrialStore:
         return self.add_many([trial])[0]
 
     def add_many(self, trials: Sequence[Trial]) -> list[int]:
-        """Store trials all-or-nothing: on any error nothing of them is kept."""
-        rows = [self._row(t) for t in trials]
+        """Store trials all-or-nothing: on any error nothing of them is kept, and the error
+        is a :class:`StoreError` naming the store and the record (1-based)."""
+        rows = []
+        for n, t in enumerate(trials, start=1):
+            try:
+                rows.append(self._row(t))
+            except ValueError as exc:
+                raise StoreError(f"{self.path}: record {n} ({t.print_id} window"
+                                 f" {t.window_index}): {exc}") from exc
         cols = [*_COLUMNS, "cost_norm", "stats_json"]
         sql = (f"INSERT INTO trials ({', '.join(cols)}) "
                f"VALUES ({', '.join('?' for _ in cols)})")
         ids: list[int] = []
         with self._lock:
+            n = 0
             try:
                 self._db.execute("BEGIN IMMEDIATE")
-                for row in rows:
+                for n, row in enumerate(rows, start=1):  # noqa: B007 - n names the failure
                     cur = self._db.execute(sql, [row[c] for c in cols])
                     ids.append(int(cur.lastrowid or 0))
                 self._db.execute("COMMIT")
             except sqlite3.Error as exc:
-                self._db.execute("ROLLBACK")
-                raise StoreError(f"{self.path}: trial not stored: {exc}") from exc
+                if self._db.in_transaction:
+                    self._db.execute("ROLLBACK")
+                where = (f"record {n} ({rows[n - 1]['print_id']} window"
+                         f" {rows[n - 1]['window_index']})" if n else "store busy or unwritable")
+                raise StoreError(f"{self.path}: nothing stored: {where}: {exc}") from exc
         return ids
 
     @staticmethod
     def _row(t: Trial) -> dict[str, Any]:
+        if t.rmse_n is not None and not (math.isfinite(t.rmse_n) and t.rmse_n >= 0):
+            raise ValueError(f"rmse_n must be a finite number >= 0 or None (got {t.rmse_n})")
+        if t.status == "ok" and t.rmse_n is None:
+            raise ValueError("an ok trial needs its rmse_n")
         row = {c: getattr(t, c) for c in _COLUMNS}
         row["recorded_at"] = t.recorded_at or _now()
         row["cost_norm"] = t.cost_norm
@@ -250,6 +268,7 @@ _STRINGS = ("print_id", "printer_id", "material", "geometry", "fcpd_version", "s
 def parse_trials(text: str, source: str) -> list[Trial]:
     """Parse an export (CSV or JSON, told apart by the first character). Every problem is
     reported as ``source: record N: field: what is wrong``; nothing is returned on error."""
+    text = text.removeprefix("\ufeff")  # a byte-order mark from a spreadsheet export
     stripped = text.lstrip()
     if stripped.startswith("["):
         try:
@@ -258,6 +277,8 @@ def parse_trials(text: str, source: str) -> list[Trial]:
             raise StoreError(f"{source}: not valid JSON: {exc}") from exc
         if not all(isinstance(r, dict) for r in records):
             raise StoreError(f"{source}: expected a JSON list of objects")
+        if not records:
+            raise StoreError(f"{source}: no trials found (an empty list)")
     else:
         records = list(csv.DictReader(io.StringIO(text)))
         if not records:
@@ -274,48 +295,63 @@ def parse_trials(text: str, source: str) -> list[Trial]:
     return out
 
 
+def _number(f: str, v: Any) -> float:
+    # JSON true/false and null are not numbers, even though Python would coerce them.
+    if isinstance(v, bool) or v is None or isinstance(v, list | dict):
+        raise ValueError(f"{f}: not a number ({v!r})")
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"{f}: not a number ({v!r})") from None
+    if not math.isfinite(x):
+        raise ValueError(f"{f}: not finite ({v!r})")
+    return x
+
+
 def _trial_from_record(rec: dict[str, Any]) -> Trial:
-    missing = [f for f in (*_FLOATS, *_STRINGS, "window_index", "status") if f not in rec]
+    required = (*_FLOATS, *_STRINGS, "window_index", "status", "rmse_n")
+    missing = [f for f in required if f not in rec]
     if missing:
         raise ValueError(f"missing field(s): {', '.join(missing)}")
     values: dict[str, Any] = {}
     for f in _FLOATS:
-        try:
-            values[f] = float(rec[f])
-        except (TypeError, ValueError):
-            raise ValueError(f"{f}: not a number ({rec[f]!r})") from None
-        if not math.isfinite(values[f]):
-            raise ValueError(f"{f}: not finite ({rec[f]!r})")
+        values[f] = _number(f, rec[f])
     for f in ("kp", "ki", "kd", "kdd", "nozzle_mm"):
         if values[f] < 0:
             raise ValueError(f"{f}: must be >= 0 (got {values[f]})")
     if values["reference_n"] <= 0:
         raise ValueError(f"reference_n: must be > 0 (got {values['reference_n']})")
     for f in _STRINGS:
-        values[f] = str(rec[f])
+        if not isinstance(rec[f], str) or not rec[f].strip():
+            raise ValueError(f"{f}: must be a non-empty string (got {rec[f]!r})")
+        values[f] = rec[f]
+    index = rec["window_index"]
     try:
-        values["window_index"] = int(rec["window_index"])
+        if isinstance(index, bool) or (isinstance(index, float) and not index.is_integer()):
+            raise ValueError
+        values["window_index"] = int(index)
     except (TypeError, ValueError):
-        raise ValueError(f"window_index: not an integer ({rec['window_index']!r})") from None
+        raise ValueError(f"window_index: not an integer ({index!r})") from None
     if rec["status"] not in STATUSES:
         raise ValueError(f"status: must be one of {', '.join(STATUSES)} (got {rec['status']!r})")
     values["status"] = rec["status"]
-    rmse = rec.get("rmse_n")
+    rmse = rec["rmse_n"]
     if rmse in (None, ""):
+        if values["status"] == "ok":
+            raise ValueError("rmse_n: an ok trial needs its RMSE")
         values["rmse_n"] = None
     else:
-        try:
-            values["rmse_n"] = float(rmse)
-        except (TypeError, ValueError):
-            raise ValueError(f"rmse_n: not a number ({rmse!r})") from None
-        if not math.isfinite(values["rmse_n"]) or values["rmse_n"] < 0:
-            raise ValueError(f"rmse_n: must be a finite number >= 0 (got {rmse!r})")
+        values["rmse_n"] = _number("rmse_n", rmse)
+        if values["rmse_n"] < 0:
+            raise ValueError(f"rmse_n: must be >= 0 (got {rmse!r})")
     stats = rec.get("stats") or {}
     if isinstance(stats, str):
         try:
             stats = json.loads(stats)
         except json.JSONDecodeError:
             raise ValueError("stats: not valid JSON") from None
+    if not isinstance(stats, dict):
+        raise ValueError(f"stats: must be an object (got {type(stats).__name__})")
     values["stats"] = stats
     values["abort_reason"] = str(rec.get("abort_reason") or "")
     values["recorded_at"] = str(rec.get("recorded_at") or "")
