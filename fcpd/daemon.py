@@ -147,7 +147,7 @@ class Daemon:
             return self.tuner.best(refit=refit)
         # Not tuning: the best is simply the window with the lowest RMSE (its index counts
         # the same windows as a tuner's would).
-        told = [r for r in self.result.records if r.scored or r.status == "aborted"]
+        told = [r for r in self.result.records if r.told_to_tuner]
         if not any(r.scored for r in told):
             return None
         i, rec = min(((i, r) for i, r in enumerate(told) if r.scored),
@@ -185,7 +185,7 @@ class Daemon:
         while (rec := await self.loop.windows.get()) is not None:
             self.result.records.append(rec)
             next_gains: Gains | None = None
-            finished = rec.scored or rec.status == "aborted"
+            finished = rec.told_to_tuner
             if self.tuner is not None and rec.scored:
                 self.tuner.tell(rec.gains, rec.cost)
             elif self.tuner is not None and rec.status == "aborted":
@@ -197,7 +197,7 @@ class Daemon:
             best = self._best(refit=False)
             self.result.best = best
             if self._on_window is not None:
-                told = [r for r in self.result.records if r.scored or r.status == "aborted"]
+                told = [r for r in self.result.records if r.told_to_tuner]
                 best_window = told[best.index].index if best is not None else None
                 await self._on_window(WindowEvent(rec, best, next_gains, best_window))
 

@@ -77,7 +77,7 @@ def prior_trials(store: SqliteTrialStore, cfg: FcpdConfig) -> list[PriorTrial]:
 def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float) -> dict[str, Any]:
     """The run's summary as plain data (what ``--json`` prints and summary.json holds)."""
     ok = [r for r in result.records if r.scored]
-    told = [r for r in result.records if r.scored or r.status == "aborted"]
+    told = [r for r in result.records if r.told_to_tuner]
     first = ok[0] if ok else None
     best = result.best
     # The incumbent's index counts the windows told to the tuner, aborted ones included.

@@ -64,15 +64,21 @@ def test_realtime_mode_tunes_with_the_numerics_in_a_worker_process() -> None:
     asyncio.run(main())
 
 
+SHORT_WINDOWS = {"window": {"duration_s": 1.0, "settle_s": 0.2, "warmup_s": 0.1}}
+
+
+def virtual_daemon(cfg: FcpdConfig, max_windows: int) -> Daemon:
+    """A daemon on the simulated printer, on virtual time."""
+    printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+    hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
+    return Daemon(cfg, hal, virtual_time=True, max_windows=max_windows, seed=1)
+
+
 def test_a_failing_tuner_never_leaves_the_loop_without_a_controller() -> None:
-    cfg = FcpdConfig().with_overrides(
-        {"window": {"duration_s": 1.0, "settle_s": 0.2, "warmup_s": 0.1}}
-    )
+    cfg = FcpdConfig().with_overrides(SHORT_WINDOWS)
 
     async def main() -> None:
-        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
-        hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
-        daemon = Daemon(cfg, hal, virtual_time=True, max_windows=9, seed=1)
+        daemon = virtual_daemon(cfg, max_windows=9)
         tuner = daemon.tuner
         assert tuner is not None
         calls = {"n": 0}
@@ -183,14 +189,10 @@ def test_an_aborted_window_is_told_to_the_tuner_with_the_capped_cost(
         return replace(rec, status="aborted") if rec.index == 3 else rec
 
     monkeypatch.setattr(WindowAccumulator, "finish", finish)
-    cfg = FcpdConfig().with_overrides(
-        {"window": {"duration_s": 1.0, "settle_s": 0.2, "warmup_s": 0.1}}
-    )
+    cfg = FcpdConfig().with_overrides(SHORT_WINDOWS)
 
     async def main() -> None:
-        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
-        hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
-        daemon = Daemon(cfg, hal, virtual_time=True, max_windows=5, seed=1)
+        daemon = virtual_daemon(cfg, max_windows=5)
         result = await daemon.run()
         tuner = daemon.tuner
         assert tuner is not None

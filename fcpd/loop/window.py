@@ -50,6 +50,12 @@ class WindowRecord:
         return self.status == "ok" and self.samples_n > 0
 
     @property
+    def told_to_tuner(self) -> bool:
+        """Scored, or aborted by the guard (told with a capped cost): the windows the
+        tuner's observation indices count."""
+        return self.scored or self.status == "aborted"
+
+    @property
     def cost(self) -> float:
         """The tuner's cost for this window: the force RMSE in N."""
         return self.rmse_n
