@@ -156,3 +156,19 @@ def test_aborted_windows_get_a_capped_cost_and_steer_the_search_away() -> None:
         assert tuner.tell_aborted(g_bad, rmse_so_far_n=measured) == pytest.approx(0.12)
     best = tuner.best()
     assert best is not None and best.gains == Gains(20, 30, 10, 0)
+
+
+def test_large_fits_take_hyperparameters_from_a_subsample_but_condition_on_all_points() -> None:
+    from fcpd.tuner import gp as gp_module
+
+    rng = np.random.default_rng(7)
+    X = rng.random((300, 5))
+    truth = np.sin(3 * X[:, 0]) + X[:, 1] ** 2 - X[:, 4]
+    y = truth + rng.normal(0, 0.05, 300)
+    fast = fit_gp(X, y, seed=0, n_restarts=1, warm_theta=None)
+    assert len(fast.gp.X_train_) == 300  # the posterior sees every point
+    assert gp_module.FIT_SUBSAMPLE_N < 300
+    test = rng.random((200, 5))
+    truth_test = np.sin(3 * test[:, 0]) + test[:, 1] ** 2 - test[:, 4]
+    mean, _ = fast.predict(test)
+    assert np.sqrt(np.mean((mean - truth_test) ** 2)) < 0.05

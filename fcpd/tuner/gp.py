@@ -55,12 +55,20 @@ class FittedGp:
         return mean * self.y_std + self.y_mean, std * self.y_std
 
 
+# Hyperparameters are fitted on at most this many points (a seeded subsample); the
+# posterior then conditions on all of them. Likelihood optimisation costs O(n³) per step
+# and dominates `suggest` beyond ~100 points, while the length scales it finds barely
+# change with more data.
+FIT_SUBSAMPLE_N = 80
+
+
 def fit_gp(
     X: np.ndarray, y: np.ndarray, seed: int, n_restarts: int, warm_theta: np.ndarray | None
 ) -> FittedGp:
     """Fit the GP to ``X`` (rows in the unit cube) and ``y`` by maximum marginal likelihood."""
     y_mean = float(np.mean(y))
     y_std = float(np.std(y)) or 1.0
+    y_n = (y - y_mean) / y_std
     kernel = make_kernel(X.shape[1])
     if warm_theta is not None and warm_theta.shape == kernel.theta.shape:
         kernel = kernel.clone_with_theta(warm_theta)
@@ -74,5 +82,17 @@ def fit_gp(
     with warnings.catch_warnings():
         # A hyperparameter at its bound is expected with few points; the fit is still usable.
         warnings.simplefilter("ignore", ConvergenceWarning)
-        gp.fit(X, (y - y_mean) / y_std)
+        if len(X) <= FIT_SUBSAMPLE_N:
+            gp.fit(X, y_n)
+        else:
+            # The newest points always take part (they are this print's); the rest of the
+            # subsample is drawn at random from the older ones.
+            rng = np.random.default_rng(seed)
+            newest = np.arange(len(X) - FIT_SUBSAMPLE_N // 2, len(X))
+            older = rng.choice(len(X) - len(newest), FIT_SUBSAMPLE_N - len(newest),
+                               replace=False)
+            sub = np.concatenate([older, newest])
+            gp.fit(X[sub], y_n[sub])
+            gp = GaussianProcessRegressor(kernel=gp.kernel_, normalize_y=False,
+                                          optimizer=None, alpha=1e-10).fit(X, y_n)
     return FittedGp(gp=gp, y_mean=y_mean, y_std=y_std)
