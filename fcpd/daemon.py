@@ -194,7 +194,9 @@ class Daemon:
             if finished and more and not self.result.interrupted:
                 next_gains = await self._next_gains()
                 self.loop.propose(next_gains)
-            best = self._best(refit=False)
+            # After the last window the loop has stopped, so a refit on the event loop costs
+            # control nothing, and the last line agrees with the summary.
+            best = self._best(refit=not more)
             self.result.best = best
             if self._on_window is not None:
                 told = [r for r in self.result.records if r.told_to_tuner]
