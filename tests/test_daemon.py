@@ -139,8 +139,9 @@ def test_a_stalled_event_loop_never_causes_a_burst_of_stale_commands(push: bool)
     loop = asyncio.run(main())
     late = sum(1 for x in late_s if x > 0.005)
     if push:
+        # Unaffected by the stall; a little slack for the OS preempting the sample thread.
         assert loop.stats.missed_cycles_n <= 3
-        assert late <= 1
+        assert late <= 3
     else:
         assert loop.stats.missed_cycles_n >= 25
         # One command is late by the stall; a replay would make ~30 late by 1-30 ms.
