@@ -41,6 +41,9 @@ from fcpd.tuner.space import SearchSpace
 # Zero-shot: how far (in the unit cube) the first controller may move from the best
 # controller an earlier print ran.
 ZERO_SHOT_STEP = 0.15
+# ...and it keeps at least this much integral action (a fraction of the Ki range).
+ZERO_SHOT_MIN_KI = 0.1
+KI_COLUMN = 1  # (kp, ki, kd, kdd)
 
 # A cost of 0 or below cannot be logged; no real RMSE is that small.
 _MIN_COST = 1e-9
@@ -96,6 +99,12 @@ def suggest(
         # flat prior from sending the first window to an arbitrary corner of the box.
         assert context is not None
         tried = np.unique(X[:, : X.shape[1] - n_ctx], axis=0)
+        # The first controller must find the feed level on its own: one with Ki ≈ 0 scored
+        # well in earlier prints only on the integral its predecessors built (measured:
+        # 0.08 N zero-shot with Ki = 1.1 against 0.03 N for its neighbours with Ki = 50).
+        with_integral = tried[tried[:, KI_COLUMN] >= ZERO_SHOT_MIN_KI]
+        if len(with_integral):
+            tried = with_integral
         mean, _ = model.predict(np.hstack([tried, np.broadcast_to(context,
                                                                    (len(tried), n_ctx))]))
         i = int(np.argmin(mean))
@@ -105,7 +114,8 @@ def suggest(
         res = minimize(
             lambda z: float(model.predict(np.append(z, context).reshape(1, -1))[0][0]),
             x, method="L-BFGS-B", options={"maxiter": 50},
-            bounds=[(max(0.0, v - step), min(1.0, v + step)) for v in x],
+            bounds=[(max(ZERO_SHOT_MIN_KI if k == KI_COLUMN else 0.0, v - step),
+                     min(1.0, v + step)) for k, v in enumerate(x)],
         )
         if res.fun < best_mean:
             x, best_mean = np.asarray(res.x), float(res.fun)
