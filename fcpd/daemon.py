@@ -30,6 +30,7 @@ from fcpd.loop.control import ControlLoop, LoopStats
 from fcpd.loop.gains import Gains
 from fcpd.loop.window import WindowRecord
 from fcpd.rt import tune_for_realtime
+from fcpd.sdnotify import Notifier
 from fcpd.tuner.bo import Incumbent, PriorTrial, Tuner
 
 log = structlog.get_logger("fcpd.daemon")
@@ -134,6 +135,7 @@ class Daemon:
         )
         self._on_window = on_window
         self._executor: Executor | None = None
+        self.notifier = Notifier()
         self.tuner_failures = 0
         self.result = DaemonResult(stats=self.loop.stats)
 
@@ -198,6 +200,9 @@ class Daemon:
             # control nothing, and the last line agrees with the summary.
             best = self._best(refit=not more)
             self.result.best = best
+            if best is not None:
+                self.notifier.status(f"window {rec.index} RMSE {rec.rmse_n:.4f} N,"
+                                     f" best {best.observed_cost:.4f} N")
             if self._on_window is not None:
                 told = [r for r in self.result.records if r.told_to_tuner]
                 best_window = told[best.index].index if best is not None else None
@@ -214,6 +219,21 @@ class Daemon:
                 return await self._run()
         return await self._run()
 
+    async def _supervise_notify(self) -> None:
+        """Tell systemd we are ready once the loop ticks, and ping its watchdog only while
+        the loop keeps ticking: a stalled loop stops the pings and systemd steps in."""
+        stats = self.loop.stats
+        while stats.ticks_n == 0:  # noqa: ASYNC110 - the counter is the sensor thread's
+            await asyncio.sleep(0.01)
+        self.notifier.ready("controlling, window 1")
+        interval_s = (self.notifier.watchdog_s or 2.0) / 2
+        seen = stats.ticks_n
+        while True:
+            await asyncio.sleep(interval_s)
+            if stats.ticks_n > seen:
+                self.notifier.watchdog()
+            seen = stats.ticks_n
+
     async def _run(self) -> DaemonResult:
         if not self.virtual_time:
             tune_for_realtime()
@@ -221,6 +241,8 @@ class Daemon:
                 self._executor = worker_pool()
         control = asyncio.create_task(self.loop.run(), name="fcpd-control")
         tuner = asyncio.create_task(self._tune(), name="fcpd-tuner")
+        watchdog = (asyncio.create_task(self._supervise_notify(), name="fcpd-notify")
+                    if not self.virtual_time and self.notifier.enabled else None)
         try:
             done, _ = await asyncio.wait({control, tuner}, return_when=asyncio.FIRST_COMPLETED)
             if tuner in done:
@@ -233,7 +255,11 @@ class Daemon:
             self.loop.windows.put_nowait(None)
             await tuner
         finally:
-            for task in (control, tuner):
+            if watchdog is not None:
+                self.notifier.stopping()
+            for task in (control, tuner, watchdog):
+                if task is None:
+                    continue
                 task.cancel()
                 with contextlib.suppress(asyncio.CancelledError):
                     await task
