@@ -136,6 +136,11 @@ def suggest(
 REFERENCE_SCALE_N = 5.0
 
 
+def _reference_unit(reference_n: float) -> float:
+    """F_r as the GP's fifth input."""
+    return min(reference_n / REFERENCE_SCALE_N, 1.0)
+
+
 @dataclass(frozen=True)
 class PriorTrial:
     """A trial from an earlier print, for transfer learning."""
@@ -176,7 +181,7 @@ class Tuner:
         if self.transfer and reference_n is None:
             raise ValueError("transfer learning needs the current reference_n")
         self.reference_n = reference_n
-        self._context = (np.array([min(reference_n / REFERENCE_SCALE_N, 1.0)])
+        self._context = (np.array([_reference_unit(reference_n)])
                          if self.transfer and reference_n is not None else None)
         # Nearest in F_r first; among equals, the newest (prior is oldest first).
         order = sorted(range(len(prior)),
@@ -184,7 +189,7 @@ class Tuner:
         chosen = [prior[i] for i in order[: cfg.transfer_max_prior]]
         self.prior_used = len(chosen)
         self._prior_X = [np.append(self.space.to_unit(p.gains),
-                                   min(p.reference_n / REFERENCE_SCALE_N, 1.0))
+                                   _reference_unit(p.reference_n))
                          for p in chosen]
         self._prior_y = [self._model_cost(p.cost_norm) for p in chosen]
         self._design: list[np.ndarray] = []

@@ -27,15 +27,23 @@ class _Segment:
     dy: float
 
 
-def side_duration_s(length_mm: float, v_in: float, v_max: float, v_out: float, a: float) -> float:
-    """Time to cover ``length_mm`` from ``v_in`` to ``v_out`` with cruise cap ``v_max``."""
-    # Peak speed reachable if the whole side were accelerate-then-decelerate.
+def _trapezoid(
+    length_mm: float, v_in: float, v_max: float, v_out: float, a: float
+) -> tuple[float, float, float, float]:
+    """(top speed, acceleration time, deceleration time, total time) of one move."""
+    # Peak speed reachable if the whole move were accelerate-then-decelerate.
     v_peak = math.sqrt((2 * a * length_mm + v_in**2 + v_out**2) / 2)
     v_top = min(v_max, v_peak)
     d_acc = (v_top**2 - v_in**2) / (2 * a)
     d_dec = (v_top**2 - v_out**2) / (2 * a)
     d_cruise = max(0.0, length_mm - d_acc - d_dec)
-    return (v_top - v_in) / a + d_cruise / v_top + (v_top - v_out) / a
+    t_acc, t_dec = (v_top - v_in) / a, (v_top - v_out) / a
+    return v_top, t_acc, t_dec, t_acc + d_cruise / v_top + t_dec
+
+
+def side_duration_s(length_mm: float, v_in: float, v_max: float, v_out: float, a: float) -> float:
+    """Time to cover ``length_mm`` from ``v_in`` to ``v_out`` with cruise cap ``v_max``."""
+    return _trapezoid(length_mm, v_in, v_max, v_out, a)[3]
 
 
 class TowerMotion:
@@ -56,12 +64,9 @@ class TowerMotion:
         x = y = 0.0
         a, vmax = cfg.accel_mm_s2, cfg.speed_mm_s
         for seg in segs:
-            t_total = side_duration_s(seg.length_mm, seg.v_in_mm_s, vmax, seg.v_out_mm_s, a)
+            v_top, t_acc, t_dec, t_total = _trapezoid(
+                seg.length_mm, seg.v_in_mm_s, vmax, seg.v_out_mm_s, a)
             n = max(1, round(t_total / _TABLE_RES_S))
-            v_peak = math.sqrt((2 * a * seg.length_mm + seg.v_in_mm_s**2 + seg.v_out_mm_s**2) / 2)
-            v_top = min(vmax, v_peak)
-            t_acc = (v_top - seg.v_in_mm_s) / a
-            t_dec = (v_top - seg.v_out_mm_s) / a
             for i in range(n):
                 t = (i + 0.5) * _TABLE_RES_S
                 if t < t_acc:
