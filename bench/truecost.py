@@ -10,6 +10,15 @@ which is a random walk and so moves the true force under a measured F_r as the p
 on. Every gain set sees the same M contexts (common random numbers), which
 makes the estimate a deterministic, fairly smooth function of the gains; it is cached.
 
+*Deployed* cost (the default, ``settle_windows = 1``): at each context the controller takes
+over from the manual one, runs one unscored window of its own, and the next window is
+scored. That is the RMSE a user gets once the incumbent runs the print, and it still fails
+a controller that cannot find the feed level by itself (Ki = 0 keeps the manual
+controller's integral, which was mid-swing: 5.3 × f*). With ``settle_windows = 0`` the
+scored window is the one right after the switch, so the score is dominated by how fast the
+controller recovers from the manual controller's oscillation (measured at 0.3 N, Kp 22.9,
+Kd 32.6: Ki = 10 scores 1.86 × f* that way and 0.97 × once settled; docs/benchmarks.md).
+
 f* per plant and reference: the best true cost among all incumbents of all methods, then a
 bounded Nelder–Mead refinement of the true cost from the three best distinct ones.
 """
@@ -39,10 +48,11 @@ class TrueCost:
     """Noise-averaged window RMSE on one plant at one reference (cached by gains)."""
 
     def __init__(self, cfg: FcpdConfig, reference_n: float, n_contexts: int = N_CONTEXTS,
-                 print_windows: int = 60) -> None:
+                 print_windows: int = 60, settle_windows: int = 1) -> None:
         self.cfg = cfg.with_overrides({"control": {"reference_n": reference_n}})
         self.reference_n = reference_n
         self.space = SearchSpace(cfg.tuner.bounds)
+        self.settle_windows = settle_windows
         self._bases: list[Lane] = []
         for c in range(n_contexts):
             lane = Lane(self.cfg, CONTEXT_SEED0 + c)
@@ -56,10 +66,16 @@ class TrueCost:
         k = _key(gains)
         v = self.cache.get(k)
         if v is None:
-            v = float(np.mean([b.copy().window(gains).rmse_n for b in self._bases]))
+            v = float(np.mean([self._scored(b, gains) for b in self._bases]))
             self.cache[k] = v
             self.evaluations += 1
         return v
+
+    def _scored(self, base: Lane, gains: Gains) -> float:
+        lane = base.copy()
+        if self.settle_windows:
+            lane.hold(self.settle_windows * lane.duration_s, gains)
+        return lane.window(gains).rmse_n
 
     def refine(self, starts: Iterable[Gains], max_evals: int = 150) -> tuple[Gains, float]:
         """Nelder–Mead on the true cost (unit cube, clipped) from each start; the best."""

@@ -128,6 +128,16 @@ class TunerConfig(_Section):
     # A window the safety guard aborts is scored as this many times the worst complete
     # window so far: clearly bad to the GP, but not so large that it flattens the model.
     abort_cost_factor: float = Field(default=1.5, ge=1.0, le=100.0)
+    # Proposals, the incumbent and the zero-shot controller keep enough integral action
+    # for a window to judge them: Ki >= max(min_ki_fraction x range, Kp / integral_time_
+    # max_s). Within a print a weak-integral controller scores on the integral its
+    # predecessors built, not on its own (docs/tuner.md). 0 and none search the whole box.
+    min_ki_fraction: float = Field(default=0.1, ge=0.0, lt=1.0)
+    integral_time_max_s: float | None = Field(default=2.0, gt=0.0, le=3600.0)
+    # Model a slow change shared by every controller (the sensor's zero drifting under a
+    # fixed reference) as a separate function of time in the print, so it is not read as
+    # a difference between controllers (docs/tuner.md). Cold start only.
+    model_drift: bool = True
     bounds: BoundsConfig = BoundsConfig()
 
     @model_validator(mode="after")

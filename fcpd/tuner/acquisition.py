@@ -7,6 +7,7 @@ from scipy.optimize import minimize
 from scipy.special import ndtr
 
 from fcpd.tuner.gp import FittedGp
+from fcpd.tuner.integral import NO_RULE, IntegralRule
 
 _INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
 
@@ -37,25 +38,28 @@ def maximise_ei(
     anchors: np.ndarray,
     n_polish: int = 5,
     context: np.ndarray | None = None,
+    rule: IntegralRule = NO_RULE,
 ) -> tuple[np.ndarray, float]:
-    """Return the point of [0, 1]^d with the largest EI, and that EI.
+    """Return the point of [0, 1]^d that obeys ``rule`` with the largest EI, and that EI.
 
     Random candidates cover the cube, a Gaussian cloud around ``anchors`` (the best points
     so far) covers the basin EI usually prefers; the best few are polished with L-BFGS-B.
     ``context`` holds input columns that are fixed, not searched (the current reference
-    force); the model sees them appended to every candidate.
+    force); the model sees them appended to every candidate. Every point is lifted onto
+    ``rule`` (Ki raised to its floor) before it is scored, so the search stays where a
+    window can judge the controller (fcpd.tuner.integral).
     """
     dim = anchors.shape[1]
     uniform = rng.random((n_candidates, dim))
     local = anchors[rng.integers(0, len(anchors), n_candidates // 4)]
     local = np.clip(local + rng.normal(0.0, 0.05, local.shape), 0.0, 1.0)
-    cand = np.vstack([uniform, local])
+    cand = rule.lift(np.vstack([uniform, local]))
     mean, std = model.predict(_lift(cand, context))
     ei = expected_improvement(mean, std, best, xi)
     order = np.argsort(-ei)[:n_polish]
 
     def neg_ei(x: np.ndarray) -> float:
-        m, s = model.predict(_lift(x.reshape(1, -1), context))
+        m, s = model.predict(_lift(rule.lift(x.reshape(1, -1)), context))
         return -float(expected_improvement(m, s, best, xi)[0])
 
     best_x, best_ei = cand[order[0]], float(ei[order[0]])
@@ -65,6 +69,6 @@ def maximise_ei(
             options={"maxiter": 50},
         )
         if -res.fun > best_ei:
-            best_x, best_ei = np.clip(res.x, 0.0, 1.0), float(-res.fun)
+            best_x, best_ei = rule.lift(np.clip(res.x, 0.0, 1.0)), float(-res.fun)
     return best_x, best_ei
 

@@ -36,28 +36,25 @@ from fcpd.config import TunerConfig
 from fcpd.loop.gains import Gains
 from fcpd.tuner.acquisition import maximise_ei
 from fcpd.tuner.gp import FittedGp, condition_theta, fit_gp
+from fcpd.tuner.integral import NO_RULE, IntegralRule
 from fcpd.tuner.negtransfer import MIN_WEIGHT, GuardKind, guarded_model
 from fcpd.tuner.space import SearchSpace
 
 # Zero-shot: how far (in the unit cube) the first controller may move from the best
 # controller an earlier print ran.
 ZERO_SHOT_STEP = 0.15
-# ...and it keeps at least this much integral action (a fraction of the Ki range).
-ZERO_SHOT_MIN_KI = 0.1
-KI_COLUMN = 1  # (kp, ki, kd, kdd)
 
 
-
-def deployable_argmin(values: np.ndarray, X_unit: np.ndarray) -> int:
-    """Index of the lowest value among controllers that can run on their own (Ki at least
-    ZERO_SHOT_MIN_KI of its range), or among all when none can.
+def deployable_argmin(values: np.ndarray, X_unit: np.ndarray, rule: IntegralRule) -> int:
+    """Index of the lowest value among controllers that can run on their own (they obey
+    ``rule``, fcpd.tuner.integral), or among all when none can.
 
     In a running print a controller with Ki ≈ 0 inherits the integral term its
     predecessors built and may score well for one window; deployed as *the* controller it
     cannot find the feed level and leaves an offset (docs/controller.md). The incumbent is
     what a user deploys, so it must carry integral action.
     """
-    ok = X_unit[:, KI_COLUMN] >= ZERO_SHOT_MIN_KI
+    ok = rule.ok(X_unit)
     if not ok.any():
         return int(np.argmin(values))
     idx = np.flatnonzero(ok)
@@ -104,6 +101,8 @@ def suggest(
     n_own: int | None = None,
     guard: GuardKind = "rank",
     prior_theta: np.ndarray | None = None,
+    rule: IntegralRule = NO_RULE,
+    time_aware: bool = False,
 ) -> Suggestion:
     """Fit the GP to (X, y) and return the EI-maximising point. Pure and deterministic.
 
@@ -114,9 +113,12 @@ def suggest(
     rows, ``guard`` weighs the earlier prints' rows by how well they explain them
     (fcpd.tuner.negtransfer); the prior-only GP it needs is fitted once (when
     ``prior_theta`` is None) and its hyperparameters are returned for the next calls.
+    Proposals and the incumbent obey ``rule`` (enough integral action for a window to
+    judge them: fcpd.tuner.integral). ``time_aware``: the last column of X is the window's time in
+    the print and the last entry of ``context`` the next window's (fcpd.tuner.gp).
     """
     rng = np.random.default_rng(seed)
-    model = fit_gp(X, y, seed, n_restarts, warm_theta)
+    model = fit_gp(X, y, seed, n_restarts, warm_theta, time_aware)
     theta = model.theta
     weight = 1.0
     if n_own and n_own < len(X) and guard != "none":
@@ -134,7 +136,7 @@ def suggest(
         # The first controller must find the feed level on its own: one with Ki ≈ 0 scored
         # well in earlier prints only on the integral its predecessors built (measured:
         # 0.08 N zero-shot with Ki = 1.1 against 0.03 N for its neighbours with Ki = 50).
-        with_integral = tried[tried[:, KI_COLUMN] >= ZERO_SHOT_MIN_KI]
+        with_integral = tried[rule.ok(tried)]
         if len(with_integral):
             tried = with_integral
         mean, _ = model.predict(np.hstack([tried, np.broadcast_to(context,
@@ -146,22 +148,24 @@ def suggest(
         res = minimize(
             lambda z: float(model.predict(np.append(z, context).reshape(1, -1))[0][0]),
             x, method="L-BFGS-B", options={"maxiter": 50},
-            bounds=[(max(ZERO_SHOT_MIN_KI if k == KI_COLUMN else 0.0, v - step),
-                     min(1.0, v + step)) for k, v in enumerate(x)],
+            bounds=[(max(0.0, v - step), min(1.0, v + step)) for v in x],
         )
-        if res.fun < best_mean:
-            x, best_mean = np.asarray(res.x), float(res.fun)
+        z = rule.lift(np.asarray(res.x))
+        z_mean = float(model.predict(np.append(z, context).reshape(1, -1))[0][0])
+        if z_mean < best_mean:
+            x, best_mean = z, z_mean
         # With no own row the model *is* the prior-only GP: keep its hyperparameters for
         # the guard, so no later call pays for a second fit.
         return Suggestion(x=x, expected_improvement=0.0, incumbent_index=-1,
                           incumbent_mean=best_mean, theta=theta, pid=os.getpid(),
                           prior_theta=theta)
     mean_obs, _ = model.predict(X[own])
-    inc = deployable_argmin(mean_obs, X[own])
+    inc = deployable_argmin(mean_obs, X[own], rule)
     best = float(mean_obs[inc])
     gains_cols = X.shape[1] - n_ctx
     anchors = X[own][np.argsort(mean_obs)[:3], :gains_cols]
-    x, ei = maximise_ei(model, best, xi, rng, n_candidates, anchors, context=context)
+    x, ei = maximise_ei(model, best, xi, rng, n_candidates, anchors, context=context,
+                        rule=rule)
     return Suggestion(x=x, expected_improvement=ei, incumbent_index=inc,
                       incumbent_mean=best, theta=theta, pid=os.getpid(),
                       prior_weight=weight, prior_theta=prior_theta)
@@ -179,6 +183,8 @@ def prior_model(X: np.ndarray, y: np.ndarray, seed: int, n_restarts: int,
 # The reference force enters the GP scaled by the largest reference the config allows
 # (control.reference_n <= 5 N), so every allowed F_r keeps its own place on [0, 1].
 REFERENCE_SCALE_N = 5.0
+# Time enters the GP as the window index over this many windows (a 10-minute print).
+TIME_SCALE_WINDOWS = 60.0
 
 
 def _reference_unit(reference_n: float) -> float:
@@ -228,6 +234,8 @@ class Tuner:
         self.reference_n = reference_n
         self._context = (np.array([_reference_unit(reference_n)])
                          if self.transfer and reference_n is not None else None)
+        # Time as a GP input (cold start only: earlier prints drifted on their own).
+        self.time_aware = cfg.model_drift and not self.transfer
         # Nearest in F_r first; among equals, the newest (prior is oldest first).
         order = sorted(range(len(prior)),
                        key=lambda i: (abs(prior[i].reference_n - (reference_n or 0.0)), -i))
@@ -239,11 +247,15 @@ class Tuner:
         self._prior_y = [self._model_cost(p.cost_norm) for p in chosen]
         # The cold start's design. With a prior it is kept for the case the guard rejects
         # the prior: the print then goes on exactly as a cold start would have begun.
-        design = qmc.LatinHypercube(d=self.space.dim, seed=self._rng).random(cfg.n_initial)
+        b = cfg.bounds
+        self.rule = IntegralRule(b.kp[0], b.kp[1], b.ki[0], b.ki[1], cfg.min_ki_fraction,
+                                 cfg.integral_time_max_s)
+        design = self.rule.lift(
+            qmc.LatinHypercube(d=self.space.dim, seed=self._rng).random(cfg.n_initial))
         first = (
             self.space.to_unit(Gains(**cfg.manual_gains.model_dump()))
             if cfg.initial == "manual"
-            else self._rng.random(self.space.dim)
+            else self.rule.lift(self._rng.random(self.space.dim))
         )
         cold_design = [first, *design]
         self._design: list[np.ndarray] = [] if self.transfer else cold_design
@@ -285,6 +297,8 @@ class Tuner:
             self._y.append(self._model_cost(cost / self.reference_n))
         else:
             self._y.append(self._model_cost(cost))
+        if self.time_aware:
+            x = np.append(x, self._time_unit(self.n_observations))
         self._X.append(x)
         self._costs.append(cost)
         self._gains.append(gains)
@@ -307,6 +321,11 @@ class Tuner:
             cost = 1.0
         self._tell(gains, cost)
         return cost
+
+    @staticmethod
+    def _time_unit(index: int) -> float:
+        """Window ``index`` (0-based) as the time input: a 60-window print spans [0, 1]."""
+        return index / TIME_SCALE_WINDOWS
 
     def _model_cost(self, cost: float) -> float:
         return math.log(max(cost, _MIN_COST)) if self.cfg.cost_model == "log" else cost
@@ -351,11 +370,14 @@ class Tuner:
 
     def _suggest_args(self) -> tuple[Any, ...]:
         X, y = self._data()
+        context = self._context
+        if self.time_aware:
+            context = np.array([self._time_unit(self.n_observations)])
         return (
             X, y, self.cfg.xi, self.cfg.n_candidates, self.cfg.n_restarts,
-            self.seed * 100_003 + self.n_observations, self._theta, self._context,
+            self.seed * 100_003 + self.n_observations, self._theta, context,
             self.n_observations if self.transfer else None, self._guard(),
-            self._prior_theta,
+            self._prior_theta, self.rule, self.time_aware,
         )
 
     def _accept(self, s: Suggestion) -> Gains:
@@ -408,18 +430,18 @@ class Tuner:
         fresh = self._incumbent is not None and self._incumbent >= 0 and (
             self._incumbent_at_n == n)
         if (n < 3 and not self.transfer) or (not refit and not fresh):
-            i = deployable_argmin(np.array(self._y), np.array(self._X))
+            i = deployable_argmin(np.array(self._y), np.array(self._X), self.rule)
             return Incumbent(self._gains[i], i, self._costs[i], self._costs[i])
         if refit:
             X, y = self._data()
-            model: FittedGp = fit_gp(X, y, self.seed, 0, self._theta)
+            model: FittedGp = fit_gp(X, y, self.seed, 0, self._theta, self.time_aware)
             if self.transfer and self._prior_X and self._guard() != "none":
                 prior, self._prior_theta = prior_model(
                     X[: len(self._prior_X)], y[: len(self._prior_X)], self.seed, 0,
                     self._prior_theta)
                 model, _ = guarded_model(model, prior, X, y, n, self._guard(), self.seed)
             mean_obs, _ = model.predict(np.array(self._X))
-            self._incumbent = deployable_argmin(mean_obs, np.array(self._X))
+            self._incumbent = deployable_argmin(mean_obs, np.array(self._X), self.rule)
             self._incumbent_mean = float(mean_obs[self._incumbent])
             self._incumbent_at_n = n
         inc = self._incumbent

@@ -17,12 +17,40 @@ from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import ConstantKernel, Kernel, Matern, WhiteKernel
 
+# An input a kernel component must not depend on gets a length scale pinned this far above
+# the unit cube (and the time axis' span), which makes the component constant along it.
+_IGNORED_LENGTH_SCALE = (1e4, 1e5)
+# The time component may only vary slowly: its length scale is at least this (in units of
+# a 60-window print, so 18 windows). A shorter one can explain any sequence of costs by
+# time alone and leaves the gains unlearnt: with a floor of 3 windows, a 20-window print
+# on a stationary synthetic bowl ended at 2.97x its optimum instead of 1.02x.
+TIME_MIN_LENGTH_SCALE = 0.3
 
-def make_kernel(dim: int) -> Kernel:
-    """constant × Matern(ν=2.5, one length scale per input) + white noise, on [0, 1]^dim."""
-    return ConstantKernel(1.0, (1e-2, 1e2)) * Matern(
-        length_scale=np.full(dim, 0.3), length_scale_bounds=(1e-2, 1e1), nu=2.5
-    ) + WhiteKernel(1e-2, (1e-6, 1.0))
+
+def make_kernel(dim: int, time_aware: bool = False) -> Kernel:
+    """constant × Matern(ν=2.5, one length scale per input) + white noise, on [0, 1]^dim.
+
+    ``time_aware``: the last input is the window's time in the print, and the latent
+    function is the sum of a component of the other inputs (the gains, and the reference
+    in transfer mode) and a component of time alone, each a constant × Matern-5/2. A slow
+    change that moves every controller's cost together (the sensor's zero drifting under a
+    fixed reference) goes to the time component instead of being read as a difference
+    between the controllers that happened to run early and late.
+    """
+    if not time_aware:
+        return ConstantKernel(1.0, (1e-2, 1e2)) * Matern(
+            length_scale=np.full(dim, 0.3), length_scale_bounds=(1e-2, 1e1), nu=2.5
+        ) + WhiteKernel(1e-2, (1e-6, 1.0))
+    free, pinned = (1e-2, 1e1), _IGNORED_LENGTH_SCALE
+    gains_bounds = np.array([free] * (dim - 1) + [pinned])
+    time_bounds = np.array([pinned] * (dim - 1) + [(TIME_MIN_LENGTH_SCALE, 2e1)])
+    gains = ConstantKernel(1.0, (1e-2, 1e2)) * Matern(
+        length_scale=np.append(np.full(dim - 1, 0.3), 3e4),
+        length_scale_bounds=gains_bounds, nu=2.5)
+    time = ConstantKernel(0.1, (1e-3, 1e1)) * Matern(
+        length_scale=np.append(np.full(dim - 1, 3e4), 1.0),
+        length_scale_bounds=time_bounds, nu=2.5)
+    return gains + time + WhiteKernel(1e-2, (1e-6, 1.0))
 
 
 @dataclass
@@ -32,6 +60,7 @@ class FittedGp:
     gp: GaussianProcessRegressor
     y_mean: float
     y_std: float
+    time_aware: bool = False
 
     @property
     def theta(self) -> np.ndarray:
@@ -44,9 +73,14 @@ class FittedGp:
         return float(np.sqrt(self.gp.kernel_.k2.noise_level)) * self.y_std
 
     def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Latent posterior mean and std at the rows of ``X``, in the units of y."""
+        """Latent posterior mean and std at the rows of ``X``, in the units of y.
+
+        Time-aware: of the gains component alone (its posterior given all rows), so
+        controllers tried at different times compare as if run at the same time; the
+        time column of ``X`` is then ignored.
+        """
         gp = self.gp
-        latent = gp.kernel_.k1
+        latent = gp.kernel_.k1.k1 if self.time_aware else gp.kernel_.k1
         K_trans = latent(X, gp.X_train_)
         mean = K_trans @ gp.alpha_
         v = solve_triangular(gp.L_, K_trans.T, lower=True, check_finite=False)
@@ -73,27 +107,32 @@ def condition(X: np.ndarray, y: np.ndarray, like: FittedGp,
     alpha = 1e-10 if extra_noise is None else 1e-10 + extra_noise
     gp = GaussianProcessRegressor(kernel=like.gp.kernel_, normalize_y=False, optimizer=None,
                                   alpha=alpha).fit(X, y_n)
-    return FittedGp(gp=gp, y_mean=like.y_mean, y_std=like.y_std)
+    return FittedGp(gp=gp, y_mean=like.y_mean, y_std=like.y_std, time_aware=like.time_aware)
 
 
-def condition_theta(X: np.ndarray, y: np.ndarray, theta: np.ndarray) -> FittedGp:
+def condition_theta(X: np.ndarray, y: np.ndarray, theta: np.ndarray,
+                    time_aware: bool = False) -> FittedGp:
     """The posterior on (X, y), targets standardised on y, with given hyperparameters."""
     y_mean = float(np.mean(y))
     y_std = float(np.std(y)) or 1.0
-    kernel = make_kernel(X.shape[1]).clone_with_theta(theta)
+    kernel = make_kernel(X.shape[1], time_aware).clone_with_theta(theta)
     gp = GaussianProcessRegressor(kernel=kernel, normalize_y=False, optimizer=None,
                                   alpha=1e-10).fit(X, (y - y_mean) / y_std)
-    return FittedGp(gp=gp, y_mean=y_mean, y_std=y_std)
+    return FittedGp(gp=gp, y_mean=y_mean, y_std=y_std, time_aware=time_aware)
 
 
 def fit_gp(
-    X: np.ndarray, y: np.ndarray, seed: int, n_restarts: int, warm_theta: np.ndarray | None
+    X: np.ndarray, y: np.ndarray, seed: int, n_restarts: int, warm_theta: np.ndarray | None,
+    time_aware: bool = False,
 ) -> FittedGp:
-    """Fit the GP to ``X`` (rows in the unit cube) and ``y`` by maximum marginal likelihood."""
+    """Fit the GP to ``X`` (rows in the unit cube) and ``y`` by maximum marginal likelihood.
+
+    ``time_aware``: the last column of ``X`` is time (see :func:`make_kernel`).
+    """
     y_mean = float(np.mean(y))
     y_std = float(np.std(y)) or 1.0
     y_n = (y - y_mean) / y_std
-    kernel = make_kernel(X.shape[1])
+    kernel = make_kernel(X.shape[1], time_aware)
     if warm_theta is not None and warm_theta.shape == kernel.theta.shape:
         kernel = kernel.clone_with_theta(warm_theta)
     gp = GaussianProcessRegressor(
@@ -119,4 +158,4 @@ def fit_gp(
             gp.fit(X[sub], y_n[sub])
             gp = GaussianProcessRegressor(kernel=gp.kernel_, normalize_y=False,
                                           optimizer=None, alpha=1e-10).fit(X, y_n)
-    return FittedGp(gp=gp, y_mean=y_mean, y_std=y_std)
+    return FittedGp(gp=gp, y_mean=y_mean, y_std=y_std, time_aware=time_aware)

@@ -1,0 +1,67 @@
+"""Which controllers a 10 s window can judge: the tuner's rule on integral action.
+
+A gain swap is bumpless, so a new controller starts with the integral term its predecessor
+built. One with weak integral action (a long integral time Ti = Kp / Ki) then rides on that
+term for the whole window and scores as well as any, although on its own it recovers from a
+disturbance, or finds the feed level at the start of a print, slowly or never. Measured on
+the simulated tower at 0.3 N (Kp 22.9, Kd 32.6): Ki = 0 scores 0.98 × the optimum right
+after a good controller and 5.3 × once it has to find the feed level itself; at the end of
+one 60-window run the tuner's favourite, Ki = 5 (Ti ≈ 4.3 s), scored 0.80 × in the print and
+1.43 × when deployed. Such windows teach the model the wrong lesson, so the tuner neither
+proposes nor deploys them:
+
+    Ki ≥ max(min_ki_fraction × (range of Ki), Kp / integral_time_max_s)
+
+The default Ti limit, 2 s, is a fifth of the default window: a controller that obeys it
+has settled its integral well inside the window that judges it. The optima found on the
+default simulated plant at 0.1–0.4 N have Ti of 0.8–1.6 s (docs/tuner.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+KP_COLUMN, KI_COLUMN = 0, 1  # (kp, ki, kd, kdd) in the unit cube
+
+
+@dataclass(frozen=True)
+class IntegralRule:
+    """Ki's lower limit as a function of Kp, on unit-cube coordinates (plain data, so it can
+    cross a process boundary with a ``suggest`` call)."""
+
+    kp_low: float
+    kp_high: float
+    ki_low: float
+    ki_high: float
+    min_ki_fraction: float = 0.1
+    integral_time_max_s: float | None = 2.0
+
+    def ki_floor_unit(self, kp_unit: np.ndarray) -> np.ndarray:
+        """The smallest allowed Ki (unit coordinates) for each Kp (unit coordinates)."""
+        floor = np.full(np.shape(kp_unit), self.min_ki_fraction)
+        if self.integral_time_max_s is not None:
+            kp = self.kp_low + np.asarray(kp_unit) * (self.kp_high - self.kp_low)
+            need = (kp / self.integral_time_max_s - self.ki_low) / (self.ki_high - self.ki_low)
+            floor = np.maximum(floor, need)
+        out: np.ndarray = np.minimum(floor, 1.0)
+        return out
+
+    def ok(self, X: np.ndarray) -> np.ndarray:
+        """Which rows of ``X`` (gains first, in unit coordinates) obey the rule."""
+        X = np.atleast_2d(X)
+        ok: np.ndarray = X[:, KI_COLUMN] >= self.ki_floor_unit(X[:, KP_COLUMN]) - 1e-9
+        return ok
+
+    def lift(self, X: np.ndarray) -> np.ndarray:
+        """``X`` with Ki raised to the floor where it is below (the nearest allowed point
+        with the same Kp, Kd and Kdd)."""
+        X = np.array(X, dtype=float, copy=True)
+        flat = X.ndim == 1
+        X2 = np.atleast_2d(X)
+        X2[:, KI_COLUMN] = np.maximum(X2[:, KI_COLUMN], self.ki_floor_unit(X2[:, KP_COLUMN]))
+        return X2[0] if flat else X2
+
+
+NO_RULE = IntegralRule(0.0, 1.0, 0.0, 1.0, min_ki_fraction=0.0, integral_time_max_s=None)

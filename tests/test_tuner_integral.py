@@ -1,0 +1,76 @@
+"""The tuner's integral-action rule and its drift-aware (time) model."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from fcpd.config import TunerConfig
+from fcpd.loop.gains import Gains
+from fcpd.tuner import Tuner
+from fcpd.tuner.integral import IntegralRule
+
+# The default box: Kp, Ki in [0, 50].
+RULE = IntegralRule(0.0, 50.0, 0.0, 50.0, min_ki_fraction=0.1, integral_time_max_s=2.0)
+
+
+def test_ki_floor_is_the_larger_of_the_range_share_and_kp_over_ti() -> None:
+    # Kp = 30 needs Ki >= 30 / 2 s = 15 (0.3 of the range); Kp = 5 needs 2.5, below the
+    # 10 % share (5); Kp = 50 needs 25.
+    floor = RULE.ki_floor_unit(np.array([0.6, 0.1, 1.0]))
+    assert floor == pytest.approx([0.3, 0.1, 0.5])
+    X = np.array([[0.6, 0.29, 0.5, 0.5], [0.6, 0.31, 0.5, 0.5], [0.1, 0.09, 0.0, 0.0]])
+    assert RULE.ok(X).tolist() == [False, True, False]
+    lifted = RULE.lift(X)
+    assert lifted[:, 1] == pytest.approx([0.3, 0.31, 0.1])
+    # Only Ki moves.
+    assert np.array_equal(lifted[:, [0, 2, 3]], X[:, [0, 2, 3]])
+
+
+def test_without_a_ti_limit_only_the_range_share_applies() -> None:
+    rule = IntegralRule(0.0, 50.0, 0.0, 50.0, min_ki_fraction=0.2, integral_time_max_s=None)
+    assert rule.ki_floor_unit(np.array([1.0, 0.0])) == pytest.approx([0.2, 0.2])
+
+
+def test_every_proposal_obeys_the_rule() -> None:
+    cfg = TunerConfig(initial="random", n_initial=4)
+    tuner = Tuner(cfg, seed=5)
+    rng = np.random.default_rng(5)
+    for _ in range(14):
+        g = tuner.ask()
+        # A cost that rewards weak integral action, as a running print does: the tuner
+        # must still not go there.
+        x = tuner.space.to_unit(g)
+        cost = 0.03 * (1.0 + 4.0 * (x[0] - 0.6) ** 2 + x[1]) * math.exp(rng.normal(0, 0.02))
+        assert g.ki >= max(5.0, g.kp / 2.0) - 1e-6, g
+        tuner.tell(g, cost)
+    best = tuner.best()
+    assert best is not None and best.gains.ki >= max(5.0, best.gains.kp / 2.0) - 1e-6
+
+
+def _level_shift_run(model_drift: bool) -> Gains:
+    """Two controllers compared across a mid-print level shift of every cost.
+
+    A (truly 0.030 N) runs throughout; B (truly 0.027 N, 10 % better) only after the shift,
+    which makes every window 1.5x worse. B's windows are then all worse than A's early
+    ones, so a model without time prefers A."""
+    tuner = Tuner(TunerConfig(model_drift=model_drift), seed=0)
+    a = Gains(kp=20.0, ki=30.0, kd=10.0, kdd=0.0)
+    b = Gains(kp=30.0, ki=30.0, kd=40.0, kdd=50.0)
+    rng = np.random.default_rng(0)
+    for i in range(24):
+        shift = 1.0 if i < 12 else 1.5
+        g = a if (i < 12 or i % 2 == 0) else b
+        true = 0.030 if g == a else 0.027
+        tuner.tell(g, true * shift * math.exp(rng.normal(0, 0.02)))
+    best = tuner.best()
+    assert best is not None
+    return best.gains
+
+
+def test_a_drift_shared_by_all_controllers_is_not_read_as_a_difference_between_them() -> None:
+    assert _level_shift_run(model_drift=True) == Gains(kp=30.0, ki=30.0, kd=40.0, kdd=50.0)
+    # The control: without time in the model, the early controller wins on its luck.
+    assert _level_shift_run(model_drift=False) == Gains(kp=20.0, ki=30.0, kd=10.0, kdd=0.0)
