@@ -17,16 +17,16 @@ spans 10×; TPE is rank-based and does not care.
 
 from __future__ import annotations
 
-import itertools
 import math
 from typing import Any, Protocol
 
 import numpy as np
 
 from bench.fastplant import Lane, WindowResult
-from fcpd.config import FcpdConfig
+from fcpd.config import FcpdConfig, RelayConfig
 from fcpd.loop.gains import Gains
 from fcpd.tuner.bo import PriorTrial, Tuner
+from fcpd.tuner.relay import RelayRule, relay_estimate, rule_gains
 from fcpd.tuner.space import GAIN_NAMES, SearchSpace
 
 N_DESIGN = 5  # manual + 4 space-filling points, as fcpd's default (n_initial = 4)
@@ -180,58 +180,45 @@ class BayesOpt(BestObserved):
         self.note(gains, result.rmse_n)
 
 
-# Relay rules: (Kp/Ku, Ti/Pu, Td/Pu).
-RELAY_RULES = {"zn": (0.6, 0.5, 0.125), "tl": (1 / 2.2, 2.2, 1 / 6.3)}
-# The relay's hysteresis band, as a fraction of F_r (Klipper's PID_CALIBRATE switches 5 °C
-# around its target; a relative band keeps it above the sensor noise at any reference).
-RELAY_HYSTERESIS = 0.05
-# The first relay cycles are a transient; estimate from the rest of the window.
-RELAY_SKIP_S = 2.0
+# The relay's defaults are the daemon's ([tuner.relay], fcpd.config.RelayConfig): the
+# hysteresis band as a fraction of F_r, and the transient skipped before measuring.
+RELAY_HYSTERESIS = RelayConfig().hysteresis_fraction
+RELAY_SKIP_S = RelayConfig().skip_s
 
 
 def relay_gains(trace_n: np.ndarray, period_s: float, reference_n: float, amp_mm3_s: float,
-                hyst_n: float, rule: str, cfg: FcpdConfig) -> Gains:
-    """Ultimate gain and period from a relay trace, mapped to (Kp, Ki, Kd, 0) by ``rule``."""
-    y = trace_n[round(RELAY_SKIP_S / period_s):]
-    up = np.flatnonzero((y[:-1] < reference_n) & (y[1:] >= reference_n))
-    b = cfg.tuner.bounds
-    if len(up) < 3:  # no oscillation: fall back to the manual controller
+                hyst_n: float, rule: RelayRule, cfg: FcpdConfig,
+                skip_s: float = RELAY_SKIP_S) -> Gains:
+    """Ultimate gain and period from a relay trace, mapped to (Kp, Ki, Kd, 0) by ``rule``:
+    the daemon's own math (fcpd.tuner.relay) run over the recorded trace."""
+    est = relay_estimate(trace_n[round(skip_s / period_s):], period_s, reference_n,
+                         amp_mm3_s, hyst_n)
+    if est is None:  # no oscillation: fall back to the manual controller
         return Gains(**cfg.tuner.manual_gains.model_dump())
-    pu_s = float(np.mean(np.diff(up))) * period_s
-    amps = [0.5 * (y[i:j].max() - y[i:j].min()) for i, j in itertools.pairwise(up)]
-    a = float(np.mean(amps))
-    ku = 4 * amp_mm3_s / (math.pi * math.sqrt(max(a * a - hyst_n * hyst_n, 1e-12)))
-    kp_k, ti_k, td_k = RELAY_RULES[rule]
-    kp = kp_k * ku
-    ki = kp / (ti_k * pu_s)
-    kd = kp * td_k * pu_s / cfg.control.derivative_scale  # Kd multiplies dF/dt in N/ms
-
-    def clip(v: float, name: str) -> float:
-        lo, hi = getattr(b, name)
-        return float(min(max(v, lo), hi))
-
-    return Gains(clip(kp, "kp"), clip(ki, "ki"), clip(kd, "kd"), 0.0)
+    return rule_gains(est.ultimate_gain, est.period_s, rule, cfg.tuner.bounds,
+                      cfg.control.derivative_scale)
 
 
 class RelayAutotune:
     """A relay experiment in window 1 (bias ± the largest symmetric amplitude), then the
     rule's controller for every later window, as M303 / PID_CALIBRATE leave it."""
 
-    def __init__(self, cfg: FcpdConfig, seed: int, rule: str = "zn") -> None:
+    def __init__(self, cfg: FcpdConfig, seed: int, rule: RelayRule = "zn") -> None:
         self.cfg = cfg
-        self.rule = rule
+        self.rule: RelayRule = rule
         self.gains: Gains | None = None
 
     def relay_window(self, lane: Lane) -> WindowResult:
         bias = lane.integral_mm3_s  # the feed level the warm-up's integral found
         u_max = self.cfg.control.u_max_mm3_s
         bias = min(max(bias, 0.0), u_max)
-        amp = min(bias, u_max - bias)
-        hyst = RELAY_HYSTERESIS * lane.reference_n
+        relay = self.cfg.tuner.relay
+        amp = relay.amplitude_fraction * min(bias, u_max - bias)
+        hyst = relay.hysteresis_fraction * lane.reference_n
         res = lane.relay_window(bias, amp, hyst)
         assert res.trace is not None
         self.gains = relay_gains(res.trace, lane.period_s, lane.reference_n, amp, hyst,
-                                 self.rule, self.cfg)
+                                 self.rule, self.cfg, relay.skip_s)
         return res
 
     def ask(self) -> Gains:
@@ -261,7 +248,7 @@ def make(name: str, cfg: FcpdConfig, seed: int) -> Method | RelayAutotune:
     if name == "bayes-opt":
         return BayesOpt(cfg, seed)
     if name in ("relay-zn", "relay-tl"):
-        return RelayAutotune(cfg, seed, name.split("-")[1])
+        return RelayAutotune(cfg, seed, "zn" if name == "relay-zn" else "tl")
     raise ValueError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
 
 

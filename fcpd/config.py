@@ -103,6 +103,22 @@ class BoundsConfig(_Section):
         return self
 
 
+class RelayConfig(_Section):
+    """The relay autotune of ``initial = "relay"`` (docs/tuner.md, "Relay autotune")."""
+
+    # The switching band around F_r, as a fraction of F_r: above the sensor noise (3 mN
+    # RMS simulated) at any reference, as Klipper's PID_CALIBRATE switches a few degrees off.
+    hysteresis_fraction: float = Field(default=0.05, gt=0.0, le=0.5)
+    # The relay swing as a fraction of the largest symmetric one, min(bias, u_max - bias).
+    # A full swing rejects the corners' flow changes best: its force peaked at 2.0-2.7 x F_r
+    # on the simulated tower at 0.1-0.4 N (a half swing: up to 3.1 x), under the soft limit.
+    amplitude_fraction: float = Field(default=1.0, gt=0.0, le=1.0)
+    # Ziegler-Nichols ("zn") or the gentler Tyreus-Luyben ("tl").
+    rule: Literal["zn", "tl"] = "zn"
+    # The first cycles are a transient: measure only after this much of the relay window.
+    skip_s: float = Field(default=2.0, ge=0.0, le=600.0)
+
+
 class TunerConfig(_Section):
     """Continuous Bayesian optimisation of the four gains."""
 
@@ -112,7 +128,9 @@ class TunerConfig(_Section):
     # EI's ξ, in the units of the modelled cost: with "log", 1e-3 asks for a 0.1 %
     # improvement; with "linear", for 1 mN.
     xi: float = Field(default=1e-3, ge=0.0, le=1.0)
-    initial: Literal["manual", "random"] = "manual"
+    # The first controller: manual_gains, a random point, or a relay autotune's result
+    # ("relay": window 1 is a relay experiment, window 2 deploys what it measured).
+    initial: Literal["manual", "random", "relay"] = "manual"
     manual_gains: GainsConfig = GainsConfig(kp=50.0, ki=50.0, kd=0.0, kdd=0.0)
     # Space-filling windows after the first controller, before the GP takes over.
     n_initial: int = Field(default=4, ge=1, le=50)
@@ -129,12 +147,13 @@ class TunerConfig(_Section):
     # window so far: clearly bad to the GP, but not so large that it flattens the model.
     abort_cost_factor: float = Field(default=1.5, ge=1.0, le=100.0)
     bounds: BoundsConfig = BoundsConfig()
+    relay: RelayConfig = RelayConfig()
 
     @model_validator(mode="after")
     def _manual_inside_bounds(self) -> Self:
         # The GP sees points of the box only; a first controller outside it would be
-        # recorded at the wrong place.
-        if self.initial == "manual":
+        # recorded at the wrong place. The relay falls back to the manual gains.
+        if self.initial in ("manual", "relay"):
             for name in ("kp", "ki", "kd", "kdd"):
                 low, high = getattr(self.bounds, name)
                 value = getattr(self.manual_gains, name)
@@ -336,6 +355,16 @@ class FcpdConfig(_Section):
     store: StoreConfig = StoreConfig()
     context: ContextConfig = ContextConfig()
     log: LogConfig = LogConfig()
+
+    @model_validator(mode="after")
+    def _relay_skip_inside_window(self) -> Self:
+        skip_s = self.tuner.relay.skip_s
+        if self.tuner.initial == "relay" and skip_s >= self.window.duration_s:
+            raise ValueError(
+                f"tuner.relay.skip_s: must be shorter than [window] duration_s"
+                f" ({self.window.duration_s}), or the relay measures nothing (got {skip_s})"
+            )
+        return self
 
     @model_validator(mode="after")
     def _soft_below_hard(self) -> Self:

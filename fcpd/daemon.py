@@ -151,10 +151,16 @@ class Daemon:
         # a cold start, which a first controller with Ki ≈ 0 (a transfer zero-shot pick, or
         # a random one) could not do.
         self.guard = Guard(cfg.guard, cfg.control.reference_n, hal.sensor.period_s)
+        # A relay autotune seeds a cold start only: with earlier prints to learn from, the
+        # tuner's zero-shot pick is the better first controller.
+        relay = cfg.tuner.initial == "relay" and not (self.tuner and self.tuner.transfer)
+        if cfg.tuner.initial == "relay" and not relay:
+            log.info("initial = relay: earlier prints' trials are given, so the transfer"
+                     " prior picks the first controller instead of a relay autotune")
         self.loop = ControlLoop(
             cfg.control, cfg.window, hal.sensor, hal.feed, hal.motion, hal.clock, initial,
             wait_for_gains=virtual_time, max_windows=max_windows, warmup_gains=manual,
-            guard=self.guard,
+            guard=self.guard, relay=cfg.tuner if relay else None,
         )
         self.loop.fault_listeners.append(self._fault_from_any_thread)
         self.watchdog = Watchdog(self.loop, hal.clock)
@@ -310,13 +316,23 @@ class Daemon:
             self.result.records.append(rec)
             next_gains: Gains | None = None
             finished = rec.told_to_tuner
-            if self.tuner is not None and rec.scored:
+            relay = self.loop.relay_result if rec.relay else None
+            if relay is not None:
+                # The relay window is no PID trial: never told. Its gains (or the manual
+                # fallback) become the first PID controller.
+                finished = rec.status != "partial"
+                if self.tuner is not None and relay.fallback is None:
+                    self.tuner.seed_first(relay.gains)
+            elif self.tuner is not None and rec.scored:
                 self.tuner.tell(rec.gains, rec.cost)
             elif self.tuner is not None and rec.status == "aborted":
                 self.tuner.tell_aborted(rec.gains, rec.rmse_n)
             more = self.max_windows is None or self.loop.stats.windows_n < self.max_windows
             if finished and more and not self.result.interrupted:
-                next_gains = await self._next_gains()
+                if relay is not None and self.tuner is None:
+                    next_gains = relay.gains
+                else:
+                    next_gains = await self._next_gains()
                 self.loop.propose(next_gains)
             # After the last window the loop has stopped, so a refit on the event loop costs
             # control nothing, and the last line agrees with the summary.

@@ -151,7 +151,9 @@ class PrintRecorder:
             rows = self.trace.take_until(ev.record.t_end_s)
             await asyncio.to_thread(write_window, self.folder.path, ev.record.index, rows)
         self.windows_n += 1
-        if self.store is not None and self.cfg.store.enabled:
+        # A relay window ran no PID: as a trial it would teach later prints nothing (its
+        # "gains" are zeros), so only the run folder keeps it (with "relay": true).
+        if self.store is not None and self.cfg.store.enabled and not ev.record.relay:
             trial = trial_of(ev.record, self.cfg, self.print_id, self.printer_id)
             try:
                 # The writer commits off the event loop, to the outbox if the database is

@@ -19,6 +19,7 @@ from fcpd.hal.interfaces import ForceSensor, MotionMonitor
 from fcpd.hal.sim.faults import FaultyMotion, FaultySensor, InjectedFault
 from fcpd.hal.sim.motion import PathProfile
 from fcpd.hal.sim.printer import SimulatedPrinter
+from fcpd.loop.gains import Gains
 from fcpd.recording import PrintRecorder
 from fcpd.runfolder import RunFolder, default_runs_dir
 from fcpd.trace import TraceRecorder
@@ -85,7 +86,12 @@ class Display:
         best = f"best {b.observed_cost:.4f} N (w{ev.best_window})" if b else ""
         line = (f"window {r.index:>3}/{self.planned}  {r.gains}  "
                 f"RMSE {r.rmse_n:.4f} N  {best}")
-        if r.status != "ok":
+        if r.relay:
+            seed = r.extra.get("relay", {})
+            line = (f"window {r.index:>3}/{self.planned}  relay autotune  "
+                    f"RMSE {r.rmse_n:.4f} N  -> {Gains(**seed['gains'])}"
+                    + (f"  [{r.status}; {seed['fallback']}]" if seed.get("fallback") else ""))
+        elif r.status != "ok":
             line += f"  [{r.status}, not scored]"
         if self.tty:
             self.out.write("\r\033[K" + line + "\n" + self._bar(r.index))

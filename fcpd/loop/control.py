@@ -23,18 +23,22 @@ from dataclasses import dataclass
 
 import structlog
 
-from fcpd.config import ControlConfig, WindowConfig
+from fcpd.config import ControlConfig, TunerConfig, WindowConfig
 from fcpd.hal.clock import Clock
 from fcpd.hal.interfaces import FeedDrive, ForceSensor, MotionMonitor, SensorClosedError
 from fcpd.hal.types import ForceSample, MotionState
 from fcpd.loop.gains import Gains
 from fcpd.loop.guard import GAIN_FAULTS, AbortReason, Fault, Guard, GuardState
 from fcpd.loop.pid import DualDerivativePid
-from fcpd.loop.window import WindowAccumulator, WindowRecord
+from fcpd.loop.relay import RelayController, RelayResult
+from fcpd.loop.window import WindowAccumulator, WindowRecord, WindowStatus
 
 log = structlog.get_logger("fcpd.loop")
 
 MOTION_EVERY_N = 10
+
+# What a relay window's record carries as its gains: it ran no PID.
+RELAY_GAINS = Gains(0.0, 0.0, 0.0, 0.0)
 
 
 @dataclass(slots=True)
@@ -68,6 +72,10 @@ class ControlLoop:
     proposed the next gains. Simulation on virtual time sets it, so the tuner's answer
     lands on the same tick whatever the machine's speed (determinism); on real time it is
     off and the previous controller keeps running while the tuner computes.
+
+    ``relay`` (the tuner's config, for ``initial = "relay"``) makes window 1 a relay
+    experiment (fcpd.loop.relay) instead of a PID window; its outcome is
+    :attr:`relay_result` once that window has ended, and the PID takes over after it.
     """
 
     def __init__(
@@ -85,6 +93,7 @@ class ControlLoop:
         warmup_gains: Gains | None = None,
         guard: Guard | None = None,
         recover_s: float = 1.0,
+        relay: TunerConfig | None = None,
     ) -> None:
         self.control = control
         self.window = window
@@ -125,6 +134,9 @@ class ControlLoop:
         self._retry_gains: Gains | None = None
         if guard is not None:
             guard.on_fault = self._on_fault
+        self._relay_cfg = relay
+        self._relay: RelayController | None = None  # running now (window 1)
+        self.relay_result: RelayResult | None = None
         self.fault_listeners: list[Callable[[Fault], None]] = []
 
     @property
@@ -202,7 +214,7 @@ class ControlLoop:
                     self._push_loop = None
                     self._close_for_fault(self.stats.last_t_s)
                 else:
-                    rec = self._acc.finish(status="partial")
+                    rec = self._finish(self._acc, "partial", "stopped")
                     self._acc = None
                     self.windows.put_nowait(rec)
 
@@ -256,10 +268,19 @@ class ControlLoop:
         if abort is not None and self._acc is not None:
             return self._abort_window(abort, t, sample.force_n)
         if self._pending is not None and t >= self._t_first_window_s:
-            pid.set_gains(self._pending)
+            gains = self._pending
             self._pending = None
+            relay_cfg = self._relay_cfg
+            if relay_cfg is not None and self.relay_result is None and stats.windows_n == 0:
+                # Window 1 of a relay autotune: a relay around the feed level the warm-up's
+                # integral found; the PID waits, and takes over after it.
+                self._relay = RelayController(self.control, relay_cfg, self.sensor.period_s,
+                                              self.reference_n, pid.integral, pid.u)
+                gains = RELAY_GAINS
+            else:
+                pid.set_gains(gains)
             self._acc = WindowAccumulator(
-                stats.windows_n + 1, pid.gains, self.reference_n, t,
+                stats.windows_n + 1, gains, self.reference_n, t,
                 self.window.duration_s, self.window.settle_s, self.sensor.period_s,
             )
 
@@ -267,7 +288,8 @@ class ControlLoop:
         ramp_s = self.control.start_ramp_s
         if t - self._t_ramp_s < ramp_s:
             ref *= (t - self._t_ramp_s) / ramp_s
-        u = pid.step(ref, sample.force_n, periods)
+        relay = self._relay
+        u = (relay or pid).step(ref, sample.force_n, periods)
         self.feed.send(u, t)
         stats.last_feed_mm3_s = u
 
@@ -284,9 +306,38 @@ class ControlLoop:
             return False
         self._acc = None
         stats.windows_n += 1
-        self.last_good_gains = acc.gains
-        self._emit(acc.finish())
+        if relay is None:
+            self.last_good_gains = acc.gains
+        self._emit(self._finish(acc, "ok"))
         return True
+
+    def _finish(self, acc: WindowAccumulator, status: WindowStatus,
+                cut_short: str | None = None) -> WindowRecord:
+        """The record of a window that ends now. Ending the relay's window hands control
+        to the PID (bumplessly, at the relay's bias) on the last good gains; ``cut_short``
+        says why the relay ended before its time, if it did."""
+        relay = self._relay
+        if relay is None:
+            return acc.finish(status=status)
+        self._relay = None
+        result = relay.result(self.last_good_gains,
+                              None if status == "ok" else cut_short or status)
+        self.relay_result = result
+        self.pid.resume(relay.bias, relay.u)
+        self.pid.set_gains(self.last_good_gains)
+        if result.fallback is None:
+            assert result.estimate is not None
+            log.info("relay autotune done", gains=str(result.gains),
+                     cycles=result.estimate.cycles_n,
+                     period_s=round(result.estimate.period_s, 4),
+                     amplitude_n=round(result.estimate.amplitude_n, 4),
+                     ultimate_gain=round(result.estimate.ultimate_gain, 3))
+        else:
+            log.warning("relay autotune gave no controller; falling back to the manual"
+                        " gains", reason=result.fallback, gains=str(result.gains))
+        rec = acc.finish(status=status)
+        return dataclasses.replace(rec, relay=True,
+                                   extra={**rec.extra, "relay": result.as_dict()})
 
     def _emit(self, rec: WindowRecord) -> None:
         if self._push_loop is not None:  # called from the sensor's thread
@@ -304,7 +355,7 @@ class ControlLoop:
         if self.guard is not None:
             counts = self.guard.aborts_n
             counts[reason] = counts.get(reason, 0) + 1
-        rec = acc.finish(status="aborted")
+        rec = self._finish(acc, "aborted", str(reason))
         rec = dataclasses.replace(rec, extra={**rec.extra, "abort_reason": str(reason),
                                               "abort_force_n": force_n})
         log.warning("window aborted by the guard; last good gains restored",
@@ -325,14 +376,17 @@ class ControlLoop:
         self._acc = None
         fault = self.guard.fault if self.guard is not None else None
         by_gains = fault is not None and fault.kind in GAIN_FAULTS
-        rec = acc.finish(status="aborted" if by_gains else "partial")
+        relay = self._relay is not None
+        rec = self._finish(acc, "aborted" if by_gains else "partial",
+                           str(fault.kind) if fault is not None else "fault")
         if fault is not None:
             rec = dataclasses.replace(rec, extra={**rec.extra, "fault": str(fault.kind)})
         if by_gains:
             self.stats.windows_n += 1
             self.stats.aborted_windows_n += 1
-        else:
-            # Not the controller's fault: try the same gains again once re-armed.
+        elif not relay:
+            # Not the controller's fault: try the same gains again once re-armed. (A relay
+            # cut short is not retried: the manual gains come back, see rearm.)
             self._retry_gains = acc.gains
         self._emit(rec)
         return by_gains

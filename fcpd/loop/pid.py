@@ -46,6 +46,14 @@ class DualDerivativePid:
         self.u = u
         self._fast = None
 
+    def resume(self, integral: float, u: float) -> None:
+        """Take over from another controller (the relay) bumplessly: the integral carries
+        its feed level, the slew limit starts from its last command, and the derivative
+        filters restart at rest on the next sample (no derivative kick)."""
+        self.integral = integral
+        self.u = u
+        self._fast = None
+
     def step(self, reference_n: float, measured_n: float, periods: int = 1) -> float:
         """One control tick: return the new feed command in mm³/s.
 

@@ -42,18 +42,21 @@ class WindowRecord:
     printing_share: float
     layer_first: int
     layer_last: int
+    # A relay autotune's experiment (``initial = "relay"``), not a PID: ``gains`` are all 0,
+    # extra["relay"] holds what it measured, and the tuner is never told it.
+    relay: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def scored(self) -> bool:
-        """A complete window with samples to score: the tuner learns from these only."""
-        return self.status == "ok" and self.samples_n > 0
+        """A complete PID window with samples to score: the tuner learns from these only."""
+        return self.status == "ok" and self.samples_n > 0 and not self.relay
 
     @property
     def told_to_tuner(self) -> bool:
         """Scored, or aborted by the guard (told with a capped cost): the windows the
-        tuner's observation indices count."""
-        return self.scored or self.status == "aborted"
+        tuner's observation indices count. Never a relay window."""
+        return not self.relay and (self.scored or self.status == "aborted")
 
     @property
     def cost(self) -> float:

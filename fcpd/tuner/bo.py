@@ -242,7 +242,7 @@ class Tuner:
         design = qmc.LatinHypercube(d=self.space.dim, seed=self._rng).random(cfg.n_initial)
         first = (
             self.space.to_unit(Gains(**cfg.manual_gains.model_dump()))
-            if cfg.initial == "manual"
+            if cfg.initial in ("manual", "relay")  # a relay seeds it later (seed_first)
             else self._rng.random(self.space.dim)
         )
         cold_design = [first, *design]
@@ -313,6 +313,17 @@ class Tuner:
 
     def _cost_of_model(self, y: float) -> float:
         return math.exp(y) if self.cfg.cost_model == "log" else y
+
+    def seed_first(self, gains: Gains) -> None:
+        """Make ``gains`` the first controller of the cold start's design (a relay
+        autotune's result), in place of ``cfg.manual_gains``; the rest of the design
+        follows it. Only before the first window is told."""
+        if self.n_observations:
+            raise RuntimeError("seed_first: the tuner has already been told a window")
+        x = self.space.to_unit(gains)
+        for design in (self._design, self._fallback):
+            if design:
+                design[0] = x
 
     # -- proposals ----------------------------------------------------------------------
     def _next_design(self) -> Gains | None:

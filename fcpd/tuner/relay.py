@@ -1,0 +1,123 @@
+"""Relay autotune math: from a relay limit cycle to a first PID controller.
+
+A relay (output bias ± d, switching with hysteresis h around F_r) drives the extruder into a
+limit cycle. Its period is the ultimate period Pu, and the describing function of a relay
+with hysteresis gives the ultimate gain from the force's half peak-to-peak amplitude a:
+
+    Ku = 4·d / (π·sqrt(a² − h²))
+
+A tuning rule then maps (Ku, Pu) to (Kp, Ti, Td); Kdd stays 0 (the rules know one
+derivative). This is what Marlin's M303 and Klipper's PID_CALIBRATE do for heaters. The
+daemon's relay controller (fcpd.loop.relay) and the benchmark (bench/methods.py) both use
+this module, so they compute the same gains from the same force samples.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Literal
+
+from fcpd.config import BoundsConfig
+from fcpd.loop.gains import Gains
+
+RelayRule = Literal["zn", "tl"]
+
+# (Kp/Ku, Ti/Pu, Td/Pu): classic Ziegler-Nichols, and Tyreus-Luyben (less aggressive, more
+# robust: smaller Kp, much longer integral time).
+RELAY_RULES: dict[str, tuple[float, float, float]] = {
+    "zn": (0.6, 0.5, 0.125),
+    "tl": (1 / 2.2, 2.2, 1 / 6.3),
+}
+
+# Fewer complete cycles than this is no limit cycle to trust.
+MIN_CYCLES = 3
+
+
+@dataclass(frozen=True, slots=True)
+class RelayEstimate:
+    """What a relay experiment measured."""
+
+    cycles_n: int
+    period_s: float  # Pu: mean time between up-crossings of F_r
+    amplitude_n: float  # a: mean half peak-to-peak force of a cycle
+    ultimate_gain: float  # Ku, (mm³/s)/N
+
+
+def ultimate_gain(relay_amp_mm3_s: float, osc_amp_n: float, hyst_n: float) -> float:
+    """Ku of a relay with hysteresis (describing function); a ≤ h is clamped, not a crash."""
+    return 4 * relay_amp_mm3_s / (math.pi * math.sqrt(max(osc_amp_n**2 - hyst_n**2, 1e-12)))
+
+
+def rule_gains(ku: float, pu_s: float, rule: RelayRule, bounds: BoundsConfig,
+               derivative_scale: float) -> Gains:
+    """(Kp, Ki, Kd, 0) of ``rule`` for (Ku, Pu), each clipped to its search bounds.
+
+    Kd multiplies dF/dt in N/ms (``ControlConfig.derivative_scale``), so the rule's Kp·Td in
+    (mm³/s)/(N/s) is divided by the scale.
+    """
+    kp_k, ti_k, td_k = RELAY_RULES[rule]
+    kp = kp_k * ku
+    ki = kp / (ti_k * pu_s)
+    kd = kp * td_k * pu_s / derivative_scale
+
+    def clip(v: float, name: str) -> float:
+        lo, hi = getattr(bounds, name)
+        return float(min(max(v, lo), hi))
+
+    return Gains(clip(kp, "kp"), clip(ki, "ki"), clip(kd, "kd"), 0.0)
+
+
+class CycleCounter:
+    """Online measurement of a limit cycle around ``reference_n``, O(1) per sample.
+
+    A cycle runs from one up-crossing of F_r to the next (an up-crossing: the previous
+    sample below F_r, this one at or above it; the cycle starts at that previous sample).
+    Its period and half peak-to-peak amplitude are averaged over the complete cycles.
+    """
+
+    def __init__(self, reference_n: float) -> None:
+        self.reference_n = reference_n
+        self.cycles_n = 0
+        self._prev: tuple[float, float] | None = None  # (t_s, force_n)
+        self._t_cycle_s: float | None = None  # start of the open cycle
+        self._hi = -math.inf
+        self._lo = math.inf
+        self._sum_period_s = 0.0
+        self._sum_amp_n = 0.0
+
+    def add(self, t_s: float, force_n: float) -> None:
+        prev = self._prev
+        self._prev = (t_s, force_n)
+        if prev is None:
+            return
+        t_prev, f_prev = prev
+        if f_prev < self.reference_n <= force_n:
+            if self._t_cycle_s is not None:
+                self.cycles_n += 1
+                self._sum_period_s += t_prev - self._t_cycle_s
+                self._sum_amp_n += 0.5 * (self._hi - self._lo)
+            self._t_cycle_s = t_prev
+            self._hi = self._lo = f_prev
+        elif self._t_cycle_s is not None:
+            self._hi = max(self._hi, f_prev)
+            self._lo = min(self._lo, f_prev)
+
+    def estimate(self, relay_amp_mm3_s: float, hyst_n: float) -> RelayEstimate | None:
+        """Pu, a and Ku, or None with fewer than MIN_CYCLES complete cycles."""
+        n = self.cycles_n
+        if n < MIN_CYCLES:
+            return None
+        pu_s = self._sum_period_s / n
+        a_n = self._sum_amp_n / n
+        return RelayEstimate(n, pu_s, a_n, ultimate_gain(relay_amp_mm3_s, a_n, hyst_n))
+
+
+def relay_estimate(trace_n: Iterable[float], period_s: float, reference_n: float,
+                   relay_amp_mm3_s: float, hyst_n: float) -> RelayEstimate | None:
+    """:class:`CycleCounter` over a recorded force trace sampled every ``period_s``."""
+    counter = CycleCounter(reference_n)
+    for k, f in enumerate(trace_n):
+        counter.add(k * period_s, float(f))
+    return counter.estimate(relay_amp_mm3_s, hyst_n)
