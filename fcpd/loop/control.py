@@ -145,6 +145,11 @@ class ControlLoop:
         return self.pid.gains
 
     @property
+    def relay_running(self) -> bool:
+        """True while window 1's relay experiment controls instead of the PID."""
+        return self._relay is not None
+
+    @property
     def tick_lock(self) -> threading.Lock:
         """Held while a tick runs in push mode; a watchdog takes it so it never races one."""
         return self._push_lock

@@ -81,17 +81,17 @@ class RelayController:
     def result(self, manual: Gains, aborted: str | None = None) -> RelayResult:
         """The first PID controller this experiment gives, or ``manual`` when it gave none
         (``aborted``: why the experiment was cut short)."""
-        est = None if aborted else self.counter.estimate(self.amp, self.hyst_n)
+        est = None
+        fallback: str | None = None
         if aborted:
-            fallback: str | None = f"relay aborted: {aborted}"
-        elif est is None:
-            fallback = (f"only {self.counter.cycles_n} relay cycle(s) after skip_s ="
-                        f" {self.cfg.skip_s:g} s")
+            fallback = f"relay aborted: {aborted}"
         elif self.amp <= 0.0:
             fallback = "no relay amplitude (the warm-up's feed level is at a limit)"
-            est = None
         else:
-            fallback = None
+            est = self.counter.estimate(self.amp, self.hyst_n)
+            if est is None:
+                fallback = (f"only {self.counter.cycles_n} relay cycle(s) after skip_s ="
+                            f" {self.cfg.skip_s:g} s")
         gains = manual if est is None else rule_gains(
             est.ultimate_gain, est.period_s, self.cfg.rule, self.tuner.bounds,
             self.control.derivative_scale)
