@@ -59,7 +59,7 @@ BAD_CONFIGS = [
     ("[tuner.bounds]\nkp = [10, 5]\n",
      "[tuner.bounds] kp: need 0 <= low < high (got [10.0, 5.0])"),
     ("[tuner]\ninitial = \"best\"\n",
-     "[tuner] initial: Input should be 'manual' or 'random' (got 'best')"),
+     "[tuner] initial: Input should be 'manual', 'random' or 'relay' (got 'best')"),
     ("[sim.plant]\nn = \"abc\"\n",
      "[sim.plant] n: Input should be a valid number, unable to parse string as a number"
      " (got 'abc')"),
