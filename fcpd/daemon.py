@@ -240,9 +240,11 @@ class Daemon:
                 "window": told[best.index].index if best.index < len(told) else None,
             },
             "window": {"current": st.windows_n + 1, "completed": st.windows_n,
+                       "relay_running": self.loop.relay_running,
                        "aborted": st.aborted_windows_n,
                        "last": None if last is None else {
                            "index": last.index, "status": last.status,
+                           "relay": last.relay,
                            "rmse_n": None if math.isnan(last.rmse_n) else last.rmse_n,
                            "force_max_n": (None if math.isnan(last.force_max_n)
                                            else last.force_max_n)}},

@@ -13,7 +13,7 @@ from structlog.testing import capture_logs
 
 from fcpd.cli import main
 from fcpd.config import BoundsConfig, ConfigError, FcpdConfig, parse_config
-from fcpd.daemon import Daemon, DaemonResult, Hal
+from fcpd.daemon import Daemon, DaemonResult, Hal, WindowEvent
 from fcpd.hal.sim.printer import SimulatedPrinter
 from fcpd.hal.types import ForceSample
 from fcpd.loop.gains import Gains
@@ -273,3 +273,23 @@ def test_simulate_keeps_the_relay_window_in_the_run_folder_not_the_store(
 
     trials = SqliteTrialStore(store).trials()
     assert [t.window_index for t in trials] == [2, 3]
+
+
+def test_status_shows_the_relay_window() -> None:
+    cfg = relay_cfg(0.3, relay={"skip_s": 0.3}).with_overrides({"window": SHORT})
+    seen: list[tuple[bool, bool]] = []
+
+    async def go() -> None:
+        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+        hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
+
+        async def on_window(ev: WindowEvent) -> None:
+            w = daemon.snapshot()["window"]
+            seen.append((w["last"]["relay"], w["relay_running"]))
+
+        daemon = Daemon(cfg, hal, virtual_time=True, max_windows=2, seed=1,
+                        on_window=on_window)
+        await daemon.run()
+
+    asyncio.run(go())
+    assert seen == [(True, False), (False, False)]
