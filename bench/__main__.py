@@ -73,7 +73,7 @@ def main() -> None:
 
     add("Simulation throughput (`python -m bench.sim_throughput`)", sim_throughput.table())
     add("Tuner latency and memory (`python -m bench.tuner_latency`)",
-        tuner_latency.table(tuner_latency.run([20, 60, 200, 500], 10)))
+        tuner_latency.table(tuner_latency.run([20, 60, 200, 500], 10, "cold")))
     add("Control-loop timing (`python -m bench.loop_timing`)",
         loop_section(args.rounds, args.seconds))
     if args.reduction:

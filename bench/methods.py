@@ -18,6 +18,7 @@ spans 10×; TPE is rank-based and does not care.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import numpy as np
@@ -233,23 +234,27 @@ class RelayAutotune:
         return self.gains
 
 
-METHODS = ("fcpd", "random", "optuna-tpe", "skopt-gp", "bayes-opt", "relay-zn", "relay-tl")
+# fcpd without its epsilon-PF exploration steps: expected improvement on every GP step,
+# as in the paper (docs/tuner.md).
+PURE_EI = {"explore_probability": 0.0}
+FACTORIES: dict[str, Callable[[FcpdConfig, int], Method | RelayAutotune]] = {
+    "fcpd": FcpdMethod,
+    "fcpd-pure-ei": lambda cfg, seed: FcpdMethod(cfg, seed, tuner_overrides=PURE_EI),
+    "random": RandomSearch,
+    "optuna-tpe": OptunaTpe,
+    "skopt-gp": Skopt,
+    "bayes-opt": BayesOpt,
+    "relay-zn": lambda cfg, seed: RelayAutotune(cfg, seed, "zn"),
+    "relay-tl": lambda cfg, seed: RelayAutotune(cfg, seed, "tl"),
+}
+METHODS = tuple(FACTORIES)
 
 
 def make(name: str, cfg: FcpdConfig, seed: int) -> Method | RelayAutotune:
-    if name == "fcpd":
-        return FcpdMethod(cfg, seed)
-    if name == "random":
-        return RandomSearch(cfg, seed)
-    if name == "optuna-tpe":
-        return OptunaTpe(cfg, seed)
-    if name == "skopt-gp":
-        return Skopt(cfg, seed)
-    if name == "bayes-opt":
-        return BayesOpt(cfg, seed)
-    if name in ("relay-zn", "relay-tl"):
-        return RelayAutotune(cfg, seed, "zn" if name == "relay-zn" else "tl")
-    raise ValueError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
+    """The method ``name`` for one run at ``seed``."""
+    if name not in FACTORIES:
+        raise ValueError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
+    return FACTORIES[name](cfg, seed)
 
 
 def run(method: Method | RelayAutotune, cfg: FcpdConfig, seed: int,

@@ -5,7 +5,13 @@ function plus noise, like window costs. Times are wall-clock per `suggest` call 
 daemon's settings (2 restarts, 2048 candidates, warm start from the previous fit), in the
 daemon's worker configuration (one BLAS thread).
 
-Run: ``python -m bench.tuner_latency`` (``--sizes 20 60 200 500 --repeats 10``).
+Modes (``--mode``): ``cold`` is a print tuned on its own with the daemon's defaults: the
+gains plus the window's time as GP inputs (``model_drift``) and the integral rule, which is
+what a long ``fcpd run`` print reaches at n = 200–500 windows; ``transfer`` is the gains plus
+the reference with n − 20 rows from earlier prints and 20 of this print's own (the rank
+guard on); ``plain`` is the gains alone, no rule (the figure before the drift model).
+
+Run: ``python -m bench.tuner_latency`` (``--sizes 20 60 200 500 --repeats 10 --mode cold``).
 """
 
 from __future__ import annotations
@@ -20,33 +26,47 @@ import time
 import numpy as np
 
 
-def one_size(n: int, repeats: int) -> dict[str, float]:
+def one_size(n: int, repeats: int, mode: str = "cold") -> dict[str, float]:
     from threadpoolctl import threadpool_limits
 
-    from fcpd.tuner.bo import suggest
+    from fcpd.config import TunerConfig
+    from fcpd.tuner.bo import Tuner, suggest
+    from fcpd.tuner.integral import NO_RULE
 
     rng = np.random.default_rng(n)
     X = rng.random((n, 4))
     y = np.log(0.03 * (1 + 5 * ((X - 0.4) ** 2).sum(axis=1))) + rng.normal(0, 0.05, n)
+    rule = Tuner(TunerConfig(), seed=0).rule
+    context: np.ndarray | None = None
+    n_own: int | None = None
+    time_aware = mode == "cold"
+    if mode == "cold":
+        X = np.column_stack([rule.lift(X), np.arange(n) / 60.0])  # the window's time
+        context = np.array([n / 60.0])
+    elif mode == "transfer":
+        X = np.column_stack([X, rng.choice([0.04, 0.06, 0.08], n)])  # F_r / 5 N
+        context, n_own = np.array([0.06]), min(20, n - 1)
     times = []
-    theta = None
+    theta = prior_theta = None
     with threadpool_limits(1):
         for k in range(repeats):
             t = time.perf_counter()
-            s = suggest(X, y, 1e-3, 2048, 2, k, theta)
+            s = suggest(X, y, 1e-3, 2048, 2, k, theta, context, n_own, "rank", prior_theta,
+                        rule if mode != "plain" else NO_RULE,
+                        time_aware)
             times.append(time.perf_counter() - t)
-            theta = s.theta
+            theta, prior_theta = s.theta, s.prior_theta
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return {"n": n, "p50_s": float(np.percentile(times, 50)),
             "p99_s": float(np.percentile(times, 99)), "max_s": max(times), "rss_mb": rss_mb}
 
 
-def run(sizes: list[int], repeats: int) -> list[dict[str, float]]:
+def run(sizes: list[int], repeats: int, mode: str) -> list[dict[str, float]]:
     rows = []
     for n in sizes:
         out = subprocess.run(
             [sys.executable, "-m", "bench.tuner_latency", "--one", str(n), "--repeats",
-             str(max(3, repeats if n <= 200 else repeats // 2))],
+             str(max(3, repeats if n <= 200 else repeats // 2)), "--mode", mode],
             check=True, capture_output=True, text=True,
         ).stdout
         rows.append(json.loads(out))
@@ -66,12 +86,14 @@ def main() -> None:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=int, nargs="+", default=[20, 60, 200, 500])
     ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--mode", choices=("cold", "transfer", "plain"), default="cold")
     ap.add_argument("--one", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one:
-        print(json.dumps(one_size(args.one, args.repeats)))
+        print(json.dumps(one_size(args.one, args.repeats, args.mode)))
         return
-    print(table(run(args.sizes, args.repeats)))
+    print(f"mode: {args.mode}")
+    print(table(run(args.sizes, args.repeats, args.mode)))
 
 
 if __name__ == "__main__":

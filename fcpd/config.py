@@ -156,6 +156,10 @@ class TunerConfig(_Section):
     # fixed reference) as a separate function of time in the print, so it is not read as
     # a difference between controllers (docs/tuner.md). Cold start only.
     model_drift: bool = True
+    # The share of GP steps that explore instead of maximising EI: a random point of the
+    # (posterior mean, std) Pareto front (epsilon-PF, docs/tuner.md). Cold start only; 0
+    # is pure EI, as in the paper.
+    explore_probability: float = Field(default=0.15, ge=0.0, le=1.0)
     bounds: BoundsConfig = BoundsConfig()
     relay: RelayConfig = RelayConfig()
 

@@ -13,7 +13,8 @@ from fcpd.tuner.bo import REFERENCE_SCALE_N, PriorTrial, Tuner
 from fcpd.tuner.space import SearchSpace
 
 SPACE = SearchSpace(TunerConfig().bounds)
-SYNTHETIC = TunerConfig(model_drift=False, min_ki_fraction=0.0, integral_time_max_s=None)
+SYNTHETIC = TunerConfig(model_drift=False, min_ki_fraction=0.0, integral_time_max_s=None,
+                        explore_probability=0.0)
 
 
 def centre(reference_n: float) -> np.ndarray:
@@ -36,7 +37,8 @@ def earlier_print(reference_n: float, windows: int, seed: int) -> list[PriorTria
     # The synthetic task neither drifts nor inherits an integral term from one window to
     # the next, so the earlier prints are tuned without the drift model and the integral
     # rule, which exist for the printer (docs/tuner.md) and cost windows on a stationary
-    # bowl; the prints then cover the box as they did before those were added.
+    # bowl, and with pure EI (no exploration steps), so the fixture's prints are the same
+    # as before those were added.
     tuner = Tuner(SYNTHETIC, seed=seed)
     rng = np.random.default_rng(seed)
     out = []

@@ -74,3 +74,18 @@ def test_a_drift_shared_by_all_controllers_is_not_read_as_a_difference_between_t
     assert _level_shift_run(model_drift=True) == Gains(kp=30.0, ki=30.0, kd=40.0, kdd=50.0)
     # The control: without time in the model, the early controller wins on its luck.
     assert _level_shift_run(model_drift=False) == Gains(kp=20.0, ki=30.0, kd=10.0, kdd=0.0)
+
+
+def test_the_pareto_front_keeps_exactly_the_non_dominated_points() -> None:
+    from fcpd.tuner.acquisition import pareto_front
+
+    mean = np.array([0.1, 0.2, 0.3, 0.15, 0.5, 0.1])
+    std = np.array([0.1, 0.3, 0.2, 0.05, 0.9, 0.2])
+    # 5 (0.1, 0.2) beats 0 (0.1, 0.1); 3 is beaten by 5; 2 by 1; 1 and 4 trade off.
+    assert pareto_front(mean, std).tolist() == [5, 1, 4]
+    rng = np.random.default_rng(0)
+    m, s = rng.random(200), rng.random(200)
+    front = set(pareto_front(m, s).tolist())
+    for i in range(200):
+        dominated = bool(np.any((m < m[i]) & (s > s[i])))
+        assert (i in front) == (not dominated)

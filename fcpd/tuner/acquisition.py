@@ -72,3 +72,39 @@ def maximise_ei(
             best_x, best_ei = rule.lift(np.clip(res.x, 0.0, 1.0)), float(-res.fun)
     return best_x, best_ei
 
+
+
+def pareto_pick(
+    model: FittedGp,
+    rng: np.random.Generator,
+    n_candidates: int,
+    dim: int,
+    context: np.ndarray | None = None,
+    rule: IntegralRule = NO_RULE,
+) -> np.ndarray:
+    """An exploration step: a random point of the (low mean, high std) Pareto front.
+
+    The ε-greedy "ε-PF" of De Ath et al. (2021, "Greed is good: exploration and
+    exploitation trade-offs in Bayesian optimisation"): among random candidates (lifted onto
+    ``rule``), keep those no other candidate beats on both the posterior mean and the
+    posterior std, and take one of them at random. Each is a best trade-off for some
+    weight of exploration, so the step explores without wandering into places the model
+    already knows to be bad.
+    """
+    cand = rule.lift(rng.random((n_candidates, dim)))
+    mean, std = model.predict(_lift(cand, context))
+    front = pareto_front(mean, std)
+    out: np.ndarray = cand[front[int(rng.integers(0, len(front)))]]
+    return out
+
+
+def pareto_front(mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """Indices of the points no other point beats on both a lower mean and a higher std
+    (ordered by mean)."""
+    order = np.lexsort((-std, mean))  # by mean, ties by larger std first
+    front, best_std = [], -np.inf
+    for i in order:
+        if std[i] > best_std:  # more uncertain than every point with a lower mean
+            front.append(int(i))
+            best_std = float(std[i])
+    return np.array(front, dtype=int)

@@ -34,7 +34,7 @@ from scipy.stats import qmc
 
 from fcpd.config import TunerConfig
 from fcpd.loop.gains import Gains
-from fcpd.tuner.acquisition import maximise_ei
+from fcpd.tuner.acquisition import expected_improvement, maximise_ei, pareto_pick
 from fcpd.tuner.gp import FittedGp, condition_theta, fit_gp
 from fcpd.tuner.integral import NO_RULE, IntegralRule
 from fcpd.tuner.negtransfer import MIN_WEIGHT, GuardKind, guarded_model
@@ -103,6 +103,7 @@ def suggest(
     prior_theta: np.ndarray | None = None,
     rule: IntegralRule = NO_RULE,
     time_aware: bool = False,
+    explore_probability: float = 0.0,
 ) -> Suggestion:
     """Fit the GP to (X, y) and return the EI-maximising point. Pure and deterministic.
 
@@ -164,8 +165,14 @@ def suggest(
     best = float(mean_obs[inc])
     gains_cols = X.shape[1] - n_ctx
     anchors = X[own][np.argsort(mean_obs)[:3], :gains_cols]
+    explore = explore_probability > 0 and rng.random() < explore_probability
     x, ei = maximise_ei(model, best, xi, rng, n_candidates, anchors, context=context,
                         rule=rule)
+    if explore:
+        x = pareto_pick(model, rng, n_candidates, gains_cols, context, rule)
+        ei = float(expected_improvement(*model.predict(
+            np.append(x, context if context is not None else []).reshape(1, -1)),
+            best, xi)[0])
     return Suggestion(x=x, expected_improvement=ei, incumbent_index=inc,
                       incumbent_mean=best, theta=theta, pid=os.getpid(),
                       prior_weight=weight, prior_theta=prior_theta)
@@ -389,6 +396,9 @@ class Tuner:
             self.seed * 100_003 + self.n_observations, self._theta, context,
             self.n_observations if self.transfer else None, self._guard(),
             self._prior_theta, self.rule, self.time_aware,
+            # Exploration steps are for a cold start, where EI alone was measured to settle
+            # in the first basin it found; with transfer the earlier prints have explored.
+            0.0 if self.transfer else self.cfg.explore_probability,
         )
 
     def _accept(self, s: Suggestion) -> Gains:
