@@ -82,13 +82,30 @@ def windows_to(curve: np.ndarray, f_star: float, band: float) -> int:
     return int(bad[-1]) + 2 if len(bad) else 1
 
 
-def score(records: list[dict[str, Any]], refine_evals: int = 150) -> dict[str, Any]:
-    """True-cost curves, f* and per-run scores for every (plant, reference)."""
+def score(records: list[dict[str, Any]], refine_evals: int = 150,
+          jobs: int = 1) -> dict[str, Any]:
+    """True-cost curves, f* and per-run scores for every (plant, reference), the
+    (plant, reference) groups in ``jobs`` processes."""
     groups: dict[tuple[str, float], list[dict[str, Any]]] = defaultdict(list)
     for r in records:
         groups[(r["plant"], r["reference_n"])].append(r)
-    result: dict[str, Any] = {}
-    for (plant, ref), recs in sorted(groups.items()):
+    items = sorted(groups.items())
+    if jobs > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(jobs) as pool:
+            parts = list(pool.map(_score_group, items, [refine_evals] * len(items)))
+    else:
+        parts = [_score_group(item, refine_evals) for item in items]
+    return dict(parts)
+
+
+def _score_group(item: tuple[tuple[str, float], list[dict[str, Any]]],
+                 refine_evals: int) -> tuple[str, dict[str, Any]]:
+    from threadpoolctl import threadpool_limits
+
+    (plant, ref), recs = item
+    with threadpool_limits(1):
         tc = TrueCost(plant_config(plant, ref), ref)
         curves = {}
         for r in recs:
@@ -110,12 +127,11 @@ def score(records: list[dict[str, Any]], refine_evals: int = 150) -> dict[str, A
                 "curve": (c / f_star - 1).tolist(),
                 "wall_s": r["wall_s"],
             })
-        result[f"{plant}/{ref:g}"] = {"plant": plant, "reference_n": ref, "f_star": f_star,
-                                       "g_star": list(g_star.as_tuple()), "manual": manual,
-                                       "true_evaluations": tc.evaluations, "runs": runs}
         print(f"scored {plant} {ref:g} N: f* = {f_star:.4f} N at {g_star}"
               f" ({tc.evaluations} true-cost evaluations)", flush=True)
-    return result
+        return f"{plant}/{ref:g}", {"plant": plant, "reference_n": ref, "f_star": f_star,
+                                    "g_star": list(g_star.as_tuple()), "manual": manual,
+                                    "true_evaluations": tc.evaluations, "runs": runs}
 
 
 def _pct(v: float) -> str:
@@ -206,8 +222,8 @@ def write_section(name: str, title: str, body: str) -> None:
     path.write_text(text, encoding="utf-8")
 
 
-def report(runs: Path, write: bool) -> str:
-    scored = score(load(runs))
+def report(runs: Path, write: bool, jobs: int = 1) -> str:
+    scored = score(load(runs), jobs=jobs)
     (runs.parent / "peers-scored.json").write_text(json.dumps(scored), encoding="utf-8")
     body = table(scored)
     print(body)
@@ -241,9 +257,11 @@ def main() -> None:
     ap.add_argument("--runs", type=Path, default=DEFAULT_RUNS)
     ap.add_argument("--report", action="store_true", help="score the runs file and write")
     ap.add_argument("--no-write", action="store_true", help="with --report: print only")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="with --report: score the (plant, reference) groups in N processes")
     args = ap.parse_args()
     if args.report:
-        report(args.runs, not args.no_write)
+        report(args.runs, not args.no_write, args.jobs)
         return
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     run_all(args.runs, args.plant, args.references, list(seeds), args.methods, args.windows)

@@ -30,13 +30,14 @@ def one_size(n: int, repeats: int, mode: str = "cold") -> dict[str, float]:
     from threadpoolctl import threadpool_limits
 
     from fcpd.config import TunerConfig
-    from fcpd.tuner.bo import Tuner, suggest
+    from fcpd.tuner.bo import Tuner, restarts_for, suggest
     from fcpd.tuner.integral import NO_RULE
 
     rng = np.random.default_rng(n)
     X = rng.random((n, 4))
     y = np.log(0.03 * (1 + 5 * ((X - 0.4) ** 2).sum(axis=1))) + rng.normal(0, 0.05, n)
-    rule = Tuner(TunerConfig(), seed=0).rule
+    cfg = TunerConfig()
+    rule = Tuner(cfg, seed=0).rule
     context: np.ndarray | None = None
     n_own: int | None = None
     time_aware = mode == "cold"
@@ -51,7 +52,11 @@ def one_size(n: int, repeats: int, mode: str = "cold") -> dict[str, float]:
     with threadpool_limits(1):
         for k in range(repeats):
             t = time.perf_counter()
-            s = suggest(X, y, 1e-3, 2048, 2, k, theta, context, n_own, "rank", prior_theta,
+            # The daemon's restarts: every step with transfer (this print's own windows are
+            # few), only up to restarts_until_n windows on a cold start.
+            n_restarts = restarts_for(cfg, n_own if n_own is not None else n)
+            s = suggest(X, y, 1e-3, 2048, n_restarts, k, theta, context, n_own, "rank",
+                        prior_theta,
                         rule if mode != "plain" else NO_RULE,
                         time_aware)
             times.append(time.perf_counter() - t)

@@ -135,6 +135,10 @@ class TunerConfig(_Section):
     # Space-filling windows after the first controller, before the GP takes over.
     n_initial: int = Field(default=4, ge=1, le=50)
     n_restarts: int = Field(default=2, ge=0, le=20)
+    # Random restarts of the hyperparameter fit only while the tuner has at most this many
+    # windows; later each fit starts from the previous one alone. The restarts were 80-90 %
+    # of a suggest's time (docs/tuner.md), and with many points the warm start holds.
+    restarts_until_n: int = Field(default=30, ge=0, le=100_000)
     n_candidates: int = Field(default=2048, ge=64, le=100_000)
     # Transfer learning: at most this many earlier trials (nearest in F_r first) go into the
     # GP, which keeps each proposal within its time budget.

@@ -201,3 +201,17 @@ def test_any_32_bit_seed_works_beyond_the_fit_subsample() -> None:
     model = fit_gp(X, y, 2**32 - 1 + 12345, n_restarts=0, warm_theta=None)
     mean, std = model.predict(X[:3])
     assert mean.shape == (3,) and np.all(std >= 0)
+
+
+def test_hyperparameter_restarts_run_only_in_a_print_s_first_windows() -> None:
+    from fcpd.tuner.bo import restarts_for
+
+    cfg = TunerConfig(n_restarts=3, restarts_until_n=30)
+    assert [restarts_for(cfg, n) for n in (0, 30, 31, 500)] == [3, 3, 0, 0]
+    tuner = Tuner(TunerConfig(n_restarts=2, restarts_until_n=5, n_initial=2), seed=1)
+    seen = []
+    for _ in range(8):
+        seen.append(tuner._suggest_args()[4])
+        g = tuner.ask()
+        tuner.tell(g, 0.03 + 0.01 * tuner.space.to_unit(g)[0])
+    assert seen == [2, 2, 2, 2, 2, 2, 0, 0]

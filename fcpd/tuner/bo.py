@@ -178,6 +178,11 @@ def suggest(
                       prior_weight=weight, prior_theta=prior_theta)
 
 
+def restarts_for(cfg: TunerConfig, n_observations: int) -> int:
+    """Random restarts of the hyperparameter fit at a print's ``n_observations``-th step."""
+    return cfg.n_restarts if n_observations <= cfg.restarts_until_n else 0
+
+
 def prior_model(X: np.ndarray, y: np.ndarray, seed: int, n_restarts: int,
                 theta: np.ndarray | None) -> tuple[FittedGp, np.ndarray]:
     """The GP of earlier prints alone: fitted on the first call, conditioned after."""
@@ -392,7 +397,7 @@ class Tuner:
         if self.time_aware:
             context = np.array([self._time_unit(self.n_observations)])
         return (
-            X, y, self.cfg.xi, self.cfg.n_candidates, self.cfg.n_restarts,
+            X, y, self.cfg.xi, self.cfg.n_candidates, restarts_for(self.cfg, self.n_observations),
             self.seed * 100_003 + self.n_observations, self._theta, context,
             self.n_observations if self.transfer else None, self._guard(),
             self._prior_theta, self.rule, self.time_aware,
