@@ -14,7 +14,9 @@ proposes nor deploys them:
 
 The default Ti limit, 2 s, is a fifth of the default window: a controller that obeys it
 has settled its integral well inside the window that judges it. The optima found on the
-default simulated plant at 0.1–0.4 N have Ti of 0.8–1.6 s (docs/tuner.md).
+default simulated plant at 0.1–0.4 N have Ti of 1.6–2.1 s, where the cost is flat in Ki:
+the one just outside the rule is 0.05 % better than the nearest point inside
+(docs/tuner.md).
 """
 
 from __future__ import annotations
