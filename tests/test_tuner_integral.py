@@ -72,6 +72,18 @@ def _level_shift_run(model_drift: bool) -> Gains:
 
 def test_a_drift_shared_by_all_controllers_is_not_read_as_a_difference_between_them() -> None:
     assert _level_shift_run(model_drift=True) == Gains(kp=30.0, ki=30.0, kd=40.0, kdd=50.0)
+    # What the model predicts for it is its cost now, after the shift (0.027 x 1.5), not
+    # the gains component alone.
+    tuner = Tuner(TunerConfig(), seed=0)
+    b = Gains(kp=30.0, ki=30.0, kd=40.0, kdd=50.0)
+    rng = np.random.default_rng(0)
+    for i in range(24):
+        g = Gains(kp=20.0, ki=30.0, kd=10.0, kdd=0.0) if (i < 12 or i % 2 == 0) else b
+        tuner.tell(g, (0.030 if g != b else 0.027) * (1.0 if i < 12 else 1.5)
+                   * math.exp(rng.normal(0, 0.02)))
+    best = tuner.best()
+    assert best is not None and best.gains == b
+    assert best.predicted_cost == pytest.approx(0.027 * 1.5, rel=0.1)
     # The control: without time in the model, the early controller wins on its luck.
     assert _level_shift_run(model_drift=False) == Gains(kp=20.0, ki=30.0, kd=10.0, kdd=0.0)
 

@@ -87,6 +87,9 @@ class Suggestion:
     pid: int  # the process that computed it (the worker's, when off the event loop)
     prior_weight: float = 1.0  # the negative-transfer guard's weight of earlier prints
     prior_theta: np.ndarray | None = None  # hyperparameters of the prior-only GP
+    # The model's expected cost of the incumbent in the next window (with the drift model,
+    # incumbent_mean is the gains component alone, which compares but is not a level).
+    incumbent_now: float | None = None
 
 
 def suggest(
@@ -173,9 +176,13 @@ def suggest(
         ei = float(expected_improvement(*model.predict(
             np.append(x, context if context is not None else []).reshape(1, -1)),
             best, xi)[0])
+    now = best
+    if time_aware and context is not None:
+        row = np.append(X[own][inc, :gains_cols], context).reshape(1, -1)
+        now = float(model.predict_level(row)[0])
     return Suggestion(x=x, expected_improvement=ei, incumbent_index=inc,
                       incumbent_mean=best, theta=theta, pid=os.getpid(),
-                      prior_weight=weight, prior_theta=prior_theta)
+                      prior_weight=weight, prior_theta=prior_theta, incumbent_now=now)
 
 
 def restarts_for(cfg: TunerConfig, n_observations: int) -> int:
@@ -281,6 +288,7 @@ class Tuner:
         self._incumbent: int | None = None
         self._incumbent_at_n = -1  # number of observations the incumbent was computed on
         self._incumbent_mean = math.nan
+        self._incumbent_now = math.nan
         self.last_ei: float | None = None
         self.last_suggest_pid: int | None = None
         self.last_prior_weight = 1.0
@@ -411,6 +419,8 @@ class Tuner:
         self._incumbent = s.incumbent_index
         self._incumbent_at_n = self.n_observations
         self._incumbent_mean = s.incumbent_mean
+        self._incumbent_now = (s.incumbent_now if s.incumbent_now is not None
+                               else s.incumbent_mean)
         self.last_ei = s.expected_improvement
         self.last_suggest_pid = s.pid
         self.last_prior_weight = s.prior_weight
@@ -469,10 +479,14 @@ class Tuner:
             mean_obs, _ = model.predict(np.array(self._X))
             self._incumbent = deployable_argmin(mean_obs, np.array(self._X), self.rule)
             self._incumbent_mean = float(mean_obs[self._incumbent])
+            self._incumbent_now = self._incumbent_mean
+            if self.time_aware:
+                row = np.append(self._X[self._incumbent][:-1], self._time_unit(n))
+                self._incumbent_now = float(model.predict_level(row.reshape(1, -1))[0])
             self._incumbent_at_n = n
         inc = self._incumbent
         assert inc is not None
-        predicted = self._cost_of_model(self._incumbent_mean)
+        predicted = self._cost_of_model(self._incumbent_now)
         if self.transfer:
             assert self.reference_n is not None
             predicted *= self.reference_n  # the model's cost is RMSE / F_r

@@ -72,6 +72,14 @@ class FittedGp:
         """Fitted observation-noise std in the units of y."""
         return float(np.sqrt(self.gp.kernel_.k2.noise_level)) * self.y_std
 
+    def predict_level(self, X: np.ndarray) -> np.ndarray:
+        """Posterior mean of the whole latent function at the rows of ``X`` (time included
+        when time-aware): what the model expects a window run there, then, to cost."""
+        gp = self.gp
+        mean = gp.kernel_.k1(X, gp.X_train_) @ gp.alpha_
+        out: np.ndarray = mean * self.y_std + self.y_mean
+        return out
+
     def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Latent posterior mean and std at the rows of ``X``, in the units of y.
 
