@@ -73,7 +73,6 @@ def maximise_ei(
     return best_x, best_ei
 
 
-
 def pareto_pick(
     model: FittedGp,
     rng: np.random.Generator,

@@ -176,13 +176,17 @@ def suggest(
         ei = float(expected_improvement(*model.predict(
             np.append(x, context if context is not None else []).reshape(1, -1)),
             best, xi)[0])
-    now = best
-    if time_aware and context is not None:
-        row = np.append(X[own][inc, :gains_cols], context).reshape(1, -1)
-        now = float(model.predict_level(row)[0])
+    now = level_at(model, X[own][inc, :gains_cols], context) if time_aware else best
     return Suggestion(x=x, expected_improvement=ei, incumbent_index=inc,
                       incumbent_mean=best, theta=theta, pid=os.getpid(),
                       prior_weight=weight, prior_theta=prior_theta, incumbent_now=now)
+
+
+def level_at(model: FittedGp, gains_unit: np.ndarray, context: np.ndarray | None) -> float:
+    """The model's expected cost (modelled units) of ``gains_unit`` run with ``context`` (the
+    next window's time, with the drift model): a level, where ``predict`` compares."""
+    row = np.append(gains_unit, context if context is not None else []).reshape(1, -1)
+    return float(model.predict_level(row)[0])
 
 
 def restarts_for(cfg: TunerConfig, n_observations: int) -> int:
@@ -287,8 +291,7 @@ class Tuner:
         self._theta: np.ndarray | None = None
         self._incumbent: int | None = None
         self._incumbent_at_n = -1  # number of observations the incumbent was computed on
-        self._incumbent_mean = math.nan
-        self._incumbent_now = math.nan
+        self._incumbent_now = math.nan  # the model's cost of the incumbent, next window
         self.last_ei: float | None = None
         self.last_suggest_pid: int | None = None
         self.last_prior_weight = 1.0
@@ -399,14 +402,18 @@ class Tuner:
         X = [*self._prior_X, *self._X]
         return np.array(X), np.array([*self._prior_y, *self._y])
 
+    def _next_context(self) -> np.ndarray | None:
+        """The fixed GP inputs of the next window: its time with the drift model, F_r with
+        transfer, none otherwise."""
+        if self.time_aware:
+            return np.array([self._time_unit(self.n_observations)])
+        return self._context
+
     def _suggest_args(self) -> tuple[Any, ...]:
         X, y = self._data()
-        context = self._context
-        if self.time_aware:
-            context = np.array([self._time_unit(self.n_observations)])
         return (
             X, y, self.cfg.xi, self.cfg.n_candidates, restarts_for(self.cfg, self.n_observations),
-            self.seed * 100_003 + self.n_observations, self._theta, context,
+            self.seed * 100_003 + self.n_observations, self._theta, self._next_context(),
             self.n_observations if self.transfer else None, self._guard(),
             self._prior_theta, self.rule, self.time_aware,
             # Exploration steps are for a cold start, where EI alone was measured to settle
@@ -418,7 +425,6 @@ class Tuner:
         self._theta = s.theta
         self._incumbent = s.incumbent_index
         self._incumbent_at_n = self.n_observations
-        self._incumbent_mean = s.incumbent_mean
         self._incumbent_now = (s.incumbent_now if s.incumbent_now is not None
                                else s.incumbent_mean)
         self.last_ei = s.expected_improvement
@@ -478,11 +484,9 @@ class Tuner:
                 model, _ = guarded_model(model, prior, X, y, n, self._guard(), self.seed)
             mean_obs, _ = model.predict(np.array(self._X))
             self._incumbent = deployable_argmin(mean_obs, np.array(self._X), self.rule)
-            self._incumbent_mean = float(mean_obs[self._incumbent])
-            self._incumbent_now = self._incumbent_mean
-            if self.time_aware:
-                row = np.append(self._X[self._incumbent][:-1], self._time_unit(n))
-                self._incumbent_now = float(model.predict_level(row.reshape(1, -1))[0])
+            self._incumbent_now = (
+                level_at(model, self._X[self._incumbent][:-1], self._next_context())
+                if self.time_aware else float(mean_obs[self._incumbent]))
             self._incumbent_at_n = n
         inc = self._incumbent
         assert inc is not None

@@ -20,10 +20,11 @@ from sklearn.gaussian_process.kernels import ConstantKernel, Kernel, Matern, Whi
 # An input a kernel component must not depend on gets a length scale pinned this far above
 # the unit cube (and the time axis' span), which makes the component constant along it.
 _IGNORED_LENGTH_SCALE = (1e4, 1e5)
-# The time component may only vary slowly: its length scale is at least this (in units of
-# a 60-window print, so 18 windows). A shorter one can explain any sequence of costs by
-# time alone and leaves the gains unlearnt: with a floor of 3 windows, a 20-window print
-# on a stationary synthetic bowl ended at 2.97x its optimum instead of 1.02x.
+# The time component may only vary slowly, as a sensor's zero drift does: its length scale
+# is at least this (in units of a 60-window print, so 18 windows), so that it cannot
+# explain a quick run of costs by time alone. (Raising the floor from 3 windows to 18 did
+# not cure the one stationary synthetic print that ended at 2.96x its optimum with the time
+# component and 1.02x without: docs/tuner.md gives that cost of the drift model.)
 TIME_MIN_LENGTH_SCALE = 0.3
 
 
