@@ -52,9 +52,9 @@ def one_size(n: int, repeats: int, mode: str = "cold") -> dict[str, float]:
     with threadpool_limits(1):
         for k in range(repeats):
             t = time.perf_counter()
-            # The daemon's restarts: every step with transfer (this print's own windows are
-            # few), only up to restarts_until_n windows on a cold start.
-            n_restarts = restarts_for(cfg, n_own if n_own is not None else n)
+            # The daemon's restarts: only up to restarts_until_n rows (own and earlier
+            # prints'), or on the first fit, which has nothing to warm-start from.
+            n_restarts = restarts_for(cfg, n, theta is not None)
             s = suggest(X, y, 1e-3, 2048, n_restarts, k, theta, context, n_own, "rank",
                         prior_theta,
                         rule if mode != "plain" else NO_RULE,

@@ -164,6 +164,10 @@ class TunerConfig(_Section):
     # (posterior mean, std) Pareto front (epsilon-PF, docs/tuner.md). Cold start only; 0
     # is pure EI, as in the paper.
     explore_probability: float = Field(default=0.15, ge=0.0, le=1.0)
+    # A weak log-normal prior on the gains' length scales in the hyperparameter fit (MAP,
+    # fcpd.tuner.gp): with a dozen windows the plain fit called whole gains irrelevant and
+    # EI went to arbitrary corners (docs/tuner.md). Cold start only; false is plain ML.
+    length_scale_prior: bool = True
     bounds: BoundsConfig = BoundsConfig()
     relay: RelayConfig = RelayConfig()
 

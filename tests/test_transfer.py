@@ -14,7 +14,7 @@ from fcpd.tuner.space import SearchSpace
 
 SPACE = SearchSpace(TunerConfig().bounds)
 SYNTHETIC = TunerConfig(model_drift=False, min_ki_fraction=0.0, integral_time_max_s=None,
-                        explore_probability=0.0)
+                        explore_probability=0.0, length_scale_prior=False)
 
 
 def centre(reference_n: float) -> np.ndarray:
@@ -37,8 +37,8 @@ def earlier_print(reference_n: float, windows: int, seed: int) -> list[PriorTria
     # The synthetic task neither drifts nor inherits an integral term from one window to
     # the next, so the earlier prints are tuned without the drift model and the integral
     # rule, which exist for the printer (docs/tuner.md) and cost windows on a stationary
-    # bowl, and with pure EI (no exploration steps), so the fixture's prints are the same
-    # as before those were added.
+    # bowl, and with pure EI (no exploration steps) and plain maximum likelihood (no
+    # length-scale prior), so the fixture's prints are the same as before those were added.
     tuner = Tuner(SYNTHETIC, seed=seed)
     rng = np.random.default_rng(seed)
     out = []

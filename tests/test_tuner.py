@@ -208,6 +208,8 @@ def test_hyperparameter_restarts_run_only_in_a_print_s_first_windows() -> None:
 
     cfg = TunerConfig(n_restarts=3, restarts_until_n=30)
     assert [restarts_for(cfg, n) for n in (0, 30, 31, 500)] == [3, 3, 0, 0]
+    # The first fit of a print has no previous one to start from: it restarts at any n.
+    assert restarts_for(cfg, 500, warm=False) == 3
     tuner = Tuner(TunerConfig(n_restarts=2, restarts_until_n=5, n_initial=2), seed=1)
     seen = []
     for _ in range(8):
@@ -215,3 +217,98 @@ def test_hyperparameter_restarts_run_only_in_a_print_s_first_windows() -> None:
         g = tuner.ask()
         tuner.tell(g, 0.03 + 0.01 * tuner.space.to_unit(g)[0])
     assert seen == [2, 2, 2, 2, 2, 2, 0, 0]
+
+
+def test_transfer_restarts_only_on_the_first_fit_when_the_prior_is_large() -> None:
+    from fcpd.tuner.bo import PriorTrial
+
+    rng = np.random.default_rng(3)
+    prior = [PriorTrial(Gains(*(rng.random(4) * [50, 50, 100, 100])), 0.2,
+                        float(0.1 + rng.random())) for _ in range(40)]
+    tuner = Tuner(TunerConfig(n_restarts=2, restarts_until_n=30), seed=1, reference_n=0.3,
+                  prior=prior)
+    seen = []
+    for _ in range(3):
+        seen.append(tuner._suggest_args()[4])
+        g = tuner.ask()
+        tuner.tell(g, 0.03)
+    # 40 earlier trials: over restarts_until_n from the start, so only the first fit
+    # (the zero-shot, with nothing to warm-start from) restarts.
+    assert seen == [2, 0, 0]
+
+
+def test_length_scale_prior_gradient_matches_finite_differences() -> None:
+    from fcpd.tuner.gp import make_kernel
+
+    rng = np.random.default_rng(4)
+    X = rng.random((12, 5))
+    y = np.sin(3 * X[:, 0]) + rng.normal(0, 0.1, 12)
+    model = fit_gp(X, y, seed=0, n_restarts=0, warm_theta=None, time_aware=True,
+                   prior_inputs=4)
+    gp = model.gp
+    theta = make_kernel(5, time_aware=True).theta + 0.1
+    value, grad = gp.log_marginal_likelihood(theta, eval_gradient=True)
+    for k in range(len(theta)):
+        step = np.zeros_like(theta)
+        step[k] = 1e-6
+        fd = (gp.log_marginal_likelihood(theta + step)
+              - gp.log_marginal_likelihood(theta - step)) / 2e-6
+        assert grad[k] == pytest.approx(fd, rel=1e-4, abs=1e-5)
+    # The prior is on the gains' length scales only: not on the time or F_r columns.
+    mask = gp._prior_mask(gp.kernel_)
+    assert mask.sum() == 4
+    from sklearn.gaussian_process import GaussianProcessRegressor
+
+    from fcpd.tuner.gp import LENGTH_SCALE_PRIOR_MEDIAN, LENGTH_SCALE_PRIOR_SIGMA
+
+    plain = GaussianProcessRegressor(kernel=gp.kernel_, alpha=1e-10, optimizer=None).fit(
+        gp.X_train_, gp.y_train_)
+    d = (theta - math.log(LENGTH_SCALE_PRIOR_MEDIAN)) * mask
+    assert value == pytest.approx(plain.log_marginal_likelihood(theta)
+                                  - 0.5 * float(d @ d) / LENGTH_SCALE_PRIOR_SIGMA**2)
+
+
+def test_length_scale_prior_keeps_a_thin_fit_off_the_upper_bound() -> None:
+    from fcpd.tuner.gp import LENGTH_SCALE_PRIOR_MEDIAN, MapGaussianProcessRegressor
+
+    # Ten windows where only the first gain matters: the plain maximum-likelihood fit
+    # calls the others irrelevant (length scales 9.4-10, the bound is 10), the MAP fit
+    # keeps them within two prior widths of its median (measured: 1.7-2.0).
+    rng = np.random.default_rng(7)
+    X = rng.random((10, 4))
+    y = np.log(0.03 * (1 + 8 * (X[:, 0] - 0.4) ** 2)) + rng.normal(0, 0.03, 10)
+    plain = fit_gp(X, y, seed=0, n_restarts=2, warm_theta=None, prior_inputs=4)
+    ls_plain = np.exp(plain.theta[1:5])
+    assert isinstance(plain.gp, MapGaussianProcessRegressor)
+    import fcpd.tuner.gp as gpm
+
+    old = gpm.LENGTH_SCALE_PRIOR_SIGMA
+    try:
+        gpm.LENGTH_SCALE_PRIOR_SIGMA = 1e6  # a flat prior: the plain ML fit
+        flat = fit_gp(X, y, seed=0, n_restarts=2, warm_theta=None, prior_inputs=4)
+    finally:
+        gpm.LENGTH_SCALE_PRIOR_SIGMA = old
+    ls_flat = np.exp(flat.theta[1:5])
+    assert ls_flat[1:].min() > 5.0
+    assert ls_plain[1:].max() < LENGTH_SCALE_PRIOR_MEDIAN * math.exp(2.0)
+
+
+def test_the_tuner_fits_with_the_length_scale_prior_unless_turned_off() -> None:
+    def run(cfg: TunerConfig) -> np.ndarray:
+        tuner = Tuner(cfg, seed=2)
+        rng = np.random.default_rng(2)
+        for _ in range(10):
+            g = tuner.ask()
+            x = tuner.space.to_unit(g)
+            tuner.tell(g, 0.03 * (1 + 8 * (x[0] - 0.4) ** 2) * math.exp(rng.normal(0, 0.03)))
+        assert tuner._theta is not None
+        scales: np.ndarray = np.exp(tuner._theta[1:5])  # the gains' length scales
+        return scales
+
+    base = dict(model_drift=False, min_ki_fraction=0.0, integral_time_max_s=None)
+    with_prior = run(TunerConfig(**base))
+    without = run(TunerConfig(**base, length_scale_prior=False))
+    # Only Kp matters: plain ML calls some other gain irrelevant (its length scale at the
+    # bound, 10); the prior keeps every one near the unit cube's scale.
+    assert without[1:].max() > 5.0
+    assert with_prior[1:].max() < 4.0

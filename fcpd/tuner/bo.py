@@ -107,6 +107,7 @@ def suggest(
     rule: IntegralRule = NO_RULE,
     time_aware: bool = False,
     explore_probability: float = 0.0,
+    length_scale_prior: bool = False,
 ) -> Suggestion:
     """Fit the GP to (X, y) and return the EI-maximising point. Pure and deterministic.
 
@@ -122,14 +123,19 @@ def suggest(
     the print and the last entry of ``context`` the next window's (fcpd.tuner.gp).
     """
     rng = np.random.default_rng(seed)
-    model = fit_gp(X, y, seed, n_restarts, warm_theta, time_aware)
+    n_ctx = 0 if context is None else len(context)
+    gains_cols = X.shape[1] - n_ctx
+    # The length-scale prior is for a cold start's thin data (fcpd.tuner.gp); with
+    # transfer the earlier prints' rows inform the length scales, and the prior was
+    # measured to move the synthetic zero-shot from 1.08 to 1.13 x the optimum.
+    model = fit_gp(X, y, seed, n_restarts, warm_theta, time_aware,
+                   gains_cols if length_scale_prior and n_own is None else 0)
     theta = model.theta
     weight = 1.0
     if n_own and n_own < len(X) and guard != "none":
         prior, prior_theta = prior_model(X[: len(X) - n_own], y[: len(y) - n_own], seed,
                                          n_restarts, prior_theta)
         model, weight = guarded_model(model, prior, X, y, n_own, guard, seed)
-    n_ctx = 0 if context is None else len(context)
     own = slice(len(X) - (len(X) if n_own is None else n_own), len(X))
     if own.start == own.stop:
         # Zero-shot: among controllers some earlier print actually ran, the one the model
@@ -166,7 +172,6 @@ def suggest(
     mean_obs, _ = model.predict(X[own])
     inc = deployable_argmin(mean_obs, X[own], rule)
     best = float(mean_obs[inc])
-    gains_cols = X.shape[1] - n_ctx
     anchors = X[own][np.argsort(mean_obs)[:3], :gains_cols]
     explore = explore_probability > 0 and rng.random() < explore_probability
     x, ei = maximise_ei(model, best, xi, rng, n_candidates, anchors, context=context,
@@ -189,16 +194,19 @@ def level_at(model: FittedGp, gains_unit: np.ndarray, context: np.ndarray | None
     return float(model.predict_level(row)[0])
 
 
-def restarts_for(cfg: TunerConfig, n_observations: int) -> int:
-    """Random restarts of the hyperparameter fit at a print's ``n_observations``-th step."""
-    return cfg.n_restarts if n_observations <= cfg.restarts_until_n else 0
+def restarts_for(cfg: TunerConfig, n_rows: int, warm: bool = True) -> int:
+    """Random restarts of the hyperparameter fit on ``n_rows`` rows (this print's windows and
+    any earlier prints' trials): only while there are at most ``cfg.restarts_until_n`` of
+    them, or when there is no previous fit to start from (``warm`` False). With more rows
+    the previous fit is a good start and the restarts were most of a step's time."""
+    return cfg.n_restarts if n_rows <= cfg.restarts_until_n or not warm else 0
 
 
 def prior_model(X: np.ndarray, y: np.ndarray, seed: int, n_restarts: int,
                 theta: np.ndarray | None) -> tuple[FittedGp, np.ndarray]:
     """The GP of earlier prints alone: fitted on the first call, conditioned after."""
     if theta is None:
-        fitted = fit_gp(X, y, seed, n_restarts, None)
+        fitted = fit_gp(X, y, seed, n_restarts, None, prior_inputs=0)
         return fitted, fitted.theta
     return condition_theta(X, y, theta), theta
 
@@ -412,13 +420,15 @@ class Tuner:
     def _suggest_args(self) -> tuple[Any, ...]:
         X, y = self._data()
         return (
-            X, y, self.cfg.xi, self.cfg.n_candidates, restarts_for(self.cfg, self.n_observations),
+            X, y, self.cfg.xi, self.cfg.n_candidates,
+            restarts_for(self.cfg, len(y), self._theta is not None),
             self.seed * 100_003 + self.n_observations, self._theta, self._next_context(),
             self.n_observations if self.transfer else None, self._guard(),
             self._prior_theta, self.rule, self.time_aware,
             # Exploration steps are for a cold start, where EI alone was measured to settle
             # in the first basin it found; with transfer the earlier prints have explored.
             0.0 if self.transfer else self.cfg.explore_probability,
+            self.cfg.length_scale_prior,
         )
 
     def _accept(self, s: Suggestion) -> Gains:
@@ -476,7 +486,9 @@ class Tuner:
             return Incumbent(self._gains[i], i, self._costs[i], self._costs[i])
         if refit:
             X, y = self._data()
-            model: FittedGp = fit_gp(X, y, self.seed, 0, self._theta, self.time_aware)
+            model: FittedGp = fit_gp(
+                X, y, self.seed, 0, self._theta, self.time_aware,
+                self.space.dim if self.cfg.length_scale_prior and not self.transfer else 0)
             if self.transfer and self._prior_X and self._guard() != "none":
                 prior, self._prior_theta = prior_model(
                     X[: len(self._prior_X)], y[: len(self._prior_X)], self.seed, 0,

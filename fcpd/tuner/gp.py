@@ -1,13 +1,15 @@
 """The GP surrogate: scikit-learn's regressor with a Matern-5/2 ARD kernel plus white noise.
 
-Hyperparameters come from maximising the log marginal likelihood (L-BFGS-B with a bounded
-number of restarts, warm-started from the previous fit). Predictions are made on the
+Hyperparameters come from maximising the log marginal likelihood plus a weak log-normal
+prior on the gains' length scales (a MAP fit; L-BFGS-B with a bounded number of restarts,
+warm-started from the previous fit). Predictions are made on the
 *latent* function: the white-noise term is left out of the predictive variance, so EI is not
 fooled into exploring where it only sees measurement noise.
 """
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 
@@ -26,6 +28,51 @@ _IGNORED_LENGTH_SCALE = (1e4, 1e5)
 # not cure the one stationary synthetic print that ended at 2.96x its optimum with the time
 # component and 1.02x without: docs/tuner.md gives that cost of the drift model.)
 TIME_MIN_LENGTH_SCALE = 0.3
+# Bounds of a length scale the fit may choose (the gains', and F_r's in transfer mode).
+_FREE_LENGTH_SCALE = (1e-2, 1e1)
+# The prior on those length scales: ln ℓ ~ N(ln 0.5, 1²), so ℓ within 0.18–1.4 of the
+# unit cube at ±1σ. With ten or so windows the plain maximum-likelihood fit ran the length
+# scales of Ki and Kd to the upper bound (10: "these gains do not matter"), and EI then
+# sent the next windows to arbitrary corners of Kd and Kdd (0.3 N, seeds 9 and 18: stuck
+# at Kd = 100 or Kdd = 100 for 40 windows, docs/tuner.md).
+LENGTH_SCALE_PRIOR_MEDIAN = 0.5
+LENGTH_SCALE_PRIOR_SIGMA = 1.0
+
+
+class MapGaussianProcessRegressor(GaussianProcessRegressor):  # type: ignore[misc]
+    """scikit-learn's GP regressor whose fit maximises the log marginal likelihood plus the
+    log-normal prior on the free length scales (``LENGTH_SCALE_PRIOR_*``) of the first
+    ``prior_inputs`` inputs (all when None, none when 0): the gains, not F_r or time."""
+
+    prior_inputs: int | None = None
+
+    def _prior_mask(self, kernel: Kernel) -> np.ndarray:
+        mask: list[bool] = []
+        for h in kernel.hyperparameters:
+            if h.fixed:
+                continue
+            bounds = np.atleast_2d(h.bounds)
+            for k in range(h.n_elements):
+                lo, hi = bounds[k] if len(bounds) > 1 else bounds[0]
+                mask.append("length_scale" in h.name and (lo, hi) == _FREE_LENGTH_SCALE
+                            and (self.prior_inputs is None or k < self.prior_inputs))
+        return np.array(mask)
+
+    def log_marginal_likelihood(
+        self, theta: np.ndarray | None = None, eval_gradient: bool = False,
+        clone_kernel: bool = True,
+    ) -> float | tuple[float, np.ndarray]:
+        """The log marginal likelihood plus the log prior (up to a constant) at ``theta``."""
+        out = super().log_marginal_likelihood(theta, eval_gradient, clone_kernel)
+        if theta is None:
+            return float(out)  # the stored value of the fit, which already holds the prior
+        kernel = self.kernel_ if hasattr(self, "kernel_") else self.kernel
+        d = (np.asarray(theta) - math.log(LENGTH_SCALE_PRIOR_MEDIAN)) * self._prior_mask(kernel)
+        log_prior = -0.5 * float(d @ d) / LENGTH_SCALE_PRIOR_SIGMA**2
+        if eval_gradient:
+            lml, grad = out
+            return float(lml) + log_prior, np.asarray(grad) - d / LENGTH_SCALE_PRIOR_SIGMA**2
+        return float(out) + log_prior
 
 
 def make_kernel(dim: int, time_aware: bool = False) -> Kernel:
@@ -40,9 +87,9 @@ def make_kernel(dim: int, time_aware: bool = False) -> Kernel:
     """
     if not time_aware:
         return ConstantKernel(1.0, (1e-2, 1e2)) * Matern(
-            length_scale=np.full(dim, 0.3), length_scale_bounds=(1e-2, 1e1), nu=2.5
+            length_scale=np.full(dim, 0.3), length_scale_bounds=_FREE_LENGTH_SCALE, nu=2.5
         ) + WhiteKernel(1e-2, (1e-6, 1.0))
-    free, pinned = (1e-2, 1e1), _IGNORED_LENGTH_SCALE
+    free, pinned = _FREE_LENGTH_SCALE, _IGNORED_LENGTH_SCALE
     gains_bounds = np.array([free] * (dim - 1) + [pinned])
     time_bounds = np.array([pinned] * (dim - 1) + [(TIME_MIN_LENGTH_SCALE, 2e1)])
     gains = ConstantKernel(1.0, (1e-2, 1e2)) * Matern(
@@ -132,9 +179,11 @@ def condition_theta(X: np.ndarray, y: np.ndarray, theta: np.ndarray,
 
 def fit_gp(
     X: np.ndarray, y: np.ndarray, seed: int, n_restarts: int, warm_theta: np.ndarray | None,
-    time_aware: bool = False,
+    time_aware: bool = False, prior_inputs: int | None = 0,
 ) -> FittedGp:
-    """Fit the GP to ``X`` (rows in the unit cube) and ``y`` by maximum marginal likelihood.
+    """Fit the GP to ``X`` (rows in the unit cube) and ``y`` by maximum a posteriori: the
+    marginal likelihood and the length-scale prior on the first ``prior_inputs`` inputs
+    (None: all; 0, the default: none, which is plain maximum likelihood).
 
     ``time_aware``: the last column of ``X`` is time (see :func:`make_kernel`).
     """
@@ -144,13 +193,14 @@ def fit_gp(
     kernel = make_kernel(X.shape[1], time_aware)
     if warm_theta is not None and warm_theta.shape == kernel.theta.shape:
         kernel = kernel.clone_with_theta(warm_theta)
-    gp = GaussianProcessRegressor(
+    gp = MapGaussianProcessRegressor(
         kernel=kernel,
         normalize_y=False,
         n_restarts_optimizer=n_restarts,
         random_state=seed % 2**32,  # sklearn takes a 32-bit seed; derived seeds may be larger
         alpha=1e-10,
     )
+    gp.prior_inputs = prior_inputs
     with warnings.catch_warnings():
         # A hyperparameter at its bound is expected with few points; the fit is still usable.
         warnings.simplefilter("ignore", ConvergenceWarning)
