@@ -160,6 +160,10 @@ class TunerConfig(_Section):
     # fixed reference) as a separate function of time in the print, so it is not read as
     # a difference between controllers (docs/tuner.md). Cold start only.
     model_drift: bool = True
+    # With model_drift: the gains' part of the model may change slowly over the print too
+    # (the drift moves the stability edge, not only the cost level), and a controller is
+    # judged by its expected cost over the print so far (docs/tuner.md).
+    drift_interaction: bool = True
     # The share of GP steps that explore instead of maximising EI: a random point of the
     # (posterior mean, std) Pareto front (epsilon-PF, docs/tuner.md). Cold start only; 0
     # is pure EI, as in the paper.

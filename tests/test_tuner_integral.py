@@ -101,3 +101,31 @@ def test_the_pareto_front_keeps_exactly_the_non_dominated_points() -> None:
     for i in range(200):
         dominated = bool(np.any((m < m[i]) & (s > s[i])))
         assert (i in front) == (not dominated)
+
+
+def test_the_drift_interaction_lets_the_gains_component_depend_on_time() -> None:
+    from fcpd.tuner.gp import TIME_MIN_LENGTH_SCALE, make_kernel
+
+    plain = make_kernel(5, time_aware=True).k1.k1.k2  # the gains component's Matern
+    inter = make_kernel(5, time_aware=True, interaction=True).k1.k1.k2
+    assert plain.length_scale_bounds[-1][0] >= 1e4  # time pinned: the component ignores it
+    assert inter.length_scale_bounds[-1][0] == TIME_MIN_LENGTH_SCALE
+    assert inter.length_scale[-1] < 10.0  # started where the likelihood has a slope
+
+
+def test_with_the_interaction_a_controller_is_judged_over_the_print_so_far() -> None:
+    from fcpd.tuner.bo import JUDGE_TIMES, mean_at
+    from fcpd.tuner.gp import fit_gp
+
+    rng = np.random.default_rng(5)
+    X = np.column_stack([rng.random((30, 4)), np.arange(30) / 60.0])
+    # The best Kp moves from 0.3 to 0.7 over the print.
+    y = np.log(0.03 * (1 + 10 * (X[:, 0] - 0.3 - 0.4 * X[:, 4] / X[:, 4].max()) ** 2))
+    model = fit_gp(X, y, 0, 1, None, time_aware=True, interaction=True)
+    rows = np.column_stack([np.linspace(0, 1, 5), np.full((5, 3), 0.5), np.full(5, 0.0)])
+    expected = np.mean([model.predict(np.column_stack([rows[:, :4], np.full(5, t)]))[0]
+                        for t in np.linspace(0.0, 29 / 60.0, JUDGE_TIMES)], axis=0)
+    assert mean_at(model, rows) == pytest.approx(expected)
+    # Without the interaction the component ignores time: the plain posterior mean.
+    additive = fit_gp(X, y, 0, 1, None, time_aware=True)
+    assert mean_at(additive, rows) == pytest.approx(additive.predict(rows)[0])

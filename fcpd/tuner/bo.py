@@ -108,6 +108,7 @@ def suggest(
     time_aware: bool = False,
     explore_probability: float = 0.0,
     length_scale_prior: bool = False,
+    drift_interaction: bool = False,
 ) -> Suggestion:
     """Fit the GP to (X, y) and return the EI-maximising point. Pure and deterministic.
 
@@ -129,7 +130,8 @@ def suggest(
     # transfer the earlier prints' rows inform the length scales, and the prior was
     # measured to move the synthetic zero-shot from 1.08 to 1.13 x the optimum.
     model = fit_gp(X, y, seed, n_restarts, warm_theta, time_aware,
-                   gains_cols if length_scale_prior and n_own is None else 0)
+                   gains_cols if length_scale_prior and n_own is None else 0,
+                   drift_interaction)
     theta = model.theta
     weight = 1.0
     if n_own and n_own < len(X) and guard != "none":
@@ -169,7 +171,7 @@ def suggest(
         return Suggestion(x=x, expected_improvement=0.0, incumbent_index=-1,
                           incumbent_mean=best_mean, theta=theta, pid=os.getpid(),
                           prior_theta=theta)
-    mean_obs, _ = model.predict(X[own])
+    mean_obs = mean_at(model, X[own])
     inc = deployable_argmin(mean_obs, X[own], rule)
     best = float(mean_obs[inc])
     anchors = X[own][np.argsort(mean_obs)[:3], :gains_cols]
@@ -185,6 +187,29 @@ def suggest(
     return Suggestion(x=x, expected_improvement=ei, incumbent_index=inc,
                       incumbent_mean=best, theta=theta, pid=os.getpid(),
                       prior_weight=weight, prior_theta=prior_theta, incumbent_now=now)
+
+
+# With the gains × time interaction a controller is judged by its mean over this many
+# times spread over the print so far.
+JUDGE_TIMES = 8
+
+
+def mean_at(model: FittedGp, rows: np.ndarray) -> np.ndarray:
+    """The posterior mean by which tried controllers compare (the gains component at
+    ``rows``). With the gains × time interaction the landscape changes over the print, and
+    a controller is judged by its mean over the print's time so far, not at one moment: a
+    user deploys it for prints whose drift is not this window's."""
+    if not model.interaction:
+        return model.predict(rows)[0]
+    t_max = float(np.max(model.gp.X_train_[:, -1]))
+    total = np.zeros(len(rows))
+    grid = np.linspace(0.0, t_max, JUDGE_TIMES)
+    for t in grid:
+        r = rows.copy()
+        r[:, -1] = t
+        total += model.predict(r)[0]
+    out: np.ndarray = total / len(grid)
+    return out
 
 
 def level_at(model: FittedGp, gains_unit: np.ndarray, context: np.ndarray | None) -> float:
@@ -428,7 +453,7 @@ class Tuner:
             # Exploration steps are for a cold start, where EI alone was measured to settle
             # in the first basin it found; with transfer the earlier prints have explored.
             0.0 if self.transfer else self.cfg.explore_probability,
-            self.cfg.length_scale_prior,
+            self.cfg.length_scale_prior, self.cfg.drift_interaction,
         )
 
     def _accept(self, s: Suggestion) -> Gains:
@@ -488,14 +513,16 @@ class Tuner:
             X, y = self._data()
             model: FittedGp = fit_gp(
                 X, y, self.seed, 0, self._theta, self.time_aware,
-                self.space.dim if self.cfg.length_scale_prior and not self.transfer else 0)
+                self.space.dim if self.cfg.length_scale_prior and not self.transfer else 0,
+                self.cfg.drift_interaction)
             if self.transfer and self._prior_X and self._guard() != "none":
                 prior, self._prior_theta = prior_model(
                     X[: len(self._prior_X)], y[: len(self._prior_X)], self.seed, 0,
                     self._prior_theta)
                 model, _ = guarded_model(model, prior, X, y, n, self._guard(), self.seed)
-            mean_obs, _ = model.predict(np.array(self._X))
-            self._incumbent = deployable_argmin(mean_obs, np.array(self._X), self.rule)
+            X_own = np.array(self._X)
+            mean_obs = mean_at(model, X_own)
+            self._incumbent = deployable_argmin(mean_obs, X_own, self.rule)
             self._incumbent_now = (
                 level_at(model, self._X[self._incumbent][:-1], self._next_context())
                 if self.time_aware else float(mean_obs[self._incumbent]))

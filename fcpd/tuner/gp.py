@@ -28,6 +28,10 @@ _IGNORED_LENGTH_SCALE = (1e4, 1e5)
 # not cure the one stationary synthetic print that ended at 2.96x its optimum with the time
 # component and 1.02x without: docs/tuner.md gives that cost of the drift model.)
 TIME_MIN_LENGTH_SCALE = 0.3
+# With the gains × time interaction (drift_interaction) the gains component's time length
+# scale starts here: at the pinned value the likelihood is flat along it and a warm-started
+# fit never leaves (measured: 0.2 N seed 15 kept 3.7e4 for 50 windows).
+INTERACTION_START_LENGTH_SCALE = 3.0
 # Bounds of a length scale the fit may choose (the gains', and F_r's in transfer mode).
 _FREE_LENGTH_SCALE = (1e-2, 1e1)
 # The prior on those length scales: ln ℓ ~ N(ln 0.5, 1²), so ℓ within 0.18–1.4 of the
@@ -75,7 +79,7 @@ class MapGaussianProcessRegressor(GaussianProcessRegressor):  # type: ignore[mis
         return float(out) + log_prior
 
 
-def make_kernel(dim: int, time_aware: bool = False) -> Kernel:
+def make_kernel(dim: int, time_aware: bool = False, interaction: bool = False) -> Kernel:
     """constant × Matern(ν=2.5, one length scale per input) + white noise, on [0, 1]^dim.
 
     ``time_aware``: the last input is the window's time in the print, and the latent
@@ -84,16 +88,22 @@ def make_kernel(dim: int, time_aware: bool = False) -> Kernel:
     change that moves every controller's cost together (the sensor's zero drifting under a
     fixed reference) goes to the time component instead of being read as a difference
     between the controllers that happened to run early and late.
+
+    ``interaction`` (time-aware only): the gains component depends on time too, with a
+    length scale of at least ``TIME_MIN_LENGTH_SCALE``, so the drift may also change the
+    landscape's shape slowly (move the stability edge), not only its level.
     """
     if not time_aware:
         return ConstantKernel(1.0, (1e-2, 1e2)) * Matern(
             length_scale=np.full(dim, 0.3), length_scale_bounds=_FREE_LENGTH_SCALE, nu=2.5
         ) + WhiteKernel(1e-2, (1e-6, 1.0))
     free, pinned = _FREE_LENGTH_SCALE, _IGNORED_LENGTH_SCALE
-    gains_bounds = np.array([free] * (dim - 1) + [pinned])
+    gains_time = (TIME_MIN_LENGTH_SCALE, pinned[1]) if interaction else pinned
+    gains_bounds = np.array([free] * (dim - 1) + [gains_time])
     time_bounds = np.array([pinned] * (dim - 1) + [(TIME_MIN_LENGTH_SCALE, 2e1)])
     gains = ConstantKernel(1.0, (1e-2, 1e2)) * Matern(
-        length_scale=np.append(np.full(dim - 1, 0.3), 3e4),
+        length_scale=np.append(np.full(dim - 1, 0.3),
+                               INTERACTION_START_LENGTH_SCALE if interaction else 3e4),
         length_scale_bounds=gains_bounds, nu=2.5)
     time = ConstantKernel(0.1, (1e-3, 1e1)) * Matern(
         length_scale=np.append(np.full(dim - 1, 3e4), 1.0),
@@ -109,6 +119,7 @@ class FittedGp:
     y_mean: float
     y_std: float
     time_aware: bool = False
+    interaction: bool = False  # the gains component depends on time (make_kernel)
 
     @property
     def theta(self) -> np.ndarray:
@@ -133,7 +144,8 @@ class FittedGp:
 
         Time-aware: of the gains component alone (its posterior given all rows), so
         controllers tried at different times compare as if run at the same time; the
-        time column of ``X`` is then ignored.
+        time column of ``X`` is then ignored, unless the kernel has the gains × time
+        interaction (then the component is the landscape at that time).
         """
         gp = self.gp
         latent = gp.kernel_.k1.k1 if self.time_aware else gp.kernel_.k1
@@ -163,7 +175,8 @@ def condition(X: np.ndarray, y: np.ndarray, like: FittedGp,
     alpha = 1e-10 if extra_noise is None else 1e-10 + extra_noise
     gp = GaussianProcessRegressor(kernel=like.gp.kernel_, normalize_y=False, optimizer=None,
                                   alpha=alpha).fit(X, y_n)
-    return FittedGp(gp=gp, y_mean=like.y_mean, y_std=like.y_std, time_aware=like.time_aware)
+    return FittedGp(gp=gp, y_mean=like.y_mean, y_std=like.y_std, time_aware=like.time_aware,
+                    interaction=like.interaction)
 
 
 def condition_theta(X: np.ndarray, y: np.ndarray, theta: np.ndarray,
@@ -179,18 +192,20 @@ def condition_theta(X: np.ndarray, y: np.ndarray, theta: np.ndarray,
 
 def fit_gp(
     X: np.ndarray, y: np.ndarray, seed: int, n_restarts: int, warm_theta: np.ndarray | None,
-    time_aware: bool = False, prior_inputs: int | None = 0,
+    time_aware: bool = False, prior_inputs: int | None = 0, interaction: bool = False,
 ) -> FittedGp:
     """Fit the GP to ``X`` (rows in the unit cube) and ``y`` by maximum a posteriori: the
     marginal likelihood and the length-scale prior on the first ``prior_inputs`` inputs
     (None: all; 0, the default: none, which is plain maximum likelihood).
 
-    ``time_aware``: the last column of ``X`` is time (see :func:`make_kernel`).
+    ``time_aware``: the last column of ``X`` is time; ``interaction``: the gains
+    component depends on it too (see :func:`make_kernel`).
     """
     y_mean = float(np.mean(y))
     y_std = float(np.std(y)) or 1.0
     y_n = (y - y_mean) / y_std
-    kernel = make_kernel(X.shape[1], time_aware)
+    interaction = interaction and time_aware
+    kernel = make_kernel(X.shape[1], time_aware, interaction)
     if warm_theta is not None and warm_theta.shape == kernel.theta.shape:
         kernel = kernel.clone_with_theta(warm_theta)
     gp = MapGaussianProcessRegressor(
@@ -217,4 +232,5 @@ def fit_gp(
             gp.fit(X[sub], y_n[sub])
             gp = GaussianProcessRegressor(kernel=gp.kernel_, normalize_y=False,
                                           optimizer=None, alpha=1e-10).fit(X, y_n)
-    return FittedGp(gp=gp, y_mean=y_mean, y_std=y_std, time_aware=time_aware)
+    return FittedGp(gp=gp, y_mean=y_mean, y_std=y_std, time_aware=time_aware,
+                    interaction=interaction)
