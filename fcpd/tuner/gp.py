@@ -111,6 +111,10 @@ def make_kernel(dim: int, time_aware: bool = False, interaction: bool = False) -
     return gains + time + WhiteKernel(1e-2, (1e-6, 1.0))
 
 
+# Rows per block when predicting many points at once.
+PREDICT_BLOCK = 512
+
+
 @dataclass
 class FittedGp:
     """A fitted GP with the standardisation of its targets, predicting the latent function."""
@@ -149,11 +153,16 @@ class FittedGp:
         """
         gp = self.gp
         latent = gp.kernel_.k1.k1 if self.time_aware else gp.kernel_.k1
-        K_trans = latent(X, gp.X_train_)
-        mean = K_trans @ gp.alpha_
-        v = solve_triangular(gp.L_, K_trans.T, lower=True, check_finite=False)
-        var = latent.diag(X) - np.einsum("ij,ij->j", v, v)
-        std = np.sqrt(np.maximum(var, 1e-18))
+        mean, std = np.empty(len(X)), np.empty(len(X))
+        # In blocks: 2560 EI candidates against 500 points held several 10 MB matrices at
+        # once (peak RSS 201 MB in transfer mode at n = 500, 150 MB in blocks).
+        for a in range(0, len(X), PREDICT_BLOCK):
+            rows = X[a:a + PREDICT_BLOCK]
+            K_trans = latent(rows, gp.X_train_)
+            mean[a:a + len(rows)] = K_trans @ gp.alpha_
+            v = solve_triangular(gp.L_, K_trans.T, lower=True, check_finite=False)
+            var = latent.diag(rows) - np.einsum("ij,ij->j", v, v)
+            std[a:a + len(rows)] = np.sqrt(np.maximum(var, 1e-18))
         return mean * self.y_std + self.y_mean, std * self.y_std
 
 
