@@ -7,7 +7,9 @@ daemon's worker configuration (one BLAS thread).
 
 Modes (``--mode``): ``cold`` is a print tuned on its own with the daemon's defaults: the
 gains plus the window's time as GP inputs (``model_drift``) and the integral rule, which is
-what a long ``fcpd run`` print reaches at n = 200–500 windows; ``transfer`` is the gains plus
+what a long ``fcpd run`` print reaches at n = 200–500 windows, with the exploration steps,
+the length-scale prior and the drift interaction, warm-started from one untimed fit as a
+print that has reached n windows is; ``transfer`` is the gains plus
 the reference with n − 20 rows from earlier prints and 20 of this print's own (the rank
 guard on); ``plain`` is the gains alone, no rule (the figure before the drift model).
 
@@ -49,7 +51,14 @@ def one_size(n: int, repeats: int, mode: str = "cold") -> dict[str, float]:
         context, n_own = np.array([0.06]), min(20, n - 1)
     times = []
     theta = prior_theta = None
+    cold = mode == "cold"
     with threadpool_limits(1):
+        if cold:
+            # A print that has reached n windows has fitted the GP before: one untimed call
+            # gives the warm start the daemon has (a transfer print's first call has none,
+            # and is timed).
+            theta = suggest(X, y, 1e-3, 2048, cfg.n_restarts, 0, None, context, n_own,
+                            "rank", None, rule, time_aware).theta
         for k in range(repeats):
             t = time.perf_counter()
             # The daemon's restarts: only up to restarts_until_n rows (own and earlier
@@ -58,7 +67,11 @@ def one_size(n: int, repeats: int, mode: str = "cold") -> dict[str, float]:
             s = suggest(X, y, 1e-3, 2048, n_restarts, k, theta, context, n_own, "rank",
                         prior_theta,
                         rule if mode != "plain" else NO_RULE,
-                        time_aware)
+                        time_aware,
+                        # The daemon's cold-start settings (transfer: none of them apply).
+                        cfg.explore_probability if cold else 0.0,
+                        cfg.length_scale_prior and cold,
+                        cfg.drift_interaction and cold)
             times.append(time.perf_counter() - t)
             theta, prior_theta = s.theta, s.prior_theta
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

@@ -70,8 +70,12 @@ class MapGaussianProcessRegressor(GaussianProcessRegressor):  # type: ignore[mis
         out = super().log_marginal_likelihood(theta, eval_gradient, clone_kernel)
         if theta is None:
             return float(out)  # the stored value of the fit, which already holds the prior
-        kernel = self.kernel_ if hasattr(self, "kernel_") else self.kernel
-        d = (np.asarray(theta) - math.log(LENGTH_SCALE_PRIOR_MEDIAN)) * self._prior_mask(kernel)
+        # The mask depends on the kernel's structure and bounds only, which a fit keeps;
+        # building it walks the kernel's hyperparameters, too slow for every evaluation.
+        mask = self.__dict__.get("_mask")
+        if mask is None:
+            mask = self._mask = self._prior_mask(self.kernel)
+        d = (np.asarray(theta) - math.log(LENGTH_SCALE_PRIOR_MEDIAN)) * mask
         log_prior = -0.5 * float(d @ d) / LENGTH_SCALE_PRIOR_SIGMA**2
         if eval_gradient:
             lml, grad = out
