@@ -122,6 +122,10 @@ def suggest(
     Proposals and the incumbent obey ``rule`` (enough integral action for a window to
     judge them: fcpd.tuner.integral). ``time_aware``: the last column of X is the window's time in
     the print and the last entry of ``context`` the next window's (fcpd.tuner.gp).
+    ``explore_probability``: the share of steps that take an ε-PF point instead of EI's;
+    ``length_scale_prior``: the MAP fit on the gains' length scales (cold start only);
+    ``drift_interaction``: with ``time_aware``, the gains component depends on time too and
+    tried controllers are compared by their mean over the print (:func:`mean_at`).
     """
     rng = np.random.default_rng(seed)
     n_ctx = 0 if context is None else len(context)
