@@ -123,19 +123,16 @@ def suggest(
     judge them: fcpd.tuner.integral). ``time_aware``: the last column of X is the window's time in
     the print and the last entry of ``context`` the next window's (fcpd.tuner.gp).
     ``explore_probability``: the share of steps that take an ε-PF point instead of EI's;
-    ``length_scale_prior``: the MAP fit on the gains' length scales (cold start only);
+    ``length_scale_prior``: the MAP fit on the gains' length scales (the tuner asks for it
+    on a cold start only);
     ``drift_interaction``: with ``time_aware``, the gains component depends on time too and
     tried controllers are compared by their mean over the print (:func:`mean_at`).
     """
     rng = np.random.default_rng(seed)
     n_ctx = 0 if context is None else len(context)
     gains_cols = X.shape[1] - n_ctx
-    # The length-scale prior is for a cold start's thin data (fcpd.tuner.gp); with
-    # transfer the earlier prints' rows inform the length scales, and the prior was
-    # measured to move the synthetic zero-shot from 1.08 to 1.13 x the optimum.
     model = fit_gp(X, y, seed, n_restarts, warm_theta, time_aware,
-                   gains_cols if length_scale_prior and n_own is None else 0,
-                   drift_interaction)
+                   gains_cols if length_scale_prior else 0, drift_interaction)
     theta = model.theta
     weight = 1.0
     if n_own and n_own < len(X) and guard != "none":
@@ -296,6 +293,10 @@ class Tuner:
                          if self.transfer and reference_n is not None else None)
         # Time as a GP input (cold start only: earlier prints drifted on their own).
         self.time_aware = cfg.model_drift and not self.transfer
+        # The length-scale prior is for a cold start's thin data (fcpd.tuner.gp); with
+        # transfer the earlier prints' rows inform the length scales, and the prior was
+        # measured to move the synthetic zero-shot from 1.08 to 1.13 x the optimum.
+        self.length_scale_prior = cfg.length_scale_prior and not self.transfer
         # Nearest in F_r first; among equals, the newest (prior is oldest first).
         order = sorted(range(len(prior)),
                        key=lambda i: (abs(prior[i].reference_n - (reference_n or 0.0)), -i))
@@ -457,7 +458,7 @@ class Tuner:
             # Exploration steps are for a cold start, where EI alone was measured to settle
             # in the first basin it found; with transfer the earlier prints have explored.
             0.0 if self.transfer else self.cfg.explore_probability,
-            self.cfg.length_scale_prior, self.cfg.drift_interaction,
+            self.length_scale_prior, self.cfg.drift_interaction,
         )
 
     def _accept(self, s: Suggestion) -> Gains:
@@ -517,7 +518,7 @@ class Tuner:
             X, y = self._data()
             model: FittedGp = fit_gp(
                 X, y, self.seed, 0, self._theta, self.time_aware,
-                self.space.dim if self.cfg.length_scale_prior and not self.transfer else 0,
+                self.space.dim if self.length_scale_prior else 0,
                 self.cfg.drift_interaction)
             if self.transfer and self._prior_X and self._guard() != "none":
                 prior, self._prior_theta = prior_model(
