@@ -172,8 +172,7 @@ def suggest(
         return Suggestion(x=x, expected_improvement=0.0, incumbent_index=-1,
                           incumbent_mean=best_mean, theta=theta, pid=os.getpid(),
                           prior_theta=theta)
-    mean_obs = mean_at(model, X[own])
-    inc = deployable_argmin(mean_obs, X[own], rule)
+    inc, mean_obs, now = judge_incumbent(model, X[own], gains_cols, context, rule, time_aware)
     best = float(mean_obs[inc])
     anchors = X[own][np.argsort(mean_obs)[:3], :gains_cols]
     explore = explore_probability > 0 and rng.random() < explore_probability
@@ -184,7 +183,6 @@ def suggest(
         ei = float(expected_improvement(*model.predict(
             np.append(x, context if context is not None else []).reshape(1, -1)),
             best, xi)[0])
-    now = level_at(model, X[own][inc, :gains_cols], context) if time_aware else best
     return Suggestion(x=x, expected_improvement=ei, incumbent_index=inc,
                       incumbent_mean=best, theta=theta, pid=os.getpid(),
                       prior_weight=weight, prior_theta=prior_theta, incumbent_now=now)
@@ -211,6 +209,19 @@ def mean_at(model: FittedGp, rows: np.ndarray) -> np.ndarray:
         total += model.predict(r)[0]
     out: np.ndarray = total / len(grid)
     return out
+
+
+def judge_incumbent(model: FittedGp, X_own: np.ndarray, gains_cols: int,
+                    context: np.ndarray | None, rule: IntegralRule,
+                    time_aware: bool) -> tuple[int, np.ndarray, float]:
+    """The incumbent among this print's rows ``X_own``: its index, every row's judged mean
+    (:func:`mean_at`), and the model's cost of the incumbent run with ``context`` (the next
+    window's fixed inputs; with the drift model a level, :func:`level_at`)."""
+    mean_obs = mean_at(model, X_own)
+    inc = deployable_argmin(mean_obs, X_own, rule)
+    now = (level_at(model, X_own[inc, :gains_cols], context) if time_aware
+           else float(mean_obs[inc]))
+    return inc, mean_obs, now
 
 
 def level_at(model: FittedGp, gains_unit: np.ndarray, context: np.ndarray | None) -> float:
@@ -525,12 +536,9 @@ class Tuner:
                     X[: len(self._prior_X)], y[: len(self._prior_X)], self.seed, 0,
                     self._prior_theta)
                 model, _ = guarded_model(model, prior, X, y, n, self._guard(), self.seed)
-            X_own = np.array(self._X)
-            mean_obs = mean_at(model, X_own)
-            self._incumbent = deployable_argmin(mean_obs, X_own, self.rule)
-            self._incumbent_now = (
-                level_at(model, self._X[self._incumbent][:-1], self._next_context())
-                if self.time_aware else float(mean_obs[self._incumbent]))
+            self._incumbent, _, self._incumbent_now = judge_incumbent(
+                model, np.array(self._X), self.space.dim, self._next_context(), self.rule,
+                self.time_aware)
             self._incumbent_at_n = n
         inc = self._incumbent
         assert inc is not None
