@@ -277,9 +277,9 @@ def test_length_scale_prior_keeps_a_thin_fit_off_the_upper_bound() -> None:
     rng = np.random.default_rng(7)
     X = rng.random((10, 4))
     y = np.log(0.03 * (1 + 8 * (X[:, 0] - 0.4) ** 2)) + rng.normal(0, 0.03, 10)
-    plain = fit_gp(X, y, seed=0, n_restarts=2, warm_theta=None, prior_inputs=4)
-    ls_plain = np.exp(plain.theta[1:5])
-    assert isinstance(plain.gp, MapGaussianProcessRegressor)
+    fitted = fit_gp(X, y, seed=0, n_restarts=2, warm_theta=None, prior_inputs=4)
+    ls_map = np.exp(fitted.theta[1:5])
+    assert isinstance(fitted.gp, MapGaussianProcessRegressor)
     import fcpd.tuner.gp as gpm
 
     old = gpm.LENGTH_SCALE_PRIOR_SIGMA
@@ -290,7 +290,7 @@ def test_length_scale_prior_keeps_a_thin_fit_off_the_upper_bound() -> None:
         gpm.LENGTH_SCALE_PRIOR_SIGMA = old
     ls_flat = np.exp(flat.theta[1:5])
     assert ls_flat[1:].min() > 5.0
-    assert ls_plain[1:].max() < LENGTH_SCALE_PRIOR_MEDIAN * math.exp(2.0)
+    assert ls_map[1:].max() < LENGTH_SCALE_PRIOR_MEDIAN * math.exp(2.0)
 
 
 def test_the_tuner_fits_with_the_length_scale_prior_unless_turned_off() -> None:
