@@ -158,6 +158,25 @@ def test_the_guard_keeps_a_consistent_prior_and_rejects_a_misleading_one(
     assert weights["misleading"]["none"] == 1.0
 
 
+def test_the_calibration_test_only_counts_windows_worse_than_predicted(
+    bracketing_prior: list[PriorTrial],
+) -> None:
+    """Own windows far *cheaper* than the prior predicts keep it; as far dearer, reject it."""
+    from fcpd.tuner.gp import fit_gp
+    from fcpd.tuner.negtransfer import prior_weight
+
+    X_p, y_p = _rows(bracketing_prior)
+    prior_gp = fit_gp(X_p, y_p, 0, 1, None)
+    X_own = X_p[:3].copy()
+    X_own[:, -1] = 0.3 / REFERENCE_SCALE_N
+    predicted = prior_gp.predict(X_own)[0]
+    spread = 10 * prior_gp.noise_std
+    for shift, weight in ((-spread, 1.0), (spread, 0.0)):
+        y_own = predicted + shift
+        joint = fit_gp(np.vstack([X_p, X_own]), np.concatenate([y_p, y_own]), 0, 0, None)
+        assert prior_weight(prior_gp, joint, X_own, y_own, "calibration", 0) == weight
+
+
 def run_print(tuner: Tuner, windows: int, seed: int) -> list[float]:
     """True cost at 0.3 N of the incumbent after each window."""
     rng = np.random.default_rng(seed)

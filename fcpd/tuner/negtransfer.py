@@ -10,11 +10,13 @@ this print's own windows and decides a weight w ∈ [0, 1] for the prior rows:
   discordant pairs between its posterior mean and the observed costs; the own model's is the
   same for its leave-one-out means (closed form for a GP). ``w`` is the share of bootstrap
   resamples of the own windows in which the prior's loss is the lower (ties count half).
-* ``"calibration"``: does the prior predict this print's own windows within its own
-  stated uncertainty? The sum of squared standardised residuals (the prior-only GP's
-  mean, latent std and noise) is compared with the 99 % quantile of χ² with n_own
-  degrees of freedom; above it, w = 0 (and the tuner drops the prior for the rest of the
-  print and falls back to the cold start's space-filling design), else 1.
+* ``"calibration"``: are this print's own windows no worse than the prior predicts,
+  within its own stated uncertainty? The sum of squared standardised excesses (own cost
+  above the prior-only GP's mean, over its latent std and noise; a window cheaper than
+  predicted adds nothing) is compared with the 99 % quantile of χ² with n_own degrees of
+  freedom, a conservative bound for the one-sided sum; above it, w = 0 (and the tuner
+  drops the prior for the rest of the print and falls back to the cold start's
+  space-filling design), else 1.
 * ``"none"``: always 1.
 
 ``w`` = 1 keeps the joint model; 0 < w < 1 adds a noise variance ``σ_n² (1/w − 1)`` to the
@@ -82,7 +84,12 @@ def prior_weight(
         return 1.0
     mu_p, sd_p = prior.predict(X_own)
     if kind == "calibration":
-        z2 = (y_own - mu_p) ** 2 / (sd_p**2 + prior.noise_std**2)
+        # One-sided: only windows that cost more than the prior predicted count against
+        # it. A print that does better than the earlier prints promised is not being
+        # misled (a consistent prior at 0.3 N, zero-shot window 16 % under its prediction
+        # three times, was rejected by the two-sided test: tests/test_transfer.py).
+        excess = np.maximum(y_own - mu_p, 0.0)
+        z2 = excess**2 / (sd_p**2 + prior.noise_std**2)
         return 0.0 if float(z2.sum()) > chi2.ppf(CALIBRATION_QUANTILE, n_own) else 1.0
     own = condition(X_own, y_own, joint)
     mu_o = loo_means(own)
