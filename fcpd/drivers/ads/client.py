@@ -492,7 +492,6 @@ class AdsClient:
         """
         assert self._reacquire_lock is not None
         async with self._reacquire_lock:
-            self.counters.reacquisitions += 1
             log.warning("ads re-acquiring handles", reason=reason, symbols=len(self._symbols))
             for sub in self._subs:
                 h, sub.server_handle = sub.server_handle, None
@@ -503,6 +502,8 @@ class AdsClient:
             for sym in self._symbols:
                 sym.handle = None
             await self._restore_all()
+            # Counted once done: whoever sees the count also sees the new handles.
+            self.counters.reacquisitions += 1
 
     async def _heartbeat(self, conn: _Connection) -> None:
         cfg = self.cfg
