@@ -39,13 +39,11 @@ class KernelStructure:
 
     terms: tuple[tuple[int, slice], ...]  # per Matern term: (constant's index, length scales)
     noise: int  # the white noise level's index
-    n_theta: int
 
 
-def _flatten_sum(kernel: Kernel) -> list[Kernel] | None:
+def _flatten_sum(kernel: Kernel) -> list[Kernel]:
     if isinstance(kernel, Sum):
-        left, right = _flatten_sum(kernel.k1), _flatten_sum(kernel.k2)
-        return None if left is None or right is None else left + right
+        return _flatten_sum(kernel.k1) + _flatten_sum(kernel.k2)
     return [kernel]
 
 
@@ -53,8 +51,6 @@ def structure_of(kernel: Kernel, n_inputs: int) -> KernelStructure | None:
     """The structure of ``kernel`` if it is a sum of constant × Matern-5/2 terms (one length
     scale per input) and exactly one white-noise term, every hyperparameter free; else None."""
     parts = _flatten_sum(kernel)
-    if parts is None:
-        return None
     terms: list[tuple[int, slice]] = []
     noise: int | None = None
     i = 0
@@ -75,7 +71,7 @@ def structure_of(kernel: Kernel, n_inputs: int) -> KernelStructure | None:
             return None
     if noise is None or not terms or i != len(kernel.theta):
         return None
-    return KernelStructure(tuple(terms), noise, i)
+    return KernelStructure(tuple(terms), noise)
 
 
 class MarginalLikelihood:
