@@ -154,8 +154,29 @@ def run_bare_thread(rate_hz: float, seconds: float) -> dict[str, float]:
             "cpu_pct": 100 * (cpu_s() - c0) / seconds}
 
 
+# Each task the load submits runs GP steps back to back in the worker for this long. The
+# daemon hands its worker one step per 10 s window; a load of single steps (25 ms each
+# since the vectorised likelihood) made the loop's own process handle ~45 results a second
+# in the executor's thread, which took the GIL from the control thread (1 kHz: 382 missed
+# cycles in 25 s, and the bare thread's p99 rose to 1.1 ms), a cost of the benchmark's
+# submission rate that the daemon never pays.
+LOAD_BURST_S = 1.0
+
+
+def gp_burst(X: np.ndarray, y: np.ndarray, seed: int, seconds: float) -> int:
+    """In the worker: GP steps (fit + EI search) for ``seconds``; how many ran."""
+    from fcpd.tuner.bo import suggest
+
+    n, t_end = 0, time.perf_counter() + seconds
+    while n == 0 or time.perf_counter() < t_end:
+        suggest(X, y, 1e-3, 2048, 2, seed + n, None)
+        n += 1
+    return n
+
+
 class GpLoad:
-    """Keeps the daemon's own worker process busy with GP fits (n = 200 points)."""
+    """Keeps the daemon's own worker process busy with GP steps (n = 200 points), handed
+    over in bursts of ``LOAD_BURST_S``."""
 
     def __init__(self) -> None:
         self.pool = worker_pool()
@@ -168,11 +189,11 @@ class GpLoad:
 
     def _again(self, fut: Future[Any] | None = None) -> None:
         if fut is not None:
-            self.fits += 1
+            if fut.cancelled():  # the pool shut down (close) while a burst waited
+                return
+            self.fits += int(fut.result())
         if self.running:
-            from fcpd.tuner.bo import suggest
-
-            f = self.pool.submit(suggest, self.X, self.y, 1e-3, 2048, 2, self.fits, None)
+            f = self.pool.submit(gp_burst, self.X, self.y, self.fits, LOAD_BURST_S)
             f.add_done_callback(self._again)
 
     def __enter__(self) -> GpLoad:
