@@ -1,9 +1,10 @@
 """Which controller should the first window of a transfer print deploy?
 
 For each of the paper's transfer cases and seed, the prior is the earlier prints of
-``bench.transfer`` (fcpd's no-transfer runs in the runs file) and the GP is fitted to it as
-the tuner's zero-shot call fits it. The deployed true cost at the target (bench.truecost,
-over f* of the peers' scoring) is then compared for:
+``bench.transfer`` (fcpd's no-transfer runs in the runs file) and the GP is the one the
+tuner's zero-shot call fitted to it (its hyperparameters, conditioned on the same rows).
+The deployed true cost at the target (bench.truecost, over f* of the peers' scoring) is
+then compared for:
 
 * ``fcpd``: what ``Tuner.ask()`` deploys (the best posterior mean at the target among the
   tried controllers with integral action, then a short local step);
@@ -32,7 +33,7 @@ from bench.transfer import CASES, _fcpd_runs, prior_of
 from bench.truecost import TrueCost
 from fcpd.loop.gains import Gains
 from fcpd.tuner.bo import REFERENCE_SCALE_N, Tuner
-from fcpd.tuner.gp import fit_gp
+from fcpd.tuner.gp import condition_theta
 
 RULES = ("fcpd", "mean", "ucb1", "ucb2", "source")
 DEFAULT_CASES = ("0.3 from 0.4", "0.3 from 0.2", "0.2 from 0.3+0.4", "0.3 from 0.2+0.4")
@@ -42,7 +43,9 @@ def picks(tuner: Tuner, sources: list[float], reference_n: float) -> dict[str, G
     """Each rule's first controller for a transfer tuner that has not been asked yet."""
     first = tuner.ask()
     X, y = tuner._data()
-    model = fit_gp(X, y, tuner.seed * 100_003, tuner.cfg.n_restarts, None)
+    # The zero-shot call's own model: its fitted hyperparameters, on the same rows.
+    assert tuner._theta is not None
+    model = condition_theta(X, y, tuner._theta)
     tried = np.unique(X[:, :-1], axis=0)
     tried = tried[tuner.rule.ok(tried)]
 
