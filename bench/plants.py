@@ -17,10 +17,10 @@ PLANTS: dict[str, dict[str, Any]] = {
     # (C = 0.30 N instead of 0.23 N): more loop gain, less phase margin.
     "stiff": {"sim": {"plant": {"k_ref_n_mm": 30.0, "c_n": 0.30},
                       "actuator": {"delay_s": 0.007}}},
-    # Half the stiffness, a slower sensor and more noise: the optimum wants more gain.
     # The default plant with a steady sensor zero (no drift): isolates the tuner from the
     # non-stationarity the drift adds to a print.
     "nodrift": {"sim": {"sensor": {"drift_per_10s_n": 0.0}}},
+    # Half the stiffness, a slower sensor and more noise: the optimum wants more gain.
     "soft": {"sim": {"plant": {"k_ref_n_mm": 10.0, "c_n": 0.18},
                      "sensor": {"delay_s": 0.004, "noise_rms_n": 0.005}}},
 }

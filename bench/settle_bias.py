@@ -18,6 +18,7 @@ where in the layer the window falls, which no settle time removes).
 
     python -m bench.settle_bias                  # 0.3 N, 12 prints
     python -m bench.settle_bias --reference 0.2 --prints 20
+    python -m bench.settle_bias --plant stiff    # a plant the defaults were not chosen on
 """
 
 from __future__ import annotations
@@ -36,9 +37,10 @@ GOOD = Gains(22.857, 22.854, 10.448, 100.0)
 
 
 def measure(reference_n: float, prints: int, gains: Gains = GOOD,
-            n_predecessors: int = 12) -> dict[float, tuple[float, float, float]]:
+            n_predecessors: int = 12,
+            plant: str = "default") -> dict[float, tuple[float, float, float]]:
     """Per settle time: (spread over predecessors, mean excess, noise over prints)."""
-    cfg = plant_config("default", reference_n)
+    cfg = plant_config(plant, reference_n)
     rng = np.random.default_rng(0)
     box = np.array([50.0, 50.0, 100.0, 100.0])
     predecessors = [Gains(*(rng.random(4) * box)) for _ in range(n_predecessors)]
@@ -71,12 +73,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reference", type=float, default=0.3)
     ap.add_argument("--prints", type=int, default=12)
+    ap.add_argument("--plant", default="default", help="a plant of bench.plants")
     args = ap.parse_args()
-    print(f"{args.reference} N, {args.prints} prints, G = {GOOD.as_tuple()}")
+    print(f"{args.plant} plant, {args.reference} N, {args.prints} prints,"
+          f" G = {GOOD.as_tuple()}")
     print("| settle | spread over predecessors (std ln) | mean excess | noise over prints "
           "(std ln) |")
     print("|---|---|---|---|")
-    for s, (sp, ex, no) in measure(args.reference, args.prints).items():
+    for s, (sp, ex, no) in measure(args.reference, args.prints, plant=args.plant).items():
         print(f"| {s:.1f} s | {sp:.3f} | {100 * (np.exp(ex) - 1):+.1f} % | {no:.3f} |")
 
 
