@@ -1,0 +1,115 @@
+"""Paired comparison of two scored passes of one method: is variant B better than A?
+
+Two passes of fcpd that differ by one change run the same plants, references and seeds, so
+they can be compared print by print instead of median against median. This reads two
+``peers-scored.json`` files (written by ``python -m bench.peers --report``), rescores both
+against a common f* (the lower of the two passes' estimates, which differ by a few tenths of
+a percent because each pass searches f* from its own incumbents), and prints per (plant,
+reference): medians and P90 of windows to 10 % and of regret at the last window, how many
+prints B settles sooner / later than A, and a paired bootstrap interval of the change in the
+median windows to 10 % (seeds resampled together, 4000 draws, seeded).
+
+    python -m bench.peers --methods fcpd --seeds 40 --runs bench/results/a/runs.jsonl
+    python -m bench.peers --report --no-write --runs bench/results/a/runs.jsonl
+    (the same for b)
+    python -m bench.paired bench/results/a/peers-scored.json bench/results/b/peers-scored.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.peers import windows_to
+
+BOOTSTRAP_DRAWS = 4000
+
+
+def _scores(group: dict[str, Any], method: str, f_star: float) -> dict[int, tuple[int, float]]:
+    """Per seed: (windows to 10 %, regret at the last window) against ``f_star``."""
+    out = {}
+    for r in group["runs"]:
+        if r["method"] != method:
+            continue
+        # The stored curve is the regret against the pass's own f*.
+        cost = (np.asarray(r["curve"]) + 1.0) * group["f_star"] / f_star
+        out[int(r["seed"])] = (windows_to(cost, 1.0, 0.1), float(cost[-1] - 1.0))
+    return out
+
+
+def compare(a: dict[str, Any], b: dict[str, Any], method_a: str, method_b: str,
+            seed: int = 0) -> list[dict[str, Any]]:
+    """One row per (plant, reference) the two scored passes share."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for key, ga in a.items():
+        if key not in b:
+            continue
+        gb = b[key]
+        f_star = min(ga["f_star"], gb["f_star"])
+        sa, sb = _scores(ga, method_a, f_star), _scores(gb, method_b, f_star)
+        seeds = sorted(set(sa) & set(sb))
+        if not seeds:
+            continue
+        wa = np.array([sa[s][0] for s in seeds])
+        wb = np.array([sb[s][0] for s in seeds])
+        ra = np.array([sa[s][1] for s in seeds])
+        rb = np.array([sb[s][1] for s in seeds])
+        draws = rng.integers(0, len(seeds), (BOOTSTRAP_DRAWS, len(seeds)))
+        diff = np.median(wb[draws], axis=1) - np.median(wa[draws], axis=1)
+        lo, hi = np.percentile(diff, [5, 95])
+        rows.append({
+            "group": key, "seeds": len(seeds), "windows": len(ga["runs"][0]["curve"]),
+            "w10": (float(np.median(wa)), float(np.median(wb))),
+            "w10_p90": (_p90(wa), _p90(wb)),
+            "regret": (float(np.median(ra)), float(np.median(rb))),
+            "regret_p90": (_p90(ra), _p90(rb)),
+            "sooner_later": (int(np.sum(wb < wa)), int(np.sum(wb > wa))),
+            "w10_diff_ci90": (float(lo), float(hi)),
+        })
+    return rows
+
+
+def _p90(x: np.ndarray) -> float:
+    return float(np.percentile(x, 90, method="higher"))
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    """The comparison as a Markdown table (A / B in each cell)."""
+    def w(v: float, n: int) -> str:
+        return f">{n}" if v > n else f"{v:.0f}"
+
+    lines = ["| plant, F_r | seeds | to 10 %, median A / B | P90 A / B | regret, median A / B"
+             " | P90 A / B | prints B sooner / later | 90 % CI of B − A, median to 10 % |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        n = r["windows"]
+        lines.append(
+            f"| {r['group'].replace('/', ', ')} N | {r['seeds']}"
+            f" | {w(r['w10'][0], n)} / {w(r['w10'][1], n)}"
+            f" | {w(r['w10_p90'][0], n)} / {w(r['w10_p90'][1], n)}"
+            f" | {100 * r['regret'][0]:.1f} / {100 * r['regret'][1]:.1f} %"
+            f" | {100 * r['regret_p90'][0]:.0f} / {100 * r['regret_p90'][1]:.0f} %"
+            f" | {r['sooner_later'][0]} / {r['sooner_later'][1]}"
+            f" | {r['w10_diff_ci90'][0]:+.0f} to {r['w10_diff_ci90'][1]:+.0f} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("a", type=Path, help="peers-scored.json of pass A (the baseline)")
+    ap.add_argument("b", type=Path, help="peers-scored.json of pass B (the variant)")
+    ap.add_argument("--method", default="fcpd", help="method compared in A (and B)")
+    ap.add_argument("--method-b", default=None, help="method in B, if named differently")
+    args = ap.parse_args()
+    a = json.loads(args.a.read_text(encoding="utf-8"))
+    b = json.loads(args.b.read_text(encoding="utf-8"))
+    print(table(compare(a, b, args.method, args.method_b or args.method)))
+
+
+if __name__ == "__main__":
+    main()
