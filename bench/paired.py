@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.peers import windows_to
+from bench.scoring import windows_to
 
 BOOTSTRAP_DRAWS = 4000
 

@@ -32,6 +32,7 @@ import numpy as np
 from bench import methods
 from bench.fastplant import self_check
 from bench.plants import plant_config
+from bench.scoring import windows_to
 from bench.truecost import TrueCost
 from fcpd.loop.gains import Gains
 
@@ -71,15 +72,6 @@ def load(path: Path) -> list[dict[str, Any]]:
         return []
     with path.open(encoding="utf-8") as fh:
         return [json.loads(line) for line in fh if line.strip()]
-
-
-def windows_to(curve: np.ndarray, f_star: float, band: float) -> int:
-    """First window (1-based) from which the curve stays within (1 + band)·f*."""
-    ok = curve <= (1.0 + band) * f_star
-    if not ok[-1]:
-        return len(curve) + 1
-    bad = np.flatnonzero(~ok)
-    return int(bad[-1]) + 2 if len(bad) else 1
 
 
 def score(records: list[dict[str, Any]], refine_evals: int = 150,

@@ -28,8 +28,9 @@ from typing import Any
 import numpy as np
 
 from bench import methods
-from bench.peers import DEFAULT_RUNS, ROOT, load, windows_to, write_section
+from bench.peers import DEFAULT_RUNS, ROOT, load, write_section
 from bench.plants import plant_config
+from bench.scoring import windows_to
 from bench.truecost import TrueCost
 from fcpd.loop.gains import Gains
 from fcpd.tuner.bo import PriorTrial
