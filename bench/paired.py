@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.scoring import windows_to
+from bench.scoring import p90, windows_cell, windows_to
 
 BOOTSTRAP_DRAWS = 4000
 
@@ -65,24 +65,18 @@ def compare(a: dict[str, Any], b: dict[str, Any], method_a: str, method_b: str,
         rows.append({
             "group": key, "seeds": len(seeds), "windows": len(ga["runs"][0]["curve"]),
             "w10": (float(np.median(wa)), float(np.median(wb))),
-            "w10_p90": (_p90(wa), _p90(wb)),
+            "w10_p90": (p90(wa), p90(wb)),
             "regret": (float(np.median(ra)), float(np.median(rb))),
-            "regret_p90": (_p90(ra), _p90(rb)),
+            "regret_p90": (p90(ra), p90(rb)),
             "sooner_later": (int(np.sum(wb < wa)), int(np.sum(wb > wa))),
             "w10_diff_ci90": (float(lo), float(hi)),
         })
     return rows
 
 
-def _p90(x: np.ndarray) -> float:
-    return float(np.percentile(x, 90, method="higher"))
-
-
 def table(rows: list[dict[str, Any]]) -> str:
     """The comparison as a Markdown table (A / B in each cell)."""
-    def w(v: float, n: int) -> str:
-        return f">{n}" if v > n else f"{v:.0f}"
-
+    w = windows_cell
     lines = ["| plant, F_r | seeds | to 10 %, median A / B | P90 A / B | regret, median A / B"
              " | P90 A / B | prints B sooner / later | 90 % CI of B − A, median to 10 % |",
              "|---|---|---|---|---|---|---|---|"]

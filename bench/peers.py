@@ -32,7 +32,7 @@ import numpy as np
 from bench import methods
 from bench.fastplant import self_check
 from bench.plants import plant_config
-from bench.scoring import windows_to
+from bench.scoring import p90, windows_cell, windows_to
 from bench.truecost import TrueCost
 from fcpd.loop.gains import Gains
 
@@ -130,10 +130,6 @@ def _pct(v: float) -> str:
     return f"{100 * v:.1f} %"
 
 
-def _w(v: float, horizon: int) -> str:
-    return f">{horizon}" if v > horizon else f"{v:.0f}"
-
-
 def table(scored: dict[str, Any]) -> str:
     lines = ["| plant | F_r | method | seeds | to 10 %: median | P90 | to 5 %: median | P90 |"
              " regret @20 | @60 | unstable | wall/run |",
@@ -149,14 +145,12 @@ def table(scored: dict[str, Any]) -> str:
             horizon = len(rs[0]["curve"])
             w10 = np.array([r["w10"] for r in rs], dtype=float)
             w5 = np.array([r["w5"] for r in rs], dtype=float)
-            # P90 by the "higher" rule: with 20 seeds, the 18th best run.
-            p90 = {"method": "higher"}
             lines.append(
                 f"| {g['plant']} | {g['reference_n']:g} | {name} | {len(rs)} |"
-                f" {_w(float(np.median(w10)), horizon)} |"
-                f" {_w(float(np.percentile(w10, 90, **p90)), horizon)} |"  # type: ignore[call-overload]
-                f" {_w(float(np.median(w5)), horizon)} |"
-                f" {_w(float(np.percentile(w5, 90, **p90)), horizon)} |"  # type: ignore[call-overload]
+                f" {windows_cell(float(np.median(w10)), horizon)} |"
+                f" {windows_cell(p90(w10), horizon)} |"
+                f" {windows_cell(float(np.median(w5)), horizon)} |"
+                f" {windows_cell(p90(w5), horizon)} |"
                 f" {_pct(float(np.median([r['regret20'] for r in rs])))} |"
                 f" {_pct(float(np.median([r['regret60'] for r in rs])))} |"
                 f" {_pct(float(np.mean([r['unstable'] for r in rs])))} |"

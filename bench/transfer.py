@@ -30,7 +30,7 @@ import numpy as np
 from bench import methods
 from bench.peers import DEFAULT_RUNS, ROOT, load, write_section
 from bench.plants import plant_config
-from bench.scoring import windows_to
+from bench.scoring import p90, windows_to
 from bench.truecost import TrueCost
 from fcpd.loop.gains import Gains
 from fcpd.tuner.bo import PriorTrial
@@ -125,8 +125,8 @@ def report(runs: Path, out: Path, write: bool) -> str:
             med, med_cold = float(np.median(w)), float(np.median(w_cold))
             lines.append(
                 f"| {case} | {kind} | {guard} | {len(cs)} | {med:.0f} |"
-                f" {np.percentile(w, 90, method='higher'):.0f} | {med_cold:.0f} |"
-                f" {np.percentile(w_cold, 90, method='higher'):.0f} | {med / med_cold:.2f} |"
+                f" {p90(w):.0f} | {med_cold:.0f} |"
+                f" {p90(w_cold):.0f} | {med / med_cold:.2f} |"
                 f" {np.median(first):.2f} |"
                 f" {100 * np.median([c[-1] / f_star - 1 for c in cs]):.1f} % |")
     body = "\n".join(lines)
