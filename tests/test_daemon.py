@@ -43,7 +43,7 @@ def test_realtime_mode_tunes_with_the_numerics_in_a_worker_process() -> None:
         # About tuning on the real clock, on a CI box that may be loaded: a sample-clock
         # thread held up for 3.5 ms, or the loop for 21 ms (seen once in CI on a fresh
         # machine), must not fault it. test_guard tests the dropout and overrun rules; the
-        # missed-cycle share below still bounds the loop's timing here.
+        # missed-cycle share below is only a gross bound (why: there).
         "guard": {"dropout_periods": 200, "overrun_burst_cycles": 200},
     })
 
