@@ -1,4 +1,5 @@
-"""The benchmark's compiled plant must be fcpd's plant (skipped without the bench extra)."""
+"""The benchmark's compiled plant must be fcpd's plant (numba comes with the test and bench
+extras; skipped where it is missing)."""
 
 from __future__ import annotations
 
