@@ -168,6 +168,10 @@ class TunerConfig(_Section):
     # (posterior mean, std) Pareto front (epsilon-PF, docs/tuner.md). Cold start only; 0
     # is pure EI, as in the paper.
     explore_probability: float = Field(default=0.15, ge=0.0, le=1.0)
+    # With exploration on: a GP step whose EI point repeats a controller this print already
+    # ran at least twice (within REPEAT_RADIUS, fcpd.tuner.bo) explores instead. Under
+    # window noise EI re-measured one controller for the rest of the print (docs/tuner.md).
+    explore_on_repeat: bool = True
     # A weak log-normal prior on the gains' length scales in the hyperparameter fit (MAP,
     # fcpd.tuner.gp): with a dozen windows the plain fit called whole gains irrelevant and
     # EI went to arbitrary corners (docs/tuner.md). Cold start only; false is plain ML.

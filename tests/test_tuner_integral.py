@@ -129,3 +129,55 @@ def test_with_the_interaction_a_controller_is_judged_over_the_print_so_far() -> 
     # Without the interaction the component ignores time: the plain posterior mean.
     additive = fit_gp(X, y, 0, 1, None, time_aware=True)
     assert mean_at(additive, rows) == pytest.approx(additive.predict(rows)[0])
+
+
+# The first 30 windows of a print that got stuck (bench.noise_ceiling, seed 19, window noise
+# σ = 0.05 on the default plant's true cost at 0.3 N): Kp, Ki, Kd, Kdd and the observed
+# cost / 0.02836 N. From window 29 on it ran one controller, (12.4, 22, 84, 55), again and
+# again while f* lies at (23.7, 12.5, 9.5, 0.1).
+STUCK_PRINT = [
+    (50.0, 50.0, 0.0, 0.0, 8.391), (0.2, 49.3, 55.4, 70.1, 4.376),
+    (25.7, 25.8, 45.6, 22.4, 3.121), (13.8, 22.9, 91.5, 32.7, 1.442),
+    (43.7, 21.8, 12.6, 78.3, 6.230), (13.2, 14.4, 100.0, 13.2, 1.434),
+    (24.8, 17.9, 99.9, 91.4, 3.504), (10.4, 29.2, 100.0, 10.1, 1.453),
+    (17.0, 23.7, 95.3, 19.5, 2.021), (11.3, 15.0, 91.8, 36.6, 1.435),
+    (12.2, 24.1, 94.7, 20.0, 1.474), (11.2, 16.7, 100.0, 27.5, 1.508),
+    (11.4, 14.6, 74.4, 4.3, 1.456), (11.5, 16.3, 72.5, 11.6, 1.411),
+    (11.8, 18.8, 55.8, 26.0, 1.473), (11.6, 17.8, 66.1, 14.1, 1.436),
+    (10.1, 24.5, 81.7, 0.4, 1.720), (12.0, 8.4, 66.3, 19.7, 1.330),
+    (12.6, 6.3, 66.3, 25.1, 1.551), (12.1, 12.0, 65.4, 22.3, 1.345),
+    (12.3, 15.6, 79.2, 23.6, 1.396), (12.3, 15.8, 79.2, 23.3, 1.393),
+    (10.7, 8.5, 60.9, 25.4, 1.545), (12.2, 9.7, 67.2, 15.9, 1.512),
+    (12.4, 19.0, 81.1, 25.8, 1.387), (12.6, 25.3, 87.1, 78.7, 1.302),
+    (12.4, 25.6, 81.3, 83.5, 1.467), (12.4, 22.2, 84.2, 54.7, 1.405),
+    (12.4, 22.0, 84.3, 54.2, 1.389), (12.4, 22.0, 84.5, 54.3, 1.425),
+]
+
+
+def test_a_step_that_would_re_measure_a_controller_run_twice_explores_instead() -> None:
+    from fcpd.tuner.bo import REPEAT_RADIUS, repeats, suggest
+    from fcpd.tuner.space import SearchSpace
+
+    best = np.array([0.5, 0.4, 0.2, 0.1])
+    assert repeats(best + 0.005, np.array([best, best + 0.01, [0.9, 0.9, 0.9, 0.9]]))
+    assert not repeats(best, np.array([best, [0.9, 0.9, 0.9, 0.9]]))  # run once only
+    assert not repeats(best + 0.05, np.array([best, best]))
+    space = SearchSpace(TunerConfig().bounds)
+    X = np.array([space.to_unit(Gains(*r[:4])) for r in STUCK_PRINT])
+    y = np.log([r[4] * 0.02836 for r in STUCK_PRINT])
+    n = len(X)
+    X_t = np.column_stack([X, np.arange(n) / 60.0])  # the drift model's time input
+
+    def step(explore_on_repeat: bool) -> np.ndarray:
+        return suggest(X_t, y, 1e-3, 2048, 0, 19 * 100_003 + n, None, np.array([n / 60.0]),
+                       rule=RULE, time_aware=True, drift_interaction=True,
+                       explore_probability=1e-9, length_scale_prior=True,
+                       explore_on_repeat=explore_on_repeat).x
+
+    # EI alone re-measures the controller the print has run twice already ...
+    greedy = step(False)
+    assert repeats(greedy, X)
+    # ... and with the rule the window explores instead.
+    explored = step(True)
+    assert np.min(np.linalg.norm(X - explored, axis=1)) > REPEAT_RADIUS
+    assert RULE.ok(explored.reshape(1, -1)).all()

@@ -109,6 +109,7 @@ def suggest(
     explore_probability: float = 0.0,
     length_scale_prior: bool = False,
     drift_interaction: bool = False,
+    explore_on_repeat: bool = False,
 ) -> Suggestion:
     """Fit the GP to (X, y) and return the EI-maximising point. Pure and deterministic.
 
@@ -126,7 +127,9 @@ def suggest(
     ``length_scale_prior``: the MAP fit on the gains' length scales (the tuner asks for it
     on a cold start only);
     ``drift_interaction``: with ``time_aware``, the gains component depends on time too and
-    tried controllers are compared by their mean over the print (:func:`mean_at`).
+    tried controllers are compared by their mean over the print (:func:`mean_at`);
+    ``explore_on_repeat`` (with ``explore_probability`` > 0): a step whose EI point repeats
+    a controller already run twice explores instead (:func:`repeats`).
     """
     rng = np.random.default_rng(seed)
     n_ctx = 0 if context is None else len(context)
@@ -178,6 +181,8 @@ def suggest(
     explore = explore_probability > 0 and rng.random() < explore_probability
     x, ei = maximise_ei(model, best, xi, rng, n_candidates, anchors, context=context,
                         rule=rule)
+    if explore_probability > 0 and explore_on_repeat and not explore:
+        explore = repeats(x, X[own, :gains_cols])
     if explore:
         x = pareto_pick(model, rng, n_candidates, gains_cols, context, rule)
         ei = float(expected_improvement(*model.predict(
@@ -186,6 +191,23 @@ def suggest(
     return Suggestion(x=x, expected_improvement=ei, incumbent_index=inc,
                       incumbent_mean=best, theta=theta, pid=os.getpid(),
                       prior_weight=weight, prior_theta=prior_theta, incumbent_now=now)
+
+
+# A proposal this close (Euclidean, unit cube of the gains) to a tried controller repeats
+# it: 0.02 is 1 of Kp or Ki and 2 of Kd or Kdd in the default box, well inside the length
+# scales the fit finds (0.3-1).
+REPEAT_RADIUS = 0.02
+# ... and it is a repeat worth a window of exploration once that many windows ran there.
+REPEAT_COUNT = 2
+
+
+def repeats(x: np.ndarray, tried: np.ndarray) -> bool:
+    """Whether ``x`` repeats a controller of ``tried`` (this print's gains rows) that ran
+    at least ``REPEAT_COUNT`` times. Under window noise EI's best move can be to re-measure
+    the incumbent: it was measured doing so for 30 windows in a row (docs/tuner.md), which
+    teaches the model nothing about the rest of the box."""
+    near = np.linalg.norm(tried - x, axis=1) <= REPEAT_RADIUS
+    return int(np.count_nonzero(near)) >= REPEAT_COUNT
 
 
 # With the gains × time interaction a controller is judged by its mean over this many
@@ -470,6 +492,7 @@ class Tuner:
             # in the first basin it found; with transfer the earlier prints have explored.
             0.0 if self.transfer else self.cfg.explore_probability,
             self.length_scale_prior, self.cfg.drift_interaction,
+            self.cfg.explore_on_repeat,
         )
 
     def _accept(self, s: Suggestion) -> Gains:
