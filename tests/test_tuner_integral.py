@@ -133,7 +133,7 @@ def test_with_the_interaction_a_controller_is_judged_over_the_print_so_far() -> 
 
 # The first 30 windows of a print that got stuck (bench.noise_ceiling, seed 19, window noise
 # σ = 0.05 on the default plant's true cost at 0.3 N): Kp, Ki, Kd, Kdd and the observed
-# cost / 0.02836 N. From window 29 on it ran one controller, (12.4, 22, 84, 55), again and
+# cost / 0.02836 N. From window 28 on it ran one controller, (12.4, 22, 84, 55), again and
 # again while f* lies at (23.7, 12.5, 9.5, 0.1).
 STUCK_PRINT = [
     (50.0, 50.0, 0.0, 0.0, 8.391), (0.2, 49.3, 55.4, 70.1, 4.376),
@@ -155,7 +155,7 @@ STUCK_PRINT = [
 
 
 def test_a_step_that_would_re_measure_a_controller_run_twice_explores_instead() -> None:
-    from fcpd.tuner.bo import REPEAT_RADIUS, repeats, suggest
+    from fcpd.tuner.bo import REPEAT_RADIUS, TIME_SCALE_WINDOWS, repeats, suggest
     from fcpd.tuner.space import SearchSpace
 
     best = np.array([0.5, 0.4, 0.2, 0.1])
@@ -166,10 +166,11 @@ def test_a_step_that_would_re_measure_a_controller_run_twice_explores_instead() 
     X = np.array([space.to_unit(Gains(*r[:4])) for r in STUCK_PRINT])
     y = np.log([r[4] * 0.02836 for r in STUCK_PRINT])
     n = len(X)
-    X_t = np.column_stack([X, np.arange(n) / 60.0])  # the drift model's time input
+    X_t = np.column_stack([X, np.arange(n) / TIME_SCALE_WINDOWS])  # the drift model's time
+    now = np.array([n / TIME_SCALE_WINDOWS])
 
     def step(explore_on_repeat: bool) -> np.ndarray:
-        return suggest(X_t, y, 1e-3, 2048, 0, 19 * 100_003 + n, None, np.array([n / 60.0]),
+        return suggest(X_t, y, 1e-3, 2048, 0, 19 * 100_003 + n, None, now,
                        rule=RULE, time_aware=True, drift_interaction=True,
                        explore_probability=1e-9, length_scale_prior=True,
                        explore_on_repeat=explore_on_repeat).x
