@@ -172,6 +172,10 @@ class TunerConfig(_Section):
     # ran at least twice (within REPEAT_RADIUS, fcpd.tuner.bo) explores instead. Under
     # window noise EI re-measured one controller for the rest of the print (docs/tuner.md).
     explore_on_repeat: bool = True
+    # A tried controller replaces the incumbent only when the model judges it at least this
+    # fraction cheaper. Near the optimum the judged means of many controllers differ by
+    # less than a window's noise, and the incumbent changed hands among them (docs/tuner.md).
+    incumbent_margin: float = Field(default=0.04, ge=0.0, lt=1.0)
     # A weak log-normal prior on the gains' length scales in the hyperparameter fit (MAP,
     # fcpd.tuner.gp): with a dozen windows the plain fit called whole gains irrelevant and
     # EI went to arbitrary corners (docs/tuner.md). Cold start only; false is plain ML.

@@ -110,6 +110,9 @@ def suggest(
     length_scale_prior: bool = False,
     drift_interaction: bool = False,
     explore_on_repeat: bool = False,
+    previous_incumbent: int | None = None,
+    incumbent_margin: float = 0.0,
+    log_cost: bool = True,
 ) -> Suggestion:
     """Fit the GP to (X, y) and return the EI-maximising point. Pure and deterministic.
 
@@ -129,7 +132,10 @@ def suggest(
     ``drift_interaction``: with ``time_aware``, the gains component depends on time too and
     tried controllers are compared by their mean over the print (:func:`mean_at`);
     ``explore_on_repeat`` (with ``explore_probability`` > 0): a step whose EI point repeats
-    a controller already run twice explores instead (:func:`repeats`).
+    a controller already run twice explores instead (:func:`repeats`);
+    ``previous_incumbent`` (an index into this print's rows) stays the incumbent unless
+    another tried controller is judged ``incumbent_margin`` cheaper (:func:`keep_incumbent`;
+    ``log_cost``: y is ln cost). EI's reference is the lowest judged mean either way.
     """
     rng = np.random.default_rng(seed)
     n_ctx = 0 if context is None else len(context)
@@ -175,8 +181,10 @@ def suggest(
         return Suggestion(x=x, expected_improvement=0.0, incumbent_index=-1,
                           incumbent_mean=best_mean, theta=theta, pid=os.getpid(),
                           prior_theta=theta)
-    inc, mean_obs, now = judge_incumbent(model, X[own], gains_cols, context, rule, time_aware)
-    best = float(mean_obs[inc])
+    inc, mean_obs, now = judge_incumbent(model, X[own], gains_cols, context, rule, time_aware,
+                                         previous_incumbent, incumbent_margin, log_cost)
+    # EI improves on the best judged controller, whichever one the margin keeps reported.
+    best = float(mean_obs[deployable_argmin(mean_obs, X[own], rule)])
     anchors = X[own][np.argsort(mean_obs)[:3], :gains_cols]
     explore = explore_probability > 0 and rng.random() < explore_probability
     x, ei = maximise_ei(model, best, xi, rng, n_candidates, anchors, context=context,
@@ -233,14 +241,36 @@ def mean_at(model: FittedGp, rows: np.ndarray) -> np.ndarray:
     return out
 
 
+def keep_incumbent(mean_obs: np.ndarray, X_own: np.ndarray, rule: IntegralRule, best: int,
+                   previous: int | None, margin: float, log_cost: bool) -> int:
+    """``previous`` when it is still deployable and ``best`` is not judged at least the
+    fraction ``margin`` cheaper than it, else ``best``.
+
+    Near the optimum many tried controllers are within a few percent of each other, and a
+    window's noise and the drift reorder them from one step to the next; without a margin
+    the incumbent changed hands among them and, now and then, to one a few percent worse
+    on average than the one it replaced (docs/tuner.md, "Incumbent margin").
+    """
+    if previous is None or not 0 <= previous < len(mean_obs) or previous == best:
+        return best
+    if rule.ok(X_own[previous : previous + 1])[0] != rule.ok(X_own[best : best + 1])[0]:
+        return best  # a deployable controller always wins over one that is not
+    kept = float(mean_obs[previous])
+    needed = -math.log1p(-margin) if log_cost else margin * abs(kept)
+    return previous if float(mean_obs[best]) > kept - needed else best
+
+
 def judge_incumbent(model: FittedGp, X_own: np.ndarray, gains_cols: int,
                     context: np.ndarray | None, rule: IntegralRule,
-                    time_aware: bool) -> tuple[int, np.ndarray, float]:
+                    time_aware: bool, previous: int | None = None, margin: float = 0.0,
+                    log_cost: bool = True) -> tuple[int, np.ndarray, float]:
     """The incumbent among this print's rows ``X_own``: its index, every row's judged mean
     (:func:`mean_at`), and the model's cost of the incumbent run with ``context`` (the next
-    window's fixed inputs; with the drift model a level, :func:`level_at`)."""
+    window's fixed inputs; with the drift model a level, :func:`level_at`). ``previous``
+    and ``margin``: :func:`keep_incumbent`."""
     mean_obs = mean_at(model, X_own)
-    inc = deployable_argmin(mean_obs, X_own, rule)
+    inc = keep_incumbent(mean_obs, X_own, rule, deployable_argmin(mean_obs, X_own, rule),
+                         previous, margin, log_cost)
     now = (level_at(model, X_own[inc, :gains_cols], context) if time_aware
            else float(mean_obs[inc]))
     return inc, mean_obs, now
@@ -492,7 +522,8 @@ class Tuner:
             # in the first basin it found; with transfer the earlier prints have explored.
             0.0 if self.transfer else self.cfg.explore_probability,
             self.length_scale_prior, self.cfg.drift_interaction,
-            self.cfg.explore_on_repeat,
+            self.cfg.explore_on_repeat, self._incumbent, self.cfg.incumbent_margin,
+            self.cfg.cost_model == "log",
         )
 
     def _accept(self, s: Suggestion) -> Gains:
@@ -561,7 +592,8 @@ class Tuner:
                 model, _ = guarded_model(model, prior, X, y, n, self._guard(), self.seed)
             self._incumbent, _, self._incumbent_now = judge_incumbent(
                 model, np.array(self._X), self.space.dim, self._next_context(), self.rule,
-                self.time_aware)
+                self.time_aware, self._incumbent, self.cfg.incumbent_margin,
+                self.cfg.cost_model == "log")
             self._incumbent_at_n = n
         inc = self._incumbent
         assert inc is not None

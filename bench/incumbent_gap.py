@@ -1,0 +1,91 @@
+"""How much of a method's windows to 10 % is search and how much is choosing the incumbent.
+
+For every run of one method at one plant and reference in a peer-benchmark runs file, the
+true expected cost (bench.truecost) of *every* controller it ran, not only of its
+incumbents. Two curves per run then compare:
+
+* the incumbent's true cost, as the peer benchmark scores it;
+* the best true cost among the controllers run so far: what a method that always knew
+  which of its tried controllers is best would report (an oracle incumbent).
+
+The oracle's windows to 10 % is the search alone; the difference to the incumbent's is
+the price of judging controllers by their noisy windows. Scored against the f* of the
+scoring file (``--scored``, from ``python -m bench.peers --report``).
+
+    python -m bench.incumbent_gap --runs bench/results/final6.jsonl --reference 0.3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.peers import load
+from bench.plants import plant_config
+from bench.scoring import p90, windows_cell, windows_to
+from bench.truecost import TrueCost
+from fcpd.loop.gains import Gains
+
+
+def gap(records: list[dict[str, Any]], true_cost: Callable[[Gains], float],
+        f_star: float) -> dict[str, Any]:
+    """Per-run curves (÷ f*) and the summary of both incumbents (``true_cost``: a
+    :class:`bench.truecost.TrueCost`, or any cost of gains)."""
+    runs = []
+    for r in records:
+        tried = np.array([true_cost(Gains(*w["gains"])) for w in r["windows"]]) / f_star
+        inc = np.array([true_cost(Gains(*w["incumbent"])) for w in r["windows"]]) / f_star
+        oracle = np.minimum.accumulate(tried)
+        runs.append({"seed": r["seed"], "tried": tried.tolist(), "incumbent": inc.tolist(),
+                     "w10_incumbent": windows_to(inc, 1.0, 0.10),
+                     "w10_oracle": windows_to(oracle, 1.0, 0.10),
+                     "regret60_incumbent": float(inc[-1] - 1),
+                     "regret60_oracle": float(oracle[-1] - 1)})
+    summary = {k: {"median": float(np.median([r[k] for r in runs])),
+                   "p90": p90([r[k] for r in runs])}
+               for k in ("w10_incumbent", "w10_oracle", "regret60_incumbent",
+                         "regret60_oracle")}
+    return {"f_star": f_star, "summary": summary, "runs": runs}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--runs", type=Path, required=True)
+    ap.add_argument("--scored", type=Path, default=Path("bench/results/peers-scored.json"))
+    ap.add_argument("--method", default="fcpd")
+    ap.add_argument("--plant", default="default")
+    ap.add_argument("--reference", type=float, default=0.3)
+    ap.add_argument("--out", type=Path, help="also write the per-run curves here (JSON)")
+    a = ap.parse_args()
+    from threadpoolctl import threadpool_limits
+
+    records = [r for r in load(a.runs) if r["method"] == a.method
+               and r["plant"] == a.plant and r["reference_n"] == a.reference]
+    if not records:
+        raise SystemExit(f"{a.runs}: no {a.method} runs on the {a.plant} plant at"
+                         f" {a.reference:g} N")
+    key = f"{a.plant}/{a.reference:g}"
+    scored = json.loads(a.scored.read_text())
+    if key not in scored:
+        raise SystemExit(f"{a.scored}: no f* for {key}")
+    with threadpool_limits(1):
+        res = gap(records, TrueCost(plant_config(a.plant, a.reference), a.reference),
+                  scored[key]["f_star"])
+    s, horizon = res["summary"], len(records[0]["windows"])
+    print(f"{a.method}, {key} N, {len(records)} runs: windows to 10 %, median / P90")
+    for name in ("incumbent", "oracle"):
+        w, g = s[f"w10_{name}"], s[f"regret60_{name}"]
+        print(f"  {name:9s} {windows_cell(w['median'], horizon)} /"
+              f" {windows_cell(w['p90'], horizon)}; regret at the last window"
+              f" {100 * g['median']:.1f} % (P90 {100 * g['p90']:.1f} %)")
+    if a.out:
+        a.out.write_text(json.dumps(res))
+
+
+if __name__ == "__main__":
+    main()
