@@ -47,6 +47,20 @@ def test_gp_predicts_latent_function_without_the_noise() -> None:
     assert np.sqrt(np.mean((mean - truth) ** 2)) < 0.1
 
 
+@pytest.mark.parametrize(("time_aware", "interaction"), [(False, False), (True, False),
+                                                         (True, True)])
+def test_predict_mean_is_predicts_mean_exactly(time_aware: bool, interaction: bool) -> None:
+    # The incumbent is judged with predict_mean; it must be the very mean EI sees, block
+    # boundaries included (PREDICT_BLOCK = 512 rows).
+    rng = np.random.default_rng(2)
+    X = rng.random((30, 5))
+    y = np.sin(3 * X[:, 0]) + 0.5 * X[:, 4] + rng.normal(0, 0.1, 30)
+    model = fit_gp(X, y, seed=0, n_restarts=0, warm_theta=None, time_aware=time_aware,
+                   interaction=interaction)
+    rows = rng.random((1100, 5))
+    assert np.array_equal(model.predict_mean(rows), model.predict(rows)[0])
+
+
 def test_space_maps_bounds_to_unit_cube_and_back() -> None:
     space = SearchSpace(BoundsConfig())
     g = Gains(kp=25.0, ki=0.0, kd=100.0, kdd=50.0)

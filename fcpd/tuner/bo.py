@@ -229,14 +229,14 @@ def mean_at(model: FittedGp, rows: np.ndarray) -> np.ndarray:
     a controller is judged by its mean over the print's time so far, not at one moment: a
     user deploys it for prints whose drift is not this window's."""
     if not model.interaction:
-        return model.predict(rows)[0]
+        return model.predict_mean(rows)
     t_max = float(np.max(model.gp.X_train_[:, -1]))
     total = np.zeros(len(rows))
     grid = np.linspace(0.0, t_max, JUDGE_TIMES)
     for t in grid:
         r = rows.copy()
         r[:, -1] = t
-        total += model.predict(r)[0]
+        total += model.predict_mean(r)
     out: np.ndarray = total / len(grid)
     return out
 

@@ -171,6 +171,18 @@ class FittedGp:
         out: np.ndarray = mean * self.y_std + self.y_mean
         return out
 
+    def predict_mean(self, X: np.ndarray) -> np.ndarray:
+        """The latent posterior mean of :meth:`predict` alone, without the std's
+        triangular solve (comparing tried controllers needs no std)."""
+        gp = self.gp
+        latent = gp.kernel_.k1.k1 if self.time_aware else gp.kernel_.k1
+        out = np.empty(len(X))
+        for a in range(0, len(X), PREDICT_BLOCK):
+            rows = X[a:a + PREDICT_BLOCK]
+            out[a:a + len(rows)] = latent(rows, gp.X_train_) @ gp.alpha_
+        result: np.ndarray = out * self.y_std + self.y_mean
+        return result
+
     def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Latent posterior mean and std at the rows of ``X``, in the units of y.
 
