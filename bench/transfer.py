@@ -59,7 +59,10 @@ def prior_of(run: dict[str, Any]) -> list[PriorTrial]:
 
 
 def run_cases(runs: Path, out: Path, seeds: list[int], guards: list[str], windows: int,
-              cases: list[str]) -> None:
+              cases: list[str], overrides: dict[str, Any] | None = None) -> None:
+    """Run every (case, seed, guard) not yet in ``out``; ``overrides``: tuner config
+    values for the transfer runs (the sources and the no-transfer baseline are what
+    ``runs`` holds). Use a separate ``out`` per set of overrides."""
     from threadpoolctl import threadpool_limits
 
     base = _fcpd_runs(runs)
@@ -80,9 +83,11 @@ def run_cases(runs: Path, out: Path, seeds: list[int], guards: list[str], window
                         continue
                     t = time.perf_counter()
                     m = methods.FcpdMethod(cfg, seed, prior=prior,
-                                           tuner_overrides={"transfer_guard": guard})
+                                           tuner_overrides={**(overrides or {}),
+                                                            "transfer_guard": guard})
                     rows = methods.run(m, cfg, seed, windows)
                     rec = {"case": case, "seed": seed, "guard": guard, "windows": rows,
+                           "tuner_overrides": overrides or {},
                            "wall_s": round(time.perf_counter() - t, 2)}
                     fh.write(json.dumps(rec) + "\n")
                     fh.flush()
@@ -152,6 +157,9 @@ def main() -> None:
     ap.add_argument("--windows", type=int, default=30)
     ap.add_argument("--runs", type=Path, default=DEFAULT_RUNS)
     ap.add_argument("--out", type=Path, default=TRANSFER_RUNS)
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON",
+                    help="tuner config overrides for the transfer runs, e.g."
+                         " incumbent_margin=0 (give them their own --out)")
     ap.add_argument("--report", action="store_true")
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args()
@@ -159,7 +167,8 @@ def main() -> None:
         report(args.runs, args.out, not args.no_write)
         return
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
-    run_cases(args.runs, args.out, seeds, args.guards, args.windows, args.cases)
+    overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}
+    run_cases(args.runs, args.out, seeds, args.guards, args.windows, args.cases, overrides)
 
 
 if __name__ == "__main__":

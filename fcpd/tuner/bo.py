@@ -564,7 +564,8 @@ class Tuner:
 
     # -- results ------------------------------------------------------------------------
     def best(self, refit: bool = True) -> Incumbent | None:
-        """The incumbent: the tried gains with the lowest posterior-mean cost.
+        """The incumbent: the tried gains with the lowest posterior-mean cost, unless the
+        previous incumbent is within ``cfg.incumbent_margin`` of it (:func:`keep_incumbent`).
 
         ``refit`` fits the GP to all data told so far (tens of ms: keep it off an event
         loop that controls). Without it nothing is fitted: the incumbent of the last GP step

@@ -1,0 +1,45 @@
+"""bench.transfer: tuner overrides reach the transfer runs and are recorded with them."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from bench import methods, transfer
+
+
+def _source(plant: str, ref: float, seed: int) -> dict[str, Any]:
+    window = {"gains": [20.0, 15.0, 10.0, 0.0], "rmse_n": 0.1 * ref,
+              "max_abs_error_n": 0.2 * ref, "incumbent": [20.0, 15.0, 10.0, 0.0]}
+    return {"plant": plant, "reference_n": ref, "seed": seed, "method": "fcpd",
+            "windows": [window] * 3, "wall_s": 0.0}
+
+
+def test_overrides_reach_the_tuner_and_the_record(tmp_path: Path,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    runs = tmp_path / "runs.jsonl"
+    runs.write_text(json.dumps(_source("default", 0.4, 1)) + "\n")
+    made: list[dict[str, Any]] = []
+
+    class Recorder:
+        def __init__(self, cfg: object, seed: int, prior: list[object],
+                     tuner_overrides: dict[str, Any]) -> None:
+            made.append({"seed": seed, "prior": len(prior), **tuner_overrides})
+
+    def fake_run(method: object, cfg: object, seed: int, windows: int) -> list[dict[str, Any]]:
+        return [{"gains": [1.0, 1.0, 1.0, 1.0], "rmse_n": 0.03, "max_abs_error_n": 0.1,
+                 "incumbent": [1.0, 1.0, 1.0, 1.0]}] * windows
+
+    monkeypatch.setattr(methods, "FcpdMethod", Recorder)
+    monkeypatch.setattr(methods, "run", fake_run)
+    out = tmp_path / "t.jsonl"
+    transfer.run_cases(runs, out, [1], ["rank"], 2, ["0.3 from 0.4"], {"incumbent_margin": 0})
+    assert made == [{"seed": 1, "prior": 3, "incumbent_margin": 0, "transfer_guard": "rank"}]
+    rec = json.loads(out.read_text())
+    assert rec["tuner_overrides"] == {"incumbent_margin": 0} and len(rec["windows"]) == 2
+    # A second call finds the run done and runs nothing.
+    transfer.run_cases(runs, out, [1], ["rank"], 2, ["0.3 from 0.4"], {"incumbent_margin": 0})
+    assert len(made) == 1
