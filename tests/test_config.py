@@ -58,6 +58,8 @@ BAD_CONFIGS = [
      "[window] settle_s: must be shorter than duration_s (5.0) (got 6.0)"),
     ("[tuner.bounds]\nkp = [10, 5]\n",
      "[tuner.bounds] kp: need 0 <= low < high (got [10.0, 5.0])"),
+    ("[tuner]\nincumbent_margin = 1.0\n",
+     "[tuner] incumbent_margin: Input should be less than 1 (got 1.0)"),
     ("[tuner]\ninitial = \"best\"\n",
      "[tuner] initial: Input should be 'manual', 'random' or 'relay' (got 'best')"),
     ("[sim.plant]\nn = \"abc\"\n",
