@@ -17,8 +17,9 @@ spans 10×; TPE is rank-based and does not care.
 
 from __future__ import annotations
 
+import json
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
 import numpy as np
@@ -56,6 +57,11 @@ class BestObserved:
     def incumbent(self) -> Gains:
         assert self._best is not None
         return self._best[1]
+
+
+def parse_overrides(pairs: Sequence[str]) -> dict[str, Any]:
+    """Tuner config overrides from ``KEY=JSON`` strings (a benchmark's ``--set``)."""
+    return {k: json.loads(v) for k, v in (p.split("=", 1) for p in pairs)}
 
 
 class FcpdMethod:

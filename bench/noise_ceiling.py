@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from bench.fastplant import WindowResult
-from bench.methods import FcpdMethod
+from bench.methods import FcpdMethod, parse_overrides
 from bench.plants import plant_config
 from bench.scoring import p90, windows_cell, windows_to
 from bench.truecost import TrueCost
@@ -67,7 +67,7 @@ def main() -> None:
                     help="tuner config overrides, e.g. explore_probability=0")
     ap.add_argument("--out", type=Path, help="write the curves here (JSON)")
     args = ap.parse_args()
-    overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}
+    overrides = parse_overrides(args.set)
     f_star = json.loads(SCORED.read_text())[f"{args.plant}/{args.reference:g}"]["f_star"]
     tc = TrueCost(plant_config(args.plant, args.reference), args.reference)
     seeds = range(args.first_seed, args.first_seed + args.seeds)

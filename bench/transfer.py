@@ -167,7 +167,7 @@ def main() -> None:
         report(args.runs, args.out, not args.no_write)
         return
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
-    overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}
+    overrides = methods.parse_overrides(args.set)
     run_cases(args.runs, args.out, seeds, args.guards, args.windows, args.cases, overrides)
 
 

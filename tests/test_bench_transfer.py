@@ -43,3 +43,9 @@ def test_overrides_reach_the_tuner_and_the_record(tmp_path: Path,
     # A second call finds the run done and runs nothing.
     transfer.run_cases(runs, out, [1], ["rank"], 2, ["0.3 from 0.4"], {"incumbent_margin": 0})
     assert len(made) == 1
+
+
+def test_set_pairs_are_parsed_as_json_values() -> None:
+    assert methods.parse_overrides(["incumbent_margin=0", "model_drift=false",
+                                    'initial="random"']) == {
+        "incumbent_margin": 0, "model_drift": False, "initial": "random"}

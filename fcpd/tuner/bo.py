@@ -451,11 +451,16 @@ class Tuner:
         """Window ``index`` (0-based) as the time input: a 60-window print spans [0, 1]."""
         return index / TIME_SCALE_WINDOWS
 
+    @property
+    def _log_cost(self) -> bool:
+        """Whether the GP models ln(cost) (``cost_model = "log"``) rather than the cost."""
+        return self.cfg.cost_model == "log"
+
     def _model_cost(self, cost: float) -> float:
-        return math.log(max(cost, _MIN_COST)) if self.cfg.cost_model == "log" else cost
+        return math.log(max(cost, _MIN_COST)) if self._log_cost else cost
 
     def _cost_of_model(self, y: float) -> float:
-        return math.exp(y) if self.cfg.cost_model == "log" else y
+        return math.exp(y) if self._log_cost else y
 
     def seed_first(self, gains: Gains) -> None:
         """Make ``gains`` the first controller of the cold start's design (a relay
@@ -523,7 +528,7 @@ class Tuner:
             0.0 if self.transfer else self.cfg.explore_probability,
             self.length_scale_prior, self.cfg.drift_interaction,
             self.cfg.explore_on_repeat, self._incumbent, self.cfg.incumbent_margin,
-            self.cfg.cost_model == "log",
+            self._log_cost,
         )
 
     def _accept(self, s: Suggestion) -> Gains:
@@ -594,7 +599,7 @@ class Tuner:
             self._incumbent, _, self._incumbent_now = judge_incumbent(
                 model, np.array(self._X), self.space.dim, self._next_context(), self.rule,
                 self.time_aware, self._incumbent, self.cfg.incumbent_margin,
-                self.cfg.cost_model == "log")
+                self._log_cost)
             self._incumbent_at_n = n
         inc = self._incumbent
         assert inc is not None
