@@ -37,8 +37,10 @@ VARIANTS: dict[str, dict[str, Any]] = {
 
 def final_ratio(overrides: dict[str, Any], seed: int, windows: int = 20,
                 reference_n: float = 0.2) -> float:
-    tuner = Tuner(TunerConfig(min_ki_fraction=0.0, integral_time_max_s=None, **overrides),
-                  seed=seed)
+    # The bowl is quadratic on the linear scale (the log-scaled derivatives' price on it is
+    # bench/warp_price.py's): linear here, so this measures the drift model alone.
+    tuner = Tuner(TunerConfig(min_ki_fraction=0.0, integral_time_max_s=None,
+                              derivative_log_knee=0.0, **overrides), seed=seed)
     rng = np.random.default_rng(seed)
     for _ in range(windows):
         g = tuner.ask()

@@ -180,6 +180,10 @@ class TunerConfig(_Section):
     # fcpd.tuner.gp): with a dozen windows the plain fit called whole gains irrelevant and
     # EI went to arbitrary corners (docs/tuner.md). Cold start only; false is plain ML.
     length_scale_prior: bool = True
+    # Kd and Kdd are searched on a log scale above this fraction of their range
+    # (fcpd.tuner.space): their small values, where the cost changes fastest, get as much
+    # of the GP's cube as the large ones (docs/tuner.md). 0 is the linear scale.
+    derivative_log_knee: float = Field(default=0.1, ge=0.0, le=10.0)
     bounds: BoundsConfig = BoundsConfig()
     relay: RelayConfig = RelayConfig()
 

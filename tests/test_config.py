@@ -60,6 +60,8 @@ BAD_CONFIGS = [
      "[tuner.bounds] kp: need 0 <= low < high (got [10.0, 5.0])"),
     ("[tuner]\nincumbent_margin = 1.0\n",
      "[tuner] incumbent_margin: Input should be less than 1 (got 1.0)"),
+    ("[tuner]\nderivative_log_knee = -0.1\n",
+     "[tuner] derivative_log_knee: Input should be greater than or equal to 0 (got -0.1)"),
     ("[tuner]\ninitial = \"best\"\n",
      "[tuner] initial: Input should be 'manual', 'random' or 'relay' (got 'best')"),
     ("[sim.plant]\nn = \"abc\"\n",

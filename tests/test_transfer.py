@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -13,7 +14,16 @@ from fcpd.tuner.bo import REFERENCE_SCALE_N, PriorTrial, Tuner
 from fcpd.tuner.space import SearchSpace
 
 SPACE = SearchSpace(TunerConfig().bounds)
-SYNTHETIC = TunerConfig(model_drift=False, min_ki_fraction=0.0, integral_time_max_s=None,
+
+
+def linear_cfg(**overrides: Any) -> TunerConfig:
+    """The tuner's defaults on the linear scale. The family is a bowl on the linear cube,
+    and its tests were written on it; what the log-scaled derivative gains (the default)
+    cost on such a bowl is bench/warp_price.py's measurement (docs/tuner.md)."""
+    return TunerConfig(derivative_log_knee=0.0, **overrides)
+
+
+SYNTHETIC = linear_cfg(model_drift=False, min_ki_fraction=0.0, integral_time_max_s=None,
                         explore_probability=0.0, length_scale_prior=False)
 
 
@@ -58,17 +68,17 @@ def bracketing_prior() -> list[PriorTrial]:
 def test_first_window_at_a_bracketed_reference_is_already_good(
     bracketing_prior: list[PriorTrial],
 ) -> None:
-    tuner = Tuner(TunerConfig(), seed=3, reference_n=0.3, prior=bracketing_prior)
+    tuner = Tuner(linear_cfg(), seed=3, reference_n=0.3, prior=bracketing_prior)
     first = tuner.ask()  # zero-shot: best posterior mean at 0.3 N
     optimum = 0.1 * 0.3
     assert true_rmse(first, 0.3) < 1.1 * optimum
     # Without transfer the first window is the manual controller, far off.
-    cold = Tuner(TunerConfig(), seed=3).ask()
+    cold = Tuner(linear_cfg(), seed=3).ask()
     assert true_rmse(cold, 0.3) > 3 * optimum
 
 
 def test_transfer_keeps_improving_with_own_windows(bracketing_prior: list[PriorTrial]) -> None:
-    tuner = Tuner(TunerConfig(), seed=4, reference_n=0.3, prior=bracketing_prior)
+    tuner = Tuner(linear_cfg(), seed=4, reference_n=0.3, prior=bracketing_prior)
     rng = np.random.default_rng(4)
     for _ in range(6):
         g = tuner.ask()
@@ -81,7 +91,7 @@ def test_transfer_keeps_improving_with_own_windows(bracketing_prior: list[PriorT
 
 def test_the_prior_pool_is_capped_nearest_reference_first() -> None:
     prior = [PriorTrial(Gains(10, 10, 10, 10), r, 0.2) for r in (0.1, 0.2, 0.4, 0.9) * 10]
-    tuner = Tuner(TunerConfig(transfer_max_prior=20), seed=0, reference_n=0.35, prior=prior)
+    tuner = Tuner(linear_cfg(transfer_max_prior=20), seed=0, reference_n=0.35, prior=prior)
     assert tuner.prior_used == 20
     used = sorted({round(float(x[-1]) * REFERENCE_SCALE_N, 3) for x in tuner._prior_X})
     assert used == [0.2, 0.4]
@@ -89,13 +99,13 @@ def test_the_prior_pool_is_capped_nearest_reference_first() -> None:
 
 def test_transfer_needs_the_current_reference() -> None:
     with pytest.raises(ValueError, match="reference_n"):
-        Tuner(TunerConfig(), seed=0, prior=[PriorTrial(Gains(1, 1, 1, 1), 0.2, 0.1)])
+        Tuner(linear_cfg(), seed=0, prior=[PriorTrial(Gains(1, 1, 1, 1), 0.2, 0.1)])
 
 
 def test_a_thin_prior_does_not_send_the_first_window_to_an_arbitrary_corner() -> None:
     tried = Gains(20.0, 30.0, 10.0, 0.0)
     for seed in (1, 2, 3):
-        tuner = Tuner(TunerConfig(), seed=seed, reference_n=0.3,
+        tuner = Tuner(linear_cfg(), seed=seed, reference_n=0.3,
                       prior=[PriorTrial(tried, 0.2, 0.15)])
         first = SPACE.to_unit(tuner.ask())
         assert np.max(np.abs(first - SPACE.to_unit(tried))) <= 0.15 + 1e-9
@@ -110,7 +120,7 @@ def misleading_centre(reference_n: float) -> np.ndarray:
 
 
 def misleading_print(reference_n: float, windows: int, seed: int) -> list[PriorTrial]:
-    tuner = Tuner(TunerConfig(), seed=seed)
+    tuner = Tuner(linear_cfg(), seed=seed)
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(windows):
@@ -193,7 +203,7 @@ def run_print(tuner: Tuner, windows: int, seed: int) -> list[float]:
 def test_a_rejected_prior_leaves_the_print_to_the_cold_start_design(
     misleading_prior: list[PriorTrial],
 ) -> None:
-    cfg = TunerConfig(transfer_guard="calibration")
+    cfg = linear_cfg(transfer_guard="calibration")
     tuner = Tuner(cfg, seed=11, reference_n=0.3, prior=misleading_prior)
     cold = Tuner(cfg, seed=11)
     rng = np.random.default_rng(11)
@@ -209,7 +219,7 @@ def test_a_rejected_prior_leaves_the_print_to_the_cold_start_design(
     assert cold_design[0] == Gains(**cfg.manual_gains.model_dump())
     assert asked[1:] == cold_design
     # Without the guard the same prior keeps the print in the wrong place.
-    unguarded = Tuner(TunerConfig(transfer_guard="none"), seed=11, reference_n=0.3,
+    unguarded = Tuner(linear_cfg(transfer_guard="none"), seed=11, reference_n=0.3,
                       prior=misleading_prior)
     assert min(run_print(unguarded, 4, 11)) > min(run_print(
         Tuner(cfg, seed=11, reference_n=0.3, prior=misleading_prior), 4, 11))
@@ -218,12 +228,12 @@ def test_a_rejected_prior_leaves_the_print_to_the_cold_start_design(
 def test_a_consistent_prior_is_kept_and_beats_the_cold_start(
     bracketing_prior: list[PriorTrial],
 ) -> None:
-    tuner = Tuner(TunerConfig(transfer_guard="calibration"), seed=12, reference_n=0.3,
+    tuner = Tuner(linear_cfg(transfer_guard="calibration"), seed=12, reference_n=0.3,
                   prior=bracketing_prior)
     helped = run_print(tuner, 6, 12)
-    cold = run_print(Tuner(TunerConfig(), seed=12), 6, 12)
+    cold = run_print(Tuner(linear_cfg(), seed=12), 6, 12)
     assert TunerConfig().transfer_guard == "rank"  # the default; see docs/tuner.md
-    ranked = run_print(Tuner(TunerConfig(), seed=12, reference_n=0.3,
+    ranked = run_print(Tuner(linear_cfg(), seed=12, reference_n=0.3,
                              prior=bracketing_prior), 6, 12)
     assert all(r < c for r, c in zip(ranked, cold, strict=True))
     assert tuner.prior_dropped_at is None

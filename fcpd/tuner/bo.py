@@ -346,7 +346,7 @@ class Tuner:
     ) -> None:
         self.cfg = cfg
         self.seed = seed
-        self.space = space or SearchSpace(cfg.bounds)
+        self.space = space or SearchSpace(cfg.bounds, cfg.derivative_log_knee)
         self._rng = np.random.default_rng(seed)
         self.transfer = bool(prior)
         if self.transfer and reference_n is None:

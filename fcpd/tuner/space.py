@@ -1,4 +1,13 @@
-"""The search space: a box of gains, scaled to the unit cube for the GP."""
+"""The search space: a box of gains, mapped to the unit cube for the GP.
+
+Kp and Ki map linearly. Kd and Kdd may map on a logarithmic scale above a knee
+(``derivative_log_knee``, a fraction of their range): a derivative gain's effect grows
+with its size relative to the others, so its useful values span a decade or more, and on
+a linear scale the small ones, where the cost changes fastest, get a sliver of the cube.
+With knee k and x the linear position in [0, 1], the unit coordinate is
+ln(1 + x / k) / ln(1 + 1 / k): about x / (k ln(1 + 1/k)) well below the knee, logarithmic
+well above it. k = 0 is the linear map (docs/tuner.md, "Derivative scale").
+"""
 
 from __future__ import annotations
 
@@ -8,22 +17,42 @@ from fcpd.config import BoundsConfig
 from fcpd.loop.gains import Gains
 
 GAIN_NAMES = ("kp", "ki", "kd", "kdd")
+DERIVATIVE_COLUMNS = (2, 3)
 
 
 class SearchSpace:
     """Maps gain sets to points of [0, 1]^4 and back."""
 
-    def __init__(self, bounds: BoundsConfig) -> None:
+    def __init__(self, bounds: BoundsConfig, derivative_log_knee: float = 0.0) -> None:
+        if not 0.0 <= derivative_log_knee <= 10.0:
+            raise ValueError(f"derivative_log_knee must be in [0, 10], got"
+                             f" {derivative_log_knee!r}")
         self.low = np.array([getattr(bounds, n)[0] for n in GAIN_NAMES], dtype=float)
         self.high = np.array([getattr(bounds, n)[1] for n in GAIN_NAMES], dtype=float)
         self.dim = len(GAIN_NAMES)
+        self.derivative_log_knee = derivative_log_knee
+        knee = np.zeros(self.dim)
+        if derivative_log_knee > 0:
+            knee[list(DERIVATIVE_COLUMNS)] = derivative_log_knee
+        self._warped = knee > 0
+        self._knee = np.where(self._warped, knee, 1.0)  # 1.0: unused, keeps the maths finite
+        self._span = np.log1p(1.0 / self._knee)
+
+    def _warp(self, lin: np.ndarray) -> np.ndarray:
+        out: np.ndarray = np.where(self._warped, np.log1p(lin / self._knee) / self._span, lin)
+        return out
+
+    def _unwarp(self, x: np.ndarray) -> np.ndarray:
+        out: np.ndarray = np.where(self._warped, self._knee * np.expm1(x * self._span), x)
+        return out
 
     def to_unit(self, gains: Gains) -> np.ndarray:
-        x: np.ndarray = np.clip(
-            (np.array(gains.as_tuple()) - self.low) / (self.high - self.low), 0.0, 1.0
-        )
+        lin = np.clip((np.array(gains.as_tuple()) - self.low) / (self.high - self.low),
+                      0.0, 1.0)
+        x: np.ndarray = np.clip(self._warp(lin), 0.0, 1.0)
         return x
 
     def from_unit(self, x: np.ndarray) -> Gains:
-        v = self.low + np.clip(x, 0.0, 1.0) * (self.high - self.low)
+        lin = np.clip(self._unwarp(np.clip(np.asarray(x, dtype=float), 0.0, 1.0)), 0.0, 1.0)
+        v = self.low + lin * (self.high - self.low)
         return Gains(*(float(round(c, 6)) for c in v))
