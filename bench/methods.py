@@ -264,13 +264,21 @@ def make(name: str, cfg: FcpdConfig, seed: int) -> Method | RelayAutotune:
 
 
 def run(method: Method | RelayAutotune, cfg: FcpdConfig, seed: int,
-        windows: int) -> list[dict[str, Any]]:
-    """One simulated print tuned by ``method``: a record per window."""
-    lane = Lane(cfg, seed)
-    lane.warmup()
+        windows: int, window: Callable[[Gains], WindowResult] | None = None,
+        ) -> list[dict[str, Any]]:
+    """One simulated print tuned by ``method``: a record per window. ``window``: what a
+    window with given gains returns, instead of the simulated print (bench.noise_ceiling's
+    synthetic costs; no relay window then)."""
+    lane: Lane | None = None
+    if window is None:
+        lane = Lane(cfg, seed)
+        lane.warmup()
+        window = lane.window
     out: list[dict[str, Any]] = []
     for w in range(windows):
         if isinstance(method, RelayAutotune) and w == 0:
+            if lane is None:
+                raise ValueError("a relay window needs the simulated print")
             res = method.relay_window(lane)
             g = Gains(0, 0, 0, 0)
         else:
@@ -279,7 +287,7 @@ def run(method: Method | RelayAutotune, cfg: FcpdConfig, seed: int,
             # just fitted the GP to everything told so far, so it costs no extra fit.
             if out:
                 out[-1]["incumbent"] = list(method.incumbent().as_tuple())
-            res = lane.window(g)
+            res = window(g)
             method.tell(g, res)
         out.append({"gains": list(g.as_tuple()), "rmse_n": res.rmse_n,
                     "max_abs_error_n": res.max_abs_error_n, "incumbent": None})

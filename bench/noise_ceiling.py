@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from bench import methods
 from bench.fastplant import WindowResult
 from bench.methods import FcpdMethod, parse_overrides
 from bench.plants import plant_config
@@ -42,17 +43,15 @@ def run(true_cost: Callable[[Gains], float], cfg: FcpdConfig, seed: int, sigma: 
     ``cfg.control.reference_n``: each window tells the tuner ``true_cost(gains)`` times
     exp(σ·ε), and the tuner is driven as the peer benchmark drives it
     (bench.methods.FcpdMethod, which reads the incumbent after the next ``ask``)."""
-    method = FcpdMethod(cfg, seed, tuner_overrides=overrides)
     rng = np.random.default_rng(50_000 + seed)
-    incumbents: list[Gains] = []
-    for w in range(windows):
-        g = method.ask()
-        if w:
-            incumbents.append(method.incumbent())
+
+    def window(g: Gains) -> WindowResult:
         cost = true_cost(g) * math.exp(sigma * float(rng.standard_normal()))
-        method.tell(g, WindowResult(cost, math.nan, math.nan, math.nan))
-    incumbents.append(method.incumbent())
-    return np.array([true_cost(g) for g in incumbents])
+        return WindowResult(cost, math.nan, math.nan, math.nan)
+
+    rows = methods.run(FcpdMethod(cfg, seed, tuner_overrides=overrides), cfg, seed, windows,
+                       window)
+    return np.array([true_cost(Gains(*r["incumbent"])) for r in rows])
 
 
 def main() -> None:
