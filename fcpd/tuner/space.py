@@ -30,20 +30,21 @@ class SearchSpace:
         self.low = np.array([getattr(bounds, n)[0] for n in GAIN_NAMES], dtype=float)
         self.high = np.array([getattr(bounds, n)[1] for n in GAIN_NAMES], dtype=float)
         self.dim = len(GAIN_NAMES)
-        self.derivative_log_knee = derivative_log_knee
-        knee = np.zeros(self.dim)
-        if derivative_log_knee > 0:
-            knee[list(DERIVATIVE_COLUMNS)] = derivative_log_knee
-        self._warped = knee > 0
-        self._knee = np.where(self._warped, knee, 1.0)  # 1.0: unused, keeps the maths finite
-        self._span = np.log1p(1.0 / self._knee)
+        self._knee = derivative_log_knee
+        self._log_columns = list(DERIVATIVE_COLUMNS) if derivative_log_knee > 0 else []
+        self._span = (float(np.log1p(1.0 / derivative_log_knee)) if derivative_log_knee > 0
+                      else 1.0)
 
     def _warp(self, lin: np.ndarray) -> np.ndarray:
-        out: np.ndarray = np.where(self._warped, np.log1p(lin / self._knee) / self._span, lin)
+        out = lin.copy()
+        c = self._log_columns
+        out[c] = np.log1p(lin[c] / self._knee) / self._span
         return out
 
     def _unwarp(self, x: np.ndarray) -> np.ndarray:
-        out: np.ndarray = np.where(self._warped, self._knee * np.expm1(x * self._span), x)
+        out = x.copy()
+        c = self._log_columns
+        out[c] = self._knee * np.expm1(x[c] * self._span)
         return out
 
     def to_unit(self, gains: Gains) -> np.ndarray:
