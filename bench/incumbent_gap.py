@@ -53,6 +53,22 @@ def gap(records: list[dict[str, Any]], true_cost: Callable[[Gains], float],
     return {"f_star": f_star, "summary": summary, "runs": runs}
 
 
+def case_runs(runs: Path, scored: Path, method: str, plant: str,
+              reference_n: float) -> tuple[list[dict[str, Any]], float]:
+    """``method``'s runs at (``plant``, ``reference_n``) in a runs file, in file order, and
+    that case's f* from a peer scoring file; a clear exit when either is missing."""
+    records = [r for r in load(runs) if r["method"] == method
+               and r["plant"] == plant and r["reference_n"] == reference_n]
+    if not records:
+        raise SystemExit(f"{runs}: no {method} runs on the {plant} plant at"
+                         f" {reference_n:g} N")
+    key = f"{plant}/{reference_n:g}"
+    cases = json.loads(scored.read_text())
+    if key not in cases:
+        raise SystemExit(f"{scored}: no f* for {key}")
+    return records, float(cases[key]["f_star"])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=Path, required=True)
@@ -64,18 +80,10 @@ def main() -> None:
     a = ap.parse_args()
     from threadpoolctl import threadpool_limits
 
-    records = [r for r in load(a.runs) if r["method"] == a.method
-               and r["plant"] == a.plant and r["reference_n"] == a.reference]
-    if not records:
-        raise SystemExit(f"{a.runs}: no {a.method} runs on the {a.plant} plant at"
-                         f" {a.reference:g} N")
+    records, f_star = case_runs(a.runs, a.scored, a.method, a.plant, a.reference)
     key = f"{a.plant}/{a.reference:g}"
-    scored = json.loads(a.scored.read_text())
-    if key not in scored:
-        raise SystemExit(f"{a.scored}: no f* for {key}")
     with threadpool_limits(1):
-        res = gap(records, TrueCost(plant_config(a.plant, a.reference), a.reference),
-                  scored[key]["f_star"])
+        res = gap(records, TrueCost(plant_config(a.plant, a.reference), a.reference), f_star)
     s, horizon = res["summary"], len(records[0]["windows"])
     print(f"{a.method}, {key} N, {len(records)} runs: windows to 10 %, median / P90")
     for name in ("incumbent", "oracle"):

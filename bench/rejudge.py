@@ -20,7 +20,6 @@ peer scoring file; the recorded incumbents are scored the same way, side by side
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 from typing import Any
@@ -29,8 +28,8 @@ import numpy as np
 
 from bench import methods
 from bench.fastplant import WindowResult
+from bench.incumbent_gap import case_runs
 from bench.methods import FcpdMethod, parse_overrides
-from bench.peers import load
 from bench.plants import plant_config
 from bench.scoring import p90, windows_cell, windows_to
 from bench.truecost import TrueCost
@@ -79,16 +78,11 @@ def main() -> None:
     from threadpoolctl import threadpool_limits
 
     overrides = parse_overrides(a.set)
-    records = sorted((r for r in load(a.runs) if r["method"] == "fcpd"
-                      and r["plant"] == a.plant and r["reference_n"] == a.reference),
-                     key=lambda r: r["seed"])
+    records, f_star = case_runs(a.runs, a.scored, "fcpd", a.plant, a.reference)
+    records.sort(key=lambda r: r["seed"])
     if a.seeds:
         records = records[: a.seeds]
-    if not records:
-        raise SystemExit(f"{a.runs}: no fcpd runs on the {a.plant} plant at"
-                         f" {a.reference:g} N")
     key = f"{a.plant}/{a.reference:g}"
-    f_star = json.loads(a.scored.read_text())[key]["f_star"]
     cfg = plant_config(a.plant, a.reference)
     with threadpool_limits(1):
         tc = TrueCost(cfg, a.reference)
