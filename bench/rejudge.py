@@ -20,6 +20,7 @@ peer scoring file; the recorded incumbents are scored the same way, side by side
 from __future__ import annotations
 
 import argparse
+import json
 import math
 from pathlib import Path
 from typing import Any
@@ -74,6 +75,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=0, help="only the first N runs (0: all)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON",
                     help="tuner config overrides, e.g. incumbent_margin=0.08")
+    ap.add_argument("--out", type=Path,
+                    help="also write each print's two curves of true cost / f* here (JSON)")
     a = ap.parse_args()
     from threadpoolctl import threadpool_limits
 
@@ -87,16 +90,22 @@ def main() -> None:
     with threadpool_limits(1):
         tc = TrueCost(cfg, a.reference)
         scores: dict[str, list[tuple[int, float]]] = {"recorded": [], "replayed": []}
+        per_print: list[dict[str, Any]] = []
         for r in records:
             curves = {
                 "recorded": [Gains(*w["incumbent"]) for w in r["windows"]],
                 "replayed": replay(r, cfg, overrides),
             }
+            per_print.append({"seed": r["seed"]})
             for name, incs in curves.items():
                 c = np.array([tc(g) for g in incs]) / f_star
                 scores[name].append((windows_to(c, 1.0, 0.10), float(c[-1] - 1.0)))
+                per_print[-1][name] = c.tolist()
             print(f"seed {r['seed']}: windows to 10 % recorded {scores['recorded'][-1][0]},"
                   f" replayed {scores['replayed'][-1][0]}", flush=True)
+    if a.out:
+        a.out.write_text(json.dumps({"f_star": f_star, "overrides": overrides,
+                                     "prints": per_print}))
     horizon = len(records[0]["windows"])
     print(f"{key} N, {len(records)} prints, overrides {overrides or 'none'}:")
     for name, s in scores.items():

@@ -176,6 +176,10 @@ class TunerConfig(_Section):
     # fraction cheaper. Near the optimum the judged means of many controllers differ by
     # less than a window's noise, and the incumbent changed hands among them (docs/tuner.md).
     incumbent_margin: float = Field(default=0.04, ge=0.0, lt=1.0)
+    # Rank tried controllers by a copy of the model whose noise std is at least this (in
+    # the modelled units; 0.1 = 10 % with the log cost): the incumbent settles sooner and
+    # ends a little worse (docs/tuner.md, "Judge smoothing"). 0: the fitted model ranks.
+    judge_noise_floor: float = Field(default=0.0, ge=0.0, le=1.0)
     # A weak log-normal prior on the gains' length scales in the hyperparameter fit (MAP,
     # fcpd.tuner.gp): with a dozen windows the plain fit called whole gains irrelevant and
     # EI went to arbitrary corners (docs/tuner.md). Cold start only; false is plain ML.

@@ -35,7 +35,7 @@ from scipy.stats import qmc
 from fcpd.config import TunerConfig
 from fcpd.loop.gains import Gains
 from fcpd.tuner.acquisition import expected_improvement, maximise_ei, pareto_pick
-from fcpd.tuner.gp import FittedGp, condition_theta, fit_gp
+from fcpd.tuner.gp import FittedGp, condition_theta, fit_gp, with_noise_floor
 from fcpd.tuner.integral import NO_RULE, IntegralRule
 from fcpd.tuner.negtransfer import MIN_WEIGHT, GuardKind, guarded_model
 from fcpd.tuner.space import SearchSpace
@@ -113,6 +113,7 @@ def suggest(
     previous_incumbent: int | None = None,
     incumbent_margin: float = 0.0,
     log_cost: bool = True,
+    judge_noise_floor: float = 0.0,
 ) -> Suggestion:
     """Fit the GP to (X, y) and return the EI-maximising point. Pure and deterministic.
 
@@ -135,7 +136,8 @@ def suggest(
     a controller already run twice explores instead (:func:`repeats`);
     ``previous_incumbent`` (an index into this print's rows) stays the incumbent unless
     another tried controller is judged ``incumbent_margin`` cheaper (:func:`keep_incumbent`;
-    ``log_cost``: y is ln cost). EI's reference is the lowest judged mean either way.
+    ``log_cost``: y is ln cost; ``judge_noise_floor``: :func:`judge_incumbent`). EI's
+    reference is the lowest judged mean either way.
     """
     rng = np.random.default_rng(seed)
     n_ctx = 0 if context is None else len(context)
@@ -182,7 +184,8 @@ def suggest(
                           incumbent_mean=best_mean, theta=theta, pid=os.getpid(),
                           prior_theta=theta)
     inc, mean_obs, now = judge_incumbent(model, X[own], gains_cols, context, rule, time_aware,
-                                         previous_incumbent, incumbent_margin, log_cost)
+                                         previous_incumbent, incumbent_margin, log_cost,
+                                         judge_noise_floor)
     # EI improves on the best judged controller, whichever one the margin keeps reported.
     best = float(mean_obs[deployable_argmin(mean_obs, X[own], rule)])
     anchors = X[own][np.argsort(mean_obs)[:3], :gains_cols]
@@ -263,13 +266,21 @@ def keep_incumbent(mean_obs: np.ndarray, X_own: np.ndarray, rule: IntegralRule, 
 def judge_incumbent(model: FittedGp, X_own: np.ndarray, gains_cols: int,
                     context: np.ndarray | None, rule: IntegralRule,
                     time_aware: bool, previous: int | None = None, margin: float = 0.0,
-                    log_cost: bool = True) -> tuple[int, np.ndarray, float]:
+                    log_cost: bool = True,
+                    noise_floor: float = 0.0) -> tuple[int, np.ndarray, float]:
     """The incumbent among this print's rows ``X_own``: its index, every row's judged mean
     (:func:`mean_at`), and the model's cost of the incumbent run with ``context`` (the next
     window's fixed inputs; with the drift model a level, :func:`level_at`). ``previous``
-    and ``margin``: :func:`keep_incumbent`."""
+    and ``margin``: :func:`keep_incumbent`. ``noise_floor`` > 0 (modelled units): the
+    controllers are ranked by a copy of the model whose observation noise is at least
+    that (:func:`fcpd.tuner.gp.with_noise_floor`), which smooths the ranking over
+    neighbouring controllers."""
     mean_obs = mean_at(model, X_own)
-    inc = keep_incumbent(mean_obs, X_own, rule, deployable_argmin(mean_obs, X_own, rule),
+    # The smoothed model ranks the controllers only: EI's reference and the incumbent's
+    # expected cost stay the fitted model's, so the floor changes no proposal.
+    score = (mean_at(with_noise_floor(model, noise_floor), X_own) if noise_floor > 0
+             else mean_obs)
+    inc = keep_incumbent(score, X_own, rule, deployable_argmin(score, X_own, rule),
                          previous, margin, log_cost)
     now = (level_at(model, X_own[inc, :gains_cols], context) if time_aware
            else float(mean_obs[inc]))
@@ -528,7 +539,7 @@ class Tuner:
             0.0 if self.transfer else self.cfg.explore_probability,
             self.length_scale_prior, self.cfg.drift_interaction,
             self.cfg.explore_on_repeat, self._incumbent, self.cfg.incumbent_margin,
-            self._log_cost,
+            self._log_cost, self.cfg.judge_noise_floor,
         )
 
     def _accept(self, s: Suggestion) -> Gains:
@@ -599,7 +610,7 @@ class Tuner:
             self._incumbent, _, self._incumbent_now = judge_incumbent(
                 model, np.array(self._X), self.space.dim, self._next_context(), self.rule,
                 self.time_aware, self._incumbent, self.cfg.incumbent_margin,
-                self._log_cost)
+                self._log_cost, self.cfg.judge_noise_floor)
             self._incumbent_at_n = n
         inc = self._incumbent
         assert inc is not None

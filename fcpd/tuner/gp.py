@@ -228,6 +228,24 @@ def condition(X: np.ndarray, y: np.ndarray, like: FittedGp,
                     interaction=like.interaction)
 
 
+def with_noise_floor(model: FittedGp, floor_std: float) -> FittedGp:
+    """``model`` with its observation noise raised to at least ``floor_std`` (in the units
+    of y) and every other hyperparameter kept: the posterior on the same rows, which
+    follows each row's own target less and its neighbours' more. No fit."""
+    kernel = model.gp.kernel_
+    floor = (floor_std / model.y_std) ** 2
+    if kernel.k2.noise_level >= floor:
+        return model
+    kernel = kernel.clone_with_theta(kernel.theta)
+    kernel.k2.noise_level = floor
+    # alpha carries the transfer guard's per-row extra noise (condition), if any.
+    gp = GaussianProcessRegressor(kernel=kernel, normalize_y=False, optimizer=None,
+                                  alpha=model.gp.alpha).fit(model.gp.X_train_,
+                                                            model.gp.y_train_)
+    return FittedGp(gp=gp, y_mean=model.y_mean, y_std=model.y_std,
+                    time_aware=model.time_aware, interaction=model.interaction)
+
+
 def condition_theta(X: np.ndarray, y: np.ndarray, theta: np.ndarray,
                     time_aware: bool = False) -> FittedGp:
     """The posterior on (X, y), targets standardised on y, with given hyperparameters."""
