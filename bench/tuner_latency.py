@@ -50,15 +50,18 @@ def one_size(n: int, repeats: int, mode: str = "cold") -> dict[str, float]:
         X = np.column_stack([X, rng.choice([0.04, 0.06, 0.08], n)])  # F_r / 5 N
         context, n_own = np.array([0.06]), min(20, n - 1)
     times = []
-    theta = prior_theta = None
+    theta = prior_theta = judge_theta = None
     cold = mode == "cold"
     with threadpool_limits(1):
         if cold:
             # A print that has reached n windows has fitted the GP before: one untimed call
             # gives the warm start the daemon has (a transfer print's first call has none,
             # and is timed).
-            theta = suggest(X, y, 1e-3, 2048, cfg.n_restarts, 0, None, context, n_own,
-                            "rank", None, rule, time_aware).theta
+            warm = suggest(X, y, 1e-3, 2048, cfg.n_restarts, 0, None, context, n_own,
+                           "rank", None, rule, time_aware,
+                           drift_interaction=cfg.drift_interaction,
+                           judge_drift_interaction=cfg.judge_drift_interaction)
+            theta, judge_theta = warm.theta, warm.judge_theta
         for k in range(repeats):
             t = time.perf_counter()
             # The daemon's restarts: only up to restarts_until_n rows (own and earlier
@@ -71,9 +74,15 @@ def one_size(n: int, repeats: int, mode: str = "cold") -> dict[str, float]:
                         # The daemon's cold-start settings (transfer: none of them apply).
                         cfg.explore_probability if cold else 0.0,
                         cfg.length_scale_prior and cold,
-                        cfg.drift_interaction and cold)
+                        cfg.drift_interaction and cold,
+                        # ... and its judgement (the judge's own fit, if it has one).
+                        incumbent_margin=cfg.incumbent_margin,
+                        judge_noise_floor=cfg.judge_noise_floor,
+                        judge_drift_interaction=cfg.judge_drift_interaction,
+                        judge_warm_theta=judge_theta)
             times.append(time.perf_counter() - t)
             theta, prior_theta = s.theta, s.prior_theta
+            judge_theta = s.judge_theta if s.judge_theta is not None else judge_theta
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return {"n": n, "p50_s": float(np.percentile(times, 50)),
             "p99_s": float(np.percentile(times, 99)), "max_s": max(times), "rss_mb": rss_mb}

@@ -180,6 +180,10 @@ class TunerConfig(_Section):
     # the modelled units; 0.1 = 10 % with the log cost): the incumbent settles sooner and
     # ends a little worse (docs/tuner.md, "Judge smoothing"). 0: the fitted model ranks.
     judge_noise_floor: float = Field(default=0.0, ge=0.0, le=1.0)
+    # With drift_interaction, judge the incumbent by a second fit without the interaction
+    # (EI still searches with it): the interaction let a controller take the credit for a
+    # moment of the drift that made every window cheap (docs/tuner.md, "Judge model").
+    judge_drift_interaction: bool = True
     # A weak log-normal prior on the gains' length scales in the hyperparameter fit (MAP,
     # fcpd.tuner.gp): with a dozen windows the plain fit called whole gains irrelevant and
     # EI went to arbitrary corners (docs/tuner.md). Cold start only; false is plain ML.

@@ -90,6 +90,8 @@ class Suggestion:
     # The model's expected cost of the incumbent in the next window (with the drift model,
     # incumbent_mean is the gains component alone, which compares but is not a level).
     incumbent_now: float | None = None
+    # Hyperparameters of the judge's own model (judge_drift_interaction false), if fitted.
+    judge_theta: np.ndarray | None = None
 
 
 def suggest(
@@ -114,6 +116,8 @@ def suggest(
     incumbent_margin: float = 0.0,
     log_cost: bool = True,
     judge_noise_floor: float = 0.0,
+    judge_drift_interaction: bool = True,
+    judge_warm_theta: np.ndarray | None = None,
 ) -> Suggestion:
     """Fit the GP to (X, y) and return the EI-maximising point. Pure and deterministic.
 
@@ -137,7 +141,10 @@ def suggest(
     ``previous_incumbent`` (an index into this print's rows) stays the incumbent unless
     another tried controller is judged ``incumbent_margin`` cheaper (:func:`keep_incumbent`;
     ``log_cost``: y is ln cost; ``judge_noise_floor``: :func:`judge_incumbent`). EI's
-    reference is the lowest judged mean either way.
+    reference is the lowest judged mean either way. ``judge_drift_interaction`` False (with
+    ``drift_interaction``): the incumbent is judged by a second fit without the gains ×
+    time interaction (:func:`judge_model`; ``judge_warm_theta`` warm-starts it), while EI
+    still searches on the interaction model, so the proposals do not change.
     """
     rng = np.random.default_rng(seed)
     n_ctx = 0 if context is None else len(context)
@@ -183,9 +190,15 @@ def suggest(
         return Suggestion(x=x, expected_improvement=0.0, incumbent_index=-1,
                           incumbent_mean=best_mean, theta=theta, pid=os.getpid(),
                           prior_theta=theta)
-    inc, mean_obs, now = judge_incumbent(model, X[own], gains_cols, context, rule, time_aware,
+    judge = model
+    if time_aware and drift_interaction and not judge_drift_interaction:
+        judge = judge_model(X, y, seed, n_restarts, judge_warm_theta,
+                            gains_cols if length_scale_prior else 0)
+    inc, mean_obs, now = judge_incumbent(judge, X[own], gains_cols, context, rule, time_aware,
                                          previous_incumbent, incumbent_margin, log_cost,
                                          judge_noise_floor)
+    if judge is not model:
+        mean_obs = mean_at(model, X[own])  # EI's reference and anchors: the search model
     # EI improves on the best judged controller, whichever one the margin keeps reported.
     best = float(mean_obs[deployable_argmin(mean_obs, X[own], rule)])
     anchors = X[own][np.argsort(mean_obs)[:3], :gains_cols]
@@ -201,7 +214,8 @@ def suggest(
             best, xi)[0])
     return Suggestion(x=x, expected_improvement=ei, incumbent_index=inc,
                       incumbent_mean=best, theta=theta, pid=os.getpid(),
-                      prior_weight=weight, prior_theta=prior_theta, incumbent_now=now)
+                      prior_weight=weight, prior_theta=prior_theta, incumbent_now=now,
+                      judge_theta=judge.theta if judge is not model else None)
 
 
 # A proposal this close (Euclidean, unit cube of the gains) to a tried controller repeats
@@ -261,6 +275,16 @@ def keep_incumbent(mean_obs: np.ndarray, X_own: np.ndarray, rule: IntegralRule, 
     kept = float(mean_obs[previous])
     needed = -math.log1p(-margin) if log_cost else margin * abs(kept)
     return previous if float(mean_obs[best]) > kept - needed else best
+
+
+def judge_model(X: np.ndarray, y: np.ndarray, seed: int, n_restarts: int,
+                warm_theta: np.ndarray | None, prior_inputs: int) -> FittedGp:
+    """The drift model without the gains × time interaction, fitted to the same rows
+    (time-aware X): the judge's model when ``judge_drift_interaction`` is false. The
+    interaction lets a controller's cost depend on the moment of the print it ran at,
+    which the search needs; judged with it, a controller that ran at a moment that made
+    every window cheap took the credit for the moment (docs/tuner.md)."""
+    return fit_gp(X, y, seed, n_restarts, warm_theta, True, prior_inputs, False)
 
 
 def judge_incumbent(model: FittedGp, X_own: np.ndarray, gains_cols: int,
@@ -401,6 +425,7 @@ class Tuner:
         self._complete_costs: list[float] = []  # without aborted windows
         self._gains: list[Gains] = []
         self._theta: np.ndarray | None = None
+        self._judge_theta: np.ndarray | None = None  # the judge's own model, if any
         self._incumbent: int | None = None
         self._incumbent_at_n = -1  # number of observations the incumbent was computed on
         self._incumbent_now = math.nan  # the model's cost of the incumbent, next window
@@ -539,11 +564,19 @@ class Tuner:
             0.0 if self.transfer else self.cfg.explore_probability,
             self.length_scale_prior, self.cfg.drift_interaction,
             self.cfg.explore_on_repeat, self._incumbent, self.cfg.incumbent_margin,
-            self._log_cost, self.cfg.judge_noise_floor,
+            self._log_cost, self.cfg.judge_noise_floor, self.cfg.judge_drift_interaction,
+            self._judge_theta,
         )
+
+    def _separate_judge(self) -> bool:
+        """Whether the incumbent is judged by its own model (:func:`judge_model`)."""
+        return (self.time_aware and self.cfg.drift_interaction
+                and not self.cfg.judge_drift_interaction)
 
     def _accept(self, s: Suggestion) -> Gains:
         self._theta = s.theta
+        if s.judge_theta is not None:
+            self._judge_theta = s.judge_theta
         self._incumbent = s.incumbent_index
         self._incumbent_at_n = self.n_observations
         self._incumbent_now = (s.incumbent_now if s.incumbent_now is not None
@@ -598,10 +631,12 @@ class Tuner:
             return Incumbent(self._gains[i], i, self._costs[i], self._costs[i])
         if refit:
             X, y = self._data()
-            model: FittedGp = fit_gp(
-                X, y, self.seed, 0, self._theta, self.time_aware,
-                self.space.dim if self.length_scale_prior else 0,
-                self.cfg.drift_interaction)
+            prior_inputs = self.space.dim if self.length_scale_prior else 0
+            model: FittedGp = (
+                judge_model(X, y, self.seed, 0, self._judge_theta, prior_inputs)
+                if self._separate_judge() else
+                fit_gp(X, y, self.seed, 0, self._theta, self.time_aware, prior_inputs,
+                       self.cfg.drift_interaction))
             if self.transfer and self._prior_X and self._guard() != "none":
                 prior, self._prior_theta = prior_model(
                     X[: len(self._prior_X)], y[: len(self._prior_X)], self.seed, 0,
