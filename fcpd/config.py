@@ -181,8 +181,9 @@ class TunerConfig(_Section):
     # ends a little worse (docs/tuner.md, "Judge smoothing"). 0: the fitted model ranks.
     judge_noise_floor: float = Field(default=0.0, ge=0.0, le=1.0)
     # With drift_interaction, judge the incumbent by a second fit without the interaction
-    # (EI still searches with it): the interaction let a controller take the credit for a
-    # moment of the drift that made every window cheap (docs/tuner.md, "Judge model").
+    # (EI still searches with it), so a moment of the drift that made every window cheap
+    # is not credited to the controllers run then. Measured, and kept on: docs/tuner.md,
+    # "Judge model".
     judge_drift_interaction: bool = True
     # A weak log-normal prior on the gains' length scales in the hyperparameter fit (MAP,
     # fcpd.tuner.gp): with a dozen windows the plain fit called whole gains irrelevant and

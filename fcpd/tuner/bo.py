@@ -282,8 +282,9 @@ def judge_model(X: np.ndarray, y: np.ndarray, seed: int, n_restarts: int,
     """The drift model without the gains × time interaction, fitted to the same rows
     (time-aware X): the judge's model when ``judge_drift_interaction`` is false. The
     interaction lets a controller's cost depend on the moment of the print it ran at,
-    which the search needs; judged with it, a controller that ran at a moment that made
-    every window cheap took the credit for the moment (docs/tuner.md)."""
+    which the search needs; judged with it, controllers that ran together at a moment
+    that made every window cheap can take the credit for the moment (docs/tuner.md,
+    "Judge model", where it is measured and left off by default)."""
     return fit_gp(X, y, seed, n_restarts, warm_theta, True, prior_inputs, False)
 
 
