@@ -191,7 +191,7 @@ def suggest(
                           incumbent_mean=best_mean, theta=theta, pid=os.getpid(),
                           prior_theta=theta)
     judge = model
-    if time_aware and drift_interaction and not judge_drift_interaction:
+    if separate_judge(time_aware, drift_interaction, judge_drift_interaction):
         judge = judge_model(X, y, seed, n_restarts, judge_warm_theta,
                             gains_cols if length_scale_prior else 0)
     inc, mean_obs, now = judge_incumbent(judge, X[own], gains_cols, context, rule, time_aware,
@@ -275,6 +275,13 @@ def keep_incumbent(mean_obs: np.ndarray, X_own: np.ndarray, rule: IntegralRule, 
     kept = float(mean_obs[previous])
     needed = -math.log1p(-margin) if log_cost else margin * abs(kept)
     return previous if float(mean_obs[best]) > kept - needed else best
+
+
+def separate_judge(time_aware: bool, drift_interaction: bool,
+                   judge_drift_interaction: bool) -> bool:
+    """Whether the incumbent is judged by its own model (:func:`judge_model`): only the
+    drift model's interaction can be left out of the judgement."""
+    return time_aware and drift_interaction and not judge_drift_interaction
 
 
 def judge_model(X: np.ndarray, y: np.ndarray, seed: int, n_restarts: int,
@@ -569,11 +576,6 @@ class Tuner:
             self._judge_theta,
         )
 
-    def _separate_judge(self) -> bool:
-        """Whether the incumbent is judged by its own model (:func:`judge_model`)."""
-        return (self.time_aware and self.cfg.drift_interaction
-                and not self.cfg.judge_drift_interaction)
-
     def _accept(self, s: Suggestion) -> Gains:
         self._theta = s.theta
         if s.judge_theta is not None:
@@ -635,7 +637,8 @@ class Tuner:
             prior_inputs = self.space.dim if self.length_scale_prior else 0
             model: FittedGp = (
                 judge_model(X, y, self.seed, 0, self._judge_theta, prior_inputs)
-                if self._separate_judge() else
+                if separate_judge(self.time_aware, self.cfg.drift_interaction,
+                                  self.cfg.judge_drift_interaction) else
                 fit_gp(X, y, self.seed, 0, self._theta, self.time_aware, prior_inputs,
                        self.cfg.drift_interaction))
             if self.transfer and self._prior_X and self._guard() != "none":
