@@ -79,7 +79,8 @@ def one_size(n: int, repeats: int, mode: str = "cold") -> dict[str, float]:
                         incumbent_margin=cfg.incumbent_margin,
                         judge_noise_floor=cfg.judge_noise_floor,
                         judge_drift_interaction=cfg.judge_drift_interaction,
-                        judge_warm_theta=judge_theta)
+                        judge_warm_theta=judge_theta,
+                        trust_radius=cfg.transfer_trust_radius if mode == "transfer" else 0.0)
             times.append(time.perf_counter() - t)
             theta, prior_theta = s.theta, s.prior_theta
             judge_theta = s.judge_theta if s.judge_theta is not None else judge_theta

@@ -147,6 +147,13 @@ class TunerConfig(_Section):
     # transfer guard, docs/tuner.md): "rank" (RGPE-style weight), "calibration" (drop a
     # prior that mispredicts this print's first windows) or "none".
     transfer_guard: Literal["rank", "calibration", "none"] = "rank"
+    # Transfer learning: EI searches only within this distance (Euclidean, in the gains'
+    # unit cube) of a controller some print ran. Outside what the earlier prints explored
+    # the joint GP reverts to its average with its largest variance, which EI reads as
+    # promise: without it 15-35 % of transfer windows went to the box's corners, and
+    # windows more than 0.3 from any tried controller cost a median 2.5-6 x f*
+    # (docs/tuner.md, "Trust region"). 0 searches the whole box.
+    transfer_trust_radius: float = Field(default=0.2, ge=0.0, le=2.0)
     # A window the safety guard aborts is scored as this many times the worst complete
     # window so far: clearly bad to the GP, but not so large that it flattens the model.
     abort_cost_factor: float = Field(default=1.5, ge=1.0, le=100.0)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.optimize import minimize
+from scipy.spatial import cKDTree
 from scipy.special import ndtr
 
 from fcpd.tuner.gp import FittedGp
@@ -39,6 +40,7 @@ def maximise_ei(
     n_polish: int = 5,
     context: np.ndarray | None = None,
     rule: IntegralRule = NO_RULE,
+    trust: tuple[np.ndarray, float] | None = None,
 ) -> tuple[np.ndarray, float]:
     """Return the point of [0, 1]^d that obeys ``rule`` with the largest EI, and that EI.
 
@@ -47,7 +49,9 @@ def maximise_ei(
     ``context`` holds input columns that are fixed, not searched (the current reference
     force); the model sees them appended to every candidate. Every point is lifted onto
     ``rule`` (Ki raised to its floor) before it is scored, so the search stays where a
-    window can judge the controller (fcpd.tuner.integral).
+    window can judge the controller (fcpd.tuner.integral). ``trust`` = (tried rows, radius):
+    only points within ``radius`` of a tried row count (:func:`within`), the anchors'
+    cloud always has some; without one inside, the whole cube does.
     """
     dim = anchors.shape[1]
     uniform = rng.random((n_candidates, dim))
@@ -56,6 +60,12 @@ def maximise_ei(
     cand = rule.lift(np.vstack([uniform, local]))
     mean, std = model.predict(_lift(cand, context))
     ei = expected_improvement(mean, std, best, xi)
+    if trust is not None:
+        inside = within(cand, *trust)
+        if inside.any():
+            ei = np.where(inside, ei, -np.inf)
+        else:
+            trust = None
     order = np.argsort(-ei)[:n_polish]
 
     def neg_ei(x: np.ndarray) -> float:
@@ -68,9 +78,19 @@ def maximise_ei(
             neg_ei, cand[i], method="L-BFGS-B", bounds=[(0.0, 1.0)] * dim,
             options={"maxiter": 50},
         )
-        if -res.fun > best_ei:
-            best_x, best_ei = rule.lift(np.clip(res.x, 0.0, 1.0)), float(-res.fun)
+        x = rule.lift(np.clip(res.x, 0.0, 1.0).reshape(1, -1))
+        if -res.fun > best_ei and (trust is None or within(x, *trust)[0]):
+            best_x, best_ei = x[0], float(-res.fun)
     return best_x, best_ei
+
+
+def within(points: np.ndarray, tried: np.ndarray, radius: float) -> np.ndarray:
+    """Whether each row of ``points`` lies within ``radius`` (Euclidean) of a row of
+    ``tried``: the trust region of transfer learning's search."""
+    # A k-d tree: the candidates x tried distance matrix would be 2560 x 650 at n = 500.
+    dist, _ = cKDTree(tried).query(points, k=1, distance_upper_bound=radius)
+    inside: np.ndarray = np.isfinite(dist)
+    return inside
 
 
 def pareto_pick(

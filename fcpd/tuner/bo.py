@@ -118,6 +118,7 @@ def suggest(
     judge_noise_floor: float = 0.0,
     judge_drift_interaction: bool = True,
     judge_warm_theta: np.ndarray | None = None,
+    trust_radius: float = 0.0,
 ) -> Suggestion:
     """Fit the GP to (X, y) and return the EI-maximising point. Pure and deterministic.
 
@@ -145,6 +146,8 @@ def suggest(
     ``drift_interaction``): the incumbent is judged by a second fit without the gains ×
     time interaction (:func:`judge_model`; ``judge_warm_theta`` warm-starts it), while EI
     still searches on the interaction model, so the proposals do not change.
+    ``trust_radius`` > 0 (transfer mode): EI searches only within that distance of a
+    controller some print ran (a row of X; :func:`fcpd.tuner.acquisition.within`).
     """
     rng = np.random.default_rng(seed)
     n_ctx = 0 if context is None else len(context)
@@ -203,8 +206,10 @@ def suggest(
     best = float(mean_obs[deployable_argmin(mean_obs, X[own], rule)])
     anchors = X[own][np.argsort(mean_obs)[:3], :gains_cols]
     explore = explore_probability > 0 and rng.random() < explore_probability
+    trust = ((X[:, :gains_cols], trust_radius) if trust_radius > 0 and n_own is not None
+             else None)
     x, ei = maximise_ei(model, best, xi, rng, n_candidates, anchors, context=context,
-                        rule=rule)
+                        rule=rule, trust=trust)
     if explore_probability > 0 and explore_on_repeat and not explore:
         explore = repeats(x, X[own, :gains_cols])
     if explore:
@@ -574,6 +579,10 @@ class Tuner:
             self.cfg.explore_on_repeat, self._incumbent, self.cfg.incumbent_margin,
             self._log_cost, self.cfg.judge_noise_floor, self.cfg.judge_drift_interaction,
             self._judge_theta,
+            # The trust region is the earlier prints' explored region; once the guard has
+            # dropped them the print is tuned as a cold start, on the whole box.
+            self.cfg.transfer_trust_radius
+            if self.transfer and self.prior_dropped_at is None else 0.0,
         )
 
     def _accept(self, s: Suggestion) -> Gains:
