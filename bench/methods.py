@@ -77,7 +77,7 @@ class FcpdMethod:
         g = self.tuner.ask()
         # After a GP step, the incumbent over everything told so far is already known.
         b = self.tuner.best(refit=False)
-        if b is not None and self.tuner._incumbent_at_n == self.tuner.n_observations:
+        if b is not None and self.tuner.incumbent_current:
             self._inc = b.gains
         return g
 

@@ -455,6 +455,12 @@ class Tuner:
     def n_observations(self) -> int:
         return len(self._y)
 
+    @property
+    def incumbent_current(self) -> bool:
+        """Whether the last GP step judged the incumbent on every window told so far, so
+        ``best(refit=False)`` needs no fit to be up to date."""
+        return self._incumbent_at_n == self.n_observations
+
     def tell(self, gains: Gains, cost: float) -> None:
         """Report the cost of a window run with ``gains``. A non-finite cost is refused."""
         if not math.isfinite(cost) or cost < 0:
@@ -636,8 +642,8 @@ class Tuner:
         n = self.n_observations
         if n == 0:
             return None
-        fresh = self._incumbent is not None and self._incumbent >= 0 and (
-            self._incumbent_at_n == n)
+        fresh = (self._incumbent is not None and self._incumbent >= 0
+                 and self.incumbent_current)
         if (n < 3 and not self.transfer) or (not refit and not fresh):
             i = deployable_argmin(np.array(self._y), np.array(self._X), self.rule)
             return Incumbent(self._gains[i], i, self._costs[i], self._costs[i])
