@@ -132,6 +132,15 @@ class Display:
             refs = ", ".join(f"{r:g}" for r in s["transfer_references_n"])
             w(f"Transfer             {s['transfer_prior_trials']} earlier trials"
               f" (F_r = {refs} N)\n")
+            if s.get("transfer_guard"):
+                dropped = s.get("transfer_prior_dropped_at_window")
+                trust = s.get("transfer_trust_radius") or 0.0
+                w(f"                     guard {s['transfer_guard']}: "
+                  + (f"earlier prints dropped at window {dropped + 1}"
+                     if dropped is not None else
+                     f"weight {s['transfer_prior_weight']:.2f} at the last step")
+                  + (f"; search within {trust:g} of tried gains" if trust > 0 else "")
+                  + "\n")
         for f in s.get("faults", []):
             w(f"FAULT                {f['kind']} at {f['t_s']:.3f} s: {f['message']}"
               " (extruder stopped)\n")
@@ -213,6 +222,14 @@ async def simulate(
     summary = summarise(result, cfg, time.perf_counter() - started)
     summary["transfer_prior_trials"] = daemon.tuner.prior_used if daemon.tuner else 0
     summary["transfer_references_n"] = sorted({p.reference_n for p in prior})
+    tuner = daemon.tuner
+    if tuner is not None and tuner.prior_used:
+        # How far the earlier prints were trusted, so a user can tell a warm start that
+        # helped from one the guard set aside (docs/tuner.md, "Transfer learning").
+        summary["transfer_guard"] = tuner.cfg.transfer_guard
+        summary["transfer_prior_weight"] = round(tuner.last_prior_weight, 3)
+        summary["transfer_prior_dropped_at_window"] = tuner.prior_dropped_at
+        summary["transfer_trust_radius"] = tuner.cfg.transfer_trust_radius
     summary["gcode"] = sim.motion.gcode or None
     summary["report"] = None
     await rec.finish(summary)

@@ -186,6 +186,11 @@ def test_simulate_transfer_warm_starts_from_earlier_prints_in_the_store(
     s = json.loads(capsys.readouterr().out)
     assert s["transfer_prior_trials"] == 12
     assert s["transfer_references_n"] == [0.2, 0.4]
+    # What the guard made of the earlier prints, and the search's trust region.
+    assert s["transfer_guard"] == "rank"
+    assert 0.0 <= s["transfer_prior_weight"] <= 1.0
+    assert s["transfer_prior_dropped_at_window"] is None
+    assert s["transfer_trust_radius"] == 0.2
     # The first controller is the model's zero-shot choice, not the manual gains.
     assert s["initial_gains"] != {"kp": 50.0, "ki": 50.0, "kd": 0.0, "kdd": 0.0}
 
@@ -199,6 +204,7 @@ def test_transfer_without_earlier_trials_tunes_as_usual(
                  "--transfer", "--out", str(tmp_path)]) == 0
     s = json.loads(capsys.readouterr().out)
     assert s["transfer_prior_trials"] == 0
+    assert "transfer_guard" not in s
     assert s["initial_gains"] == {"kp": 50.0, "ki": 50.0, "kd": 0.0, "kdd": 0.0}
 
 
