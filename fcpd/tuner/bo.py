@@ -586,9 +586,9 @@ class Tuner:
             self._log_cost, self.cfg.judge_noise_floor, self.cfg.judge_drift_interaction,
             self._judge_theta,
             # The trust region is the earlier prints' explored region; once the guard has
-            # dropped them the print is tuned as a cold start, on the whole box.
-            self.cfg.transfer_trust_radius
-            if self.transfer and self.prior_dropped_at is None else 0.0,
+            # dropped them (_drop_prior empties _prior_X) the print is tuned as a cold
+            # start, on the whole box.
+            self.cfg.transfer_trust_radius if self._prior_X else 0.0,
         )
 
     def _accept(self, s: Suggestion) -> Gains:
