@@ -60,18 +60,35 @@ def earlier_print(reference_n: float, windows: int, seed: int) -> list[PriorTria
     return out
 
 
+# Earlier prints of 30 windows: tuned prints, near their optima. Each is a trajectory of
+# the tuner, and a trajectory leaves another CPU's (other BLAS kernels, other rounding)
+# within a dozen windows, so no test here may rest on one print's luck: with 20-window
+# prints the zero-shot window below ranged over 1.03-1.28 x the optimum across six seed
+# pairs on one host, and the seeds a test had been written on passed on one host only.
+PRIOR_WINDOWS = 30
+
+
+def bracketing(seed: int) -> list[PriorTrial]:
+    return (earlier_print(0.2, PRIOR_WINDOWS, seed=seed)
+            + earlier_print(0.4, PRIOR_WINDOWS, seed=seed + 1))
+
+
 @pytest.fixture(scope="module")
 def bracketing_prior() -> list[PriorTrial]:
-    return earlier_print(0.2, 20, seed=1) + earlier_print(0.4, 20, seed=2)
+    return bracketing(1)
 
 
 def test_first_window_at_a_bracketed_reference_is_already_good(
     bracketing_prior: list[PriorTrial],
 ) -> None:
-    tuner = Tuner(linear_cfg(), seed=3, reference_n=0.3, prior=bracketing_prior)
-    first = tuner.ask()  # zero-shot: best posterior mean at 0.3 N
     optimum = 0.1 * 0.3
-    assert true_rmse(first, 0.3) < 1.1 * optimum
+    first = []
+    for prior in (bracketing_prior, bracketing(3), bracketing(5)):
+        tuner = Tuner(linear_cfg(), seed=3, reference_n=0.3, prior=prior)
+        first.append(true_rmse(tuner.ask(), 0.3) / optimum)  # zero-shot: best mean at 0.3 N
+    # Measured 1.00-1.02 on these three pairs, 1.20 at worst over six (seeds 1-12).
+    assert float(np.median(first)) < 1.1
+    assert max(first) < 1.3
     # Without transfer the first window is the manual controller, far off.
     cold = Tuner(linear_cfg(), seed=3).ask()
     assert true_rmse(cold, 0.3) > 3 * optimum
@@ -148,7 +165,7 @@ def test_the_guard_keeps_a_consistent_prior_and_rejects_a_misleading_one(
     bracketing_prior: list[PriorTrial], misleading_prior: list[PriorTrial],
 ) -> None:
     from fcpd.tuner.gp import fit_gp
-    from fcpd.tuner.negtransfer import prior_weight
+    from fcpd.tuner.negtransfer import MIN_WEIGHT, prior_weight
 
     rng = np.random.default_rng(9)
     own_g = [SPACE.from_unit(x) for x in rng.random((6, 4))]
@@ -162,8 +179,12 @@ def test_the_guard_keeps_a_consistent_prior_and_rejects_a_misleading_one(
         weights[name] = {kind: prior_weight(prior_gp, joint, X_own, y_own, kind, 0)
                          for kind in ("rank", "calibration", "none")}
     assert weights["consistent"]["calibration"] == 1.0
-    assert weights["consistent"]["rank"] >= 0.5
     assert weights["misleading"]["calibration"] == 0.0
+    # The rank guard keeps the consistent prior (never dropped) and never trusts the
+    # misleading one fully, but on six random own windows their weights overlap: over six
+    # fixture seed pairs, consistent 0.19-0.63 and misleading 0.01-0.38 (docs/tuner.md,
+    # "Guard"). Only these two bounds held in all six.
+    assert weights["consistent"]["rank"] >= MIN_WEIGHT
     assert weights["misleading"]["rank"] < 0.5
     assert weights["misleading"]["none"] == 1.0
 
@@ -179,8 +200,10 @@ def test_the_calibration_test_only_counts_windows_worse_than_predicted(
     prior_gp = fit_gp(X_p, y_p, 0, 1, None)
     X_own = X_p[:3].copy()
     X_own[:, -1] = 0.3 / REFERENCE_SCALE_N
-    predicted = prior_gp.predict(X_own)[0]
-    spread = 10 * prior_gp.noise_std
+    predicted, latent_sd = prior_gp.predict(X_own)
+    # Ten of the prior's own predictive std (latent and noise) at the dearest-judged row:
+    # far outside what it promised however well the earlier prints pinned its noise down.
+    spread = 10 * float(np.max(np.hypot(latent_sd, prior_gp.noise_std)))
     for shift, weight in ((-spread, 1.0), (spread, 0.0)):
         y_own = predicted + shift
         joint = fit_gp(np.vstack([X_p, X_own]), np.concatenate([y_p, y_own]), 0, 0, None)
