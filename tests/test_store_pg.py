@@ -99,8 +99,12 @@ def test_a_writer_killed_mid_write_loses_no_committed_trial(pg_url: str) -> None
         committed = int(proc.stdout.readline())
     proc.send_signal(signal.SIGKILL)
     proc.wait()
+    # The writer ran on while the line above was read: what it reported since is still in
+    # the pipe (a last line may be cut short by the kill, hence max).
+    reported = max([committed] + [int(x) for x in proc.stdout.read().split() if x.isdigit()])
     trials = open_trial_store(pg_url).trials()
-    assert committed <= len(trials) <= committed + 1
+    # Every reported commit survived; at most one more commit had not been reported yet.
+    assert reported <= len(trials) <= reported + 1
     assert [t.window_index for t in trials] == list(range(1, len(trials) + 1))
 
 
