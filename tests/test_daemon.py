@@ -113,10 +113,10 @@ def test_a_failing_tuner_never_leaves_the_loop_without_a_controller() -> None:
 
 @pytest.mark.parametrize("push", [False, True], ids=["via event loop", "push mode"])
 def test_a_stalled_event_loop_never_causes_a_burst_of_stale_commands(push: bool) -> None:
-    """Block the event loop for 30 ms on the real clock.
+    """Block the event loop for 60 ms on the real clock.
 
     Via the event loop, samples queue up behind the stall: the loop must then skip to the
-    newest and count the gap, not replay 30 stale samples in a burst. In push mode the
+    newest and count the gap, not replay 60 stale samples in a burst. In push mode the
     ticks run in the sample thread, so the stall (which releases the GIL) costs nothing."""
     cfg = FcpdConfig()
     late_s: list[float] = []
@@ -138,7 +138,7 @@ def test_a_stalled_event_loop_never_causes_a_burst_of_stale_commands(push: bool)
                            wait_for_gains=False)
         task = asyncio.create_task(loop.run())
         await asyncio.sleep(0.3)
-        time.sleep(0.030)  # noqa: ASYNC251 - the 30 ms stall of the event loop under test
+        time.sleep(0.060)  # noqa: ASYNC251 - the 60 ms stall of the event loop under test
         await asyncio.sleep(0.3)
         loop.request_stop()
         await task
@@ -148,14 +148,15 @@ def test_a_stalled_event_loop_never_causes_a_burst_of_stale_commands(push: bool)
     loop = asyncio.run(main())
     late = sum(1 for x in late_s if x > 0.005)
     if push:
-        # Unaffected by the stall: through the event loop it would cost >= 25 cycles. The
+        # Unaffected by the stall: through the event loop it costs >= 55 cycles. The
         # slack is for the OS preempting the sample thread on a loaded machine (seen: 9
-        # at load average 5 on 2 cores).
-        assert loop.stats.missed_cycles_n < 25
+        # at load average 5 on 2 cores, and 26 in a whole CI run on a slower 2-core host,
+        # which is why the stall is 60 ms and not 30: signal and slack no longer touch).
+        assert loop.stats.missed_cycles_n < 50
         assert late <= 3
     else:
-        assert loop.stats.missed_cycles_n >= 25
-        # One command is late by the stall; a replay would make ~30 late by 1-30 ms.
+        assert loop.stats.missed_cycles_n >= 55
+        # One command is late by the stall; a replay would make ~60 late by 1-60 ms.
         assert late <= 3
 
 
