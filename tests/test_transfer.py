@@ -183,7 +183,7 @@ def test_the_guard_keeps_a_consistent_prior_and_rejects_a_misleading_one(
     # The rank guard keeps the consistent prior (never dropped) and never trusts the
     # misleading one fully, but on six random own windows their weights overlap: over six
     # fixture seed pairs, consistent 0.19-0.63 and misleading 0.01-0.38 (docs/tuner.md,
-    # "Guard"). Only these two bounds held in all six.
+    # "Negative-transfer guard"). Only these two bounds held in all six.
     assert weights["consistent"]["rank"] >= MIN_WEIGHT
     assert weights["misleading"]["rank"] < 0.5
     assert weights["misleading"]["none"] == 1.0
