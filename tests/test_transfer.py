@@ -182,7 +182,7 @@ def test_the_guard_keeps_a_consistent_prior_and_rejects_a_misleading_one(
     assert weights["misleading"]["calibration"] == 0.0
     # The rank guard keeps the consistent prior (never dropped) and never trusts the
     # misleading one fully, but on six random own windows their weights overlap: over six
-    # fixture seed pairs, consistent 0.19-0.63 and misleading 0.01-0.38 (docs/tuner.md,
+    # fixture seed pairs, consistent 0.19-0.55 and misleading 0.01-0.38 (docs/tuner.md,
     # "Negative-transfer guard"). Only these two bounds held in all six.
     assert weights["consistent"]["rank"] >= MIN_WEIGHT
     assert weights["misleading"]["rank"] < 0.5
