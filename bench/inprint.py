@@ -93,10 +93,9 @@ def main() -> None:
     true_cost = TrueCost(cfg, a.reference)
     print(f"seed {a.seed}, {a.plant} {a.reference:g} N, windows {a.at}-"
           f"{len(record['windows']) - 1} (÷ f* = {a.f_star:g} N):")
-    named = {"incumbent then": Gains(*record["windows"][a.at - 1]["incumbent"]),
-             "last incumbent": Gains(*record["windows"][-1]["incumbent"])}
-    rows = list(named.items()) + [("", g) for g in a.gains]
-    for name, g in rows:
+    rows = [("incumbent then", Gains(*record["windows"][a.at - 1]["incumbent"])),
+            ("last incumbent", Gains(*record["windows"][-1]["incumbent"]))]
+    for name, g in rows + [("", g) for g in a.gains]:
         rest = np.array(rest_of_print(lane, g, remaining)) / a.f_star
         print(f"  {name:14s} ({', '.join(f'{v:.1f}' for v in g.as_tuple())}): rest of this"
               f" print {rest.mean():.2f}, true cost {true_cost(g) / a.f_star:.2f}")
