@@ -10,8 +10,8 @@ controller then runs every remaining window, on its own copy of the print, and i
 RMSE there is printed beside its true cost, both ÷ f\\*. Always compared: the incumbent
 when window ``--at`` (counted from 0) began, and the print's last incumbent.
 
-    python -m bench.inprint --runs bench/results/base/runs.jsonl --reference 0.2 \\
-        --seed 11 --at 46 --f-star 0.0189 --gains 25,50,8.8,1.8
+    python -m bench.inprint --runs bench/results/base/runs.jsonl --reference 0.3 \\
+        --seed 2 --at 31 --f-star 0.0284 --gains 21.9,14.7,35.1,0
 """
 
 from __future__ import annotations
