@@ -12,6 +12,12 @@ The oracle's windows to 10 % is the search alone; the difference to the incumben
 the price of judging controllers by their noisy windows. Scored against the f* of the
 scoring file (``--scored``, from ``python -m bench.peers --report``).
 
+``--in-print`` adds a third curve, the best any judge confined to one print could do: the
+incumbent is the tried controller with the lowest cost *in this print*, the mean over 16
+moments of the print's own sensor drift path (bench.truecost with ``print_seed``), known
+exactly and for the whole print ahead; it is scored, like the others, by the true cost
+over other prints. It costs a second true-cost evaluation of every tried controller.
+
     python -m bench.incumbent_gap --runs bench/results/final6.jsonl --reference 0.3
 """
 
@@ -32,24 +38,46 @@ from bench.truecost import TrueCost
 from fcpd.loop.gains import Gains
 
 
+def in_print_choice(own: np.ndarray) -> np.ndarray:
+    """After each window, the index of the tried controller with the lowest ``own`` cost
+    so far (the first of equals)."""
+    idx = np.zeros(len(own), dtype=int)
+    for w in range(1, len(own)):
+        idx[w] = w if own[w] < own[idx[w - 1]] else idx[w - 1]
+    return idx
+
+
 def gap(records: list[dict[str, Any]], true_cost: Callable[[Gains], float],
-        f_star: float) -> dict[str, Any]:
+        f_star: float,
+        own_cost: Callable[[int], Callable[[Gains], float]] | None = None) -> dict[str, Any]:
     """Per-run curves (÷ f*) and the summary of both incumbents (``true_cost``: a
-    :class:`bench.truecost.TrueCost`, or any cost of gains)."""
+    :class:`bench.truecost.TrueCost`, or any cost of gains). ``own_cost(seed)``: the cost
+    of gains in the print of that seed; with it, a third incumbent, ``in_print``, the
+    tried controller cheapest by that cost."""
     runs = []
     for r in records:
-        tried = np.array([true_cost(Gains(*w["gains"])) for w in r["windows"]]) / f_star
+        gains = [Gains(*w["gains"]) for w in r["windows"]]
+        tried = np.array([true_cost(g) for g in gains]) / f_star
         inc = np.array([true_cost(Gains(*w["incumbent"])) for w in r["windows"]]) / f_star
         oracle = np.minimum.accumulate(tried)
-        runs.append({"seed": r["seed"], "tried": tried.tolist(), "incumbent": inc.tolist(),
-                     "w10_incumbent": windows_to(inc, 1.0, 0.10),
-                     "w10_oracle": windows_to(oracle, 1.0, 0.10),
-                     "regret60_incumbent": float(inc[-1] - 1),
-                     "regret60_oracle": float(oracle[-1] - 1)})
+        run: dict[str, Any] = {
+            "seed": r["seed"], "tried": tried.tolist(), "incumbent": inc.tolist(),
+            "w10_incumbent": windows_to(inc, 1.0, 0.10),
+            "w10_oracle": windows_to(oracle, 1.0, 0.10),
+            "regret60_incumbent": float(inc[-1] - 1),
+            "regret60_oracle": float(oracle[-1] - 1)}
+        if own_cost is not None:
+            cost = own_cost(int(r["seed"]))
+            own = np.array([cost(g) for g in gains]) / f_star
+            chosen = tried[in_print_choice(own)]
+            run.update({"own": own.tolist(), "in_print": chosen.tolist(),
+                        "w10_in_print": windows_to(chosen, 1.0, 0.10),
+                        "regret60_in_print": float(chosen[-1] - 1)})
+        runs.append(run)
+    names = ("incumbent", "oracle") + (("in_print",) if own_cost is not None else ())
     summary = {k: {"median": float(np.median([r[k] for r in runs])),
                    "p90": p90([r[k] for r in runs])}
-               for k in ("w10_incumbent", "w10_oracle", "regret60_incumbent",
-                         "regret60_oracle")}
+               for n in names for k in (f"w10_{n}", f"regret60_{n}")}
     return {"f_star": f_star, "summary": summary, "runs": runs}
 
 
@@ -77,16 +105,24 @@ def main() -> None:
     ap.add_argument("--plant", default="default")
     ap.add_argument("--reference", type=float, default=0.3)
     ap.add_argument("--out", type=Path, help="also write the per-run curves here (JSON)")
+    ap.add_argument("--in-print", action="store_true",
+                    help="add the in-print oracle (the module docstring says what it is)")
     a = ap.parse_args()
     from threadpoolctl import threadpool_limits
 
     records, f_star = case_runs(a.runs, a.scored, a.method, a.plant, a.reference)
     key = f"{a.plant}/{a.reference:g}"
+    cfg = plant_config(a.plant, a.reference)
+
+    def own(seed: int) -> TrueCost:
+        return TrueCost(cfg, a.reference, print_seed=seed)
+
     with threadpool_limits(1):
-        res = gap(records, TrueCost(plant_config(a.plant, a.reference), a.reference), f_star)
+        res = gap(records, TrueCost(cfg, a.reference), f_star,
+                  own if a.in_print else None)
     s, horizon = res["summary"], len(records[0]["windows"])
     print(f"{a.method}, {key} N, {len(records)} runs: windows to 10 %, median / P90")
-    for name in ("incumbent", "oracle"):
+    for name in ("incumbent", "oracle") + (("in_print",) if a.in_print else ()):
         w, g = s[f"w10_{name}"], s[f"regret60_{name}"]
         print(f"  {name:9s} {windows_cell(w['median'], horizon)} /"
               f" {windows_cell(w['p90'], horizon)}; regret at the last window"

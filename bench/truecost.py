@@ -48,14 +48,19 @@ class TrueCost:
     """Noise-averaged window RMSE on one plant at one reference (cached by gains)."""
 
     def __init__(self, cfg: FcpdConfig, reference_n: float, n_contexts: int = N_CONTEXTS,
-                 print_windows: int = 60, settle_windows: int = 1) -> None:
+                 print_windows: int = 60, settle_windows: int = 1,
+                 print_seed: int | None = None) -> None:
+        """``print_seed``: every context is a moment of *that* print (the same seed, so the
+        same sensor drift path as a benchmarked print of that seed) instead of a print of
+        its own: the controller's cost over the print it was tuned in
+        (bench.incumbent_gap's in-print oracle)."""
         self.cfg = cfg.with_overrides({"control": {"reference_n": reference_n}})
         self.reference_n = reference_n
         self.space = SearchSpace(cfg.tuner.bounds)
         self.settle_windows = settle_windows
         self._bases: list[Lane] = []
         for c in range(n_contexts):
-            lane = Lane(self.cfg, CONTEXT_SEED0 + c)
+            lane = Lane(self.cfg, CONTEXT_SEED0 + c if print_seed is None else print_seed)
             lane.warmup()
             lane.hold((c + 0.5) / n_contexts * print_windows * lane.duration_s)
             self._bases.append(lane)

@@ -35,3 +35,43 @@ def test_a_run_that_never_tried_a_good_controller_scores_never_for_both() -> Non
     run = gap([record], lambda g: g.kp / 10.0, f_star=1.0)["runs"][0]
     assert run["w10_oracle"] == run["w10_incumbent"] == 3  # horizon + 1: never
     assert Gains(20.0, 10.0, 0.0, 0.0).kp / 10.0 - 1 == pytest.approx(run["regret60_oracle"])
+
+
+def test_the_in_print_oracle_picks_by_the_print_and_is_scored_by_other_prints() -> None:
+    # True cost favours Kp 10; this print's own cost favours Kp 20 (its drift made the
+    # more aggressive controller cheap here). The in-print oracle follows the print.
+    record = {"seed": 3, "windows": [_window(30, 30), _window(10, 30), _window(20, 30)]}
+    seeds: list[int] = []
+
+    def own(seed: int) -> Any:
+        seeds.append(seed)
+        return lambda g: abs(g.kp - 20) / 10.0 + 1.0
+
+    res = gap([record], lambda g: g.kp / 10.0, f_star=1.0, own_cost=own)
+    run = res["runs"][0]
+    assert seeds == [3]  # the print's own seed
+    assert run["own"] == pytest.approx([2.0, 2.0, 1.0])
+    # Windows 1-2: Kp 30 (first of equals), then Kp 20, scored by its true cost 2.
+    assert run["in_print"] == pytest.approx([3.0, 3.0, 2.0])
+    assert run["w10_in_print"] == 4 and run["regret60_in_print"] == pytest.approx(1.0)
+    assert res["summary"]["w10_in_print"]["median"] == 4
+
+
+def test_an_own_print_context_is_at_the_drift_of_that_print_whatever_ran_before() -> None:
+    # The in-print oracle relies on it: the sensor drift path of a seed does not depend on
+    # which controllers ran, so a context of print_seed sees the benchmarked print's drift.
+    from bench.fastplant import S_DRIFT, Lane
+    from bench.plants import plant_config
+    from bench.truecost import TrueCost
+
+    cfg = plant_config("default", 0.3)
+    own = TrueCost(cfg, 0.3, n_contexts=2, print_windows=4, print_seed=5)
+    lane = Lane(own.cfg, 5)
+    lane.warmup()
+    for g in (Gains(30, 40, 20, 0), Gains(10, 5, 60, 40), Gains(22, 15, 35, 0)):
+        lane.window(g)  # the same 30 s as the second context's hold, other controllers
+    base = own._bases[1]
+    assert float(base.st[S_DRIFT]) != 0.0
+    assert float(lane.st[S_DRIFT]) == pytest.approx(float(base.st[S_DRIFT]), abs=1e-12)
+    other = TrueCost(cfg, 0.3, n_contexts=2, print_windows=4)  # other prints' contexts
+    assert float(other._bases[1].st[S_DRIFT]) != pytest.approx(float(base.st[S_DRIFT]))
