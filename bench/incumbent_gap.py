@@ -12,11 +12,12 @@ The oracle's windows to 10 % is the search alone; the difference to the incumben
 the price of judging controllers by their noisy windows. Scored against the f* of the
 scoring file (``--scored``, from ``python -m bench.peers --report``).
 
-``--in-print`` adds a third curve, the best any judge confined to one print could do: the
-incumbent is the tried controller with the lowest cost *in this print*, the mean over 16
-moments of the print's own sensor drift path (bench.truecost with ``print_seed``), known
-exactly and for the whole print ahead; it is scored, like the others, by the true cost
-over other prints. It costs a second true-cost evaluation of every tried controller.
+``--in-print`` adds a third curve, what a judge that knew each tried controller's cost in
+this print exactly would pick: the tried controller with the lowest cost *in this print*,
+the mean over 16 moments of the print's own sensor drift path (bench.truecost with
+``print_seed``), known for the whole print ahead. It is scored, like the others, by the
+true cost over other prints, and costs a second true-cost evaluation of every tried
+controller.
 
     python -m bench.incumbent_gap --runs bench/results/final6.jsonl --reference 0.3
 """
