@@ -94,6 +94,9 @@ MAX_TUNER_FAILURES = 3
 
 # The worker's scheduling priority relative to the daemon (higher = yields more readily).
 WORKER_NICE = 10
+# How long the daemon waits at start-up for the tuner's worker to import the GP stack
+# before it starts controlling anyway (the tuner's fallback then handles a dead worker).
+WORKER_START_TIMEOUT_S = 30.0
 
 
 def _worker_init() -> None:
@@ -374,6 +377,20 @@ class Daemon:
                 self.notifier.watchdog()
             seen = stats.ticks_n
 
+    @staticmethod
+    async def _worker_ready(pool: ProcessPoolExecutor) -> None:
+        """Wait, without blocking the event loop, until the tuner's worker has started and
+        imported the GP stack, so that its 1-2 s of start-up CPU is spent before the loop
+        controls. On a 2-core machine, 2 of 18 solo runs of tests/test_service.py faulted
+        with an overrun burst (10+ missed cycles) in window 1 while the worker started;
+        waiting for it, none of 45 did in window 1 (one faulted in window 2, 2026-12-17)."""
+        try:
+            await asyncio.wait_for(asyncio.wrap_future(pool.submit(int)),
+                                   WORKER_START_TIMEOUT_S)
+        except Exception as exc:  # _tune's fallback handles a worker that cannot start
+            log.warning("tuner worker not ready; controlling without waiting for it",
+                        error=repr(exc))
+
     async def _run(self) -> DaemonResult:
         self._aio_loop = asyncio.get_running_loop()
         self._aio_thread = threading.get_ident()
@@ -381,6 +398,7 @@ class Daemon:
             tune_for_realtime()
             if self.tuner is not None:
                 self._executor = worker_pool()
+                await self._worker_ready(self._executor)
         if self.guard.armed:
             self.hal.feed.arm()
         control = asyncio.create_task(self.loop.run(), name="fcpd-control")

@@ -160,10 +160,11 @@ def test_ctrl_c_in_real_time_reaches_the_whole_process_group_and_still_stops_cle
     import time
 
     cfg = tmp_path / "fast.toml"
-    # dropout_periods: a loaded CI box may hold the sample clock up for a few ms; this test
-    # is about Ctrl-C (test_guard tests the dropout rule).
+    # dropout_periods, overrun_burst_cycles: a loaded CI box may hold the sample clock or
+    # the loop up for 10-15 ms; this test is about Ctrl-C (test_guard tests those rules).
     cfg.write_text("[window]\nduration_s = 1.0\nsettle_s = 0.1\nwarmup_s = 0.1\n"
-                   "[tuner]\nn_initial = 1\n[guard]\ndropout_periods = 200\n")
+                   "[tuner]\nn_initial = 1\n[guard]\ndropout_periods = 200\n"
+                   "overrun_burst_cycles = 200\n")
     proc = subprocess.Popen(
         [sys.executable, "-m", "fcpd", "--simulate", "--realtime", "--json", "--config",
          str(cfg), "--windows", "50", "--out", str(tmp_path)],

@@ -38,8 +38,10 @@ warmup_s = 0.1
 n_initial = 1
 
 [guard]
-# The real clock on a CI box that may be loaded; test_guard tests the dropout rule.
+# The real clock on a CI box that may be loaded; test_guard tests the dropout and overrun
+# rules. A 2-core box stalled the 1 kHz loop for 10-15 cycles in about 1 run in 20.
 dropout_periods = 200
+overrun_burst_cycles = 200
 
 [log]
 format = "json"
@@ -121,7 +123,8 @@ def test_fcpd_run_serves_status_reloads_and_stops_cleanly(tmp_path: Path) -> Non
             if status["window"]["completed"] >= 2:
                 break
             time.sleep(0.2)
-        assert status["state"] == "armed" and status["window"]["completed"] >= 2
+        assert status["state"] == "armed" and status["window"]["completed"] >= 2, (
+            status, [e for e in logs.events if e.get("level") in ("warning", "error")])
         families = {f.name: f for f in text_string_to_metric_families(
             _get(f"{base}/metrics").decode())}
         assert any(name.startswith("fcpd_") for name in families)
