@@ -188,12 +188,15 @@ def test_fake_plc_serves_tower_motion_on_the_wall_clock() -> None:
         await mon.start()
         try:
             await until(lambda: mon.samples_n > 50, what="motion samples")
+            # Sample for at least 0.6 s of wall clock: a side of the tower takes ~0.35 s, so
+            # that spans a corner's braking and acceleration however late the sampling
+            # starts. (200 ms once started at cruise on a loaded CI box and saw 5 speeds.)
             speeds = set()
-            for _ in range(50):
+            for _ in range(150):
                 speeds.add(round(mon.state().head_speed_mm_s, 3))
                 import asyncio
                 await asyncio.sleep(0.004)
-            assert len(speeds) > 5  # the head accelerates along the first side
+            assert len(speeds) > 5  # the head brakes and accelerates at a corner
             assert all(0 <= v <= tower.cfg.speed_mm_s for v in speeds)
             assert mon.state().printing
         finally:
