@@ -10,6 +10,7 @@ import pytest
 
 from fcpd import __version__
 from fcpd.cli import main
+from tests.realtime import REALTIME_GUARD_TOML
 
 SUMMARY_KEYS = {"initial_rmse_n", "best_rmse_n", "reduction_pct", "best_gains", "best_window",
                 "windows", "wall_s"}
@@ -160,11 +161,10 @@ def test_ctrl_c_in_real_time_reaches_the_whole_process_group_and_still_stops_cle
     import time
 
     cfg = tmp_path / "fast.toml"
-    # dropout_periods, overrun_burst_cycles: a loaded CI box may hold the sample clock or
-    # the loop up for 10-15 ms; this test is about Ctrl-C (test_guard tests those rules).
+    # The guard: a loaded CI box may hold the sample clock or the loop up; this test is
+    # about Ctrl-C (tests/realtime.py).
     cfg.write_text("[window]\nduration_s = 1.0\nsettle_s = 0.1\nwarmup_s = 0.1\n"
-                   "[tuner]\nn_initial = 1\n[guard]\ndropout_periods = 200\n"
-                   "overrun_burst_cycles = 200\n")
+                   "[tuner]\nn_initial = 1\n[guard]\n" + REALTIME_GUARD_TOML)
     proc = subprocess.Popen(
         [sys.executable, "-m", "fcpd", "--simulate", "--realtime", "--json", "--config",
          str(cfg), "--windows", "50", "--out", str(tmp_path)],

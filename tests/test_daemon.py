@@ -17,6 +17,7 @@ from fcpd.hal.sim.printer import SimulatedPrinter
 from fcpd.hal.types import ForceSample, MotionState
 from fcpd.loop.control import ControlLoop
 from fcpd.loop.gains import Gains
+from tests.realtime import REALTIME_GUARD
 
 
 def test_daemon_leaves_no_task_behind() -> None:
@@ -40,11 +41,10 @@ def test_realtime_mode_tunes_with_the_numerics_in_a_worker_process() -> None:
         "window": {"duration_s": 1.0, "settle_s": 0.1, "warmup_s": 0.1},
         "tuner": {"n_initial": 1},  # windows 3 and 4 are GP proposals, from the worker
         "sim": {"realtime": True},
-        # About tuning on the real clock, on a CI box that may be loaded: a sample-clock
-        # thread held up for 3.5 ms, or the loop for 21 ms (seen once in CI on a fresh
-        # machine), must not fault it. test_guard tests the dropout and overrun rules; the
-        # missed-cycle share below is only a gross bound (why: there).
-        "guard": {"dropout_periods": 200, "overrun_burst_cycles": 200},
+        # About tuning on the real clock: a loaded CI box must not fault it
+        # (tests/realtime.py); the missed-cycle share below is only a gross bound (why:
+        # there).
+        "guard": REALTIME_GUARD,
     })
 
     async def main() -> None:

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from fcpd.sdnotify import Notifier
+from tests.realtime import REALTIME_GUARD
 
 
 def listener(path: str) -> socket.socket:
@@ -72,9 +73,7 @@ def test_the_daemon_notifies_ready_status_watchdog_and_stopping(
     cfg = FcpdConfig().with_overrides({
         "window": {"duration_s": 1.0, "settle_s": 0.1, "warmup_s": 0.1},
         "tuner": {"enabled": False}, "sim": {"realtime": True},
-        # The real clock on a CI box that may be loaded (test_guard tests the dropout and
-        # overrun rules).
-        "guard": {"dropout_periods": 200, "overrun_burst_cycles": 200},
+        "guard": REALTIME_GUARD,  # the real clock on a CI box that may be loaded
     })
 
     async def main() -> None:

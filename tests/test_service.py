@@ -17,6 +17,8 @@ from typing import IO, Any
 
 from prometheus_client.parser import text_string_to_metric_families
 
+from tests.realtime import REALTIME_GUARD_TOML
+
 CONFIG = """\
 [run]
 hal = "simulated"
@@ -38,11 +40,8 @@ warmup_s = 0.1
 n_initial = 1
 
 [guard]
-# The real clock on a CI box that may be loaded; test_guard tests the dropout and overrun
-# rules. A 2-core box stalled the 1 kHz loop for 10-15 cycles in about 1 run in 20.
-dropout_periods = 200
-overrun_burst_cycles = 200
-
+# The real clock on a CI box that may be loaded (tests/realtime.py).
+{guard}
 [log]
 format = "json"
 """
@@ -85,7 +84,7 @@ def _get(url: str) -> bytes:
 def test_fcpd_run_serves_status_reloads_and_stops_cleanly(tmp_path: Path) -> None:
     cfg_path = tmp_path / "fcpd.toml"
     store = tmp_path / "trials.sqlite"
-    cfg_text = CONFIG.format(out=tmp_path / "runs", store=store)
+    cfg_text = CONFIG.format(out=tmp_path / "runs", store=store, guard=REALTIME_GUARD_TOML)
     cfg_path.write_text(cfg_text)
     notify_path = str(tmp_path / "notify.sock")
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
