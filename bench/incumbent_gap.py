@@ -38,6 +38,9 @@ from bench.scoring import p90, windows_cell, windows_to
 from bench.truecost import TrueCost
 from fcpd.loop.gains import Gains
 
+# The incumbent curves ``gap`` can score, in the order they are reported.
+CURVES = ("incumbent", "oracle", "in_print")
+
 
 def in_print_choice(own: np.ndarray) -> np.ndarray:
     """After each window, the index of the tried controller with the lowest ``own`` cost
@@ -75,7 +78,7 @@ def gap(records: list[dict[str, Any]], true_cost: Callable[[Gains], float],
                         "w10_in_print": windows_to(chosen, 1.0, 0.10),
                         "regret60_in_print": float(chosen[-1] - 1)})
         runs.append(run)
-    names = ("incumbent", "oracle") + (("in_print",) if own_cost is not None else ())
+    names = [n for n in CURVES if f"w10_{n}" in runs[0]] if runs else []
     summary = {k: {"median": float(np.median([r[k] for r in runs])),
                    "p90": p90([r[k] for r in runs])}
                for n in names for k in (f"w10_{n}", f"regret60_{n}")}
@@ -123,7 +126,7 @@ def main() -> None:
                   own if a.in_print else None)
     s, horizon = res["summary"], len(records[0]["windows"])
     print(f"{a.method}, {key} N, {len(records)} runs: windows to 10 %, median / P90")
-    for name in ("incumbent", "oracle") + (("in_print",) if a.in_print else ()):
+    for name in (n for n in CURVES if f"w10_{n}" in s):
         w, g = s[f"w10_{name}"], s[f"regret60_{name}"]
         print(f"  {name:9s} {windows_cell(w['median'], horizon)} /"
               f" {windows_cell(w['p90'], horizon)}; regret at the last window"
