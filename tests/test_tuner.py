@@ -122,11 +122,26 @@ def test_first_controller_is_the_manual_one_then_design_points_in_bounds() -> No
         tuner.tell(g, 0.1)
 
 
-def test_tell_refuses_non_finite_costs() -> None:
+@pytest.mark.parametrize("cost", [math.nan, -0.1, -math.inf])
+def test_tell_refuses_costs_that_say_nothing(cost: float) -> None:
     tuner = Tuner(TunerConfig(), seed=0)
-    with pytest.raises(ValueError, match="finite"):
-        tuner.tell(Gains(1, 1, 1, 1), math.nan)
-    assert tuner.n_observations == 0
+    tuner.tell(Gains(1, 1, 1, 1), 0.05)
+    with pytest.raises(ValueError, match=r"cost must be a number >= 0.*nothing was told"):
+        tuner.tell(Gains(2, 2, 2, 2), cost)
+    assert tuner.n_observations == 1
+
+
+def test_tell_takes_an_infinite_cost_as_a_diverged_window() -> None:
+    # An external plant whose simulation blew up reports inf: it is told as an aborted
+    # window (capped at abort_cost_factor x the worst complete window), not refused.
+    cfg = TunerConfig()
+    tuner = Tuner(cfg, seed=0)
+    tuner.tell(Gains(1, 1, 1, 1), 0.05)
+    tuner.tell(Gains(2, 2, 2, 2), 0.08)
+    tuner.tell(Gains(50, 50, 100, 100), math.inf)
+    assert tuner.n_observations == 3
+    assert tuner._costs[-1] == pytest.approx(cfg.abort_cost_factor * 0.08)
+    assert math.isfinite(tuner.ask().kp)  # the model fits: the cap is a finite cost
 
 
 def _drive(tuner: Tuner, n: int, pool: Executor | None) -> list[Gains]:

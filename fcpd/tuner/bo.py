@@ -462,9 +462,20 @@ class Tuner:
         return self._incumbent_at_n == self.n_observations
 
     def tell(self, gains: Gains, cost: float) -> None:
-        """Report the cost of a window run with ``gains``. A non-finite cost is refused."""
+        """Report the cost of a window run with ``gains``.
+
+        ``math.inf`` means the window diverged (a harness whose simulation blew up, an
+        RMSE that overflowed): it is told as :meth:`tell_aborted` tells an aborted window,
+        with the capped cost, so one unstable controller does not stop a tuning run. A NaN
+        or negative cost says nothing about the controller and is refused, with nothing
+        told.
+        """
+        if cost == math.inf:
+            self.tell_aborted(gains)
+            return
         if not math.isfinite(cost) or cost < 0:
-            raise ValueError(f"cost must be a finite number >= 0, got {cost!r}")
+            raise ValueError(f"cost must be a number >= 0 (math.inf for a window that"
+                             f" diverged), got {cost!r}; nothing was told")
         self._complete_costs.append(cost)
         self._tell(gains, cost)
 
