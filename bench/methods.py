@@ -243,9 +243,14 @@ class RelayAutotune:
 # fcpd without its epsilon-PF exploration steps: expected improvement on every GP step,
 # as in the paper (docs/tuner.md).
 PURE_EI = {"explore_probability": 0.0}
+# fcpd without the drift model (no time input): what the default costs, or saves, on a
+# plant whose windows do not drift, such as one a user brings through the Python API.
+NO_DRIFT_MODEL = {"model_drift": False}
 FACTORIES: dict[str, Callable[[FcpdConfig, int], Method | RelayAutotune]] = {
     "fcpd": FcpdMethod,
     "fcpd-pure-ei": lambda cfg, seed: FcpdMethod(cfg, seed, tuner_overrides=PURE_EI),
+    "fcpd-no-drift-model": lambda cfg, seed: FcpdMethod(cfg, seed,
+                                                        tuner_overrides=NO_DRIFT_MODEL),
     "random": RandomSearch,
     "optuna-tpe": OptunaTpe,
     "skopt-gp": Skopt,
