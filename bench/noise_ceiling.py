@@ -11,7 +11,8 @@ much of the windows the tuner needs is the noise's.
 Scored like the peer benchmark (bench.scoring.windows_to against the f* of
 ``bench/results/peers-scored.json``), on the same true-cost contexts.
 
-    python -m bench.noise_ceiling --sigmas 0 0.05 0.1 0.17 --seeds 10 --reference 0.3
+    python -m bench.noise_ceiling --sigmas 0 0.05 0.1 0.17 --seeds 10 --reference 0.3 \\
+        [--scored bench/results/peers-scored.json]
 """
 
 from __future__ import annotations
@@ -65,9 +66,14 @@ def main() -> None:
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON",
                     help="tuner config overrides, e.g. explore_probability=0")
     ap.add_argument("--out", type=Path, help="write the curves here (JSON)")
+    ap.add_argument("--scored", type=Path, default=SCORED,
+                    help="the peer scoring whose f* the curves are scored against")
     args = ap.parse_args()
     overrides = parse_overrides(args.set)
-    f_star = json.loads(SCORED.read_text())[f"{args.plant}/{args.reference:g}"]["f_star"]
+    if not args.scored.is_file():
+        ap.error(f"--scored {args.scored}: no such file (it comes from python -m bench.peers"
+                 " --report, which writes peers-scored.json beside its runs file)")
+    f_star = json.loads(args.scored.read_text())[f"{args.plant}/{args.reference:g}"]["f_star"]
     tc = TrueCost(plant_config(args.plant, args.reference), args.reference)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     out: dict[str, Any] = {"plant": args.plant, "reference_n": args.reference,

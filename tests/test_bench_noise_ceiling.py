@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
-import numpy as np
+import sys
+from pathlib import Path
 
-from bench.noise_ceiling import run
+import numpy as np
+import pytest
+
+from bench.noise_ceiling import main, run
 from fcpd.config import load_default_config
 from fcpd.loop.gains import Gains
 from fcpd.tuner.space import SearchSpace
@@ -43,3 +47,13 @@ def test_a_run_is_deterministic_for_its_seed_and_the_noise_reaches_the_tuner() -
     quiet = run(Bowl(), CFG, seed=5, sigma=0.0, windows=7)
     assert np.array_equal(a, b)
     assert not np.array_equal(a, quiet)
+
+
+def test_a_missing_scoring_file_is_named(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    missing = tmp_path / "peers-scored.json"
+    monkeypatch.setattr(sys, "argv", ["noise_ceiling", "--scored", str(missing)])
+    with pytest.raises(SystemExit) as exit_info:
+        main()
+    assert exit_info.value.code == 2
+    assert f"--scored {missing}: no such file" in capsys.readouterr().err
