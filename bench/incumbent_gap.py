@@ -85,6 +85,23 @@ def gap(records: list[dict[str, Any]], true_cost: Callable[[Gains], float],
     return {"f_star": f_star, "summary": summary, "runs": runs}
 
 
+# Where ``python -m bench.peers --report`` writes f* by default (beside its runs file).
+PEERS_SCORED = Path("bench/results/peers-scored.json")
+
+
+def f_star_of(scored: Path, plant: str, reference_n: float) -> float:
+    """The f* of (``plant``, ``reference_n``) in a peer scoring file; LookupError, naming
+    the file, when the file or that case is missing."""
+    if not scored.is_file():
+        raise LookupError(f"{scored}: no such file (it comes from python -m bench.peers"
+                          " --report, which writes peers-scored.json beside its runs file)")
+    key = f"{plant}/{reference_n:g}"
+    cases = json.loads(scored.read_text())
+    if key not in cases:
+        raise LookupError(f"{scored}: no f* for {key}")
+    return float(cases[key]["f_star"])
+
+
 def case_runs(runs: Path, scored: Path, method: str, plant: str,
               reference_n: float) -> tuple[list[dict[str, Any]], float]:
     """``method``'s runs at (``plant``, ``reference_n``) in a runs file, in file order, and
@@ -94,17 +111,16 @@ def case_runs(runs: Path, scored: Path, method: str, plant: str,
     if not records:
         raise SystemExit(f"{runs}: no {method} runs on the {plant} plant at"
                          f" {reference_n:g} N")
-    key = f"{plant}/{reference_n:g}"
-    cases = json.loads(scored.read_text())
-    if key not in cases:
-        raise SystemExit(f"{scored}: no f* for {key}")
-    return records, float(cases[key]["f_star"])
+    try:
+        return records, f_star_of(scored, plant, reference_n)
+    except LookupError as exc:
+        raise SystemExit(str(exc)) from None
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=Path, required=True)
-    ap.add_argument("--scored", type=Path, default=Path("bench/results/peers-scored.json"))
+    ap.add_argument("--scored", type=Path, default=PEERS_SCORED)
     ap.add_argument("--method", default="fcpd")
     ap.add_argument("--plant", default="default")
     ap.add_argument("--reference", type=float, default=0.3)

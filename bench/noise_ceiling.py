@@ -28,14 +28,13 @@ import numpy as np
 
 from bench import methods
 from bench.fastplant import WindowResult
+from bench.incumbent_gap import PEERS_SCORED, f_star_of
 from bench.methods import FcpdMethod, parse_overrides
 from bench.plants import plant_config
 from bench.scoring import p90, windows_cell, windows_to
 from bench.truecost import TrueCost
 from fcpd.config import FcpdConfig
 from fcpd.loop.gains import Gains
-
-SCORED = Path("bench/results/peers-scored.json")
 
 
 def run(true_cost: Callable[[Gains], float], cfg: FcpdConfig, seed: int, sigma: float,
@@ -66,14 +65,14 @@ def main() -> None:
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON",
                     help="tuner config overrides, e.g. explore_probability=0")
     ap.add_argument("--out", type=Path, help="write the curves here (JSON)")
-    ap.add_argument("--scored", type=Path, default=SCORED,
+    ap.add_argument("--scored", type=Path, default=PEERS_SCORED,
                     help="the peer scoring whose f* the curves are scored against")
     args = ap.parse_args()
     overrides = parse_overrides(args.set)
-    if not args.scored.is_file():
-        ap.error(f"--scored {args.scored}: no such file (it comes from python -m bench.peers"
-                 " --report, which writes peers-scored.json beside its runs file)")
-    f_star = json.loads(args.scored.read_text())[f"{args.plant}/{args.reference:g}"]["f_star"]
+    try:
+        f_star = f_star_of(args.scored, args.plant, args.reference)
+    except LookupError as exc:
+        ap.error(f"--scored {exc}")
     tc = TrueCost(plant_config(args.plant, args.reference), args.reference)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     out: dict[str, Any] = {"plant": args.plant, "reference_n": args.reference,

@@ -29,7 +29,7 @@ import numpy as np
 
 from bench import methods
 from bench.fastplant import WindowResult
-from bench.incumbent_gap import case_runs
+from bench.incumbent_gap import PEERS_SCORED, case_runs
 from bench.methods import FcpdMethod, parse_overrides
 from bench.plants import plant_config
 from bench.scoring import p90, windows_cell, windows_to
@@ -69,7 +69,7 @@ def replay(record: dict[str, Any], cfg: FcpdConfig,
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=Path, required=True)
-    ap.add_argument("--scored", type=Path, default=Path("bench/results/peers-scored.json"))
+    ap.add_argument("--scored", type=Path, default=PEERS_SCORED)
     ap.add_argument("--plant", default="default")
     ap.add_argument("--reference", type=float, default=0.3)
     ap.add_argument("--seeds", type=int, default=0, help="only the first N runs (0: all)")
