@@ -128,6 +128,9 @@ class Display:
               f"Kd={bg['kd']:.3f} Kdd={bg['kdd']:.3f}\n")
             w(f"Windows              {s['windows']} ({s['sim_s']:.0f} s printed,"
               f" {s['wall_s']:.1f} s wall)\n")
+        if s.get("transfer_prior_outside_box"):
+            w(f"Transfer             {s['transfer_prior_outside_box']} earlier trials left"
+              " out: their gains lie outside [tuner.bounds]\n")
         if s.get("transfer_prior_trials"):
             refs = ", ".join(f"{r:g}" for r in s["transfer_references_n"])
             w(f"Transfer             {s['transfer_prior_trials']} earlier trials"
@@ -221,6 +224,9 @@ async def simulate(
         await rec.close()
     summary = summarise(result, cfg, time.perf_counter() - started)
     summary["transfer_prior_trials"] = daemon.tuner.prior_used if daemon.tuner else 0
+    # Earlier trials whose gains lie outside this config's box are not used (fcpd.tuner.bo).
+    summary["transfer_prior_outside_box"] = (daemon.tuner.prior_outside_box if daemon.tuner
+                                             else 0)
     summary["transfer_references_n"] = sorted({p.reference_n for p in prior})
     tuner = daemon.tuner
     if tuner is not None and tuner.prior_used:

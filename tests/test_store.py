@@ -185,6 +185,7 @@ def test_simulate_transfer_warm_starts_from_earlier_prints_in_the_store(
     assert main([*common, "--reference", "0.3", "--windows", "2", "--transfer"]) == 0
     s = json.loads(capsys.readouterr().out)
     assert s["transfer_prior_trials"] == 12
+    assert s["transfer_prior_outside_box"] == 0
     assert s["transfer_references_n"] == [0.2, 0.4]
     # What the guard made of the earlier prints, and the search's trust region.
     assert s["transfer_guard"] == "rank"
@@ -193,6 +194,31 @@ def test_simulate_transfer_warm_starts_from_earlier_prints_in_the_store(
     assert s["transfer_trust_radius"] == 0.2
     # The first controller is the model's zero-shot choice, not the manual gains.
     assert s["initial_gains"] != {"kp": 50.0, "ki": 50.0, "kd": 0.0, "kdd": 0.0}
+
+
+def test_transfer_leaves_out_earlier_trials_outside_this_box_and_says_so(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    store = tmp_path / "farm.sqlite"
+    wide, narrow = tmp_path / "wide.toml", tmp_path / "narrow.toml"
+    common = f'[store]\npath = "{store}"\n[window]\nduration_s = 2.0\nsettle_s = 0.5\n'
+    wide.write_text(common)
+    # A printer whose box stops at Kp = 40: the earlier print's manual Kp = 50 lies outside.
+    narrow.write_text(common + "[tuner.bounds]\nkp = [0.0, 40.0]\n"
+                      "[tuner.manual_gains]\nkp = 40.0\nki = 40.0\nkd = 0.0\nkdd = 0.0\n")
+    args = ["--simulate", "--json", "--out", str(tmp_path)]
+    assert main([*args, "--config", str(wide), "--reference", "0.2", "--windows", "4"]) == 0
+    capsys.readouterr()
+    assert main([*args, "--config", str(narrow), "--reference", "0.3", "--windows", "1",
+                 "--transfer"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["transfer_prior_outside_box"] >= 1
+    assert s["transfer_prior_trials"] + s["transfer_prior_outside_box"] == 4
+    # The text summary says it too.
+    assert main(["--simulate", "--out", str(tmp_path), "--config", str(narrow),
+                 "--reference", "0.3", "--windows", "1", "--transfer"]) == 0
+    assert "earlier trials left out: their gains lie outside [tuner.bounds]" in (
+        capsys.readouterr().out)
 
 
 def test_transfer_without_earlier_trials_tunes_as_usual(

@@ -114,6 +114,20 @@ def test_the_prior_pool_is_capped_nearest_reference_first() -> None:
     assert used == [0.2, 0.4]
 
 
+def test_prior_trials_outside_the_search_box_are_left_out() -> None:
+    # A farm printer with wider bounds ran Kp = 80; on this box's face (Kp = 50) its cost
+    # would describe gains that never ran, so it is not used, and the count says so.
+    prior = [PriorTrial(Gains(10, 10, 10, 10), 0.2, 0.2),
+             PriorTrial(Gains(80, 10, 10, 10), 0.2, 0.1),
+             PriorTrial(Gains(20, 10, 10, 10), 0.4, 0.3)]
+    tuner = Tuner(linear_cfg(), seed=0, reference_n=0.3, prior=prior)
+    assert (tuner.prior_used, tuner.prior_outside_box) == (2, 1)
+    assert tuner.transfer
+    # None inside: the print is a cold start, as with no earlier prints at all.
+    cold = Tuner(linear_cfg(), seed=0, reference_n=0.3, prior=prior[1:2])
+    assert (cold.transfer, cold.prior_used, cold.prior_outside_box) == (False, 0, 1)
+
+
 def test_transfer_needs_the_current_reference() -> None:
     with pytest.raises(ValueError, match="reference_n"):
         Tuner(linear_cfg(), seed=0, prior=[PriorTrial(Gains(1, 1, 1, 1), 0.2, 0.1)])

@@ -131,6 +131,32 @@ def test_tell_refuses_costs_that_say_nothing(cost: float) -> None:
     assert tuner.n_observations == 1
 
 
+@pytest.mark.parametrize(("gains", "named"), [
+    (Gains(60.0, 1.0, 1.0, 1.0), r"kp = 60 outside \[0, 50\]"),
+    (Gains(1.0, 1.0, 1.0, -2.0), r"kdd = -2 outside \[0, 100\]"),
+    (Gains(1.0, math.nan, 1.0, 1.0), r"ki = nan outside \[0, 50\]"),
+])
+def test_tell_refuses_gains_outside_the_search_box(gains: Gains, named: str) -> None:
+    # Clipped onto the box's face, the cost would be filed under gains that never ran.
+    tuner = Tuner(TunerConfig(), seed=0)
+    tuner.tell(Gains(1, 1, 1, 1), 0.05)
+    for tell in (lambda: tuner.tell(gains, 0.05), lambda: tuner.tell(gains, math.inf),
+                 lambda: tuner.tell_aborted(gains, 0.5)):
+        with pytest.raises(ValueError, match=rf"outside the search box: {named}.*nothing"):
+            tell()
+    assert tuner.n_observations == 1 and tuner._complete_costs == [0.05]
+    # On the bound, and off it by rounding only, is inside.
+    tuner.tell(Gains(50.0, 0.0, 100.0 + 1e-8, 0.0), 0.06)
+    assert tuner.n_observations == 2
+
+
+def test_seed_first_refuses_gains_outside_the_search_box() -> None:
+    tuner = Tuner(TunerConfig(initial="relay"), seed=0)
+    with pytest.raises(ValueError, match=r"kd = 101 outside"):
+        tuner.seed_first(Gains(10.0, 10.0, 101.0, 0.0))
+    assert tuner.ask() == Gains(50.0, 50.0, 0.0, 0.0)  # the manual gains are still first
+
+
 def test_tell_takes_an_infinite_cost_as_a_diverged_window() -> None:
     # An external plant whose simulation blew up reports inf: it is told as an aborted
     # window (capped at abort_cost_factor x the worst complete window), not refused.

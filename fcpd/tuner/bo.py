@@ -396,6 +396,11 @@ class Tuner:
         self.seed = seed
         self.space = space or SearchSpace(cfg.bounds, cfg.derivative_log_knee)
         self._rng = np.random.default_rng(seed)
+        # An earlier print's trial outside this box (a printer whose bounds were wider)
+        # is left out: on the box's face it would tell the GP a cost of gains it never ran.
+        inside = [p for p in prior if not self.space.outside(p.gains)]
+        self.prior_outside_box = len(prior) - len(inside)
+        prior = inside
         self.transfer = bool(prior)
         if self.transfer and reference_n is None:
             raise ValueError("transfer learning needs the current reference_n")
@@ -468,16 +473,27 @@ class Tuner:
         RMSE that overflowed): it is told as :meth:`tell_aborted` tells an aborted window,
         with the capped cost, so one unstable controller does not stop a tuning run. A NaN
         or negative cost says nothing about the controller and is refused, with nothing
-        told.
+        told; so are gains outside the search box (``cfg.bounds``), which the GP could
+        only file at the box's face.
         """
         if cost == math.inf:
             self.tell_aborted(gains)
             return
+        self._check_inside(gains)
         if not math.isfinite(cost) or cost < 0:
             raise ValueError(f"cost must be a number >= 0 (math.inf for a window that"
                              f" diverged), got {cost!r}; nothing was told")
         self._complete_costs.append(cost)
         self._tell(gains, cost)
+
+    def _check_inside(self, gains: Gains) -> None:
+        """Refuse gains the GP cannot place: outside the search box (``cfg.bounds``) or not
+        finite. Clipped onto the box's face, their cost would be filed under gains that
+        never ran."""
+        bad = self.space.outside(gains)
+        if bad:
+            raise ValueError(f"gains outside the search box: {'; '.join(bad)} (widen"
+                             f" [tuner.bounds] to tune there); nothing was told")
 
     def _tell(self, gains: Gains, cost: float) -> None:
         x = self.space.to_unit(gains)
@@ -500,8 +516,9 @@ class Tuner:
         capped cost: ``abort_cost_factor`` × the worst *complete* window so far — clearly
         bad to the GP, never so large that it flattens the model elsewhere. Before any
         complete window, the RMSE it measured (or 1 N when there is none). Returns the
-        cost told.
+        cost told. Gains outside the search box raise ``ValueError``, as in :meth:`tell`.
         """
+        self._check_inside(gains)
         worst = max(self._complete_costs, default=0.0)
         if worst > 0:
             cost = self.cfg.abort_cost_factor * worst
@@ -534,6 +551,7 @@ class Tuner:
         follows it. Only before the first window is told."""
         if self.n_observations:
             raise RuntimeError("seed_first: the tuner has already been told a window")
+        self._check_inside(gains)
         x = self.space.to_unit(gains)
         for design in (self._design, self._fallback):
             if design:

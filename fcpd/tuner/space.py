@@ -18,6 +18,9 @@ from fcpd.loop.gains import Gains
 
 GAIN_NAMES = ("kp", "ki", "kd", "kdd")
 DERIVATIVE_COLUMNS = (2, 3)
+# A gain this far outside its bound (a fraction of its range) still counts as inside:
+# gains that went through a text file or a database and back may differ by rounding.
+BOUND_TOLERANCE = 1e-9
 
 
 class SearchSpace:
@@ -47,7 +50,20 @@ class SearchSpace:
         out[c] = self._knee * np.expm1(x[c] * self._span)
         return out
 
+    def outside(self, gains: Gains) -> list[str]:
+        """The gains of ``gains`` that are not finite or lie outside the box, each as
+        "name = value outside [low, high]"; empty when every gain is inside."""
+        out = []
+        for name, v, lo, hi in zip(GAIN_NAMES, gains.as_tuple(), self.low, self.high,
+                                   strict=True):
+            slack = BOUND_TOLERANCE * (hi - lo)
+            if not lo - slack <= v <= hi + slack:  # False for NaN too
+                out.append(f"{name} = {v:g} outside [{lo:g}, {hi:g}]")
+        return out
+
     def to_unit(self, gains: Gains) -> np.ndarray:
+        """``gains`` as a point of [0, 1]^4. A gain outside the box lands on its face
+        (callers that must not misplace a point check :meth:`outside` first)."""
         lin = np.clip((np.array(gains.as_tuple()) - self.low) / (self.high - self.low),
                       0.0, 1.0)
         x: np.ndarray = np.clip(self._warp(lin), 0.0, 1.0)
