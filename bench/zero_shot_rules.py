@@ -16,18 +16,19 @@ then compared for:
 
 It prints, per case and rule, the median cost / f* and the share of seeds within 10 %.
 
-    python -m bench.zero_shot_rules --runs bench/results/transfer-base3.jsonl
+    python -m bench.zero_shot_rules --runs bench/results/transfer-base3.jsonl \
+        [--scored bench/results/peers-scored.json]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 
-from bench.peers import DEFAULT_RUNS, ROOT
+from bench.incumbent_gap import PEERS_SCORED, f_star_of
+from bench.peers import DEFAULT_RUNS
 from bench.plants import plant_config
 from bench.transfer import CASES, _fcpd_runs, prior_of
 from bench.truecost import TrueCost
@@ -76,9 +77,15 @@ def main() -> None:
     ap.add_argument("--runs", type=Path, default=DEFAULT_RUNS)
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--cases", nargs="+", default=list(DEFAULT_CASES))
+    ap.add_argument("--scored", type=Path, default=PEERS_SCORED,
+                    help="the peer scoring file f* comes from (python -m bench.peers --report)")
     args = ap.parse_args()
+    try:
+        f_stars = {case: f_star_of(args.scored, CASES[case][0], CASES[case][1])
+                   for case in args.cases}
+    except LookupError as exc:
+        ap.error(f"--scored {exc}")
     base = _fcpd_runs(args.runs)
-    scored = json.loads((ROOT / "bench" / "results" / "peers-scored.json").read_text())
     print("| case | rule | first window / f*, median | within 10 % |")
     print("|---|---|---|---|")
     with threadpool_limits(1):
@@ -86,7 +93,7 @@ def main() -> None:
             plant, ref, sources, _ = CASES[case]
             cfg = plant_config(plant, ref)
             true_cost = TrueCost(cfg, ref)
-            f_star = scored[f"{plant}/{ref}"]["f_star"]
+            f_star = f_stars[case]
             costs: dict[str, list[float]] = {r: [] for r in RULES}
             for seed in range(1, args.seeds + 1):
                 prior = [t for p, r in sources for t in prior_of(base[(p, r, seed)])]
