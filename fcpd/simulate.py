@@ -223,12 +223,12 @@ async def simulate(
         printer.close()
         await rec.close()
     summary = summarise(result, cfg, time.perf_counter() - started)
-    summary["transfer_prior_trials"] = daemon.tuner.prior_used if daemon.tuner else 0
-    # Earlier trials whose gains lie outside this config's box are not used (fcpd.tuner.bo).
-    summary["transfer_prior_outside_box"] = (daemon.tuner.prior_outside_box if daemon.tuner
-                                             else 0)
-    summary["transfer_references_n"] = sorted({p.reference_n for p in prior})
     tuner = daemon.tuner
+    summary["transfer_prior_trials"] = tuner.prior_used if tuner else 0
+    # Earlier trials whose gains lie outside this config's box are left out (fcpd.tuner.bo),
+    # and the references are those of the trials used.
+    summary["transfer_prior_outside_box"] = tuner.prior_outside_box if tuner else 0
+    summary["transfer_references_n"] = tuner.prior_references_n if tuner else []
     if tuner is not None and tuner.prior_used:
         # How far the earlier prints were trusted, so a user can tell a warm start that
         # helped from one the guard set aside (docs/tuner.md, "Transfer learning").

@@ -214,6 +214,7 @@ def test_transfer_leaves_out_earlier_trials_outside_this_box_and_says_so(
     s = json.loads(capsys.readouterr().out)
     assert s["transfer_prior_outside_box"] >= 1
     assert s["transfer_prior_trials"] + s["transfer_prior_outside_box"] == 4
+    assert s["transfer_references_n"] == ([0.2] if s["transfer_prior_trials"] else [])
     # The text summary says it too.
     assert main(["--simulate", "--out", str(tmp_path), "--config", str(narrow),
                  "--reference", "0.3", "--windows", "1", "--transfer"]) == 0

@@ -418,6 +418,7 @@ class Tuner:
                        key=lambda i: (abs(prior[i].reference_n - (reference_n or 0.0)), -i))
         chosen = [prior[i] for i in order[: cfg.transfer_max_prior]]
         self.prior_used = len(chosen)
+        self.prior_references_n = sorted({p.reference_n for p in chosen})
         self._prior_X = [np.append(self.space.to_unit(p.gains),
                                    _reference_unit(p.reference_n))
                          for p in chosen]
