@@ -10,7 +10,9 @@ peers-scored.json, else computed here the same way).
 Cases: the paper's three (0.3 N from 0.4 N, 0.3 N from 0.2 N, 0.2 N from 0.3 + 0.4 N), a
 bracketed one (0.3 N from 0.2 + 0.4 N) and a misleading one: the stiff plant at 0.3 N
 with a prior from the default plant at 0.2 + 0.4 N (bracketing, so nothing in the
-references warns the tuner).
+references warns the tuner). ``--cases "soft 0.3 from 0.2" "soft 0.2 from 0.3"``: the two
+extrapolations on the soft plant, which no default was chosen on; their runs file needs
+fcpd's soft-plant prints at 0.2 and 0.3 N (``bench.peers --plant soft``).
 
     python -m bench.transfer --seeds 3 --guards rank calibration none
     python -m bench.transfer --seeds 20 --guards rank   # then --report
@@ -44,7 +46,13 @@ CASES: dict[str, tuple[str, float, list[tuple[str, float]], str]] = {
     "0.3 from 0.2+0.4": ("default", 0.3, [("default", 0.2), ("default", 0.4)], "bracketed"),
     "stiff 0.3 from default 0.2+0.4": ("stiff", 0.3, [("default", 0.2), ("default", 0.4)],
                                        "misleading"),
+    # On the soft plant, which no default was chosen on (bench/plants.py); not in the
+    # default set, since its earlier prints are not in the peers table's runs file.
+    "soft 0.3 from 0.2": ("soft", 0.3, [("soft", 0.2)], "extrapolating"),
+    "soft 0.2 from 0.3": ("soft", 0.2, [("soft", 0.3)], "extrapolating"),
 }
+# The cases a run without --cases takes: the paper's three, bracketed and misleading.
+DEFAULT_CASES = tuple(c for c in CASES if CASES[c][0] != "soft")
 TRANSFER_RUNS = ROOT / "bench" / "results" / "transfer.jsonl"
 
 
@@ -153,7 +161,9 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--first-seed", type=int, default=1)
     ap.add_argument("--guards", nargs="+", default=["rank"])
-    ap.add_argument("--cases", nargs="+", default=list(CASES))
+    ap.add_argument("--cases", nargs="+", default=list(DEFAULT_CASES), choices=list(CASES),
+                    metavar="CASE", help=f"default: {', '.join(DEFAULT_CASES)};"
+                                         f" also: {', '.join(c for c in CASES if c not in DEFAULT_CASES)}")
     ap.add_argument("--windows", type=int, default=30)
     ap.add_argument("--runs", type=Path, default=DEFAULT_RUNS)
     ap.add_argument("--out", type=Path, default=TRANSFER_RUNS)

@@ -49,3 +49,35 @@ def test_set_pairs_are_parsed_as_json_values() -> None:
     assert methods.parse_overrides(["incumbent_margin=0", "model_drift=false",
                                     'initial="random"']) == {
         "incumbent_margin": 0, "model_drift": False, "initial": "random"}
+
+
+def test_the_soft_plant_cases_are_opt_in_and_name_known_plants() -> None:
+    from bench.plants import PLANTS
+
+    soft = [c for c in transfer.CASES if c.startswith("soft ")]
+    assert soft == ["soft 0.3 from 0.2", "soft 0.2 from 0.3"]
+    # A run without --cases takes the paper's cases only: the soft plant's earlier prints
+    # are not in the peers table's runs file.
+    assert not set(soft) & set(transfer.DEFAULT_CASES)
+    assert len(transfer.DEFAULT_CASES) == 5
+    for plant, _, sources, _ in transfer.CASES.values():
+        assert plant in PLANTS and all(p in PLANTS for p, _ in sources)
+
+
+def test_a_soft_case_takes_its_prior_from_the_soft_plants_prints(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    runs = tmp_path / "runs.jsonl"
+    runs.write_text(json.dumps(_source("default", 0.2, 1)) + "\n"
+                    + json.dumps(_source("soft", 0.2, 1)) + "\n")
+    made: list[tuple[float, int]] = []
+
+    class Recorder:
+        def __init__(self, cfg: Any, seed: int, prior: list[Any],
+                     tuner_overrides: dict[str, Any]) -> None:
+            made.append((cfg.sim.plant.k_ref_n_mm, len(prior)))
+
+    monkeypatch.setattr(methods, "FcpdMethod", Recorder)
+    row = {"gains": [1.0] * 4, "rmse_n": 0.03, "max_abs_error_n": 0.1, "incumbent": [1.0] * 4}
+    monkeypatch.setattr(methods, "run", lambda m, cfg, seed, w: [row] * w)
+    transfer.run_cases(runs, tmp_path / "t.jsonl", [1], ["rank"], 2, ["soft 0.3 from 0.2"])
+    assert made == [(10.0, 3)]  # the soft plant's stiffness, and the soft print's 3 windows
