@@ -53,6 +53,7 @@ CASES: dict[str, tuple[str, float, list[tuple[str, float]], str]] = {
 }
 # The cases a run without --cases takes: the paper's three, bracketed and misleading.
 DEFAULT_CASES = tuple(c for c in CASES if CASES[c][0] != "soft")
+OPT_IN_CASES = tuple(c for c in CASES if c not in DEFAULT_CASES)
 TRANSFER_RUNS = ROOT / "bench" / "results" / "transfer.jsonl"
 
 
@@ -163,7 +164,7 @@ def main() -> None:
     ap.add_argument("--guards", nargs="+", default=["rank"])
     ap.add_argument("--cases", nargs="+", default=list(DEFAULT_CASES), choices=list(CASES),
                     metavar="CASE", help=f"default: {', '.join(DEFAULT_CASES)};"
-                                         f" also: {', '.join(c for c in CASES if c not in DEFAULT_CASES)}")
+                                         f" also: {', '.join(OPT_IN_CASES)}")
     ap.add_argument("--windows", type=int, default=30)
     ap.add_argument("--runs", type=Path, default=DEFAULT_RUNS)
     ap.add_argument("--out", type=Path, default=TRANSFER_RUNS)

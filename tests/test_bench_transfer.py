@@ -59,6 +59,7 @@ def test_the_soft_plant_cases_are_opt_in_and_name_known_plants() -> None:
     # A run without --cases takes the paper's cases only: the soft plant's earlier prints
     # are not in the peers table's runs file.
     assert not set(soft) & set(transfer.DEFAULT_CASES)
+    assert tuple(soft) == transfer.OPT_IN_CASES
     assert len(transfer.DEFAULT_CASES) == 5
     for plant, _, sources, _ in transfer.CASES.values():
         assert plant in PLANTS and all(p in PLANTS for p, _ in sources)
