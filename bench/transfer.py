@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from bench import methods
+from bench.incumbent_gap import f_star_of
 from bench.peers import DEFAULT_RUNS, ROOT, load, write_section
 from bench.plants import plant_config
 from bench.scoring import p90, windows_to
@@ -107,8 +108,7 @@ def run_cases(runs: Path, out: Path, seeds: list[int], guards: list[str], window
 def report(runs: Path, out: Path, write: bool) -> str:
     base = _fcpd_runs(runs)
     recs = load(out)
-    scored_path = runs.parent / "peers-scored.json"
-    scored = json.loads(scored_path.read_text()) if scored_path.exists() else {}
+    scored = runs.parent / "peers-scored.json"
     by_case: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for r in recs:
         by_case[r["case"]].append(r)
@@ -118,8 +118,10 @@ def report(runs: Path, out: Path, write: bool) -> str:
     for case, rs in by_case.items():
         plant, ref, _, kind = CASES[case]
         tc = TrueCost(plant_config(plant, ref), ref)
-        key = f"{plant}/{ref:g}"
-        f_star = scored[key]["f_star"] if key in scored else None
+        try:
+            f_star: float | None = f_star_of(scored, plant, ref)
+        except LookupError:
+            f_star = None
         curves = {(r["seed"], r["guard"]): np.array([tc(Gains(*w["incumbent"]))
                                                      for w in r["windows"]]) for r in rs}
         horizon = len(rs[0]["windows"])
