@@ -197,6 +197,36 @@ def test_same_seed_same_proposals_inline_in_a_thread_or_in_a_worker_process() ->
     assert inline == again == in_thread == in_process
 
 
+def test_the_cost_s_unit_changes_no_proposal_and_no_incumbent() -> None:
+    # An outside harness may report RMSE in mN, or RMSE / F_r: with the log cost, the
+    # standardised targets, ξ and the margin in ln units and the abort cap relative to
+    # the worst window, every decision is the same whatever the unit. Not bit for bit: the
+    # fits' L-BFGS stops at a tolerance, so proposals differ by up to ~1e-3 of the unit
+    # cube here (with cost_model = "linear", whose ξ is in the cost's unit, by 0.006-0.46).
+    def drive(unit: float) -> tuple[np.ndarray, Tuner]:
+        tuner = Tuner(TunerConfig(), seed=5)
+        rng = np.random.default_rng(5)
+        centre = np.array([0.45, 0.3, 0.1, 0.05])
+        asked = []
+        for i in range(14):
+            g = tuner.ask()
+            asked.append(tuner.space.to_unit(g))
+            cost = quadratic_cost(tuner.space, centre, rng, g)
+            tuner.tell(g, math.inf if i == 6 else unit * cost)  # window 7 diverged
+        return np.array(asked), tuner
+
+    base, base_tuner = drive(1.0)
+    best = base_tuner.best()
+    assert best is not None
+    for unit in (1e3, 1e-2):
+        asked, tuner = drive(unit)
+        assert np.array_equal(asked[:5], base[:5])  # the manual gains and the design
+        assert np.abs(asked - base).max() < 2e-3
+        other = tuner.best()
+        assert other is not None and other.index == best.index
+        assert other.predicted_cost == pytest.approx(unit * best.predicted_cost, rel=1e-3)
+
+
 def test_aborted_windows_get_a_capped_cost_and_steer_the_search_away() -> None:
     tuner = Tuner(TunerConfig(), seed=5)
     g_bad = Gains(kp=50.0, ki=0.0, kd=100.0, kdd=100.0)
