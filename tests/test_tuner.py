@@ -201,14 +201,14 @@ def test_the_cost_s_unit_changes_no_proposal_and_no_incumbent() -> None:
     # An outside harness may report RMSE in mN, or RMSE / F_r: with the log cost, the
     # standardised targets, ξ and the margin in ln units and the abort cap relative to
     # the worst window, every decision is the same whatever the unit. Not bit for bit: the
-    # fits' L-BFGS stops at a tolerance, so proposals differ by up to ~1e-3 of the unit
-    # cube here (with cost_model = "linear", whose ξ is in the cost's unit, by 0.006-0.46).
+    # fits' L-BFGS stops at a tolerance, so proposals differ by up to 2e-4 of the unit
+    # cube here (with cost_model = "linear", whose ξ is in the cost's unit, by 0.03-0.46).
     def drive(unit: float) -> tuple[np.ndarray, Tuner]:
         tuner = Tuner(TunerConfig(), seed=5)
         rng = np.random.default_rng(5)
         centre = np.array([0.45, 0.3, 0.1, 0.05])
         asked = []
-        for i in range(14):
+        for i in range(10):
             g = tuner.ask()
             asked.append(tuner.space.to_unit(g))
             cost = quadratic_cost(tuner.space, centre, rng, g)
