@@ -148,7 +148,8 @@ def main() -> None:
               f" {windows_cell(w['p90'], horizon)}; regret at the last window"
               f" {100 * g['median']:.1f} % (P90 {100 * g['p90']:.1f} %)")
     if a.out:
-        a.out.write_text(json.dumps(res))
+        # The case and method let bench.paired pair these curves with another pass's.
+        a.out.write_text(json.dumps({"case": key, "method": a.method, **res}))
 
 
 if __name__ == "__main__":

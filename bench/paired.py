@@ -13,12 +13,17 @@ median windows to 10 % (seeds resampled together, 4000 draws, seeded).
     python -m bench.peers --report --no-write --runs bench/results/a/runs.jsonl
     (the same for b)
     python -m bench.paired bench/results/a/peers-scored.json bench/results/b/peers-scored.json
+
+Either side may also be the per-run curves of ``python -m bench.incumbent_gap --out`` (one
+plant and reference each), and either may join several files with commas (seeds 1–40 and
+41–80 of one pass, say): ``python -m bench.paired base-1.json,base-41.json new-1.json,new-41.json``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +44,43 @@ def _scores(group: dict[str, Any], method: str, f_star: float) -> dict[int, tupl
         cost = (np.asarray(r["curve"]) + 1.0) * group["f_star"] / f_star
         out[int(r["seed"])] = (windows_to(cost, 1.0, 0.1), float(cost[-1] - 1.0))
     return out
+
+
+def from_gap(curves: dict[str, Any], name: str) -> dict[str, Any]:
+    """An ``incumbent_gap --out`` file as a scored pass of one group: its incumbent curve
+    (cost ÷ f*) becomes the regret curve a peers-scored.json run carries. Files written
+    before the case and method were recorded fall back to "incumbent_gap" and "fcpd"."""
+    runs = [{"method": curves.get("method", "fcpd"), "seed": r["seed"],
+             "curve": [c - 1.0 for c in r["incumbent"]]} for r in curves["runs"]]
+    if not runs:
+        raise ValueError(f"{name}: no runs")
+    return {curves.get("case", "incumbent_gap"): {"f_star": curves["f_star"], "runs": runs}}
+
+
+def load_pass(paths: Sequence[Path]) -> dict[str, Any]:
+    """One pass from one or more files (peers-scored.json or ``incumbent_gap --out``),
+    the groups of all merged. A group in two files must have the same f* and no seed of
+    the same method twice; ValueError, naming the file, otherwise."""
+    merged: dict[str, Any] = {}
+    for path in paths:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        groups = from_gap(data, str(path)) if "summary" in data else data
+        for key, group in groups.items():
+            if key not in merged:
+                merged[key] = {"f_star": group["f_star"], "runs": list(group["runs"])}
+                continue
+            have = merged[key]
+            if group["f_star"] != have["f_star"]:
+                raise ValueError(f"{path}: f* of {key} is {group['f_star']:g},"
+                                 f" {have['f_star']:g} in the files before it")
+            seen = {(r["method"], r["seed"]) for r in have["runs"]}
+            twice = sorted(r["seed"] for r in group["runs"] if (r["method"], r["seed"]) in seen)
+            if twice:
+                shown = ", ".join(map(str, twice[:5])) + (", ..." if len(twice) > 5 else "")
+                raise ValueError(f"{path}: seeds {shown} of {key} are already in the files"
+                                 " before it")
+            have["runs"].extend(group["runs"])
+    return merged
 
 
 def compare(a: dict[str, Any], b: dict[str, Any], method_a: str, method_b: str,
@@ -69,6 +111,7 @@ def compare(a: dict[str, Any], b: dict[str, Any], method_a: str, method_b: str,
             "regret": (float(np.median(ra)), float(np.median(rb))),
             "regret_p90": (p90(ra), p90(rb)),
             "sooner_later": (int(np.sum(wb < wa)), int(np.sum(wb > wa))),
+            "regret_lower_higher": (int(np.sum(rb < ra)), int(np.sum(rb > ra))),
             "w10_diff_ci90": (float(lo), float(hi)),
         })
     return rows
@@ -78,8 +121,9 @@ def table(rows: list[dict[str, Any]]) -> str:
     """The comparison as a Markdown table (A / B in each cell)."""
     w = windows_cell
     lines = ["| plant, F_r | seeds | to 10 %, median A / B | P90 A / B | regret, median A / B"
-             " | P90 A / B | prints B sooner / later | 90 % CI of B − A, median to 10 % |",
-             "|---|---|---|---|---|---|---|---|"]
+             " | P90 A / B | prints B sooner / later | 90 % CI of B − A, median to 10 %"
+             " | prints B lower / higher regret |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         n = r["windows"]
         lines.append(
@@ -89,20 +133,27 @@ def table(rows: list[dict[str, Any]]) -> str:
             f" | {100 * r['regret'][0]:.1f} / {100 * r['regret'][1]:.1f} %"
             f" | {100 * r['regret_p90'][0]:.0f} / {100 * r['regret_p90'][1]:.0f} %"
             f" | {r['sooner_later'][0]} / {r['sooner_later'][1]}"
-            f" | {r['w10_diff_ci90'][0]:+.0f} to {r['w10_diff_ci90'][1]:+.0f} |")
+            f" | {r['w10_diff_ci90'][0]:+.0f} to {r['w10_diff_ci90'][1]:+.0f}"
+            f" | {r['regret_lower_higher'][0]} / {r['regret_lower_higher'][1]} |")
     return "\n".join(lines)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("a", type=Path, help="peers-scored.json of pass A (the baseline)")
-    ap.add_argument("b", type=Path, help="peers-scored.json of pass B (the variant)")
+    ap.add_argument("a", help="pass A (the baseline): peers-scored.json or incumbent_gap"
+                    " --out files, several joined by commas")
+    ap.add_argument("b", help="pass B (the variant), the same way")
     ap.add_argument("--method", default="fcpd", help="method compared in A (and B)")
     ap.add_argument("--method-b", default=None, help="method in B, if named differently")
     args = ap.parse_args()
-    a = json.loads(args.a.read_text(encoding="utf-8"))
-    b = json.loads(args.b.read_text(encoding="utf-8"))
-    print(table(compare(a, b, args.method, args.method_b or args.method)))
+    try:
+        a, b = (load_pass([Path(p) for p in side.split(",")]) for side in (args.a, args.b))
+    except (OSError, ValueError, KeyError) as exc:
+        ap.error(f"cannot read a pass: {exc}")
+    rows = compare(a, b, args.method, args.method_b or args.method)
+    if not rows:
+        ap.error("the two passes share no group with runs of the method")
+    print(table(rows))
 
 
 if __name__ == "__main__":

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
-from bench.paired import compare, table
+from bench.paired import compare, load_pass, main, table
 
 
 def scored(settle_at: list[int], f_star: float, windows: int = 20) -> dict[str, Any]:
@@ -45,3 +48,45 @@ def test_only_seeds_in_both_passes_are_paired() -> None:
     b = scored([3, 5], 0.02)
     (row,) = compare(a, b, "fcpd", "fcpd")
     assert row["seeds"] == 2
+
+
+def gap_file(path: Path, settle_at: dict[int, int], f_star: float = 0.02,
+             windows: int = 20) -> Path:
+    """An ``incumbent_gap --out`` file whose run for each seed settles at 1.05 f* at the
+    given window (cost ÷ f*, as incumbent_gap writes it)."""
+    runs = [{"seed": seed, "incumbent": list(np.where(np.arange(1, windows + 1) < w, 2.0, 1.05))}
+            for seed, w in settle_at.items()]
+    path.write_text(json.dumps({"case": "default/0.2", "method": "fcpd", "f_star": f_star,
+                                "summary": {}, "runs": runs}))
+    return path
+
+
+def test_incumbent_gap_curves_pair_and_several_files_make_one_pass(tmp_path: Path) -> None:
+    a = load_pass([gap_file(tmp_path / "a1.json", {1: 3, 2: 5}),
+                   gap_file(tmp_path / "a41.json", {41: 7, 42: 9})])
+    b = load_pass([gap_file(tmp_path / "b1.json", {1: 4, 2: 6}),
+                   gap_file(tmp_path / "b41.json", {41: 8, 42: 10})])
+    (row,) = compare(a, b, "fcpd", "fcpd")
+    assert row["group"] == "default/0.2"
+    assert row["seeds"] == 4
+    assert row["w10"] == (6.0, 7.0)
+    assert row["sooner_later"] == (0, 4)
+    assert row["regret_lower_higher"] == (0, 0)
+    assert abs(row["regret"][0] - 0.05) < 1e-12
+
+
+def test_a_seed_twice_or_two_f_stars_in_one_pass_is_refused_by_file(tmp_path: Path) -> None:
+    first = gap_file(tmp_path / "first.json", {1: 3, 2: 5})
+    with pytest.raises(ValueError, match=r"again\.json: seeds 2 of default/0\.2"):
+        load_pass([first, gap_file(tmp_path / "again.json", {2: 4, 3: 6})])
+    with pytest.raises(ValueError, match=r"other\.json: f\* of default/0\.2 is 0\.03"):
+        load_pass([first, gap_file(tmp_path / "other.json", {3: 4}, f_star=0.03)])
+
+
+def test_the_command_names_a_pass_it_cannot_read(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    good = gap_file(tmp_path / "good.json", {1: 3})
+    monkeypatch.setattr("sys.argv", ["paired", str(good), str(tmp_path / "missing.json")])
+    with pytest.raises(SystemExit):
+        main()
+    assert "missing.json" in capsys.readouterr().err
