@@ -34,6 +34,7 @@ def one_size(n: int, repeats: int, mode: str = "cold") -> dict[str, float]:
     from fcpd.config import TunerConfig
     from fcpd.tuner.bo import Tuner, restarts_for, suggest
     from fcpd.tuner.integral import NO_RULE
+    from fcpd.tuner.space import SearchSpace
 
     rng = np.random.default_rng(n)
     X = rng.random((n, 4))
@@ -52,6 +53,10 @@ def one_size(n: int, repeats: int, mode: str = "cold") -> dict[str, float]:
     times = []
     theta = prior_theta = judge_theta = None
     cold = mode == "cold"
+    # Transfer: the gain scaling's choice of exponent, as the daemon runs it.
+    scaling = (SearchSpace(cfg.bounds, cfg.derivative_log_knee)
+               if mode == "transfer" and cfg.transfer_gain_scaling else None)
+    exponent = 0.0
     with threadpool_limits(1):
         if cold:
             # A print that has reached n windows has fitted the GP before: one untimed call
@@ -80,9 +85,10 @@ def one_size(n: int, repeats: int, mode: str = "cold") -> dict[str, float]:
                         judge_noise_floor=cfg.judge_noise_floor,
                         judge_drift_interaction=cfg.judge_drift_interaction,
                         judge_warm_theta=judge_theta,
-                        trust_radius=cfg.transfer_trust_radius if mode == "transfer" else 0.0)
+                        trust_radius=cfg.transfer_trust_radius if mode == "transfer" else 0.0,
+                        scaling_space=scaling, scale_exponent=exponent)
             times.append(time.perf_counter() - t)
-            theta, prior_theta = s.theta, s.prior_theta
+            theta, prior_theta, exponent = s.theta, s.prior_theta, s.scale_exponent
             judge_theta = s.judge_theta if s.judge_theta is not None else judge_theta
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return {"n": n, "p50_s": float(np.percentile(times, 50)),

@@ -154,6 +154,10 @@ class TunerConfig(_Section):
     # windows more than 0.3 from any tried controller cost a median 2.5-6 x f*
     # (docs/tuner.md, "Trust region"). 0 searches the whole box.
     transfer_trust_radius: float = Field(default=0.2, ge=0.0, le=2.0)
+    # Transfer learning: earlier prints' gains are carried to this reference by a common
+    # scaling (F_r / F_earlier)^p, p chosen by the data (docs/tuner.md, "Gain scaling");
+    # false is the paper's joint model, the gains as they ran.
+    transfer_gain_scaling: bool = True
     # A window the safety guard aborts is scored as this many times the worst complete
     # window so far: clearly bad to the GP, but not so large that it flattens the model.
     abort_cost_factor: float = Field(default=1.5, ge=1.0, le=100.0)

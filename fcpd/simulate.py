@@ -144,6 +144,11 @@ class Display:
                      f"weight {s['transfer_prior_weight']:.2f} at the last step")
                   + (f"; search within {trust:g} of tried gains" if trust > 0 else "")
                   + "\n")
+            exponent = s.get("transfer_gain_exponent")
+            if exponent is not None:
+                w("                     earlier gains carried here as"
+                  f" × (F_r / F_earlier)^{exponent:g}"
+                  + (" (as they ran)" if exponent == 0 else "") + "\n")
         for f in s.get("faults", []):
             w(f"FAULT                {f['kind']} at {f['t_s']:.3f} s: {f['message']}"
               " (extruder stopped)\n")
@@ -236,6 +241,10 @@ async def simulate(
         summary["transfer_prior_weight"] = round(tuner.last_prior_weight, 3)
         summary["transfer_prior_dropped_at_window"] = tuner.prior_dropped_at
         summary["transfer_trust_radius"] = tuner.cfg.transfer_trust_radius
+        # The common gain scaling that carried the earlier prints' controllers to this
+        # reference at the last step (fcpd.tuner.scaling); null when it is off.
+        summary["transfer_gain_exponent"] = (tuner.scale_exponent
+                                             if tuner.cfg.transfer_gain_scaling else None)
     summary["gcode"] = sim.motion.gcode or None
     summary["report"] = None
     await rec.finish(summary)

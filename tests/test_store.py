@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from fcpd.cli import main
+from fcpd.tuner.scaling import EXPONENT_GRID
 from fcpd.tuner.store import (
     SCHEMA_VERSION,
     SqliteTrialStore,
@@ -192,6 +193,8 @@ def test_simulate_transfer_warm_starts_from_earlier_prints_in_the_store(
     assert 0.0 <= s["transfer_prior_weight"] <= 1.0
     assert s["transfer_prior_dropped_at_window"] is None
     assert s["transfer_trust_radius"] == 0.2
+    # The gain scaling's exponent is on the grid (fcpd.tuner.scaling).
+    assert s["transfer_gain_exponent"] in EXPONENT_GRID
     # The first controller is the model's zero-shot choice, not the manual gains.
     assert s["initial_gains"] != {"kp": 50.0, "ki": 50.0, "kd": 0.0, "kdd": 0.0}
 

@@ -38,8 +38,11 @@ def far_rmse(gains: Gains) -> float:
 def distances(radius: float, windows: int = 8) -> list[float]:
     """Each GP proposal's distance from the nearest controller run before it."""
     prior = clustered_prior()
-    tuner = Tuner(linear_cfg(transfer_trust_radius=radius, transfer_guard="none"), seed=4,
-                  reference_n=0.3, prior=prior)
+    # Without the gain scaling, so the centres are the controllers as they ran (with it
+    # they are those controllers carried to 0.3 N: tests/test_scaling.py).
+    tuner = Tuner(linear_cfg(transfer_trust_radius=radius, transfer_guard="none",
+                             transfer_gain_scaling=False),
+                  seed=4, reference_n=0.3, prior=prior)
     ran = [SPACE.to_unit(p.gains) for p in prior]
     out = []
     for w in range(windows):

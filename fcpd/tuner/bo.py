@@ -38,6 +38,7 @@ from fcpd.tuner.acquisition import expected_improvement, maximise_ei, pareto_pic
 from fcpd.tuner.gp import FittedGp, condition_theta, fit_gp, with_noise_floor
 from fcpd.tuner.integral import NO_RULE, IntegralRule
 from fcpd.tuner.negtransfer import MIN_WEIGHT, GuardKind, guarded_model
+from fcpd.tuner.scaling import choose_exponent, scaled_rows
 from fcpd.tuner.space import SearchSpace
 
 # Zero-shot: how far (in the unit cube) the first controller may move from the best
@@ -92,6 +93,9 @@ class Suggestion:
     incumbent_now: float | None = None
     # Hyperparameters of the judge's own model (judge_drift_interaction false), if fitted.
     judge_theta: np.ndarray | None = None
+    # The gain-scaling exponent the earlier prints' rows were carried over with
+    # (fcpd.tuner.scaling; 0 without transfer or without scaling).
+    scale_exponent: float = 0.0
 
 
 def suggest(
@@ -119,6 +123,8 @@ def suggest(
     judge_drift_interaction: bool = True,
     judge_warm_theta: np.ndarray | None = None,
     trust_radius: float = 0.0,
+    scaling_space: SearchSpace | None = None,
+    scale_exponent: float = 0.0,
 ) -> Suggestion:
     """Fit the GP to (X, y) and return the EI-maximising point. Pure and deterministic.
 
@@ -148,12 +154,33 @@ def suggest(
     still searches on the interaction model, so the proposals do not change.
     ``trust_radius`` > 0 (transfer mode): EI searches only within that distance of a
     controller some print ran (a row of X; :func:`fcpd.tuner.acquisition.within`).
+    ``scaling_space`` (transfer mode): the earlier prints' gains are carried to this
+    reference by a common scaling whose exponent the data choose
+    (:mod:`fcpd.tuner.scaling`), starting from ``scale_exponent``, the previous step's; X
+    holds the rows as told and the chosen exponent is returned.
     """
     rng = np.random.default_rng(seed)
     n_ctx = 0 if context is None else len(context)
     gains_cols = X.shape[1] - n_ctx
+    n_prior = len(X) - n_own if n_own is not None else 0
+    exponent = 0.0
+    X_told = X
+    if scaling_space is not None and context is not None and n_prior > 0:
+        X = scaled_rows(X_told, n_prior, scaling_space, scale_exponent, float(context[-1]))
     model = fit_gp(X, y, seed, n_restarts, warm_theta, time_aware,
                    gains_cols if length_scale_prior else 0, drift_interaction)
+    if scaling_space is not None and context is not None and n_prior > 0 and n_own:
+        # (Before the first own window the exponent stays 0: nothing to judge it by.)
+        # The exponent is judged by the earlier prints' own model (fitted once, on their
+        # rows as told), whose fit the conflict between references has not shaped.
+        prior_like, prior_theta = prior_model(X_told[:n_prior], y[:n_prior], seed,
+                                              n_restarts, prior_theta)
+        exponent, X_scaled = choose_exponent(X_told, y, n_prior, scaling_space, prior_like,
+                                             float(context[-1]))
+        if exponent != scale_exponent:
+            X = X_scaled
+            model = fit_gp(X, y, seed, 0, model.theta, time_aware,
+                           gains_cols if length_scale_prior else 0, drift_interaction)
     theta = model.theta
     weight = 1.0
     if n_own and n_own < len(X) and guard != "none":
@@ -166,7 +193,8 @@ def suggest(
         # expects to be best at this reference. Restricting to tried gains keeps a thin or
         # flat prior from sending the first window to an arbitrary corner of the box.
         assert context is not None
-        tried = np.unique(X[:, : X.shape[1] - n_ctx], axis=0)
+        # (Scaled earlier controllers may lie outside the box: they run on its face.)
+        tried = np.unique(np.clip(X[:, : X.shape[1] - n_ctx], 0.0, 1.0), axis=0)
         # The first controller must find the feed level on its own: one with Ki ≈ 0 scored
         # well in earlier prints only on the integral its predecessors built (measured:
         # 0.08 N zero-shot with Ki = 1.1 against 0.03 N for its neighbours with Ki = 50).
@@ -220,7 +248,8 @@ def suggest(
     return Suggestion(x=x, expected_improvement=ei, incumbent_index=inc,
                       incumbent_mean=best, theta=theta, pid=os.getpid(),
                       prior_weight=weight, prior_theta=prior_theta, incumbent_now=now,
-                      judge_theta=judge.theta if judge is not model else None)
+                      judge_theta=judge.theta if judge is not model else None,
+                      scale_exponent=exponent)
 
 
 # A proposal this close (Euclidean, unit cube of the gains) to a tried controller repeats
@@ -455,11 +484,26 @@ class Tuner:
         # Set when the guard rejects the prior: from then on this print is tuned cold,
         # starting with the cold start's space-filling design at this observation count.
         self.prior_dropped_at: int | None = None
+        # The exponent of the gain scaling that carries earlier prints' controllers to this
+        # reference (fcpd.tuner.scaling), as the last GP step chose it.
+        self._scale_exponent = 0.0
 
     # -- data ---------------------------------------------------------------------------
     @property
     def n_observations(self) -> int:
         return len(self._y)
+
+    @property
+    def scale_exponent(self) -> float:
+        """The exponent p by which the last GP step carried earlier prints' gains to this
+        reference (gains × (F_r / F_earlier)^p; 0: as they ran, and always without
+        transfer or with ``transfer_gain_scaling`` off)."""
+        return self._scale_exponent
+
+    def _scaling_space(self) -> SearchSpace | None:
+        """The space the gain scaling maps with, when it is on for this print."""
+        on = self.transfer and self.cfg.transfer_gain_scaling and bool(self._prior_X)
+        return self.space if on else None
 
     @property
     def incumbent_current(self) -> bool:
@@ -619,6 +663,7 @@ class Tuner:
             # dropped them (_drop_prior empties _prior_X) the print is tuned as a cold
             # start, on the whole box.
             self.cfg.transfer_trust_radius if self._prior_X else 0.0,
+            self._scaling_space(), self._scale_exponent,
         )
 
     def _accept(self, s: Suggestion) -> Gains:
@@ -632,6 +677,7 @@ class Tuner:
         self.last_ei = s.expected_improvement
         self.last_suggest_pid = s.pid
         self.last_prior_weight = s.prior_weight
+        self._scale_exponent = s.scale_exponent
         if s.prior_theta is not None:
             self._prior_theta = s.prior_theta
         if self._guard() == "calibration" and s.prior_weight < MIN_WEIGHT and self._prior_X:
@@ -679,6 +725,10 @@ class Tuner:
             return Incumbent(self._gains[i], i, self._costs[i], self._costs[i])
         if refit:
             X, y = self._data()
+            space = self._scaling_space()
+            if space is not None and self._context is not None:
+                X = scaled_rows(X, len(self._prior_X), space, self._scale_exponent,
+                                float(self._context[-1]))
             prior_inputs = self.space.dim if self.length_scale_prior else 0
             model: FittedGp = (
                 judge_model(X, y, self.seed, 0, self._judge_theta, prior_inputs)

@@ -50,6 +50,23 @@ class SearchSpace:
         out[c] = self._knee * np.expm1(x[c] * self._span)
         return out
 
+    def scale_unit(self, x: np.ndarray, factor: np.ndarray) -> np.ndarray:
+        """The rows of ``x`` (points of the unit cube, one per row) with every gain
+        multiplied by its row's ``factor``, mapped back to unit coordinates *without*
+        clipping: a scaled controller may lie outside the box, and a GP input may too.
+        Used to carry an earlier print's controllers to another reference
+        (fcpd.tuner.scaling)."""
+        lin = np.array(x, dtype=float)
+        c = self._log_columns
+        lin[:, c] = self._knee * np.expm1(lin[:, c] * self._span)
+        gains = self.low + lin * (self.high - self.low)
+        scaled = (gains * np.asarray(factor, dtype=float)[:, None] - self.low) / (
+            self.high - self.low)
+        # Gains are >= 0 and the factor positive, so the log map stays defined.
+        scaled[:, c] = np.log1p(scaled[:, c] / self._knee) / self._span
+        out: np.ndarray = scaled
+        return out
+
     def outside(self, gains: Gains) -> list[str]:
         """The gains of ``gains`` that are not finite or lie outside the box, each as
         "name = value outside [low, high]"; empty when every gain is inside."""
