@@ -146,9 +146,11 @@ class Display:
                   + "\n")
             exponent = s.get("transfer_gain_exponent")
             if exponent is not None:
-                w("                     earlier gains carried here as"
-                  f" × (F_r / F_earlier)^{exponent:g}"
-                  + (" (as they ran)" if exponent == 0 else "") + "\n")
+                factors = ", ".join(
+                    f"× {(s['reference_n'] / r) ** exponent:.2f} from {r:g} N"
+                    for r in s["transfer_references_n"] if r != s["reference_n"])
+                w(f"                     gain scaling p = {exponent:g}: earlier gains "
+                  + (factors if exponent != 0 and factors else "as they ran") + "\n")
         for f in s.get("faults", []):
             w(f"FAULT                {f['kind']} at {f['t_s']:.3f} s: {f['message']}"
               " (extruder stopped)\n")

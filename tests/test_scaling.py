@@ -153,3 +153,24 @@ def test_the_predictive_score_is_the_conditioned_gp_s_density() -> None:
     cov = cov * ref.y_std**2 + 0.1**2 * (np.eye(2) + np.ones((2, 2)))
     expected = multivariate_normal(mean * ref.y_std + ref.y_mean, cov).logpdf(y_own)
     assert predictive_score(prior, X, y, X_own, y_own, 0.1) == pytest.approx(expected, rel=1e-9)
+
+
+def test_the_summary_says_how_far_the_earlier_gains_were_carried() -> None:
+    import io
+    from pathlib import Path
+
+    from fcpd.simulate import Display
+
+    s = {"interrupted": False, "initial_rmse_n": None, "reference_n": 0.3, "windows": 0,
+         "windows_planned": 2, "faults": [], "notes": [], "aborted_windows": 0,
+         "report": None, "gcode": None, "transfer_prior_trials": 12,
+         "transfer_references_n": [0.2, 0.4], "transfer_guard": "rank",
+         "transfer_prior_weight": 0.5, "transfer_prior_dropped_at_window": None,
+         "transfer_trust_radius": 0.2, "transfer_gain_exponent": -0.25}
+    out = io.StringIO()
+    Display(out, 2).summary(s, Path("run"))
+    assert "gain scaling p = -0.25: earlier gains × 0.90 from 0.2 N, × 1.07 from 0.4 N" \
+        in out.getvalue()
+    out = io.StringIO()
+    Display(out, 2).summary({**s, "transfer_gain_exponent": 0.0}, Path("run"))
+    assert "gain scaling p = 0: earlier gains as they ran" in out.getvalue()
