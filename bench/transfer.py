@@ -158,6 +158,47 @@ def report(runs: Path, out: Path, write: bool) -> str:
     return body
 
 
+def paired_windows(a: dict[int, int], b: dict[int, int]) -> dict[str, Any]:
+    """Windows to 10 % of two passes over the same seeds (seed → windows): medians, P90s,
+    the share settled by window 3, and the seeds B settles sooner and later than A."""
+    seeds = sorted(set(a) & set(b))
+    if not seeds:
+        return {"seeds": 0}
+    wa, wb = np.array([a[s] for s in seeds]), np.array([b[s] for s in seeds])
+    return {"seeds": len(seeds), "median": (float(np.median(wa)), float(np.median(wb))),
+            "p90": (p90(wa), p90(wb)),
+            "within_3": (float(np.mean(wa <= 3)), float(np.mean(wb <= 3))),
+            "sooner": int((wb < wa).sum()), "later": int((wb > wa).sum())}
+
+
+def compare(runs: Path, a: Path, b: Path) -> str:
+    """Two transfer passes (two ``--out`` files) print by print, case by case, both
+    scored against the peer table's f* (one f* for both, unlike ``report``, which lowers
+    it to the cheapest controller one pass's prints tried)."""
+    scored = runs.parent / "peers-scored.json"
+    passes = [load(a), load(b)]
+    lines = ["| case | seeds | to 10 %: median A / B | P90 A / B | by window 3 A / B |"
+             " B sooner / later |", "|---|---|---|---|---|---|"]
+    for case in [c for c in CASES
+                 if all(any(r["case"] == c for r in recs) for recs in passes)]:
+        plant, ref, _, _ = CASES[case]
+        f_star = f_star_of(scored, plant, ref)  # LookupError names the file and the case
+        tc = TrueCost(plant_config(plant, ref), ref)
+        w = [{r["seed"]: windows_to(np.array([tc(Gains(*x["incumbent"]))
+                                              for x in r["windows"]]), f_star, 0.10)
+              for r in recs if r["case"] == case} for recs in passes]
+        c = paired_windows(w[0], w[1])
+        if not c["seeds"]:
+            continue
+        lines.append(f"| {case} | {c['seeds']} | {c['median'][0]:g} / {c['median'][1]:g} |"
+                     f" {c['p90'][0]:g} / {c['p90'][1]:g} |"
+                     f" {c['within_3'][0]:.0%} / {c['within_3'][1]:.0%} |"
+                     f" {c['sooner']} / {c['later']} |")
+    body = "\n".join(lines)
+    print(body)
+    return body
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -174,10 +215,18 @@ def main() -> None:
                     help="tuner config overrides for the transfer runs, e.g."
                          " incumbent_margin=0 (give them their own --out)")
     ap.add_argument("--report", action="store_true")
+    ap.add_argument("--compare", type=Path, metavar="OUT_B",
+                    help="compare --out (A) with this pass (B) print by print, per case")
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args()
     if args.report:
         report(args.runs, args.out, not args.no_write)
+        return
+    if args.compare:
+        try:
+            compare(args.runs, args.out, args.compare)
+        except LookupError as exc:
+            ap.error(f"--runs: {exc}")
         return
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     overrides = methods.parse_overrides(args.set)

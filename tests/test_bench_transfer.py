@@ -82,3 +82,14 @@ def test_a_soft_case_takes_its_prior_from_the_soft_plants_prints(
     monkeypatch.setattr(methods, "run", lambda m, cfg, seed, w: [row] * w)
     transfer.run_cases(runs, tmp_path / "t.jsonl", [1], ["rank"], 2, ["soft 0.3 from 0.2"])
     assert made == [(10.0, 3)]  # the soft plant's stiffness, and the soft print's 3 windows
+
+
+def test_two_passes_pair_by_seed() -> None:
+    a = {1: 2, 2: 5, 3: 31, 4: 1}
+    b = {1: 1, 2: 5, 3: 12, 5: 9}  # seed 4 and 5 are in one pass only
+    c = transfer.paired_windows(a, b)
+    assert c["seeds"] == 3
+    assert c["median"] == (5.0, 5.0)
+    assert c["sooner"] == 2 and c["later"] == 0
+    assert c["within_3"] == pytest.approx((1 / 3, 1 / 3))
+    assert transfer.paired_windows(a, {9: 1}) == {"seeds": 0}
