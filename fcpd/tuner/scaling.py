@@ -62,7 +62,8 @@ def scaled_rows(X: np.ndarray, n_prior: int, space: SearchSpace, exponent: float
 def loo_std(model: FittedGp) -> float:
     """Root-mean-square leave-one-out error of ``model`` at its own rows, in the units of
     y: how far off the model is at a controller when that controller's window is left
-    out. On fcpd's plant it comes out at a window's measured noise (0.17 in ln cost)."""
+    out. For seed 1's 0.2 N print on fcpd's plant it is 0.17 in ln cost, the plant's measured
+    window-to-window noise."""
     y = model.gp.y_train_ * model.y_std + model.y_mean
     return float(np.sqrt(np.mean((y - loo_means(model)) ** 2)))
 
