@@ -24,6 +24,7 @@ import argparse
 import json
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +32,7 @@ import numpy as np
 
 from bench import methods
 from bench.incumbent_gap import f_star_of
+from bench.paired import BOOTSTRAP_DRAWS
 from bench.peers import DEFAULT_RUNS, ROOT, load, write_section
 from bench.plants import plant_config
 from bench.scoring import p90, windows_to
@@ -159,39 +161,60 @@ def report(runs: Path, out: Path, write: bool) -> str:
 
 
 def paired_windows(a: dict[int, int], b: dict[int, int]) -> dict[str, Any]:
-    """Windows to 10 % of two passes over the same seeds (seed → windows): medians, P90s,
-    the share settled by window 3, and the seeds B settles sooner and later than A."""
+    """Windows to 10 % of two passes over the same seeds (seed → windows): medians, a
+    90 % bootstrap interval of the change in median, P90s, the share settled by window 3,
+    and the seeds B settles sooner and later than A."""
     seeds = sorted(set(a) & set(b))
     if not seeds:
         return {"seeds": 0}
     wa, wb = np.array([a[s] for s in seeds]), np.array([b[s] for s in seeds])
+    # The change in median, seeds resampled together (as bench.paired does).
+    draws = np.random.default_rng(0).integers(0, len(seeds), (BOOTSTRAP_DRAWS, len(seeds)))
+    lo, hi = np.percentile(np.median(wb[draws], axis=1) - np.median(wa[draws], axis=1),
+                           [5, 95])
     return {"seeds": len(seeds), "median": (float(np.median(wa)), float(np.median(wb))),
+            "median_change_ci90": (float(lo), float(hi)),
             "p90": (p90(wa), p90(wb)),
             "within_3": (float(np.mean(wa <= 3)), float(np.mean(wb <= 3))),
             "sooner": int((wb < wa).sum()), "later": int((wb > wa).sum())}
 
 
+def seed_windows(recs: list[dict[str, Any]], case: str, true_cost: Callable[[Gains], float],
+                 f_star: float) -> dict[int, int]:
+    """Windows to 10 % of f* of each seed's print of ``case`` in one pass; a seed twice
+    (two files of one pass that overlap) is a ValueError."""
+    out: dict[int, int] = {}
+    for r in (r for r in recs if r["case"] == case):
+        if r["seed"] in out:
+            raise ValueError(f"{case}: seed {r['seed']} twice in one pass")
+        curve = np.array([true_cost(Gains(*x["incumbent"])) for x in r["windows"]])
+        out[r["seed"]] = windows_to(curve, f_star, 0.10)
+    return out
+
+
 def compare(runs: Path, a: Path, b: Path) -> str:
-    """Two transfer passes (two ``--out`` files) print by print, case by case, both
+    """Two transfer passes (``--out`` files; commas join several into one pass) print by
+    print, case by case, both
     scored against the peer table's f* (one f* for both, unlike ``report``, which lowers
     it to the cheapest controller one pass's prints tried)."""
     scored = runs.parent / "peers-scored.json"
-    passes = [load(a), load(b)]
-    lines = ["| case | seeds | to 10 %: median A / B | P90 A / B | by window 3 A / B |"
-             " B sooner / later |", "|---|---|---|---|---|---|"]
+    # Either pass may join several files with commas (one pass's seed sets).
+    passes = [[r for part in str(side).split(",") for r in load(Path(part))]
+              for side in (a, b)]
+    lines = ["| case | seeds | to 10 %: median A / B | 90 % CI of B − A | P90 A / B |"
+             " by window 3 A / B | B sooner / later |", "|---|---|---|---|---|---|---|"]
     for case in [c for c in CASES
                  if all(any(r["case"] == c for r in recs) for recs in passes)]:
         plant, ref, _, _ = CASES[case]
         f_star = f_star_of(scored, plant, ref)  # LookupError names the file and the case
         tc = TrueCost(plant_config(plant, ref), ref)
-        w = [{r["seed"]: windows_to(np.array([tc(Gains(*x["incumbent"]))
-                                              for x in r["windows"]]), f_star, 0.10)
-              for r in recs if r["case"] == case} for recs in passes]
+        w = [seed_windows(recs, case, tc, f_star) for recs in passes]
         c = paired_windows(w[0], w[1])
         if not c["seeds"]:
             continue
+        lo, hi = c["median_change_ci90"]
         lines.append(f"| {case} | {c['seeds']} | {c['median'][0]:g} / {c['median'][1]:g} |"
-                     f" {c['p90'][0]:g} / {c['p90'][1]:g} |"
+                     f" {lo:+g} to {hi:+g} | {c['p90'][0]:g} / {c['p90'][1]:g} |"
                      f" {c['within_3'][0]:.0%} / {c['within_3'][1]:.0%} |"
                      f" {c['sooner']} / {c['later']} |")
     body = "\n".join(lines)
@@ -227,6 +250,8 @@ def main() -> None:
             compare(args.runs, args.out, args.compare)
         except LookupError as exc:
             ap.error(f"--runs: {exc}")
+        except ValueError as exc:
+            ap.error(f"--out / --compare: {exc}")
         return
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     overrides = methods.parse_overrides(args.set)

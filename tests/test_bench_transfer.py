@@ -93,3 +93,16 @@ def test_two_passes_pair_by_seed() -> None:
     assert c["sooner"] == 2 and c["later"] == 0
     assert c["within_3"] == pytest.approx((1 / 3, 1 / 3))
     assert transfer.paired_windows(a, {9: 1}) == {"seeds": 0}
+
+
+def test_a_seed_twice_in_one_pass_is_refused() -> None:
+    def rec(seed: int, kp: float) -> dict[str, Any]:
+        return {"case": "0.3 from 0.2", "seed": seed,
+                "windows": [{"incumbent": [kp, 10.0, 0.0, 0.0]}] * 2}
+
+    w = transfer.seed_windows([rec(1, 10.0), rec(2, 30.0), {**rec(3, 10.0), "case": "x"}],
+                              "0.3 from 0.2", lambda g: g.kp / 10.0, f_star=1.0)
+    assert w == {1: 1, 2: 3}  # Kp 30 costs 3 x f*: never within 10 % (horizon + 1)
+    with pytest.raises(ValueError, match="seed 1 twice"):
+        transfer.seed_windows([rec(1, 10.0), rec(1, 10.0)], "0.3 from 0.2",
+                              lambda g: 1.0, f_star=1.0)
