@@ -193,14 +193,16 @@ def seed_windows(recs: list[dict[str, Any]], case: str, true_cost: Callable[[Gai
 
 
 def compare(runs: Path, a: Path, b: Path) -> str:
-    """Two transfer passes (``--out`` files; commas join several into one pass) print by
-    print, case by case, both
-    scored against the peer table's f* (one f* for both, unlike ``report``, which lowers
-    it to the cheapest controller one pass's prints tried)."""
+    """Two transfer passes compared print by print, case by case, both against the peer
+    table's f* (one f* for both, unlike ``report``, which lowers it to the cheapest
+    controller one pass's prints tried). Each pass is an ``--out`` file, or several
+    joined with commas (one pass's seed sets); a missing file is a ValueError."""
     scored = runs.parent / "peers-scored.json"
-    # Either pass may join several files with commas (one pass's seed sets).
-    passes = [[r for part in str(side).split(",") for r in load(Path(part))]
-              for side in (a, b)]
+    parts = [[Path(p) for p in str(side).split(",")] for side in (a, b)]
+    missing = [str(p) for side in parts for p in side if not p.is_file()]
+    if missing:
+        raise ValueError(f"no such file: {', '.join(missing)}")
+    passes = [[r for p in side for r in load(p)] for side in parts]
     lines = ["| case | seeds | to 10 %: median A / B | 90 % CI of B − A | P90 A / B |"
              " by window 3 A / B | B sooner / later |", "|---|---|---|---|---|---|---|"]
     for case in [c for c in CASES
