@@ -38,16 +38,17 @@ class SearchSpace:
         self._span = (float(np.log1p(1.0 / derivative_log_knee)) if derivative_log_knee > 0
                       else 1.0)
 
+    # The derivative columns' log map, on one point or on rows of points (last axis).
     def _warp(self, lin: np.ndarray) -> np.ndarray:
-        out = lin.copy()
+        out = np.array(lin, dtype=float)
         c = self._log_columns
-        out[c] = np.log1p(lin[c] / self._knee) / self._span
+        out[..., c] = np.log1p(out[..., c] / self._knee) / self._span
         return out
 
     def _unwarp(self, x: np.ndarray) -> np.ndarray:
-        out = x.copy()
+        out = np.array(x, dtype=float)
         c = self._log_columns
-        out[c] = self._knee * np.expm1(x[c] * self._span)
+        out[..., c] = self._knee * np.expm1(out[..., c] * self._span)
         return out
 
     def scale_unit(self, x: np.ndarray, factor: np.ndarray) -> np.ndarray:
@@ -56,16 +57,11 @@ class SearchSpace:
         clipping: a scaled controller may lie outside the box, and a GP input may too.
         Used to carry an earlier print's controllers to another reference
         (fcpd.tuner.scaling)."""
-        lin = np.array(x, dtype=float)
-        c = self._log_columns
-        lin[:, c] = self._knee * np.expm1(lin[:, c] * self._span)
-        gains = self.low + lin * (self.high - self.low)
+        gains = self.low + self._unwarp(x) * (self.high - self.low)
         scaled = (gains * np.asarray(factor, dtype=float)[:, None] - self.low) / (
             self.high - self.low)
         # Gains are >= 0 and the factor positive, so the log map stays defined.
-        scaled[:, c] = np.log1p(scaled[:, c] / self._knee) / self._span
-        out: np.ndarray = scaled
-        return out
+        return self._warp(scaled)
 
     def outside(self, gains: Gains) -> list[str]:
         """The gains of ``gains`` that are not finite or lie outside the box, each as
