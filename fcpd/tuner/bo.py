@@ -165,18 +165,21 @@ def suggest(
     n_prior = len(X) - n_own if n_own is not None else 0
     exponent = 0.0
     X_told = X
-    if scaling_space is not None and context is not None and n_prior > 0:
-        X = scaled_rows(X_told, n_prior, scaling_space, scale_exponent, float(context[-1]))
+    # The gain scaling applies when there are earlier rows to carry to this reference.
+    space = scaling_space if context is not None and n_prior > 0 else None
+    reference_now = float(context[-1]) if context is not None else math.nan
+    if space is not None:
+        X = scaled_rows(X_told, n_prior, space, scale_exponent, reference_now)
     model = fit_gp(X, y, seed, n_restarts, warm_theta, time_aware,
                    gains_cols if length_scale_prior else 0, drift_interaction)
-    if scaling_space is not None and context is not None and n_prior > 0 and n_own:
+    if space is not None and n_own:
         # (Before the first own window the exponent stays 0: nothing to judge it by.)
         # The exponent is judged by the earlier prints' own model (fitted once, on their
         # rows as told), whose fit the conflict between references has not shaped.
         prior_like, prior_theta = prior_model(X_told[:n_prior], y[:n_prior], seed,
                                               n_restarts, prior_theta)
-        exponent, X_scaled = choose_exponent(X_told, y, n_prior, scaling_space, prior_like,
-                                             float(context[-1]))
+        exponent, X_scaled = choose_exponent(X_told, y, n_prior, space, prior_like,
+                                             reference_now)
         if exponent != scale_exponent:
             X = X_scaled
             model = fit_gp(X, y, seed, 0, model.theta, time_aware,
