@@ -23,6 +23,7 @@ from bench.peers import DEFAULT_RUNS, load
 from bench.plants import plant_config
 from bench.truecost import TrueCost
 from fcpd.loop.gains import Gains
+from fcpd.tuner.space import SearchSpace
 
 
 def scaled_costs(incumbents: Sequence[Sequence[float]], factors: Sequence[float],
@@ -55,9 +56,8 @@ def main() -> None:
         ap.error(f"--runs {args.runs}: no fcpd print on {args.plant} at {args.source:g} N")
     cfg = plant_config(args.plant, args.target)
     tc = TrueCost(cfg, args.target)
-    high = np.array([getattr(cfg.tuner.bounds, n)[1] for n in ("kp", "ki", "kd", "kdd")])
     t = scaled_costs([r["windows"][-1]["incumbent"] for r in prints], args.factors, tc,
-                     high) / f_star
+                     SearchSpace(cfg.tuner.bounds).high) / f_star
     print(f"{len(prints)} prints at {args.source:g} N, their final incumbents scored at"
           f" {args.target:g} N (f* = {f_star:.4f} N), gains × factor:")
     print("| factor | true cost / f*, median | within 10 % |")
