@@ -83,6 +83,16 @@ def load_pass(paths: Sequence[Path]) -> dict[str, Any]:
     return merged
 
 
+def median_change_ci90(wa: np.ndarray, wb: np.ndarray,
+                       rng: np.random.Generator) -> tuple[float, float]:
+    """90 % bootstrap interval of median(wb) − median(wa), the seeds (the common index of
+    ``wa`` and ``wb``) resampled together, ``BOOTSTRAP_DRAWS`` draws from ``rng``."""
+    draws = rng.integers(0, len(wa), (BOOTSTRAP_DRAWS, len(wa)))
+    diff = np.median(wb[draws], axis=1) - np.median(wa[draws], axis=1)
+    lo, hi = np.percentile(diff, [5, 95])
+    return float(lo), float(hi)
+
+
 def compare(a: dict[str, Any], b: dict[str, Any], method_a: str, method_b: str,
             seed: int = 0) -> list[dict[str, Any]]:
     """One row per (plant, reference) the two scored passes share."""
@@ -101,9 +111,7 @@ def compare(a: dict[str, Any], b: dict[str, Any], method_a: str, method_b: str,
         wb = np.array([sb[s][0] for s in seeds])
         ra = np.array([sa[s][1] for s in seeds])
         rb = np.array([sb[s][1] for s in seeds])
-        draws = rng.integers(0, len(seeds), (BOOTSTRAP_DRAWS, len(seeds)))
-        diff = np.median(wb[draws], axis=1) - np.median(wa[draws], axis=1)
-        lo, hi = np.percentile(diff, [5, 95])
+        lo, hi = median_change_ci90(wa, wb, rng)
         rows.append({
             "group": key, "seeds": len(seeds), "windows": len(ga["runs"][0]["curve"]),
             "w10": (float(np.median(wa)), float(np.median(wb))),
@@ -112,7 +120,7 @@ def compare(a: dict[str, Any], b: dict[str, Any], method_a: str, method_b: str,
             "regret_p90": (p90(ra), p90(rb)),
             "sooner_later": (int(np.sum(wb < wa)), int(np.sum(wb > wa))),
             "regret_lower_higher": (int(np.sum(rb < ra)), int(np.sum(rb > ra))),
-            "w10_diff_ci90": (float(lo), float(hi)),
+            "w10_diff_ci90": (lo, hi),
         })
     return rows
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from bench import methods
 from bench.incumbent_gap import f_star_of
-from bench.paired import BOOTSTRAP_DRAWS
+from bench.paired import median_change_ci90
 from bench.peers import DEFAULT_RUNS, ROOT, load, write_section
 from bench.plants import plant_config
 from bench.scoring import p90, windows_to
@@ -168,12 +168,8 @@ def paired_windows(a: dict[int, int], b: dict[int, int]) -> dict[str, Any]:
     if not seeds:
         return {"seeds": 0}
     wa, wb = np.array([a[s] for s in seeds]), np.array([b[s] for s in seeds])
-    # The change in median, seeds resampled together (as bench.paired does).
-    draws = np.random.default_rng(0).integers(0, len(seeds), (BOOTSTRAP_DRAWS, len(seeds)))
-    lo, hi = np.percentile(np.median(wb[draws], axis=1) - np.median(wa[draws], axis=1),
-                           [5, 95])
     return {"seeds": len(seeds), "median": (float(np.median(wa)), float(np.median(wb))),
-            "median_change_ci90": (float(lo), float(hi)),
+            "median_change_ci90": median_change_ci90(wa, wb, np.random.default_rng(0)),
             "p90": (p90(wa), p90(wb)),
             "within_3": (float(np.mean(wa <= 3)), float(np.mean(wb <= 3))),
             "sooner": int((wb < wa).sum()), "later": int((wb > wa).sum())}
