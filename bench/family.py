@@ -1,0 +1,156 @@
+"""fcpd's tuner and its peers on a family of random plants, not on fcpd's own plant.
+
+Every figure of the peer table (bench.peers) comes from a handful of hand-made plants, and
+fcpd's defaults were chosen on them. This asks how the tuner does on plants it was not
+tuned on: ``family-1`` ... ``family-N`` (bench/plants.py) each draw every constant of the
+plant (stiffness, melt, delays, ripple, noise, drift) at random within a plausible range.
+Each plant is tuned by every method for W windows from the same seed, as in the peer
+benchmark, and scored against that plant's own f* (the best true cost any method's
+controllers reached, refined locally).
+
+    python -m bench.family --plants 20 --runs bench/results/family/runs.jsonl
+    python -m bench.family --report --runs bench/results/family/runs.jsonl
+
+The report prints the methods' scores over the family (medians and P90s over the plants),
+how many plants fcpd settles sooner and later than each peer, and one line per plant; it
+writes them to BENCHMARKS.md unless ``--no-write``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench import peers
+from bench.plants import FAMILY_PREFIX, plant_overrides
+from bench.scoring import p90, windows_cell
+
+DEFAULT_METHODS = ("fcpd", "random", "optuna-tpe", "skopt-gp", "bayes-opt")
+SECTION = "family"
+TITLE = "A family of random plants (`python -m bench.family`)"
+
+
+def family_records(runs: Path) -> list[dict[str, Any]]:
+    """The runs of ``runs`` on family plants."""
+    return [r for r in peers.load(runs) if str(r["plant"]).startswith(FAMILY_PREFIX)]
+
+
+def _pct(v: float) -> str:
+    return f"{100 * v:.1f} %"
+
+
+def summary(scored: dict[str, Any]) -> str:
+    """The methods' scores over every plant, and fcpd against each peer plant by plant."""
+    by: dict[str, dict[tuple[str, int], dict[str, Any]]] = defaultdict(dict)
+    horizon = 0
+    for g in scored.values():
+        for r in g["runs"]:
+            by[r["method"]][(g["plant"], r["seed"])] = r
+            horizon = len(r["curve"])
+    lines = ["| method | prints | to 10 %: median | P90 | to 5 %: median | P90 |"
+             " regret @20 | @60: median | P90 | unstable | fcpd sooner / later |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    mine = by.get("fcpd", {})
+    for name, runs in by.items():
+        rs = list(runs.values())
+        w10 = [r["w10"] for r in rs]
+        w5 = [r["w5"] for r in rs]
+        r60 = [r["regret60"] for r in rs]
+        pair = "—"
+        if name != "fcpd" and mine:
+            both = [k for k in runs if k in mine]
+            sooner = sum(mine[k]["w10"] < runs[k]["w10"] for k in both)
+            later = sum(mine[k]["w10"] > runs[k]["w10"] for k in both)
+            pair = f"{sooner} / {later}"
+        lines.append(
+            f"| {name} | {len(rs)} | {windows_cell(float(np.median(w10)), horizon)} |"
+            f" {windows_cell(p90(w10), horizon)} |"
+            f" {windows_cell(float(np.median(w5)), horizon)} |"
+            f" {windows_cell(p90(w5), horizon)} |"
+            f" {_pct(float(np.median([r['regret20'] for r in rs])))} |"
+            f" {_pct(float(np.median(r60)))} | {_pct(p90(r60))} |"
+            f" {_pct(float(np.mean([r['unstable'] for r in rs])))} | {pair} |")
+    return "\n".join(lines)
+
+
+def per_plant(scored: dict[str, Any]) -> str:
+    """One line per plant: its main constants, f* and where, and each method's windows."""
+    names = sorted({r["method"] for g in scored.values() for r in g["runs"]},
+                   key=lambda n: (n != "fcpd", n))
+    head = ("| plant | k_ref (N/mm) | C (N) | actuator delay (ms) | drift (mN/window) |"
+            " noise (mN) | f* (N) | at (Kp, Ki, Kd, Kdd) | "
+            + " | ".join(f"{n}: to 10 %" for n in names) + " |")
+    lines = [head, "|" + "---|" * (8 + len(names))]
+    for g in sorted(scored.values(), key=lambda g: int(g["plant"][len(FAMILY_PREFIX):])):
+        sim = plant_overrides(g["plant"])["sim"]
+        horizon = len(g["runs"][0]["curve"])
+        cells = []
+        for n in names:
+            w = [r["w10"] for r in g["runs"] if r["method"] == n]
+            cells.append(windows_cell(float(np.median(w)), horizon) if w else "")
+        gs = ", ".join(f"{v:.1f}" for v in g["g_star"])
+        lines.append(
+            f"| {g['plant']} | {sim['plant']['k_ref_n_mm']:.1f} | {sim['plant']['c_n']:.2f} |"
+            f" {1e3 * sim['actuator']['delay_s']:.1f} |"
+            f" {1e3 * sim['sensor']['drift_per_10s_n']:.1f} |"
+            f" {1e3 * sim['sensor']['noise_rms_n']:.1f} | {g['f_star']:.4f} | ({gs}) | "
+            + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def report(runs: Path, write: bool, jobs: int) -> str:
+    """Score the family runs of ``runs``, print the tables and (``write``) put them in
+    BENCHMARKS.md; the scores go to ``family-scored.json`` beside the runs."""
+    records = family_records(runs)
+    if not records:
+        raise SystemExit(f"no family runs in {runs}: run python -m bench.family first")
+    scored = peers.score(records, jobs=jobs)
+    (runs.parent / "family-scored.json").write_text(json.dumps(scored), encoding="utf-8")
+    refs = sorted({g["reference_n"] for g in scored.values()})
+    seeds = sorted({r["seed"] for g in scored.values() for r in g["runs"]})
+    body = (f"{len(scored)} plants at F_r = {', '.join(f'{r:g}' for r in refs)} N, seeds"
+            f" {', '.join(map(str, seeds))}; each plant scored against its own f*.\n\n"
+            + summary(scored) + "\n\n" + per_plant(scored))
+    print(body)
+    if write:
+        where = (runs.resolve().relative_to(peers.ROOT)
+                 if runs.resolve().is_relative_to(peers.ROOT) else runs)
+        intro = (f"`python -m bench.family --report --runs {where}` (methodology in"
+                 " docs/benchmarks.md). ")
+        peers.write_section(SECTION, TITLE, intro + body)
+    return body
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--plants", type=int, default=20, help="plants family-1 .. family-N")
+    ap.add_argument("--first-plant", type=int, default=1)
+    ap.add_argument("--reference", type=float, default=0.3, help="F_r (N) of every print")
+    ap.add_argument("--seeds", type=int, default=1, help="seeds 1..N on every plant")
+    ap.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS))
+    ap.add_argument("--windows", type=int, default=60)
+    ap.add_argument("--runs", type=Path,
+                    default=peers.ROOT / "bench" / "results" / "family" / "runs.jsonl")
+    ap.add_argument("--report", action="store_true", help="score the runs file and write")
+    ap.add_argument("--no-write", action="store_true", help="with --report: print only")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="with --report: score the plants in N processes")
+    a = ap.parse_args()
+    if a.first_plant < 1 or a.plants < 1:
+        ap.error("--first-plant and --plants must be at least 1")
+    if a.report:
+        report(a.runs, not a.no_write, a.jobs)
+        return
+    for k in range(a.first_plant, a.first_plant + a.plants):
+        peers.run_all(a.runs, f"{FAMILY_PREFIX}{k}", [a.reference],
+                      list(range(1, a.seeds + 1)), a.methods, a.windows)
+
+
+if __name__ == "__main__":
+    main()

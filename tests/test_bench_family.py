@@ -1,0 +1,66 @@
+"""bench.plants' random family and bench.family's tables."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import pytest
+
+from bench import family
+from bench.plants import FAMILY_DRIFT_N, FAMILY_RANGES, family_plant, plant_config
+
+
+def test_family_plants_are_fixed_by_their_number_and_inside_their_ranges() -> None:
+    assert family_plant(3) == family_plant(3)
+    assert family_plant(3) != family_plant(4)
+    for k in range(1, 30):
+        sim = family_plant(k)["sim"]
+        for section, key, low, high in FAMILY_RANGES:
+            # 4 significant digits: the bounds hold to that rounding.
+            assert low * (1 - 1e-3) <= sim[section][key] <= high * (1 + 1e-3), (k, key)
+        assert FAMILY_DRIFT_N[0] <= sim["sensor"]["drift_per_10s_n"] <= FAMILY_DRIFT_N[1]
+
+
+def test_a_family_plant_config_carries_its_draws() -> None:
+    cfg = plant_config("family-2", 0.25)
+    sim = family_plant(2)["sim"]
+    assert cfg.control.reference_n == 0.25
+    assert math.isclose(cfg.sim.plant.k_ref_n_mm, sim["plant"]["k_ref_n_mm"])
+    assert math.isclose(cfg.sim.actuator.delay_s, sim["actuator"]["delay_s"])
+    assert math.isclose(cfg.sim.sensor.drift_per_10s_n, sim["sensor"]["drift_per_10s_n"])
+
+
+@pytest.mark.parametrize("name", ["family-0", "family-x", "family-", "nosuch"])
+def test_an_unknown_plant_is_named_in_the_error(name: str) -> None:
+    with pytest.raises(ValueError, match=f"unknown plant '{name}'.*family-N"):
+        plant_config(name, 0.3)
+
+
+def _run(method: str, seed: int, w10: int, regret60: float) -> dict[str, Any]:
+    return {"method": method, "seed": seed, "w10": w10, "w5": w10 + 1, "regret20": 0.2,
+            "regret60": regret60, "unstable": 0.0, "curve": [0.0] * 10, "wall_s": 0.1}
+
+
+def _scored() -> dict[str, Any]:
+    # fcpd settles sooner than random on family-1, later on family-2, the same on family-3.
+    w = {1: (3, 8), 2: (9, 5), 3: (4, 4)}
+    return {f"family-{k}/0.3": {"plant": f"family-{k}", "reference_n": 0.3, "f_star": 0.03,
+                                "g_star": [20.0, 10.0, 5.0, 0.0], "manual": 0.2,
+                                "runs": [_run("fcpd", 1, a, 0.01), _run("random", 1, b, 0.1)]}
+            for k, (a, b) in w.items()}
+
+
+def test_summary_pairs_fcpd_with_each_peer_plant_by_plant() -> None:
+    lines = family.summary(_scored()).splitlines()
+    fcpd = next(line for line in lines if line.startswith("| fcpd |"))
+    rnd = next(line for line in lines if line.startswith("| random |"))
+    assert "| 3 | 4 |" in fcpd  # three prints, median 4 windows
+    assert rnd.rstrip().endswith("| 1 / 1 |")
+
+
+def test_per_plant_lists_every_plant_in_number_order() -> None:
+    text = family.per_plant(_scored())
+    rows = [line for line in text.splitlines() if line.startswith("| family-")]
+    assert [r.split(" | ")[0] for r in rows] == ["| family-1", "| family-2", "| family-3"]
+    assert rows[1].rstrip().endswith("| 9 | 5 |")
