@@ -191,6 +191,12 @@ class TunerConfig(_Section):
     # the modelled units; 0.1 = 10 % with the log cost): the incumbent settles sooner and
     # ends a little worse (docs/tuner.md, "Judge smoothing"). 0: the fitted model ranks.
     judge_noise_floor: float = Field(default=0.0, ge=0.0, le=1.0)
+    # Rank tried controllers by their expected cost when the plant's gain is uncertain by
+    # this fraction: the model's mean at the gains × (1 - m), 1 and 1 + m, weights 1/6,
+    # 2/3, 1/6. Keeps a controller that is cheap only beside the stability edge from
+    # winning; for a sensor that drifts much more than the simulated one (docs/tuner.md,
+    # "Screens of 2026-12-18"). 0: off, the default.
+    judge_gain_margin: float = Field(default=0.0, ge=0.0, le=0.5)
     # With drift_interaction, judge the incumbent by a second fit without the interaction
     # (EI still searches with it), so a moment of the drift that made every window cheap
     # is not credited to the controllers run then. Measured, and kept on: docs/tuner.md,

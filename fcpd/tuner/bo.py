@@ -125,6 +125,7 @@ def suggest(
     trust_radius: float = 0.0,
     scaling_space: SearchSpace | None = None,
     scale_exponent: float = 0.0,
+    gain_margin: GainMargin | None = None,
 ) -> Suggestion:
     """Fit the GP to (X, y) and return the EI-maximising point. Pure and deterministic.
 
@@ -158,6 +159,8 @@ def suggest(
     reference by a common scaling whose exponent the data choose
     (:mod:`fcpd.tuner.scaling`), starting from ``scale_exponent``, the previous step's; X
     holds the rows as told and the chosen exponent is returned.
+    ``gain_margin``: the incumbent is judged by its expected cost over a spread of the
+    plant's gain (:func:`margin_mean`); EI's reference stays the plain judged mean.
     """
     rng = np.random.default_rng(seed)
     n_ctx = 0 if context is None else len(context)
@@ -230,7 +233,7 @@ def suggest(
                             gains_cols if length_scale_prior else 0)
     inc, mean_obs, now = judge_incumbent(judge, X[own], gains_cols, context, rule, time_aware,
                                          previous_incumbent, incumbent_margin, log_cost,
-                                         judge_noise_floor)
+                                         judge_noise_floor, gain_margin)
     if judge is not model:
         mean_obs = mean_at(model, X[own])  # EI's reference and anchors: the search model
     # EI improves on the best judged controller, whichever one the margin keeps reported.
@@ -332,23 +335,69 @@ def judge_model(X: np.ndarray, y: np.ndarray, seed: int, n_restarts: int,
     return fit_gp(X, y, seed, n_restarts, warm_theta, True, prior_inputs, False)
 
 
+# The three-point Gauss–Hermite rule for a normal spread of the plant's gain: the gains
+# scaled by 1 - m, 1 and 1 + m with these weights (the spread's std is m / √3).
+MARGIN_WEIGHTS = (1 / 6, 2 / 3, 1 / 6)
+
+
+@dataclass(frozen=True)
+class GainMargin:
+    """``judge_gain_margin``: the fraction the plant's gain may be off by, and the search
+    space whose gains are scaled (unit rows to gains and back)."""
+
+    space: SearchSpace
+    fraction: float
+
+
+def margin_mean(model: FittedGp, X_own: np.ndarray, gains_cols: int, margin: GainMargin,
+                at_one: np.ndarray, log_cost: bool) -> np.ndarray:
+    """Each row's expected cost (modelled units) when the plant's gain is off by a normal
+    factor: the judged means (:func:`mean_at`) of its gains × (1 − m), 1 and 1 + m, averaged
+    with :data:`MARGIN_WEIGHTS` in *cost*, not ln cost, so that a stability edge just above
+    a controller weighs in full. ``at_one``: the judged means of the rows as they are.
+
+    A drift or a change of plant that raises the loop's gain acts on it as a common
+    scaling of all four gains does, and a controller that is cheapest only beside the
+    edge is fragile in every print whose drift differs (docs/tuner.md, "Screens of
+    2026-12-18"). Scaled copies are clipped to the box; a copy past it is judged at the
+    box's face.
+    """
+    f = margin.fraction
+    total = np.zeros(len(X_own))
+    for factor, w in zip((1 - f, 1.0, 1 + f), MARGIN_WEIGHTS, strict=True):
+        if factor == 1.0:
+            m = at_one
+        else:
+            rows = X_own.copy()
+            rows[:, :gains_cols] = np.clip(margin.space.scale_unit(
+                X_own[:, :gains_cols], np.full(len(X_own), factor)), 0.0, 1.0)
+            m = mean_at(model, rows)
+        total += w * (np.exp(m) if log_cost else m)
+    out: np.ndarray = np.log(total) if log_cost else total
+    return out
+
+
 def judge_incumbent(model: FittedGp, X_own: np.ndarray, gains_cols: int,
                     context: np.ndarray | None, rule: IntegralRule,
                     time_aware: bool, previous: int | None = None, margin: float = 0.0,
                     log_cost: bool = True,
-                    noise_floor: float = 0.0) -> tuple[int, np.ndarray, float]:
+                    noise_floor: float = 0.0,
+                    gain_margin: GainMargin | None = None) -> tuple[int, np.ndarray, float]:
     """The incumbent among this print's rows ``X_own``: its index, every row's judged mean
     (:func:`mean_at`), and the model's cost of the incumbent run with ``context`` (the next
     window's fixed inputs; with the drift model a level, :func:`level_at`). ``previous``
     and ``margin``: :func:`keep_incumbent`. ``noise_floor`` > 0 (modelled units): the
     controllers are ranked by a copy of the model whose observation noise is at least
     that (:func:`fcpd.tuner.gp.with_noise_floor`), which smooths the ranking over
-    neighbouring controllers."""
+    neighbouring controllers. ``gain_margin``: the controllers are ranked by their expected
+    cost over a spread of the plant's gain (:func:`margin_mean`)."""
     mean_obs = mean_at(model, X_own)
     # The smoothed model ranks the controllers only: EI's reference and the incumbent's
     # expected cost stay the fitted model's, so the floor changes no proposal.
-    score = (mean_at(with_noise_floor(model, noise_floor), X_own) if noise_floor > 0
-             else mean_obs)
+    ranker = with_noise_floor(model, noise_floor) if noise_floor > 0 else model
+    score = mean_at(ranker, X_own) if ranker is not model else mean_obs
+    if gain_margin is not None and gain_margin.fraction > 0:
+        score = margin_mean(ranker, X_own, gains_cols, gain_margin, score, log_cost)
     inc = keep_incumbent(score, X_own, rule, deployable_argmin(score, X_own, rule),
                          previous, margin, log_cost)
     now = (level_at(model, X_own[inc, :gains_cols], context) if time_aware
@@ -502,6 +551,11 @@ class Tuner:
         reference (gains × (F_r / F_earlier)^p; 0: as they ran, and always without
         transfer or with ``transfer_gain_scaling`` off)."""
         return self._scale_exponent
+
+    def _gain_margin(self) -> GainMargin | None:
+        """``cfg.judge_gain_margin`` for the judge, or None when it is off."""
+        m = self.cfg.judge_gain_margin
+        return GainMargin(self.space, m) if m > 0 else None
 
     def _scaling_space(self) -> SearchSpace | None:
         """The space the gain scaling maps with, when it is on for this print."""
@@ -666,7 +720,7 @@ class Tuner:
             # dropped them (_drop_prior empties _prior_X) the print is tuned as a cold
             # start, on the whole box.
             self.cfg.transfer_trust_radius if self._prior_X else 0.0,
-            self._scaling_space(), self._scale_exponent,
+            self._scaling_space(), self._scale_exponent, self._gain_margin(),
         )
 
     def _accept(self, s: Suggestion) -> Gains:
@@ -747,7 +801,7 @@ class Tuner:
             self._incumbent, _, self._incumbent_now = judge_incumbent(
                 model, np.array(self._X), self.space.dim, self._next_context(), self.rule,
                 self.time_aware, self._incumbent, self.cfg.incumbent_margin,
-                self._log_cost, self.cfg.judge_noise_floor)
+                self._log_cost, self.cfg.judge_noise_floor, self._gain_margin())
             self._incumbent_at_n = n
         inc = self._incumbent
         assert inc is not None
