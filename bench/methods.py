@@ -60,8 +60,19 @@ class BestObserved:
 
 
 def parse_overrides(pairs: Sequence[str]) -> dict[str, Any]:
-    """Tuner config overrides from ``KEY=JSON`` strings (a benchmark's ``--set``)."""
-    return {k: json.loads(v) for k, v in (p.split("=", 1) for p in pairs)}
+    """Tuner config overrides from ``KEY=JSON`` strings (a benchmark's ``--set``); a pair
+    without ``=`` or with a value that is not JSON raises ValueError naming it."""
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set needs KEY=JSON pairs, got {pair!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            raise ValueError(f"--set {pair!r}: {value!r} is not JSON (a string needs"
+                             " quotes: key='\"text\"')") from None
+    return out
 
 
 class FcpdMethod:

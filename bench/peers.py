@@ -34,6 +34,7 @@ from bench.fastplant import self_check
 from bench.plants import plant_config
 from bench.scoring import p90, windows_cell, windows_to
 from bench.truecost import TrueCost
+from fcpd.config import ConfigError
 from fcpd.loop.gains import Gains
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -42,11 +43,26 @@ UNSTABLE_FRACTION_OF_REF = 0.5
 
 
 def run_all(out: Path, plant: str, references: Sequence[float], seeds: Sequence[int],
-            names: Sequence[str], windows: int) -> None:
-    """Run every (reference, seed, method) not yet in ``out``; append one line each."""
+            names: Sequence[str], windows: int,
+            tuner_overrides: dict[str, Any] | None = None) -> None:
+    """Run every (reference, seed, method) not yet in ``out``; append one line each.
+
+    ``tuner_overrides`` (a benchmark's ``--set``) replace ``[tuner]`` keys of the config
+    every method is built from, and are recorded in each run. One runs file holds one
+    variant: ``out`` with runs of other overrides is refused (SystemExit), since the
+    scores key runs by plant, reference, method and seed alone.
+    """
     from threadpoolctl import threadpool_limits
 
-    done = {(r["plant"], r["reference_n"], r["seed"], r["method"]) for r in load(out)}
+    overrides = tuner_overrides or {}
+    existing = load(out)
+    other = sorted({json.dumps(r.get("tuner_overrides", {}), sort_keys=True)
+                    for r in existing} - {json.dumps(overrides, sort_keys=True)})
+    if other:
+        raise SystemExit(f"{out} holds runs with other tuner overrides ({'; '.join(other)})"
+                         f" than {json.dumps(overrides, sort_keys=True)}: give each variant"
+                         " its own --runs file")
+    done = {(r["plant"], r["reference_n"], r["seed"], r["method"]) for r in existing}
     out.parent.mkdir(parents=True, exist_ok=True)
     self_check(plant_config(plant, references[0]))
     with threadpool_limits(1), out.open("a", encoding="utf-8") as fh:
@@ -54,6 +70,8 @@ def run_all(out: Path, plant: str, references: Sequence[float], seeds: Sequence[
         for seed in seeds:
             for ref in references:
                 cfg = plant_config(plant, ref)
+                if overrides:
+                    cfg = cfg.with_overrides({"tuner": overrides}, "--set")
                 for name in names:
                     if (plant, ref, seed, name) in done:
                         continue
@@ -61,10 +79,22 @@ def run_all(out: Path, plant: str, references: Sequence[float], seeds: Sequence[
                     rows = methods.run(methods.make(name, cfg, seed), cfg, seed, windows)
                     rec = {"plant": plant, "reference_n": ref, "seed": seed, "method": name,
                            "windows": rows, "wall_s": round(time.perf_counter() - t, 2)}
+                    if overrides:
+                        rec["tuner_overrides"] = overrides
                     fh.write(json.dumps(rec) + "\n")
                     fh.flush()
                     print(f"{plant} {ref:g} N seed {seed} {name}: {rec['wall_s']} s, best"
                           f" observed {min(r['rmse_n'] for r in rows):.4f} N", flush=True)
+
+
+def checked_overrides(pairs: Sequence[str], plant: str) -> dict[str, Any]:
+    """``--set KEY=JSON`` pairs as ``[tuner]`` overrides, checked against the config
+    before any run starts: a malformed pair raises ValueError, an unknown key or a bad
+    value ConfigError, each naming it."""
+    overrides = methods.parse_overrides(pairs)
+    if overrides:
+        plant_config(plant, 0.3).with_overrides({"tuner": overrides}, "--set")
+    return overrides
 
 
 def load(path: Path) -> list[dict[str, Any]]:
@@ -245,12 +275,20 @@ def main() -> None:
     ap.add_argument("--no-write", action="store_true", help="with --report: print only")
     ap.add_argument("--jobs", type=int, default=1,
                     help="with --report: score the (plant, reference) groups in N processes")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON",
+                    help="[tuner] overrides for the runs, e.g. judge_gain_margin=0.1"
+                         " (recorded in each run; one runs file per variant)")
     args = ap.parse_args()
     if args.report:
         report(args.runs, not args.no_write, args.jobs)
         return
     seeds = range(args.first_seed, args.first_seed + args.seeds)
-    run_all(args.runs, args.plant, args.references, list(seeds), args.methods, args.windows)
+    try:
+        overrides = checked_overrides(args.set, args.plant)
+    except (ValueError, ConfigError) as exc:
+        ap.error(str(exc))
+    run_all(args.runs, args.plant, args.references, list(seeds), args.methods, args.windows,
+            overrides)
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -64,3 +65,46 @@ def test_per_plant_lists_every_plant_in_number_order() -> None:
     rows = [line for line in text.splitlines() if line.startswith("| family-")]
     assert [r.split(" | ")[0] for r in rows] == ["| family-1", "| family-2", "| family-3"]
     assert rows[1].rstrip().endswith("| 9 | 5 |")
+
+
+def test_tuner_overrides_reach_every_run_and_are_recorded(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from bench import methods, peers
+
+    seen: list[float] = []
+
+    def fake_run(method: object, cfg: Any, seed: int, windows: int) -> list[dict[str, Any]]:
+        seen.append(cfg.tuner.judge_gain_margin)
+        return [{"gains": [1.0, 1.0, 1.0, 1.0], "rmse_n": 0.03, "max_abs_error_n": 0.1,
+                 "incumbent": [1.0, 1.0, 1.0, 1.0]}] * windows
+
+    monkeypatch.setattr(peers, "self_check", lambda cfg: None)
+    monkeypatch.setattr(methods, "make", lambda name, cfg, seed: object())
+    monkeypatch.setattr(methods, "run", fake_run)
+    out = tmp_path / "runs.jsonl"
+    peers.run_all(out, "family-1", [0.3], [1, 2], ["fcpd"], 2, {"judge_gain_margin": 0.1})
+    assert seen == [0.1, 0.1]
+    recs = peers.load(out)
+    assert [r["tuner_overrides"] for r in recs] == [{"judge_gain_margin": 0.1}] * 2
+    # The same variant resumes (nothing left to run); another is refused, with the file
+    # left as it was.
+    peers.run_all(out, "family-1", [0.3], [1, 2], ["fcpd"], 2, {"judge_gain_margin": 0.1})
+    assert len(seen) == 2
+    before = out.read_text()
+    with pytest.raises(SystemExit, match="other tuner overrides"):
+        peers.run_all(out, "family-1", [0.3], [3], ["fcpd"], 2, {})
+    assert out.read_text() == before
+
+
+@pytest.mark.parametrize(("pairs", "match"), [
+    (["judge_gain_margin"], "KEY=JSON"),
+    (["judge_gain_margin=abc"], "not JSON"),
+    (["no_such_key=1"], "no_such_key"),
+    (["judge_gain_margin=0.9"], "judge_gain_margin"),
+])
+def test_a_bad_set_pair_is_refused_before_any_run(pairs: list[str], match: str) -> None:
+    from bench import peers
+    from fcpd.config import ConfigError
+
+    with pytest.raises((ValueError, ConfigError), match=match):
+        peers.checked_overrides(pairs, "family-1")
