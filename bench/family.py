@@ -29,7 +29,6 @@ import numpy as np
 from bench import peers
 from bench.plants import FAMILY_PREFIX, plant_overrides
 from bench.scoring import p90, windows_cell
-from fcpd.config import ConfigError
 
 DEFAULT_METHODS = ("fcpd", "random", "optuna-tpe", "skopt-gp", "bayes-opt")
 SECTION = "family"
@@ -138,23 +137,14 @@ def main() -> None:
     ap.add_argument("--windows", type=int, default=60)
     ap.add_argument("--runs", type=Path,
                     default=peers.ROOT / "bench" / "results" / "family" / "runs.jsonl")
-    ap.add_argument("--report", action="store_true", help="score the runs file and write")
-    ap.add_argument("--no-write", action="store_true", help="with --report: print only")
-    ap.add_argument("--jobs", type=int, default=1,
-                    help="with --report: score the plants in N processes")
-    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON",
-                    help="[tuner] overrides for the runs, e.g. judge_gain_margin=0.1"
-                         " (recorded in each run; one runs file per variant)")
+    peers.add_pass_arguments(ap, "with --report: score the plants in N processes")
     a = ap.parse_args()
     if a.first_plant < 1 or a.plants < 1:
         ap.error("--first-plant and --plants must be at least 1")
     if a.report:
         report(a.runs, not a.no_write, a.jobs)
         return
-    try:
-        overrides = peers.checked_overrides(a.set, f"{FAMILY_PREFIX}{a.first_plant}")
-    except (ValueError, ConfigError) as exc:
-        ap.error(str(exc))
+    overrides = peers.overrides_or_exit(ap, a.set, f"{FAMILY_PREFIX}{a.first_plant}")
     for k in range(a.first_plant, a.first_plant + a.plants):
         peers.run_all(a.runs, f"{FAMILY_PREFIX}{k}", [a.reference],
                       list(range(1, a.seeds + 1)), a.methods, a.windows, overrides)

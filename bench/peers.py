@@ -97,6 +97,26 @@ def checked_overrides(pairs: Sequence[str], plant: str) -> dict[str, Any]:
     return overrides
 
 
+def add_pass_arguments(ap: argparse.ArgumentParser, jobs_help: str) -> None:
+    """The options a pass's command shares with bench.family: --report, --no-write,
+    --jobs and --set."""
+    ap.add_argument("--report", action="store_true", help="score the runs file and write")
+    ap.add_argument("--no-write", action="store_true", help="with --report: print only")
+    ap.add_argument("--jobs", type=int, default=1, help=jobs_help)
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON",
+                    help="[tuner] overrides for the runs, e.g. judge_gain_margin=0.1"
+                         " (recorded in each run; one runs file per variant)")
+
+
+def overrides_or_exit(ap: argparse.ArgumentParser, pairs: Sequence[str],
+                      plant: str) -> dict[str, Any]:
+    """:func:`checked_overrides`, a bad pair or key ending the command as a usage error."""
+    try:
+        return checked_overrides(pairs, plant)
+    except (ValueError, ConfigError) as exc:
+        ap.error(str(exc))
+
+
 def load(path: Path) -> list[dict[str, Any]]:
     if not path.exists():
         return []
@@ -271,24 +291,14 @@ def main() -> None:
     ap.add_argument("--methods", nargs="+", default=list(methods.METHODS))
     ap.add_argument("--windows", type=int, default=60)
     ap.add_argument("--runs", type=Path, default=DEFAULT_RUNS)
-    ap.add_argument("--report", action="store_true", help="score the runs file and write")
-    ap.add_argument("--no-write", action="store_true", help="with --report: print only")
-    ap.add_argument("--jobs", type=int, default=1,
-                    help="with --report: score the (plant, reference) groups in N processes")
-    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON",
-                    help="[tuner] overrides for the runs, e.g. judge_gain_margin=0.1"
-                         " (recorded in each run; one runs file per variant)")
+    add_pass_arguments(ap, "with --report: score the (plant, reference) groups in N processes")
     args = ap.parse_args()
     if args.report:
         report(args.runs, not args.no_write, args.jobs)
         return
     seeds = range(args.first_seed, args.first_seed + args.seeds)
-    try:
-        overrides = checked_overrides(args.set, args.plant)
-    except (ValueError, ConfigError) as exc:
-        ap.error(str(exc))
     run_all(args.runs, args.plant, args.references, list(seeds), args.methods, args.windows,
-            overrides)
+            overrides_or_exit(ap, args.set, args.plant))
 
 
 if __name__ == "__main__":
