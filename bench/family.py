@@ -28,7 +28,7 @@ import numpy as np
 
 from bench import peers
 from bench.plants import FAMILY_PREFIX, plant_overrides
-from bench.scoring import p90, windows_cell
+from bench.scoring import band_cells, p90, percent_cell, windows_cell
 
 DEFAULT_METHODS = ("fcpd", "random", "optuna-tpe", "skopt-gp", "bayes-opt")
 SECTION = "family"
@@ -38,10 +38,6 @@ TITLE = "A family of random plants (`python -m bench.family`)"
 def family_records(runs: Path) -> list[dict[str, Any]]:
     """The runs of ``runs`` on family plants."""
     return [r for r in peers.load(runs) if str(r["plant"]).startswith(FAMILY_PREFIX)]
-
-
-def _pct(v: float) -> str:
-    return f"{100 * v:.1f} %"
 
 
 def summary(scored: dict[str, Any]) -> str:
@@ -58,23 +54,15 @@ def summary(scored: dict[str, Any]) -> str:
     mine = by.get("fcpd", {})
     for name, runs in by.items():
         rs = list(runs.values())
-        w10 = [r["w10"] for r in rs]
-        w5 = [r["w5"] for r in rs]
-        r60 = [r["regret60"] for r in rs]
         pair = "—"
         if name != "fcpd" and mine:
             both = [k for k in runs if k in mine]
             sooner = sum(mine[k]["w10"] < runs[k]["w10"] for k in both)
             later = sum(mine[k]["w10"] > runs[k]["w10"] for k in both)
             pair = f"{sooner} / {later}"
-        lines.append(
-            f"| {name} | {len(rs)} | {windows_cell(float(np.median(w10)), horizon)} |"
-            f" {windows_cell(p90(w10), horizon)} |"
-            f" {windows_cell(float(np.median(w5)), horizon)} |"
-            f" {windows_cell(p90(w5), horizon)} |"
-            f" {_pct(float(np.median([r['regret20'] for r in rs])))} |"
-            f" {_pct(float(np.median(r60)))} | {_pct(p90(r60))} |"
-            f" {_pct(float(np.mean([r['unstable'] for r in rs])))} | {pair} |")
+        cells = [*band_cells(rs, horizon), percent_cell(p90([r["regret60"] for r in rs])),
+                 percent_cell(float(np.mean([r["unstable"] for r in rs]))), pair]
+        lines.append(f"| {name} | {len(rs)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

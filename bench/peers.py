@@ -32,7 +32,7 @@ import numpy as np
 from bench import methods
 from bench.fastplant import self_check
 from bench.plants import plant_config
-from bench.scoring import p90, windows_cell, windows_to
+from bench.scoring import band_cells, percent_cell, windows_to
 from bench.truecost import TrueCost
 from fcpd.config import ConfigError
 from fcpd.loop.gains import Gains
@@ -176,10 +176,6 @@ def _score_group(item: tuple[tuple[str, float], list[dict[str, Any]]],
                                     "true_evaluations": tc.evaluations, "runs": runs}
 
 
-def _pct(v: float) -> str:
-    return f"{100 * v:.1f} %"
-
-
 def table(scored: dict[str, Any]) -> str:
     lines = ["| plant | F_r | method | seeds | to 10 %: median | P90 | to 5 %: median | P90 |"
              " regret @20 | @60 | unstable | wall/run |",
@@ -192,19 +188,11 @@ def table(scored: dict[str, Any]) -> str:
             rs = by.get(name)
             if not rs:
                 continue
-            horizon = len(rs[0]["curve"])
-            w10 = np.array([r["w10"] for r in rs], dtype=float)
-            w5 = np.array([r["w5"] for r in rs], dtype=float)
-            lines.append(
-                f"| {g['plant']} | {g['reference_n']:g} | {name} | {len(rs)} |"
-                f" {windows_cell(float(np.median(w10)), horizon)} |"
-                f" {windows_cell(p90(w10), horizon)} |"
-                f" {windows_cell(float(np.median(w5)), horizon)} |"
-                f" {windows_cell(p90(w5), horizon)} |"
-                f" {_pct(float(np.median([r['regret20'] for r in rs])))} |"
-                f" {_pct(float(np.median([r['regret60'] for r in rs])))} |"
-                f" {_pct(float(np.mean([r['unstable'] for r in rs])))} |"
-                f" {np.mean([r['wall_s'] for r in rs]):.1f} s |")
+            cells = [*band_cells(rs, len(rs[0]["curve"])),
+                     percent_cell(float(np.mean([r["unstable"] for r in rs]))),
+                     f"{np.mean([r['wall_s'] for r in rs]):.1f} s"]
+            lines.append(f"| {g['plant']} | {g['reference_n']:g} | {name} | {len(rs)} | "
+                         + " | ".join(cells) + " |")
     f_lines = ["", "| plant | F_r | f* (N) | at (Kp, Ki, Kd, Kdd) | manual controller (N) |",
                "|---|---|---|---|---|"]
     for g in scored.values():

@@ -4,6 +4,7 @@ analysis tools that only read scored runs (bench.paired) import without numba.""
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -26,3 +27,21 @@ def p90(values: np.ndarray | Sequence[float]) -> float:
 def windows_cell(windows: float, horizon: int) -> str:
     """A window count for a table: ">W" when the run never settled within W windows."""
     return f">{horizon}" if windows > horizon else f"{windows:.0f}"
+
+
+def percent_cell(fraction: float) -> str:
+    """A fraction as a table's percentage, one decimal."""
+    return f"{100 * fraction:.1f} %"
+
+
+def band_cells(runs: Sequence[dict[str, Any]], horizon: int) -> list[str]:
+    """The cells the peer tables share for a group of scored runs (``w10``, ``w5``,
+    ``regret20``, ``regret60`` keys): windows to 10 % and 5 % (median, P90), and the
+    median regret at windows 20 and 60."""
+    w10 = [r["w10"] for r in runs]
+    w5 = [r["w5"] for r in runs]
+    return [windows_cell(float(np.median(w10)), horizon), windows_cell(p90(w10), horizon),
+            windows_cell(float(np.median(w5)), horizon), windows_cell(p90(w5), horizon),
+            percent_cell(float(np.median([r["regret20"] for r in runs]))),
+            percent_cell(float(np.median([r["regret60"] for r in runs])))]
+
