@@ -132,7 +132,7 @@ def main() -> None:
     if a.report:
         report(a.runs, not a.no_write, a.jobs)
         return
-    overrides = peers.overrides_or_exit(ap, a.set, f"{FAMILY_PREFIX}{a.first_plant}")
+    overrides = peers.overrides_or_exit(ap, a.set)
     for k in range(a.first_plant, a.first_plant + a.plants):
         peers.run_all(a.runs, f"{FAMILY_PREFIX}{k}", [a.reference],
                       list(range(1, a.seeds + 1)), a.methods, a.windows, overrides)

@@ -34,7 +34,7 @@ from bench.fastplant import self_check
 from bench.plants import plant_config
 from bench.scoring import band_cells, percent_cell, windows_to
 from bench.truecost import TrueCost
-from fcpd.config import ConfigError
+from fcpd.config import ConfigError, load_default_config
 from fcpd.loop.gains import Gains
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -87,13 +87,13 @@ def run_all(out: Path, plant: str, references: Sequence[float], seeds: Sequence[
                           f" observed {min(r['rmse_n'] for r in rows):.4f} N", flush=True)
 
 
-def checked_overrides(pairs: Sequence[str], plant: str) -> dict[str, Any]:
+def checked_overrides(pairs: Sequence[str]) -> dict[str, Any]:
     """``--set KEY=JSON`` pairs as ``[tuner]`` overrides, checked against the config
     before any run starts: a malformed pair raises ValueError, an unknown key or a bad
     value ConfigError, each naming it."""
     overrides = methods.parse_overrides(pairs)
     if overrides:
-        plant_config(plant, 0.3).with_overrides({"tuner": overrides}, "--set")
+        load_default_config().with_overrides({"tuner": overrides}, "--set")
     return overrides
 
 
@@ -108,11 +108,10 @@ def add_pass_arguments(ap: argparse.ArgumentParser, jobs_help: str) -> None:
                          " (recorded in each run; one runs file per variant)")
 
 
-def overrides_or_exit(ap: argparse.ArgumentParser, pairs: Sequence[str],
-                      plant: str) -> dict[str, Any]:
+def overrides_or_exit(ap: argparse.ArgumentParser, pairs: Sequence[str]) -> dict[str, Any]:
     """:func:`checked_overrides`, a bad pair or key ending the command as a usage error."""
     try:
-        return checked_overrides(pairs, plant)
+        return checked_overrides(pairs)
     except (ValueError, ConfigError) as exc:
         ap.error(str(exc))
 
@@ -286,7 +285,7 @@ def main() -> None:
         return
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     run_all(args.runs, args.plant, args.references, list(seeds), args.methods, args.windows,
-            overrides_or_exit(ap, args.set, args.plant))
+            overrides_or_exit(ap, args.set))
 
 
 if __name__ == "__main__":

@@ -107,4 +107,4 @@ def test_a_bad_set_pair_is_refused_before_any_run(pairs: list[str], match: str) 
     from fcpd.config import ConfigError
 
     with pytest.raises((ValueError, ConfigError), match=match):
-        peers.checked_overrides(pairs, "family-1")
+        peers.checked_overrides(pairs)
