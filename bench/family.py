@@ -106,8 +106,7 @@ def report(runs: Path, write: bool, jobs: int) -> str:
             + summary(scored) + "\n\n" + per_plant(scored))
     print(body)
     if write:
-        where = (runs.resolve().relative_to(peers.ROOT)
-                 if runs.resolve().is_relative_to(peers.ROOT) else runs)
+        where = peers.shown_path(runs)
         intro = (f"`python -m bench.family --report --runs {where}` (methodology in"
                  " docs/benchmarks.md). ")
         peers.write_section(SECTION, TITLE, intro + body)

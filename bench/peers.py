@@ -245,6 +245,13 @@ def write_section(name: str, title: str, body: str) -> None:
     path.write_text(text, encoding="utf-8")
 
 
+def shown_path(path: Path) -> Path:
+    """``path`` as BENCHMARKS.md names it: relative to the repository when inside it, else
+    as given (a runs file kept elsewhere, such as a scratch directory)."""
+    full = path.resolve()
+    return full.relative_to(ROOT) if full.is_relative_to(ROOT) else path
+
+
 def report(runs: Path, write: bool, jobs: int = 1) -> str:
     scored = score(load(runs), jobs=jobs)
     (runs.parent / "peers-scored.json").write_text(json.dumps(scored), encoding="utf-8")
@@ -255,7 +262,7 @@ def report(runs: Path, write: bool, jobs: int = 1) -> str:
         png.parent.mkdir(parents=True, exist_ok=True)
         plot(scored, png)
         seeds = sorted({r["seed"] for g in scored.values() for r in g["runs"]})
-        where = runs.resolve().relative_to(ROOT)
+        where = shown_path(runs)
         intro = (
             f"`python -m bench.peers --report` over the runs in `{where}`"
             f" (seeds {seeds[0]}–{seeds[-1]}; methodology in docs/benchmarks.md). Windows"

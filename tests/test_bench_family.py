@@ -8,7 +8,7 @@ from typing import Any
 
 import pytest
 
-from bench import family
+from bench import family, peers
 from bench.plants import FAMILY_DRIFT_N, FAMILY_RANGES, family_plant, plant_config
 
 
@@ -108,3 +108,12 @@ def test_a_bad_set_pair_is_refused_before_any_run(pairs: list[str], match: str) 
 
     with pytest.raises((ValueError, ConfigError), match=match):
         peers.checked_overrides(pairs)
+
+
+def test_benchmarks_md_names_a_runs_file_inside_the_repo_relatively_and_others_as_given(
+        tmp_path: Path) -> None:
+    # bench.peers --report used to fail on a runs file kept outside the repository.
+    inside = peers.ROOT / "bench" / "results" / "runs.jsonl"
+    assert peers.shown_path(inside) == Path("bench/results/runs.jsonl")
+    outside = tmp_path / "runs.jsonl"
+    assert peers.shown_path(outside) == outside
