@@ -10,6 +10,7 @@ by *true expected* RMSE (bench/truecost.py) and writes the table to BENCHMARKS.m
     python -m bench.peers --seeds 20 --references 0.1 0.2 0.3 0.4  # the full pass
     python -m bench.peers --plant stiff --seeds 20 --references 0.3
     python -m bench.peers --report                                  # table + BENCHMARKS.md
+    python -m bench.peers --report --f-star-from bench/results/peers-scored.json --runs F
 
 Scores, per run (window w = 1..W; c_w = true cost of the incumbent after window w):
 windows to 10 % = the first w from which c_w ≤ 1.1 f* holds through window W (W + 1 when it
@@ -124,25 +125,36 @@ def load(path: Path) -> list[dict[str, Any]]:
 
 
 def score(records: list[dict[str, Any]], refine_evals: int = 150,
-          jobs: int = 1) -> dict[str, Any]:
+          jobs: int = 1, f_stars: dict[str, float] | None = None) -> dict[str, Any]:
     """True-cost curves, f* and per-run scores for every (plant, reference), the
-    (plant, reference) groups in ``jobs`` processes."""
+    (plant, reference) groups in ``jobs`` processes. ``f_stars`` ("plant/F_r" → N): score
+    against these instead of estimating f* from the runs (runs of a few methods measured
+    against the full table's f*); a case missing from it is an error naming the case."""
     groups: dict[tuple[str, float], list[dict[str, Any]]] = defaultdict(list)
     for r in records:
         groups[(r["plant"], r["reference_n"])].append(r)
     items = sorted(groups.items())
+    fixed: list[float | None] = []
+    for (plant, ref), _ in items:
+        key = f"{plant}/{ref:g}"
+        if f_stars is not None and key not in f_stars:
+            raise SystemExit(f"no f* for {key} in the given f* file (it has"
+                             f" {', '.join(sorted(f_stars)) or 'none'})")
+        fixed.append(None if f_stars is None else f_stars[key])
     if jobs > 1:
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(jobs) as pool:
-            parts = list(pool.map(_score_group, items, [refine_evals] * len(items)))
+            parts = list(pool.map(_score_group, items, [refine_evals] * len(items), fixed))
     else:
-        parts = [_score_group(item, refine_evals) for item in items]
+        parts = [_score_group(item, refine_evals, f) for item, f in zip(items, fixed,
+                                                                        strict=True)]
     return dict(parts)
 
 
 def _score_group(item: tuple[tuple[str, float], list[dict[str, Any]]],
-                 refine_evals: int) -> tuple[str, dict[str, Any]]:
+                 refine_evals: int, fixed_f_star: float | None = None
+                 ) -> tuple[str, dict[str, Any]]:
     from threadpoolctl import threadpool_limits
 
     (plant, ref), recs = item
@@ -152,8 +164,18 @@ def _score_group(item: tuple[tuple[str, float], list[dict[str, Any]]],
         for r in recs:
             curves[(r["method"], r["seed"])] = np.array(
                 [tc(Gains(*w["incumbent"])) for w in r["windows"]])
-        ranked = sorted(tc.cache.items(), key=lambda kv: kv[1])[:3]
-        g_star, f_star = tc.refine([Gains(*k) for k, _ in ranked], refine_evals)
+        g_star: list[float] | None
+        if fixed_f_star is None:
+            ranked = sorted(tc.cache.items(), key=lambda kv: kv[1])[:3]
+            g_best, f_star = tc.refine([Gains(*k) for k, _ in ranked], refine_evals)
+            g_star = list(g_best.as_tuple())
+        else:
+            f_star, g_star = fixed_f_star, None
+            cheapest = min(tc.cache.values())
+            if cheapest < f_star:
+                # Scores are then below 0 % regret: say so rather than hide it.
+                print(f"note: an incumbent of these runs costs {cheapest:.4f} N at {plant}"
+                      f" {ref:g} N, below the given f* {f_star:.4f} N", flush=True)
         manual = tc(Gains(**tc.cfg.tuner.manual_gains.model_dump()))
         runs = []
         for r in recs:
@@ -168,10 +190,11 @@ def _score_group(item: tuple[tuple[str, float], list[dict[str, Any]]],
                 "curve": (c / f_star - 1).tolist(),
                 "wall_s": r["wall_s"],
             })
-        print(f"scored {plant} {ref:g} N: f* = {f_star:.4f} N at {g_star}"
+        print(f"scored {plant} {ref:g} N: f* = {f_star:.4f} N"
+              f" {'at ' + str(g_star) if g_star else '(given)'}"
               f" ({tc.evaluations} true-cost evaluations)", flush=True)
         return f"{plant}/{ref:g}", {"plant": plant, "reference_n": ref, "f_star": f_star,
-                                    "g_star": list(g_star.as_tuple()), "manual": manual,
+                                    "g_star": g_star, "manual": manual,
                                     "true_evaluations": tc.evaluations, "runs": runs}
 
 
@@ -195,8 +218,9 @@ def table(scored: dict[str, Any]) -> str:
     f_lines = ["", "| plant | F_r | f* (N) | at (Kp, Ki, Kd, Kdd) | manual controller (N) |",
                "|---|---|---|---|---|"]
     for g in scored.values():
-        gs = ", ".join(f"{v:.1f}" for v in g["g_star"])
-        f_lines.append(f"| {g['plant']} | {g['reference_n']:g} | {g['f_star']:.4f} | ({gs}) |"
+        gs = ("(" + ", ".join(f"{v:.1f}" for v in g["g_star"]) + ")" if g["g_star"]
+              else "given")
+        f_lines.append(f"| {g['plant']} | {g['reference_n']:g} | {g['f_star']:.4f} | {gs} |"
                        f" {g['manual']:.4f} |")
     return "\n".join(lines + f_lines)
 
@@ -252,24 +276,53 @@ def shown_path(path: Path) -> Path:
     return full.relative_to(ROOT) if full.is_relative_to(ROOT) else path
 
 
-def report(runs: Path, write: bool, jobs: int = 1) -> str:
-    scored = score(load(runs), jobs=jobs)
-    (runs.parent / "peers-scored.json").write_text(json.dumps(scored), encoding="utf-8")
+RESCORED_SECTION = "peers-rescored"
+RESCORED_TITLE = ("Re-runs scored against the peer table's f*"
+                  " (`python -m bench.peers --f-star-from`)")
+
+
+def report(runs: Path, write: bool, jobs: int = 1, f_star_from: Path | None = None) -> str:
+    """Score ``runs``, print the table and (``write``) put it in BENCHMARKS.md; the scores
+    go to ``peers-scored.json`` beside the runs. ``f_star_from`` (a scoring file such as
+    bench/results/peers-scored.json): score against its f* instead of estimating it from
+    these runs, so a few methods re-run at a later commit compare with the full table;
+    the table then goes to a section of its own and leaves the peer table alone."""
+    out = runs.parent / "peers-scored.json"
+    f_stars = None
+    if f_star_from is not None:
+        if out.resolve() == f_star_from.resolve():
+            raise SystemExit(f"{f_star_from}: the f* file would be overwritten by these"
+                             " runs' scores (they go beside the runs file); keep the runs"
+                             " in another directory")
+        if not f_star_from.is_file():
+            raise SystemExit(f"{f_star_from}: no such f* file")
+        f_stars = {k: float(v["f_star"]) for k, v in
+                   json.loads(f_star_from.read_text(encoding="utf-8")).items()}
+    scored = score(load(runs), jobs=jobs, f_stars=f_stars)
+    out.write_text(json.dumps(scored), encoding="utf-8")
     body = table(scored)
     print(body)
     if write:
+        seeds = sorted({r["seed"] for g in scored.values() for r in g["runs"]})
+        where = shown_path(runs)
+        bands = (" Windows to 10 % / 5 %: first window from which the incumbent's true"
+                 " expected RMSE stays within that band of f* up to the last window (>W:"
+                 " never settled); regret: incumbent's true cost / f* − 1 (median over"
+                 " seeds); unstable: share of windows with RMSE > F_r / 2.")
+        if f_star_from is not None:
+            intro = (f"`python -m bench.peers --report --f-star-from"
+                     f" {shown_path(f_star_from)} --runs {where}` (seeds"
+                     f" {seeds[0]}–{seeds[-1]}): these runs scored against the f* of the"
+                     f" peer table above, not against an f* of their own." + bands + "\n\n")
+            write_section(RESCORED_SECTION, RESCORED_TITLE, intro + body)
+            return body
         png = ROOT / "docs" / "img" / "peers.png"
         png.parent.mkdir(parents=True, exist_ok=True)
         plot(scored, png)
-        seeds = sorted({r["seed"] for g in scored.values() for r in g["runs"]})
-        where = shown_path(runs)
         intro = (
             f"`python -m bench.peers --report` over the runs in `{where}`"
-            f" (seeds {seeds[0]}–{seeds[-1]}; methodology in docs/benchmarks.md). Windows"
-            " to 10 % / 5 %: first window from which the incumbent's true expected RMSE"
-            " stays within that band of f* up to the last window (>W: never settled);"
-            " regret: incumbent's true cost / f* − 1 (median over seeds); unstable: share of"
-            " windows with RMSE > F_r / 2. Plot: docs/img/peers.png.\n\n")
+            f" (seeds {seeds[0]}–{seeds[-1]}; methodology in docs/benchmarks.md)." + bands
+            + " Plot: docs/img/peers.png.\n\n")
         write_section(SECTION, "Sample efficiency against peers (`python -m bench.peers`)",
                       intro + body)
     return body
@@ -286,9 +339,12 @@ def main() -> None:
     ap.add_argument("--windows", type=int, default=60)
     ap.add_argument("--runs", type=Path, default=DEFAULT_RUNS)
     add_pass_arguments(ap, "with --report: score the (plant, reference) groups in N processes")
+    ap.add_argument("--f-star-from", type=Path, metavar="SCORED",
+                    help="with --report: score against this file's f* (such as"
+                         " bench/results/peers-scored.json) instead of the runs' own")
     args = ap.parse_args()
     if args.report:
-        report(args.runs, not args.no_write, args.jobs)
+        report(args.runs, not args.no_write, args.jobs, args.f_star_from)
         return
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     run_all(args.runs, args.plant, args.references, list(seeds), args.methods, args.windows,
