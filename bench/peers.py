@@ -296,8 +296,13 @@ def report(runs: Path, write: bool, jobs: int = 1, f_star_from: Path | None = No
                              " in another directory")
         if not f_star_from.is_file():
             raise SystemExit(f"{f_star_from}: no such f* file")
-        f_stars = {k: float(v["f_star"]) for k, v in
-                   json.loads(f_star_from.read_text(encoding="utf-8")).items()}
+        try:
+            f_stars = {k: float(v["f_star"]) for k, v in
+                       json.loads(f_star_from.read_text(encoding="utf-8")).items()}
+        except (ValueError, TypeError, KeyError, AttributeError) as exc:
+            raise SystemExit(f"{f_star_from}: not a scoring file ({{\"plant/F_r\":"
+                             f" {{\"f_star\": N, ...}}, ...}} as bench.peers --report"
+                             f" writes): {exc!r}") from None
     scored = score(load(runs), jobs=jobs, f_stars=f_stars)
     out.write_text(json.dumps(scored), encoding="utf-8")
     body = table(scored)
@@ -343,6 +348,8 @@ def main() -> None:
                     help="with --report: score against this file's f* (such as"
                          " bench/results/peers-scored.json) instead of the runs' own")
     args = ap.parse_args()
+    if args.f_star_from is not None and not args.report:
+        ap.error("--f-star-from scores runs: it needs --report")
     if args.report:
         report(args.runs, not args.no_write, args.jobs, args.f_star_from)
         return

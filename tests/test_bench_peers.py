@@ -79,3 +79,25 @@ def test_the_f_star_file_is_never_overwritten_by_the_scores(tmp_path: Path) -> N
     assert f_file.read_bytes() == before
     with pytest.raises(SystemExit, match="no such f\\* file"):
         peers.report(runs, write=False, f_star_from=tmp_path / "missing.json")
+
+
+@pytest.mark.parametrize("text", ["not json", '{"default/0.3": 1.0}', '{"default/0.3": {}}',
+                                  '[1, 2]'])
+def test_a_malformed_f_star_file_is_named(tmp_path: Path, text: str) -> None:
+    f_file = tmp_path / "f.json"
+    f_file.write_text(text)
+    runs_dir = tmp_path / "runs"
+    runs_dir.mkdir()
+    runs = runs_dir / "runs.jsonl"
+    runs.write_text(json.dumps(_record([30])) + "\n")
+    with pytest.raises(SystemExit, match=r"f\.json: not a scoring file"):
+        peers.report(runs, write=False, f_star_from=f_file)
+    assert not (runs_dir / "peers-scored.json").exists()
+
+
+def test_f_star_from_without_report_is_a_usage_error(monkeypatch: pytest.MonkeyPatch,
+                                                     tmp_path: Path) -> None:
+    monkeypatch.setattr("sys.argv", ["bench.peers", "--f-star-from", str(tmp_path / "f.json")])
+    with pytest.raises(SystemExit) as exc:
+        peers.main()
+    assert exc.value.code == 2
