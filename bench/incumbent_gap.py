@@ -34,7 +34,7 @@ import numpy as np
 
 from bench.peers import load
 from bench.plants import plant_config
-from bench.scoring import p90, windows_cell, windows_to
+from bench.scoring import f_stars_of, p90, windows_cell, windows_to
 from bench.truecost import TrueCost
 from fcpd.loop.gains import Gains
 
@@ -91,15 +91,13 @@ PEERS_SCORED = Path("bench/results/peers-scored.json")
 
 def f_star_of(scored: Path, plant: str, reference_n: float) -> float:
     """The f* of (``plant``, ``reference_n``) in a peer scoring file; LookupError, naming
-    the file, when the file or that case is missing."""
-    if not scored.is_file():
-        raise LookupError(f"{scored}: no such file (it comes from python -m bench.peers"
-                          " --report, which writes peers-scored.json beside its runs file)")
+    the file, when the file or that case is missing or the file is not a scoring file
+    (:func:`bench.scoring.f_stars_of`)."""
     key = f"{plant}/{reference_n:g}"
-    cases = json.loads(scored.read_text())
+    cases = f_stars_of(scored)
     if key not in cases:
         raise LookupError(f"{scored}: no f* for {key}")
-    return float(cases[key]["f_star"])
+    return cases[key]
 
 
 def case_runs(runs: Path, scored: Path, method: str, plant: str,

@@ -33,7 +33,7 @@ import numpy as np
 from bench import methods
 from bench.fastplant import self_check
 from bench.plants import plant_config
-from bench.scoring import band_cells, percent_cell, windows_to
+from bench.scoring import band_cells, f_stars_of, percent_cell, windows_to
 from bench.truecost import TrueCost
 from fcpd.config import ConfigError, load_default_config
 from fcpd.loop.gains import Gains
@@ -294,15 +294,10 @@ def report(runs: Path, write: bool, jobs: int = 1, f_star_from: Path | None = No
             raise SystemExit(f"{f_star_from}: the f* file would be overwritten by these"
                              " runs' scores (they go beside the runs file); keep the runs"
                              " in another directory")
-        if not f_star_from.is_file():
-            raise SystemExit(f"{f_star_from}: no such f* file")
         try:
-            f_stars = {k: float(v["f_star"]) for k, v in
-                       json.loads(f_star_from.read_text(encoding="utf-8")).items()}
-        except (ValueError, TypeError, KeyError, AttributeError) as exc:
-            raise SystemExit(f"{f_star_from}: not a scoring file ({{\"plant/F_r\":"
-                             f" {{\"f_star\": N, ...}}, ...}} as bench.peers --report"
-                             f" writes): {exc!r}") from None
+            f_stars = f_stars_of(f_star_from)
+        except LookupError as exc:
+            raise SystemExit(str(exc)) from None
     scored = score(load(runs), jobs=jobs, f_stars=f_stars)
     out.write_text(json.dumps(scored), encoding="utf-8")
     body = table(scored)

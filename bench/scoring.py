@@ -3,7 +3,9 @@ analysis tools that only read scored runs (bench.paired) import without numba.""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -45,3 +47,17 @@ def band_cells(runs: Sequence[dict[str, Any]], horizon: int) -> list[str]:
             percent_cell(float(np.median([r["regret20"] for r in runs]))),
             percent_cell(float(np.median([r["regret60"] for r in runs])))]
 
+
+def f_stars_of(scored: Path) -> dict[str, float]:
+    """The f* of every case ("plant/F_r" → N) in a peer scoring file (what ``python -m
+    bench.peers --report`` writes); LookupError naming the file when it is missing or not
+    a scoring file."""
+    if not scored.is_file():
+        raise LookupError(f"{scored}: no such file (it comes from python -m bench.peers"
+                          " --report, which writes peers-scored.json beside its runs file)")
+    try:
+        return {k: float(v["f_star"]) for k, v in
+                json.loads(scored.read_text(encoding="utf-8")).items()}
+    except (ValueError, TypeError, KeyError, AttributeError) as exc:
+        raise LookupError(f"{scored}: not a scoring file ({{\"plant/F_r\": {{\"f_star\": N,"
+                          f" ...}}, ...}} as bench.peers --report writes): {exc!r}") from None

@@ -77,7 +77,7 @@ def test_the_f_star_file_is_never_overwritten_by_the_scores(tmp_path: Path) -> N
     with pytest.raises(SystemExit, match="would be overwritten"):
         peers.report(runs, write=False, f_star_from=f_file)
     assert f_file.read_bytes() == before
-    with pytest.raises(SystemExit, match="no such f\\* file"):
+    with pytest.raises(SystemExit, match=r"missing\.json: no such file"):
         peers.report(runs, write=False, f_star_from=tmp_path / "missing.json")
 
 
