@@ -276,7 +276,7 @@ class FakePlc:
         loop = asyncio.get_running_loop()
         self._server = await loop.create_server(
             lambda: _ServerConn(self), self.host, self.port, reuse_address=True)
-        self.port = self._server.sockets[0].getsockname()[1]
+        self.port = int(self._server.sockets[0].getsockname()[1])
         log.info("fake PLC listening", host=self.host, port=self.port,
                  net_id=str(self.address.net_id))
         return self.port
