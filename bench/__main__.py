@@ -3,7 +3,10 @@
     python -m bench                 # loop timing, tuner latency, simulation throughput
     python -m bench --reduction     # also the RMSE reduction over 10 seeds (≈ 8 min more)
 
-Each section is printed as it finishes; BENCHMARKS.md is rewritten at the end.
+Each section is printed as it finishes and written to BENCHMARKS.md between its own markers
+(bench.benchmarks_md), so a later failure keeps it, and the file's hand-written analysis and
+the sections other benchmarks write (bench.peers, bench.transfer, bench.family) stay as
+they were.
 """
 
 from __future__ import annotations
@@ -11,7 +14,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import re
 import subprocess
 import sys
 import time
@@ -19,9 +21,10 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from bench import loop_timing, sim_throughput, tuner_latency
+from bench.benchmarks_md import BENCHMARKS_MD, write_section
 from fcpd import __version__
 
-OUT = Path(__file__).resolve().parent.parent / "BENCHMARKS.md"
+OUT = BENCHMARKS_MD
 
 
 def machine() -> str:
@@ -56,6 +59,9 @@ def reduction_section() -> str:
     return "```\n" + out.split("\n\n")[-1].strip() + "\n```"
 
 
+RUN_SECTION = "bench-run"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -64,50 +70,35 @@ def main() -> None:
     ap.add_argument("--reduction", action="store_true")
     args = ap.parse_args()
     started = time.perf_counter()
-    sections: list[tuple[str, str]] = []
+    done: list[str] = []
 
-    def add(title: str, body: str) -> None:
-        sections.append((title, body))
+    def add(name: str, title: str, body: str) -> None:
         print(f"## {title}\n\n{body}\n", flush=True)
-        write(sections, time.perf_counter() - started)  # a later failure keeps this one
+        done.append(name)
+        write_run(done, time.perf_counter() - started)
+        write_section(name, title, body, OUT)
 
-    add("Simulation throughput (`python -m bench.sim_throughput`)", sim_throughput.table())
-    add("Tuner latency and memory (`python -m bench.tuner_latency`)",
+    write_run(done, 0.0)
+    add("sim-throughput", "Simulation throughput (`python -m bench.sim_throughput`)",
+        sim_throughput.table())
+    add("tuner-latency", "Tuner latency and memory (`python -m bench.tuner_latency`)",
         tuner_latency.table(tuner_latency.run([20, 60, 200, 500], 10, "cold")))
-    add("Control-loop timing (`python -m bench.loop_timing`)",
+    add("loop-timing", "Control-loop timing (`python -m bench.loop_timing`)",
         loop_section(args.rounds, args.seconds))
     if args.reduction:
-        add("RMSE reduction over seeds (`python -m bench.reduction --seeds 10`)",
+        add("reduction", "RMSE reduction over seeds (`python -m bench.reduction --seeds 10`)",
             reduction_section())
     print(f"wrote {OUT}")
 
 
-def write(sections: list[tuple[str, str]], elapsed_s: float) -> None:
-    head = (
-        "# Benchmarks\n\n"
-        "Written by `python -m bench` (add `--reduction` for the RMSE-reduction table);"
-        " every figure below comes from that one command.\n\n"
-        f"- fcpd {__version__}, {datetime.now(UTC):%Y-%m-%d %H:%M} UTC\n"
-        f"- {machine()}\n"
-        f"- {elapsed_s:.0f} s so far\n\n"
-        "This machine is shared and noisy: comparisons are side by side in one run, and"
-        " the loop-timing figures are medians over interleaved rounds. What the figures"
-        " mean and what was chosen because of them: docs/timing.md.\n"
-    )
-    body = "\n".join(f"\n## {t}\n\n{b}\n" for t, b in sections)
-    OUT.write_text(head + body + kept_sections(), encoding="utf-8")
+def write_run(done: list[str], elapsed_s: float, path: Path = OUT) -> None:
+    """The block that says which sections the last `python -m bench` wrote, when, and on
+    what machine (the sections it did not reach keep an earlier run's figures)."""
+    body = (f"- fcpd {__version__}, {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {elapsed_s:.0f} s\n"
+            f"- {machine()}\n"
+            f"- sections written: {', '.join(done) or 'none yet'}\n")
+    write_section(RUN_SECTION, "The last `python -m bench` run", body, path)
 
-
-def kept_sections() -> str:
-    """Sections other benchmarks write between markers (bench.peers, bench.transfer):
-    too long to re-run with every `python -m bench`, so they are carried over."""
-    if not OUT.exists():
-        return ""
-    text = OUT.read_text(encoding="utf-8")
-    kept = re.findall(r"<!-- section:([\w-]+) -->.*?<!-- /section:\1 -->", text, re.S)
-    blocks = [re.search(rf"<!-- section:{k} -->.*?<!-- /section:{k} -->", text, re.S)
-              for k in kept]
-    return "".join(f"\n{b.group(0)}\n" for b in blocks if b is not None)
 
 if __name__ == "__main__":
     main()

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from bench import peers
+from bench.benchmarks_md import ROOT, write_section
 from bench.plants import FAMILY_PREFIX, plant_overrides
 from bench.scoring import band_cells, p90, percent_cell, windows_cell
 
@@ -109,7 +110,7 @@ def report(runs: Path, write: bool, jobs: int) -> str:
         where = peers.shown_path(runs)
         intro = (f"`python -m bench.family --report --runs {where}` (methodology in"
                  " docs/benchmarks.md). ")
-        peers.write_section(SECTION, TITLE, intro + body)
+        write_section(SECTION, TITLE, intro + body)
     return body
 
 
@@ -123,7 +124,7 @@ def main() -> None:
     ap.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS))
     ap.add_argument("--windows", type=int, default=60)
     ap.add_argument("--runs", type=Path,
-                    default=peers.ROOT / "bench" / "results" / "family" / "runs.jsonl")
+                    default=ROOT / "bench" / "results" / "family" / "runs.jsonl")
     peers.add_pass_arguments(ap, "with --report: score the plants in N processes")
     a = ap.parse_args()
     if a.first_plant < 1 or a.plants < 1:

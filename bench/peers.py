@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from bench import methods
+from bench.benchmarks_md import ROOT, write_section
 from bench.fastplant import self_check
 from bench.plants import plant_config
 from bench.scoring import band_cells, f_stars_of, percent_cell, windows_to
@@ -38,7 +39,6 @@ from bench.truecost import TrueCost
 from fcpd.config import ConfigError, load_default_config
 from fcpd.loop.gains import Gains
 
-ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_RUNS = ROOT / "bench" / "results" / "peers.jsonl"
 UNSTABLE_FRACTION_OF_REF = 0.5
 
@@ -254,19 +254,6 @@ def plot(scored: dict[str, Any], path: Path) -> None:
 
 
 SECTION = "peers"
-
-
-def write_section(name: str, title: str, body: str) -> None:
-    """Put ``body`` into BENCHMARKS.md between this section's markers (added once)."""
-    path = ROOT / "BENCHMARKS.md"
-    text = path.read_text(encoding="utf-8")
-    start, end = f"<!-- section:{name} -->", f"<!-- /section:{name} -->"
-    block = f"{start}\n## {title}\n\n{body}\n{end}"
-    if start in text and end in text:
-        text = text[: text.index(start)] + block + text[text.index(end) + len(end):]
-    else:
-        text = text.rstrip("\n") + "\n\n" + block + "\n"
-    path.write_text(text, encoding="utf-8")
 
 
 def shown_path(path: Path) -> Path:

@@ -31,9 +31,10 @@ from typing import Any
 import numpy as np
 
 from bench import methods
+from bench.benchmarks_md import ROOT, write_section
 from bench.incumbent_gap import f_star_of
 from bench.paired import median_change_ci90
-from bench.peers import DEFAULT_RUNS, ROOT, load, write_section
+from bench.peers import DEFAULT_RUNS, load
 from bench.plants import plant_config
 from bench.scoring import p90, windows_to
 from bench.truecost import TrueCost

@@ -9,6 +9,7 @@ from typing import Any
 import pytest
 
 from bench import family, peers
+from bench.benchmarks_md import ROOT
 from bench.plants import FAMILY_DRIFT_N, FAMILY_RANGES, family_plant, plant_config
 
 
@@ -113,7 +114,7 @@ def test_a_bad_set_pair_is_refused_before_any_run(pairs: list[str], match: str) 
 def test_benchmarks_md_names_a_runs_file_inside_the_repo_relatively_and_others_as_given(
         tmp_path: Path) -> None:
     # bench.peers --report used to fail on a runs file kept outside the repository.
-    inside = peers.ROOT / "bench" / "results" / "runs.jsonl"
+    inside = ROOT / "bench" / "results" / "runs.jsonl"
     assert peers.shown_path(inside) == Path("bench/results/runs.jsonl")
     outside = tmp_path / "runs.jsonl"
     assert peers.shown_path(outside) == outside
