@@ -196,6 +196,7 @@ def _simulate(args: argparse.Namespace) -> int:
     from fcpd.hal.sim.faults import FaultSpecError, InjectedFault
     from fcpd.logs import configure_logging
     from fcpd.simulate import run_simulation
+    from fcpd.tuner.store import StoreError
 
     try:
         cfg = _simulate_config(args)
@@ -209,6 +210,9 @@ def _simulate(args: argparse.Namespace) -> int:
                                  report=not args.no_report)
     except GcodeError as exc:
         print(f"fcpd: bad G-code: {exc}", file=sys.stderr)
+        return 2
+    except StoreError as exc:
+        print(f"fcpd: cannot open the trial store: {exc}", file=sys.stderr)
         return 2
     except TaskCrashError as exc:
         print(f"fcpd: {exc}", file=sys.stderr)

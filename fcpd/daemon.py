@@ -85,6 +85,9 @@ class TaskCrashError(Exception):
 
 
 WindowHandler = Callable[[WindowEvent], Awaitable[None]]
+# Called on the event loop as soon as a window ends, before the tuner fits: it returns at
+# once, with the task that keeps the window (or None when nothing is kept).
+RecordHandler = Callable[[WindowRecord], "asyncio.Task[None] | None"]
 
 
 # After this many tuner failures in a row the print goes on with the best controller so
@@ -137,6 +140,7 @@ class Daemon:
         max_windows: int | None,
         seed: int,
         on_window: WindowHandler | None = None,
+        on_record: RecordHandler | None = None,
         prior: Sequence[PriorTrial] = (),
         stop_on_fault: bool | None = None,
     ) -> None:
@@ -177,6 +181,7 @@ class Daemon:
         self._aio_thread: int | None = None
         self._extra_tasks: list[tuple[str, Coroutine[Any, Any, None]]] = []
         self._on_window = on_window
+        self._on_record = on_record
         self._executor: Executor | None = None
         self.notifier = Notifier()
         self.tuner_failures = 0
@@ -319,6 +324,12 @@ class Daemon:
     async def _tune(self) -> None:
         while (rec := await self.loop.windows.get()) is not None:
             self.result.records.append(rec)
+            if self._on_record is not None:
+                # Before the fit, so a crash during it loses no finished window: a fit in
+                # the worker runs beside the commit; one inline (virtual time) waits for it.
+                keeping = self._on_record(rec)
+                if keeping is not None and self._executor is None:
+                    await keeping
             next_gains: Gains | None = None
             finished = rec.told_to_tuner
             relay = self.loop.relay_result if rec.relay else None

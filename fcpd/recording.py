@@ -72,6 +72,11 @@ def trial_of(rec: WindowRecord, cfg: FcpdConfig, print_id: str, printer_id: str)
     g = rec.gains
     stats = {k: v for k, v in rec.as_dict().items()
              if k not in ("gains", "reference_n", "status", "index", "extra")}
+    # Why the window ended early: the guard's reason (with the force that tripped it), or
+    # the fault that cut it short.
+    reason = str(rec.extra.get("abort_reason") or rec.extra.get("fault") or "")
+    if "abort_force_n" in rec.extra:
+        stats["abort_force_n"] = rec.extra["abort_force_n"]
     return Trial(
         print_id=print_id, printer_id=printer_id, window_index=rec.index,
         material=ctx.material, nozzle_mm=ctx.nozzle_mm, temperature_c=ctx.temperature_c,
@@ -81,6 +86,7 @@ def trial_of(rec: WindowRecord, cfg: FcpdConfig, print_id: str, printer_id: str)
         status="ok" if rec.scored else ("aborted" if rec.status == "aborted" else "partial"),
         fcpd_version=__version__,
         started_at=now.isoformat(timespec="milliseconds"),
+        abort_reason="" if rec.scored else reason,
         stats=stats,
     )
 
@@ -118,15 +124,25 @@ class PrintRecorder:
         self.store_failures: list[str] = []
         self.windows_n = 0
         self._left_n = 0
+        # Trials being stored, by the id of their window's record (the daemon hands the
+        # same object to on_record and, in its event, to on_window).
+        self._storing: dict[int, asyncio.Task[None]] = {}
 
     @classmethod
     async def open(cls, cfg: FcpdConfig, out_root: Path, label: str, *, transfer: bool,
                    trace: TraceRecorder | None = None) -> PrintRecorder:
-        """A new run folder under ``out_root``; the store if enabled (or for transfer)."""
-        folder = await asyncio.to_thread(RunFolder, out_root, label)
-        await asyncio.to_thread(folder.write_config, cfg)
+        """A new run folder under ``out_root``; the store if enabled (or for transfer).
+        A store that cannot be opened (a newer schema, a damaged file, no permission)
+        raises :class:`StoreError` before any run folder is made."""
         store = (await asyncio.to_thread(open_writer, cfg)
                  if cfg.store.enabled or transfer else None)
+        try:
+            folder = await asyncio.to_thread(RunFolder, out_root, label)
+            await asyncio.to_thread(folder.write_config, cfg)
+        except BaseException:
+            if store is not None:
+                await store.close()
+            raise
         prior: list[PriorTrial] = []
         if store is not None:
             await store.start()
@@ -142,8 +158,36 @@ class PrintRecorder:
                             geometry=cfg.context.geometry)
         return cls(cfg, folder, store, prior, trace)
 
+    def on_record(self, rec: WindowRecord) -> asyncio.Task[None] | None:
+        """Start storing a window the moment it ends (the daemon's record handler), so it is
+        committed while the tuner fits the next proposal, not after: a crash during the fit
+        then loses only the window in progress."""
+        # A relay window ran no PID: as a trial it would teach later prints nothing (its
+        # "gains" are zeros), so only the run folder keeps it (with "relay": true).
+        if self.store is None or not self.cfg.store.enabled or rec.relay:
+            return None
+        task = asyncio.create_task(self._store(rec))
+        self._storing[id(rec)] = task
+        return task
+
+    async def _store(self, rec: WindowRecord) -> None:
+        assert self.store is not None
+        trial = trial_of(rec, self.cfg, self.print_id, self.printer_id)
+        try:
+            # The writer commits off the event loop, to the outbox if the database is
+            # unreachable; this runs beside the tuner's task, never in the control loop's.
+            await self.store.add(trial)
+        except StoreError as exc:
+            # Losing a record must not stop a print: the run folder still has it.
+            self.store_failures.append(str(exc))
+            log.error("trial not stored; printing on", error=str(exc), window=rec.index)
+
     async def on_window(self, ev: WindowEvent) -> None:
-        """Keep one finished window (the daemon's window handler)."""
+        """Keep one finished window (the daemon's window handler): the run folder's line and
+        trace, once the trial store has it (started by :meth:`on_record`)."""
+        storing = self._storing.pop(id(ev.record), None)
+        if storing is not None:
+            await storing
         extra = {"best_window": ev.best_window,
                  "next_gains": ev.next_gains.as_dict() if ev.next_gains else None}
         await asyncio.to_thread(self.folder.append_window, ev.record, extra)
@@ -151,22 +195,12 @@ class PrintRecorder:
             rows = self.trace.take_until(ev.record.t_end_s)
             await asyncio.to_thread(write_window, self.folder.path, ev.record.index, rows)
         self.windows_n += 1
-        # A relay window ran no PID: as a trial it would teach later prints nothing (its
-        # "gains" are zeros), so only the run folder keeps it (with "relay": true).
-        if self.store is not None and self.cfg.store.enabled and not ev.record.relay:
-            trial = trial_of(ev.record, self.cfg, self.print_id, self.printer_id)
-            try:
-                # The writer commits off the event loop, to the outbox if the database is
-                # unreachable; this awaits in the tuner's task, never the control loop's.
-                await self.store.add(trial)
-            except StoreError as exc:
-                # Losing a record must not stop a print: the run folder still has it.
-                self.store_failures.append(str(exc))
-                log.error("trial not stored; printing on", error=str(exc),
-                          window=ev.record.index)
 
     async def close(self) -> None:
         """Finish the store's writes (and deliveries); safe to call once."""
+        for storing in self._storing.values():
+            await storing
+        self._storing.clear()
         if self.store is not None:
             self._left_n = await self.store.close()
 

@@ -33,11 +33,15 @@ from fcpd.hal.clock import MonotonicClock
 from fcpd.logs import configure_logging
 from fcpd.recording import PrintRecorder
 from fcpd.runfolder import default_runs_dir
+from fcpd.tuner.store import StoreError
 
 log = structlog.get_logger("fcpd.service")
 
 # Exit code when the hardware could not be opened (a link that does not answer).
 EXIT_HAL = 4
+# Exit code when the trial store could not be opened (a newer schema, a damaged file, no
+# permission): the daemon does not print without the memory it was configured with.
+EXIT_STORE = 5
 
 
 class HalOpenError(Exception):
@@ -84,9 +88,17 @@ async def serve(cfg: FcpdConfig, config_path: Path | None) -> int:
         return EXIT_HAL
     out_root = Path(cfg.run.out_dir or default_runs_dir())
     label = f"run-{cfg.control.reference_n:g}N"
-    rec = await PrintRecorder.open(cfg, out_root, label, transfer=True)
+    try:
+        rec = await PrintRecorder.open(cfg, out_root, label, transfer=True)
+    except StoreError as exc:
+        log.error("cannot open the trial store", error=str(exc),
+                  hint="[store] path or url in the config; `fcpd trials --store ... list`"
+                  " checks a store")
+        await opened.close()
+        return EXIT_STORE
     daemon = Daemon(cfg, opened.hal, virtual_time=False, max_windows=None,
                     seed=int.from_bytes(os.urandom(4), "little"), on_window=rec.on_window,
+                    on_record=rec.on_record,
                     prior=rec.prior, stop_on_fault=False)
     loop = asyncio.get_running_loop()
     current = {"cfg": cfg}

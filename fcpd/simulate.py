@@ -196,7 +196,11 @@ async def simulate(
     # The report's force traces are recorded here, from the HAL the loop really drives.
     trace = TraceRecorder(sensor, printer.feed, motion, cfg.control.reference_n)
     label = f"sim-{cfg.control.reference_n:g}N-seed{sim.seed}"
-    rec = await PrintRecorder.open(cfg, out_root, label, transfer=transfer, trace=trace)
+    try:
+        rec = await PrintRecorder.open(cfg, out_root, label, transfer=transfer, trace=trace)
+    except BaseException:
+        printer.close()
+        raise
     prior = rec.prior
 
     async def on_window(ev: WindowEvent) -> None:
@@ -212,6 +216,7 @@ async def simulate(
         max_windows=sim.windows,
         seed=sim.seed,
         on_window=on_window,
+        on_record=rec.on_record,
         prior=prior,
         # Without the status API nothing could re-arm a fault, so a fault ends the run.
         stop_on_fault=not cfg.status.enabled,

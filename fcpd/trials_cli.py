@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -47,15 +48,20 @@ def _export(store: TrialStore, args: argparse.Namespace) -> int:
     return 0
 
 
-def _import(store: TrialStore, args: argparse.Namespace) -> int:
-    source = Path(args.file)
+def _read_import(path: Path) -> str:
+    """The import file's text, read before any store is opened (a typo must not leave an
+    empty store behind). Bytes, decoded: a quoted CSV field keeps its \\r."""
     try:
-        text = source.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        print(f"{source}: cannot read: {exc}", file=sys.stderr)
-        return 2
+        return path.read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise StoreError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise StoreError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from exc
+
+
+def _import(store: TrialStore, args: argparse.Namespace) -> int:
     # All or nothing: a bad record anywhere means nothing is added.
-    ids = store.import_text(text, str(source))
+    ids = store.import_text(args.import_text, str(args.file))
     print(f"imported {len(ids)} trial(s) into {store.location}")
     return 0
 
@@ -72,6 +78,8 @@ def run_trials(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     try:
+        if args.trials_command == "import":
+            args.import_text = _read_import(Path(args.file))
         store = open_trial_store(where)
     except StoreError as exc:
         print(exc, file=sys.stderr)
@@ -81,5 +89,10 @@ def run_trials(args: argparse.Namespace) -> int:
     except StoreError as exc:
         print(exc, file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # `fcpd trials list | head`: the reader has what it wanted. Point stdout at
+        # nothing, so the interpreter's own flush at exit does not fail again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     finally:
         store.close()

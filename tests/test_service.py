@@ -7,6 +7,7 @@ import json
 import os
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 import threading
@@ -172,3 +173,18 @@ def test_fcpd_run_without_links_says_what_is_missing(tmp_path: Path) -> None:
                          capture_output=True, text=True, timeout=60, check=False)
     assert out.returncode == 4
     assert "[links.sensor]" in out.stderr and "simulated" in out.stderr
+
+
+def test_fcpd_run_with_a_store_it_cannot_open_stops_before_printing(tmp_path: Path) -> None:
+    store = tmp_path / "trials.sqlite"
+    with sqlite3.connect(store) as db:
+        db.execute("PRAGMA user_version = 99")  # written by a newer fcpd
+    cfg = tmp_path / "c.toml"
+    runs = tmp_path / "runs"
+    cfg.write_text(CONFIG.format(out=runs, store=store, guard=REALTIME_GUARD_TOML))
+    out = subprocess.run([sys.executable, "-m", "fcpd", "run", "--config", str(cfg)],
+                         capture_output=True, text=True, timeout=60, check=False)
+    assert out.returncode == 5, out.stderr
+    assert "cannot open the trial store" in out.stderr and "schema version 99" in out.stderr
+    assert "Traceback" not in out.stderr
+    assert not runs.exists() or not any(runs.iterdir())

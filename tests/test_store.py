@@ -153,6 +153,50 @@ def test_simulated_print_stores_one_trial_per_window(tmp_path: Path,
     assert ok[0].rmse_n == summary["initial_rmse_n"]
 
 
+def test_an_aborted_window_is_stored_with_why(tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    # The guard's reason used to be dropped on the way to the store (abort_reason '').
+    store_path = tmp_path / "trials.sqlite"
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[store]\npath = "{store_path}"\n'
+                   "[guard]\nsoft_limit_factor = 1.05\noscillation_rms_factor = 0.05\n"
+                   "[window]\nduration_s = 2.0\nsettle_s = 0.5\n")
+    assert main(["--simulate", "--config", str(cfg), "--windows", "3", "--json",
+                 "--no-report", "--out", str(tmp_path)]) == 0
+    capsys.readouterr()
+    aborted = [t for t in SqliteTrialStore(store_path).trials() if t.status == "aborted"]
+    assert aborted, "the tight guard aborts windows"
+    assert all(t.abort_reason in ("soft_force_limit", "oscillation") for t in aborted)
+    assert all(isinstance(t.stats.get("abort_force_n"), float) for t in aborted)
+
+
+def test_a_window_is_committed_before_the_tuner_fits_the_next(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # "kill -9 loses at most the window in progress": the finished window must be in the
+    # store while the next proposal is being fitted, not only after it.
+    from fcpd.tuner.bo import Tuner
+
+    store_path = tmp_path / "trials.sqlite"
+    seen: list[int] = []
+    ask = Tuner.ask
+
+    def counting_ask(self: Tuner) -> object:
+        if store_path.exists():
+            with sqlite3.connect(store_path) as db:
+                seen.append(int(db.execute("SELECT count(*) FROM trials").fetchone()[0]))
+        return ask(self)
+
+    monkeypatch.setattr(Tuner, "ask", counting_ask)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[store]\npath = "{store_path}"\n')
+    assert main(["--simulate", "--config", str(cfg), "--windows", "3", "--json",
+                 "--no-report", "--out", str(tmp_path)]) == 0
+    capsys.readouterr()
+    # The first ask picks window 1's gains; each later one follows a finished window.
+    assert seen[-2:] == [1, 2]
+
+
 def test_trials_cli_list_export_import(tmp_path: Path,
                                        capsys: pytest.CaptureFixture[str]) -> None:
     a, b = tmp_path / "a.sqlite", tmp_path / "b.sqlite"
@@ -277,3 +321,128 @@ def test_the_store_refuses_an_infinite_cost_and_an_ok_trial_without_one(tmp_path
     with pytest.raises(StoreError, match="an ok trial needs its rmse_n"):
         store.add(trial(1, rmse_n=None))
     assert store.trials() == []
+
+
+# -- bad input and damaged stores (found by review, 2026-12-20) -------------------------
+def exported(tmp_path: Path, trials: list[Trial], fmt: str = "csv") -> Path:
+    store = SqliteTrialStore(tmp_path / "src.sqlite")
+    store.add_many(trials)
+    out = tmp_path / f"x.{fmt}"
+    assert main(["trials", "--store", str(store.path), "export", "--format", fmt,
+                 "-o", str(out)]) == 0
+    store.close()
+    return out
+
+
+def test_a_csv_cut_short_is_refused_naming_the_record(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    text = exported(tmp_path, [trial(1), trial(2)]).read_text(encoding="utf-8")
+    # Cut inside record 2's started_at: the fields after it are missing altogether.
+    cut = text[: text.rindex("2026-12-13T05:00:00") + 10]
+    (tmp_path / "cut.csv").write_text(cut, encoding="utf-8")
+    dest = tmp_path / "dest.sqlite"
+    assert main(["trials", "--store", str(dest), "import", str(tmp_path / "cut.csv")]) == 2
+    err = capsys.readouterr().err
+    assert ("record 2: has 16 of the header's 19 fields (no abort_reason, recorded_at,"
+            " stats): cut short?") in err
+    assert SqliteTrialStore(dest).trials() == []
+
+
+def test_a_long_row_a_json_object_and_a_repeated_window_are_named(tmp_path: Path) -> None:
+    text = export_trials([trial(1), trial(2)], "csv")
+    lines = text.splitlines()
+    with pytest.raises(StoreError, match="record 1: has more fields than the header's 19"):
+        parse_trials("\n".join([lines[0], lines[1] + ",x", lines[2]]) + "\n", "f.csv")
+    one = json.dumps(json.loads(export_trials([trial(1)], "json"))[0], indent=2)
+    with pytest.raises(StoreError, match=r"f\.json: expected a JSON list of trials, got one"):
+        parse_trials(one, "f.json")
+    twice = export_trials([trial(1), trial(2), replace(trial(1), kp=33.0)], "json")
+    with pytest.raises(StoreError, match=r"record 3: the same window as record 1 \(print-a"
+                                         r" window 1 of printer-1\)"):
+        parse_trials(twice, "f.json")
+
+
+def test_what_postgresql_would_refuse_is_refused_by_every_backend(tmp_path: Path) -> None:
+    # A window index past PostgreSQL's INTEGER and a lone surrogate used to escape
+    # add_many as OverflowError / UnicodeEncodeError with its transaction left open, so
+    # the next good window could not be stored either; a NUL the outbox took blocked it.
+    store = SqliteTrialStore(tmp_path / "t.sqlite")
+    for bad, what in [(replace(trial(1), window_index=2**31), "window_index must be"),
+                      (replace(trial(1), window_index=0), "window_index must be"),
+                      (replace(trial(1), material="LCP\ud800"), "material: not valid Unicode"),
+                      (replace(trial(1), geometry="tow\x00er"), "geometry: contains a NUL"),
+                      (replace(trial(1), stats={"note": "a\x00"}), "stats: contains a NUL")]:
+        with pytest.raises(StoreError, match=what):
+            store.add_many([trial(5), bad])
+        assert store.trials() == []
+    store.add(trial(2))  # the store is not left locked or mid-transaction
+    assert [t.window_index for t in store.trials()] == [2]
+    with pytest.raises(StoreError, match=r"f.json: 1 invalid record\(s\)[\s\S]*record 1:"
+                                         " window_index must be"):
+        parse_trials(export_trials([trial(1)], "json").replace('"window_index": 1',
+                                                               '"window_index": 9e18'), "f.json")
+
+
+def test_an_export_round_trips_big_stats_and_carriage_returns(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    t = trial(1, stats={"pad": "x" * 200_000}, status="aborted",
+              abort_reason="line1\r\nline2\rend", rmse_n=None)
+    for fmt in ("csv", "json"):
+        dest = tmp_path / f"{fmt}.sqlite"
+        assert main(["trials", "--store", str(dest), "import",
+                     str(exported(tmp_path, [t], fmt))]) == 0
+        back = SqliteTrialStore(dest).trials()
+        assert len(back) == 1 and same(back[0], t), fmt
+        (tmp_path / "src.sqlite").unlink()
+    capsys.readouterr()
+
+
+def test_a_failed_import_leaves_no_store_behind(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    dest = tmp_path / "new" / "trials.sqlite"
+    assert main(["trials", "--store", str(dest), "import", str(tmp_path / "nope.csv")]) == 2
+    assert "nope.csv: cannot read" in capsys.readouterr().err
+    assert not dest.exists()
+    (tmp_path / "latin1.csv").write_bytes(b"print_id\n\xe9\n")
+    assert main(["trials", "--store", str(dest), "import", str(tmp_path / "latin1.csv")]) == 2
+    assert "latin1.csv: not UTF-8 text" in capsys.readouterr().err
+    assert not dest.exists()
+
+
+def test_a_damaged_store_is_a_clear_error(tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "t.sqlite"
+    store = SqliteTrialStore(path)
+    store.add_many([trial(i, stats={"pad": "x" * 3000}) for i in range(1, 200)])
+    store.close()
+    size = path.stat().st_size
+    with path.open("r+b") as f:  # scribble over a data page near the end
+        f.seek(size - 4096 * 3)
+        f.write(b"\xff" * 4096)
+    assert main(["trials", "--store", str(path), "list"]) == 2
+    assert f"{path}: cannot read the trials" in capsys.readouterr().err
+
+
+def test_a_store_that_cannot_be_opened_stops_a_print_before_it_starts(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "trials.sqlite"
+    with sqlite3.connect(path) as db:
+        db.execute("PRAGMA user_version = 99")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[store]\npath = "{path}"\n')
+    runs = tmp_path / "runs"
+    assert main(["--simulate", "--config", str(cfg), "--windows", "1", "--no-report",
+                 "--out", str(runs)]) == 2
+    err = capsys.readouterr().err
+    assert "fcpd: cannot open the trial store" in err and "schema version 99" in err
+    assert "Traceback" not in err
+    assert not runs.exists() or not any(runs.iterdir())
+
+
+def test_trials_list_into_a_closed_pipe_is_quiet(tmp_path: Path) -> None:
+    path = tmp_path / "t.sqlite"
+    SqliteTrialStore(path).add_many([trial(i) for i in range(1, 3000)])
+    proc = subprocess.run(f"{sys.executable} -m fcpd trials --store {path} list | head -1",
+                          shell=True, capture_output=True, text=True, check=True)
+    assert proc.stdout.count("\n") == 1
+    assert "Traceback" not in proc.stderr and "BrokenPipe" not in proc.stderr

@@ -281,3 +281,20 @@ def test_the_same_operations_give_the_same_results_on_both(
     pg.close()
     assert a == b
     assert ("ok", 1) in a and any(s[0] == "error" for s in a if isinstance(s, tuple))
+
+
+@pytest.mark.parametrize(("bad", "what"), [
+    ({"window_index": 2**31}, "window_index must be an integer from 1 to 2147483647"),
+    ({"material": "LCP\x00"}, "material: contains a NUL character"),
+    ({"stats": {"note": "a\x00"}}, "stats: contains a NUL character"),
+    ({"geometry": "tower\ud800"}, "geometry: not valid Unicode"),
+])
+def test_both_backends_refuse_the_same_trials_and_stay_usable(
+        open_store: Callable[[], TrialStore], bad: dict[str, Any], what: str) -> None:
+    # What one backend takes and the other does not would block the outbox (SQLite in
+    # front of PostgreSQL) for good; both refuse it, name it, and store nothing.
+    store = open_store()
+    with pytest.raises(StoreError, match=what):
+        store.add_many([trial(1), replace(trial(2), **bad)])
+    store.add(trial(3))
+    assert [t.window_index for t in store.trials()] == [3]

@@ -167,11 +167,51 @@ def trial_row(t: Trial) -> dict[str, Any]:
         raise ValueError(f"rmse_n must be a finite number >= 0 or None (got {t.rmse_n})")
     if t.status == "ok" and t.rmse_n is None:
         raise ValueError("an ok trial needs its rmse_n")
+    if (isinstance(t.window_index, bool) or not isinstance(t.window_index, int)
+            or not 1 <= t.window_index <= MAX_WINDOW_INDEX):
+        raise ValueError(f"window_index must be an integer from 1 to {MAX_WINDOW_INDEX}"
+                         f" (got {t.window_index!r})")
     row = {c: getattr(t, c) for c in _COLUMNS}
     row["recorded_at"] = t.recorded_at or _now()
     row["cost_norm"] = t.cost_norm
-    row["stats_json"] = json.dumps(t.stats, allow_nan=False, default=str)
+    for c, v in row.items():
+        if isinstance(v, str):
+            _check_text(c, v)
+    _check_texts_in("stats", t.stats)
+    try:
+        row["stats_json"] = json.dumps(t.stats, allow_nan=False, default=str)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"stats: cannot be stored as JSON: {exc}") from None
     return row
+
+
+# PostgreSQL's INTEGER: SQLite would take more, and the outbox must hold only what the
+# primary store takes, or one trial would block the outbox for good.
+MAX_WINDOW_INDEX = 2**31 - 1
+
+
+def _check_text(field: str, v: str) -> None:
+    """Text both backends store alike: PostgreSQL refuses NUL (in text, and in jsonb as
+    ``\\u0000``), and a lone surrogate has no UTF-8 form."""
+    if "\x00" in v:
+        raise ValueError(f"{field}: contains a NUL character")
+    try:
+        v.encode("utf-8")
+    except UnicodeEncodeError:
+        raise ValueError(f"{field}: not valid Unicode (a lone surrogate)") from None
+
+
+def _check_texts_in(field: str, v: Any) -> None:
+    """:func:`_check_text` on every key and string inside a JSON-like value."""
+    if isinstance(v, str):
+        _check_text(field, v)
+    elif isinstance(v, dict):
+        for k, x in v.items():
+            _check_texts_in(field, str(k))
+            _check_texts_in(field, x)
+    elif isinstance(v, list | tuple):
+        for x in v:
+            _check_texts_in(field, x)
 
 
 def checked_rows(trials: Sequence[Trial], location: str) -> list[dict[str, Any]]:
@@ -363,9 +403,13 @@ class SqliteTrialStore(TrialStore):
                     got = self._db.execute(sql, [row[c] for c in cols]).fetchall()
                     ids.extend(int(r[0]) for r in got)
                 self._db.execute("COMMIT")
-            except sqlite3.Error as exc:
+            except BaseException as exc:
+                # Whatever failed, the transaction must not stay open: it would hold the
+                # write lock and refuse every later window.
                 if self._db.in_transaction:
                     self._db.execute("ROLLBACK")
+                if not isinstance(exc, sqlite3.Error):
+                    raise
                 if n and isinstance(exc, sqlite3.IntegrityError) and "UNIQUE" in str(exc):
                     raise StoreError(duplicate_message(str(self.path), n, rows[n - 1])) from exc
                 where = (f"record {n} ({rows[n - 1]['print_id']} window"
@@ -401,7 +445,10 @@ class SqliteTrialStore(TrialStore):
                                       geometry=geometry, print_id=print_id, status=status,
                                       limit=limit)
         with self._lock:
-            return [trial_from_row(r) for r in self._db.execute(sql, args)]
+            try:
+                return [trial_from_row(r) for r in self._db.execute(sql, args)]
+            except (sqlite3.Error, ValueError) as exc:
+                raise StoreError(f"{self.path}: cannot read the trials: {exc}") from exc
 
     def close(self) -> None:
         with self._lock:
@@ -436,34 +483,72 @@ _FLOATS = ("nozzle_mm", "temperature_c", "reference_n", "kp", "ki", "kd", "kdd")
 _STRINGS = ("print_id", "printer_id", "material", "geometry", "fcpd_version", "started_at")
 
 
+# An export's stats column is one CSV field; csv's default limit (128 KiB) would refuse a
+# file this store wrote.
+CSV_FIELD_LIMIT = 64 * 1024 * 1024
+
+
 def parse_trials(text: str, source: str) -> list[Trial]:
     """Parse an export (CSV or JSON, told apart by the first character). Every problem is
     reported as ``source: record N: field: what is wrong``; nothing is returned on error."""
     text = text.removeprefix("\ufeff")  # a byte-order mark from a spreadsheet export
     stripped = text.lstrip()
-    if stripped.startswith("["):
+    header: list[str] | None = None  # a CSV file's
+    if stripped.startswith(("[", "{")):
         try:
             records = json.loads(text)
         except json.JSONDecodeError as exc:
             raise StoreError(f"{source}: not valid JSON: {exc}") from exc
+        if isinstance(records, dict):
+            raise StoreError(f"{source}: expected a JSON list of trials, got one object"
+                             " (an export is a list: [ {...}, ... ])")
         if not all(isinstance(r, dict) for r in records):
             raise StoreError(f"{source}: expected a JSON list of objects")
         if not records:
             raise StoreError(f"{source}: no trials found (an empty list)")
     else:
-        records = list(csv.DictReader(io.StringIO(text)))
+        csv.field_size_limit(max(csv.field_size_limit(), CSV_FIELD_LIMIT))
+        # newline="": a quoted field keeps its own line breaks, \r included.
+        reader = csv.DictReader(io.StringIO(text, newline=""))
+        try:
+            records = list(reader)
+        except csv.Error as exc:
+            raise StoreError(f"{source}: not valid CSV (line {reader.line_num}): {exc}") from exc
         if not records:
             raise StoreError(f"{source}: no trials found (expected CSV with a header or JSON)")
+        header = list(reader.fieldnames or [])
     out, errors = [], []
+    seen: dict[tuple[str, str, int], int] = {}
     for n, rec in enumerate(records, start=1):
         try:
-            out.append(_trial_from_record(rec))
+            if header is not None:
+                _check_csv_row(rec, len(header))
+            t = _trial_from_record(rec)
+            trial_row(t)  # what the store would refuse, named here by record
         except ValueError as exc:
             errors.append(f"  record {n}: {exc}")
+            continue
+        key = (t.printer_id, t.print_id, t.window_index)
+        if key in seen:
+            errors.append(f"  record {n}: the same window as record {seen[key]} ({t.print_id}"
+                          f" window {t.window_index} of {t.printer_id})")
+        seen.setdefault(key, n)
+        out.append(t)
     if errors:
         raise StoreError(f"{source}: {len(errors)} invalid record(s), nothing imported\n"
                          + "\n".join(errors[:20]))
     return out
+
+
+def _check_csv_row(rec: dict[Any, Any], fields_n: int) -> None:
+    # csv gives a short row's missing fields None and a long row's extra ones the key
+    # None: a row cut short (a truncated file) or shifted by a stray comma.
+    if None in rec:
+        raise ValueError(f"has more fields than the header's {fields_n}")
+    missing = [k for k, v in rec.items() if v is None]
+    if missing:
+        raise ValueError(f"has {fields_n - len(missing)} of the header's {fields_n} fields"
+                         f" (no {', '.join(missing)}): cut short?")
 
 
 def _number(f: str, v: Any) -> float:
