@@ -129,9 +129,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser("trials", help="list, export or import stored trials",
                         description="The trial store: every window of every print.")
-    tr.add_argument("--store", metavar="PATH|URL",
-                    help="SQLite file (default: $XDG_STATE_HOME/fcpd/trials.sqlite) or a"
-                    " PostgreSQL URL, postgresql://user@host:port/db")
+    where = tr.add_mutually_exclusive_group()
+    where.add_argument("--store", metavar="PATH|URL",
+                       help="SQLite file (default: $XDG_STATE_HOME/fcpd/trials.sqlite) or a"
+                       " PostgreSQL URL, postgresql://user@host:port/db")
+    where.add_argument("--config", metavar="FILE",
+                       help="the store a daemon's config names ([store] url or path), e.g."
+                       " /etc/fcpd/fcpd.toml")
     trs = tr.add_subparsers(dest="trials_command", metavar="ACTION", required=True)
     tl = trs.add_parser("list", help="one line per trial, newest last")
     tl.add_argument("--material")

@@ -72,6 +72,17 @@ ACTIONS = {"list": _list, "export": _export, "import": _import}
 def run_trials(args: argparse.Namespace) -> int:
     """Entry point of ``fcpd trials``; returns the exit code."""
     where: str | Path = args.store or default_store_path()
+    if args.config:
+        from fcpd.config import ConfigError, load_config
+
+        try:
+            cfg = load_config(args.config)
+        except ConfigError as exc:
+            print(exc, file=sys.stderr)
+            return 2
+        # Without [store] path the daemon's default is the state directory of the user it
+        # runs as (the service: XDG_STATE_HOME=/var/lib), which this user may not share.
+        where = cfg.store.url or cfg.store.path or default_store_path()
     if (not is_postgres_url(str(where)) and args.trials_command != "import"
             and not Path(where).exists()):
         print(f"{where}: no trial store yet (run fcpd --simulate, or pass --store)",

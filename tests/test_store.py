@@ -446,3 +446,18 @@ def test_trials_list_into_a_closed_pipe_is_quiet(tmp_path: Path) -> None:
                           shell=True, capture_output=True, text=True, check=True)
     assert proc.stdout.count("\n") == 1
     assert "Traceback" not in proc.stderr and "BrokenPipe" not in proc.stderr
+
+
+def test_trials_finds_the_store_a_daemon_config_names(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    store = tmp_path / "farm" / "trials.sqlite"
+    store.parent.mkdir()
+    SqliteTrialStore(store).add_many([trial(1), trial(2)])
+    cfg = tmp_path / "fcpd.toml"
+    cfg.write_text(f'[store]\npath = "{store}"\n')
+    assert main(["trials", "--config", str(cfg), "list"]) == 0
+    captured = capsys.readouterr()
+    assert len(captured.out.splitlines()) == 2 and str(store) in captured.err
+    cfg.write_text("[store]\nbogus = 1\n")
+    assert main(["trials", "--config", str(cfg), "list"]) == 2
+    assert "bogus" in capsys.readouterr().err
