@@ -228,6 +228,18 @@ class TunerConfig(_Section):
                     )
         return self
 
+    @model_validator(mode="after")
+    def _integral_rule_can_be_met(self) -> Self:
+        # A box where the rule leaves no Ki at all would pin Ki at its bound unsearched.
+        from fcpd.tuner.integral import IntegralRule  # numpy only, no GP stack
+
+        b = self.bounds
+        unmet = IntegralRule(b.kp[0], b.kp[1], b.ki[0], b.ki[1], self.min_ki_fraction,
+                             self.integral_time_max_s).unmet()
+        if unmet:
+            raise ValueError(unmet)
+        return self
+
 
 class PlantConfig(_Section):
     """Lumped extruder model ("compress, then flow out"); see docs/plant-model.md."""

@@ -32,6 +32,7 @@ from fcpd.hal.interfaces import FeedDrive, ForceSensor, MotionMonitor
 from fcpd.loop.control import ControlLoop, LoopStats
 from fcpd.loop.gains import Gains
 from fcpd.loop.guard import Fault, FaultKind, Guard
+from fcpd.loop.relay import RelayResult
 from fcpd.loop.watchdog import Watchdog
 from fcpd.loop.window import WindowRecord
 from fcpd.rt import tune_for_realtime
@@ -153,7 +154,14 @@ class Daemon:
             if cfg.tuner.enabled else None
         )
         manual = Gains(**cfg.tuner.manual_gains.model_dump())
-        initial = self.tuner.ask() if self.tuner else manual
+        # With earlier prints the first proposal is a GP fit (the zero-shot pick): on the
+        # real clock it runs in the worker before the loop starts (_run), never here, on
+        # the event loop with the links open. A cold start's first controller is a design
+        # point, and virtual time fits inline anyway.
+        self._initial_deferred = (self.tuner is not None and self.tuner.transfer
+                                  and not virtual_time)
+        initial = (self.tuner.ask() if self.tuner is not None and not self._initial_deferred
+                   else manual)
         # The warm-up always runs the manual controller: it builds the integral term from
         # a cold start, which a first controller with Ki ≈ 0 (a transfer zero-shot pick, or
         # a random one) could not do.
@@ -321,6 +329,26 @@ class Daemon:
         self.tuner_failures = 0
         return gains
 
+    def _tell(self, rec: WindowRecord, relay: RelayResult | None) -> None:
+        """Tell the tuner a finished window. A tuner that refuses it (or fails) counts as
+        a tuner failure, as a failed proposal does: the print goes on, and after
+        MAX_TUNER_FAILURES in a row on the best controller so far."""
+        tuner = self.tuner
+        if tuner is None:
+            return
+        try:
+            if relay is not None:
+                if relay.fallback is None:
+                    tuner.seed_first(relay.gains)
+            elif rec.scored:
+                tuner.tell(rec.gains, rec.cost)
+            elif rec.status == "aborted":
+                tuner.tell_aborted(rec.gains, rec.rmse_n)
+        except Exception as exc:
+            self.tuner_failures += 1
+            log.error("tuner refused a window; printing on", error=repr(exc),
+                      window=rec.index, gains=str(rec.gains), failures=self.tuner_failures)
+
     async def _tune(self) -> None:
         while (rec := await self.loop.windows.get()) is not None:
             self.result.records.append(rec)
@@ -337,12 +365,7 @@ class Daemon:
                 # The relay window is no PID trial: never told. Its gains (or the manual
                 # fallback) become the first PID controller.
                 finished = rec.status != "partial"
-                if self.tuner is not None and relay.fallback is None:
-                    self.tuner.seed_first(relay.gains)
-            elif self.tuner is not None and rec.scored:
-                self.tuner.tell(rec.gains, rec.cost)
-            elif self.tuner is not None and rec.status == "aborted":
-                self.tuner.tell_aborted(rec.gains, rec.rmse_n)
+            self._tell(rec, relay)
             more = self.max_windows is None or self.loop.stats.windows_n < self.max_windows
             if finished and more and not self.result.interrupted:
                 if relay is not None and self.tuner is None:
@@ -410,6 +433,8 @@ class Daemon:
             if self.tuner is not None:
                 self._executor = worker_pool()
                 await self._worker_ready(self._executor)
+        if self._initial_deferred:
+            self.loop.propose(await self._next_gains())
         if self.guard.armed:
             self.hal.feed.arm()
         control = asyncio.create_task(self.loop.run(), name="fcpd-control")

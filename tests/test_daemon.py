@@ -8,6 +8,7 @@ import math
 import os
 import time
 
+import numpy as np
 import pytest
 
 from fcpd.config import FcpdConfig
@@ -17,6 +18,7 @@ from fcpd.hal.sim.printer import SimulatedPrinter
 from fcpd.hal.types import ForceSample, MotionState
 from fcpd.loop.control import ControlLoop
 from fcpd.loop.gains import Gains
+from fcpd.tuner.space import SearchSpace
 from tests.realtime import REALTIME_GUARD
 
 
@@ -109,6 +111,66 @@ def test_a_failing_tuner_never_leaves_the_loop_without_a_controller() -> None:
         assert all(r.gains == best_early for r in ok[3:])
 
     asyncio.run(main())
+
+
+def test_a_window_the_tuner_refuses_does_not_stop_the_print() -> None:
+    # tell() raising used to crash the tuner task, which stops the extruder (a proposal
+    # rounded just outside its box did it).
+    cfg = FcpdConfig().with_overrides(SHORT_WINDOWS)
+
+    async def main() -> None:
+        daemon = virtual_daemon(cfg, max_windows=5)
+        tuner = daemon.tuner
+        assert tuner is not None
+        real_tell = tuner.tell
+        refused: list[Gains] = []
+
+        def picky_tell(gains: Gains, cost: float) -> None:
+            if len(refused) == 0 and tuner.n_observations == 2:
+                refused.append(gains)
+                raise ValueError("gains outside the search box")
+            real_tell(gains, cost)
+
+        tuner.tell = picky_tell  # type: ignore[method-assign]
+        result = await daemon.run()
+        assert [r.index for r in result.records if r.status == "ok"] == [1, 2, 3, 4, 5]
+        assert refused and tuner.n_observations == 4
+        assert not result.faults
+
+    asyncio.run(main())
+
+
+def test_with_earlier_prints_the_first_fit_runs_in_the_worker_not_at_construction(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # Daemon.__init__ asked the tuner for its zero-shot pick, a GP fit of 2 s on the event
+    # loop of `fcpd run`, with the links already open.
+    from fcpd.tuner import bo
+
+    calls: list[int] = []
+    real = bo.suggest
+
+    def counting(*args: object, **kwargs: object) -> bo.Suggestion:
+        calls.append(os.getpid())
+        return real(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(bo, "suggest", counting)
+    space = SearchSpace(FcpdConfig().tuner.bounds)
+    prior = [bo.PriorTrial(space.from_unit(x), 0.2, 0.1 + 0.1 * float(x[0]))
+             for x in np.random.default_rng(0).random((30, 4))]
+    cfg = FcpdConfig().with_overrides({**SHORT_WINDOWS, "sim": {"realtime": True},
+                                       "guard": REALTIME_GUARD})
+    printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz, realtime=True)
+    try:
+        hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
+        daemon = Daemon(cfg, hal, virtual_time=False, max_windows=1, seed=1, prior=prior)
+        assert calls == []  # nothing fitted here
+        monkeypatch.undo()  # the worker needs the real (picklable) suggest
+        result = asyncio.run(daemon.run())
+    finally:
+        printer.close()
+    assert [r.index for r in result.records if r.status == "ok"] == [1]
+    tuner = daemon.tuner
+    assert tuner is not None and tuner.last_suggest_pid not in (None, os.getpid())
 
 
 @pytest.mark.parametrize("push", [False, True], ids=["via event loop", "push mode"])

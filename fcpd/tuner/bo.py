@@ -126,6 +126,7 @@ def suggest(
     scaling_space: SearchSpace | None = None,
     scale_exponent: float = 0.0,
     gain_margin: GainMargin | None = None,
+    aborted: Sequence[int] = (),
 ) -> Suggestion:
     """Fit the GP to (X, y) and return the EI-maximising point. Pure and deterministic.
 
@@ -233,7 +234,7 @@ def suggest(
                             gains_cols if length_scale_prior else 0)
     inc, mean_obs, now = judge_incumbent(judge, X[own], gains_cols, context, rule, time_aware,
                                          previous_incumbent, incumbent_margin, log_cost,
-                                         judge_noise_floor, gain_margin)
+                                         judge_noise_floor, gain_margin, aborted)
     if judge is not model:
         mean_obs = mean_at(model, X[own])  # EI's reference and anchors: the search model
     # EI improves on the best judged controller, whichever one the margin keeps reported.
@@ -382,7 +383,8 @@ def judge_incumbent(model: FittedGp, X_own: np.ndarray, gains_cols: int,
                     time_aware: bool, previous: int | None = None, margin: float = 0.0,
                     log_cost: bool = True,
                     noise_floor: float = 0.0,
-                    gain_margin: GainMargin | None = None) -> tuple[int, np.ndarray, float]:
+                    gain_margin: GainMargin | None = None,
+                    aborted: Sequence[int] = ()) -> tuple[int, np.ndarray, float]:
     """The incumbent among this print's rows ``X_own``: its index, every row's judged mean
     (:func:`mean_at`), and the model's cost of the incumbent run with ``context`` (the next
     window's fixed inputs; with the drift model a level, :func:`level_at`). ``previous``
@@ -390,7 +392,9 @@ def judge_incumbent(model: FittedGp, X_own: np.ndarray, gains_cols: int,
     controllers are ranked by a copy of the model whose observation noise is at least
     that (:func:`fcpd.tuner.gp.with_noise_floor`), which smooths the ranking over
     neighbouring controllers. ``gain_margin``: the controllers are ranked by their expected
-    cost over a spread of the plant's gain (:func:`margin_mean`)."""
+    cost over a spread of the plant's gain (:func:`margin_mean`). ``aborted``: rows of
+    windows the guard ended early, never the incumbent while another row is there (the
+    model may rank a controller that tripped the guard well by its neighbours)."""
     mean_obs = mean_at(model, X_own)
     # The smoothed model ranks the controllers only: EI's reference and the incumbent's
     # expected cost stay the fitted model's, so the floor changes no proposal.
@@ -398,11 +402,21 @@ def judge_incumbent(model: FittedGp, X_own: np.ndarray, gains_cols: int,
     score = mean_at(ranker, X_own) if ranker is not model else mean_obs
     if gain_margin is not None and gain_margin.fraction > 0:
         score = margin_mean(ranker, X_own, gains_cols, gain_margin, score, log_cost)
+    score = without_aborted(score, aborted)
     inc = keep_incumbent(score, X_own, rule, deployable_argmin(score, X_own, rule),
                          previous, margin, log_cost)
     now = (level_at(model, X_own[inc, :gains_cols], context) if time_aware
            else float(mean_obs[inc]))
     return inc, mean_obs, now
+
+
+def without_aborted(score: np.ndarray, aborted: Sequence[int]) -> np.ndarray:
+    """``score`` with the aborted rows made unelectable (+inf), unless every row aborted."""
+    if not aborted or len(aborted) >= len(score):
+        return score
+    out = np.array(score, dtype=float, copy=True)
+    out[list(aborted)] = np.inf
+    return out
 
 
 def level_at(model: FittedGp, gains_unit: np.ndarray, context: np.ndarray | None) -> float:
@@ -436,9 +450,10 @@ REFERENCE_SCALE_N = 5.0
 TIME_SCALE_WINDOWS = 60.0
 
 
-def _reference_unit(reference_n: float) -> float:
-    """F_r as the GP's fifth input."""
-    return min(reference_n / REFERENCE_SCALE_N, 1.0)
+def _reference_unit(reference_n: float, scale_n: float = REFERENCE_SCALE_N) -> float:
+    """F_r as the GP's fifth input: over ``scale_n``, REFERENCE_SCALE_N or the largest
+    reference a tuner meets above it (a plant whose forces are larger than fcpd's)."""
+    return reference_n / scale_n
 
 
 @dataclass(frozen=True)
@@ -474,9 +489,16 @@ class Tuner:
         prior: Sequence[PriorTrial] = (),
     ) -> None:
         self.cfg = cfg
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
         self.seed = seed
         self.space = space or SearchSpace(cfg.bounds, cfg.derivative_log_knee)
         self._rng = np.random.default_rng(seed)
+        if reference_n is not None and not (math.isfinite(reference_n) and reference_n > 0):
+            raise ValueError(f"reference_n must be a finite force > 0 (N), got"
+                             f" {reference_n!r}")
+        for i, p in enumerate(prior):
+            self._check_prior(i, p)
         # An earlier print's trial outside this box (a printer whose bounds were wider)
         # is left out: on the box's face it would tell the GP a cost of gains it never ran.
         inside = [p for p in prior if not self.space.outside(p.gains)]
@@ -486,7 +508,11 @@ class Tuner:
         if self.transfer and reference_n is None:
             raise ValueError("transfer learning needs the current reference_n")
         self.reference_n = reference_n
-        self._context = (np.array([_reference_unit(reference_n)])
+        # Every reference keeps its own place in [0, 1] (the gain scaling works on their
+        # ratios): REFERENCE_SCALE_N, or the largest one here when that is above it.
+        self._reference_scale_n = max([REFERENCE_SCALE_N, reference_n or 0.0,
+                                       *(p.reference_n for p in prior)])
+        self._context = (np.array([_reference_unit(reference_n, self._reference_scale_n)])
                          if self.transfer and reference_n is not None else None)
         # Time as a GP input (cold start only: earlier prints drifted on their own).
         self.time_aware = cfg.model_drift and not self.transfer
@@ -501,14 +527,19 @@ class Tuner:
         self.prior_used = len(chosen)
         self.prior_references_n = sorted({p.reference_n for p in chosen})
         self._prior_X = [np.append(self.space.to_unit(p.gains),
-                                   _reference_unit(p.reference_n))
+                                   _reference_unit(p.reference_n, self._reference_scale_n))
                          for p in chosen]
         self._prior_y = [self._model_cost(p.cost_norm) for p in chosen]
         # The cold start's design. With a prior it is kept for the case the guard rejects
         # the prior: the print then goes on exactly as a cold start would have begun.
-        b = cfg.bounds
-        self.rule = IntegralRule(b.kp[0], b.kp[1], b.ki[0], b.ki[1], cfg.min_ki_fraction,
-                                 cfg.integral_time_max_s)
+        # The rule works on the box actually searched (``space`` may differ from
+        # cfg.bounds), and one that leaves no Ki for any Kp is a configuration error.
+        lo, hi = self.space.low, self.space.high
+        self.rule = IntegralRule(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]),
+                                 cfg.min_ki_fraction, cfg.integral_time_max_s)
+        unmet = self.rule.unmet()
+        if unmet:
+            raise ValueError(unmet)
         design = self.rule.lift(
             qmc.LatinHypercube(d=self.space.dim, seed=self._rng).random(cfg.n_initial))
         first = (
@@ -523,6 +554,10 @@ class Tuner:
         self._y: list[float] = []
         self._costs: list[float] = []
         self._complete_costs: list[float] = []  # without aborted windows
+        # Aborted windows told before any complete one: their cost is provisional and
+        # follows the cap (abort_cost_factor x the worst complete window) once there is one.
+        self._provisional: list[int] = []
+        self._aborted: set[int] = set()
         self._gains: list[Gains] = []
         self._theta: np.ndarray | None = None
         self._judge_theta: np.ndarray | None = None  # the judge's own model, if any
@@ -539,6 +574,20 @@ class Tuner:
         # The exponent of the gain scaling that carries earlier prints' controllers to this
         # reference (fcpd.tuner.scaling), as the last GP step chose it.
         self._scale_exponent = 0.0
+
+    def _check_prior(self, i: int, p: PriorTrial) -> None:
+        """Refuse an earlier print's trial the GP cannot use, naming it (0-based)."""
+        what = None
+        if not all(math.isfinite(g) for g in p.gains.as_tuple()):
+            what = f"gains must be finite (got {p.gains})"
+        elif not (math.isfinite(p.reference_n) and p.reference_n > 0):
+            what = f"reference_n must be a finite force > 0 (got {p.reference_n!r})"
+        elif not math.isfinite(p.cost_norm) or p.cost_norm < 0 or (
+                p.cost_norm == 0 and self._log_cost):
+            what = (f"cost_norm must be a finite number > 0 (got {p.cost_norm!r}; RMSE / F_r"
+                    " of a complete window)")
+        if what is not None:
+            raise ValueError(f"prior trial {i}: {what}")
 
     # -- data ---------------------------------------------------------------------------
     @property
@@ -585,8 +634,16 @@ class Tuner:
         if not math.isfinite(cost) or cost < 0:
             raise ValueError(f"cost must be a number >= 0 (math.inf for a window that"
                              f" diverged), got {cost!r}; nothing was told")
+        if cost == 0 and self._log_cost:
+            raise ValueError("cost 0: with cost_model = \"log\" the cost must be > 0 (a"
+                             " window's RMSE is never exactly 0; ln 0 would outweigh every"
+                             " other window); nothing was told")
         self._complete_costs.append(cost)
         self._tell(gains, cost)
+        if self._provisional:
+            capped = self.cfg.abort_cost_factor * max(self._complete_costs)
+            for i in self._provisional:
+                self._set_cost(i, capped)
 
     def _check_inside(self, gains: Gains) -> None:
         """Refuse gains the GP cannot place: outside the search box (``cfg.bounds``) or not
@@ -600,16 +657,25 @@ class Tuner:
     def _tell(self, gains: Gains, cost: float) -> None:
         x = self.space.to_unit(gains)
         if self._context is not None:
-            assert self.reference_n is not None
             x = np.append(x, self._context)
-            self._y.append(self._model_cost(cost / self.reference_n))
-        else:
-            self._y.append(self._model_cost(cost))
+        self._y.append(self._observed(cost))
         if self.time_aware:
             x = np.append(x, self._time_unit(self.n_observations))
         self._X.append(x)
         self._costs.append(cost)
         self._gains.append(gains)
+
+    def _observed(self, cost: float) -> float:
+        """A window's cost as the GP models it (per F_r with transfer; ln with "log")."""
+        if self._context is not None:
+            assert self.reference_n is not None
+            return self._model_cost(cost / self.reference_n)
+        return self._model_cost(cost)
+
+    def _set_cost(self, i: int, cost: float) -> None:
+        """Revise observation ``i``'s cost (a provisional abort's, once capped)."""
+        self._costs[i] = cost
+        self._y[i] = self._observed(cost)
 
     def tell_aborted(self, gains: Gains, rmse_so_far_n: float | None = None) -> float:
         """Report a window the safety guard ended early (over-force, oscillation).
@@ -624,10 +690,16 @@ class Tuner:
         worst = max(self._complete_costs, default=0.0)
         if worst > 0:
             cost = self.cfg.abort_cost_factor * worst
-        elif rmse_so_far_n is not None and math.isfinite(rmse_so_far_n) and rmse_so_far_n > 0:
-            cost = rmse_so_far_n
         else:
-            cost = 1.0
+            # No complete window to cap by yet: a stand-in, revised to the cap when the
+            # first complete window comes (so the cost's unit does not matter).
+            self._provisional.append(self.n_observations)
+            if (rmse_so_far_n is not None and math.isfinite(rmse_so_far_n)
+                    and rmse_so_far_n > 0):
+                cost = rmse_so_far_n
+            else:
+                cost = 1.0
+        self._aborted.add(self.n_observations)
         self._tell(gains, cost)
         return cost
 
@@ -721,6 +793,7 @@ class Tuner:
             # start, on the whole box.
             self.cfg.transfer_trust_radius if self._prior_X else 0.0,
             self._scaling_space(), self._scale_exponent, self._gain_margin(),
+            tuple(sorted(self._aborted)),
         )
 
     def _accept(self, s: Suggestion) -> Gains:
@@ -773,12 +846,14 @@ class Tuner:
         fewer than three observations, when there is no model).
         """
         n = self.n_observations
-        if n == 0:
+        if not self._complete_costs:
+            # Nothing has run a whole window: an aborted controller is no incumbent.
             return None
         fresh = (self._incumbent is not None and self._incumbent >= 0
                  and self.incumbent_current)
         if (n < 3 and not self.transfer) or (not refit and not fresh):
-            i = deployable_argmin(np.array(self._y), np.array(self._X), self.rule)
+            i = deployable_argmin(without_aborted(np.array(self._y), sorted(self._aborted)),
+                                  np.array(self._X), self.rule)
             return Incumbent(self._gains[i], i, self._costs[i], self._costs[i])
         if refit:
             X, y = self._data()
@@ -801,7 +876,8 @@ class Tuner:
             self._incumbent, _, self._incumbent_now = judge_incumbent(
                 model, np.array(self._X), self.space.dim, self._next_context(), self.rule,
                 self.time_aware, self._incumbent, self.cfg.incumbent_margin,
-                self._log_cost, self.cfg.judge_noise_floor, self._gain_margin())
+                self._log_cost, self.cfg.judge_noise_floor, self._gain_margin(),
+                sorted(self._aborted))
             self._incumbent_at_n = n
         inc = self._incumbent
         assert inc is not None

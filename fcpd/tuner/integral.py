@@ -50,6 +50,20 @@ class IntegralRule:
         out: np.ndarray = np.minimum(floor, 1.0)
         return out
 
+    def unmet(self) -> str | None:
+        """Why the rule allows no Ki at all within the box (the least Kp already needs
+        more than Ki's upper bound), or None. Where it fails only for the larger Kp, the
+        rule asks for the most Ki the box allows there."""
+        if self.integral_time_max_s is None:
+            return None
+        need = self.kp_low / self.integral_time_max_s
+        if need <= self.ki_high + 1e-12 * max(1.0, abs(self.ki_high)):
+            return None
+        return (f"the integral rule needs Ki >= Kp / integral_time_max_s = {need:g} at the"
+                f" least Kp ({self.kp_low:g}), above Ki's upper bound {self.ki_high:g}:"
+                " raise [tuner.bounds] ki, lower kp, raise integral_time_max_s, or leave it"
+                " out to turn the rule off")
+
     def ok(self, X: np.ndarray) -> np.ndarray:
         """Which rows of ``X`` (gains first, in unit coordinates) obey the rule."""
         X = np.atleast_2d(X)

@@ -60,8 +60,16 @@ class SearchSpace:
         gains = self.low + self._unwarp(x) * (self.high - self.low)
         scaled = (gains * np.asarray(factor, dtype=float)[:, None] - self.low) / (
             self.high - self.low)
-        # Gains are >= 0 and the factor positive, so the log map stays defined.
-        return self._warp(scaled)
+        out = self._warp(np.maximum(scaled, 0.0))
+        # Below a bound above 0 a scaled gain leaves the box, where the log map is not
+        # defined (ln of a negative): continue it there along its slope at the bound.
+        c = self._log_columns
+        if c:
+            below = np.minimum(scaled[..., c], 0.0)
+            out[..., c] += below / (self._knee * self._span)
+        lin = [i for i in range(self.dim) if i not in c]
+        out[..., lin] = scaled[..., lin]
+        return out
 
     def outside(self, gains: Gains) -> list[str]:
         """The gains of ``gains`` that are not finite or lie outside the box, each as
@@ -71,7 +79,7 @@ class SearchSpace:
                                    strict=True):
             slack = BOUND_TOLERANCE * (hi - lo)
             if not lo - slack <= v <= hi + slack:  # False for NaN too
-                out.append(f"{name} = {v:g} outside [{lo:g}, {hi:g}]")
+                out.append(f"{name} = {v!r} outside [{float(lo)!r}, {float(hi)!r}]")
         return out
 
     def to_unit(self, gains: Gains) -> np.ndarray:
@@ -83,6 +91,15 @@ class SearchSpace:
         return x
 
     def from_unit(self, x: np.ndarray) -> Gains:
+        """The gains at a point of the unit cube (clipped into it), rounded for logs and
+        files to 6 decimals, or to 9 significant digits for a gain whose range is under
+        1 (a box in other units, where 6 decimals would leave a few values), and always
+        inside the box: rounding never carries a gain past its bound, where
+        :meth:`outside` (and so ``Tuner.tell``) would refuse it."""
         lin = np.clip(self._unwarp(np.clip(np.asarray(x, dtype=float), 0.0, 1.0)), 0.0, 1.0)
         v = self.low + lin * (self.high - self.low)
-        return Gains(*(float(round(c, 6)) for c in v))
+        out = []
+        for c, lo, hi in zip(v, self.low, self.high, strict=True):
+            r = float(round(c, 6)) if hi - lo >= 1.0 else float(f"{c:.9g}")
+            out.append(min(max(r, float(lo)), float(hi)))
+        return Gains(*out)

@@ -1,0 +1,169 @@
+"""The tuner's Python API driven as an outside harness drives it: odd boxes, odd costs,
+bad earlier prints and bad arguments (found by review, 2026-12-20)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from fcpd.config import BoundsConfig, TunerConfig
+from fcpd.loop.gains import Gains
+from fcpd.tuner import PriorTrial, Tuner
+from fcpd.tuner.space import SearchSpace
+
+
+def bowl(space: SearchSpace, gains: Gains, scale: float = 1.0) -> float:
+    x = space.to_unit(gains)
+    return scale * 0.03 * (1.0 + 20.0 * float(np.sum((x - [0.45, 0.3, 0.2, 0.1]) ** 2)))
+
+
+@pytest.mark.parametrize("bounds", [
+    BoundsConfig(kdd=(0.0000004, 0.5)),          # a bound with more than 6 decimals
+    BoundsConfig(kdd=(0.0, 100.0000006)),
+    BoundsConfig(kp=(0.0, 2e-6), ki=(0.0, 2e-6), kd=(0.0, 1e-6), kdd=(0.0, 1e-6)),
+])
+def test_every_proposal_lies_inside_the_box_and_is_told(bounds: BoundsConfig) -> None:
+    # from_unit rounded to 6 decimals: a proposal on a face rounded past its bound, tell
+    # refused the tuner's own proposal, and in the daemon that stopped the extruder.
+    tuner = Tuner(TunerConfig(bounds=bounds, min_ki_fraction=0.0, initial="random"), seed=1)
+    kps = set()
+    for _ in range(14):
+        g = tuner.ask()
+        assert tuner.space.outside(g) == []
+        tuner.tell(g, bowl(tuner.space, g))
+        kps.add(g.kp)
+    assert len(kps) > 5  # a box in other units keeps its resolution
+
+
+def test_a_diverged_first_window_is_capped_once_windows_complete_in_any_unit() -> None:
+    # Told before any complete window, an aborted one got a fixed cost of 1: cheapest of
+    # all in mN, where it then stayed the incumbent.
+    picks = []
+    for scale in (1.0, 1000.0):
+        tuner = Tuner(TunerConfig(), seed=2)
+        first = tuner.ask()
+        tuner.tell(first, math.inf)
+        assert tuner.best() is None  # no controller has run a whole window
+        for _ in range(10):
+            g = tuner.ask()
+            tuner.tell(g, bowl(tuner.space, g, scale))
+        best = tuner.best()
+        assert best is not None and best.index != 0
+        worst = max(bowl(tuner.space, g, scale) for g in tuner._gains[1:])
+        assert tuner._costs[0] == pytest.approx(TunerConfig().abort_cost_factor * worst)
+        picks.append(best.index)
+    assert picks[0] == picks[1]
+
+
+def test_an_aborted_controller_is_never_the_incumbent() -> None:
+    tuner = Tuner(TunerConfig(initial="random"), seed=4)
+    for i in range(8):
+        g = tuner.ask()
+        if i == 5:
+            tuner.tell_aborted(g)
+        else:
+            tuner.tell(g, bowl(tuner.space, g))
+    # Even told as cheap by its neighbours, the aborted row cannot be picked.
+    tuner._y[5] = min(tuner._y) - 5.0
+    best = tuner.best()
+    assert best is not None and best.index != 5
+
+
+def test_a_zero_cost_is_refused_with_the_log_cost() -> None:
+    tuner = Tuner(TunerConfig(), seed=1)
+    g = tuner.ask()
+    with pytest.raises(ValueError, match="cost 0"):
+        tuner.tell(g, 0.0)
+    assert tuner.n_observations == 0
+    linear = Tuner(TunerConfig(cost_model="linear"), seed=1)
+    linear.tell(linear.ask(), 0.0)
+    assert linear.n_observations == 1
+
+
+def prior_at(reference_n: float, n: int = 12, seed: int = 0) -> list[PriorTrial]:
+    rng = np.random.default_rng(seed)
+    space = SearchSpace(BoundsConfig())
+    out = []
+    for _ in range(n):
+        g = space.from_unit(rng.random(4))
+        out.append(PriorTrial(g, reference_n, bowl(space, g) / reference_n))
+    return out
+
+
+@pytest.mark.parametrize(("bad", "what"), [
+    ({"cost_norm": math.nan}, "prior trial 3: cost_norm must be a finite number > 0"),
+    ({"cost_norm": math.inf}, "prior trial 3: cost_norm"),
+    ({"cost_norm": 0.0}, "prior trial 3: cost_norm"),
+    ({"reference_n": math.nan}, "prior trial 3: reference_n must be a finite force > 0"),
+    ({"reference_n": 0.0}, "prior trial 3: reference_n"),
+])
+def test_a_bad_earlier_trial_is_named(bad: dict[str, float], what: str) -> None:
+    prior = prior_at(0.2)
+    t = prior[3]
+    prior[3] = PriorTrial(t.gains, bad.get("reference_n", t.reference_n),
+                          bad.get("cost_norm", t.cost_norm))
+    with pytest.raises(ValueError, match=what):
+        Tuner(TunerConfig(), seed=1, reference_n=0.3, prior=prior)
+
+
+@pytest.mark.parametrize(("kwargs", "what"), [
+    ({"reference_n": 0.0}, "reference_n must be a finite force > 0"),
+    ({"reference_n": -0.3}, "reference_n must be a finite force > 0"),
+    ({"reference_n": math.nan}, "reference_n must be a finite force > 0"),
+    ({"seed": -1}, "seed must be an integer >= 0"),
+])
+def test_bad_arguments_are_named(kwargs: dict[str, float], what: str) -> None:
+    args = {"seed": 1, **kwargs}
+    with pytest.raises(ValueError, match=what):
+        Tuner(TunerConfig(), **args)  # type: ignore[arg-type]
+
+
+def test_references_above_5_n_keep_their_own_places() -> None:
+    # F_r / 5 N was clipped at 1: 6, 8 and 10 N all looked like one reference.
+    prior = prior_at(6.0) + prior_at(8.0, seed=1)
+    tuner = Tuner(TunerConfig(), seed=1, reference_n=10.0, prior=prior)
+    refs = sorted({round(float(x[-1]), 6) for x in tuner._prior_X})
+    assert refs == [0.6, 0.8]
+    assert tuner._context is not None and float(tuner._context[0]) == pytest.approx(1.0)
+    small = Tuner(TunerConfig(), seed=1, reference_n=0.3, prior=prior_at(0.2))
+    assert small._context is not None and float(small._context[0]) == pytest.approx(0.06)
+
+
+def test_transfer_with_derivative_bounds_above_zero_runs() -> None:
+    # scale_unit took ln of a negative below a bound above 0, and every ask then failed.
+    bounds = BoundsConfig(kd=(20.0, 100.0), kdd=(20.0, 100.0))
+    space = SearchSpace(bounds, TunerConfig().derivative_log_knee)
+    rng = np.random.default_rng(3)
+    prior = []
+    for _ in range(15):
+        g = space.from_unit(rng.random(4))
+        prior.append(PriorTrial(g, 0.2, bowl(space, g) / 0.2))
+    tuner = Tuner(TunerConfig(bounds=bounds, initial="random"), seed=1, reference_n=0.4,
+                  prior=prior)
+    for _ in range(8):
+        g = tuner.ask()
+        tuner.tell(g, bowl(space, g) * 2.0)
+    x = np.random.default_rng(0).random((6, 4))
+    assert np.isfinite(space.scale_unit(x, np.full(6, 0.3))).all()
+
+
+def test_an_integral_rule_the_box_cannot_meet_is_an_error() -> None:
+    box = BoundsConfig(kp=(100.0, 200.0), ki=(0.0, 20.0))
+    with pytest.raises(ValueError, match=r"integral rule needs Ki >= .* = 50 .* upper bound 20"):
+        TunerConfig(bounds=box, initial="random")  # so fcpd check-config says it too
+    TunerConfig(bounds=box, initial="random", integral_time_max_s=None)
+    # A space= narrower than the config's box is checked by the tuner itself.
+    with pytest.raises(ValueError, match="integral rule needs Ki"):
+        Tuner(TunerConfig(initial="random"), seed=1, space=SearchSpace(box))
+
+
+def test_the_integral_rule_follows_the_space_searched() -> None:
+    space = SearchSpace(BoundsConfig(kp=(0.0, 10.0), ki=(0.0, 100.0)), 0.1)
+    tuner = Tuner(TunerConfig(), seed=1, space=space)
+    assert (tuner.rule.kp_high, tuner.rule.ki_high) == (10.0, 100.0)
+    for _ in range(7):
+        g = tuner.ask()
+        assert g.ki >= g.kp / 2.0 - 1e-6
+        tuner.tell(g, bowl(space, g))
