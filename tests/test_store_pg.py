@@ -12,8 +12,9 @@ import subprocess
 import sys
 import textwrap
 import time
+import uuid
 from pathlib import Path
-from urllib.parse import urlsplit
+from urllib.parse import parse_qsl, urlsplit, urlunsplit
 
 import psycopg
 import pytest
@@ -298,3 +299,39 @@ def test_store_config_validation() -> None:
             parse_config(text, "c.toml")
         assert message in str(info.value)
         assert "secret" not in str(info.value)
+
+
+def test_a_role_that_may_only_read_and_insert_runs_a_migrated_store(pg_url: str) -> None:
+    # A farm's daemons need not own the schema: once it is migrated, opening the store
+    # runs no DDL and writes no schema_version (it used to run CREATE TABLE IF NOT EXISTS
+    # and an upsert on every connection, which such a role may not).
+    owner = open_trial_store(pg_url)
+    assert owner.trials() == []  # connects, so the owner migrates the schema
+    owner.close()
+    role = f"fcpd_app_{uuid.uuid4().hex[:8]}"
+    password = uuid.uuid4().hex
+    schema = dict(parse_qsl(urlsplit(pg_url).query))["options"].split("=", 1)[1]
+    with psycopg.connect(pg_url, autocommit=True) as conn:
+        try:
+            conn.execute(f"CREATE ROLE {role} LOGIN PASSWORD '{password}'")
+        except psycopg.errors.InsufficientPrivilege:
+            pytest.skip("the test server's role may not create roles (.ci/postgres-start's"
+                        " may)")
+        conn.execute(f"GRANT USAGE ON SCHEMA {schema} TO {role}")
+        conn.execute(f"GRANT SELECT, INSERT ON ALL TABLES IN SCHEMA {schema} TO {role}")
+        conn.execute(f"GRANT USAGE ON ALL SEQUENCES IN SCHEMA {schema} TO {role}")
+    parts = urlsplit(pg_url)
+    app_url = urlunsplit(parts._replace(
+        netloc=f"{role}:{password}@{parts.hostname}:{parts.port}"))
+    try:
+        store = open_trial_store(app_url)
+        assert store.add_many([trial(1), trial(2)])
+        assert [t.window_index for t in store.trials()] == [1, 2]
+        assert store.schema_version == SCHEMA_VERSION
+        store.close()
+    finally:
+        with psycopg.connect(pg_url, autocommit=True) as conn:
+            conn.execute(f"REVOKE ALL ON ALL TABLES IN SCHEMA {schema} FROM {role}")
+            conn.execute(f"REVOKE ALL ON ALL SEQUENCES IN SCHEMA {schema} FROM {role}")
+            conn.execute(f"REVOKE ALL ON SCHEMA {schema} FROM {role}")
+            conn.execute(f"DROP ROLE {role}")

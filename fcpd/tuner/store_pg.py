@@ -173,6 +173,14 @@ class PostgresTrialStore(TrialStore):
 
     def _migrate(self, conn: psycopg.Connection[Any]) -> int:
         try:
+            # Up to date (every connection but a farm's first): read only, so a role that
+            # may only SELECT and INSERT (no CREATE, no UPDATE) can run the store.
+            with conn.transaction():
+                found = conn.execute("SELECT to_regclass('schema_version')").fetchone()
+                row = (conn.execute("SELECT version FROM schema_version").fetchone()
+                       if found is not None and found[0] is not None else None)
+            if row is not None and int(row[0]) >= SCHEMA_VERSION:
+                return self._check_not_newer(int(row[0]))
             with conn.transaction():
                 # The lock first, then the version: whoever waits reads the winner's result.
                 conn.execute("SELECT pg_advisory_xact_lock(%s,"
@@ -181,10 +189,7 @@ class PostgresTrialStore(TrialStore):
                              " one BOOLEAN PRIMARY KEY DEFAULT TRUE CHECK (one),"
                              " version INTEGER NOT NULL)")
                 row = conn.execute("SELECT version FROM schema_version").fetchone()
-                version = 0 if row is None else int(row[0])
-                if version > SCHEMA_VERSION:
-                    raise StoreError(f"{self._location}: schema version {version} is newer than"
-                                     f" this fcpd understands ({SCHEMA_VERSION}); upgrade fcpd")
+                version = self._check_not_newer(0 if row is None else int(row[0]))
                 for v in range(version + 1, SCHEMA_VERSION + 1):
                     for statement in MIGRATIONS[v].split(";"):
                         if statement.strip():
@@ -196,6 +201,12 @@ class PostgresTrialStore(TrialStore):
             failure = self._failure(exc, "cannot open the trial store")
             raise failure from exc
         return max(version, SCHEMA_VERSION)
+
+    def _check_not_newer(self, version: int) -> int:
+        if version > SCHEMA_VERSION:
+            raise StoreError(f"{self._location}: schema version {version} is newer than"
+                             f" this fcpd understands ({SCHEMA_VERSION}); upgrade fcpd")
+        return version
 
     # -- the interface --------------------------------------------------------------------
     @property
