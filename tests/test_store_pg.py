@@ -335,3 +335,24 @@ def test_a_role_that_may_only_read_and_insert_runs_a_migrated_store(pg_url: str)
             conn.execute(f"REVOKE ALL ON ALL SEQUENCES IN SCHEMA {schema} FROM {role}")
             conn.execute(f"REVOKE ALL ON SCHEMA {schema} FROM {role}")
             conn.execute(f"DROP ROLE {role}")
+
+
+def test_a_server_that_blocks_fails_the_write_as_unavailable_in_seconds(
+        pg_url: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Without a lock or statement timeout a write waited as long as another session held
+    # its lock: the writer's thread, and a service's stop, with it.
+    from fcpd.tuner import store_pg
+
+    monkeypatch.setattr(store_pg, "_SERVER_DEFAULTS",
+                        {"statement_timeout": "5000", "lock_timeout": "300"})
+    store = open_trial_store(pg_url)  # the URL's own options (search_path) are kept
+    store.add(trial(1))
+    with psycopg.connect(pg_url) as blocker:
+        blocker.execute("LOCK TABLE trials IN ACCESS EXCLUSIVE MODE")
+        started = time.monotonic()
+        with pytest.raises(StoreUnavailableError, match="lock timeout"):
+            store.add(trial(2))
+        assert time.monotonic() - started < 5.0
+    store.add(trial(2))  # reconnects once the lock is gone
+    assert [t.window_index for t in store.trials()] == [1, 2]
+    store.close()

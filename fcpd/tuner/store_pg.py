@@ -94,6 +94,14 @@ _CONNECT_DEFAULTS = {
     "keepalives_count": "2",
     "application_name": "fcpd",
 }
+# Server settings fcpd adds to the connection's options unless the URL sets them: a
+# server that answers but blocks (a lock held elsewhere, a hung statement) fails the call
+# in seconds, as unavailable, so the window goes to the outbox instead of holding the
+# writer (and a service's stop) for as long as the lock lasts.
+_SERVER_DEFAULTS = {
+    "statement_timeout": "15000",  # ms
+    "lock_timeout": "10000",  # ms
+}
 
 
 def display_url(params: dict[str, Any]) -> str:
@@ -122,6 +130,10 @@ class PostgresTrialStore(TrialStore):
         self._location = display_url(params)
         for key, value in _CONNECT_DEFAULTS.items():
             params.setdefault(key, value)
+        options = str(params.get("options") or "")
+        extra = [f"-c {k}={v}" for k, v in _SERVER_DEFAULTS.items() if k not in options]
+        if extra:
+            params["options"] = " ".join([options, *extra]).strip()
         self._conninfo = make_conninfo("", **params)
         self._conn: psycopg.Connection[Any] | None = None
         self._version: int | None = None
@@ -162,8 +174,12 @@ class PostgresTrialStore(TrialStore):
 
     def _failure(self, exc: Exception, what: str) -> StoreError:
         """The error to raise for a failed call: unavailable (retry later) when the
-        connection or server failed, else a plain StoreError."""
-        if isinstance(exc, psycopg.OperationalError | psycopg.InterfaceError) or (
+        connection or server failed, timed out (a lock, a statement) or is a read-only
+        standby (after a failover, until the new primary answers), else a plain
+        StoreError."""
+        transient = (psycopg.OperationalError, psycopg.InterfaceError,
+                     psycopg.errors.ReadOnlySqlTransaction)
+        if isinstance(exc, transient) or (
             self._conn is not None and (self._conn.closed or self._conn.broken)
         ):
             self._drop()
