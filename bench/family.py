@@ -29,7 +29,7 @@ import numpy as np
 from bench import peers
 from bench.benchmarks_md import ROOT, write_section
 from bench.plants import FAMILY_PREFIX, plant_overrides
-from bench.scoring import band_cells, p90, percent_cell, windows_cell
+from bench.scoring import band_cells, median_windows, p90, percent_cell, windows_cell
 
 DEFAULT_METHODS = ("fcpd", "random", "optuna-tpe", "skopt-gp", "bayes-opt")
 SECTION = "family"
@@ -43,11 +43,12 @@ def family_records(runs: Path) -> list[dict[str, Any]]:
 
 def summary(scored: dict[str, Any]) -> str:
     """The methods' scores over every plant, and fcpd against each peer plant by plant."""
-    by: dict[str, dict[tuple[str, int], dict[str, Any]]] = defaultdict(dict)
+    by: dict[str, dict[tuple[str, float, int], dict[str, Any]]] = defaultdict(dict)
     horizon = 0
     for g in scored.values():
         for r in g["runs"]:
-            by[r["method"]][(g["plant"], r["seed"])] = r
+            # A runs file may hold a plant at two references: both are prints.
+            by[r["method"]][(g["plant"], g["reference_n"], r["seed"])] = r
             horizon = len(r["curve"])
     lines = ["| method | prints | to 10 %: median | P90 | to 5 %: median | P90 |"
              " regret @20 | @60: median | P90 | unstable | fcpd sooner / later |",
@@ -75,16 +76,23 @@ def per_plant(scored: dict[str, Any]) -> str:
             " noise (mN) | f* (N) | at (Kp, Ki, Kd, Kdd) | "
             + " | ".join(f"{n}: to 10 %" for n in names) + " |")
     lines = [head, "|" + "---|" * (8 + len(names))]
-    for g in sorted(scored.values(), key=lambda g: int(g["plant"][len(FAMILY_PREFIX):])):
+    groups = sorted(scored.values(),
+                    key=lambda g: (int(g["plant"][len(FAMILY_PREFIX):]), g["reference_n"]))
+    refs: dict[str, int] = defaultdict(int)
+    for g in groups:
+        refs[g["plant"]] += 1
+    for g in groups:
         sim = plant_overrides(g["plant"])["sim"]
+        # A plant tuned at more than one reference gets a line per reference, named so.
+        label = g["plant"] + (f" at {g['reference_n']:g} N" if refs[g["plant"]] > 1 else "")
         horizon = len(g["runs"][0]["curve"])
         cells = []
         for n in names:
             w = [r["w10"] for r in g["runs"] if r["method"] == n]
-            cells.append(windows_cell(float(np.median(w)), horizon) if w else "")
+            cells.append(windows_cell(median_windows(w, horizon), horizon) if w else "")
         gs = ", ".join(f"{v:.1f}" for v in g["g_star"])
         lines.append(
-            f"| {g['plant']} | {sim['plant']['k_ref_n_mm']:.1f} | {sim['plant']['c_n']:.2f} |"
+            f"| {label} | {sim['plant']['k_ref_n_mm']:.1f} | {sim['plant']['c_n']:.2f} |"
             f" {1e3 * sim['actuator']['delay_s']:.1f} |"
             f" {1e3 * sim['sensor']['drift_per_10s_n']:.1f} |"
             f" {1e3 * sim['sensor']['noise_rms_n']:.1f} | {g['f_star']:.4f} | ({gs}) | "

@@ -34,7 +34,7 @@ import numpy as np
 
 from bench.peers import load
 from bench.plants import plant_config
-from bench.scoring import f_stars_of, p90, windows_cell, windows_to
+from bench.scoring import f_stars_of, median_windows, p90, windows_cell, windows_to
 from bench.truecost import TrueCost
 from fcpd.loop.gains import Gains
 
@@ -79,7 +79,9 @@ def gap(records: list[dict[str, Any]], true_cost: Callable[[Gains], float],
                         "regret60_in_print": float(chosen[-1] - 1)})
         runs.append(run)
     names = [n for n in CURVES if f"w10_{n}" in runs[0]] if runs else []
-    summary = {k: {"median": float(np.median([r[k] for r in runs])),
+    horizon = len(records[0]["windows"]) if records else 0
+    summary = {k: {"median": (median_windows([r[k] for r in runs], horizon)
+                              if k.startswith("w10_") else float(np.median([r[k] for r in runs]))),
                    "p90": p90([r[k] for r in runs])}
                for n in names for k in (f"w10_{n}", f"regret60_{n}")}
     return {"f_star": f_star, "summary": summary, "runs": runs}

@@ -154,8 +154,10 @@ class Skopt(BestObserved):
 
         super().__init__()
         b = cfg.tuner.bounds
+        # Telling it the manual window does not use up one of its initial points: with
+        # N_DESIGN - 1 its first GP step came at window 5, the others' at window 6.
         self.opt = Optimizer([tuple(getattr(b, n)) for n in GAIN_NAMES], base_estimator="GP",
-                             acq_func="EI", n_initial_points=N_DESIGN - 1, random_state=seed)
+                             acq_func="EI", n_initial_points=N_DESIGN, random_state=seed)
         self.first: Gains | None = Gains(**cfg.tuner.manual_gains.model_dump())
 
     def ask(self) -> Gains:

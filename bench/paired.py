@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.scoring import p90, windows_cell, windows_to
+from bench.scoring import median_windows, p90, windows_cell, windows_to
 
 BOOTSTRAP_DRAWS = 4000
 
@@ -112,9 +112,10 @@ def compare(a: dict[str, Any], b: dict[str, Any], method_a: str, method_b: str,
         ra = np.array([sa[s][1] for s in seeds])
         rb = np.array([sb[s][1] for s in seeds])
         lo, hi = median_change_ci90(wa, wb, rng)
+        horizon = len(ga["runs"][0]["curve"])
         rows.append({
-            "group": key, "seeds": len(seeds), "windows": len(ga["runs"][0]["curve"]),
-            "w10": (float(np.median(wa)), float(np.median(wb))),
+            "group": key, "seeds": len(seeds), "windows": horizon,
+            "w10": (median_windows(wa, horizon), median_windows(wb, horizon)),
             "w10_p90": (p90(wa), p90(wb)),
             "regret": (float(np.median(ra)), float(np.median(rb))),
             "regret_p90": (p90(ra), p90(rb)),

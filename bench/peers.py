@@ -131,7 +131,15 @@ def score(records: list[dict[str, Any]], refine_evals: int = 150,
     against these instead of estimating f* from the runs (runs of a few methods measured
     against the full table's f*); a case missing from it is an error naming the case."""
     groups: dict[tuple[str, float], list[dict[str, Any]]] = defaultdict(list)
+    seen: set[tuple[str, float, str, int]] = set()
     for r in records:
+        run_key = (r["plant"], r["reference_n"], r["method"], r["seed"])
+        if run_key in seen:
+            # Curves are keyed by method and seed: a second run would take the first's.
+            raise SystemExit(f"{r['method']} seed {r['seed']} at {r['plant']}"
+                             f" {r['reference_n']:g} N is in the runs twice (runs files"
+                             " joined with an overlap?); keep one")
+        seen.add(run_key)
         groups[(r["plant"], r["reference_n"])].append(r)
     items = sorted(groups.items())
     fixed: list[float | None] = []

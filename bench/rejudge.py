@@ -32,7 +32,7 @@ from bench.fastplant import WindowResult
 from bench.incumbent_gap import PEERS_SCORED, case_runs
 from bench.methods import FcpdMethod, parse_overrides
 from bench.plants import plant_config
-from bench.scoring import p90, windows_cell, windows_to
+from bench.scoring import median_windows, p90, windows_cell, windows_to
 from bench.truecost import TrueCost
 from fcpd.config import FcpdConfig
 from fcpd.loop.gains import Gains
@@ -49,6 +49,13 @@ class _Replay(FcpdMethod):
     def ask(self) -> Gains:
         super().ask()  # fits the model and judges the incumbent; its proposal is dropped
         return Gains(*self.rows[self.tuner.n_observations]["gains"])
+
+
+def replay_overrides(record: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """The tuner settings a replay of ``record`` runs with: the run's own (a runs file of a
+    ``--set`` pass records them), then ``overrides`` (``--set``) on top. The replay used to
+    start from the defaults alone, so a variant's runs did not replay as recorded."""
+    return {**record.get("tuner_overrides", {}), **overrides}
 
 
 def replay(record: dict[str, Any], cfg: FcpdConfig,
@@ -94,7 +101,7 @@ def main() -> None:
         for r in records:
             curves = {
                 "recorded": [Gains(*w["incumbent"]) for w in r["windows"]],
-                "replayed": replay(r, cfg, overrides),
+                "replayed": replay(r, cfg, replay_overrides(r, overrides)),
             }
             per_print.append({"seed": r["seed"]})
             for name, incs in curves.items():
@@ -111,7 +118,7 @@ def main() -> None:
     for name, s in scores.items():
         w = [v[0] for v in s]
         g = [v[1] for v in s]
-        print(f"  {name:8s} windows to 10 % {windows_cell(float(np.median(w)), horizon)}"
+        print(f"  {name:8s} windows to 10 % {windows_cell(median_windows(w, horizon), horizon)}"
               f" (P90 {windows_cell(p90(w), horizon)}); regret at the last window"
               f" {100 * float(np.median(g)):.1f} % (P90 {100 * p90(g):.1f} %)")
 

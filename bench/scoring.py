@@ -21,14 +21,30 @@ def windows_to(curve: np.ndarray, f_star: float, band: float) -> int:
 
 
 def p90(values: np.ndarray | Sequence[float]) -> float:
-    """The P90 of the benchmarks' tables, by the "higher" rule: an observed value (with 20
-    seeds, the 18th best run), never one interpolated between two runs."""
+    """The P90 of the benchmarks' tables, by numpy's "higher" rule: an observed value,
+    never one interpolated between two runs, and a conservative one: the run just above
+    rank 0.9 (n - 1), so the 19th of 20 runs and the 37th of 40 (the nearest-rank P90
+    would be the 18th and the 36th)."""
     return float(np.percentile(values, 90, method="higher"))
 
 
+def median_windows(windows: np.ndarray | Sequence[float], horizon: int) -> float:
+    """The median of windows-to-band counts, where a run that never settled counts
+    ``horizon + 1``: the usual median, except that when the upper of the two middle runs
+    never settled it is ``horizon + 1`` (shown ">W"), not the mean of a count and the
+    stand-in, a number no run had."""
+    v = np.sort(np.asarray(windows, dtype=float))
+    if len(v) and v[len(v) // 2] > horizon:
+        return float(horizon + 1)
+    return float(np.median(v))
+
+
 def windows_cell(windows: float, horizon: int) -> str:
-    """A window count for a table: ">W" when the run never settled within W windows."""
-    return f">{horizon}" if windows > horizon else f"{windows:.0f}"
+    """A window count for a table: ">W" when it is past W windows; a median between two
+    counts keeps its .5 (12.5 is not 12)."""
+    if windows > horizon:
+        return f">{horizon}"
+    return f"{windows:.0f}" if float(windows).is_integer() else f"{windows:.1f}"
 
 
 def percent_cell(fraction: float) -> str:
@@ -42,8 +58,9 @@ def band_cells(runs: Sequence[dict[str, Any]], horizon: int) -> list[str]:
     median regret at windows 20 and 60."""
     w10 = [r["w10"] for r in runs]
     w5 = [r["w5"] for r in runs]
-    return [windows_cell(float(np.median(w10)), horizon), windows_cell(p90(w10), horizon),
-            windows_cell(float(np.median(w5)), horizon), windows_cell(p90(w5), horizon),
+    return [windows_cell(median_windows(w10, horizon), horizon),
+            windows_cell(p90(w10), horizon),
+            windows_cell(median_windows(w5, horizon), horizon), windows_cell(p90(w5), horizon),
             percent_cell(float(np.median([r["regret20"] for r in runs]))),
             percent_cell(float(np.median([r["regret60"] for r in runs])))]
 

@@ -72,10 +72,16 @@ def prior_of(run: dict[str, Any]) -> list[PriorTrial]:
 
 
 def run_cases(runs: Path, out: Path, seeds: list[int], guards: list[str], windows: int,
-              cases: list[str], overrides: dict[str, Any] | None = None) -> None:
+              cases: list[str], overrides: dict[str, Any] | None = None,
+              prior_seed_offset: int = 0) -> None:
     """Run every (case, seed, guard) not yet in ``out``; ``overrides``: tuner config
     values for the transfer runs (the sources and the no-transfer baseline are what
-    ``runs`` holds). Use a separate ``out`` per set of overrides."""
+    ``runs`` holds). Use a separate ``out`` per set of overrides.
+
+    The earlier prints of seed s's transfer run are the source runs of seed s +
+    ``prior_seed_offset``. With 0 (the default, and the published table) they share the
+    new print's sensor noise, drift path and ripple phases, which a real store's earlier
+    prints would not; an offset makes them other prints."""
     from threadpoolctl import threadpool_limits
 
     base = _fcpd_runs(runs)
@@ -85,7 +91,7 @@ def run_cases(runs: Path, out: Path, seeds: list[int], guards: list[str], window
         for seed in seeds:
             for case in cases:
                 plant, ref, sources, _ = CASES[case]
-                src = [base.get((p, r, seed)) for p, r in sources]
+                src = [base.get((p, r, seed + prior_seed_offset)) for p, r in sources]
                 if any(s is None for s in src):
                     print(f"{case} seed {seed}: no fcpd run at a source; skipped", flush=True)
                     continue
@@ -101,6 +107,7 @@ def run_cases(runs: Path, out: Path, seeds: list[int], guards: list[str], window
                     rows = methods.run(m, cfg, seed, windows)
                     rec = {"case": case, "seed": seed, "guard": guard, "windows": rows,
                            "tuner_overrides": overrides or {},
+                           "prior_seed_offset": prior_seed_offset,
                            "wall_s": round(time.perf_counter() - t, 2)}
                     fh.write(json.dumps(rec) + "\n")
                     fh.flush()
@@ -231,6 +238,9 @@ def main() -> None:
                     metavar="CASE", help=f"default: {', '.join(DEFAULT_CASES)};"
                                          f" also: {', '.join(OPT_IN_CASES)}")
     ap.add_argument("--windows", type=int, default=30)
+    ap.add_argument("--prior-seed-offset", type=int, default=0, metavar="K",
+                    help="take seed s's earlier prints from the source runs of seed s + K"
+                    " (0: the same seed, whose sensor noise and drift they share)")
     ap.add_argument("--runs", type=Path, default=DEFAULT_RUNS)
     ap.add_argument("--out", type=Path, default=TRANSFER_RUNS)
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON",
@@ -254,7 +264,8 @@ def main() -> None:
         return
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     overrides = methods.parse_overrides(args.set)
-    run_cases(args.runs, args.out, seeds, args.guards, args.windows, args.cases, overrides)
+    run_cases(args.runs, args.out, seeds, args.guards, args.windows, args.cases, overrides,
+              args.prior_seed_offset)
 
 
 if __name__ == "__main__":

@@ -68,6 +68,22 @@ def test_per_plant_lists_every_plant_in_number_order() -> None:
     assert rows[1].rstrip().endswith("| 9 | 5 |")
 
 
+def test_a_plant_at_two_references_counts_both_prints() -> None:
+    # The summary keyed prints by (plant, seed): one reference's runs hid the other's.
+    scored = _scored()
+    other = dict(scored["family-1/0.3"], reference_n=0.2,
+                 runs=[_run("fcpd", 1, 7, 0.02), _run("random", 1, 2, 0.1)])
+    scored["family-1/0.2"] = other
+    lines = family.summary(scored).splitlines()
+    fcpd = next(line for line in lines if line.startswith("| fcpd |"))
+    rnd = next(line for line in lines if line.startswith("| random |"))
+    assert fcpd.startswith("| fcpd | 4 |")
+    assert rnd.rstrip().endswith("| 1 / 2 |")
+    rows = [line.split(" | ")[0] for line in family.per_plant(scored).splitlines()
+            if line.startswith("| family-")]
+    assert rows[:2] == ["| family-1 at 0.2 N", "| family-1 at 0.3 N"]
+
+
 def test_tuner_overrides_reach_every_run_and_are_recorded(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from bench import methods, peers

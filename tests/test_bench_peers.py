@@ -101,3 +101,24 @@ def test_f_star_from_without_report_is_a_usage_error(monkeypatch: pytest.MonkeyP
     with pytest.raises(SystemExit) as exc:
         peers.main()
     assert exc.value.code == 2
+
+
+def test_a_median_between_a_count_and_never_is_never_and_a_half_stays() -> None:
+    # 20 of 40 runs settled at window 40 and 20 never (61): np.median said 50.5, a
+    # number no run had; and a median of 12.5 showed as "12", meeting a "<= 12" target.
+    from bench.scoring import median_windows, p90, windows_cell
+
+    assert median_windows([40] * 20 + [61] * 20, 60) == 61
+    assert windows_cell(median_windows([40] * 20 + [61] * 20, 60), 60) == ">60"
+    assert median_windows([40] * 21 + [61] * 19, 60) == 40
+    assert windows_cell(median_windows([12, 13], 60), 60) == "12.5"
+    assert windows_cell(13.0, 60) == "13"
+    # The P90 is the conservative observed value: the 37th of 40 (nearest rank: 36th).
+    assert p90(list(range(1, 41))) == 37
+    assert p90(list(range(1, 21))) == 19
+
+
+@pytest.mark.usefixtures("fake_true_cost")
+def test_the_same_run_twice_is_refused_not_scored_with_the_other_s_curve() -> None:
+    with pytest.raises(SystemExit, match=r"fcpd seed 1 at default 0\.3 N is in the runs twice"):
+        peers.score([_record([30, 20]), _record([10, 10])], f_stars={"default/0.3": 1.0})

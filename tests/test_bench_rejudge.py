@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ import pytest
 from bench import methods
 from bench.fastplant import WindowResult
 from bench.plants import plant_config
-from bench.rejudge import replay
+from bench.rejudge import replay, replay_overrides
 from fcpd.loop.gains import Gains
 
 CFG = plant_config("default", 0.3)
@@ -60,3 +61,21 @@ def test_overrides_change_the_judgement_and_never_the_windows(
         return sum(a != b for a, b in itertools.pairwise(incumbents))
 
     assert changes(held) < changes(recorded)
+
+
+def test_a_variant_s_runs_replay_with_their_own_settings(record: dict[str, object]) -> None:
+    rows = record["windows"]
+    assert isinstance(rows, list)
+    costs = iter([float(r["rmse_n"]) for r in rows])
+
+    def window(_: Gains) -> WindowResult:  # the recorded print's costs, in order
+        return WindowResult(next(costs), 0.1, math.nan, math.nan)
+
+    method = methods.FcpdMethod(CFG, 7, tuner_overrides={"incumbent_margin": 0.0})
+    windows = methods.run(method, CFG, 7, 12, window)
+    variant: dict[str, Any] = {"seed": 7, "windows": windows,
+                               "tuner_overrides": {"incumbent_margin": 0.0}}
+    recorded = [Gains(*r["incumbent"]) for r in windows]
+    assert replay(variant, CFG, replay_overrides(variant, {})) == recorded
+    assert replay(variant, CFG, {}) != recorded  # the defaults alone judge otherwise
+    assert replay_overrides(variant, {"incumbent_margin": 0.1}) == {"incumbent_margin": 0.1}
