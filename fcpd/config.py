@@ -117,6 +117,12 @@ class RelayConfig(_Section):
     rule: Literal["zn", "tl"] = "zn"
     # The first cycles are a transient: measure only after this much of the relay window.
     skip_s: float = Field(default=2.0, ge=0.0, le=600.0)
+    # With initial = "relay" no manual gains are assumed: these gentle gains run the warm-up
+    # (whose integral gives the relay its bias) and are the fallback when the relay finds
+    # no controller. The paper's hand tuning (manual_gains, Kp = Ki = 50) is unstable on
+    # stiffer plants and faulted there before the relay began; these warmed up and seeded
+    # the default, stiff and soft plants at 0.3 N (docs/tuner.md, "Relay autotune").
+    warmup_gains: GainsConfig = GainsConfig(kp=5.0, ki=10.0, kd=0.0, kdd=0.0)
 
 
 class TunerConfig(_Section):
@@ -216,17 +222,26 @@ class TunerConfig(_Section):
     @model_validator(mode="after")
     def _manual_inside_bounds(self) -> Self:
         # The GP sees points of the box only; a first controller outside it would be
-        # recorded at the wrong place. The relay falls back to the manual gains.
-        if self.initial in ("manual", "relay"):
+        # recorded at the wrong place. The relay falls back to its warm-up gains.
+        checked = {"manual": ("manual_gains", self.manual_gains),
+                   "relay": ("relay.warmup_gains", self.relay.warmup_gains)}.get(self.initial)
+        if checked is not None:
+            label, gains = checked
             for name in ("kp", "ki", "kd", "kdd"):
                 low, high = getattr(self.bounds, name)
-                value = getattr(self.manual_gains, name)
+                value = getattr(gains, name)
                 if not low <= value <= high:
                     raise ValueError(
-                        f"manual_gains: {name} = {value} is outside bounds.{name}"
+                        f"{label}: {name} = {value} is outside bounds.{name}"
                         f" [{low}, {high}]"
                     )
         return self
+
+    def first_gains(self) -> GainsConfig:
+        """The controller a print starts on before the tuner's first choice: the warm-up's,
+        and the cold start's first design point (a relay's fallback): ``manual_gains``,
+        or ``relay.warmup_gains`` with ``initial = "relay"`` (no manual gains assumed)."""
+        return self.relay.warmup_gains if self.initial == "relay" else self.manual_gains
 
     @model_validator(mode="after")
     def _integral_rule_can_be_met(self) -> Self:

@@ -153,7 +153,7 @@ class Daemon:
             Tuner(cfg.tuner, seed, reference_n=cfg.control.reference_n, prior=prior)
             if cfg.tuner.enabled else None
         )
-        manual = Gains(**cfg.tuner.manual_gains.model_dump())
+        manual = Gains(**cfg.tuner.first_gains().model_dump())
         # With earlier prints the first proposal is a GP fit (the zero-shot pick): on the
         # real clock it runs in the worker before the loop starts (_run), never here, on
         # the event loop with the links open. A cold start's first controller is a design
@@ -162,9 +162,9 @@ class Daemon:
                                   and not virtual_time)
         initial = (self.tuner.ask() if self.tuner is not None and not self._initial_deferred
                    else manual)
-        # The warm-up always runs the manual controller: it builds the integral term from
-        # a cold start, which a first controller with Ki ≈ 0 (a transfer zero-shot pick, or
-        # a random one) could not do.
+        # The warm-up always runs the first controller (manual_gains, or the relay's gentle
+        # warm-up gains): it builds the integral term from a cold start, which a first
+        # controller with Ki ≈ 0 (a transfer zero-shot pick, or a random one) could not do.
         self.guard = Guard(cfg.guard, cfg.control.reference_n, hal.sensor.period_s)
         # A relay autotune seeds a cold start only: with earlier prints to learn from, the
         # tuner's zero-shot pick is the better first controller.

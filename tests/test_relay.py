@@ -8,6 +8,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 from structlog.testing import capture_logs
 
@@ -175,23 +176,27 @@ def test_relay_force_peak_stays_under_the_soft_limit(reference_n: float) -> None
     cfg = relay_cfg(reference_n)
     _, result, peak_n, _ = run_daemon(cfg, 2)
     assert result.records[0].relay and result.records[0].status == "ok"
-    # Measured on seed 1: 2.08 x F_r at 0.1 N, 2.68 x at 0.4 N; the soft limit is 3.5 x.
+    # Measured on seed 1: 1.68 x F_r at 0.1 N, 1.96 x at 0.4 N (2026-12-20, the warm-up
+    # gains); the soft limit is 3.5 x.
     assert reference_n < peak_n < cfg.guard.soft_limit_factor * reference_n
     assert result.stats.aborted_windows_n == 0
 
 
 SHORT = {"duration_s": 1.0, "settle_s": 0.2, "warmup_s": 2.0}
+# With initial = "relay" no manual gains are assumed: the warm-up and the fallback
+# run these (RelayConfig.warmup_gains).
+WARMUP = Gains(5.0, 10.0, 0.0, 0.0)
 
 
-def test_too_few_cycles_fall_back_to_the_manual_gains_and_say_so() -> None:
+def test_too_few_cycles_fall_back_to_the_warm_up_gains_and_say_so() -> None:
     cfg = relay_cfg(0.3, relay={"skip_s": 0.95}).with_overrides({"window": SHORT})
     with capture_logs() as logs:
         daemon, result, _, told = run_daemon(cfg, 2)
     assert daemon.loop.relay_result is not None
     assert "relay cycle(s)" in str(daemon.loop.relay_result.fallback)
-    assert any("falling back to the manual gains" in e["event"] for e in logs)
-    assert result.records[0].relay and result.records[1].gains == MANUAL
-    assert told == [MANUAL]
+    assert any("falling back to the warm-up gains" in e["event"] for e in logs)
+    assert result.records[0].relay and result.records[1].gains == WARMUP
+    assert told == [WARMUP]
 
 
 def test_a_soft_abort_during_the_relay_falls_back_and_is_not_told() -> None:
@@ -202,8 +207,8 @@ def test_a_soft_abort_during_the_relay_falls_back_and_is_not_told() -> None:
     assert relay.relay and relay.status == "aborted"
     assert relay.extra["abort_reason"] == "soft_force_limit"
     assert relay.extra["relay"]["fallback"] == "relay aborted: soft_force_limit"
-    assert result.records[1].gains == MANUAL
-    assert Gains(0, 0, 0, 0) not in told and told[:1] == [MANUAL]
+    assert result.records[1].gains == WARMUP
+    assert Gains(0, 0, 0, 0) not in told and told[:1] == [WARMUP]
 
 
 def test_without_the_tuner_the_relay_gains_stay() -> None:
@@ -293,3 +298,47 @@ def test_status_shows_the_relay_window() -> None:
 
     asyncio.run(go())
     assert seen == [(True, False), (False, False)]
+
+
+def test_noise_inside_the_hysteresis_band_counts_no_cycle() -> None:
+    # Without the band, noise crossing F_r back and forth near each zero crossing was
+    # counted as cycles: the period came out short, the amplitude small and Ku high (on
+    # the soft plant at 0.1 N, 563 counted crossings for 224 relay switches).
+    from fcpd.tuner.relay import CycleCounter
+
+    rng = np.random.default_rng(0)
+    period_s, dt = 0.036, 0.001
+    t = np.arange(0.0, 2.0, dt)
+    force = 0.1 + 0.02 * np.sin(2 * np.pi * t / period_s) + rng.normal(0, 0.003, len(t))
+    plain, banded = CycleCounter(0.1), CycleCounter(0.1, hyst_n=0.005)
+    for ti, fi in zip(t, force, strict=True):
+        plain.add(float(ti), float(fi))
+        banded.add(float(ti), float(fi))
+    true_cycles = int(2.0 / period_s) - 1
+    assert plain.cycles_n > 1.2 * true_cycles  # the noise's extra crossings
+    assert abs(banded.cycles_n - true_cycles) <= 2
+    est = banded.estimate(1.0, 0.005)
+    assert est is not None and est.period_s == pytest.approx(period_s, rel=0.05)
+
+
+@pytest.mark.parametrize("plant", ["stiff", "soft"])
+def test_the_relay_seeds_plants_on_which_the_manual_gains_are_unstable(plant: str) -> None:
+    # The warm-up and the fallback used to run manual_gains (Kp = Ki = 50): on the stiff
+    # plant the warm-up hit the hard force limit before the relay began. With no manual
+    # gains assumed, the relay's gentle warm-up gains run instead.
+    from bench.plants import plant_overrides
+
+    cfg = relay_cfg(0.3).with_overrides(plant_overrides(plant))
+    daemon, result, peak_n, told = run_daemon(cfg, 2)
+    assert not result.faults
+    relay = daemon.loop.relay_result
+    assert relay is not None and relay.fallback is None
+    assert result.records[0].relay and result.records[0].status == "ok"
+    # Window 2 runs the relay's gains (as the tuner's first design point: rounded).
+    assert result.records[1].gains.as_tuple() == pytest.approx(relay.gains.as_tuple(), abs=1e-5)
+    assert told == [result.records[1].gains] and result.records[1].status == "ok"
+    assert peak_n < cfg.guard.soft_limit_factor * 0.3
+    if plant == "stiff":  # the old warm-up on this plant: a fault in window 1
+        old = cfg.with_overrides({"tuner": {"initial": "manual"}})
+        _, manual, _, _ = run_daemon(old, 1)
+        assert manual.faults or manual.stats.aborted_windows_n

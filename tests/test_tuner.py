@@ -154,7 +154,8 @@ def test_seed_first_refuses_gains_outside_the_search_box() -> None:
     tuner = Tuner(TunerConfig(initial="relay"), seed=0)
     with pytest.raises(ValueError, match=r"kd = 101 outside"):
         tuner.seed_first(Gains(10.0, 10.0, 101.0, 0.0))
-    assert tuner.ask() == Gains(50.0, 50.0, 0.0, 0.0)  # the manual gains are still first
+    # The relay's warm-up gains (its fallback) are still first.
+    assert tuner.ask() == Gains(5.0, 10.0, 0.0, 0.0)
 
 
 def test_tell_takes_an_infinite_cost_as_a_diverged_window() -> None:

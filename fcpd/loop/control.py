@@ -338,7 +338,7 @@ class ControlLoop:
                      amplitude_n=round(result.estimate.amplitude_n, 4),
                      ultimate_gain=round(result.estimate.ultimate_gain, 3))
         else:
-            log.warning("relay autotune gave no controller; falling back to the manual"
+            log.warning("relay autotune gave no controller; falling back to the warm-up"
                         " gains", reason=result.fallback, gains=str(result.gains))
         rec = acc.finish(status=status)
         return dataclasses.replace(rec, relay=True,

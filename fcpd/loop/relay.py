@@ -25,7 +25,7 @@ class RelayResult:
 
     gains: Gains
     estimate: RelayEstimate | None  # None: no usable limit cycle
-    fallback: str | None  # why the manual gains are deployed instead, if they are
+    fallback: str | None  # why the warm-up gains are deployed instead, if they are
     bias_mm3_s: float
     amplitude_mm3_s: float
     hysteresis_n: float
@@ -60,7 +60,7 @@ class RelayController:
         self.u = u_mm3_s  # the warm-up's last command: the slew limit starts from it
         self._sign = 1.0  # start pushing, as the bench's relay does
         self._elapsed_s = 0.0
-        self.counter = CycleCounter(reference_n)
+        self.counter = CycleCounter(reference_n, self.hyst_n)
 
     def step(self, reference_n: float, measured_n: float, periods: int = 1) -> float:
         """One tick: the new feed command in mm³/s (``periods`` as for the PID)."""

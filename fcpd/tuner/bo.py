@@ -543,7 +543,7 @@ class Tuner:
         design = self.rule.lift(
             qmc.LatinHypercube(d=self.space.dim, seed=self._rng).random(cfg.n_initial))
         first = (
-            self.space.to_unit(Gains(**cfg.manual_gains.model_dump()))
+            self.space.to_unit(Gains(**cfg.first_gains().model_dump()))
             if cfg.initial in ("manual", "relay")  # a relay seeds it later (seed_first)
             else self.rule.lift(self._rng.random(self.space.dim))
         )

@@ -72,16 +72,24 @@ def rule_gains(ku: float, pu_s: float, rule: RelayRule, bounds: BoundsConfig,
 class CycleCounter:
     """Online measurement of a limit cycle around ``reference_n``, O(1) per sample.
 
-    A cycle runs from one up-crossing of F_r to the next (an up-crossing: the previous
-    sample below F_r, this one at or above it; the cycle starts at that previous sample).
-    Its period and half peak-to-peak amplitude are averaged over the complete cycles.
+    A cycle runs from one up-crossing to the next. With a hysteresis ``hyst_n`` (the
+    relay's) an up-crossing is the force rising through F_r + h after it has been below
+    F_r − h since the last one: where the relay switches, so sensor noise that crosses F_r
+    back and forth inside the band counts nothing. (Without it, on the soft plant at 0.1 N
+    the counter saw 563 crossings where the relay switched 224 times, measured a period of
+    14 ms instead of 36 ms and an ultimate gain twice the true one.) With h = 0 an
+    up-crossing is the previous sample below F_r and this one at or above it. A cycle
+    starts at the sample before the crossing; its period and half peak-to-peak amplitude
+    are averaged over the complete cycles.
     """
 
-    def __init__(self, reference_n: float) -> None:
+    def __init__(self, reference_n: float, hyst_n: float = 0.0) -> None:
         self.reference_n = reference_n
+        self.hyst_n = max(hyst_n, 0.0)
         self.cycles_n = 0
         self._prev: tuple[float, float] | None = None  # (t_s, force_n)
         self._t_cycle_s: float | None = None  # start of the open cycle
+        self._armed = False  # below F_r - h since the last up-crossing
         self._hi = -math.inf
         self._lo = math.inf
         self._sum_period_s = 0.0
@@ -93,7 +101,11 @@ class CycleCounter:
         if prev is None:
             return
         t_prev, f_prev = prev
-        if f_prev < self.reference_n <= force_n:
+        if f_prev < self.reference_n - self.hyst_n:
+            self._armed = True
+        up = self.reference_n + self.hyst_n
+        if self._armed and f_prev < up <= force_n:
+            self._armed = False
             if self._t_cycle_s is not None:
                 self.cycles_n += 1
                 self._sum_period_s += t_prev - self._t_cycle_s
@@ -117,7 +129,7 @@ class CycleCounter:
 def relay_estimate(trace_n: Iterable[float], period_s: float, reference_n: float,
                    relay_amp_mm3_s: float, hyst_n: float) -> RelayEstimate | None:
     """:class:`CycleCounter` over a recorded force trace sampled every ``period_s``."""
-    counter = CycleCounter(reference_n)
+    counter = CycleCounter(reference_n, hyst_n)
     for k, f in enumerate(trace_n):
         counter.add(k * period_s, float(f))
     return counter.estimate(relay_amp_mm3_s, hyst_n)

@@ -79,7 +79,7 @@ class SearchSpace:
                                    strict=True):
             slack = BOUND_TOLERANCE * (hi - lo)
             if not lo - slack <= v <= hi + slack:  # False for NaN too
-                out.append(f"{name} = {v!r} outside [{float(lo)!r}, {float(hi)!r}]")
+                out.append(f"{name} = {v:.12g} outside [{lo:.12g}, {hi:.12g}]")
         return out
 
     def to_unit(self, gains: Gains) -> np.ndarray:
