@@ -98,14 +98,29 @@ TRANSFER_TEMPERATURE_TOL_C = 5.0
 def prior_trials(store: TrialStore, cfg: FcpdConfig) -> list[PriorTrial]:
     """Scored trials of earlier prints with this print's material, nozzle and geometry, and a
     temperature within TRANSFER_TEMPERATURE_TOL_C; at any reference force."""
+    return prior_selection(store, cfg)[0]
+
+
+def prior_selection(store: TrialStore,
+                    cfg: FcpdConfig) -> tuple[list[PriorTrial], dict[str, int]]:
+    """:func:`prior_trials`, and how many trials of this material, nozzle and geometry were
+    left out and why: ``not_ok`` (aborted or partial windows), ``temperature`` (more than
+    TRANSFER_TEMPERATURE_TOL_C away), ``no_cost`` (an ok trial without a positive RMSE)."""
     ctx = cfg.context
-    return [
-        PriorTrial(Gains(t.kp, t.ki, t.kd, t.kdd), t.reference_n, t.rmse_n / t.reference_n)
-        for t in store.trials(material=ctx.material, nozzle_mm=ctx.nozzle_mm,
-                              geometry=ctx.geometry, status="ok")
-        if t.rmse_n is not None and t.rmse_n > 0
-        and abs(t.temperature_c - ctx.temperature_c) <= TRANSFER_TEMPERATURE_TOL_C
-    ]
+    used: list[PriorTrial] = []
+    left = {"not_ok": 0, "temperature": 0, "no_cost": 0}
+    for t in store.trials(material=ctx.material, nozzle_mm=ctx.nozzle_mm,
+                          geometry=ctx.geometry):
+        if t.status != "ok":
+            left["not_ok"] += 1
+        elif abs(t.temperature_c - ctx.temperature_c) > TRANSFER_TEMPERATURE_TOL_C:
+            left["temperature"] += 1
+        elif t.rmse_n is None or t.rmse_n <= 0:
+            left["no_cost"] += 1
+        else:
+            used.append(PriorTrial(Gains(t.kp, t.ki, t.kd, t.kdd), t.reference_n,
+                                   t.rmse_n / t.reference_n))
+    return used, left
 
 
 class PrintRecorder:
@@ -124,6 +139,8 @@ class PrintRecorder:
         self.store_failures: list[str] = []
         self.windows_n = 0
         self._left_n = 0
+        # Earlier trials of this context left out of the prior, by reason (prior_selection).
+        self.prior_left_out: dict[str, int] = {}
         # Trials being stored, by the id of their window's record (the daemon hands the
         # same object to on_record and, in its event, to on_window).
         self._storing: dict[int, asyncio.Task[None]] = {}
@@ -144,19 +161,24 @@ class PrintRecorder:
                 await store.close()
             raise
         prior: list[PriorTrial] = []
+        left: dict[str, int] = {}
         if store is not None:
             await store.start()
         if transfer and store is not None:
             try:
-                prior = await asyncio.to_thread(prior_trials, store.store, cfg)
+                prior, left = await asyncio.to_thread(prior_selection, store.store, cfg)
             except StoreError as exc:
                 log.warning("cannot read earlier trials; tuning without transfer",
                             error=str(exc))
             if not prior:
-                log.warning("no earlier trials with this context; tuning without transfer",
-                            store=store.location, material=cfg.context.material,
-                            geometry=cfg.context.geometry)
-        return cls(cfg, folder, store, prior, trace)
+                ctx = cfg.context
+                log.warning("no usable earlier trials with this context; tuning without"
+                            " transfer", store=store.location, material=ctx.material,
+                            nozzle_mm=ctx.nozzle_mm, geometry=ctx.geometry,
+                            temperature_c=ctx.temperature_c, **left)
+        recorder = cls(cfg, folder, store, prior, trace)
+        recorder.prior_left_out = left
+        return recorder
 
     def on_record(self, rec: WindowRecord) -> asyncio.Task[None] | None:
         """Start storing a window the moment it ends (the daemon's record handler), so it is

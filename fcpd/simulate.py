@@ -131,10 +131,19 @@ class Display:
         if s.get("transfer_prior_outside_box"):
             w(f"Transfer             {s['transfer_prior_outside_box']} earlier trials left"
               " out: their gains lie outside [tuner.bounds]\n")
+        left = s.get("transfer_prior_left_out") or {}
+        if left:
+            why = {"not_ok": "aborted or partial", "temperature": "at another temperature",
+                   "no_cost": "without a cost"}
+            w(f"Transfer             {sum(left.values())} earlier trials of this context left"
+              " out: " + ", ".join(f"{n} {why.get(k, k)}" for k, n in left.items()) + "\n")
         if s.get("transfer_prior_trials"):
             refs = ", ".join(f"{r:g}" for r in s["transfer_references_n"])
+            capped = s.get("transfer_prior_capped_from")
             w(f"Transfer             {s['transfer_prior_trials']} earlier trials"
-              f" (F_r = {refs} N)\n")
+              f" (F_r = {refs} N)"
+              + (f", the nearest in F_r of {capped} (transfer_max_prior)" if capped else "")
+              + "\n")
             if s.get("transfer_guard"):
                 dropped = s.get("transfer_prior_dropped_at_window")
                 trust = s.get("transfer_trust_radius") or 0.0
@@ -241,6 +250,13 @@ async def simulate(
     # and the references are those of the trials used.
     summary["transfer_prior_outside_box"] = tuner.prior_outside_box if tuner else 0
     summary["transfer_references_n"] = tuner.prior_references_n if tuner else []
+    # Trials of this context the prior left out, by reason, and how many the cap
+    # (transfer_max_prior, the nearest in F_r) kept of those inside the box.
+    summary["transfer_prior_left_out"] = {k: v for k, v in rec.prior_left_out.items() if v}
+    summary["transfer_prior_capped_from"] = (
+        len(prior) - tuner.prior_outside_box
+        if tuner is not None and tuner.prior_used < len(prior) - tuner.prior_outside_box
+        else None)
     if tuner is not None and tuner.prior_used:
         # How far the earlier prints were trusted, so a user can tell a warm start that
         # helped from one the guard set aside (docs/tuner.md, "Transfer learning").

@@ -269,6 +269,38 @@ def test_transfer_leaves_out_earlier_trials_outside_this_box_and_says_so(
         capsys.readouterr().out)
 
 
+def test_transfer_says_which_trials_of_this_context_it_left_out_and_why(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # The summary named only trials outside the box: aborted ones, other temperatures
+    # and the cap went unmentioned, and the warning said "no earlier trials" for a store
+    # full of aborted ones.
+    store = tmp_path / "farm.sqlite"
+    SqliteTrialStore(store).add_many(
+        [trial(i, reference_n=0.2, print_id="p2") for i in range(1, 5)]
+        + [trial(i, reference_n=0.4, print_id="p4") for i in range(1, 4)]
+        + [trial(i, reference_n=0.2, print_id="pa", status="aborted",
+                 abort_reason="oscillation", rmse_n=None) for i in range(1, 3)]
+        + [trial(i, reference_n=0.2, print_id="pt", temperature_c=310.0)
+           for i in range(1, 4)])
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[store]\npath = "{store}"\n[window]\nduration_s = 2.0\nsettle_s = 0.5\n'
+                   "[tuner]\ntransfer_max_prior = 5\n")
+    args = ["--simulate", "--out", str(tmp_path), "--config", str(cfg), "--reference",
+            "0.3", "--windows", "1", "--transfer", "--no-report"]
+    assert main([*args, "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["transfer_prior_left_out"] == {"not_ok": 2, "temperature": 3}
+    assert s["transfer_prior_trials"] == 5 and s["transfer_prior_capped_from"] == 7
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert ("5 earlier trials of this context left out: 2 aborted or partial,"
+            " 3 at another temperature") in out
+    # (This run's store also holds the first run's window, so the count is 8 now.)
+    assert re.search(r"5 earlier trials \(F_r = [\d., ]+ N\), the nearest in F_r of 8"
+                     r" \(transfer_max_prior\)", out)
+
+
 def test_transfer_without_earlier_trials_tunes_as_usual(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -167,3 +167,12 @@ def test_the_integral_rule_follows_the_space_searched() -> None:
         g = tuner.ask()
         assert g.ki >= g.kp / 2.0 - 1e-6
         tuner.tell(g, bowl(space, g))
+
+
+def test_the_prior_cap_breaks_a_tie_in_f_r_by_age_not_by_float_error() -> None:
+    # 0.2 and 0.4 N are equally near 0.3 N; the newest (the 0.4 N trials, last) must win.
+    old, new = prior_at(0.2, n=10), prior_at(0.4, n=5, seed=1)
+    tuner = Tuner(TunerConfig(transfer_max_prior=10), seed=1, reference_n=0.3,
+                  prior=old + new)
+    assert tuner.prior_references_n == [0.2, 0.4]
+    assert tuner.prior_used == 10

@@ -520,9 +520,12 @@ class Tuner:
         # transfer the earlier prints' rows inform the length scales, and the prior was
         # measured to move the synthetic zero-shot from 1.08 to 1.13 x the optimum.
         self.length_scale_prior = cfg.length_scale_prior and not self.transfer
-        # Nearest in F_r first; among equals, the newest (prior is oldest first).
+        # Nearest in F_r first; among equals, the newest (prior is oldest first). The
+        # distance is rounded to 1 nN: unrounded, |0.2 - 0.3| < |0.4 - 0.3| by float error,
+        # and a print between two references kept only the lower one's trials.
         order = sorted(range(len(prior)),
-                       key=lambda i: (abs(prior[i].reference_n - (reference_n or 0.0)), -i))
+                       key=lambda i: (round(abs(prior[i].reference_n - (reference_n or 0.0)), 9),
+                                      -i))
         chosen = [prior[i] for i in order[: cfg.transfer_max_prior]]
         self.prior_used = len(chosen)
         self.prior_references_n = sorted({p.reference_n for p in chosen})
