@@ -40,6 +40,13 @@ def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float) -> dict[str,
     reduction = (
         100.0 * (1.0 - best_rmse / initial) if initial and best_rmse is not None else None
     )
+    # A relay autotune's window is no PID trial, so the counts above leave it out; what it
+    # measured, or why it gave nothing, is reported on its own.
+    relay_rec = next((r for r in result.records if r.relay), None)
+    relay = None
+    if relay_rec is not None:
+        relay = {"window": relay_rec.index, "status": relay_rec.status,
+                 **relay_rec.extra.get("relay", {})}
     notes = []
     ki_low, ki_high = cfg.tuner.bounds.ki
     if best is not None and best.gains.ki <= ki_low + 0.01 * (ki_high - ki_low):
@@ -54,6 +61,7 @@ def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float) -> dict[str,
         "seed": cfg.sim.seed,
         "windows": len(ok),
         "windows_planned": cfg.sim.windows,
+        "relay": relay,
         "interrupted": result.interrupted,
         "tuned": cfg.tuner.enabled,
         "initial_gains": first.gains.as_dict() if first else None,
@@ -113,8 +121,19 @@ class Display:
         w("\n")
         if s["interrupted"]:
             w(f"Interrupted after {s['windows']} of {s['windows_planned']} windows.\n")
+        relay = s.get("relay")
+        if relay:
+            if relay.get("fallback"):
+                w(f"Relay autotune       gave no controller ({relay['fallback']}); the"
+                  " warm-up gains ran instead\n")
+            else:
+                g = relay["gains"]
+                w(f"Relay autotune       Ku {relay['ultimate_gain']:.3g}, Pu"
+                  f" {1e3 * relay['period_s']:.1f} ms over {relay['cycles_n']} cycles ->"
+                  f" Kp={g['kp']:.2f} Ki={g['ki']:.2f} Kd={g['kd']:.2f} (window"
+                  f" {relay['window']}, not counted below)\n")
         if s["initial_rmse_n"] is None:
-            w("No window finished; nothing to summarise.\n")
+            w("No PID window finished; nothing more to summarise.\n")
         else:
             bg = s["best_gains"]
             w(f"Reference force      {s['reference_n']:.3f} N\n")

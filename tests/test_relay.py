@@ -342,3 +342,22 @@ def test_the_relay_seeds_plants_on_which_the_manual_gains_are_unstable(plant: st
         old = cfg.with_overrides({"tuner": {"initial": "manual"}})
         _, manual, _, _ = run_daemon(old, 1)
         assert manual.faults or manual.stats.aborted_windows_n
+
+
+def test_the_summary_says_what_the_relay_measured(tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    # The relay's window is no PID trial, and the summary used to leave it out altogether
+    # ("No window finished; nothing to summarise" after a relay-only run).
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[tuner]\ninitial = "relay"\n[store]\nenabled = false\n'
+                   "[window]\nduration_s = 3.0\nsettle_s = 0.2\n"
+                   "[tuner.relay]\nskip_s = 0.5\n")
+    args = ["--simulate", "--config", str(cfg), "--windows", "1", "--no-report",
+            "--out", str(tmp_path)]
+    assert main([*args, "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["relay"]["window"] == 1 and s["relay"]["fallback"] is None
+    assert s["relay"]["cycles_n"] >= 3 and s["windows"] == 0
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "Relay autotune       Ku" in out and "No PID window finished" in out
