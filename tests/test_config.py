@@ -137,3 +137,12 @@ def test_config_models_are_frozen() -> None:
 def test_example_file_is_valid_toml_with_only_known_sections() -> None:
     raw = tomllib.loads((REPO / "configs" / "simulate.toml").read_text())
     assert set(raw) <= set(FcpdConfig.model_fields)
+
+
+def test_a_nan_or_an_infinity_is_named_as_not_finite() -> None:
+    # It used to be reported against the bound it happened to fail first ("less than or
+    # equal to 600 (got nan)").
+    for text in ("[tuner.relay]\nskip_s = nan\n", "[control]\nreference_n = inf\n",
+                 "[links.sensor]\nurl = \"tcp://127.0.0.1:9\"\nconnect_timeout_s = nan\n"):
+        with pytest.raises(ConfigError, match="Input should be a finite number"):
+            parse_config(text, "c.toml")

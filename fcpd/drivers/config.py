@@ -17,7 +17,7 @@ from fcpd.drivers.url import LinkUrl, LinkUrlError, SerialUrl, parse_link_url
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class LinkConfig(_Section):
