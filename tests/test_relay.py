@@ -361,3 +361,16 @@ def test_the_summary_says_what_the_relay_measured(tmp_path: Path,
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "Relay autotune       Ku" in out and "No PID window finished" in out
+
+
+def test_without_a_feed_level_to_swing_about_the_relay_is_skipped_not_run_empty() -> None:
+    # warmup_s = 0 leaves the warm-up's integral at 0: the relay's swing is 0, and it used
+    # to hold the feed at 0 for all of window 1 while the head moved.
+    cfg = relay_cfg(0.3, relay={"skip_s": 0.3}).with_overrides(
+        {"window": {**SHORT, "warmup_s": 0.0}})
+    daemon, result, _, told = run_daemon(cfg, 2)
+    res = daemon.loop.relay_result
+    assert res is not None and "no relay amplitude" in str(res.fallback)
+    first = result.records[0]
+    assert not first.relay and first.status == "ok" and first.gains == WARMUP
+    assert first.feed_mean_mm3_s > 0.5 and told[0] == WARMUP

@@ -279,9 +279,19 @@ class ControlLoop:
             if relay_cfg is not None and self.relay_result is None and stats.windows_n == 0:
                 # Window 1 of a relay autotune: a relay around the feed level the warm-up's
                 # integral found; the PID waits, and takes over after it.
-                self._relay = RelayController(self.control, relay_cfg, self.sensor.period_s,
-                                              self.reference_n, pid.integral, pid.u)
-                gains = RELAY_GAINS
+                trial = RelayController(self.control, relay_cfg, self.sensor.period_s,
+                                        self.reference_n, pid.integral, pid.u)
+                if trial.amp > 0.0:
+                    self._relay = trial
+                    gains = RELAY_GAINS
+                else:
+                    # No room for a swing (the warm-up found no feed level, as with
+                    # warmup_s = 0): a relay would hold the feed at its bias, nothing, for
+                    # the whole window. Window 1 runs the PID it would fall back to instead.
+                    self.relay_result = trial.result(self.last_good_gains)
+                    log.warning("relay autotune skipped; window 1 runs the warm-up gains",
+                                reason=self.relay_result.fallback, bias_mm3_s=trial.bias)
+                    pid.set_gains(gains)
             else:
                 pid.set_gains(gains)
             self._acc = WindowAccumulator(
