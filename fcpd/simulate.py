@@ -263,6 +263,10 @@ async def simulate(
         printer.close()
         await rec.close()
     summary = summarise(result, cfg, time.perf_counter() - started)
+    skipped = daemon.loop.relay_result
+    if summary["relay"] is None and skipped is not None:
+        # The relay never ran (no feed level to swing about): window 1 was a PID window.
+        summary["relay"] = {"window": None, "status": "skipped", **skipped.as_dict()}
     tuner = daemon.tuner
     summary["transfer_prior_trials"] = tuner.prior_used if tuner else 0
     # Earlier trials whose gains lie outside this config's box are left out (fcpd.tuner.bo),

@@ -374,3 +374,20 @@ def test_without_a_feed_level_to_swing_about_the_relay_is_skipped_not_run_empty(
     first = result.records[0]
     assert not first.relay and first.status == "ok" and first.gains == WARMUP
     assert first.feed_mean_mm3_s > 0.5 and told[0] == WARMUP
+
+
+def test_a_skipped_relay_is_in_the_summary(tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[tuner]\ninitial = "relay"\n[store]\nenabled = false\n'
+                   "[window]\nduration_s = 2.0\nsettle_s = 0.2\nwarmup_s = 0.0\n"
+                   "[tuner.relay]\nskip_s = 0.5\n")
+    args = ["--simulate", "--config", str(cfg), "--windows", "1", "--no-report",
+            "--out", str(tmp_path)]
+    assert main([*args, "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["relay"]["status"] == "skipped" and "no relay amplitude" in s["relay"]["fallback"]
+    assert s["windows"] == 1
+    assert main(args) == 0
+    assert "Relay autotune       gave no controller (no relay amplitude" in (
+        capsys.readouterr().out)
