@@ -7,6 +7,7 @@ import asyncio
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -344,22 +345,27 @@ def test_the_relay_seeds_plants_on_which_the_manual_gains_are_unstable(plant: st
         assert manual.faults or manual.stats.aborted_windows_n
 
 
-def test_the_summary_says_what_the_relay_measured(tmp_path: Path,
-                                                  capsys: pytest.CaptureFixture[str]) -> None:
-    # The relay's window is no PID trial, and the summary used to leave it out altogether
-    # ("No window finished; nothing to summarise" after a relay-only run).
+def relay_summary(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                  window: str) -> tuple[dict[str, Any], str]:
+    """A one-window relay run's --json summary and its text summary."""
     cfg = tmp_path / "c.toml"
     cfg.write_text('[tuner]\ninitial = "relay"\n[store]\nenabled = false\n'
-                   "[window]\nduration_s = 3.0\nsettle_s = 0.2\n"
-                   "[tuner.relay]\nskip_s = 0.5\n")
+                   f"[window]\n{window}\n[tuner.relay]\nskip_s = 0.5\n")
     args = ["--simulate", "--config", str(cfg), "--windows", "1", "--no-report",
             "--out", str(tmp_path)]
     assert main([*args, "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
+    assert main(args) == 0
+    return s, capsys.readouterr().out
+
+
+def test_the_summary_says_what_the_relay_measured(tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    # The relay's window is no PID trial, and the summary used to leave it out altogether
+    # ("No window finished; nothing to summarise" after a relay-only run).
+    s, out = relay_summary(tmp_path, capsys, "duration_s = 3.0\nsettle_s = 0.2")
     assert s["relay"]["window"] == 1 and s["relay"]["fallback"] is None
     assert s["relay"]["cycles_n"] >= 3 and s["windows"] == 0
-    assert main(args) == 0
-    out = capsys.readouterr().out
     assert "Relay autotune       Ku" in out and "No PID window finished" in out
 
 
@@ -378,16 +384,8 @@ def test_without_a_feed_level_to_swing_about_the_relay_is_skipped_not_run_empty(
 
 def test_a_skipped_relay_is_in_the_summary(tmp_path: Path,
                                            capsys: pytest.CaptureFixture[str]) -> None:
-    cfg = tmp_path / "c.toml"
-    cfg.write_text('[tuner]\ninitial = "relay"\n[store]\nenabled = false\n'
-                   "[window]\nduration_s = 2.0\nsettle_s = 0.2\nwarmup_s = 0.0\n"
-                   "[tuner.relay]\nskip_s = 0.5\n")
-    args = ["--simulate", "--config", str(cfg), "--windows", "1", "--no-report",
-            "--out", str(tmp_path)]
-    assert main([*args, "--json"]) == 0
-    s = json.loads(capsys.readouterr().out)
+    s, out = relay_summary(tmp_path, capsys,
+                           "duration_s = 2.0\nsettle_s = 0.2\nwarmup_s = 0.0")
     assert s["relay"]["status"] == "skipped" and "no relay amplitude" in s["relay"]["fallback"]
     assert s["windows"] == 1
-    assert main(args) == 0
-    assert "Relay autotune       gave no controller (no relay amplitude" in (
-        capsys.readouterr().out)
+    assert "Relay autotune       gave no controller (no relay amplitude" in out
