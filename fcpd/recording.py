@@ -95,16 +95,12 @@ def trial_of(rec: WindowRecord, cfg: FcpdConfig, print_id: str, printer_id: str)
 TRANSFER_TEMPERATURE_TOL_C = 5.0
 
 
-def prior_trials(store: TrialStore, cfg: FcpdConfig) -> list[PriorTrial]:
-    """Scored trials of earlier prints with this print's material, nozzle and geometry, and a
-    temperature within TRANSFER_TEMPERATURE_TOL_C; at any reference force."""
-    return prior_selection(store, cfg)[0]
-
-
 def prior_selection(store: TrialStore,
                     cfg: FcpdConfig) -> tuple[list[PriorTrial], dict[str, int]]:
-    """:func:`prior_trials`, and how many trials of this material, nozzle and geometry were
-    left out and why: ``not_ok`` (aborted or partial windows), ``temperature`` (more than
+    """The transfer prior: scored trials of earlier prints with this print's material,
+    nozzle and geometry, and a temperature within TRANSFER_TEMPERATURE_TOL_C, at any
+    reference force; and how many trials of this material, nozzle and geometry were left
+    out and why: ``not_ok`` (aborted or partial windows), ``temperature`` (more than
     TRANSFER_TEMPERATURE_TOL_C away), ``no_cost`` (an ok trial without a positive RMSE)."""
     ctx = cfg.context
     used: list[PriorTrial] = []
