@@ -36,7 +36,7 @@ from bench.incumbent_gap import f_star_of
 from bench.paired import median_change_ci90
 from bench.peers import DEFAULT_RUNS, load
 from bench.plants import plant_config
-from bench.scoring import p90, windows_to
+from bench.scoring import median_windows, p90, windows_cell, windows_to
 from bench.truecost import TrueCost
 from fcpd.loop.gains import Gains
 from fcpd.tuner.bo import PriorTrial
@@ -148,11 +148,12 @@ def report(runs: Path, out: Path, write: bool) -> str:
             cs = [c for (s, g), c in curves.items() if g == guard]
             w = [windows_to(c, f_star, 0.10) for c in cs]
             first = [c[0] / f_star for c in cs]
-            med, med_cold = float(np.median(w)), float(np.median(w_cold))
+            med, med_cold = median_windows(w, horizon), median_windows(w_cold, horizon)
+            cell = windows_cell
             lines.append(
-                f"| {case} | {kind} | {guard} | {len(cs)} | {med:.0f} |"
-                f" {p90(w):.0f} | {med_cold:.0f} |"
-                f" {p90(w_cold):.0f} | {med / med_cold:.2f} |"
+                f"| {case} | {kind} | {guard} | {len(cs)} | {cell(med, horizon)} |"
+                f" {cell(p90(w), horizon)} | {cell(med_cold, horizon)} |"
+                f" {cell(p90(w_cold), horizon)} | {med / med_cold:.2f} |"
                 f" {np.median(first):.2f} |"
                 f" {100 * np.median([c[-1] / f_star - 1 for c in cs]):.1f} % |")
     body = "\n".join(lines)
@@ -162,7 +163,8 @@ def report(runs: Path, out: Path, write: bool) -> str:
                  " (no-transfer figures use the same first W windows of the peer"
                  " benchmark's fcpd runs); windows to 10 %: first window from which the"
                  " incumbent's true expected RMSE stays within 10 % of f* through window W"
-                 f" (W + 1 = {horizon + 1}: never). Methodology: docs/benchmarks.md.\n\n")
+                 f" (>{horizon}: never; the ratio counts a never as {horizon + 1})."
+                 " Methodology: docs/benchmarks.md.\n\n")
         write_section("transfer", "Transfer learning (`python -m bench.transfer`)",
                       intro + body)
     return body

@@ -70,7 +70,12 @@ class WindowEvent:
 @dataclass
 class DaemonResult:
     records: list[WindowRecord] = field(default_factory=list)
+    # The windows the tuner was told, in order: the tuner's observation indices (an
+    # Incumbent's index) count these. A window the tuner refused is in records only.
+    told: list[WindowRecord] = field(default_factory=list)
     best: Incumbent | None = None
+    # What the relay autotune measured or why it gave nothing (initial = "relay").
+    relay: RelayResult | None = None
     stats: LoopStats = field(default_factory=LoopStats)
     interrupted: bool = False
     faults: list[Fault] = field(default_factory=list)
@@ -193,6 +198,7 @@ class Daemon:
         self._executor: Executor | None = None
         self.notifier = Notifier()
         self.tuner_failures = 0
+        self._refused = False  # the last window told was refused by the tuner
         self.result = DaemonResult(stats=self.loop.stats)
 
     def request_stop(self) -> None:
@@ -230,7 +236,7 @@ class Daemon:
         st = self.loop.stats
         g = self.guard
         best = self.result.best
-        told = [r for r in self.result.records if r.told_to_tuner]
+        told = self.result.told
         last = self.result.records[-1] if self.result.records else None
         links: dict[str, dict[str, Any]] = {
             name: {"up": part.link_up}
@@ -295,7 +301,7 @@ class Daemon:
             return self.tuner.best(refit=refit)
         # Not tuning: the best is simply the window with the lowest RMSE (its index counts
         # the same windows as a tuner's would).
-        told = [r for r in self.result.records if r.told_to_tuner]
+        told = self.result.told
         if not any(r.scored for r in told):
             return None
         i, rec = min(((i, r) for i, r in enumerate(told) if r.scored),
@@ -326,7 +332,8 @@ class Daemon:
                 self._executor.shutdown(wait=False, cancel_futures=True)
                 self._executor = worker_pool()
             return fallback
-        self.tuner_failures = 0
+        if not self._refused:
+            self.tuner_failures = 0
         return gains
 
     def _tell(self, rec: WindowRecord, relay: RelayResult | None) -> None:
@@ -335,6 +342,8 @@ class Daemon:
         MAX_TUNER_FAILURES in a row on the best controller so far."""
         tuner = self.tuner
         if tuner is None:
+            if rec.told_to_tuner:
+                self.result.told.append(rec)
             return
         try:
             if relay is not None:
@@ -345,9 +354,16 @@ class Daemon:
             elif rec.status == "aborted":
                 tuner.tell_aborted(rec.gains, rec.rmse_n)
         except Exception as exc:
+            # Counted until a window is told again: a proposal that succeeds in between
+            # does not reset it (_next_gains), so refusals alone reach the limit.
             self.tuner_failures += 1
+            self._refused = True
             log.error("tuner refused a window; printing on", error=repr(exc),
                       window=rec.index, gains=str(rec.gains), failures=self.tuner_failures)
+            return
+        self._refused = False
+        if rec.told_to_tuner:
+            self.result.told.append(rec)
 
     async def _tune(self) -> None:
         while (rec := await self.loop.windows.get()) is not None:
@@ -357,7 +373,9 @@ class Daemon:
                 # the worker runs beside the commit; one inline (virtual time) waits for it.
                 keeping = self._on_record(rec)
                 if keeping is not None and self._executor is None:
-                    await keeping
+                    # Shielded: if this task is cancelled, the commit still finishes (and
+                    # the recorder's close waits for it).
+                    await asyncio.shield(keeping)
             next_gains: Gains | None = None
             finished = rec.told_to_tuner
             relay = self.loop.relay_result if rec.relay else None
@@ -381,8 +399,9 @@ class Daemon:
                 self.notifier.status(f"window {rec.index} RMSE {rec.rmse_n:.4f} N,"
                                      f" best {best.observed_cost:.4f} N")
             if self._on_window is not None:
-                told = [r for r in self.result.records if r.told_to_tuner]
-                best_window = told[best.index].index if best is not None else None
+                told = self.result.told
+                best_window = (told[best.index].index
+                               if best is not None and best.index < len(told) else None)
                 await self._on_window(WindowEvent(rec, best, next_gains, best_window))
 
     async def run(self) -> DaemonResult:
@@ -461,6 +480,7 @@ class Daemon:
             self.watchdog.stop()
             self.loop.windows.put_nowait(None)
             await tuner
+            self.result.relay = self.loop.relay_result
         finally:
             self.watchdog.stop()
             if notify:

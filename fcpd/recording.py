@@ -205,7 +205,7 @@ class PrintRecorder:
         trace, once the trial store has it (started by :meth:`on_record`)."""
         storing = self._storing.pop(id(ev.record), None)
         if storing is not None:
-            await storing
+            await asyncio.shield(storing)
         extra = {"best_window": ev.best_window,
                  "next_gains": ev.next_gains.as_dict() if ev.next_gains else None}
         await asyncio.to_thread(self.folder.append_window, ev.record, extra)
@@ -216,9 +216,11 @@ class PrintRecorder:
 
     async def close(self) -> None:
         """Finish the store's writes (and deliveries); safe to call once."""
-        for storing in self._storing.values():
-            await storing
+        # Every commit still under way finishes; one that failed or was cancelled must
+        # not stop the store from closing (its error is logged by _store).
+        pending = list(self._storing.values())
         self._storing.clear()
+        await asyncio.gather(*pending, return_exceptions=True)
         if self.store is not None:
             self._left_n = await self.store.close()
 

@@ -30,7 +30,7 @@ log = structlog.get_logger("fcpd.simulate")
 def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float) -> dict[str, Any]:
     """The run's summary as plain data (what ``--json`` prints and summary.json holds)."""
     ok = [r for r in result.records if r.scored]
-    told = [r for r in result.records if r.told_to_tuner]
+    told = result.told
     first = ok[0] if ok else None
     best = result.best
     # The incumbent's index counts the windows told to the tuner, aborted ones included.
@@ -44,9 +44,11 @@ def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float) -> dict[str,
     # measured, or why it gave nothing, is reported on its own.
     relay_rec = next((r for r in result.records if r.relay), None)
     relay = None
-    if relay_rec is not None:
-        relay = {"window": relay_rec.index, "status": relay_rec.status,
-                 **relay_rec.extra.get("relay", {})}
+    if result.relay is not None:
+        # Skipped (no feed level to swing about): no relay window, window 1 was a PID's.
+        relay = {"window": relay_rec.index if relay_rec else None,
+                 "status": relay_rec.status if relay_rec else "skipped",
+                 **result.relay.as_dict()}
     notes = []
     ki_low, ki_high = cfg.tuner.bounds.ki
     if best is not None and best.gains.ki <= ki_low + 0.01 * (ki_high - ki_low):
@@ -263,10 +265,6 @@ async def simulate(
         printer.close()
         await rec.close()
     summary = summarise(result, cfg, time.perf_counter() - started)
-    skipped = daemon.loop.relay_result
-    if summary["relay"] is None and skipped is not None:
-        # The relay never ran (no feed level to swing about): window 1 was a PID window.
-        summary["relay"] = {"window": None, "status": "skipped", **skipped.as_dict()}
     tuner = daemon.tuner
     summary["transfer_prior_trials"] = tuner.prior_used if tuner else 0
     # Earlier trials whose gains lie outside this config's box are left out (fcpd.tuner.bo),

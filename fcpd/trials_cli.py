@@ -91,7 +91,7 @@ def run_trials(args: argparse.Namespace) -> int:
     try:
         if args.trials_command == "import":
             args.import_text = _read_import(Path(args.file))
-        store = open_trial_store(where)
+        store = open_trial_store(where, interactive=True)
     except StoreError as exc:
         print(exc, file=sys.stderr)
         return 2

@@ -136,6 +136,43 @@ def test_a_window_the_tuner_refuses_does_not_stop_the_print() -> None:
         assert [r.index for r in result.records if r.status == "ok"] == [1, 2, 3, 4, 5]
         assert refused and tuner.n_observations == 4
         assert not result.faults
+        # The incumbent's index counts the windows told, so the refused one is left out
+        # of that list; otherwise the best window and the reduction named the wrong one.
+        assert [r.index for r in result.told] == [1, 2, 4, 5]
+        best = result.best
+        assert best is not None and result.told[best.index].gains == best.gains
+
+    asyncio.run(main())
+
+
+def test_a_tuner_that_refuses_every_window_is_given_up_after_the_limit() -> None:
+    # A proposal that succeeded in between reset the count, so refusals alone never
+    # reached MAX_TUNER_FAILURES and the tuner kept proposing its first controller.
+    from fcpd.daemon import MAX_TUNER_FAILURES
+
+    cfg = FcpdConfig().with_overrides(SHORT_WINDOWS)
+
+    async def main() -> None:
+        daemon = virtual_daemon(cfg, max_windows=7)
+        tuner = daemon.tuner
+        assert tuner is not None
+        asked = {"n": 0}
+        real_ask = tuner.ask
+
+        def refuse(gains: Gains, cost: float) -> None:
+            raise ValueError("no")
+
+        def counting_ask() -> Gains:
+            asked["n"] += 1
+            return real_ask()
+
+        tuner.tell = refuse  # type: ignore[method-assign]
+        tuner.ask = counting_ask  # type: ignore[method-assign]
+        result = await daemon.run()
+        assert len([r for r in result.records if r.status == "ok"]) == 7
+        assert daemon.tuner_failures >= MAX_TUNER_FAILURES
+        assert asked["n"] == MAX_TUNER_FAILURES - 1  # then it stopped asking
+        assert result.told == []
 
     asyncio.run(main())
 

@@ -493,3 +493,50 @@ def test_trials_finds_the_store_a_daemon_config_names(
     cfg.write_text("[store]\nbogus = 1\n")
     assert main(["trials", "--config", str(cfg), "list"]) == 2
     assert "bogus" in capsys.readouterr().err
+
+
+def test_a_crash_while_a_window_is_being_committed_still_commits_it_and_closes(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # On virtual time the tuner task waits for the commit; a crash of another task then
+    # cancelled it, the commit with it, and the recorder's close raised CancelledError
+    # instead of closing the store.
+    import asyncio
+    import time
+
+    from fcpd.config import FcpdConfig
+    from fcpd.daemon import Daemon, Hal, TaskCrashError
+    from fcpd.hal.sim.printer import SimulatedPrinter
+    from fcpd.recording import PrintRecorder
+
+    path = tmp_path / "trials.sqlite"
+    real_add = SqliteTrialStore.add
+
+    def slow_add(self: SqliteTrialStore, t: Trial) -> int:
+        time.sleep(0.3)
+        return real_add(self, t)
+
+    monkeypatch.setattr(SqliteTrialStore, "add", slow_add)
+    cfg = FcpdConfig().with_overrides({"window": {"duration_s": 1.0, "settle_s": 0.2},
+                                       "store": {"path": str(path)}})
+
+    async def main() -> None:
+        rec = await PrintRecorder.open(cfg, tmp_path / "runs", "x", transfer=False)
+        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+        hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
+        daemon = Daemon(cfg, hal, virtual_time=True, max_windows=3, seed=1,
+                        on_window=rec.on_window, on_record=rec.on_record)
+
+        async def boom() -> None:
+            while not rec._storing:  # noqa: ASYNC110 - a test polling internal state
+                await asyncio.sleep(0)
+            await asyncio.sleep(0.05)
+            raise RuntimeError("status server died")
+
+        daemon.add_task("boom", boom())
+        with pytest.raises(TaskCrashError):
+            await daemon.run()
+        await rec.close()  # returns: the commit finished, the store closed
+        printer.close()
+
+    asyncio.run(main())
+    assert len(SqliteTrialStore(path).trials()) == 1

@@ -356,3 +356,22 @@ def test_a_server_that_blocks_fails_the_write_as_unavailable_in_seconds(
     store.add(trial(2))  # reconnects once the lock is gone
     assert [t.window_index for t in store.trials()] == [1, 2]
     store.close()
+
+
+def test_fcpd_s_server_timeouts_join_the_url_s_own_options(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from fcpd.tuner.store_pg import PostgresTrialStore
+
+    def options(url: str, **kw: bool) -> str:
+        return str(psycopg.conninfo.conninfo_to_dict(
+            PostgresTrialStore(url, **kw)._conninfo).get("options", ""))
+
+    monkeypatch.delenv("PGOPTIONS", raising=False)
+    base = "postgresql://fcpd@127.0.0.1:5/db"
+    # deadlock_timeout is not lock_timeout (a substring test took it for one).
+    got = options(base + "?options=-c%20deadlock_timeout%3D2000")
+    assert "lock_timeout=10000" in got and "deadlock_timeout=2000" in got
+    assert "lock_timeout=10000" not in options(base + "?options=-c%20lock_timeout%3D5")
+    assert "statement_timeout" not in options(base, interactive=True)
+    monkeypatch.setenv("PGOPTIONS", "-c search_path=farm")
+    assert "search_path=farm" in options(base)  # libpq's variable is kept, not replaced

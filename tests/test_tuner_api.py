@@ -58,17 +58,22 @@ def test_a_diverged_first_window_is_capped_once_windows_complete_in_any_unit() -
 
 
 def test_an_aborted_controller_is_never_the_incumbent() -> None:
-    tuner = Tuner(TunerConfig(initial="random"), seed=4)
-    for i in range(8):
-        g = tuner.ask()
-        if i == 5:
-            tuner.tell_aborted(g)
-        else:
-            tuner.tell(g, bowl(tuner.space, g))
-    # Even told as cheap by its neighbours, the aborted row cannot be picked.
-    tuner._y[5] = min(tuner._y) - 5.0
-    best = tuner.best()
-    assert best is not None and best.index != 5
+    # The incumbent prefers controllers that obey the integral rule; an aborted one that
+    # obeys it used to beat a complete one that does not (the manual gains here).
+    cfg = TunerConfig(manual_gains={"kp": 40.0, "ki": 5.0, "kd": 0.0, "kdd": 0.0})
+    tuner = Tuner(cfg, seed=1)
+    first = tuner.ask()
+    assert not tuner.rule.ok(tuner.space.to_unit(first)[None])[0]
+    tuner.tell(first, 0.05)
+    for _ in range(2):
+        tuner.tell_aborted(tuner.ask(), 0.3)
+    for refit in (False, True):
+        best = tuner.best(refit=refit)
+        assert best is not None and best.index == 0, refit
+    g = tuner.ask()  # a GP step judges the incumbent too
+    tuner.tell(g, 0.2)
+    best = tuner.best(refit=False)
+    assert best is not None and best.index not in (1, 2)
 
 
 def test_a_zero_cost_is_refused_with_the_log_cost() -> None:

@@ -53,11 +53,18 @@ def deployable_argmin(values: np.ndarray, X_unit: np.ndarray, rule: IntegralRule
     In a running print a controller with Ki ≈ 0 inherits the integral term its
     predecessors built and may score well for one window; deployed as *the* controller it
     cannot find the feed level and leaves an offset (docs/controller.md). The incumbent is
-    what a user deploys, so it must carry integral action.
+    what a user deploys, so it must carry integral action. A value of +inf (an aborted
+    window, :func:`without_aborted`) is never chosen while a finite one exists: an aborted
+    controller loses even to one that breaks the rule.
     """
-    ok = rule.ok(X_unit)
+    values = np.asarray(values, dtype=float)
+    finite = np.isfinite(values)
+    ok = rule.ok(X_unit) & finite
     if not ok.any():
-        return int(np.argmin(values))
+        if finite.any():
+            ok = finite
+        else:
+            return int(np.argmin(values))
     idx = np.flatnonzero(ok)
     return int(idx[np.argmin(values[idx])])
 
@@ -311,6 +318,8 @@ def keep_incumbent(mean_obs: np.ndarray, X_own: np.ndarray, rule: IntegralRule, 
     """
     if previous is None or not 0 <= previous < len(mean_obs) or previous == best:
         return best
+    if not math.isfinite(float(mean_obs[previous])):
+        return best  # an aborted controller (without_aborted) keeps no place
     if rule.ok(X_own[previous : previous + 1])[0] != rule.ok(X_own[best : best + 1])[0]:
         return best  # a deployable controller always wins over one that is not
     kept = float(mean_obs[previous])
@@ -694,8 +703,9 @@ class Tuner:
         if worst > 0:
             cost = self.cfg.abort_cost_factor * worst
         else:
-            # No complete window to cap by yet: a stand-in, revised to the cap when the
-            # first complete window comes (so the cost's unit does not matter).
+            # No complete window to cap by yet: a stand-in, which follows the cap (factor
+            # x the worst complete window so far) as complete windows come, so the cost's
+            # unit does not matter.
             self._provisional.append(self.n_observations)
             if (rmse_so_far_n is not None and math.isfinite(rmse_so_far_n)
                     and rmse_so_far_n > 0):

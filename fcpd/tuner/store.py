@@ -295,15 +295,16 @@ class TrialStore(ABC):
         return self.add_many(parse_trials(text, source))
 
 
-def open_trial_store(where: str | Path) -> TrialStore:
-    """A PostgreSQL store for a ``postgresql://`` or ``postgres://`` URL, else SQLite."""
+def open_trial_store(where: str | Path, *, interactive: bool = False) -> TrialStore:
+    """A PostgreSQL store for a ``postgresql://`` or ``postgres://`` URL, else SQLite
+    (``interactive``: a person's command; see :class:`PostgresTrialStore`)."""
     if is_postgres_url(str(where)):
         try:
             from fcpd.tuner.store_pg import PostgresTrialStore
         except ImportError as exc:
             raise StoreError("the PostgreSQL trial store needs psycopg 3: pip install"
                              " 'fcpd[postgres]'") from exc
-        return PostgresTrialStore(str(where))
+        return PostgresTrialStore(str(where), interactive=interactive)
     return SqliteTrialStore(where)
 
 

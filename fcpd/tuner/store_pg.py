@@ -21,6 +21,8 @@ bad data raises :class:`StoreError`. Every call blocks: keep it off the event lo
 
 from __future__ import annotations
 
+import os
+import re
 import threading
 from collections.abc import Sequence
 from typing import Any
@@ -122,7 +124,10 @@ class PostgresTrialStore(TrialStore):
     and taken from ``~/.pgpass`` / ``PGPASSFILE`` or ``PGPASSWORD``, as libpq does.
     """
 
-    def __init__(self, conninfo: str) -> None:
+    def __init__(self, conninfo: str, *, interactive: bool = False) -> None:
+        """``interactive``: for a person's command (``fcpd trials``), whose long export may
+        take longer than a daemon's statements may: no statement timeout (the lock
+        timeout stays)."""
         try:
             params: dict[str, Any] = conninfo_to_dict(conninfo)
         except psycopg.ProgrammingError as exc:
@@ -130,8 +135,11 @@ class PostgresTrialStore(TrialStore):
         self._location = display_url(params)
         for key, value in _CONNECT_DEFAULTS.items():
             params.setdefault(key, value)
-        options = str(params.get("options") or "")
-        extra = [f"-c {k}={v}" for k, v in _SERVER_DEFAULTS.items() if k not in options]
+        # The URL's options, else libpq's PGOPTIONS (which a given options would replace).
+        options = str(params.get("options") or os.environ.get("PGOPTIONS") or "")
+        extra = [f"-c {k}={v}" for k, v in _SERVER_DEFAULTS.items()
+                 if not re.search(rf"(?<![\w.]){k}\s*=", options)  # not deadlock_timeout
+                 and not (interactive and k == "statement_timeout")]
         if extra:
             params["options"] = " ".join([options, *extra]).strip()
         self._conninfo = make_conninfo("", **params)
