@@ -389,3 +389,32 @@ def test_a_skipped_relay_is_in_the_summary(tmp_path: Path,
     assert s["relay"]["status"] == "skipped" and "no relay amplitude" in s["relay"]["fallback"]
     assert s["windows"] == 1
     assert "Relay autotune       gave no controller (no relay amplitude" in out
+
+
+def test_a_stop_during_the_relay_is_not_reported_as_a_failed_autotune() -> None:
+    # A user stop used to be logged as "relay autotune gave no controller" (a warning).
+    cfg = relay_cfg(0.3, relay={"skip_s": 0.3}).with_overrides({"window": SHORT})
+
+    async def go() -> tuple[Daemon, DaemonResult]:
+        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+        hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
+        daemon = Daemon(cfg, hal, virtual_time=True, max_windows=3, seed=1)
+        seen = [0]
+        tick = daemon.loop.on_sample
+
+        def on_sample(sample: ForceSample) -> bool:
+            if daemon.loop.relay_running:
+                seen[0] += 1
+                if seen[0] == 200:
+                    daemon.request_stop()
+            return tick(sample)
+
+        daemon.loop.on_sample = on_sample  # type: ignore[method-assign]
+        return daemon, await daemon.run()
+
+    with capture_logs() as logs:
+        _, result = asyncio.run(go())
+    assert result.records[0].relay and result.records[0].status == "partial"
+    events = [e["event"] for e in logs]
+    assert any(e.startswith("relay autotune cut short") for e in events)
+    assert not any("gave no controller" in e for e in events)

@@ -298,3 +298,30 @@ def test_both_backends_refuse_the_same_trials_and_stay_usable(
         store.add_many([trial(1), replace(trial(2), **bad)])
     store.add(trial(3))
     assert [t.window_index for t in store.trials()] == [3]
+
+
+def test_a_farm_store_upgraded_by_a_newer_fcpd_keeps_this_daemon_s_windows_in_the_outbox(
+        pg_url: str, tmp_path: Path) -> None:
+    # A newer schema was a plain StoreError, so every window of a daemon whose farm was
+    # upgraded mid-print was lost to the store; it is unavailable, and the outbox keeps it.
+    import asyncio
+
+    from fcpd.tuner.store import SqliteTrialStore, StoreUnavailableError
+    from fcpd.tuner.store_writer import TrialWriter
+
+    owner = open_trial_store(pg_url)
+    owner.add(trial(1))
+    owner.close()
+    raw(pg_url, [("UPDATE schema_version SET version = 99", [])])
+    with pytest.raises(StoreUnavailableError, match="upgrade fcpd"):
+        open_trial_store(pg_url).trials()
+
+    async def main() -> str:
+        writer = TrialWriter(open_trial_store(pg_url),
+                             SqliteTrialStore(tmp_path / "outbox.sqlite"), retry_s=60.0)
+        outcome = await writer.add(trial(2))
+        await writer.close()
+        return outcome
+
+    assert asyncio.run(main()) == "queued"
+    assert [t.window_index for t in SqliteTrialStore(tmp_path / "outbox.sqlite").trials()] == [2]

@@ -347,6 +347,10 @@ class ControlLoop:
                      period_s=round(result.estimate.period_s, 4),
                      amplitude_n=round(result.estimate.amplitude_n, 4),
                      ultimate_gain=round(result.estimate.ultimate_gain, 3))
+        elif status == "partial":
+            # A stop or a fault not of the relay's making: nothing failed to tune.
+            log.info("relay autotune cut short; the warm-up gains hold until it runs again",
+                     reason=result.fallback, gains=str(result.gains))
         else:
             log.warning("relay autotune gave no controller; falling back to the warm-up"
                         " gains", reason=result.fallback, gains=str(result.gains))

@@ -227,9 +227,12 @@ class PostgresTrialStore(TrialStore):
         return max(version, SCHEMA_VERSION)
 
     def _check_not_newer(self, version: int) -> int:
+        # Unavailable, not bad data: a farm upgraded by a newer fcpd mid-print takes this
+        # daemon's windows again once it is upgraded too, so they wait in the outbox.
         if version > SCHEMA_VERSION:
-            raise StoreError(f"{self._location}: schema version {version} is newer than"
-                             f" this fcpd understands ({SCHEMA_VERSION}); upgrade fcpd")
+            raise StoreUnavailableError(
+                f"{self._location}: schema version {version} is newer than this fcpd"
+                f" understands ({SCHEMA_VERSION}); upgrade fcpd")
         return version
 
     # -- the interface --------------------------------------------------------------------
