@@ -75,10 +75,10 @@ def main() -> None:
     def add(name: str, title: str, body: str) -> None:
         print(f"## {title}\n\n{body}\n", flush=True)
         done.append(name)
-        write_run(done, time.perf_counter() - started)
+        write_run(done, time.perf_counter() - started, OUT)
         write_section(name, title, body, OUT)
 
-    write_run(done, 0.0)
+    write_run(done, 0.0, OUT)
     add("sim-throughput", "Simulation throughput (`python -m bench.sim_throughput`)",
         sim_throughput.table())
     add("tuner-latency", "Tuner latency and memory (`python -m bench.tuner_latency`)",
@@ -91,7 +91,7 @@ def main() -> None:
     print(f"wrote {OUT}")
 
 
-def write_run(done: list[str], elapsed_s: float, path: Path = OUT) -> None:
+def write_run(done: list[str], elapsed_s: float, path: Path) -> None:
     """The block that says which sections the last `python -m bench` wrote, when, and on
     what machine (the sections it did not reach keep an earlier run's figures)."""
     body = (f"- fcpd {__version__}, {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {elapsed_s:.0f} s\n"

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
+from bench import sim_throughput, tuner_latency
 from bench.__main__ import RUN_SECTION, write_run
 from bench.benchmarks_md import write_section
 
@@ -46,3 +49,27 @@ def test_python_m_bench_keeps_the_hand_written_text(tmp_path: Path) -> None:
     assert HAND in text
     assert text.count(f"<!-- section:{RUN_SECTION} -->") == 1
     assert "sections written: sim-throughput, tuner-latency" in text and "30 s" in text
+
+
+def test_python_m_bench_main_rewrites_its_sections_in_place(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import bench.__main__ as cli
+
+    md = tmp_path / "BENCHMARKS.md"
+    md.write_text("# Benchmarks\n\n" + HAND + "\n<!-- section:loop-timing -->\n## old\n\nold"
+                  " table\n<!-- /section:loop-timing -->\n\nAfter the loop table, by hand.\n"
+                  "\n<!-- section:peers -->\n## Peers\n\npeer table\n<!-- /section:peers -->\n",
+                  encoding="utf-8")
+    monkeypatch.setattr(cli, "OUT", md)
+    monkeypatch.setattr(sim_throughput, "table", lambda: "throughput table")
+    monkeypatch.setattr(tuner_latency, "run", lambda *a: {})
+    monkeypatch.setattr(tuner_latency, "table", lambda r: "latency table")
+    monkeypatch.setattr(cli, "loop_section", lambda rounds, seconds: "new loop table")
+    monkeypatch.setattr("sys.argv", ["bench"])
+    cli.main()
+    text = md.read_text(encoding="utf-8")
+    assert HAND in text and "After the loop table, by hand." in text and "peer table" in text
+    assert "old table" not in text and "new loop table" in text
+    assert text.index("new loop table") < text.index("After the loop table")
+    assert "throughput table" in text and "latency table" in text
+    assert "sections written: sim-throughput, tuner-latency, loop-timing" in text
