@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import re
 import signal
@@ -375,7 +377,7 @@ def test_a_csv_cut_short_is_refused_naming_the_record(
     dest = tmp_path / "dest.sqlite"
     assert main(["trials", "--store", str(dest), "import", str(tmp_path / "cut.csv")]) == 2
     err = capsys.readouterr().err
-    assert ("record 2: has 16 of the header's 19 fields (no abort_reason, recorded_at,"
+    assert ("record 2: has 17 of the header's 20 fields (no abort_reason, recorded_at,"
             " stats): cut short?") in err
     assert SqliteTrialStore(dest).trials() == []
 
@@ -383,7 +385,7 @@ def test_a_csv_cut_short_is_refused_naming_the_record(
 def test_a_long_row_a_json_object_and_a_repeated_window_are_named(tmp_path: Path) -> None:
     text = export_trials([trial(1), trial(2)], "csv")
     lines = text.splitlines()
-    with pytest.raises(StoreError, match="record 1: has more fields than the header's 19"):
+    with pytest.raises(StoreError, match="record 1: has more fields than the header's 20"):
         parse_trials("\n".join([lines[0], lines[1] + ",x", lines[2]]) + "\n", "f.csv")
     one = json.dumps(json.loads(export_trials([trial(1)], "json"))[0], indent=2)
     with pytest.raises(StoreError, match=r"f\.json: expected a JSON list of trials, got one"):
@@ -540,3 +542,14 @@ def test_a_crash_while_a_window_is_being_committed_still_commits_it_and_closes(
 
     asyncio.run(main())
     assert len(SqliteTrialStore(path).trials()) == 1
+
+
+def test_an_export_carries_the_normalised_cost_and_an_import_recomputes_it() -> None:
+    # The issue asks for "raw and normalised cost"; the export had only the raw one.
+    text = export_trials([trial(1), trial(2, status="partial", rmse_n=None)], "csv")
+    rows = list(csv.DictReader(io.StringIO(text)))
+    assert float(rows[0]["cost_norm"]) == pytest.approx(0.031 / 0.3) and rows[1]["cost_norm"] == ""
+    records = json.loads(export_trials([trial(1)], "json"))
+    records[0]["cost_norm"] = 99.0  # a hand-edited file: the store's own value wins
+    back = parse_trials(json.dumps(records), "f.json")
+    assert back[0].cost_norm == pytest.approx(0.031 / 0.3)

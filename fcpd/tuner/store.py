@@ -459,7 +459,10 @@ class SqliteTrialStore(TrialStore):
 
 
 # -- export and import ------------------------------------------------------------------
-EXPORT_FIELDS = [*_COLUMNS, "stats"]
+# cost_norm (RMSE / F_r, the cost transfer learning compares) is exported for whoever
+# analyses the file; an import recomputes it from rmse_n and reference_n.
+EXPORT_FIELDS = [*(c for f in _COLUMNS for c in ((f, "cost_norm") if f == "rmse_n" else (f,))),
+                 "stats"]
 
 
 def export_trials(trials: Iterable[Trial], fmt: Literal["csv", "json"]) -> str:
@@ -468,6 +471,7 @@ def export_trials(trials: Iterable[Trial], fmt: Literal["csv", "json"]) -> str:
     for t in trials:
         d = asdict(t)
         d.pop("id")
+        d = {k: (t.cost_norm if k == "cost_norm" else d[k]) for k in EXPORT_FIELDS}
         records.append(d)
     if fmt == "json":
         return json.dumps(records, indent=2) + "\n"
@@ -476,7 +480,8 @@ def export_trials(trials: Iterable[Trial], fmt: Literal["csv", "json"]) -> str:
     writer.writeheader()
     for d in records:
         writer.writerow({**d, "stats": json.dumps(d["stats"]),
-                         "rmse_n": "" if d["rmse_n"] is None else d["rmse_n"]})
+                         "rmse_n": "" if d["rmse_n"] is None else d["rmse_n"],
+                         "cost_norm": "" if d["cost_norm"] is None else d["cost_norm"]})
     return buf.getvalue()
 
 
