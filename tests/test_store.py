@@ -553,3 +553,26 @@ def test_an_export_carries_the_normalised_cost_and_an_import_recomputes_it() -> 
     records[0]["cost_norm"] = 99.0  # a hand-edited file: the store's own value wins
     back = parse_trials(json.dumps(records), "f.json")
     assert back[0].cost_norm == pytest.approx(0.031 / 0.3)
+
+
+def test_a_commit_that_fails_blames_no_record(tmp_path: Path) -> None:
+    # A failing COMMIT (disk full) was reported as the last record's fault.
+    store = SqliteTrialStore(tmp_path / "t.sqlite")
+    real = store._db
+
+    class FailingCommit:
+        def __getattr__(self, name: str) -> object:
+            return getattr(real, name)
+
+        def execute(self, sql: str, *args: object) -> sqlite3.Cursor:
+            if sql == "COMMIT":
+                raise sqlite3.OperationalError("database or disk is full")
+            return real.execute(sql, *args)  # type: ignore[arg-type]
+
+    store._db = FailingCommit()  # type: ignore[assignment]
+    with pytest.raises(StoreError) as err:
+        store.add_many([trial(1), trial(2)])
+    assert "store busy or unwritable: database or disk is full" in str(err.value)
+    assert "record 2" not in str(err.value)
+    store._db = real
+    assert store.trials() == []

@@ -403,6 +403,7 @@ class SqliteTrialStore(TrialStore):
                     # fetchall: a RETURNING statement must run to its end before COMMIT.
                     got = self._db.execute(sql, [row[c] for c in cols]).fetchall()
                     ids.extend(int(r[0]) for r in got)
+                n = 0  # a COMMIT that fails (disk full) is no record's fault
                 self._db.execute("COMMIT")
             except BaseException as exc:
                 # Whatever failed, the transaction must not stay open: it would hold the

@@ -264,7 +264,10 @@ class PostgresTrialStore(TrialStore):
                     for n, row in enumerate(rows, start=1):  # noqa: B007 - n names the failure
                         cur.execute(sql, [row[c] for c in cols])
                         ids.extend(int(r[0]) for r in cur.fetchall())
+                    n = 0  # the COMMIT at the block's end is no record's fault
             except psycopg.errors.UniqueViolation as exc:
+                if not n:
+                    raise self._failure(exc, "nothing stored") from exc
                 raise StoreError(duplicate_message(self._location, n, rows[n - 1])) from exc
             except psycopg.Error as exc:
                 where = (f"record {n} ({rows[n - 1]['print_id']} window"
