@@ -275,6 +275,10 @@ def test_tolerant_sensor_read_waits_through_a_lost_link() -> None:
 def test_pty_links_without_a_plc(tmp_path: Path) -> None:
     async def main() -> None:
         cfg = _config(tuner=False).model_dump()
+        # Gentle gains: the paper's hand tuning (Kp = Ki = 50) peaks at 1.04-1.21 N on
+        # this plant over ptys (seen 2026-12-20), at the soft limit (1.05 N), and this test
+        # is about the links, not the gains.
+        cfg["tuner"]["manual_gains"] = {"kp": 20.0, "ki": 20.0, "kd": 0.0, "kdd": 0.0}
         cfg["links"]["plc"] = None
         cfg["links"]["sensor"].update(url=f"serial://{tmp_path}/s.tty", format="ascii",
                                       **SENSOR_LINK)
