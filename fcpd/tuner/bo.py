@@ -569,7 +569,7 @@ class Tuner:
         # Aborted windows told before any complete one: their cost is provisional and
         # follows the cap (abort_cost_factor x the worst complete window) once there is one.
         self._provisional: list[int] = []
-        self._aborted: set[int] = set()
+        self._aborted: list[int] = []  # in the order told, so ascending
         self._gains: list[Gains] = []
         self._theta: np.ndarray | None = None
         self._judge_theta: np.ndarray | None = None  # the judge's own model, if any
@@ -712,7 +712,7 @@ class Tuner:
                 cost = rmse_so_far_n
             else:
                 cost = 1.0
-        self._aborted.add(self.n_observations)
+        self._aborted.append(self.n_observations)
         self._tell(gains, cost)
         return cost
 
@@ -806,7 +806,7 @@ class Tuner:
             # start, on the whole box.
             self.cfg.transfer_trust_radius if self._prior_X else 0.0,
             self._scaling_space(), self._scale_exponent, self._gain_margin(),
-            tuple(sorted(self._aborted)),
+            tuple(self._aborted),
         )
 
     def _accept(self, s: Suggestion) -> Gains:
@@ -865,7 +865,7 @@ class Tuner:
         fresh = (self._incumbent is not None and self._incumbent >= 0
                  and self.incumbent_current)
         if (n < 3 and not self.transfer) or (not refit and not fresh):
-            i = deployable_argmin(without_aborted(np.array(self._y), sorted(self._aborted)),
+            i = deployable_argmin(without_aborted(np.array(self._y), self._aborted),
                                   np.array(self._X), self.rule)
             return Incumbent(self._gains[i], i, self._costs[i], self._costs[i])
         if refit:
@@ -890,7 +890,7 @@ class Tuner:
                 model, np.array(self._X), self.space.dim, self._next_context(), self.rule,
                 self.time_aware, self._incumbent, self.cfg.incumbent_margin,
                 self._log_cost, self.cfg.judge_noise_floor, self._gain_margin(),
-                sorted(self._aborted))
+                self._aborted)
             self._incumbent_at_n = n
         inc = self._incumbent
         assert inc is not None

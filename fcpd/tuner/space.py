@@ -60,15 +60,14 @@ class SearchSpace:
         gains = self.low + self._unwarp(x) * (self.high - self.low)
         scaled = (gains * np.asarray(factor, dtype=float)[:, None] - self.low) / (
             self.high - self.low)
-        out = self._warp(np.maximum(scaled, 0.0))
         # Below a bound above 0 a scaled gain leaves the box, where the log map is not
         # defined (ln of a negative): continue it there along its slope at the bound.
         c = self._log_columns
+        below = np.minimum(scaled[..., c], 0.0)
+        scaled[..., c] -= below
+        out = self._warp(scaled)
         if c:
-            below = np.minimum(scaled[..., c], 0.0)
             out[..., c] += below / (self._knee * self._span)
-        lin = [i for i in range(self.dim) if i not in c]
-        out[..., lin] = scaled[..., lin]
         return out
 
     def outside(self, gains: Gains) -> list[str]:
