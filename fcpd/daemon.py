@@ -76,6 +76,12 @@ class DaemonResult:
     best: Incumbent | None = None
     # What the relay autotune measured or why it gave nothing (initial = "relay").
     relay: RelayResult | None = None
+
+    def record_of(self, incumbent: Incumbent | None) -> WindowRecord | None:
+        """The window an incumbent was deployed in (its index counts the windows told)."""
+        if incumbent is None or not 0 <= incumbent.index < len(self.told):
+            return None
+        return self.told[incumbent.index]
     stats: LoopStats = field(default_factory=LoopStats)
     interrupted: bool = False
     faults: list[Fault] = field(default_factory=list)
@@ -236,7 +242,7 @@ class Daemon:
         st = self.loop.stats
         g = self.guard
         best = self.result.best
-        told = self.result.told
+        best_rec = self.result.record_of(best)
         last = self.result.records[-1] if self.result.records else None
         links: dict[str, dict[str, Any]] = {
             name: {"up": part.link_up}
@@ -259,7 +265,7 @@ class Daemon:
             "best": None if best is None else {
                 "gains": best.gains.as_dict(), "rmse_n": best.observed_cost,
                 "predicted_rmse_n": best.predicted_cost,
-                "window": told[best.index].index if best.index < len(told) else None,
+                "window": best_rec.index if best_rec is not None else None,
             },
             "window": {"current": st.windows_n + 1, "completed": st.windows_n,
                        "relay_running": self.loop.relay_running,
@@ -399,9 +405,8 @@ class Daemon:
                 self.notifier.status(f"window {rec.index} RMSE {rec.rmse_n:.4f} N,"
                                      f" best {best.observed_cost:.4f} N")
             if self._on_window is not None:
-                told = self.result.told
-                best_window = (told[best.index].index
-                               if best is not None and best.index < len(told) else None)
+                best_rec = self.result.record_of(best)
+                best_window = best_rec.index if best_rec is not None else None
                 await self._on_window(WindowEvent(rec, best, next_gains, best_window))
 
     async def run(self) -> DaemonResult:

@@ -30,11 +30,9 @@ log = structlog.get_logger("fcpd.simulate")
 def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float) -> dict[str, Any]:
     """The run's summary as plain data (what ``--json`` prints and summary.json holds)."""
     ok = [r for r in result.records if r.scored]
-    told = result.told
     first = ok[0] if ok else None
     best = result.best
-    # The incumbent's index counts the windows told to the tuner, aborted ones included.
-    best_rec = told[best.index] if best is not None and best.index < len(told) else None
+    best_rec = result.record_of(best)
     initial = first.rmse_n if first else None
     best_rmse = best_rec.rmse_n if best_rec else None
     reduction = (
