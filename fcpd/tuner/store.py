@@ -462,18 +462,16 @@ class SqliteTrialStore(TrialStore):
 # -- export and import ------------------------------------------------------------------
 # cost_norm (RMSE / F_r, the cost transfer learning compares) is exported for whoever
 # analyses the file; an import recomputes it from rmse_n and reference_n.
-EXPORT_FIELDS = [*(c for f in _COLUMNS for c in ((f, "cost_norm") if f == "rmse_n" else (f,))),
-                 "stats"]
+_AFTER_RMSE = _COLUMNS.index("rmse_n") + 1
+EXPORT_FIELDS = [*_COLUMNS[:_AFTER_RMSE], "cost_norm", *_COLUMNS[_AFTER_RMSE:], "stats"]
 
 
 def export_trials(trials: Iterable[Trial], fmt: Literal["csv", "json"]) -> str:
     """Trials as CSV (stats as a JSON column) or as a JSON list."""
     records = []
     for t in trials:
-        d = asdict(t)
-        d.pop("id")
-        d = {k: (t.cost_norm if k == "cost_norm" else d[k]) for k in EXPORT_FIELDS}
-        records.append(d)
+        d = {**asdict(t), "cost_norm": t.cost_norm}
+        records.append({k: d[k] for k in EXPORT_FIELDS})
     if fmt == "json":
         return json.dumps(records, indent=2) + "\n"
     buf = io.StringIO()
