@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections import defaultdict
+from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +29,7 @@ import numpy as np
 from bench import peers
 from bench.benchmarks_md import ROOT, write_section
 from bench.plants import FAMILY_PREFIX, plant_overrides
-from bench.scoring import band_cells, median_windows, p90, percent_cell, windows_cell
+from bench.scoring import band_cells, median_cell, p90, percent_cell
 
 DEFAULT_METHODS = ("fcpd", "random", "optuna-tpe", "skopt-gp", "bayes-opt")
 SECTION = "family"
@@ -78,9 +78,7 @@ def per_plant(scored: dict[str, Any]) -> str:
     lines = [head, "|" + "---|" * (8 + len(names))]
     groups = sorted(scored.values(),
                     key=lambda g: (int(g["plant"][len(FAMILY_PREFIX):]), g["reference_n"]))
-    refs: dict[str, int] = defaultdict(int)
-    for g in groups:
-        refs[g["plant"]] += 1
+    refs = Counter(g["plant"] for g in groups)
     for g in groups:
         sim = plant_overrides(g["plant"])["sim"]
         # A plant tuned at more than one reference gets a line per reference, named so.
@@ -89,7 +87,7 @@ def per_plant(scored: dict[str, Any]) -> str:
         cells = []
         for n in names:
             w = [r["w10"] for r in g["runs"] if r["method"] == n]
-            cells.append(windows_cell(median_windows(w, horizon), horizon) if w else "")
+            cells.append(median_cell(w, horizon) if w else "")
         gs = ", ".join(f"{v:.1f}" for v in g["g_star"])
         lines.append(
             f"| {label} | {sim['plant']['k_ref_n_mm']:.1f} | {sim['plant']['c_n']:.2f} |"

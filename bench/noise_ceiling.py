@@ -31,7 +31,7 @@ from bench.fastplant import WindowResult
 from bench.incumbent_gap import PEERS_SCORED, f_star_of
 from bench.methods import FcpdMethod, parse_overrides
 from bench.plants import plant_config
-from bench.scoring import median_windows, p90, windows_cell, windows_to
+from bench.scoring import median_cell, p90, windows_cell, windows_to
 from bench.truecost import TrueCost
 from fcpd.config import FcpdConfig
 from fcpd.loop.gains import Gains
@@ -89,9 +89,9 @@ def main() -> None:
         w5 = [windows_to(c, f_star, 0.05) for c in curves]
         r20 = np.median(curves[:, min(19, args.windows - 1)] / f_star - 1)
         r60 = np.median(curves[:, -1] / f_star - 1)
-        print(f"| {sigma:g} | {windows_cell(median_windows(w10, args.windows), args.windows)}"
+        print(f"| {sigma:g} | {median_cell(w10, args.windows)}"
               f" | {windows_cell(p90(w10), args.windows)}"
-              f" | {windows_cell(median_windows(w5, args.windows), args.windows)}"
+              f" | {median_cell(w5, args.windows)}"
               f" | {100 * r20:.1f} % | {100 * r60:.1f} % |", flush=True)
     if args.out:
         args.out.write_text(json.dumps(out))

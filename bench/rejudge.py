@@ -32,7 +32,7 @@ from bench.fastplant import WindowResult
 from bench.incumbent_gap import PEERS_SCORED, case_runs
 from bench.methods import FcpdMethod, parse_overrides
 from bench.plants import plant_config
-from bench.scoring import median_windows, p90, windows_cell, windows_to
+from bench.scoring import median_cell, p90, windows_cell, windows_to
 from bench.truecost import TrueCost
 from fcpd.config import FcpdConfig
 from fcpd.loop.gains import Gains
@@ -118,7 +118,7 @@ def main() -> None:
     for name, s in scores.items():
         w = [v[0] for v in s]
         g = [v[1] for v in s]
-        print(f"  {name:8s} windows to 10 % {windows_cell(median_windows(w, horizon), horizon)}"
+        print(f"  {name:8s} windows to 10 % {median_cell(w, horizon)}"
               f" (P90 {windows_cell(p90(w), horizon)}); regret at the last window"
               f" {100 * float(np.median(g)):.1f} % (P90 {100 * p90(g):.1f} %)")
 

@@ -52,15 +52,19 @@ def percent_cell(fraction: float) -> str:
     return f"{100 * fraction:.1f} %"
 
 
+def median_cell(windows: np.ndarray | Sequence[float], horizon: int) -> str:
+    """:func:`median_windows` as a table cell (:func:`windows_cell`)."""
+    return windows_cell(median_windows(windows, horizon), horizon)
+
+
 def band_cells(runs: Sequence[dict[str, Any]], horizon: int) -> list[str]:
     """The cells the peer tables share for a group of scored runs (``w10``, ``w5``,
     ``regret20``, ``regret60`` keys): windows to 10 % and 5 % (median, P90), and the
     median regret at windows 20 and 60."""
     w10 = [r["w10"] for r in runs]
     w5 = [r["w5"] for r in runs]
-    return [windows_cell(median_windows(w10, horizon), horizon),
-            windows_cell(p90(w10), horizon),
-            windows_cell(median_windows(w5, horizon), horizon), windows_cell(p90(w5), horizon),
+    return [median_cell(w10, horizon), windows_cell(p90(w10), horizon),
+            median_cell(w5, horizon), windows_cell(p90(w5), horizon),
             percent_cell(float(np.median([r["regret20"] for r in runs]))),
             percent_cell(float(np.median([r["regret60"] for r in runs])))]
 
