@@ -272,10 +272,9 @@ async def simulate(
     # Trials of this context the prior left out, by reason, and how many the cap
     # (transfer_max_prior, the nearest in F_r) kept of those inside the box.
     summary["transfer_prior_left_out"] = {k: v for k, v in rec.prior_left_out.items() if v}
+    inside = len(prior) - tuner.prior_outside_box if tuner is not None else 0
     summary["transfer_prior_capped_from"] = (
-        len(prior) - tuner.prior_outside_box
-        if tuner is not None and tuner.prior_used < len(prior) - tuner.prior_outside_box
-        else None)
+        inside if tuner is not None and tuner.prior_used < inside else None)
     if tuner is not None and tuner.prior_used:
         # How far the earlier prints were trusted, so a user can tell a warm start that
         # helped from one the guard set aside (docs/tuner.md, "Transfer learning").
