@@ -8,6 +8,7 @@ import math
 import os
 import threading
 import time
+from concurrent.futures import Executor
 
 import numpy as np
 import pytest
@@ -45,33 +46,62 @@ def test_realtime_mode_tunes_with_the_numerics_in_a_worker_process() -> None:
         "tuner": {"n_initial": 1},  # windows 3 and 4 are GP proposals, from the worker
         "sim": {"realtime": True},
         # About tuning on the real clock: a loaded CI box must not fault it
-        # (tests/realtime.py); the missed-cycle share below is only a gross bound (why:
-        # there).
+        # (tests/realtime.py).
         "guard": REALTIME_GUARD,
     })
 
+    sends_s: list[float] = []  # perf_counter of every feed command: one per control tick
+    in_flight_s: list[tuple[float, float]] = []  # when each worker proposal was awaited
+
+    class TimedFeed(FeedDrive):
+        def __init__(self, inner: FeedDrive) -> None:
+            self.inner = inner
+
+        def send(self, q_mm3_s: float, t_s: float) -> None:
+            sends_s.append(time.perf_counter())
+            self.inner.send(q_mm3_s, t_s)
+
     async def main() -> None:
         printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz, realtime=True)
-        hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
+        # Ticks through the event loop, as with the serial sensor: in push mode they run in
+        # the sensor's thread and would go on even under a fit on the loop.
+        printer.push_enabled = False
+        hal = Hal(printer.sensor, TimedFeed(printer.feed), printer.motion, printer.clock)
         daemon = Daemon(cfg, hal, virtual_time=False, max_windows=4, seed=1)
+        tuner = daemon.tuner
+        assert tuner is not None
+        ask_async = tuner.ask_async
+
+        async def timed_ask(executor: Executor | None) -> Gains:
+            t0 = time.perf_counter()
+            gains = await ask_async(executor)  # a design point returns at once
+            in_flight_s.append((t0, time.perf_counter()))
+            return gains
+
+        tuner.ask_async = timed_ask  # type: ignore[method-assign]
         try:
             result = await daemon.run()
         finally:
             printer.close()
         ok = [r for r in result.records if r.status == "ok"]
         assert [r.index for r in ok] == [1, 2, 3, 4]
-        tuner = daemon.tuner
-        assert tuner is not None and tuner.last_suggest_pid not in (None, os.getpid())
+        assert tuner.last_suggest_pid not in (None, os.getpid())
         # Each window opens when the previous one has ended (at once for design points,
         # after the worker's answer for GP proposals).
         for a, b in itertools.pairwise(ok):
             assert b.t_start_s >= a.t_end_s - 1e-9
-        # The loop kept running while the worker computed. Only a gross bound: on this
-        # 2-core VM, idle, a bare 1 kHz sleep loop misses up to 22 cycles in 5 s and this
-        # daemon 96-335 of ~4900 (2-7 %, 2026-12-13), so a tight limit tests the host.
-        # That the numerics left the loop is asserted above (the worker's pid); the loop's
-        # timing under a fit is measured by bench.loop_timing.
-        assert result.stats.missed_cycles_n < 0.15 * result.stats.ticks_n
+        # The loop kept running while the worker computed: the ticks made while each
+        # proposal was awaited, against the ticks its duration holds. Run inline, the fit
+        # leaves none (0 of 198, checked by moving it onto the loop). The bound used to be
+        # a share of the whole print's ticks, which tested the host: a loaded 2-core CI
+        # host missed 683 of 3934 (17 %, 2026-12-20) with the fit in the worker. Here this
+        # VM made 177 of 393 under three busy processes on its two cores, so a quarter.
+        period_s = 1.0 / cfg.control.rate_hz
+        for t0, t1 in in_flight_s:
+            made = sum(1 for t in sends_s if t0 <= t <= t1)
+            due = (t1 - t0) / period_s
+            assert made >= 0.25 * due - 2, (made, due)
+        assert max(t1 - t0 for t0, t1 in in_flight_s) > 10 * period_s  # the check had a fit
 
     asyncio.run(main())
 
