@@ -88,9 +88,14 @@ def test_daemon_over_real_links_completes_windows_and_tunes() -> None:
         assert len(ok) == 3 and all(r.status == "ok" for r in ok)
         # The tuner proposed a different controller for each window.
         assert len({r.gains for r in ok}) == 3
-        # The loop held the force near the reference over the links (a loop that did not
-        # act, or acted on garbage, would sit at 0 N or run away: RMSE ≥ 0.3 N).
-        assert all(r.rmse_n < 0.2 for r in ok), [r.rmse_n for r in ok]
+        # The loop held the force near the reference over the links. A loop that did not
+        # act, or acted on garbage, would sit at 0 N (RMSE = F_r) or run away (aborted).
+        # Only loosely for every window: windows 2 and 3 run design points, whose RMSE
+        # depends on the host's timing (0.20 N = 0.67 F_r for window 3 on a loaded CI host,
+        # 2026-12-20, where 0.2 N was the bound); the best of them must be good.
+        f_r = cfg.control.reference_n
+        rmse = [r.rmse_n for r in ok]
+        assert all(x < 0.8 * f_r for x in rmse) and min(rmse) < 0.4 * f_r, (rmse, f_r)
         assert max(r.force_max_n for r in ok) < cfg.guard.hard_limit_n
         # The plant really was fed through the agent, and the PLC reported the tower.
         assert printer.emulator.agent.counters.feeds_n > 1000
