@@ -88,12 +88,16 @@ class DaemonResult:
 
 
 class TaskCrashError(Exception):
-    """A supervised task died. The extruder was stopped before this was raised."""
+    """A supervised task died. The extruder was stopped before this was raised, and every
+    window that had ended was still handed to the record and window handlers; ``result``
+    holds what the daemon did up to the crash."""
 
-    def __init__(self, task: str, error: BaseException) -> None:
+    def __init__(self, task: str, error: BaseException,
+                 result: DaemonResult | None = None) -> None:
         super().__init__(f"task {task} crashed: {error!r}; the extruder was stopped")
         self.task = task
         self.error = error
+        self.result = result
 
 
 WindowHandler = Callable[[WindowEvent], Awaitable[None]]
@@ -205,6 +209,9 @@ class Daemon:
         self.notifier = Notifier()
         self.tuner_failures = 0
         self._refused = False  # the last window told was refused by the tuner
+        # The window the tuner task has handed to the record handler but not yet to the
+        # window handler: after a crash, _keep_unhandled hands it on.
+        self._unwritten: WindowRecord | None = None
         self.result = DaemonResult(stats=self.loop.stats)
 
     def request_stop(self) -> None:
@@ -374,6 +381,7 @@ class Daemon:
     async def _tune(self) -> None:
         while (rec := await self.loop.windows.get()) is not None:
             self.result.records.append(rec)
+            self._unwritten = rec
             if self._on_record is not None:
                 # Before the fit, so a crash during it loses no finished window: a fit in
                 # the worker runs beside the commit; one inline (virtual time) waits for it.
@@ -399,15 +407,18 @@ class Daemon:
                 self.loop.propose(next_gains)
             # After the last window the loop has stopped, so a refit on the event loop costs
             # control nothing, and the last line agrees with the summary.
-            best = self._best(refit=not more)
-            self.result.best = best
+            best = self.result.best = self._best(refit=not more)
             if best is not None:
                 self.notifier.status(f"window {rec.index} RMSE {rec.rmse_n:.4f} N,"
                                      f" best {best.observed_cost:.4f} N")
+            self._unwritten = None
             if self._on_window is not None:
-                best_rec = self.result.record_of(best)
-                best_window = best_rec.index if best_rec is not None else None
-                await self._on_window(WindowEvent(rec, best, next_gains, best_window))
+                await self._on_window(self._event(rec, next_gains))
+
+    def _event(self, rec: WindowRecord, next_gains: Gains | None) -> WindowEvent:
+        best = self.result.best
+        best_rec = self.result.record_of(best)
+        return WindowEvent(rec, best, next_gains, best_rec.index if best_rec else None)
 
     async def run(self) -> DaemonResult:
         """Run until the window budget is spent, the sensor closes or a stop is requested."""
@@ -475,11 +486,12 @@ class Daemon:
             if crashed is None and control in done and control.exception() is not None:
                 crashed = control
             if crashed is not None:
-                await self._crash(crashed, control)
+                await self._crash(crashed, control, tuner)
             if control not in done:
                 # Any other task ending on its own is a bug in it: stop cleanly.
                 ended = next(iter(done))
-                await self._crash(ended, control, RuntimeError("task ended unexpectedly"))
+                await self._crash(ended, control, tuner,
+                                  RuntimeError("task ended unexpectedly"))
             # The loop has stopped: so does the watchdog (the tuner's last refit may take
             # longer than a dropout). Then the tuner records the last window and ends.
             self.watchdog.stop()
@@ -503,9 +515,10 @@ class Daemon:
 
     async def _crash(
         self, task: asyncio.Task[None], control: asyncio.Task[None],
-        error: BaseException | None = None,
+        tuner: asyncio.Task[None], error: BaseException | None = None,
     ) -> None:
-        """A supervised task died: stop the extruder, latch the fault, raise TaskCrashError."""
+        """A supervised task died: stop the extruder, latch the fault, keep the windows
+        that ended, raise TaskCrashError."""
         exc = error or task.exception()
         assert exc is not None
         name = task.get_name()
@@ -518,7 +531,42 @@ class Daemon:
             with contextlib.suppress(Exception):
                 await control
         self.hal.feed.stop()
-        raise TaskCrashError(name, exc) from exc
+        # The extruder is stopped; only now is there time to keep what already ended.
+        await self._keep_unhandled(tuner)
+        raise TaskCrashError(name, exc, self.result) from exc
+
+    async def _keep_unhandled(self, tuner: asyncio.Task[None]) -> None:
+        """After a crash: the windows the tuner task had not finished with (those queued,
+        the one cut short by the stop, and the one it was handling) still go to the record
+        and window handlers, so the trial store and the run folder keep them. The tuner is
+        not told: it learns nothing more in this print."""
+        if not tuner.done():
+            tuner.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await tuner
+        unwritten = [self._unwritten] if self._unwritten is not None else []
+        self._unwritten = None
+        queue = self.loop.windows
+        while not queue.empty():
+            rec = queue.get_nowait()
+            if rec is None:
+                continue
+            self.result.records.append(rec)
+            unwritten.append(rec)
+            if self._on_record is not None:
+                try:
+                    self._on_record(rec)  # the recorder's close waits for the commit
+                except Exception as exc:
+                    log.error("window not stored after the crash", window=rec.index,
+                              error=repr(exc))
+        if self._on_window is None:
+            return
+        for rec in unwritten:
+            try:
+                await self._on_window(self._event(rec, None))
+            except Exception as exc:
+                log.error("window not written after the crash", window=rec.index,
+                          error=repr(exc))
 
     def add_task(self, name: str, coro: Coroutine[Any, Any, None]) -> None:
         """Run ``coro`` as a supervised task of the daemon (before :meth:`run`)."""

@@ -28,7 +28,7 @@ from typing import Any
 import structlog
 
 from fcpd.config import ConfigError, FcpdConfig, load_config
-from fcpd.daemon import Daemon, Hal
+from fcpd.daemon import Daemon, Hal, TaskCrashError
 from fcpd.hal.clock import MonotonicClock
 from fcpd.logs import configure_logging
 from fcpd.recording import PrintRecorder
@@ -139,8 +139,15 @@ async def serve(cfg: FcpdConfig, config_path: Path | None) -> int:
              run_dir=str(rec.folder.path), store=rec.store.location if rec.store else None,
              transfer_prior_trials=len(rec.prior), armed=daemon.guard.armed)
     started = time.perf_counter()
+    crash: TaskCrashError | None = None
     try:
         result = await daemon.run()
+    except TaskCrashError as exc:
+        # The extruder is stopped; the run folder still gets its summary (below), then the
+        # crash goes on up (exit status 1, and systemd's restart policy).
+        if exc.result is None:
+            raise
+        crash, result = exc, exc.result
     finally:
         for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
             loop.remove_signal_handler(sig)
@@ -151,8 +158,10 @@ async def serve(cfg: FcpdConfig, config_path: Path | None) -> int:
         await rec.close()
     from fcpd.simulate import summarise
 
-    summary = summarise(result, cfg, time.perf_counter() - started)
+    summary = summarise(result, cfg, time.perf_counter() - started, crash)
     await rec.finish(summary)
+    if crash is not None:
+        raise crash
     log.info("fcpd stopped", windows=rec.windows_n, faults=len(result.faults),
              run_dir=str(rec.folder.path))
     return 0
@@ -160,8 +169,6 @@ async def serve(cfg: FcpdConfig, config_path: Path | None) -> int:
 
 def run_service(cfg: FcpdConfig, config_path: Path | None) -> int:
     """The ``fcpd run`` entry point (logging already configured)."""
-    from fcpd.daemon import TaskCrashError
-
     try:
         return asyncio.run(serve(cfg, config_path))
     except TaskCrashError as exc:

@@ -14,7 +14,7 @@ import structlog
 
 from fcpd import __version__
 from fcpd.config import FcpdConfig
-from fcpd.daemon import Daemon, DaemonResult, Hal, WindowEvent
+from fcpd.daemon import Daemon, DaemonResult, Hal, TaskCrashError, WindowEvent
 from fcpd.hal.interfaces import ForceSensor, MotionMonitor
 from fcpd.hal.sim.faults import FaultyMotion, FaultySensor, InjectedFault
 from fcpd.hal.sim.motion import PathProfile
@@ -27,8 +27,10 @@ from fcpd.trace import TraceRecorder
 log = structlog.get_logger("fcpd.simulate")
 
 
-def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float) -> dict[str, Any]:
-    """The run's summary as plain data (what ``--json`` prints and summary.json holds)."""
+def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float,
+              crash: BaseException | None = None) -> dict[str, Any]:
+    """The run's summary as plain data (what ``--json`` prints and summary.json holds);
+    ``crash`` is the TaskCrashError that ended the run, if one did."""
     ok = [r for r in result.records if r.scored]
     first = ok[0] if ok else None
     best = result.best
@@ -48,6 +50,10 @@ def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float) -> dict[str,
                  "status": relay_rec.status if relay_rec else "skipped",
                  **result.relay.as_dict()}
     notes = []
+    if crash is not None:
+        notes.append(f"The run ended on a crash ({crash}). Every window that had ended is"
+                     " kept in this folder and in the trial store; the tuner learned"
+                     " nothing after the crash.")
     ki_low, ki_high = cfg.tuner.bounds.ki
     if best is not None and best.gains.ki <= ki_low + 0.01 * (ki_high - ki_low):
         notes.append(
@@ -63,6 +69,7 @@ def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float) -> dict[str,
         "windows_planned": cfg.sim.windows,
         "relay": relay,
         "interrupted": result.interrupted,
+        "crashed": str(crash) if crash is not None else None,
         "tuned": cfg.tuner.enabled,
         "initial_gains": first.gains.as_dict() if first else None,
         "initial_rmse_n": initial,
@@ -255,14 +262,21 @@ async def simulate(
     log.info("simulation started", reference_n=cfg.control.reference_n, seed=sim.seed,
              windows=sim.windows, realtime=sim.realtime, run_dir=str(rec.folder.path))
     started = time.perf_counter()
+    crash: TaskCrashError | None = None
     try:
         result = await daemon.run()
+    except TaskCrashError as exc:
+        # The extruder is stopped; the run folder still gets its summary, then the crash
+        # goes on up (the CLI's exit status 1).
+        if exc.result is None:
+            raise
+        crash, result = exc, exc.result
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
         printer.close()
         await rec.close()
-    summary = summarise(result, cfg, time.perf_counter() - started)
+    summary = summarise(result, cfg, time.perf_counter() - started, crash)
     tuner = daemon.tuner
     summary["transfer_prior_trials"] = tuner.prior_used if tuner else 0
     # Earlier trials whose gains lie outside this config's box are left out (fcpd.tuner.bo),
@@ -289,6 +303,8 @@ async def simulate(
     summary["gcode"] = sim.motion.gcode or None
     summary["report"] = None
     await rec.finish(summary)
+    if crash is not None:
+        raise crash
     log.info("simulation finished", windows=summary["windows"],
              interrupted=summary["interrupted"], reduction_pct=summary["reduction_pct"],
              wall_s=summary["wall_s"])

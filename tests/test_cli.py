@@ -101,6 +101,31 @@ def test_human_output_has_a_line_per_window_and_a_summary(
         assert label in out
 
 
+def test_a_crash_still_leaves_a_summary_and_exits_1(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A crashed run used to leave its folder without summary.json.
+    from fcpd.recording import PrintRecorder
+
+    real = PrintRecorder.on_window
+
+    async def on_window(self: PrintRecorder, ev: Any) -> None:
+        if ev.record.index == 2:
+            raise OSError("disk full")
+        await real(self, ev)
+
+    monkeypatch.setattr(PrintRecorder, "on_window", on_window)
+    assert main(["--simulate", "--windows", "5", "--out", str(tmp_path)]) == 1
+    assert "fcpd-tuner crashed" in capsys.readouterr().err
+    (run,) = tmp_path.iterdir()
+    summary = json.loads((run / "summary.json").read_text())
+    assert "fcpd-tuner crashed: OSError('disk full')" in summary["crashed"]
+    assert any("ended on a crash" in n for n in summary["notes"])
+    assert [f["kind"] for f in summary["faults"]] == ["task_crashed"]
+    written = [json.loads(x)["index"] for x in (run / "windows.jsonl").read_text().splitlines()]
+    assert written[0] == 1 and 2 not in written and summary["windows"] >= 2
+
+
 def test_bad_option_value_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit):
         main(["--simulate", "--windows", "0"])

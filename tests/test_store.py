@@ -576,3 +576,51 @@ def test_a_commit_that_fails_blames_no_record(tmp_path: Path) -> None:
     assert "record 2" not in str(err.value)
     store._db = real
     assert store.trials() == []
+
+
+def test_a_crash_keeps_every_window_that_ended_in_the_store_and_the_run_folder(
+        tmp_path: Path) -> None:
+    # The windows the tuner task had not finished with when another task crashed (here the
+    # fourth, queued while the third's proposal was fitted) were stored but never written
+    # to the run folder, and the daemon's result was lost with the exception.
+    import asyncio
+
+    from fcpd.config import FcpdConfig
+    from fcpd.daemon import Daemon, Hal, TaskCrashError
+    from fcpd.hal.sim.printer import SimulatedPrinter
+    from fcpd.recording import PrintRecorder
+
+    path = tmp_path / "trials.sqlite"
+    cfg = FcpdConfig().with_overrides({"window": {"duration_s": 1.0, "settle_s": 0.2},
+                                       "store": {"path": str(path)}})
+
+    async def main() -> tuple[list[int], Path]:
+        rec = await PrintRecorder.open(cfg, tmp_path / "runs", "x", transfer=False)
+        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+        hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
+        daemon = Daemon(cfg, hal, virtual_time=True, max_windows=10, seed=1,
+                        on_window=rec.on_window, on_record=rec.on_record)
+
+        async def boom() -> None:
+            stats = daemon.loop.stats
+            while stats.windows_n < 3:  # noqa: ASYNC110 - a test polling the loop's counter
+                await asyncio.sleep(0)
+            ticks = stats.ticks_n
+            while stats.ticks_n < ticks + 300:  # noqa: ASYNC110
+                await asyncio.sleep(0)
+            raise RuntimeError("status server died")
+
+        daemon.add_task("boom", boom())
+        with pytest.raises(TaskCrashError) as info:
+            await daemon.run()
+        await rec.close()
+        printer.close()
+        result = info.value.result
+        assert result is not None
+        return [r.index for r in result.records], rec.folder.path
+
+    indices, folder = asyncio.run(main())
+    assert len(indices) >= 4
+    lines = (folder / "windows.jsonl").read_text().splitlines()
+    assert [json.loads(line)["index"] for line in lines] == indices
+    assert [t.window_index for t in SqliteTrialStore(path).trials()] == indices
