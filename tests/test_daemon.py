@@ -6,7 +6,6 @@ import asyncio
 import itertools
 import math
 import os
-import threading
 import time
 from concurrent.futures import Executor
 
@@ -241,38 +240,6 @@ def test_with_earlier_prints_the_first_fit_runs_in_the_worker_not_at_constructio
     assert tuner is not None and tuner.last_suggest_pid not in (None, os.getpid())
 
 
-def bare_thread_misses() -> int:
-    """Deadlines a bare thread sleeping to 1 ms deadlines misses over 0.6 s while the event
-    loop stalls for 60 ms, as in the test below: what this host allows."""
-    missed = [0]
-    stop = threading.Event()
-
-    def run() -> None:
-        period_s = 0.001
-        deadline = time.perf_counter()
-        while not stop.is_set():
-            deadline += period_s
-            delay = deadline - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            while time.perf_counter() - deadline >= period_s:
-                deadline += period_s
-                missed[0] += 1
-
-    thread = threading.Thread(target=run, daemon=True)
-    thread.start()
-
-    async def stall() -> None:
-        await asyncio.sleep(0.3)
-        time.sleep(0.060)  # noqa: ASYNC251 - the same stall as the test's
-        await asyncio.sleep(0.3)
-
-    asyncio.run(stall())
-    stop.set()
-    thread.join()
-    return missed[0]
-
-
 @pytest.mark.parametrize("push", [False, True], ids=["via event loop", "push mode"])
 def test_a_stalled_event_loop_never_causes_a_burst_of_stale_commands(push: bool) -> None:
     """Block the event loop for 60 ms on the real clock.
@@ -282,14 +249,18 @@ def test_a_stalled_event_loop_never_causes_a_burst_of_stale_commands(push: bool)
     ticks run in the sample thread, so the stall (which releases the GIL) costs nothing."""
     cfg = FcpdConfig()
     late_s: list[float] = []
+    sent_s: list[float] = []  # perf_counter of every command
+    stall_s: list[float] = []  # the stall's start and end
 
     class TimedFeed(FeedDrive):
         def __init__(self, inner: FeedDrive) -> None:
             self.inner = inner
 
         def send(self, q_mm3_s: float, t_s: float) -> None:
+            now = time.perf_counter()
+            sent_s.append(now)
             if not math.isnan(t_s):
-                late_s.append(time.perf_counter() - t_s)
+                late_s.append(now - t_s)
             self.inner.send(q_mm3_s, t_s)
 
     async def main() -> ControlLoop:
@@ -300,36 +271,31 @@ def test_a_stalled_event_loop_never_causes_a_burst_of_stale_commands(push: bool)
                            wait_for_gains=False)
         task = asyncio.create_task(loop.run())
         await asyncio.sleep(0.3)
+        stall_s.append(time.perf_counter())
         time.sleep(0.060)  # noqa: ASYNC251 - the 60 ms stall of the event loop under test
+        stall_s.append(time.perf_counter())
         await asyncio.sleep(0.3)
         loop.request_stop()
         await task
         printer.close()
         return loop
 
+    loop = asyncio.run(main())
+    t0, t1 = stall_s
+    during = sum(1 for t in sent_s if t0 < t < t1)
+    late = sum(1 for x in late_s if x > 0.005)
+    # One command is late by the stall; a replay would make ~60 late by 1-60 ms.
+    assert late <= 3, late
     if push:
-        # Unaffected by the stall: through the event loop it costs >= 55 cycles. The
-        # slack is for the OS preempting the sample thread on a loaded machine (seen: 9
-        # at load average 5 on 2 cores, and 26 in a whole CI run on a slower 2-core host,
-        # which is why the stall is 60 ms and not 30: signal and slack no longer touch).
-        # On a host where a bare thread sleeping to the same deadlines, through the same
-        # stall, already misses many (0-57 on a 2-core VM of 2026-12-20, where this test
-        # then failed with the code of 2026-12-18 as with today's), slack and signal touch
-        # again: the host cannot show the property, and the test says so.
-        bare = bare_thread_misses()
-        if bare > 20:
-            pytest.skip(f"this host's bare 1 kHz thread missed {bare} deadlines through"
-                        " the same stall: too noisy to tell push mode from the stall")
-        loop = asyncio.run(main())
-        late = sum(1 for x in late_s if x > 0.005)
-        assert loop.stats.missed_cycles_n < 50, (loop.stats.missed_cycles_n, bare)
-        assert late <= 3
+        # The ticks went on through the stall. Counted within it, not over the whole run:
+        # a loaded 2-core CI host preempts the sample thread elsewhere too (a whole run's
+        # missed cycles were 9 at load average 5, 26 and 50 in CI runs, where a bare thread
+        # sleeping to the same deadlines missed 0-57), which a bound on the run's total
+        # could not tell from the stall.
+        assert during >= 0.25 * (t1 - t0) * cfg.control.rate_hz - 2, (during, t1 - t0)
     else:
-        loop = asyncio.run(main())
-        late = sum(1 for x in late_s if x > 0.005)
+        assert during == 0
         assert loop.stats.missed_cycles_n >= 55
-        # One command is late by the stall; a replay would make ~60 late by 1-60 ms.
-        assert late <= 3
 
 
 def test_request_stop_works_while_the_sensor_has_stalled() -> None:
