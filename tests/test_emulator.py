@@ -44,7 +44,9 @@ def test_emulated_plant_responds_to_commands_over_real_links(
                 forces.append(s.force_n)
                 feed.send(max(0.0, 2.0 + 20.0 * (0.3 - s.force_n)), s.t_s)
             assert max(forces[-20:]) > 0.15  # the force rose with the feed
-            assert emu.plant.q_cmd_mm3_s > 0.5
+            # The agent took the commands. (The last one's size is no check: on a loaded
+            # host the crude loop lags, overshoots 0.4 N and commands ~0, seen 0.06.)
+            assert emu.agent.counters.feeds_n >= 50
             assert feed.status is not None and feed.status.state is AgentState.RUNNING
             feed.stop()
             for _ in range(60):
