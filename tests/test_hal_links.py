@@ -87,11 +87,10 @@ def test_daemon_over_real_links_completes_windows_and_tunes() -> None:
             await links.close()
             await printer.close()
         ok = [r for r in result.records if r.scored]
-        # No fault while controlling. (A dropout latched *after* the last window is the
-        # daemon's watchdog still polling once the loop has stopped while the tuner refits;
-        # reported to the lead, it is no fault of the links.)
-        during = [f for f in result.faults if f.t_s <= ok[-1].t_end_s + 0.01] if ok else []
-        assert not during, during
+        # No fault at all. (Until 2026-12-20 every run latched a sensor_dropout about
+        # 0.1 s after its last window: the ticks had ended in the sensor's thread while the
+        # event loop ran the tuner's last refit, and the guard stayed armed till then.)
+        assert not result.faults, result.faults
         assert len(ok) == 3 and all(r.status == "ok" for r in ok)
         # The tuner proposed a different controller for each window.
         assert len({r.gains for r in ok}) == 3

@@ -485,6 +485,13 @@ class ControlLoop:
         self._halted = True
         self._push_error = error
         self.feed.stop()
+        guard = self.guard
+        if guard is not None and guard.state is GuardState.ARMED:
+            # The ticks end here, not when the event loop gets to it (busy with the tuner's
+            # last refit, 100+ ms), so the watchdog must not read the silence until then as
+            # a dropout: every bounded run on the links used to end on a false
+            # sensor_dropout fault. run()'s finally would disarm it just the same.
+            guard.state = GuardState.DISARMED
         assert self._push_loop is not None
         self._push_loop.call_soon_threadsafe(self._stop.set)
 
