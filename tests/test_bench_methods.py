@@ -24,3 +24,26 @@ def test_fcpd_variants_differ_from_fcpd_only_by_their_overrides() -> None:
         assert no_drift.ask() == g
         base.tuner.tell(g, 0.05)
         no_drift.tuner.tell(g, 0.05)
+
+
+def test_the_bo_peers_take_their_first_model_step_at_window_6_as_fcpd_does() -> None:
+    # Manual gains, then four space-filling points, then the model (fcpd's n_initial = 4).
+    # scikit-optimize was once given one design point fewer, so its GP started at window 5.
+    from typing import Any
+
+    cfg = FcpdConfig()
+    assert cfg.tuner.n_initial + 1 == methods.N_DESIGN
+
+    class Result:
+        def __init__(self, rmse_n: float) -> None:
+            self.rmse_n = rmse_n
+
+    opt: Any = methods.make("skopt-gp", cfg, 1)
+    first_model_window = None
+    for window in range(1, 9):
+        modelled = len(opt.opt.models) > 0  # skopt fits a model once its design is told
+        g = opt.ask()
+        if modelled and first_model_window is None:
+            first_model_window = window
+        opt.tell(g, Result(0.05 + 0.001 * window))
+    assert first_model_window == methods.N_DESIGN + 1
