@@ -17,6 +17,10 @@ from pathlib import Path
 import pytest
 
 from fcpd.cli import main
+from fcpd.config import FcpdConfig
+from fcpd.daemon import Daemon, Hal, TaskCrashError
+from fcpd.hal.sim.printer import SimulatedPrinter
+from fcpd.recording import PrintRecorder
 from fcpd.tuner.scaling import EXPONENT_GRID
 from fcpd.tuner.store import (
     SCHEMA_VERSION,
@@ -497,6 +501,17 @@ def test_trials_finds_the_store_a_daemon_config_names(
     assert "bogus" in capsys.readouterr().err
 
 
+async def recorded_daemon(cfg: FcpdConfig, tmp_path: Path, max_windows: int
+                          ) -> tuple[PrintRecorder, SimulatedPrinter, Daemon]:
+    """A daemon on virtual time whose windows go to a recorder (run folder and store)."""
+    rec = await PrintRecorder.open(cfg, tmp_path / "runs", "x", transfer=False)
+    printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+    hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
+    daemon = Daemon(cfg, hal, virtual_time=True, max_windows=max_windows, seed=1,
+                    on_window=rec.on_window, on_record=rec.on_record)
+    return rec, printer, daemon
+
+
 def test_a_crash_while_a_window_is_being_committed_still_commits_it_and_closes(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # On virtual time the tuner task waits for the commit; a crash of another task then
@@ -504,11 +519,6 @@ def test_a_crash_while_a_window_is_being_committed_still_commits_it_and_closes(
     # instead of closing the store.
     import asyncio
     import time
-
-    from fcpd.config import FcpdConfig
-    from fcpd.daemon import Daemon, Hal, TaskCrashError
-    from fcpd.hal.sim.printer import SimulatedPrinter
-    from fcpd.recording import PrintRecorder
 
     path = tmp_path / "trials.sqlite"
     real_add = SqliteTrialStore.add
@@ -522,11 +532,7 @@ def test_a_crash_while_a_window_is_being_committed_still_commits_it_and_closes(
                                        "store": {"path": str(path)}})
 
     async def main() -> None:
-        rec = await PrintRecorder.open(cfg, tmp_path / "runs", "x", transfer=False)
-        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
-        hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
-        daemon = Daemon(cfg, hal, virtual_time=True, max_windows=3, seed=1,
-                        on_window=rec.on_window, on_record=rec.on_record)
+        rec, printer, daemon = await recorded_daemon(cfg, tmp_path, max_windows=3)
 
         async def boom() -> None:
             while not rec._storing:  # noqa: ASYNC110 - a test polling internal state
@@ -585,21 +591,12 @@ def test_a_crash_keeps_every_window_that_ended_in_the_store_and_the_run_folder(
     # to the run folder, and the daemon's result was lost with the exception.
     import asyncio
 
-    from fcpd.config import FcpdConfig
-    from fcpd.daemon import Daemon, Hal, TaskCrashError
-    from fcpd.hal.sim.printer import SimulatedPrinter
-    from fcpd.recording import PrintRecorder
-
     path = tmp_path / "trials.sqlite"
     cfg = FcpdConfig().with_overrides({"window": {"duration_s": 1.0, "settle_s": 0.2},
                                        "store": {"path": str(path)}})
 
     async def main() -> tuple[list[int], Path]:
-        rec = await PrintRecorder.open(cfg, tmp_path / "runs", "x", transfer=False)
-        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
-        hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
-        daemon = Daemon(cfg, hal, virtual_time=True, max_windows=10, seed=1,
-                        on_window=rec.on_window, on_record=rec.on_record)
+        rec, printer, daemon = await recorded_daemon(cfg, tmp_path, max_windows=10)
 
         async def boom() -> None:
             stats = daemon.loop.stats
