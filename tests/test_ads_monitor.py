@@ -178,6 +178,38 @@ def test_fault_flag_is_written_and_reasserted_after_a_plc_restart() -> None:
     run(main)
 
 
+def test_a_fault_flag_write_the_plc_loses_is_retried_while_the_link_stays_up() -> None:
+    # The writer gave up after one failed write and waited for a reconnect that never
+    # came: heartbeats were answered, so the PLC was never told to pause.
+    from fcpd.drivers.ads.ams import Command
+
+    async def main() -> None:
+        plc, _writers = _plc()
+        port = await plc.start()
+        real = plc._on_request
+        dropped: list[int] = []
+
+        def lose_first_write(conn: Any, frame: Any) -> None:
+            if frame.header.command == Command.WRITE and not dropped:
+                dropped.append(frame.header.invoke_id)  # one request lost on the way
+                return
+            real(conn, frame)
+
+        plc._on_request = lose_first_write  # type: ignore[method-assign]
+        mon = _monitor(port, {"update": "on_change"}, fault={"symbol": FAULT_SYMBOL},
+                       request_timeout_s=0.1)
+        await mon.start()
+        try:
+            await mon.client.wait_connected(2.0)
+            mon.signal_fault(True)
+            await until(lambda: plc.get(FAULT_SYMBOL) is True, what="fault flag set")
+            assert dropped and mon.client.counters.reconnects == 0
+        finally:
+            await mon.close()
+            await plc.stop()
+    run(main)
+
+
 def test_fake_plc_serves_tower_motion_on_the_wall_clock() -> None:
     async def main() -> None:
         plc, writers = _plc()

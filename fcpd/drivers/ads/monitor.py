@@ -30,6 +30,10 @@ from fcpd.hal.types import MotionState
 log = structlog.get_logger("fcpd.ads.motion")
 
 _FIELDS = ("printing", "head_speed_mm_s", "x_mm", "y_mm", "layer", "gcode_line")
+# A fault-flag write the PLC lost or refused while the link stayed up is retried, 0.1 s
+# doubling to 1 s: the PLC must learn of a fault even when one request goes astray.
+FAULT_RETRY_S = 0.1
+FAULT_RETRY_MAX_S = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -265,14 +269,23 @@ class PlcMotionMonitor(MotionMonitor):
 
     async def _fault_writer(self) -> None:
         assert self._fault_sym is not None
+        failures = 0
         while self._fault_written != self._fault_wanted:
             wanted = self._fault_wanted
             try:
                 await self.client.write_symbol(self._fault_sym, encode_value("BOOL", wanted))
             except AdsError as exc:
-                log.error("plc fault flag not written", symbol=self._fault_sym.name,
-                          wanted=wanted, error=str(exc))
-                return  # the connect hook writes it once the link is back
+                failures += 1
+                if failures in (1, 10, 100) or failures % 1000 == 0:
+                    log.error("plc fault flag not written; retrying",
+                              symbol=self._fault_sym.name, wanted=wanted, error=str(exc),
+                              attempts=failures)
+                if self.client.state != LinkState.CONNECTED:
+                    return  # the connect hook writes it once the link is back
+                # The link is up (heartbeats answered) but this write was lost or refused:
+                # nothing else would write it again, and the PLC must learn of the fault.
+                await asyncio.sleep(min(FAULT_RETRY_MAX_S, FAULT_RETRY_S * 2 ** (failures - 1)))
+                continue
             self._fault_written = wanted
 
     async def _reassert_fault(self) -> None:
