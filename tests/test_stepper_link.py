@@ -13,12 +13,15 @@ from hypothesis import strategies as st
 
 from fcpd.drivers.config import StepperLinkConfig
 from fcpd.drivers.endpoint import PeerEndpoint, PtyEndpoint, TcpServerEndpoint
+from fcpd.drivers.framing import FrameDecoder
 from fcpd.drivers.messages import (
     AgentFault,
     AgentState,
     FeedCommand,
     FeedFlags,
+    MsgType,
     encode_feed,
+    parse_feed,
 )
 from fcpd.drivers.stepper import StepperEvent, StepperEventKind, StepperFeedDrive
 from fcpd.hal.clock import MonotonicClock
@@ -49,6 +52,13 @@ async def _keep_sending(drive: StepperFeedDrive, q_mm3_s: float) -> None:
     while True:
         drive.send(q_mm3_s, 0.0)
         await asyncio.sleep(0.002)
+
+
+def _carries_reset(frame: bytes) -> bool:
+    """Whether ``frame`` is a FEED with the RESET flag."""
+    (decoded,) = FrameDecoder().feed(frame)
+    cmd = parse_feed(decoded.payload) if decoded.type == MsgType.FEED else None
+    return cmd is not None and FeedFlags.RESET in cmd.flags
 
 
 async def _close(agent: StepperAgent, drive: StepperFeedDrive) -> None:
@@ -105,6 +115,63 @@ def test_deadman_stops_the_motor_within_its_time_and_needs_a_rearm() -> None:
         drive.send(2 * AREA_MM2, 0.0)
         await wait_for(lambda: agent.state is AgentState.RUNNING)
         assert agent.faults == AgentFault.NONE
+        await _close(agent, drive)
+
+    run(main())
+
+
+def test_a_rearm_whose_fault_persists_disarms_again() -> None:
+    # The agent re-latched the backend fault in the very FEED whose RESET cleared it and
+    # never sent RUNNING; the drive compared with the previous status (FAULT) only, saw
+    # no change and stayed armed, with link_up True, while the motor stood still.
+    async def main() -> None:
+        agent, motor, drive = await _pair(deadman_ms=50)
+        events: list[StepperEvent] = []
+        drive.add_listener(events.append)
+        drive.arm()
+        pc = asyncio.create_task(_keep_sending(drive, AREA_MM2))
+        await wait_for(lambda: agent.state is AgentState.RUNNING)
+        motor.fault_text = "driver overtemperature"  # and it stays hot
+        await wait_for(lambda: not drive.armed, what="the first fault to disarm")
+        events.clear()
+        drive.arm()
+        await wait_for(lambda: not drive.armed, what="the persisting fault to disarm again")
+        assert [e.kind for e in events] == [StepperEventKind.ARMED, StepperEventKind.DISARMED,
+                                            StepperEventKind.AGENT_FAULT]
+        assert not drive.link_up and "agent fault" in drive.self_disarmed
+        assert motor.rate_steps_s == 0.0
+        pc.cancel()
+        await _close(agent, drive)
+
+    run(main())
+
+
+def test_a_lost_reset_frame_is_sent_again_with_the_next_feed() -> None:
+    # RESET went out on one FEED only: lost on the way, the agent kept its fault while the
+    # drive, seeing the FAULT status it had seen before the arm, stayed armed.
+    async def main() -> None:
+        agent, _motor, drive = await _pair(deadman_ms=20)
+        drive.arm()
+        pc = asyncio.create_task(_keep_sending(drive, AREA_MM2))
+        await wait_for(lambda: agent.state is AgentState.RUNNING)
+        pc.cancel()
+        await asyncio.wait_for(agent.tripped.wait(), 1.0)  # a dead-man trip: latched
+        await wait_for(lambda: not drive.armed)
+        write = drive.link.write
+        lost: list[bytes] = []
+
+        def lose_the_first_reset(frame: bytes) -> bool:
+            if not lost and _carries_reset(frame):
+                lost.append(frame)
+                return True  # "written", never delivered
+            return write(frame)
+
+        drive.link.write = lose_the_first_reset  # type: ignore[method-assign,assignment]
+        drive.arm()
+        pc = asyncio.create_task(_keep_sending(drive, AREA_MM2))
+        await wait_for(lambda: agent.state is AgentState.RUNNING, 1.0, "the agent running")
+        assert lost and drive.armed and agent.faults == AgentFault.NONE
+        pc.cancel()
         await _close(agent, drive)
 
     run(main())

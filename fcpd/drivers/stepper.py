@@ -104,6 +104,7 @@ class StepperFeedDrive(FeedDrive):
         # Send time per SEQ (perf_counter), for the round-trip time of each ack.
         self._sent_s: list[float] = [math.nan] * 256
         self._sent_type: list[int] = [0] * 256
+        self._sent_reset: list[bool] = [False] * 256  # the FEED of this seq carried RESET
         self._listeners: list[Callable[[StepperEvent], None]] = []
         self._heartbeat: asyncio.Task[None] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -244,8 +245,9 @@ class StepperFeedDrive(FeedDrive):
         rate = min(max(rate, -limit), limit)
         flags = FeedFlags.ENABLE
         if self._reset_pending:
+            # On every FEED until a STATUS answers one that carried it: one frame lost on
+            # the way would otherwise leave the agent faulted and this drive armed.
             flags |= FeedFlags.RESET
-            self._reset_pending = False
         self._write_feed(rate, flags)
 
     def _write_feed(self, rate_steps_s: float, flags: FeedFlags) -> None:
@@ -253,6 +255,7 @@ class StepperFeedDrive(FeedDrive):
         frame = encode_feed(seq, FeedCommand(rate_steps_s, self.cfg.deadman_ms, flags))
         self._sent_s[seq] = time.perf_counter()
         self._sent_type[seq] = MsgType.FEED
+        self._sent_reset[seq] = FeedFlags.RESET in flags
         self.last_rate_steps_s = rate_steps_s
         if self.link.write(frame):
             self.counters.feeds_n += 1
@@ -312,6 +315,8 @@ class StepperFeedDrive(FeedDrive):
         c = self.counters
         c.statuses_n += 1
         now = time.perf_counter()
+        answers_reset = (st.ack_type == MsgType.FEED and self._sent_type[st.ack_seq] == MsgType.FEED
+                         and self._sent_reset[st.ack_seq])
         if st.ack_type == 0:
             c.unsolicited_n += 1
         elif self._sent_type[st.ack_seq] == st.ack_type:
@@ -330,10 +335,17 @@ class StepperFeedDrive(FeedDrive):
         self._silent = False
         for waiter in self._status_waiters:
             waiter.set()
+        if answers_reset and self._armed:
+            self._reset_pending = False  # the agent has taken a RESET: its state counts now
         faulted = st.state is AgentState.FAULT
-        if faulted and (previous is None or previous.state is not AgentState.FAULT):
+        if faulted and self._armed and not self._reset_pending:
+            # A new fault, or one that a re-arm's RESET did not clear (its cause persists):
+            # compared with the previous status alone, the latter went unnoticed, the drive
+            # staying armed while the agent held the motor.
             log.error("stepper agent fault", faults=str(st.faults), state=st.state.name)
-            if self._armed and not self._reset_pending:
-                self.self_disarmed = f"agent fault {st.faults!s}"
-                self.disarm(self.self_disarmed)
+            self.self_disarmed = f"agent fault {st.faults!s}"
+            self.disarm(self.self_disarmed)
+            self._emit(StepperEventKind.AGENT_FAULT, str(st.faults))
+        elif faulted and (previous is None or previous.state is not AgentState.FAULT):
+            log.error("stepper agent fault", faults=str(st.faults), state=st.state.name)
             self._emit(StepperEventKind.AGENT_FAULT, str(st.faults))
