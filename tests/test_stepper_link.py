@@ -177,6 +177,29 @@ def test_a_lost_reset_frame_is_sent_again_with_the_next_feed() -> None:
     run(main())
 
 
+def test_a_second_client_taking_over_stops_the_motor_at_once() -> None:
+    # The agent dropped the first PC for the second but never heard that the first had
+    # gone, so the motor ran on the first PC's last rate until the dead-man (up to 1 s).
+    async def main() -> None:
+        ep = TcpServerEndpoint("127.0.0.1", 0)
+        motor = SimulatedStepper()
+        agent = StepperAgent(ep, motor, AgentLimits(max_deadman_ms=1000))
+        await agent.start()
+        _r1, w1 = await asyncio.open_connection("127.0.0.1", ep.port)
+        w1.write(encode_feed(1, FeedCommand(1000.0, 1000, FeedFlags.ENABLE | FeedFlags.RESET)))
+        await w1.drain()
+        await wait_for(lambda: agent.state is AgentState.RUNNING)
+        _r2, w2 = await asyncio.open_connection("127.0.0.1", ep.port)  # a restarted fcpd
+        await wait_for(lambda: agent.faults & AgentFault.LINK_LOST != 0, 0.2,
+                       "LINK_LOST on the takeover, long before the 1 s dead-man")
+        assert motor.rate_steps_s == 0.0 and agent.state is AgentState.FAULT
+        w1.close()
+        w2.close()
+        await agent.close()
+
+    run(main())
+
+
 def test_link_reset_disarms_and_a_reconnect_does_not_rearm() -> None:
     async def main() -> None:
         ep = TcpServerEndpoint("127.0.0.1", 0)

@@ -111,8 +111,13 @@ class TcpServerEndpoint(PeerEndpoint):
         if sock is not None:
             with contextlib.suppress(OSError):
                 sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        if old is not None and old.transport is not None:
-            old.transport.abort()
+        if old is not None:
+            if old.transport is not None:
+                old.transport.abort()
+            # The old peer is gone as surely as if it had dropped: say so before the new
+            # one arrives (its connection_lost comes later and finds another peer). Without
+            # it the agent kept running on the old peer's last rate until its dead-man.
+            self.on_peer(False)
         self.on_peer(True)
 
     def _gone(self, proto: _ServerProtocol) -> None:
