@@ -266,3 +266,13 @@ def test_request_timeout_counts_and_names_the_request() -> None:
             assert c.counters.timeouts == 1
             assert c.state == LinkState.CONNECTED  # without heartbeat, one timeout is no loss
     run(main)
+
+
+def test_no_net_id_is_derived_from_an_ipv6_address() -> None:
+    # Reached over IPv6 without local_net_id, the ValueError of the derivation ended the
+    # client's supervisor with its socket open, and close() raised it.
+    from fcpd.drivers.ads.client import net_id_of_local_address
+
+    assert str(net_id_of_local_address("10.0.0.7")) == "10.0.0.7.1.1"
+    with pytest.raises(AdsConnectionError, match=r"set \[links\.plc\] local_net_id"):
+        net_id_of_local_address("::1")

@@ -34,6 +34,8 @@ def test_urls() -> None:
     ("tcp://host:99999", "port is not a number"),
     ("tcp://host:0", "port 0 is only for a server"),
     ("tcp://host:1/path", "nothing after it"),
+    # Passed the checks once, then ended the link's task at its first connect.
+    ("tcp://" + "a" * 64 + ".example:7010", "is not a valid host name"),
 ])
 def test_bad_urls_say_what_is_wrong(url: str, message: str) -> None:
     with pytest.raises(LinkUrlError, match=message.replace("(", r"\(").replace(")", r"\)")):
@@ -75,3 +77,12 @@ def test_emulated_toml_links_section_validates() -> None:
     assert isinstance(links.stepper, StepperLinkConfig)
     assert links.stepper.deadman_ms * 1e-3 <= 5 / FcpdConfig.model_validate(raw).control.rate_hz
     FcpdConfig.model_validate(raw)  # the rest is an ordinary fcpd config
+
+
+def test_a_heartbeat_slower_than_the_ack_timeout_is_refused() -> None:
+    # The silence is judged at each heartbeat: ack_timeout_s 0.1 with heartbeat_s 1.0
+    # disarmed after 0.98 s.
+    from fcpd.drivers.config import StepperLinkConfig
+
+    with pytest.raises(ValidationError, match="heartbeat_s: must be below ack_timeout_s"):
+        StepperLinkConfig(url="tcp://127.0.0.1:1", heartbeat_s=1.0, ack_timeout_s=0.1)

@@ -155,3 +155,23 @@ def test_give_up_after_n_attempts_reports_failed() -> None:
         assert link.state is LinkState.FAILED
 
     run(main())
+
+
+def test_an_open_error_that_is_no_network_error_fails_the_link_cleanly(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # A ValueError or UnicodeError from the open ended the link's task: the link stayed
+    # "connecting" for good, with no error, and close() raised it.
+    async def bad_open(self: Link) -> None:
+        raise UnicodeError("label too long")
+
+    monkeypatch.setattr(Link, "_open", bad_open)
+
+    async def main() -> None:
+        link = Link(LinkConfig(url="tcp://127.0.0.1:9", **FAST), lambda data: None,
+                    name="test")
+        link.start()
+        await wait_for(lambda: link.state is LinkState.FAILED, 1.0, "the link to fail")
+        assert "label too long" in link.last_error
+        await link.close()  # does not raise
+
+    run(main())

@@ -146,6 +146,15 @@ class StepperLinkConfig(LinkConfig):
     ack_timeout_s: float = Field(default=0.25, ge=0.01, le=10.0)
     invert_direction: bool = False
 
+    @model_validator(mode="after")
+    def _check_heartbeat(self) -> Self:
+        # The silence is judged at each heartbeat, so a heartbeat slower than the timeout
+        # stretched the timeout to it (ack_timeout_s 0.1 with heartbeat_s 1: 0.98 s).
+        if not self.heartbeat_s < self.ack_timeout_s:
+            raise ValueError(f"heartbeat_s: must be below ack_timeout_s ({self.ack_timeout_s}),"
+                             f" which is judged at each heartbeat (got {self.heartbeat_s})")
+        return self
+
 
 class LinksConfig(_Section):
     """``[links]``: the real hardware links; a missing one is not used."""

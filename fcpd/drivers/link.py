@@ -242,6 +242,14 @@ class Link:
                 self._proto = None
                 self._set_state(LinkState.FAILED, str(exc))
                 return
+            except (UnicodeError, ValueError) as exc:
+                # What the URL's checks let through but the OS cannot take (a host name
+                # label over 63 characters, a serial setting the port refuses): a config
+                # error, not a network one. Before, it ended this task with the link shown
+                # "connecting" for good, and close() raised it.
+                self._proto = None
+                self._set_state(LinkState.FAILED, f"cannot open {self.url}: {_describe(exc)}")
+                return
             except (OSError, TimeoutError, serial.SerialException) as exc:
                 self._proto = None
                 failures += 1

@@ -74,6 +74,11 @@ def parse_link_url(text: str, *, allow_port_zero: bool = False) -> LinkUrl:
             raise LinkUrlError(f"{text!r}: a TCP URL needs a host and a port, tcp://HOST:PORT")
         if port == 0 and not allow_port_zero:
             raise LinkUrlError(f"{text!r}: port 0 is only for a server that lets the OS pick")
+        try:
+            parts.hostname.encode("idna")  # what the resolver will do with it
+        except UnicodeError as exc:
+            raise LinkUrlError(f"{text!r}: {parts.hostname!r} is not a valid host name"
+                               " (each dot-separated label must be 1-63 characters)") from exc
         return TcpUrl(parts.hostname, port)
     raise LinkUrlError(
         f"{text!r}: unknown scheme {parts.scheme!r}; use serial:///dev/... or tcp://HOST:PORT")

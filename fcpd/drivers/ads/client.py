@@ -188,6 +188,19 @@ def _tune_socket(sock: socket.socket | None) -> None:
                 sock.setsockopt(socket.IPPROTO_TCP, getattr(socket, opt), value)
 
 
+def net_id_of_local_address(local_ip: str) -> NetId:
+    """The AMS NetId TwinCAT's convention gives this PC: its IPv4 address plus ``.1.1``.
+
+    An IPv6 address has none: :class:`AdsConnectionError` asks for ``local_net_id``.
+    """
+    try:
+        return NetId.parse(local_ip + ".1.1")
+    except ValueError:
+        raise AdsConnectionError(
+            f"connected from {local_ip}, an address no AMS NetId can be derived from: set"
+            " [links.plc] local_net_id (the NetId of the PLC's route for this PC)") from None
+
+
 class AdsClient:
     """ADS over one AMS/TCP connection, kept alive by the client itself.
 
@@ -402,7 +415,12 @@ class AdsClient:
         sock = transport.get_extra_info("socket")
         _tune_socket(sock)
         if self.cfg.local_net_id is None and sock is not None:
-            self._local_net_id = NetId.parse(sock.getsockname()[0] + ".1.1")
+            try:
+                self._local_net_id = net_id_of_local_address(sock.getsockname()[0])
+            except AdsConnectionError:
+                # Before, a ValueError here ended the supervisor with the socket open.
+                transport.abort()
+                raise
         self._conn = conn
         return conn
 
