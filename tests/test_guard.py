@@ -375,3 +375,24 @@ def test_a_crashing_task_stops_the_extruder_and_faults_cleanly() -> None:
         assert asyncio.all_tasks() == {asyncio.current_task()}
 
     asyncio.run(main())
+
+
+def test_a_rearm_is_refused_while_armed_and_while_a_cause_persists() -> None:
+    # A re-arm while armed reset the PID mid-print (the feed fell to 0) and dropped the
+    # open window; one after a frozen sensor, a stale PLC or a run of corrupt frames was
+    # accepted, and the loop controlled blind until the detector tripped again.
+    g, _ = _guard()
+    _feed(g, 100)
+    now = 100 * P
+    assert g.rearm(now) == "already armed: nothing to re-arm"
+    g.trip(FaultKind.SENSOR_FROZEN, now, "frozen")
+    for seq in range(101, 161):  # still stuck at one value
+        g.check_sample(seq * P, seq, 0.25)
+    now = 160 * P
+    assert "still repeats one value" in (g.rearm(now) or "")
+    _feed(g, 5, start=161)  # changing again
+    now = 165 * P
+    assert "corrupt frames" in (g.rearm(now, bad_frames_in_row=20) or "")
+    assert "no motion state from the PLC" in (g.rearm(now, motion_t_s=now - 0.5) or "")
+    assert g.rearm(now, motion_t_s=now - 0.01, bad_frames_in_row=0) is None
+    assert g.state is GuardState.ARMED

@@ -430,7 +430,8 @@ class ControlLoop:
         if down:
             return f"link down: {', '.join(down)}"
         with self._push_lock:
-            why = self.guard.rearm(self.clock.now_s())
+            why = self.guard.rearm(self.clock.now_s(), motion_t_s=self.motion.state().t_s,
+                                   bad_frames_in_row=self.sensor.bad_frames_in_row)
             if why is not None:
                 return why
             self.pid.reset(0.0)

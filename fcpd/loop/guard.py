@@ -238,27 +238,43 @@ class Guard:
             self.faults_n[kind] = self.faults_n.get(kind, 0) + 1
             if self.state is GuardState.FAULTED:
                 return False
-            details["last_forces_n"] = [round(f, 5) for _, f in self.history]
+            # A C-level copy first: another thread's tick may append meanwhile, and
+            # iterating the deque itself then raised, leaving the fault unlatched.
+            details["last_forces_n"] = [round(f, 5) for _, f in tuple(self.history)]
             self.fault = Fault(kind, message, t_s, details)
             self.state = GuardState.FAULTED
         if self.on_fault is not None:
             self.on_fault(self.fault)
         return True
 
-    def rearm(self, now_s: float) -> str | None:
+    def rearm(  # noqa: PLR0911 - one return per reason to refuse reads best here
+        self, now_s: float, *, motion_t_s: float | None = None, bad_frames_in_row: int = 0,
+    ) -> str | None:
         """Arm again after a fault (or the first time). Returns None on success, or why not.
 
-        Refused while the cause persists: samples must be arriving and the force must be
-        under the soft limit.
+        Refused while armed already (a re-arm would restart the controller mid-print), and
+        while a cause persists: samples must be arriving, the force must be under the soft
+        limit and changing, the frames sound and the PLC's motion state fresh (the checks
+        :meth:`poll` and :meth:`check_sample` would trip on at once).
         """
         with self._lock:
+            if self.state is GuardState.ARMED:
+                return "already armed: nothing to re-arm"
             last = self.last_arrival_s
             if last is None or now_s - last > self._dropout_s:
                 return "no force samples are arriving"
-            recent = [f for _, f in self.history]
+            recent = [f for _, f in tuple(self.history)]
             if recent and max(recent) > self.soft_limit_n:
                 return (f"the force ({max(recent):.3f} N) is above the soft limit"
                         f" {self.soft_limit_n:.3f} N")
+            cfg = self.cfg
+            if cfg.frozen_samples and self._same_n >= cfg.frozen_samples - 1:
+                return (f"the force sensor still repeats one value ({self._last_force} N)")
+            if bad_frames_in_row >= cfg.bad_frames_in_row:
+                return f"the sensor still sends corrupt frames ({bad_frames_in_row} in a row)"
+            if motion_t_s is not None and now_s - motion_t_s > cfg.motion_timeout_s:
+                return (f"no motion state from the PLC for {1e3 * (now_s - motion_t_s):.0f}"
+                        " ms")
             self._reset_filters()
             self.fault = None
             self.state = GuardState.ARMED
