@@ -170,6 +170,38 @@ def test_sensor_loss_faults_reconnects_and_waits_for_rearm() -> None:
     run(main(), timeout_s=30.0)
 
 
+def test_a_stepper_link_reset_faults_and_an_explicit_rearm_recovers() -> None:
+    # The drive disarmed itself on the reset, and its link_up stayed False until an arm
+    # that only a successful re-arm makes: every re-arm was refused ("link down: feed").
+    from fcpd.drivers.endpoint import TcpServerEndpoint
+
+    async def main() -> None:
+        cfg, printer, links = await _open(tuner=False)
+        daemon = Daemon(cfg, links.hal, virtual_time=False, max_windows=None, seed=1,
+                        stop_on_fault=False)
+        task = asyncio.create_task(daemon.run())
+        emu = printer.emulator
+        try:
+            await wait_for(lambda: daemon.loop.stats.ticks_n > 200, 5.0, "ticks")
+            endpoint = emu.stepper_endpoint
+            assert isinstance(endpoint, TcpServerEndpoint)
+            endpoint.drop_peer(reset=True)
+            await wait_for(lambda: daemon.guard.fault is not None, 1.0, "fault")
+            await wait_for(lambda: links.feed.link.connected and links.feed.agent_answering,
+                           3.0, "the stepper link back")
+            assert not links.feed.armed and daemon.guard.state is GuardState.FAULTED
+            assert daemon.rearm() is None
+            assert links.feed.armed
+            await wait_for(lambda: emu.plant.q_cmd_mm3_s > 0.0, 2.0, "feeding again")
+        finally:
+            daemon.request_stop()
+            await task
+            await links.close()
+            await printer.close()
+
+    run(main(), timeout_s=30.0)
+
+
 @pytest.mark.parametrize("how", ["silent", "reset"])
 def test_plc_loss_faults_within_200_ms(how: str) -> None:
     async def main() -> None:

@@ -180,6 +180,13 @@ class StepperFeedDrive(FeedDrive):
         link came back before it looked."""
         return self.link.connected and not self._silent and not self.self_disarmed
 
+    @property
+    def can_arm(self) -> bool:
+        """Connected and the agent answering, whatever disarmed the drive before: a re-arm
+        checked :attr:`link_up`, which stays False after the drive disarmed itself until
+        the arm that the refused re-arm never made, so no re-arm could succeed."""
+        return self.link.connected and self.agent_answering
+
     def link_status(self) -> dict[str, float | int | str | bool]:
         """The link's and the agent's state and counters as plain data."""
         lc, c, st = self.link.counters, self.counters, self.status

@@ -79,6 +79,12 @@ class FeedDrive(ABC):
         """False while the link to the drive is down (the guard faults on it)."""
         return True
 
+    @property
+    def can_arm(self) -> bool:
+        """Whether :meth:`arm` would find the drive ready (a re-arm's check). Unlike
+        :attr:`link_up` it ignores that the drive disarmed itself: the arm clears that."""
+        return self.link_up
+
     def arm(self) -> None:  # noqa: B027 - optional hook, nothing to do by default
         """Allow motion again. Called by the daemon at start (when the guard starts armed)
         and on an explicit re-arm, never by a driver on its own: a drive that disarmed

@@ -426,7 +426,7 @@ class ControlLoop:
         """
         if self.guard is None:
             return None
-        down = self.links_down()
+        down = self.links_down(for_arming=True)
         if down:
             return f"link down: {', '.join(down)}"
         with self._push_lock:
@@ -458,9 +458,11 @@ class ControlLoop:
                    bad_frames_in_row=self.sensor.bad_frames_in_row,
                    links_down=self.links_down())
 
-    def links_down(self) -> tuple[str, ...]:
-        """Names of the HAL links that report themselves down."""
-        parts = (("sensor", self.sensor.link_up), ("feed", self.feed.link_up),
+    def links_down(self, for_arming: bool = False) -> tuple[str, ...]:
+        """Names of the HAL links that report themselves down; ``for_arming``: judge the
+        feed drive by whether an arm would find it ready (:attr:`FeedDrive.can_arm`)."""
+        feed_up = self.feed.can_arm if for_arming else self.feed.link_up
+        parts = (("sensor", self.sensor.link_up), ("feed", feed_up),
                  ("motion", self.motion.link_up))
         return tuple(name for name, up in parts if not up)
 
