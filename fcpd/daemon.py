@@ -31,7 +31,7 @@ from fcpd.hal.clock import Clock
 from fcpd.hal.interfaces import FeedDrive, ForceSensor, MotionMonitor
 from fcpd.loop.control import ControlLoop, LoopStats
 from fcpd.loop.gains import Gains
-from fcpd.loop.guard import Fault, FaultKind, Guard
+from fcpd.loop.guard import Fault, FaultKind, Guard, GuardState
 from fcpd.loop.relay import RelayResult
 from fcpd.loop.watchdog import Watchdog
 from fcpd.loop.window import WindowRecord
@@ -442,7 +442,11 @@ class Daemon:
         seen = stats.ticks_n
         while True:
             await asyncio.sleep(interval_s)
-            if stats.ticks_n > seen:
+            # Faulted or disarmed, no ticks are due (a lost sensor sends none): the daemon
+            # is idle on purpose, not hung, and this coroutine running shows the event loop
+            # alive. Pinging only on ticks let systemd restart a faulted daemon, and the new
+            # process came up armed, extruding without anyone's re-arm.
+            if stats.ticks_n > seen or self.guard.state is not GuardState.ARMED:
                 self.notifier.watchdog()
             seen = stats.ticks_n
 

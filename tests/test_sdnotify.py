@@ -151,3 +151,78 @@ def test_no_ready_and_no_watchdog_ping_while_the_loop_does_not_tick(
         except TimeoutError:
             break
     assert messages == ["STOPPING=1"]
+
+
+def test_a_faulted_daemon_keeps_pinging_the_watchdog(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Pings followed the ticks only, so a sensor lost in service mode stopped them;
+    # systemd then restarted fcpd, and the new process came up armed with the fault gone.
+    import asyncio
+
+    from fcpd.config import FcpdConfig
+    from fcpd.daemon import Daemon, Hal
+    from fcpd.hal.interfaces import ForceSensor
+    from fcpd.hal.sim.printer import SimulatedPrinter
+    from fcpd.hal.types import ForceSample
+    from fcpd.loop.guard import FaultKind
+
+    class LostSensor(ForceSensor):
+        """Samples for 0.3 s, then none: the sensor unplugged."""
+
+        period_s = 1e-3
+
+        def __init__(self, inner: ForceSensor) -> None:
+            self.inner = inner
+            self.until_s = time.monotonic() + 0.3
+
+        async def read(self) -> ForceSample:
+            if time.monotonic() > self.until_s:
+                await asyncio.Event().wait()
+            return await self.inner.read()
+
+    path = str(tmp_path / "notify")
+    sock = listener(path)
+    sock.settimeout(0.01)
+    monkeypatch.setenv("NOTIFY_SOCKET", path)
+    monkeypatch.setenv("WATCHDOG_USEC", "100000")  # a ping due every 0.05 s
+    cfg = FcpdConfig().with_overrides({"tuner": {"enabled": False}, "sim": {"realtime": True},
+                                       "guard": REALTIME_GUARD})
+    kinds: list[FaultKind] = []
+
+    async def main() -> None:
+        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz, realtime=True)
+        printer.push_enabled = False
+        hal = Hal(LostSensor(printer.sensor), printer.feed, printer.motion, printer.clock)
+        daemon = Daemon(cfg, hal, virtual_time=False, max_windows=None, seed=1,
+                        stop_on_fault=False)
+        task = asyncio.create_task(daemon.run())
+        try:
+            await asyncio.sleep(1.2)
+            kinds.extend(f.kind for f in daemon.result.faults)
+            daemon.request_stop()
+            await task
+        finally:
+            printer.close()
+
+    messages: list[str] = []
+    done = threading.Event()
+
+    def read() -> None:
+        while not done.is_set():
+            try:
+                messages.append(sock.recv(4096).decode())
+            except TimeoutError:
+                continue
+
+    reader = threading.Thread(target=read)
+    reader.start()
+    try:
+        asyncio.run(main())
+    finally:
+        done.set()
+        reader.join()
+    assert kinds == [FaultKind.SENSOR_DROPOUT]
+    faulted_at = next(i for i, m in enumerate(messages) if m.startswith("STATUS=FAULT"))
+    # ~0.7 s faulted at one ping per 0.05 s: the pings went on.
+    assert messages[faulted_at:].count("WATCHDOG=1") >= 6, messages
