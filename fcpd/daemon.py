@@ -116,6 +116,8 @@ WORKER_NICE = 10
 # How long the daemon waits at start-up for the tuner's worker to import the GP stack
 # before it starts controlling anyway (the tuner's fallback then handles a dead worker).
 WORKER_START_TIMEOUT_S = 30.0
+# After a crash, how long the window handler under way may take to finish (a slow disk).
+WRITE_AFTER_CRASH_TIMEOUT_S = 10.0
 
 
 def _worker_init() -> None:
@@ -212,6 +214,7 @@ class Daemon:
         # The window the tuner task has handed to the record handler but not yet to the
         # window handler: after a crash, _keep_unhandled hands it on.
         self._unwritten: WindowRecord | None = None
+        self._writing: asyncio.Future[None] | None = None  # the window handler under way
         self.result = DaemonResult(stats=self.loop.stats)
 
     def request_stop(self) -> None:
@@ -413,7 +416,13 @@ class Daemon:
                                      f" best {best.observed_cost:.4f} N")
             self._unwritten = None
             if self._on_window is not None:
-                await self._on_window(self._event(rec, next_gains))
+                # Shielded: a crash elsewhere cancels this task, and a handler cut short
+                # (between the commit and the run folder's line) lost its window;
+                # _keep_unhandled lets it finish instead.
+                self._writing = asyncio.ensure_future(
+                    self._on_window(self._event(rec, next_gains)))
+                await asyncio.shield(self._writing)
+                self._writing = None
 
     def _event(self, rec: WindowRecord, next_gains: Gains | None) -> WindowEvent:
         best = self.result.best
@@ -500,7 +509,12 @@ class Daemon:
             # longer than a dropout). Then the tuner records the last window and ends.
             self.watchdog.stop()
             self.loop.windows.put_nowait(None)
-            await tuner
+            await asyncio.wait({tuner})
+            if not tuner.cancelled() and tuner.exception() is not None:
+                # The tuner task failing on the last windows is a crash like any other: the
+                # supervisor latches it and keeps what is left (awaiting it here let the raw
+                # error out, with the queued windows neither stored nor written).
+                await self._crash(tuner, control, tuner)
             self.result.relay = self.loop.relay_result
         finally:
             self.watchdog.stop()
@@ -548,6 +562,14 @@ class Daemon:
             tuner.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await tuner
+        writing, self._writing = self._writing, None
+        if writing is not None:
+            # The handler the cancel interrupted runs on (shielded): its window first.
+            done, _ = await asyncio.wait({writing}, timeout=WRITE_AFTER_CRASH_TIMEOUT_S)
+            if not done:
+                log.error("window handler still busy after the crash; not waited for")
+            elif not writing.cancelled() and writing.exception() is not None:
+                log.error("window not written after the crash", error=repr(writing.exception()))
         unwritten = [self._unwritten] if self._unwritten is not None else []
         self._unwritten = None
         queue = self.loop.windows

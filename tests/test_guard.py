@@ -396,3 +396,74 @@ def test_a_rearm_is_refused_while_armed_and_while_a_cause_persists() -> None:
     assert "no motion state from the PLC" in (g.rearm(now, motion_t_s=now - 0.5) or "")
     assert g.rearm(now, motion_t_s=now - 0.01, bad_frames_in_row=0) is None
     assert g.state is GuardState.ARMED
+
+
+def test_a_tuner_task_failing_after_the_loop_ended_is_a_crash_that_keeps_its_windows() -> None:
+    # After the window budget the daemon awaited the tuner task outside the supervisor: the
+    # raw error escaped, no task_crashed was latched, and window 3, queued behind the
+    # failing window 2, never reached the record or window handler.
+    from fcpd.daemon import TaskCrashError, WindowEvent
+    from fcpd.loop.window import WindowRecord
+
+    cfg = FcpdConfig().with_overrides(
+        {"window": {"duration_s": 1.0, "settle_s": 0.2, "warmup_s": 0.1}})
+    stored: list[int] = []
+    written: list[int] = []
+
+    def on_record(rec: WindowRecord) -> None:
+        stored.append(rec.index)
+
+    async def on_window(ev: WindowEvent) -> None:
+        if ev.record.index == 2:
+            await asyncio.sleep(0.5)  # a slow disk; meanwhile the loop finishes window 3
+            raise OSError("disk full")
+        written.append(ev.record.index)
+
+    async def main() -> None:
+        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+        hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
+        daemon = Daemon(cfg, hal, virtual_time=True, max_windows=3, seed=1,
+                        on_window=on_window, on_record=on_record)
+        with pytest.raises(TaskCrashError, match="fcpd-tuner crashed"):
+            await daemon.run()
+        assert daemon.guard.fault is not None
+        assert daemon.guard.fault.kind is FaultKind.TASK_CRASHED
+
+    asyncio.run(main())
+    assert stored == [1, 2, 3] and written == [1, 3]
+
+
+def test_a_crash_lets_the_window_handler_under_way_finish() -> None:
+    # The supervisor cancelled the tuner task inside the window handler, and the window
+    # it was writing (already in the records) never reached the run folder.
+    from fcpd.daemon import TaskCrashError, WindowEvent
+    from fcpd.hal.interfaces import MotionMonitor
+    from fcpd.hal.types import MotionState
+
+    cfg = FcpdConfig().with_overrides(
+        {"window": {"duration_s": 2.0, "settle_s": 0.2, "warmup_s": 0.5}})
+    written: list[int] = []
+
+    async def main() -> None:
+        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+
+        class CrashingMotion(MotionMonitor):
+            def state(self) -> MotionState:
+                if printer.clock.now_s() > 2.8:  # while window 1's handler still writes
+                    raise OSError("PLC driver bug")
+                return printer.motion.state()
+
+        async def on_window(ev: WindowEvent) -> None:
+            await asyncio.sleep(0.2)  # awaiting the store's commit, the run folder's write
+            written.append(ev.record.index)
+
+        hal = Hal(printer.sensor, printer.feed, CrashingMotion(), printer.clock)
+        daemon = Daemon(cfg, hal, virtual_time=True, max_windows=5, seed=1,
+                        on_window=on_window)
+        with pytest.raises(TaskCrashError, match="fcpd-control crashed") as info:
+            await daemon.run()
+        result = info.value.result
+        assert result is not None
+        assert [r.index for r in result.records] == written and len(written) >= 2
+
+    asyncio.run(main())
