@@ -237,7 +237,7 @@ class Daemon:
         """One explanatory error per fault, then status; a simulation ends here."""
         self.result.faults.append(fault)
         log.error(f"FAULT {fault.kind}: {fault.message}", fault=str(fault.kind),
-                  gains=str(self.loop.gains), window=self.loop.stats.windows_n + 1,
+                  gains=str(self.loop.gains), window=self.loop.window_index,
                   t_s=round(fault.t_s, 4), **{k: v for k, v in fault.details.items()
                                               if k not in ("gains",)},
                   extruder="stopped", rearm="fcpd rearm" if not self.stop_on_fault else None)
@@ -277,7 +277,7 @@ class Daemon:
                 "predicted_rmse_n": best.predicted_cost,
                 "window": best_rec.index if best_rec is not None else None,
             },
-            "window": {"current": st.windows_n + 1, "completed": st.windows_n,
+            "window": {"current": self.loop.window_index, "completed": st.windows_n,
                        "relay_running": self.loop.relay_running,
                        "aborted": st.aborted_windows_n,
                        "last": None if last is None else {

@@ -621,3 +621,42 @@ def test_a_crash_keeps_every_window_that_ended_in_the_store_and_the_run_folder(
     lines = (folder / "windows.jsonl").read_text().splitlines()
     assert [json.loads(line)["index"] for line in lines] == indices
     assert [t.window_index for t in SqliteTrialStore(path).trials()] == indices
+
+
+def test_a_window_retried_after_a_fault_is_stored_under_its_own_index(tmp_path: Path) -> None:
+    # The retry of a window a dropout cut short reused the partial window's index, and the
+    # store (one row per print and index) refused the scored retry.
+    import asyncio
+
+    from fcpd.hal.sim.faults import FaultySensor, InjectedFault
+
+    path = tmp_path / "trials.sqlite"
+    cfg = FcpdConfig().with_overrides({
+        "window": {"duration_s": 1.0, "settle_s": 0.2, "warmup_s": 0.2},
+        "store": {"path": str(path)}})
+
+    async def main() -> PrintRecorder:
+        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+        sensor = FaultySensor(printer.sensor, [InjectedFault("dropout", 1.7, 0.3)])
+        rec = await PrintRecorder.open(cfg, tmp_path / "runs", "x", transfer=False)
+        daemon = Daemon(cfg, Hal(sensor, printer.feed, printer.motion, printer.clock),
+                        virtual_time=True, max_windows=3, seed=1, on_window=rec.on_window,
+                        on_record=rec.on_record, stop_on_fault=False)
+
+        async def rearm_when_back() -> None:
+            while not daemon.result.faults:  # noqa: ASYNC110 - polling the daemon
+                await asyncio.sleep(0)
+            while printer.clock.now_s() < 2.3:  # noqa: ASYNC110 - the sensor is back
+                await asyncio.sleep(0)
+            assert daemon.rearm() is None
+            await asyncio.Event().wait()
+
+        daemon.add_task("rearm", rearm_when_back())
+        await daemon.run()
+        await rec.close()
+        return rec
+
+    rec = asyncio.run(main())
+    assert rec.store_failures == []
+    rows = [(t.window_index, t.status) for t in SqliteTrialStore(path).trials()]
+    assert rows == [(1, "ok"), (2, "partial"), (3, "ok"), (4, "ok")]

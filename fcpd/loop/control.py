@@ -110,6 +110,10 @@ class ControlLoop:
         # None marks the end of the stream (put by the daemon once the loop has stopped).
         self.windows: asyncio.Queue[WindowRecord | None] = asyncio.Queue()
         self.stats = LoopStats()
+        # Every window gets its own index, a partial one too: a window a fault cut short is
+        # retried under the next index (it used to reuse its own, and the trial store, one
+        # row per print and index, refused the scored retry).
+        self._next_index = 1
         self._pending: Gains | None = initial_gains
         self._gains_ready = asyncio.Event()
         self._stop = asyncio.Event()
@@ -295,9 +299,10 @@ class ControlLoop:
             else:
                 pid.set_gains(gains)
             self._acc = WindowAccumulator(
-                stats.windows_n + 1, gains, self.reference_n, t,
+                self._next_index, gains, self.reference_n, t,
                 self.window.duration_s, self.window.settle_s, self.sensor.period_s,
             )
+            self._next_index += 1
 
         ref = self.reference_n
         ramp_s = self.control.start_ramp_s
@@ -417,6 +422,12 @@ class ControlLoop:
         self.stats.last_feed_mm3_s = 0.0
         for listener in self.fault_listeners:
             listener(fault)
+
+    @property
+    def window_index(self) -> int:
+        """The index of the window open now, or of the next one to open."""
+        acc = self._acc
+        return acc.index if acc is not None else self._next_index
 
     def rearm(self) -> str | None:
         """Resume control after a fault: None on success, else why it was refused.
