@@ -17,7 +17,7 @@ import pytest
 from fcpd.config import FcpdConfig, GuardConfig
 from fcpd.daemon import Daemon, Hal
 from fcpd.hal.clock import VirtualClock
-from fcpd.hal.interfaces import FeedDrive
+from fcpd.hal.interfaces import FeedDrive, MotionMonitor
 from fcpd.hal.sim.faults import FaultyMotion, FaultySensor, InjectedFault
 from fcpd.hal.sim.printer import SimulatedPrinter
 from fcpd.loop.control import ControlLoop
@@ -437,7 +437,6 @@ def test_a_crash_lets_the_window_handler_under_way_finish() -> None:
     # The supervisor cancelled the tuner task inside the window handler, and the window
     # it was writing (already in the records) never reached the run folder.
     from fcpd.daemon import TaskCrashError, WindowEvent
-    from fcpd.hal.interfaces import MotionMonitor
     from fcpd.hal.types import MotionState
 
     cfg = FcpdConfig().with_overrides(
@@ -467,3 +466,49 @@ def test_a_crash_lets_the_window_handler_under_way_finish() -> None:
         assert [r.index for r in result.records] == written and len(written) >= 2
 
     asyncio.run(main())
+
+
+def test_a_tick_hung_while_holding_the_tick_lock_still_faults_on_time() -> None:
+    # The watchdog skipped its check whenever a tick held the lock, so a tick hung for
+    # 300 ms (a blocking call inside it) left its last command in force for 300 ms and the
+    # fault came only after it.
+    import threading
+    import time
+
+    from fcpd.hal.types import MotionState
+
+    cfg = FcpdConfig().with_overrides(
+        {"window": {"warmup_s": 0.5}, "guard": {"dropout_periods": 20}})  # 20.5 ms
+    printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz, realtime=True)
+    hang: dict[str, float] = {}
+
+    class HangingMotion(MotionMonitor):
+        def state(self) -> MotionState:
+            if (threading.current_thread().name != "fcpd-guard" and "t" not in hang
+                    and printer.plant.t_s > 1.0):
+                hang["t"] = time.perf_counter()
+                time.sleep(0.3)  # the hang under test, inside a tick
+            return printer.motion.state()
+
+    guard = Guard(cfg.guard, cfg.control.reference_n, printer.period_s)
+    loop = ControlLoop(cfg.control, cfg.window, printer.sensor, printer.feed, HangingMotion(),
+                       printer.clock, Gains(20, 40, 10, 0), wait_for_gains=False, guard=guard)
+    faulted_s: list[float] = []
+    loop.fault_listeners.append(lambda f: faulted_s.append(time.perf_counter()))
+    watchdog = Watchdog(loop, printer.clock)
+
+    async def main() -> None:
+        watchdog.start()
+        task = asyncio.create_task(loop.run())
+        await asyncio.sleep(1.6)
+        loop.request_stop()
+        await task
+        watchdog.stop()
+
+    try:
+        asyncio.run(main())
+    finally:
+        printer.close()
+    assert "t" in hang and faulted_s
+    # The deadline is 20.5 ms; the hang lasts 300. Slack for a loaded host.
+    assert faulted_s[0] - hang["t"] < 0.15, faulted_s[0] - hang["t"]

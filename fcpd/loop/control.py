@@ -213,11 +213,10 @@ class ControlLoop:
                 self._task.uncancel()
         finally:
             self.feed.stop()
-            guard = self.guard
-            if guard is not None and guard.state is GuardState.ARMED:
+            if self.guard is not None:
                 # The loop has stopped on purpose: nothing is controlled any more, so the
                 # watchdog must not read the silence that follows as a dropout.
-                guard.state = GuardState.DISARMED
+                self.guard.disarm()
             if self._acc is not None:
                 if self.guard is not None and self.guard.fault is not None:
                     self._push_loop = None
@@ -499,13 +498,12 @@ class ControlLoop:
         self._halted = True
         self._push_error = error
         self.feed.stop()
-        guard = self.guard
-        if guard is not None and guard.state is GuardState.ARMED:
+        if self.guard is not None:
             # The ticks end here, not when the event loop gets to it (busy with the tuner's
             # last refit, 100+ ms), so the watchdog must not read the silence until then as
             # a dropout: every bounded run on the links used to end on a false
             # sensor_dropout fault. run()'s finally would disarm it just the same.
-            guard.state = GuardState.DISARMED
+            self.guard.disarm()
         assert self._push_loop is not None
         self._push_loop.call_soon_threadsafe(self._stop.set)
 

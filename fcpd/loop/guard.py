@@ -247,6 +247,13 @@ class Guard:
             self.on_fault(self.fault)
         return True
 
+    def disarm(self) -> None:
+        """Armed to disarmed, when the loop stops on purpose; a latched fault stays latched
+        (under the latch's lock: a trip from another thread may be landing)."""
+        with self._lock:
+            if self.state is GuardState.ARMED:
+                self.state = GuardState.DISARMED
+
     def rearm(  # noqa: PLR0911 - one return per reason to refuse reads best here
         self, now_s: float, *, motion_t_s: float | None = None, bad_frames_in_row: int = 0,
     ) -> str | None:

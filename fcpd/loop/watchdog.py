@@ -77,7 +77,7 @@ class Watchdog:
             wait_s = max(due - now, 0.25 * period_s)
             if self._stop.wait(wait_s):
                 return
-            # A tick holding the lock means samples are arriving: nothing to check now.
+            # A tick holding the lock means samples are arriving: nothing to check now ...
             if lock.acquire(timeout=period_s):
                 try:
                     loop.watch(clock.now_s())
@@ -85,6 +85,17 @@ class Watchdog:
                     log.exception("guard check failed")
                 finally:
                     lock.release()
+                continue
+            # ... unless the tick has held it past the dropout deadline: it is hung, and its
+            # last command stays in force. Trip without the lock (the latch has its own, and
+            # the feed's stop is safe from any thread); before, the check was skipped for
+            # as long as the tick hung (300 ms seen), the fault coming only after it.
+            last = guard.last_arrival_s
+            if last is not None and clock.now_s() - last > dropout_s:
+                try:
+                    loop.watch(clock.now_s(), slow=False)
+                except Exception:
+                    log.exception("guard check failed")
 
     def stop(self) -> None:
         self._stop.set()
