@@ -157,6 +157,39 @@ def test_ascii_sensor_over_pty_with_counter_and_average_tare(tmp_path: Path) -> 
     run(main())
 
 
+def test_a_tare_that_times_out_keeps_the_old_tare_and_withholds_nothing(
+        tmp_path: Path) -> None:
+    # A timed-out tare() raised but went on collecting: the next samples were withheld and
+    # became the tare later, whatever the nozzle's load was by then.
+    async def main() -> None:
+        dev = PtyEndpoint(tmp_path / "hx711.tty")
+        await dev.start()
+        cfg = SensorLinkConfig.model_validate({
+            "url": dev.url, "format": "ascii", "rate_hz": 80, "scale": 0.001,
+            "idle_timeout_s": 0, **FAST,
+            "ascii": {"separator": " ", "value_field": 2, "counter_field": 0},
+            "tare": {"mode": "average", "samples_n": 4},
+        })
+        sensor = LinkForceSensor(cfg, MonotonicClock())
+        got: list[ForceSample] = []
+        sensor.push(got.append)
+        sensor.start()
+        assert await sensor.link.wait_connected(3.0)
+        dev.write(("junk\n" + "".join(f"{i} raw 100\n" for i in range(1, 6))).encode())
+        assert await sensor.wait_ready(2.0)
+        assert sensor.tare_n == pytest.approx(0.1)
+        with pytest.raises(TimeoutError):
+            await sensor.tare(timeout_s=0.1)  # no samples meanwhile
+        dev.write(b"6 raw 300\n")
+        await wait_for(lambda: any(s.seq == 6 for s in got), what="the next sample")
+        assert sensor.tare_n == pytest.approx(0.1)
+        assert got[-1].force_n == pytest.approx(0.2)
+        await sensor.close()
+        await dev.close()
+
+    run(main())
+
+
 def test_ftdi_latency_timer_is_lowered_or_reported(tmp_path: Path,
                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     timer = tmp_path / "bus" / "usb-serial" / "devices" / "ttyUSB7" / "latency_timer"

@@ -176,8 +176,16 @@ class LinkForceSensor(ForceSensor):
         elif mode == "average":
             self._tare_done.clear()
             self._taring = []
-            async with asyncio.timeout(timeout_s):
-                await self._tare_done.wait()
+            try:
+                async with asyncio.timeout(timeout_s):
+                    await self._tare_done.wait()
+            except TimeoutError:
+                # Too few samples in time: keep the old tare and stop collecting. Left
+                # collecting, the next samples were withheld and became the tare later,
+                # with whatever load the nozzle had by then.
+                self._taring = None
+                self._tare_done.set()
+                raise
         return self.tare_n
 
     @property
