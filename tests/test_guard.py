@@ -471,36 +471,45 @@ def test_a_crash_lets_the_window_handler_under_way_finish() -> None:
 def test_a_tick_hung_while_holding_the_tick_lock_still_faults_on_time() -> None:
     # The watchdog skipped its check whenever a tick held the lock, so a tick hung for
     # 300 ms (a blocking call inside it) left its last command in force for 300 ms and the
-    # fault came only after it.
+    # fault came only after it (306 ms; with this fix 22 ms, deadline 20.5 ms).
     import threading
     import time
 
     from fcpd.hal.types import MotionState
 
+    # A deadline of 100.5 ms, so a loaded CI host's stalls do not fault the loop before the
+    # hang (20.5 ms did, once: no tick then reached the motion state, and nothing hung).
     cfg = FcpdConfig().with_overrides(
-        {"window": {"warmup_s": 0.5}, "guard": {"dropout_periods": 20}})  # 20.5 ms
+        {"window": {"warmup_s": 0.5},
+         "guard": {"dropout_periods": 100, "overrun_burst_cycles": 2000}})
     printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz, realtime=True)
     hang: dict[str, float] = {}
 
     class HangingMotion(MotionMonitor):
         def state(self) -> MotionState:
             if (threading.current_thread().name != "fcpd-guard" and "t" not in hang
-                    and printer.plant.t_s > 1.0):
+                    and printer.plant.t_s > 0.6):
                 hang["t"] = time.perf_counter()
-                time.sleep(0.3)  # the hang under test, inside a tick
+                time.sleep(0.8)  # the hang under test, inside a tick
             return printer.motion.state()
 
     guard = Guard(cfg.guard, cfg.control.reference_n, printer.period_s)
     loop = ControlLoop(cfg.control, cfg.window, printer.sensor, printer.feed, HangingMotion(),
                        printer.clock, Gains(20, 40, 10, 0), wait_for_gains=False, guard=guard)
     faulted_s: list[float] = []
-    loop.fault_listeners.append(lambda f: faulted_s.append(time.perf_counter()))
+    kinds: list[str] = []
+
+    def on_fault(fault: Fault) -> None:
+        faulted_s.append(time.perf_counter())
+        kinds.append(str(fault.kind))
+
+    loop.fault_listeners.append(on_fault)
     watchdog = Watchdog(loop, printer.clock)
 
     async def main() -> None:
         watchdog.start()
         task = asyncio.create_task(loop.run())
-        await asyncio.sleep(1.6)
+        await asyncio.sleep(1.8)
         loop.request_stop()
         await task
         watchdog.stop()
@@ -509,6 +518,6 @@ def test_a_tick_hung_while_holding_the_tick_lock_still_faults_on_time() -> None:
         asyncio.run(main())
     finally:
         printer.close()
-    assert "t" in hang and faulted_s
-    # The deadline is 20.5 ms; the hang lasts 300. Slack for a loaded host.
-    assert faulted_s[0] - hang["t"] < 0.15, faulted_s[0] - hang["t"]
+    assert "t" in hang and faulted_s, kinds
+    # The deadline is 100.5 ms; the hang lasts 800. Slack for a loaded host.
+    assert faulted_s[0] - hang["t"] < 0.4, (faulted_s[0] - hang["t"], kinds)
