@@ -237,9 +237,9 @@ class Daemon:
         """One explanatory error per fault, then status; a simulation ends here."""
         self.result.faults.append(fault)
         log.error(f"FAULT {fault.kind}: {fault.message}", fault=str(fault.kind),
-                  gains=str(self.loop.gains), window=self.loop.window_index,
-                  t_s=round(fault.t_s, 4), **{k: v for k, v in fault.details.items()
-                                              if k not in ("gains",)},
+                  gains=str(self.loop.gains), t_s=round(fault.t_s, 4),
+                  **{"window": self.loop.window_index,  # set by the loop's handler
+                     **{k: v for k, v in fault.details.items() if k != "gains"}},
                   extruder="stopped", rearm="fcpd rearm" if not self.stop_on_fault else None)
         self.notifier.status(f"FAULT {fault.kind}: {fault.message} (extruder stopped)")
         self.hal.motion.signal_fault(True)
@@ -298,14 +298,8 @@ class Daemon:
 
     def rearm(self) -> str | None:
         """Re-arm after a fault: None when armed, else why not (the fault persists)."""
-        why = self.loop.rearm()
+        why = self.loop.rearm()  # arms the feed drive too, under the tick lock
         if why is None:
-            try:
-                self.hal.feed.arm()
-            except Exception as exc:  # the drive refuses (its link dropped just now)
-                self.guard.trip(FaultKind.LINK_LOST, self.hal.clock.now_s(),
-                                f"the feed drive could not be armed: {exc}")
-                return f"the feed drive could not be armed: {exc}"
             self.hal.motion.signal_fault(False)
             self.notifier.status("re-armed, controlling")
         else:
@@ -441,8 +435,9 @@ class Daemon:
         return await self._run()
 
     async def _supervise_notify(self) -> None:
-        """Tell systemd we are ready once the loop ticks, and ping its watchdog only while
-        the loop keeps ticking: a stalled loop stops the pings and systemd steps in."""
+        """Tell systemd we are ready once the loop ticks, and ping its watchdog while the
+        loop keeps ticking or the guard is faulted or disarmed (idle on purpose): a stalled
+        loop stops the pings and systemd steps in; a faulted daemon waits for a re-arm."""
         stats = self.loop.stats
         while stats.ticks_n == 0:  # noqa: ASYNC110 - the counter is the sensor thread's
             await asyncio.sleep(0.01)
@@ -551,6 +546,7 @@ class Daemon:
         self.hal.feed.stop()
         # The extruder is stopped; only now is there time to keep what already ended.
         await self._keep_unhandled(tuner)
+        self.result.relay = self.loop.relay_result
         raise TaskCrashError(name, exc, self.result) from exc
 
     async def _keep_unhandled(self, tuner: asyncio.Task[None]) -> None:

@@ -95,6 +95,7 @@ class Display:
         self.planned = planned
         self.tty = out.isatty()
         self.started = time.perf_counter()
+        self.counted = 0  # windows that count towards the plan (not the partial ones)
 
     def window(self, ev: WindowEvent) -> None:
         r, b = ev.record, ev.best
@@ -108,14 +109,17 @@ class Display:
                     + (f"  [{r.status}; {seed['fallback']}]" if seed.get("fallback") else ""))
         elif r.status != "ok":
             line += f"  [{r.status}, not scored]"
+        if r.status != "partial":  # a partial window is retried: it does not count
+            self.counted += 1
         if self.tty:
-            self.out.write("\r\033[K" + line + "\n" + self._bar(r.index))
+            self.out.write("\r\033[K" + line + "\n" + self._bar(self.counted))
         else:
             self.out.write(line + "\n")
         self.out.flush()
 
     def _bar(self, done: int) -> str:
         width = 30
+        done = min(done, self.planned)
         filled = round(width * done / max(self.planned, 1))
         elapsed = time.perf_counter() - self.started
         eta = elapsed / max(done, 1) * (self.planned - done)

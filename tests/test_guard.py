@@ -521,3 +521,65 @@ def test_a_tick_hung_while_holding_the_tick_lock_still_faults_on_time() -> None:
     assert "t" in hang and faulted_s, kinds
     # The deadline is 100.5 ms; the hang lasts 800. Slack for a loaded host.
     assert faulted_s[0] - hang["t"] < 0.4, (faulted_s[0] - hang["t"], kinds)
+
+
+def test_a_constant_reading_bars_a_rearm_only_after_a_frozen_fault() -> None:
+    # A sensor that reads exactly constant at rest, the extruder stopped by another fault,
+    # must not be refused for good as "frozen".
+    g, _ = _guard()
+    _feed(g, 100)
+    g.trip(FaultKind.SENSOR_DROPOUT, 100 * P, "dropout")
+    for seq in range(101, 161):
+        g.check_sample(seq * P, seq, 0.0)  # at rest, quantised to one value
+    assert g.rearm(160 * P) is None
+
+
+def test_the_feed_is_armed_under_the_tick_lock_in_a_rearm() -> None:
+    # The drive was armed after the re-arm let the tick lock go; the watchdog, taking the
+    # lock in between, saw an armed guard over a self-disarmed drive and latched link_lost
+    # just after a re-arm that had reported success (2 in 30 over the emulated links).
+    cfg = FcpdConfig()
+    printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+    held: list[bool] = []
+
+    class Feed(FeedDrive):
+        def send(self, q_mm3_s: float, t_s: float) -> None:
+            printer.feed.send(q_mm3_s, t_s)
+
+        def arm(self) -> None:
+            held.append(loop.tick_lock.locked())
+
+    guard = Guard(cfg.guard, cfg.control.reference_n, printer.period_s)
+    loop = ControlLoop(cfg.control, cfg.window, printer.sensor, Feed(), printer.motion,
+                       printer.clock, Gains(20, 40, 10, 0), wait_for_gains=False, guard=guard)
+    for seq in range(1, 50):
+        guard.check_sample(seq * printer.period_s, seq, 0.3 + 1e-4 * (seq % 7))
+    guard.trip(FaultKind.LINK_LOST, 49 * printer.period_s, "link lost")
+    assert loop.rearm() is None
+    assert held == [True]
+
+
+def test_a_crash_after_the_relay_still_reports_it() -> None:
+    from fcpd.daemon import TaskCrashError
+
+    cfg = FcpdConfig().with_overrides({"window": {"duration_s": 2.0, "settle_s": 0.2},
+                                       "tuner": {"initial": "relay", "relay": {"skip_s": 0.5}}})
+
+    async def main() -> None:
+        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+        daemon = Daemon(cfg, Hal(printer.sensor, printer.feed, printer.motion, printer.clock),
+                        virtual_time=True, max_windows=6, seed=1)
+
+        async def boom() -> None:
+            while daemon.loop.stats.windows_n < 3:  # noqa: ASYNC110 - polling the loop
+                await asyncio.sleep(0)
+            raise RuntimeError("status server died")
+
+        daemon.add_task("boom", boom())
+        with pytest.raises(TaskCrashError) as info:
+            await daemon.run()
+        result = info.value.result
+        assert result is not None and result.records[0].relay
+        assert result.relay is not None  # the summary's relay line
+
+    asyncio.run(main())

@@ -174,6 +174,7 @@ class LinkForceSensor(ForceSensor):
         if mode == "command":
             self._send_tare_command()
         elif mode == "average":
+            tared = self._tare_done.is_set()  # False while the first connect's tare runs
             self._tare_done.clear()
             self._taring = []
             try:
@@ -182,9 +183,11 @@ class LinkForceSensor(ForceSensor):
             except TimeoutError:
                 # Too few samples in time: keep the old tare and stop collecting. Left
                 # collecting, the next samples were withheld and became the tare later,
-                # with whatever load the nozzle had by then.
-                self._taring = None
-                self._tare_done.set()
+                # with whatever load the nozzle had by then. The first connect's tare,
+                # though, goes on: without it the sensor has no zero at all.
+                if tared:
+                    self._taring = None
+                    self._tare_done.set()
                 raise
         return self.tare_n
 

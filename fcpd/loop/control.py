@@ -28,7 +28,7 @@ from fcpd.hal.clock import Clock
 from fcpd.hal.interfaces import FeedDrive, ForceSensor, MotionMonitor, SensorClosedError
 from fcpd.hal.types import ForceSample, MotionState
 from fcpd.loop.gains import Gains
-from fcpd.loop.guard import GAIN_FAULTS, AbortReason, Fault, Guard, GuardState
+from fcpd.loop.guard import GAIN_FAULTS, AbortReason, Fault, FaultKind, Guard, GuardState
 from fcpd.loop.pid import DualDerivativePid
 from fcpd.loop.relay import RelayController, RelayResult
 from fcpd.loop.window import WindowAccumulator, WindowRecord, WindowStatus
@@ -417,6 +417,9 @@ class ControlLoop:
     def _on_fault(self, fault: Fault) -> None:
         # Runs in whichever thread tripped the guard (a tick, the watchdog): the feed
         # stops here and now; the listeners (the daemon) hand the rest to the event loop.
+        # The window is named now: by the time the event loop logs the fault, a tick in the
+        # sensor's thread has closed it and the next index is current.
+        fault.details.setdefault("window", self.window_index)
         self.feed.stop()
         self.stats.last_feed_mm3_s = 0.0
         for listener in self.fault_listeners:
@@ -443,6 +446,15 @@ class ControlLoop:
             why = self.guard.rearm(self.clock.now_s(), motion_t_s=self.motion.state().t_s,
                                    bad_frames_in_row=self.sensor.bad_frames_in_row)
             if why is not None:
+                return why
+            try:
+                # Under the lock the watchdog takes: it never sees an armed guard over a
+                # drive not armed yet (a self-disarmed stepper's link_up is False until its
+                # arm), which latched link_lost just after a re-arm that reported success.
+                self.feed.arm()
+            except Exception as exc:  # the drive refuses (its link dropped just now)
+                why = f"the feed drive could not be armed: {exc}"
+                self.guard.trip(FaultKind.LINK_LOST, self.clock.now_s(), why)
                 return why
             self.pid.reset(0.0)
             self.pid.set_gains(self.last_good_gains)

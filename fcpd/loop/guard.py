@@ -275,7 +275,10 @@ class Guard:
                 return (f"the force ({max(recent):.3f} N) is above the soft limit"
                         f" {self.soft_limit_n:.3f} N")
             cfg = self.cfg
-            if cfg.frozen_samples and self._same_n >= cfg.frozen_samples - 1:
+            # Only after a frozen fault: a sensor that reads exactly constant at rest (the
+            # extruder stopped by another fault) must not bar the re-arm for good.
+            frozen_fault = self.fault is not None and self.fault.kind is FaultKind.SENSOR_FROZEN
+            if frozen_fault and cfg.frozen_samples and self._same_n >= cfg.frozen_samples - 1:
                 return (f"the force sensor still repeats one value ({self._last_force} N)")
             if bad_frames_in_row >= cfg.bad_frames_in_row:
                 return f"the sensor still sends corrupt frames ({bad_frames_in_row} in a row)"

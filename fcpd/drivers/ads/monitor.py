@@ -284,7 +284,10 @@ class PlcMotionMonitor(MotionMonitor):
                     return  # the connect hook writes it once the link is back
                 # The link is up (heartbeats answered) but this write was lost or refused:
                 # nothing else would write it again, and the PLC must learn of the fault.
-                await asyncio.sleep(min(FAULT_RETRY_MAX_S, FAULT_RETRY_S * 2 ** (failures - 1)))
+                # The exponent capped: 2 ** 1024 overflows a float (after 17 min of
+                # refusals the writer died of OverflowError).
+                backoff_s = FAULT_RETRY_S * 2.0 ** min(failures - 1, 8)
+                await asyncio.sleep(min(FAULT_RETRY_MAX_S, backoff_s))
                 continue
             self._fault_written = wanted
 
