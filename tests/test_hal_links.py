@@ -4,8 +4,10 @@ stepper over loopback TCP, the fake PLC over ADS), all in this process on 127.0.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import socket
 import time
+from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
 
@@ -117,15 +119,28 @@ def test_daemon_over_real_links_completes_windows_and_tunes() -> None:
     run(main(), timeout_s=40.0)
 
 
+@contextlib.asynccontextmanager
+async def _service_on_links() -> AsyncIterator[tuple[Daemon, EmulatedPrinter, LinkHal]]:
+    """A daemon as the service runs it (no window budget, faults wait for a re-arm) over
+    the emulated links, controlling (200 ticks) when this yields; stopped and closed after."""
+    cfg, printer, links = await _open(tuner=False)
+    daemon = Daemon(cfg, links.hal, virtual_time=False, max_windows=None, seed=1,
+                    stop_on_fault=False)
+    task = asyncio.create_task(daemon.run())
+    try:
+        await wait_for(lambda: daemon.loop.stats.ticks_n > 200, 5.0, "ticks")
+        yield daemon, printer, links
+    finally:
+        daemon.request_stop()
+        await task
+        await links.close()
+        await printer.close()
+
+
 def test_sensor_loss_faults_reconnects_and_waits_for_rearm() -> None:
     async def main() -> None:
-        cfg, printer, links = await _open(tuner=False)
-        daemon = Daemon(cfg, links.hal, virtual_time=False, max_windows=None, seed=1,
-                        stop_on_fault=False)
-        task = asyncio.create_task(daemon.run())
-        emu = printer.emulator
-        try:
-            await wait_for(lambda: daemon.loop.stats.ticks_n > 200, 5.0, "ticks")
+        async with _service_on_links() as (daemon, printer, links):
+            emu = printer.emulator
             assert links.feed.armed and daemon.guard.armed
             # Unplug the sensor: its server goes away, the port refuses connections.
             await emu.sensor_endpoint.close()
@@ -161,11 +176,6 @@ def test_sensor_loss_faults_reconnects_and_waits_for_rearm() -> None:
             assert outage["reconnects"] >= 1
             print(f"\nsensor loss: fault after {1e3 * t_fault:.1f} ms ({fault.kind}),"
                   f" reconnect {1e3 * t_back:.0f} ms after the server returned")
-        finally:
-            daemon.request_stop()
-            await task
-            await links.close()
-            await printer.close()
 
     run(main(), timeout_s=30.0)
 
@@ -176,13 +186,8 @@ def test_a_stepper_link_reset_faults_and_an_explicit_rearm_recovers() -> None:
     from fcpd.drivers.endpoint import TcpServerEndpoint
 
     async def main() -> None:
-        cfg, printer, links = await _open(tuner=False)
-        daemon = Daemon(cfg, links.hal, virtual_time=False, max_windows=None, seed=1,
-                        stop_on_fault=False)
-        task = asyncio.create_task(daemon.run())
-        emu = printer.emulator
-        try:
-            await wait_for(lambda: daemon.loop.stats.ticks_n > 200, 5.0, "ticks")
+        async with _service_on_links() as (daemon, printer, links):
+            emu = printer.emulator
             endpoint = emu.stepper_endpoint
             assert isinstance(endpoint, TcpServerEndpoint)
             endpoint.drop_peer(reset=True)
@@ -193,11 +198,6 @@ def test_a_stepper_link_reset_faults_and_an_explicit_rearm_recovers() -> None:
             assert daemon.rearm() is None
             assert links.feed.armed
             await wait_for(lambda: emu.plant.q_cmd_mm3_s > 0.0, 2.0, "feeding again")
-        finally:
-            daemon.request_stop()
-            await task
-            await links.close()
-            await printer.close()
 
     run(main(), timeout_s=30.0)
 

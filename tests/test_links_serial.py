@@ -123,21 +123,29 @@ def test_pty_unplug_and_replug_reconnects_within_2_s(tmp_path: Path) -> None:
     run(main())
 
 
+async def _hx711_over_pty(tmp_path: Path, url_options: str = ""
+                          ) -> tuple[PtyEndpoint, LinkForceSensor, list[ForceSample]]:
+    """An HX711-style ASCII sensor ("counter raw value" lines, 0.001 N a count, a tare of
+    the first 4 samples) over a pty, connected; the samples it pushes."""
+    dev = PtyEndpoint(tmp_path / "hx711.tty")
+    await dev.start()
+    cfg = SensorLinkConfig.model_validate({
+        "url": dev.url + url_options, "format": "ascii", "rate_hz": 80,
+        "scale": 0.001, "offset_n": 0.0, "idle_timeout_s": 0, **FAST,
+        "ascii": {"separator": " ", "value_field": 2, "counter_field": 0},
+        "tare": {"mode": "average", "samples_n": 4},
+    })
+    sensor = LinkForceSensor(cfg, MonotonicClock())
+    got: list[ForceSample] = []
+    sensor.push(got.append)
+    sensor.start()
+    assert await sensor.link.wait_connected(3.0)
+    return dev, sensor, got
+
+
 def test_ascii_sensor_over_pty_with_counter_and_average_tare(tmp_path: Path) -> None:
     async def main() -> None:
-        dev = PtyEndpoint(tmp_path / "hx711.tty")
-        await dev.start()
-        cfg = SensorLinkConfig.model_validate({
-            "url": dev.url + "?baudrate=57600", "format": "ascii", "rate_hz": 80,
-            "scale": 0.001, "offset_n": 0.0, "idle_timeout_s": 0, **FAST,
-            "ascii": {"separator": " ", "value_field": 2, "counter_field": 0},
-            "tare": {"mode": "average", "samples_n": 4},
-        })
-        sensor = LinkForceSensor(cfg, MonotonicClock())
-        got: list[ForceSample] = []
-        sensor.push(got.append)
-        sensor.start()
-        assert await sensor.link.wait_connected(3.0)
+        dev, sensor, got = await _hx711_over_pty(tmp_path, "?baudrate=57600")
         # First line is dropped (it may be a tail); four tare lines of 100 counts.
         lines = ["junk", *(f"{i} raw 100" for i in range(1, 5)), "5 raw 350", "5 raw 350",
                  "7 raw 600", "bad line", "8 raw 1100"]
@@ -162,19 +170,7 @@ def test_a_tare_that_times_out_keeps_the_old_tare_and_withholds_nothing(
     # A timed-out tare() raised but went on collecting: the next samples were withheld and
     # became the tare later, whatever the nozzle's load was by then.
     async def main() -> None:
-        dev = PtyEndpoint(tmp_path / "hx711.tty")
-        await dev.start()
-        cfg = SensorLinkConfig.model_validate({
-            "url": dev.url, "format": "ascii", "rate_hz": 80, "scale": 0.001,
-            "idle_timeout_s": 0, **FAST,
-            "ascii": {"separator": " ", "value_field": 2, "counter_field": 0},
-            "tare": {"mode": "average", "samples_n": 4},
-        })
-        sensor = LinkForceSensor(cfg, MonotonicClock())
-        got: list[ForceSample] = []
-        sensor.push(got.append)
-        sensor.start()
-        assert await sensor.link.wait_connected(3.0)
+        dev, sensor, got = await _hx711_over_pty(tmp_path)
         dev.write(("junk\n" + "".join(f"{i} raw 100\n" for i in range(1, 6))).encode())
         assert await sensor.wait_ready(2.0)
         assert sensor.tare_n == pytest.approx(0.1)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import socket
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -18,6 +19,29 @@ def listener(path: str) -> socket.socket:
     sock.bind(path)
     sock.settimeout(2.0)
     return sock
+
+
+def read_while(sock: socket.socket, run: Callable[[], object]) -> list[str]:
+    """The messages ``sock`` receives while ``run()`` runs, read by a thread as they come:
+    a Unix datagram socket queues only ~10 of them."""
+    messages: list[str] = []
+    done = threading.Event()
+
+    def read() -> None:
+        while not done.is_set():
+            try:
+                messages.append(sock.recv(4096).decode())
+            except TimeoutError:
+                continue
+
+    reader = threading.Thread(target=read)
+    reader.start()
+    try:
+        run()
+    finally:
+        done.set()
+        reader.join()
+    return messages
 
 
 def test_messages_reach_a_real_notify_socket(tmp_path: Path) -> None:
@@ -84,25 +108,11 @@ def test_the_daemon_notifies_ready_status_watchdog_and_stopping(
         finally:
             printer.close()
 
-    # Read while the daemon runs: a Unix datagram socket queues only ~10 messages.
-    messages: list[str] = []
-    done = threading.Event()
-
-    def read() -> None:
-        while not done.is_set():
-            try:
-                messages.append(sock.recv(4096).decode())
-            except TimeoutError:
-                continue
-
-    reader = threading.Thread(target=read)
-    reader.start()
-    try:
+    def run_then_settle() -> None:
         asyncio.run(main())
-        time.sleep(0.1)
-    finally:
-        done.set()
-        reader.join()
+        time.sleep(0.1)  # the last messages arrive
+
+    messages = read_while(sock, run_then_settle)
     assert messages[0].startswith("READY=1")
     assert messages.count("WATCHDOG=1") >= 10  # ~2.2 s of healthy control at 0.1 s
     assert sum(m.startswith("STATUS=window") for m in messages) == 2
@@ -205,23 +215,7 @@ def test_a_faulted_daemon_keeps_pinging_the_watchdog(
         finally:
             printer.close()
 
-    messages: list[str] = []
-    done = threading.Event()
-
-    def read() -> None:
-        while not done.is_set():
-            try:
-                messages.append(sock.recv(4096).decode())
-            except TimeoutError:
-                continue
-
-    reader = threading.Thread(target=read)
-    reader.start()
-    try:
-        asyncio.run(main())
-    finally:
-        done.set()
-        reader.join()
+    messages = read_while(sock, lambda: asyncio.run(main()))
     assert kinds == [FaultKind.SENSOR_DROPOUT]
     faulted_at = next(i for i, m in enumerate(messages) if m.startswith("STATUS=FAULT"))
     # ~0.7 s faulted at one ping per 0.05 s: the pings went on.
