@@ -175,3 +175,27 @@ def test_an_open_error_that_is_no_network_error_fails_the_link_cleanly(
         await link.close()  # does not raise
 
     run(main())
+
+
+def test_a_peer_that_accepts_and_closes_at_once_counts_as_a_failed_attempt() -> None:
+    # A bridge whose device is dead accepts TCP and closes: each connect reset the failure
+    # count and the back-off, and the link flapped at 10 Hz for good, never "failed".
+    async def main() -> None:
+        async def accept_and_close(_r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
+            w.close()
+
+        server = await asyncio.start_server(accept_and_close, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        link = Link(LinkConfig(url=f"tcp://127.0.0.1:{port}", give_up_after_n=3,
+                               backoff_initial_s=0.02, backoff_max_s=0.1),
+                    lambda data: None, name="bridge")
+        link.start()
+        try:
+            await wait_for(lambda: link.state is LinkState.FAILED, 2.0, "the link to give up")
+            assert "closed before any data" in link.last_error
+            assert link.counters.connects_n == 3
+        finally:
+            await link.close()
+            server.close()
+
+    run(main())

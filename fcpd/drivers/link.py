@@ -268,11 +268,27 @@ class Link:
                 await asyncio.sleep(backoff)
                 backoff = min(backoff * 2.0, cfg.backoff_max_s)
                 continue
+            rx_before_n = self.counters.rx_bytes_n
+            await self._connected_phase()
+            if self._closing:
+                break
+            if self.counters.rx_bytes_n == rx_before_n:
+                # Connected, then lost without a byte: a peer that accepts and closes (a
+                # bridge whose device is dead) is no working link. Counted as a failed
+                # attempt, so the back-off grows and give_up_after_n applies; it used to
+                # reset both, and such a link flapped at 10 Hz for good.
+                failures += 1
+                self.counters.connect_failures_n += 1
+                if cfg.give_up_after_n and failures >= cfg.give_up_after_n:
+                    self._set_state(LinkState.FAILED, f"gave up after {failures} attempts:"
+                                    " each connection closed before any data came")
+                    return
+                await asyncio.sleep(backoff)
+                backoff = min(backoff * 2.0, cfg.backoff_max_s)
+                continue
             failures = 0
             backoff = cfg.backoff_initial_s
-            await self._connected_phase()
-            if not self._closing:
-                await asyncio.sleep(cfg.backoff_initial_s)
+            await asyncio.sleep(cfg.backoff_initial_s)
 
     async def _open(self) -> None:
         loop = asyncio.get_running_loop()
