@@ -583,3 +583,32 @@ def test_a_crash_after_the_relay_still_reports_it() -> None:
         assert result.relay is not None  # the summary's relay line
 
     asyncio.run(main())
+
+
+def test_a_rearm_does_not_wait_for_a_hung_tick() -> None:
+    # It took the tick lock unconditionally, so behind a hung tick (in the sensor's thread)
+    # it blocked the event loop it runs on.
+    import threading
+
+    cfg = FcpdConfig()
+    printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+    guard = Guard(cfg.guard, cfg.control.reference_n, printer.period_s)
+    loop = ControlLoop(cfg.control, cfg.window, printer.sensor, printer.feed, printer.motion,
+                       printer.clock, Gains(20, 40, 10, 0), wait_for_gains=False, guard=guard)
+    guard.trip(FaultKind.SENSOR_DROPOUT, 0.0, "dropout")
+    held = threading.Event()
+    release = threading.Event()
+
+    def hung_tick() -> None:
+        with loop.tick_lock:
+            held.set()
+            release.wait(5.0)
+
+    thread = threading.Thread(target=hung_tick)
+    thread.start()
+    try:
+        held.wait(1.0)
+        assert loop.rearm() == "a control tick is still running (hung?): not re-armed"
+    finally:
+        release.set()
+        thread.join()

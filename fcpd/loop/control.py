@@ -64,6 +64,10 @@ class LoopStats:
         return self.last_t_s - self.first_t_s if self.ticks_n else 0.0
 
 
+# How long a re-arm waits for a control tick to let go of the tick lock.
+REARM_LOCK_TIMEOUT_S = 0.05
+
+
 class ControlLoop:
     """Runs the PID on every force sample and emits a :class:`WindowRecord` per window.
 
@@ -442,29 +446,41 @@ class ControlLoop:
         down = self.links_down(for_arming=True)
         if down:
             return f"link down: {', '.join(down)}"
-        with self._push_lock:
-            why = self.guard.rearm(self.clock.now_s(), motion_t_s=self.motion.state().t_s,
-                                   bad_frames_in_row=self.sensor.bad_frames_in_row)
-            if why is not None:
-                return why
-            try:
-                # Under the lock the watchdog takes: it never sees an armed guard over a
-                # drive not armed yet (a self-disarmed stepper's link_up is False until its
-                # arm), which latched link_lost just after a re-arm that reported success.
-                self.feed.arm()
-            except Exception as exc:  # the drive refuses (its link dropped just now)
-                why = f"the feed drive could not be armed: {exc}"
-                self.guard.trip(FaultKind.LINK_LOST, self.clock.now_s(), why)
-                return why
-            self.pid.reset(0.0)
-            self.pid.set_gains(self.last_good_gains)
-            self._t_first_window_s = self.stats.last_t_s + self.window.warmup_s
-            self._t_ramp_s = self.stats.last_t_s
-            if self._pending is None:
-                self._pending = self._retry_gains or self.last_good_gains
-            self._retry_gains = None
+        # A tick holds the lock for well under a period; one that does not let go is hung,
+        # and waiting for it would stall the event loop this runs on.
+        if not self._push_lock.acquire(timeout=REARM_LOCK_TIMEOUT_S):
+            return "a control tick is still running (hung?): not re-armed"
+        try:
+            why = self._rearm_locked(self.guard)
+        finally:
+            self._push_lock.release()
+        if why is not None:
+            return why
         self._gains_ready.set()
         log.info("re-armed", gains=str(self.last_good_gains))
+        return None
+
+    def _rearm_locked(self, guard: Guard) -> str | None:
+        why = guard.rearm(self.clock.now_s(), motion_t_s=self.motion.state().t_s,
+                          bad_frames_in_row=self.sensor.bad_frames_in_row)
+        if why is not None:
+            return why
+        try:
+            # Under the lock the watchdog takes: it never sees an armed guard over a drive
+            # not armed yet (a self-disarmed stepper's link_up is False until its arm),
+            # which latched link_lost just after a re-arm that reported success.
+            self.feed.arm()
+        except Exception as exc:  # the drive refuses (its link dropped just now)
+            why = f"the feed drive could not be armed: {exc}"
+            guard.trip(FaultKind.LINK_LOST, self.clock.now_s(), why)
+            return why
+        self.pid.reset(0.0)
+        self.pid.set_gains(self.last_good_gains)
+        self._t_first_window_s = self.stats.last_t_s + self.window.warmup_s
+        self._t_ramp_s = self.stats.last_t_s
+        if self._pending is None:
+            self._pending = self._retry_gains or self.last_good_gains
+        self._retry_gains = None
         return None
 
     def watch(self, now_s: float, slow: bool = True) -> None:
