@@ -242,7 +242,10 @@ class Daemon:
                      **{k: v for k, v in fault.details.items() if k != "gains"}},
                   extruder="stopped", rearm="fcpd rearm" if not self.stop_on_fault else None)
         self.notifier.status(f"FAULT {fault.kind}: {fault.message} (extruder stopped)")
-        self.hal.motion.signal_fault(True)
+        if self.guard.fault is fault:
+            # Not if a re-arm came between the trip (in another thread) and this handler:
+            # it cleared the PLC's flag, and setting it now would pause an armed print.
+            self.hal.motion.signal_fault(True)
         if self.stop_on_fault:
             self.loop.request_stop()
 

@@ -35,9 +35,12 @@ SHORT_WINDOWS: dict[str, dict[str, Any]] = {
 # burst and end a test that is about the links, not the scheduler. The force limits stay.
 LOOSE_GUARD = {"dropout_periods": 50, "overrun_burst_cycles": 100, "frozen_samples": 0,
                "motion_timeout_s": 1.0}
-# Quick reconnects; a dead-man long enough for stalls (the agent caps it at 50 ms).
+# Quick reconnects; a dead-man long enough for stalls. 50 ms, the agent's default cap,
+# was not: the tuning test's agent tripped it in 1 of 9 runs on an idle 2-core VM and in
+# most under two busy processes (2026-12-20, with the code of the morning as with today's),
+# so the emulator's agent is started allowing 200 ms (_config).
 SENSOR_LINK = {"backoff_initial_s": 0.05, "backoff_max_s": 0.2, "idle_timeout_s": 0.5}
-STEPPER_LINK = {"deadman_ms": 50, "backoff_initial_s": 0.05, "backoff_max_s": 0.2}
+STEPPER_LINK = {"deadman_ms": 200, "backoff_initial_s": 0.05, "backoff_max_s": 0.2}
 PLC_LINK = {"reconnect_initial_s": 0.05, "reconnect_max_s": 0.2}
 
 
@@ -50,9 +53,11 @@ GENTLE_GAINS = {"kp": 20.0, "ki": 20.0, "kd": 0.0, "kdd": 0.0}
 
 def _config(guard: dict[str, Any] | None = None, tuner: bool = True) -> FcpdConfig:
     base = emulated_config()
+    links = base.links.model_dump()
+    links["stepper"]["deadman_ms"] = STEPPER_LINK["deadman_ms"]  # the emulator's cap
     return base.with_overrides({
         **SHORT_WINDOWS, "guard": guard if guard is not None else LOOSE_GUARD,
-        "tuner": {"enabled": tuner, "manual_gains": GENTLE_GAINS},
+        "tuner": {"enabled": tuner, "manual_gains": GENTLE_GAINS}, "links": links,
     })
 
 
@@ -93,9 +98,16 @@ def test_daemon_over_real_links_completes_windows_and_tunes() -> None:
         # 0.1 s after its last window: the ticks had ended in the sensor's thread while the
         # event loop ran the tuner's last refit, and the guard stayed armed till then.)
         assert not result.faults, result.faults
-        assert len(ok) == 3 and all(r.status == "ok" for r in ok)
+        # Three windows, each ended by its time or by the guard judging its gains: window
+        # 3's design point (Kp 49, Ki 24) reaches the soft limit now and then when two busy
+        # processes share the cores (1 run in 6, 2026-12-20), which is the guard at work.
+        assert len(result.records) == 3, [(r.index, r.status) for r in result.records]
+        ends = [(r.status, r.extra.get("abort_reason")) for r in result.records]
+        assert all(status == "ok" or why in ("soft_force_limit", "oscillation")
+                   for status, why in ends), ends
+        assert len(ok) >= 2 and all(r.status == "ok" for r in ok)
         # The tuner proposed a different controller for each window.
-        assert len({r.gains for r in ok}) == 3
+        assert len({r.gains for r in result.records}) == 3
         # The loop held the force near the reference over the links. A loop that did not
         # act, or acted on garbage, would sit at 0 N (RMSE = F_r) or run away (aborted).
         # Only loosely: windows 2 and 3 run design points, and every window's RMSE depends
