@@ -265,3 +265,11 @@ def test_config_round_trips_through_toml_shaped_data() -> None:
     again = PlcConfig.model_validate(cfg.model_dump())
     assert again == cfg and again.motion.head_speed_mm_s is not None
     assert again.motion.head_speed_mm_s.scale == 1000.0
+
+
+def test_the_fault_flag_retry_waits_double_up_to_a_second_for_ever() -> None:
+    from fcpd.drivers.ads.monitor import fault_retry_delay_s
+
+    assert [fault_retry_delay_s(n) for n in (1, 2, 3, 4, 5)] == pytest.approx(
+        [0.1, 0.2, 0.4, 0.8, 1.0])
+    assert fault_retry_delay_s(2000) == 1.0  # 2 ** 1999 would overflow

@@ -36,6 +36,13 @@ FAULT_RETRY_S = 0.1
 FAULT_RETRY_MAX_S = 1.0
 
 
+def fault_retry_delay_s(failures: int) -> float:
+    """The wait before retrying a fault-flag write that failed ``failures`` times in a row.
+    The exponent is capped: 2 ** 1024 overflows a float, and the writer died of it after
+    17 minutes of refusals."""
+    return min(FAULT_RETRY_MAX_S, FAULT_RETRY_S * 2.0 ** min(failures - 1, 8))
+
+
 @dataclass(frozen=True, slots=True)
 class PlcMotionSnapshot:
     """Everything the guard and the status output need about the PLC at one instant."""
@@ -284,10 +291,7 @@ class PlcMotionMonitor(MotionMonitor):
                     return  # the connect hook writes it once the link is back
                 # The link is up (heartbeats answered) but this write was lost or refused:
                 # nothing else would write it again, and the PLC must learn of the fault.
-                # The exponent capped: 2 ** 1024 overflows a float (after 17 min of
-                # refusals the writer died of OverflowError).
-                backoff_s = FAULT_RETRY_S * 2.0 ** min(failures - 1, 8)
-                await asyncio.sleep(min(FAULT_RETRY_MAX_S, backoff_s))
+                await asyncio.sleep(fault_retry_delay_s(failures))
                 continue
             self._fault_written = wanted
 
