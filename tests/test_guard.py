@@ -612,3 +612,14 @@ def test_a_rearm_does_not_wait_for_a_hung_tick() -> None:
     finally:
         release.set()
         thread.join()
+
+
+def test_silence_with_the_sensor_link_down_is_a_lost_link_not_a_dropout() -> None:
+    g, faults = _guard()
+    _feed(g, 100)
+    g.poll(100 * P + 0.01, links_down=("sensor",))
+    assert [f.kind for f in faults] == [FaultKind.LINK_LOST]
+    g2, faults2 = _guard()
+    _feed(g2, 100)
+    g2.poll(100 * P + 0.01)
+    assert [f.kind for f in faults2] == [FaultKind.SENSOR_DROPOUT]

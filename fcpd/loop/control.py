@@ -490,7 +490,9 @@ class ControlLoop:
         if guard is None or guard.state is not GuardState.ARMED:
             return
         if not slow:
-            guard.poll(now_s)
+            # The sensor's link state is one attribute read: enough to name an unplugged
+            # sensor as such in the fast check too.
+            guard.poll(now_s, links_down=() if self.sensor.link_up else ("sensor",))
             return
         guard.poll(now_s, motion_t_s=self.motion.state().t_s,
                    bad_frames_in_row=self.sensor.bad_frames_in_row,
