@@ -253,13 +253,10 @@ class Link:
             except (OSError, TimeoutError, serial.SerialException) as exc:
                 self._proto = None
                 failures += 1
-                self.counters.connect_failures_n += 1
-                if cfg.give_up_after_n and failures >= cfg.give_up_after_n:
-                    self._set_state(LinkState.FAILED,
-                                    f"gave up after {failures} attempts: {_describe(exc)}")
+                err = _describe(exc)
+                if self._gave_up(failures, err):
                     return
                 # Log the first failure of a series loudly, the repeats quietly.
-                err = _describe(exc)
                 if failures == 1:
                     self._set_state(LinkState.DISCONNECTED, err)
                 else:
@@ -278,10 +275,7 @@ class Link:
                 # attempt, so the back-off grows and give_up_after_n applies; it used to
                 # reset both, and such a link flapped at 10 Hz for good.
                 failures += 1
-                self.counters.connect_failures_n += 1
-                if cfg.give_up_after_n and failures >= cfg.give_up_after_n:
-                    self._set_state(LinkState.FAILED, f"gave up after {failures} attempts:"
-                                    " each connection closed before any data came")
+                if self._gave_up(failures, "each connection closed before any data came"):
                     return
                 await asyncio.sleep(backoff)
                 backoff = min(backoff * 2.0, cfg.backoff_max_s)
@@ -289,6 +283,16 @@ class Link:
             failures = 0
             backoff = cfg.backoff_initial_s
             await asyncio.sleep(cfg.backoff_initial_s)
+
+    def _gave_up(self, failures: int, why: str) -> bool:
+        """Count a failed attempt (the ``failures``-th in a row); past ``give_up_after_n``
+        the link is failed, and True is returned."""
+        self.counters.connect_failures_n += 1
+        give_up_n = self.cfg.give_up_after_n
+        if give_up_n and failures >= give_up_n:
+            self._set_state(LinkState.FAILED, f"gave up after {failures} attempts: {why}")
+            return True
+        return False
 
     async def _open(self) -> None:
         loop = asyncio.get_running_loop()

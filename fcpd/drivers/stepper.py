@@ -322,11 +322,11 @@ class StepperFeedDrive(FeedDrive):
         c = self.counters
         c.statuses_n += 1
         now = time.perf_counter()
-        answers_reset = (st.ack_type == MsgType.FEED and self._sent_type[st.ack_seq] == MsgType.FEED
-                         and self._sent_reset[st.ack_seq])
+        answers = st.ack_type != 0 and self._sent_type[st.ack_seq] == st.ack_type
+        answers_reset = answers and st.ack_type == MsgType.FEED and self._sent_reset[st.ack_seq]
         if st.ack_type == 0:
             c.unsolicited_n += 1
-        elif self._sent_type[st.ack_seq] == st.ack_type:
+        elif answers:
             rtt = now - self._sent_s[st.ack_seq]
             if math.isfinite(rtt) and rtt >= 0:
                 c.acks_matched_n += 1
@@ -345,14 +345,13 @@ class StepperFeedDrive(FeedDrive):
         if answers_reset and self._armed:
             self._reset_pending = False  # the agent has taken a RESET: its state counts now
         faulted = st.state is AgentState.FAULT
-        if faulted and self._armed and not self._reset_pending:
-            # A new fault, or one that a re-arm's RESET did not clear (its cause persists):
-            # compared with the previous status alone, the latter went unnoticed, the drive
-            # staying armed while the agent held the motor.
+        # Armed, any FAULT disarms: a new fault, or one that a re-arm's RESET did not clear
+        # (its cause persists). Compared with the previous status alone, the latter went
+        # unnoticed, the drive staying armed while the agent held the motor.
+        disarms = faulted and self._armed and not self._reset_pending
+        if disarms or (faulted and (previous is None or previous.state is not AgentState.FAULT)):
             log.error("stepper agent fault", faults=str(st.faults), state=st.state.name)
-            self.self_disarmed = f"agent fault {st.faults!s}"
-            self.disarm(self.self_disarmed)
-            self._emit(StepperEventKind.AGENT_FAULT, str(st.faults))
-        elif faulted and (previous is None or previous.state is not AgentState.FAULT):
-            log.error("stepper agent fault", faults=str(st.faults), state=st.state.name)
+            if disarms:
+                self.self_disarmed = f"agent fault {st.faults!s}"
+                self.disarm(self.self_disarmed)
             self._emit(StepperEventKind.AGENT_FAULT, str(st.faults))
