@@ -212,18 +212,20 @@ class Guard:
         if self.state is not GuardState.ARMED:
             return
         last = self.last_arrival_s
-        if last is not None and now_s - last > self._dropout_s and "sensor" in links_down:
+        silent_s = now_s - last if last is not None else 0.0
+        silent = silent_s > self._dropout_s
+        if silent and "sensor" in links_down:
             # No samples because the sensor's link is down: say so, not "dropout" (an
             # unplugged sensor was reported as a dropout, the link check coming second).
             self.trip(FaultKind.LINK_LOST, now_s,
                       "link lost: sensor; extrusion stays stopped until re-armed",
-                      links=list(links_down), silent_s=now_s - last)
-        elif last is not None and now_s - last > self._dropout_s:
+                      links=list(links_down), silent_s=silent_s)
+        elif silent:
             self.trip(FaultKind.SENSOR_DROPOUT, now_s,
-                      f"no force sample reached the loop for {(now_s - last) / self.period_s:.1f}"
-                      f" periods ({1e3 * (now_s - last):.1f} ms): check the sensor and its"
+                      f"no force sample reached the loop for {silent_s / self.period_s:.1f}"
+                      f" periods ({1e3 * silent_s:.1f} ms): check the sensor and its"
                       " link (or a stalled, overloaded machine)",
-                      silent_s=now_s - last)
+                      silent_s=silent_s)
         elif bad_frames_in_row >= self.cfg.bad_frames_in_row:
             self.trip(FaultKind.SENSOR_BAD_FRAMES, now_s,
                       f"{bad_frames_in_row} corrupt sensor frames in a row: check the"

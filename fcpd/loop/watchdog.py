@@ -87,15 +87,14 @@ class Watchdog:
                     lock.release()
                 continue
             # ... unless the tick has held it past the dropout deadline: it is hung, and its
-            # last command stays in force. Trip without the lock (the latch has its own, and
-            # the feed's stop is safe from any thread); before, the check was skipped for
-            # as long as the tick hung (300 ms seen), the fault coming only after it.
-            last = guard.last_arrival_s
-            if last is not None and clock.now_s() - last > dropout_s:
-                try:
-                    loop.watch(clock.now_s(), slow=False)
-                except Exception:
-                    log.exception("guard check failed")
+            # last command stays in force. The dropout check runs without the lock (the
+            # latch has its own, and the feed's stop is safe from any thread; it trips only
+            # past the deadline); before, it was skipped for as long as the tick hung
+            # (300 ms seen), the fault coming only after it.
+            try:
+                loop.watch(clock.now_s(), slow=False)
+            except Exception:
+                log.exception("guard check failed")
 
     def stop(self) -> None:
         self._stop.set()
