@@ -596,3 +596,14 @@ class Daemon:
     def add_task(self, name: str, coro: Coroutine[Any, Any, None]) -> None:
         """Run ``coro`` as a supervised task of the daemon (before :meth:`run`)."""
         self._extra_tasks.append((name, coro))
+
+
+async def run_or_crash(daemon: Daemon) -> tuple[DaemonResult, TaskCrashError | None]:
+    """``daemon.run()``, with a :class:`TaskCrashError` handed back beside the result it
+    carries instead of raised: the caller writes what was done, then raises it."""
+    try:
+        return await daemon.run(), None
+    except TaskCrashError as exc:
+        if exc.result is None:
+            raise
+        return exc.result, exc

@@ -28,7 +28,7 @@ from typing import Any
 import structlog
 
 from fcpd.config import ConfigError, FcpdConfig, load_config
-from fcpd.daemon import Daemon, Hal, TaskCrashError
+from fcpd.daemon import Daemon, Hal, TaskCrashError, run_or_crash
 from fcpd.hal.clock import MonotonicClock
 from fcpd.logs import configure_logging
 from fcpd.recording import PrintRecorder
@@ -139,15 +139,11 @@ async def serve(cfg: FcpdConfig, config_path: Path | None) -> int:
              run_dir=str(rec.folder.path), store=rec.store.location if rec.store else None,
              transfer_prior_trials=len(rec.prior), armed=daemon.guard.armed)
     started = time.perf_counter()
-    crash: TaskCrashError | None = None
     try:
-        result = await daemon.run()
-    except TaskCrashError as exc:
-        # The extruder is stopped; the run folder still gets its summary (below), then the
-        # crash goes on up (exit status 1, and systemd's restart policy).
-        if exc.result is None:
-            raise
-        crash, result = exc, exc.result
+        # After a crash (the extruder stopped) the run folder still gets its summary
+        # (below); then the crash goes on up: exit status 1 (and, for the service,
+        # systemd's restart policy).
+        result, crash = await run_or_crash(daemon)
     finally:
         for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
             loop.remove_signal_handler(sig)

@@ -14,7 +14,7 @@ import structlog
 
 from fcpd import __version__
 from fcpd.config import FcpdConfig
-from fcpd.daemon import Daemon, DaemonResult, Hal, TaskCrashError, WindowEvent
+from fcpd.daemon import Daemon, DaemonResult, Hal, WindowEvent, run_or_crash
 from fcpd.hal.interfaces import ForceSensor, MotionMonitor
 from fcpd.hal.sim.faults import FaultyMotion, FaultySensor, InjectedFault
 from fcpd.hal.sim.motion import PathProfile
@@ -266,15 +266,11 @@ async def simulate(
     log.info("simulation started", reference_n=cfg.control.reference_n, seed=sim.seed,
              windows=sim.windows, realtime=sim.realtime, run_dir=str(rec.folder.path))
     started = time.perf_counter()
-    crash: TaskCrashError | None = None
     try:
-        result = await daemon.run()
-    except TaskCrashError as exc:
-        # The extruder is stopped; the run folder still gets its summary, then the crash
-        # goes on up (the CLI's exit status 1).
-        if exc.result is None:
-            raise
-        crash, result = exc, exc.result
+        # After a crash (the extruder stopped) the run folder still gets its summary
+        # (below); then the crash goes on up: exit status 1 (and, for the service,
+        # systemd's restart policy).
+        result, crash = await run_or_crash(daemon)
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
