@@ -26,6 +26,8 @@ commands:
   fcpd emulate [--config F]   an emulated printer behind real links (sensor, Pi
                               stepper agent, PLC) for `fcpd run` to drive
   fcpd status | fcpd rearm    what a running fcpd is doing; re-arm it after a fault
+  fcpd interlock show|clear   the restart interlock: after a fault not re-armed or an
+                              unclean exit, fcpd run starts faulted; clear it offline
   fcpd check-config FILE      validate a config file and name every problem
   fcpd trials list|export|import
                               the trial store: every window of every print
@@ -157,10 +159,12 @@ def build_parser() -> argparse.ArgumentParser:
                      help="TOML config (default: the embedded defaults, which have no links)")
 
     from fcpd.emulate.cli import add_emulate_command
+    from fcpd.interlock_cli import add_interlock_command
     from fcpd.status_cli import add_status_commands
 
     add_emulate_command(sub)
     add_status_commands(sub)
+    add_interlock_command(sub)
 
     chk = sub.add_parser("check-config", help="validate a config file",
                          description="Validate a TOML config; exit 0 if valid, 2 if not.")
@@ -309,13 +313,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return run_trials(args)
 
     from fcpd.emulate.cli import run_emulate
+    from fcpd.interlock_cli import run_interlock
 
     if args.command in ("status", "rearm"):
         from fcpd.status_cli import run_status_command
 
         return run_status_command(args)
     commands = {"report": _report, "gcode": _gcode, "simulate": _simulate, "run": _run,
-                "emulate": run_emulate}
+                "emulate": run_emulate, "interlock": run_interlock}
     if args.command in commands:
         return commands[args.command](args)
 

@@ -347,6 +347,13 @@ class RunConfig(_Section):
     # `fcpd run`: "links" drives the printer through [links]; "simulated" runs the
     # simulated printer ([sim]) on the real clock, to try the service without hardware.
     hal: Literal["links", "simulated"] = "links"
+    # The restart interlock (docs/safety.md): after a fault nobody re-armed, or an exit
+    # without a clean stop (a crash, a kill, a hang, a power cut), the next `fcpd run`
+    # starts faulted and waits for `fcpd rearm`. Off only on a bench with nothing to harm.
+    interlock: bool = True
+    # Empty: $XDG_STATE_HOME/fcpd/interlock.json (/var/lib/fcpd/interlock.json for the
+    # service). One file per daemon: a second daemon on the same file refuses to start.
+    interlock_path: str = ""
 
 
 class StoreConfig(_Section):

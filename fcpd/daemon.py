@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import math
 import multiprocessing
 import os
@@ -161,7 +162,12 @@ class Daemon:
         on_record: RecordHandler | None = None,
         prior: Sequence[PriorTrial] = (),
         stop_on_fault: bool | None = None,
+        latched: Fault | None = None,
+        on_latch: Callable[[Fault | None], None] | None = None,
     ) -> None:
+        """``latched``: start with this fault latched (the restart interlock), whatever
+        ``arm_on_start`` says. ``on_latch`` hears every fault latched and every re-arm
+        (None), on the event loop, to keep them across a restart."""
         self.cfg = cfg
         self.hal = hal
         self.virtual_time = virtual_time
@@ -183,6 +189,11 @@ class Daemon:
         # warm-up gains): it builds the integral term from a cold start, which a first
         # controller with Ki ≈ 0 (a transfer zero-shot pick, or a random one) could not do.
         self.guard = Guard(cfg.guard, cfg.control.reference_n, hal.sensor.period_s)
+        if latched is not None:
+            latched = dataclasses.replace(latched, t_s=hal.clock.now_s())  # on this clock
+            self.guard.restore(latched)
+        self._restored = latched
+        self._on_latch = on_latch
         # A relay autotune seeds a cold start only: with earlier prints to learn from, the
         # tuner's zero-shot pick is the better first controller.
         relay = cfg.tuner.initial == "relay" and not (self.tuner and self.tuner.transfer)
@@ -244,8 +255,11 @@ class Daemon:
         self.notifier.status(f"FAULT {fault.kind}: {fault.message} (extruder stopped)")
         if self.guard.fault is fault:
             # Not if a re-arm came between the trip (in another thread) and this handler:
-            # it cleared the PLC's flag, and setting it now would pause an armed print.
+            # it cleared the PLC's flag, and setting it now would pause an armed print
+            # (and the interlock would keep a fault that was re-armed).
             self.hal.motion.signal_fault(True)
+            if self._on_latch is not None:
+                self._on_latch(fault)
         if self.stop_on_fault:
             self.loop.request_stop()
 
@@ -304,6 +318,8 @@ class Daemon:
         why = self.loop.rearm()  # arms the feed drive too, under the tick lock
         if why is None:
             self.hal.motion.signal_fault(False)
+            if self._on_latch is not None:
+                self._on_latch(None)
             self.notifier.status("re-armed, controlling")
         else:
             log.warning("re-arm refused", reason=why)
@@ -481,6 +497,9 @@ class Daemon:
                 await self._worker_ready(self._executor)
         if self._initial_deferred:
             self.loop.propose(await self._next_gains())
+        if self._restored is not None and self.guard.fault is self._restored:
+            # Said like any fault (log, status, the PLC's flag), once the loop is there.
+            self._on_fault(self._restored)
         if self.guard.armed:
             self.hal.feed.arm()
         control = asyncio.create_task(self.loop.run(), name="fcpd-control")

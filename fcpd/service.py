@@ -30,7 +30,14 @@ import structlog
 from fcpd.config import ConfigError, FcpdConfig, load_config
 from fcpd.daemon import Daemon, Hal, TaskCrashError, run_or_crash
 from fcpd.hal.clock import MonotonicClock
+from fcpd.interlock import (
+    InterlockError,
+    RestartInterlock,
+    default_interlock_path,
+    restored_fault,
+)
 from fcpd.logs import configure_logging
+from fcpd.loop.guard import Fault
 from fcpd.recording import PrintRecorder
 from fcpd.runfolder import default_runs_dir
 from fcpd.tuner.store import StoreError
@@ -42,6 +49,9 @@ EXIT_HAL = 4
 # Exit code when the trial store could not be opened (a newer schema, a damaged file, no
 # permission): the daemon does not print without the memory it was configured with.
 EXIT_STORE = 5
+# Exit code when the restart interlock's file cannot be used: another fcpd runs on it, or
+# the state directory cannot be written (a restart could then forget a latched fault).
+EXIT_INTERLOCK = 6
 
 
 class HalOpenError(Exception):
@@ -76,8 +86,39 @@ async def open_hal(cfg: FcpdConfig) -> OpenedHal:
     return OpenedHal(opened.hal, opened.close)
 
 
+async def _open_interlock(cfg: FcpdConfig) -> RestartInterlock | None:
+    if not cfg.run.interlock:
+        log.warning("[run] interlock = false: a restart after a fault or a crash arms as"
+                    " configured, without a re-arm")
+        return None
+    path = Path(cfg.run.interlock_path) if cfg.run.interlock_path else default_interlock_path()
+    return await RestartInterlock.open(path)
+
+
 async def serve(cfg: FcpdConfig, config_path: Path | None) -> int:
     """Run until SIGTERM/SIGINT; return the exit code."""
+    try:
+        interlock = await _open_interlock(cfg)
+    except InterlockError as exc:
+        log.error("cannot use the restart interlock", error=str(exc),
+                  hint="[run] interlock_path in the config; the state directory must be"
+                  " writable")
+        return EXIT_INTERLOCK
+    restored = (None if interlock is None else
+                restored_fault(interlock.previous, interlock.problem, time.monotonic()))
+    try:
+        return await _serve(cfg, config_path, interlock, restored)
+    finally:
+        if interlock is not None:
+            # Whatever ended the run, an unacknowledged fault stays for the next start.
+            await interlock.close(interlock.current)
+
+
+async def _serve(cfg: FcpdConfig, config_path: Path | None,
+                 interlock: RestartInterlock | None, restored: Fault | None) -> int:
+    if interlock is not None:
+        # Until the daemon runs, the fault to keep is the one this start inherited.
+        interlock.current = restored
     try:
         opened = await open_hal(cfg)
     except HalOpenError as exc:
@@ -99,7 +140,8 @@ async def serve(cfg: FcpdConfig, config_path: Path | None) -> int:
     daemon = Daemon(cfg, opened.hal, virtual_time=False, max_windows=None,
                     seed=int.from_bytes(os.urandom(4), "little"), on_window=rec.on_window,
                     on_record=rec.on_record,
-                    prior=rec.prior, stop_on_fault=False)
+                    prior=rec.prior, stop_on_fault=False, latched=restored,
+                    on_latch=None if interlock is None else interlock.latched)
     loop = asyncio.get_running_loop()
     current = {"cfg": cfg}
 
@@ -135,6 +177,11 @@ async def serve(cfg: FcpdConfig, config_path: Path | None) -> int:
         port = await server.start()
         log.info("status endpoint listening", url=f"http://{cfg.status.host}:{port}/status",
                  metrics=f"http://{cfg.status.host}:{port}/metrics")
+    if restored is not None:
+        log.error("started faulted by the restart interlock: the extruder stays stopped",
+                  reason=restored.message, interlock=str(interlock.path) if interlock else None,
+                  rearm="fcpd rearm" if cfg.status.enabled else
+                  "no [status] endpoint: stop fcpd, run `fcpd interlock clear`, start it")
     log.info("fcpd running", hal=cfg.run.hal, reference_n=cfg.control.reference_n,
              run_dir=str(rec.folder.path), store=rec.store.location if rec.store else None,
              transfer_prior_trials=len(rec.prior), armed=daemon.guard.armed)
@@ -145,6 +192,10 @@ async def serve(cfg: FcpdConfig, config_path: Path | None) -> int:
         # systemd's restart policy).
         result, crash = await run_or_crash(daemon)
     finally:
+        if interlock is not None:
+            # The guard is the truth: a trip in another thread may not have reached the
+            # event loop's handler yet.
+            interlock.current = daemon.guard.fault
         for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
             loop.remove_signal_handler(sig)
         if server is not None:

@@ -42,6 +42,9 @@ FAULT_ADVICE = {
     "loop_overrun": "the control loop missed its deadlines: check what else loads this"
                     " machine (CPU, swapping)",
     "task_crashed": "a daemon task crashed (a bug): see `journalctl -u fcpd` and report it",
+    "restart_interlock": "fcpd started after a fault nobody re-armed, or after it ended"
+                         " without a clean stop: see the fault above and `journalctl -u"
+                         " fcpd -b -1` or `-n 200` for what happened, check the printer",
 }
 
 

@@ -12,7 +12,9 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.error
 import urllib.request
+from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
@@ -188,3 +190,83 @@ def test_fcpd_run_with_a_store_it_cannot_open_stops_before_printing(tmp_path: Pa
     assert "cannot open the trial store" in out.stderr and "schema version 99" in out.stderr
     assert "Traceback" not in out.stderr
     assert not runs.exists() or not any(runs.iterdir())
+
+
+def _serve(cfg_path: Path) -> tuple[subprocess.Popen[str], LogReader]:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fcpd", "run", "--config", str(cfg_path)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    assert proc.stderr is not None
+    return proc, LogReader(proc.stderr)
+
+
+def _status_when(base: str, done: Callable[[dict[str, Any]], Any],
+                 timeout_s: float = 30.0) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    status: dict[str, Any] = {}
+    while time.monotonic() < deadline:
+        status = dict(json.loads(_get(f"{base}/status")))
+        if done(status):
+            return status
+        time.sleep(0.1)
+    raise AssertionError(status)
+
+
+def test_a_restart_after_a_kill_starts_faulted_until_rearmed(tmp_path: Path) -> None:
+    # kill -9 mid-print (a crash, a hang systemd killed, a power cut): the next start must
+    # not extrude until someone re-arms it; after a clean stop it arms as configured.
+    interlock = tmp_path / "interlock.json"
+    cfg_path = tmp_path / "fcpd.toml"
+    cfg_path.write_text(CONFIG.format(out=tmp_path / "runs", store=tmp_path / "t.sqlite",
+                                      guard=REALTIME_GUARD_TOML).replace(
+        "[run]\n", f'[run]\ninterlock_path = "{interlock}"\n', 1))
+    procs: list[subprocess.Popen[str]] = []
+    try:
+        proc, logs = _serve(cfg_path)
+        procs.append(proc)
+        base = logs.wait_for("status endpoint listening")["url"].rsplit("/", 1)[0]
+        _status_when(base, lambda s: s["state"] == "armed" and s["force"]["feed_mm3_s"])
+        # A second daemon on the same interlock file refuses to start.
+        second = subprocess.run([sys.executable, "-m", "fcpd", "run", "--config",
+                                 str(cfg_path)], capture_output=True, text=True,
+                                timeout=60, check=False)
+        assert second.returncode == 6, second.stderr
+        assert f"another fcpd (pid {proc.pid})" in second.stderr
+        proc.kill()
+        proc.wait(timeout=10)
+
+        proc, logs = _serve(cfg_path)
+        procs.append(proc)
+        base = logs.wait_for("status endpoint listening")["url"].rsplit("/", 1)[0]
+        started = logs.wait_for("started faulted by the restart interlock: the extruder"
+                                " stays stopped")
+        assert f"pid {procs[0].pid}" in started["reason"]
+        # A second of control ticks: time to extrude, had it armed.
+        status = _status_when(base, lambda s: s["loop"]["ticks"] >= 1000)
+        assert status["state"] == "faulted", status
+        assert status["fault"]["kind"] == "restart_interlock"
+        assert status["force"]["feed_mm3_s"] == 0.0 and status["window"]["completed"] == 0
+        req = urllib.request.Request(f"{base}/rearm", method="POST")
+        try:
+            with urllib.request.urlopen(req, timeout=5) as resp:
+                assert json.loads(resp.read()) == {"armed": True}
+        except urllib.error.HTTPError as exc:
+            raise AssertionError(exc.read()) from exc
+        _status_when(base, lambda s: s["window"]["completed"] >= 1)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+        state = json.loads(interlock.read_text())
+        assert state["clean_exit"] is True and state["fault"] is None
+
+        proc, logs = _serve(cfg_path)  # after a clean stop: armed at once
+        procs.append(proc)
+        base = logs.wait_for("status endpoint listening")["url"].rsplit("/", 1)[0]
+        assert json.loads(_get(f"{base}/status"))["state"] == "armed"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()

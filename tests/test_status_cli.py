@@ -122,3 +122,10 @@ def test_url_without_scheme_and_default() -> None:
     fake = FakeDaemon(daemon_snapshot())
     code, _, _ = cli(fake, ["status", "--url", "{url}/".replace("http://", "")])
     assert code == 0
+
+
+def test_every_fault_kind_has_advice() -> None:
+    from fcpd.loop.guard import FaultKind
+    from fcpd.status_cli import FAULT_ADVICE
+
+    assert set(FAULT_ADVICE) == {str(k) for k in FaultKind}

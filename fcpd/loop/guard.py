@@ -44,6 +44,8 @@ class FaultKind(StrEnum):
     PLC_LOST = "plc_lost"
     LOOP_OVERRUN = "loop_overrun"
     TASK_CRASHED = "task_crashed"
+    # fcpd run started after a fault nobody re-armed, or after no clean stop (fcpd/interlock.py)
+    RESTART_INTERLOCK = "restart_interlock"
 
 
 # Faults a controller caused: its window is told to the tuner as aborted (capped cost).
@@ -254,6 +256,14 @@ class Guard:
         if self.on_fault is not None:
             self.on_fault(self.fault)
         return True
+
+    def restore(self, fault: Fault) -> None:
+        """Start latched with ``fault`` (the restart interlock), before the loop runs: no
+        listener is told here; the daemon reports it when it starts."""
+        with self._lock:
+            self.faults_n[fault.kind] = self.faults_n.get(fault.kind, 0) + 1
+            self.fault = fault
+            self.state = GuardState.FAULTED
 
     def disarm(self) -> None:
         """Armed to disarmed, when the loop stops on purpose; a latched fault stays latched

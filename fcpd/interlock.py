@@ -1,0 +1,274 @@
+"""The restart interlock: an unacknowledged fault survives a restart of ``fcpd run``.
+
+A latched fault waits for ``fcpd rearm``. If the process ends first, the next start must not
+extrude on its own: systemd restarts a crashed or hung fcpd within seconds, and the printer
+PC boots it after a power cut. So ``fcpd run`` keeps one small file (``interlock.json`` in
+the state directory) that says which process runs, whether it stopped cleanly and which
+fault is latched. A start that finds a latched fault, or no clean stop, comes up faulted
+(``restart_interlock``) whatever ``arm_on_start`` says, and waits for ``fcpd rearm`` (or,
+with no status endpoint, ``fcpd interlock clear`` before the start). A machine must not
+restart by itself after a stop it did not ask for (IEC 60204-1, 7.5); a clean ``SIGTERM``
+with nothing latched is a stop it asked for.
+
+The file is replaced atomically (write, fsync, rename, fsync the directory), on a thread of
+its own, in the order the event loop asked: the event loop never waits for the disk. A lock
+file held for the process's life keeps a second daemon off the same file (two daemons on
+one printer would be worse than either) and tells ``fcpd interlock clear`` whether one runs.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import fcntl
+import json
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import IO, Any
+
+import structlog
+
+from fcpd.loop.guard import Fault, FaultKind
+
+log = structlog.get_logger("fcpd.interlock")
+
+VERSION = 1
+
+
+class InterlockError(Exception):
+    """The interlock file cannot be used; the message names the file and what is wrong."""
+
+
+class InterlockBusyError(InterlockError):
+    """Another running fcpd holds the interlock file."""
+
+
+@dataclass(frozen=True)
+class InterlockState:
+    """What one ``fcpd run`` left behind."""
+
+    pid: int
+    started_at: str  # ISO 8601, UTC
+    clean_exit: bool
+    fault: dict[str, Any] | None  # Fault.as_dict() of the fault latched, or None
+
+    def as_json(self) -> str:
+        return json.dumps({"version": VERSION, **asdict(self)}, default=str, indent=1) + "\n"
+
+
+def default_interlock_path() -> Path:
+    """``$XDG_STATE_HOME/fcpd/interlock.json`` (``/var/lib/fcpd/interlock.json`` for the
+    service, whose unit sets ``XDG_STATE_HOME=/var/lib``)."""
+    state = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    return Path(state) / "fcpd" / "interlock.json"
+
+
+def read_state(path: Path) -> InterlockState | None:
+    """The state in ``path``; None if there is no file. Raises InterlockError, naming the
+    file and the fault in it, if it cannot be read."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return None
+    except (OSError, UnicodeError) as exc:
+        raise InterlockError(f"{path}: cannot be read: {exc}") from exc
+    try:
+        raw = json.loads(text)
+    except ValueError as exc:
+        raise InterlockError(f"{path}: not JSON: {exc}") from exc
+    if not isinstance(raw, dict) or raw.get("version") != VERSION:
+        version = raw.get("version") if isinstance(raw, dict) else None
+        raise InterlockError(f"{path}: not an fcpd interlock file of version {VERSION}"
+                             f" (version {version!r})")
+    pid, started, clean, fault = (raw.get(k) for k in ("pid", "started_at", "clean_exit",
+                                                          "fault"))
+    problems = [name for name, ok in (
+        ("pid", isinstance(pid, int)), ("started_at", isinstance(started, str)),
+        ("clean_exit", isinstance(clean, bool)),
+        ("fault", fault is None or isinstance(fault, dict))) if not ok]
+    if problems:
+        raise InterlockError(f"{path}: bad or missing {', '.join(problems)}")
+    assert isinstance(pid, int) and isinstance(started, str) and isinstance(clean, bool)
+    return InterlockState(pid, started, clean, fault)
+
+
+def write_state(path: Path, state: InterlockState) -> None:
+    """Replace ``path`` by ``state`` atomically: a reader (or a power cut) sees the old file
+    or the new one, never part of one."""
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", encoding="utf-8") as f:
+        f.write(state.as_json())
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def _lock_path(path: Path) -> Path:
+    return path.with_name(path.name + ".lock")
+
+
+def _take_lock(path: Path) -> IO[str]:
+    """The lock file, locked for this process (released when it ends, however it ends)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    f = _lock_path(path).open("a+", encoding="utf-8")
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        holder = f.read().strip() or "?"
+        f.close()
+        raise InterlockBusyError(
+            f"{path}: another fcpd (pid {holder}) is running on this interlock file; give"
+            " each daemon its own [run] interlock_path") from None
+    except OSError:
+        f.close()
+        raise
+    f.seek(0)
+    f.truncate()
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    return f
+
+
+def restored_fault(previous: InterlockState | None, problem: str | None,
+                   now_s: float) -> Fault | None:
+    """The fault a start comes up with, or None to start as configured. ``problem`` is why
+    the previous state could not be read (a damaged file is treated as unsafe)."""
+    if problem is not None:
+        return Fault(FaultKind.RESTART_INTERLOCK,
+                     f"the interlock file could not be read ({problem}): check the printer,"
+                     " then fcpd rearm", now_s, {"interlock_error": problem})
+    if previous is None:
+        return None
+    details: dict[str, Any] = {"previous_pid": previous.pid,
+                               "previous_started_at": previous.started_at}
+    fault = previous.fault
+    if fault is not None and fault.get("kind") == FaultKind.RESTART_INTERLOCK:
+        # Restarted again before anyone re-armed: the same interlock, carried forward (not
+        # wrapped once per restart).
+        kept = {k: v for k, v in fault.items()
+                if k not in ("kind", "message", "t_s", "window", "last_forces_n")}
+        kept["restarts_n"] = int(kept.get("restarts_n", 1)) + 1
+        return Fault(FaultKind.RESTART_INTERLOCK, str(fault.get("message", "")), now_s, kept)
+    if fault is not None:
+        details["previous_fault"] = fault
+        kind = fault.get("kind", "?")
+        message = fault.get("message", "")
+        return Fault(FaultKind.RESTART_INTERLOCK,
+                     f"the fault {kind} latched before this start was never re-armed"
+                     f" ({message}): check the printer, then fcpd rearm", now_s, details)
+    if not previous.clean_exit:
+        return Fault(FaultKind.RESTART_INTERLOCK,
+                     f"the previous fcpd (pid {previous.pid}, started"
+                     f" {previous.started_at}) ended without a clean stop (killed, crashed,"
+                     " hung or a power cut): check the printer, then fcpd rearm", now_s,
+                     details)
+    return None
+
+
+class RestartInterlock:
+    """The interlock file of one running ``fcpd run``; see the module docstring.
+
+    :meth:`open` reads what the previous process left and marks this one as running;
+    :meth:`latched` records each latch and re-arm (from the event loop, without waiting);
+    :meth:`close` records the clean stop and waits for the writes.
+    """
+
+    def __init__(self, path: Path, lock: IO[str], previous: InterlockState | None,
+                 problem: str | None) -> None:
+        self.path = path
+        self.previous = previous
+        self.problem = problem  # why the previous file could not be read, if it could not
+        self._lock = lock
+        self._pid = os.getpid()
+        self._started_at = datetime.now(UTC).isoformat(timespec="seconds")
+        self._fault: dict[str, Any] | None = None
+        # The fault latched now, as last recorded (what close() keeps by default).
+        self.current: Fault | None = None
+        self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fcpd-interlock")
+        self.write_failures = 0
+
+    @classmethod
+    async def open(cls, path: Path) -> RestartInterlock:
+        """Lock ``path``, read the previous state and record this start (off the event
+        loop). Raises InterlockBusyError if another fcpd holds it, InterlockError if the
+        directory cannot be written."""
+        def blocking() -> RestartInterlock:
+            try:
+                lock = _take_lock(path)
+            except InterlockBusyError:
+                raise
+            except OSError as exc:
+                raise InterlockError(f"{path}: cannot lock: {exc}") from exc
+            problem = None
+            try:
+                previous = read_state(path)
+            except InterlockError as exc:
+                # Kept for whoever looks into it; this start is faulted because of it.
+                problem = str(exc)
+                previous = None
+                with contextlib.suppress(OSError):
+                    os.replace(path, path.with_name(path.name + ".bad"))
+            self = cls(path, lock, previous, problem)
+            try:
+                write_state(path, self._state(clean_exit=False))
+            except OSError as exc:
+                lock.close()
+                raise InterlockError(f"{path}: cannot be written: {exc}") from exc
+            return self
+
+        return await asyncio.to_thread(blocking)
+
+    def _state(self, *, clean_exit: bool) -> InterlockState:
+        return InterlockState(self._pid, self._started_at, clean_exit, self._fault)
+
+    def _write(self, state: InterlockState) -> None:
+        try:
+            write_state(self.path, state)
+        except OSError as exc:
+            # The guard still holds the extruder; only the memory across a restart is lost.
+            self.write_failures += 1
+            log.error("interlock file not written", path=str(self.path), error=str(exc))
+
+    def latched(self, fault: Fault | None) -> None:
+        """Record the fault latched now (None: re-armed). Returns at once."""
+        self.current = fault
+        self._fault = None if fault is None else fault.as_dict()
+        self._writer.submit(self._write, self._state(clean_exit=False))
+
+    async def close(self, fault: Fault | None) -> None:
+        """Record a clean stop with ``fault`` (the one still latched, if any), wait for the
+        writes and let go of the lock."""
+        self._fault = None if fault is None else fault.as_dict()
+        last = self._writer.submit(self._write, self._state(clean_exit=True))
+        await asyncio.wrap_future(last)
+        self._writer.shutdown(wait=False)
+        self._lock.close()
+
+
+def clear(path: Path) -> tuple[bool, InterlockState | None]:
+    """Acknowledge offline (``fcpd interlock clear``): the next start arms as configured.
+    Returns whether there was a file and what it held (None if it was unreadable; it is
+    then kept as ``interlock.json.bad``). Raises InterlockBusyError while a daemon runs on
+    the file: then ``fcpd rearm`` is the way, through the checks a re-arm makes."""
+    lock = _take_lock(path)
+    try:
+        try:
+            previous = read_state(path)
+        except InterlockError:
+            os.replace(path, path.with_name(path.name + ".bad"))
+            return True, None
+        if previous is None:
+            return False, None
+        path.unlink()
+        return True, previous
+    finally:
+        lock.close()
