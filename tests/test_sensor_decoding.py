@@ -37,6 +37,11 @@ def test_ascii_bad_lines_are_counted_and_skipped() -> None:
     assert out == [RawSample(0.1, 1), RawSample(0.3, 5)]
     assert dec.counters.bad_frames_n == 4
     assert dec.counters.consecutive_bad_n == 0
+    # What Python's float() and int() take but no sensor sends: digit separators,
+    # words, an overflowing exponent, a fractional counter.
+    out = dec.feed(b"1_0,0.1\n6,1_0\n7,inf\n8,1e999\n9.5,0.1\n10, 0.5 \n11,+.5e1\n")
+    assert out == [RawSample(0.5, 10), RawSample(5.0, 11)]
+    assert dec.counters.bad_frames_n == 4 + 5
 
 
 def test_ascii_counter_wraps_at_its_modulo() -> None:

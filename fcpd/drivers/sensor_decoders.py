@@ -8,12 +8,19 @@ bytes, bad ones in a row).
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from typing import Protocol
 
 from fcpd.drivers.config import AsciiFormatConfig
 from fcpd.drivers.framing import DecoderCounters, Frame, FrameDecoder
 from fcpd.drivers.messages import MsgType, parse_sensor_sample
+
+# A field is a plain decimal number (padding stripped): Python's float() and int() also
+# take "1_0" (as 10), "inf" and "nan", which no sensor sends and a corrupted line can
+# look like.
+_NUMBER = re.compile(rb"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
+_COUNTER = re.compile(rb"\+?\d+")
 
 
 @dataclass(frozen=True, slots=True)
@@ -137,12 +144,18 @@ class AsciiLineDecoder:
         fields = line.split(self._sep) if self._sep is not None else line.split()
         cfg = self.cfg
         try:
-            value = float(fields[cfg.value_field])
-            counter = int(fields[cfg.counter_field]) if cfg.counter_field >= 0 else None
-        except (IndexError, ValueError):
+            value_text = fields[cfg.value_field].strip()
+            counter_text = fields[cfg.counter_field].strip() if cfg.counter_field >= 0 else None
+        except IndexError:
             self._bad(len(line) + 1)
             return None
-        if not math.isfinite(value) or (counter is not None and counter < 0):
+        if _NUMBER.fullmatch(value_text) is None or (
+                counter_text is not None and _COUNTER.fullmatch(counter_text) is None):
+            self._bad(len(line) + 1)
+            return None
+        value = float(value_text)
+        counter = int(counter_text) if counter_text is not None else None
+        if not math.isfinite(value):  # an exponent too large: 1e999
             self._bad(len(line) + 1)
             return None
         c = self.counters
