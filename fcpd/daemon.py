@@ -17,8 +17,10 @@ import dataclasses
 import math
 import multiprocessing
 import os
+import select
 import signal
 import threading
+import time
 from collections.abc import Awaitable, Callable, Coroutine, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -121,11 +123,33 @@ WORKER_START_TIMEOUT_S = 30.0
 WRITE_AFTER_CRASH_TIMEOUT_S = 10.0
 
 
-def _worker_init() -> None:
+def _exit_with(daemon_pid: int) -> None:
+    """Block until the daemon's process has ended, then end this one."""
+    try:
+        fd = os.pidfd_open(daemon_pid)
+    except (AttributeError, OSError):  # no pidfd (Linux < 5.3): ask once a second
+        while True:
+            time.sleep(1.0)
+            try:
+                os.kill(daemon_pid, 0)
+            except ProcessLookupError:
+                os._exit(0)
+            except PermissionError:  # the pid was reused by another user's process
+                os._exit(0)
+    select.select([fd], [], [])  # a pidfd turns readable when its process exits
+    os._exit(0)
+
+
+def _worker_init(daemon_pid: int) -> None:
     """In the tuner's worker: leave Ctrl-C and SIGTERM to the daemon, which stops cleanly
     and then shuts the worker down (a terminal's Ctrl-C reaches the whole process group).
     Run at a lower priority with a single BLAS thread, so that on a small machine the GP
-    fit never takes the core the control loop needs."""
+    fit never takes the core the control loop needs. End when the daemon ends: one killed
+    with SIGKILL cannot shut the worker down, and the worker, which holds both ends of
+    its own call queue, would wait for work for ever (outside systemd's cgroup, which
+    kills it, every `kill -9` left one behind, with the forkserver)."""
+    threading.Thread(target=_exit_with, args=(daemon_pid,), name="fcpd-worker-parent",
+                     daemon=True).start()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     with contextlib.suppress(OSError):
@@ -141,7 +165,7 @@ def worker_pool() -> ProcessPoolExecutor:
     # forkserver: never fork a process that has threads (the sensor clock, the loop).
     pool = ProcessPoolExecutor(
         max_workers=1, mp_context=multiprocessing.get_context("forkserver"),
-        initializer=_worker_init,
+        initializer=_worker_init, initargs=(os.getpid(),),
     )
     pool.submit(int)  # start the worker now, not on the first proposal
     return pool

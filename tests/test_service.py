@@ -3,6 +3,7 @@ on 127.0.0.1, sd_notify to a real Unix datagram socket, SIGHUP and SIGTERM."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -193,12 +194,33 @@ def test_fcpd_run_with_a_store_it_cannot_open_stops_before_printing(tmp_path: Pa
 
 
 def _serve(cfg_path: Path) -> tuple[subprocess.Popen[str], LogReader]:
+    # A session of its own, as systemd gives the service a cgroup: whatever it starts can
+    # be found (and, after the test, killed) by session id.
     proc = subprocess.Popen(
         [sys.executable, "-m", "fcpd", "run", "--config", str(cfg_path)],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        env={**os.environ, "PYTHONUNBUFFERED": "1"}, start_new_session=True)
     assert proc.stderr is not None
     return proc, LogReader(proc.stderr)
+
+
+def _alive_in_session(sid: int) -> list[int]:
+    """Processes of session ``sid`` still running (zombies have ended)."""
+    alive = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[3]) == sid and fields[0] != "Z":  # state, ppid, pgrp, session
+            alive.append(int(stat.parent.name))
+    return alive
+
+
+def _kill_session(sid: int) -> None:
+    for pid in _alive_in_session(sid):
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
 
 
 def _status_when(base: str, done: Callable[[dict[str, Any]], Any],
@@ -233,8 +255,15 @@ def test_a_restart_after_a_kill_starts_faulted_until_rearmed(tmp_path: Path) -> 
                                 timeout=60, check=False)
         assert second.returncode == 6, second.stderr
         assert f"another fcpd (pid {proc.pid})" in second.stderr
+        assert len(_alive_in_session(proc.pid)) > 1  # the tuner's worker, its forkserver
         proc.kill()
         proc.wait(timeout=10)
+        # Nothing it started outlives it: the worker waited for work for ever, and the
+        # forkserver with it, until the worker watched for its daemon's end.
+        deadline = time.monotonic() + 10
+        while _alive_in_session(proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert _alive_in_session(proc.pid) == []
 
         proc, logs = _serve(cfg_path)
         procs.append(proc)
@@ -270,3 +299,4 @@ def test_a_restart_after_a_kill_starts_faulted_until_rearmed(tmp_path: Path) -> 
             if p.poll() is None:
                 p.kill()
                 p.wait()
+            _kill_session(p.pid)
