@@ -199,3 +199,32 @@ def test_a_peer_that_accepts_and_closes_at_once_counts_as_a_failed_attempt() -> 
             server.close()
 
     run(main())
+
+
+def test_wait_ready_returns_at_once_when_the_link_has_failed() -> None:
+    # It waited out its whole timeout (5 s in open_link_hal) on a link that had given up.
+    from fcpd.drivers.config import StepperLinkConfig
+    from fcpd.drivers.factory import open_feed_drive, open_force_sensor
+
+    async def main() -> None:
+        with socket.socket() as s:  # a port with nobody listening
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        url = f"tcp://127.0.0.1:{port}"
+        sensor = open_force_sensor(
+            SensorLinkConfig(url=url, rate_hz=500.0, give_up_after_n=2, **FAST),
+            MonotonicClock())
+        feed = open_feed_drive(StepperLinkConfig(url=url, give_up_after_n=2, **FAST),
+                               MonotonicClock())
+        try:
+            t0 = time.monotonic()
+            ready = await asyncio.gather(sensor.wait_ready(30.0), feed.wait_ready(30.0))
+            assert list(ready) == [False, False]
+            assert time.monotonic() - t0 < 5.0
+            assert sensor.link.state is LinkState.FAILED
+            assert feed.link.state is LinkState.FAILED
+        finally:
+            await sensor.close()
+            await feed.close()
+
+    run(main(), timeout_s=40.0)

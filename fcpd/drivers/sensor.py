@@ -157,11 +157,14 @@ class LinkForceSensor(ForceSensor):
         self.link.start()
 
     async def wait_ready(self, timeout_s: float) -> bool:
-        """Wait until connected, tared and one sample has arrived; False on timeout."""
+        """Wait until connected, tared and one sample has arrived; False on timeout, or
+        at once when the link has failed (a config error, or ``give_up_after_n`` reached)."""
         try:
             async with asyncio.timeout(timeout_s):
                 while not (self.link.connected and self._tare_done.is_set()
                            and self._latest is not None):
+                    if self.link.state is LinkState.FAILED:
+                        return False
                     self._wake.clear()
                     await self._wake.wait()
         except TimeoutError:

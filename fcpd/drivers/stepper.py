@@ -219,7 +219,8 @@ class StepperFeedDrive(FeedDrive):
             self._heartbeat = asyncio.create_task(self._beat(), name="fcpd-stepper-heartbeat")
 
     async def wait_ready(self, timeout_s: float) -> bool:
-        """Wait until connected and the agent has answered; False on timeout."""
+        """Wait until connected and the agent has answered; False on timeout, or at once
+        when the link has failed (a config error, or ``give_up_after_n`` reached)."""
         answered = asyncio.Event()
 
         if self.link.connected and self.agent_answering:
@@ -305,6 +306,9 @@ class StepperFeedDrive(FeedDrive):
             self.status = None
             self._silent = False
             self.status_t_s = math.nan
+        if event.state is LinkState.FAILED:
+            for waiter in self._status_waiters:  # no answer will come: wait_ready says so
+                waiter.set()
         self._emit(StepperEventKind.LINK, event.error)
 
     def _on_bytes(self, data: bytes) -> None:
