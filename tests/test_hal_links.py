@@ -57,7 +57,10 @@ def _config(guard: dict[str, Any] | None = None, tuner: bool = True) -> FcpdConf
     links["stepper"]["deadman_ms"] = STEPPER_LINK["deadman_ms"]  # the emulator's cap
     return base.with_overrides({
         **SHORT_WINDOWS, "guard": guard if guard is not None else LOOSE_GUARD,
-        "tuner": {"enabled": tuner, "manual_gains": GENTLE_GAINS}, "links": links,
+        # The manual start, not the relay configs/emulated.toml names: a relay needs a
+        # window longer than these tests' 1 s ones.
+        "tuner": {"enabled": tuner, "initial": "manual", "manual_gains": GENTLE_GAINS},
+        "links": links,
     })
 
 
