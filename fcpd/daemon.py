@@ -25,6 +25,7 @@ from collections.abc import Awaitable, Callable, Coroutine, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import structlog
@@ -123,19 +124,28 @@ WORKER_START_TIMEOUT_S = 30.0
 WRITE_AFTER_CRASH_TIMEOUT_S = 10.0
 
 
+def _gone(pid: int) -> bool:
+    """Whether process ``pid`` has ended (a zombie has; a pid taken by another user's
+    process is taken as ended)."""
+    try:
+        os.kill(pid, 0)
+    except (ProcessLookupError, PermissionError):
+        return True
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[-1].split()[:1] == ["Z"]
+
+
 def _exit_with(daemon_pid: int) -> None:
     """Block until the daemon's process has ended, then end this one."""
     try:
         fd = os.pidfd_open(daemon_pid)
     except (AttributeError, OSError):  # no pidfd (Linux < 5.3): ask once a second
-        while True:
+        while not _gone(daemon_pid):
             time.sleep(1.0)
-            try:
-                os.kill(daemon_pid, 0)
-            except ProcessLookupError:
-                os._exit(0)
-            except PermissionError:  # the pid was reused by another user's process
-                os._exit(0)
+        os._exit(0)
     select.select([fd], [], [])  # a pidfd turns readable when its process exits
     os._exit(0)
 
