@@ -115,26 +115,36 @@ def _lock_path(path: Path) -> Path:
     return path.with_name(path.name + ".lock")
 
 
-def _take_lock(path: Path) -> IO[str]:
-    """The lock file, locked for this process (released when it ends, however it ends)."""
+def _take_lock(path: Path, *, owner: bool) -> IO[str]:
+    """The lock file, locked for this process (released when it ends, however it ends).
+    The daemon (``owner``) writes its pid into it for the message a second one shows."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    f = _lock_path(path).open("a+", encoding="utf-8")
+    lock_path = _lock_path(path)
+    try:
+        f = lock_path.open("a+", encoding="utf-8")
+    except PermissionError:
+        # Made by another user (`sudo fcpd interlock clear` as root): flock works on a
+        # read-only descriptor too, and a lock nobody can take would keep fcpd down.
+        f = lock_path.open("r", encoding="utf-8")
     try:
         fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         f.seek(0)
-        holder = f.read().strip() or "?"
+        holder = f.read().strip()
         f.close()
+        who = (f"another fcpd (pid {holder})" if holder else
+               "another fcpd or an `fcpd interlock clear`")
         raise InterlockBusyError(
-            f"{path}: another fcpd (pid {holder}) is running on this interlock file; give"
-            " each daemon its own [run] interlock_path") from None
+            f"{path}: {who} holds this interlock file; two daemons need their own"
+            " [run] interlock_path") from None
     except OSError:
         f.close()
         raise
-    f.seek(0)
-    f.truncate()
-    f.write(f"{os.getpid()}\n")
-    f.flush()
+    if owner and f.writable():
+        f.seek(0)
+        f.truncate()
+        f.write(f"{os.getpid()}\n")
+        f.flush()
     return f
 
 
@@ -190,11 +200,12 @@ class RestartInterlock:
         self._lock = lock
         self._pid = os.getpid()
         self._started_at = datetime.now(UTC).isoformat(timespec="seconds")
+        # The fault this start comes up with (None: start as configured).
+        self.restored = restored_fault(previous, problem, 0.0)
         self._fault: dict[str, Any] | None = None
         # The fault latched now, as last recorded (what close() keeps by default).
         self.current: Fault | None = None
         self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fcpd-interlock")
-        self.write_failures = 0
 
     @classmethod
     async def open(cls, path: Path) -> RestartInterlock:
@@ -203,7 +214,7 @@ class RestartInterlock:
         directory cannot be written."""
         def blocking() -> RestartInterlock:
             try:
-                lock = _take_lock(path)
+                lock = _take_lock(path, owner=True)
             except InterlockBusyError:
                 raise
             except OSError as exc:
@@ -218,6 +229,9 @@ class RestartInterlock:
                 with contextlib.suppress(OSError):
                     os.replace(path, path.with_name(path.name + ".bad"))
             self = cls(path, lock, previous, problem)
+            # The inherited fault goes into the first write: a start that dies before
+            # the daemon runs (a power cut, a kill) must not forget it.
+            self.latched(self.restored, write=False)
             try:
                 write_state(path, self._state(clean_exit=False))
             except OSError as exc:
@@ -235,14 +249,15 @@ class RestartInterlock:
             write_state(self.path, state)
         except OSError as exc:
             # The guard still holds the extruder; only the memory across a restart is lost.
-            self.write_failures += 1
             log.error("interlock file not written", path=str(self.path), error=str(exc))
 
-    def latched(self, fault: Fault | None) -> None:
-        """Record the fault latched now (None: re-armed). Returns at once."""
+    def latched(self, fault: Fault | None, *, write: bool = True) -> None:
+        """Record the fault latched now (None: re-armed). Returns at once: the file is
+        written on the interlock's own thread, in the order of the calls."""
         self.current = fault
         self._fault = None if fault is None else fault.as_dict()
-        self._writer.submit(self._write, self._state(clean_exit=False))
+        if write:
+            self._writer.submit(self._write, self._state(clean_exit=False))
 
     async def close(self, fault: Fault | None) -> None:
         """Record a clean stop with ``fault`` (the one still latched, if any), wait for the
@@ -259,7 +274,7 @@ def clear(path: Path) -> tuple[bool, InterlockState | None]:
     Returns whether there was a file and what it held (None if it was unreadable; it is
     then kept as ``interlock.json.bad``). Raises InterlockBusyError while a daemon runs on
     the file: then ``fcpd rearm`` is the way, through the checks a re-arm makes."""
-    lock = _take_lock(path)
+    lock = _take_lock(path, owner=False)
     try:
         try:
             previous = read_state(path)

@@ -17,6 +17,7 @@ from fcpd.interlock import (
 )
 
 EXIT_BUSY = 1
+EXIT_NOTHING = 3
 
 
 def add_interlock_command(sub: Any) -> None:
@@ -36,40 +37,55 @@ def add_interlock_command(sub: Any) -> None:
     acts.add_parser("clear", help="acknowledge: the next fcpd run starts as configured")
 
 
-def _path(args: argparse.Namespace) -> Path:
+# The service's file: its unit sets XDG_STATE_HOME=/var/lib (configs/fcpd.service).
+SERVICE_PATH = Path("/var/lib/fcpd/interlock.json")
+
+
+def _path(args: argparse.Namespace) -> tuple[Path, bool]:
+    """The file, and whether it came from this user's environment (no path given)."""
     if args.path:
-        return Path(args.path)
+        return Path(args.path), False
     if args.config:
         cfg = load_config(args.config)
         if cfg.run.interlock_path:
-            return Path(cfg.run.interlock_path)
-    return default_interlock_path()
+            return Path(cfg.run.interlock_path), False
+    return default_interlock_path(), True
+
+
+def _service_hint(path: Path, from_env: bool) -> str:
+    if not from_env or path == SERVICE_PATH:
+        return ""
+    return (f"\n(this is your own state directory; the service's file is {SERVICE_PATH}:"
+            f" fcpd interlock --path {SERVICE_PATH} ...)")
 
 
 def run_interlock(args: argparse.Namespace) -> int:
-    """0 done; 1 a daemon runs on the file (clear); 2 a bad config or file."""
+    """0 done; 1 a daemon runs on the file (clear); 2 a bad config or file; 3 no file to
+    clear."""
     try:
-        path = _path(args)
+        path, from_env = _path(args)
     except ConfigError as exc:
         print(exc, file=sys.stderr)
         return 2
-    return _show(path) if args.interlock_command == "show" else _clear(path)
+    hint = _service_hint(path, from_env)
+    return _show(path, hint) if args.interlock_command == "show" else _clear(path, hint)
 
 
-def _show(path: Path) -> int:
+def _show(path: Path, hint: str) -> int:
     try:
         state = read_state(path)
     except InterlockError as exc:
         print(f"fcpd: {exc}", file=sys.stderr)
         return 2
     if state is None:
-        print(f"{path}: no interlock file: the next fcpd run starts as configured")
+        print(f"{path}: no interlock file: an fcpd run on it starts as configured{hint}")
     else:
+        print(f"{path}:")
         sys.stdout.write(state.as_json())
     return 0
 
 
-def _clear(path: Path) -> int:
+def _clear(path: Path, hint: str) -> int:
     try:
         existed, cleared = clear(path)
     except InterlockBusyError as exc:
@@ -80,8 +96,9 @@ def _clear(path: Path) -> int:
         print(f"fcpd: {path}: cannot clear: {exc}", file=sys.stderr)
         return 2
     if not existed:
-        print(f"{path}: nothing to clear")
-        return 0
+        # Not 0: an operator who meant the service's file must not think it cleared.
+        print(f"fcpd: {path}: no interlock file here, nothing cleared{hint}", file=sys.stderr)
+        return EXIT_NOTHING
     if cleared is None:
         print(f"{path}: cleared an unreadable file (kept as {path.name}.bad); the next"
               " fcpd run starts as configured")

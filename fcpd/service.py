@@ -30,14 +30,8 @@ import structlog
 from fcpd.config import ConfigError, FcpdConfig, load_config
 from fcpd.daemon import Daemon, Hal, TaskCrashError, run_or_crash
 from fcpd.hal.clock import MonotonicClock
-from fcpd.interlock import (
-    InterlockError,
-    RestartInterlock,
-    default_interlock_path,
-    restored_fault,
-)
+from fcpd.interlock import InterlockError, RestartInterlock, default_interlock_path
 from fcpd.logs import configure_logging
-from fcpd.loop.guard import Fault
 from fcpd.recording import PrintRecorder
 from fcpd.runfolder import default_runs_dir
 from fcpd.tuner.store import StoreError
@@ -95,38 +89,82 @@ async def _open_interlock(cfg: FcpdConfig) -> RestartInterlock | None:
     return await RestartInterlock.open(path)
 
 
+class _Stopper:
+    """SIGTERM and SIGINT from the first moment of ``serve``. While it starts (the
+    interlock, the links, the store) a stop is remembered and the start-up ends at its next
+    step, as a clean stop; once the daemon runs it stops at its next tick. (Before, a
+    signal in the start-up's first seconds killed the process outright, and the next start
+    came up faulted by the interlock for a stop someone had asked for.)"""
+
+    def __init__(self) -> None:
+        self.daemon: Daemon | None = None
+        self.requested = False
+
+    def __call__(self) -> None:
+        self.requested = True
+        if self.daemon is not None:
+            self.daemon.request_stop()
+
+    def stopped_while_starting(self) -> bool:
+        if self.requested:
+            log.info("stopped while starting (SIGTERM/SIGINT); nothing was extruded")
+        return self.requested
+
+
 async def serve(cfg: FcpdConfig, config_path: Path | None) -> int:
     """Run until SIGTERM/SIGINT; return the exit code."""
+    loop = asyncio.get_running_loop()
+    stopper = _Stopper()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stopper)
+    # _serve installs the reload once there is a daemon to keep running.
+    loop.add_signal_handler(signal.SIGHUP, lambda: log.info("SIGHUP while starting: ignored"))
     try:
-        interlock = await _open_interlock(cfg)
-    except InterlockError as exc:
-        log.error("cannot use the restart interlock", error=str(exc),
-                  hint="[run] interlock_path in the config; the state directory must be"
-                  " writable")
-        return EXIT_INTERLOCK
-    restored = (None if interlock is None else
-                restored_fault(interlock.previous, interlock.problem, time.monotonic()))
-    try:
-        return await _serve(cfg, config_path, interlock, restored)
+        try:
+            interlock = await _open_interlock(cfg)
+        except InterlockError as exc:
+            log.error("cannot use the restart interlock", error=str(exc),
+                      hint="[run] interlock_path in the config; the state directory must be"
+                      " writable, and each daemon needs its own file")
+            return EXIT_INTERLOCK
+        try:
+            if stopper.stopped_while_starting():
+                return 0
+            return await _serve(cfg, config_path, interlock, stopper)
+        finally:
+            if interlock is not None:
+                # Whatever ended the run, an unacknowledged fault stays for the next start.
+                await interlock.close(interlock.current)
     finally:
-        if interlock is not None:
-            # Whatever ended the run, an unacknowledged fault stays for the next start.
-            await interlock.close(interlock.current)
+        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+            loop.remove_signal_handler(sig)
+
+
+def _clear_hint(cfg: FcpdConfig, interlock: RestartInterlock | None) -> str:
+    if cfg.status.enabled:
+        return "fcpd rearm"
+    where = f" --path {interlock.path}" if interlock is not None else ""
+    return f"no [status] endpoint: stop fcpd, run `fcpd interlock{where} clear`, start it"
 
 
 async def _serve(cfg: FcpdConfig, config_path: Path | None,
-                 interlock: RestartInterlock | None, restored: Fault | None) -> int:
-    if interlock is not None:
-        # Until the daemon runs, the fault to keep is the one this start inherited.
-        interlock.current = restored
+                 interlock: RestartInterlock | None, stopper: _Stopper) -> int:
+    # Until the daemon runs, the fault to keep is the one this start inherited (open()
+    # has written it already).
+    restored = interlock.restored if interlock is not None else None
     try:
         opened = await open_hal(cfg)
     except HalOpenError as exc:
+        if stopper.stopped_while_starting():  # asked to stop while the links came up
+            return 0
         log.error("cannot open the hardware", error=str(exc),
                   hint="no printer yet? `fcpd emulate` serves an emulated one on the links"
                   " of configs/emulated.toml; [run] hal = \"simulated\" runs the simulated"
                   " printer in the service")
         return EXIT_HAL
+    if stopper.stopped_while_starting():
+        await opened.close()
+        return 0
     out_root = Path(cfg.run.out_dir or default_runs_dir())
     label = f"run-{cfg.control.reference_n:g}N"
     try:
@@ -137,11 +175,16 @@ async def _serve(cfg: FcpdConfig, config_path: Path | None,
                   " checks a store")
         await opened.close()
         return EXIT_STORE
+    if stopper.stopped_while_starting():
+        await rec.close()
+        await opened.close()
+        return 0
     daemon = Daemon(cfg, opened.hal, virtual_time=False, max_windows=None,
                     seed=int.from_bytes(os.urandom(4), "little"), on_window=rec.on_window,
                     on_record=rec.on_record,
                     prior=rec.prior, stop_on_fault=False, latched=restored,
                     on_latch=None if interlock is None else interlock.latched)
+    stopper.daemon = daemon  # from here a stop request stops the daemon
     loop = asyncio.get_running_loop()
     current = {"cfg": cfg}
 
@@ -166,8 +209,6 @@ async def _serve(cfg: FcpdConfig, config_path: Path | None,
                  hint="systemctl restart fcpd to apply" if pending else None)
         current["cfg"] = new.model_copy(update={n: getattr(old, n) for n in pending})
 
-    loop.add_signal_handler(signal.SIGTERM, daemon.request_stop)
-    loop.add_signal_handler(signal.SIGINT, daemon.request_stop)
     loop.add_signal_handler(signal.SIGHUP, reload)
     server: Any = None
     if cfg.status.enabled:
@@ -180,8 +221,7 @@ async def _serve(cfg: FcpdConfig, config_path: Path | None,
     if restored is not None:
         log.error("started faulted by the restart interlock: the extruder stays stopped",
                   reason=restored.message, interlock=str(interlock.path) if interlock else None,
-                  rearm="fcpd rearm" if cfg.status.enabled else
-                  "no [status] endpoint: stop fcpd, run `fcpd interlock clear`, start it")
+                  rearm=_clear_hint(cfg, interlock))
     log.info("fcpd running", hal=cfg.run.hal, reference_n=cfg.control.reference_n,
              run_dir=str(rec.folder.path), store=rec.store.location if rec.store else None,
              transfer_prior_trials=len(rec.prior), armed=daemon.guard.armed)
@@ -196,8 +236,6 @@ async def _serve(cfg: FcpdConfig, config_path: Path | None,
             # The guard is the truth: a trip in another thread may not have reached the
             # event loop's handler yet.
             interlock.current = daemon.guard.fault
-        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
-            loop.remove_signal_handler(sig)
         if server is not None:
             await server.close()
         with contextlib.suppress(Exception):

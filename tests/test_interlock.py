@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -179,15 +180,19 @@ def test_fcpd_interlock_show_and_clear(tmp_path: Path) -> None:
     assert out.returncode == 0 and "no interlock file" in out.stdout
     write_state(path, _state(clean=True, fault=FAULT))
     out = _fcpd("--path", str(path), "show")
-    assert out.returncode == 0 and json.loads(out.stdout)["fault"]["kind"] == "sensor_dropout"
+    assert out.returncode == 0 and out.stdout.startswith(f"{path}:\n")
+    assert json.loads(out.stdout.split("\n", 1)[1])["fault"]["kind"] == "sensor_dropout"
     cfg = tmp_path / "c.toml"
     cfg.write_text(f'[run]\ninterlock_path = "{path}"\n')
     out = _fcpd("--config", str(cfg), "clear")
     assert out.returncode == 0, out.stderr
     assert "cleared (the fault sensor_dropout; pid 4242" in out.stdout
     assert not path.exists()
+    # Nothing there: not 0, so that nobody takes it for an acknowledgement.
     out = _fcpd("--path", str(path), "clear")
-    assert out.returncode == 0 and "nothing to clear" in out.stdout
+    assert out.returncode == 3 and "no interlock file here, nothing cleared" in out.stderr
+    out = _fcpd("clear")  # this user's own state directory: the service's file is named
+    assert out.returncode == 3 and "/var/lib/fcpd/interlock.json" in out.stderr
     path.write_text("{")
     out = _fcpd("--path", str(path), "show")
     assert out.returncode == 2 and "not JSON" in out.stderr
@@ -217,3 +222,51 @@ def test_a_crash_is_heard_as_a_latch_to_keep() -> None:
 
     asyncio.run(main())
     assert [f.kind if f else None for f in heard] == [FaultKind.TASK_CRASHED]
+
+
+def test_the_inherited_fault_is_written_before_the_daemon_runs(tmp_path: Path) -> None:
+    # A start that dies before its daemon runs (a power cut while the links come up) must
+    # still pass the earlier fault on: open() writes it in its first write.
+    path = tmp_path / "interlock.json"
+    write_state(path, _state(clean=True, fault=FAULT))
+
+    async def main() -> None:
+        lock = await RestartInterlock.open(path)
+        assert lock.restored is not None and lock.current is lock.restored
+        on_disk = read_state(path)
+        assert on_disk is not None and on_disk.fault is not None
+        assert on_disk.fault["previous_fault"]["kind"] == "sensor_dropout"
+        lock._lock.close()  # the process "dies": no close()
+
+    asyncio.run(main())
+    again = restored_fault(read_state(path), None, 0.0)
+    assert again is not None and again.details["previous_fault"]["kind"] == "sensor_dropout"
+    assert again.details["restarts_n"] == 2
+
+
+def test_a_lock_file_this_user_cannot_write_still_locks(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # `sudo fcpd interlock clear` made it as root: the service's user opens it read-only
+    # (flock needs no write access) instead of failing every start. Opening for writing
+    # is refused as the kernel would refuse it (the tests may run as root).
+    path = tmp_path / "interlock.json"
+    lock_file = tmp_path / "interlock.json.lock"
+    lock_file.write_text("")
+    real_open = Path.open
+
+    def refusing_open(self: Path, mode: str = "r", *args: Any, **kw: Any) -> Any:
+        if self == lock_file and mode != "r":
+            raise PermissionError(13, "Permission denied", str(self))
+        return real_open(self, mode, *args, **kw)
+
+    monkeypatch.setattr(Path, "open", refusing_open)
+
+    async def main() -> None:
+        lock = await RestartInterlock.open(path)
+        with pytest.raises(InterlockBusyError, match=r"another fcpd or an `fcpd interlock"):
+            await RestartInterlock.open(path)
+        await lock.close(None)
+
+    asyncio.run(main())
+    state = read_state(path)
+    assert state is not None and state.clean_exit

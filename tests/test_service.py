@@ -242,13 +242,18 @@ def test_a_restart_after_a_kill_starts_faulted_until_rearmed(tmp_path: Path) -> 
     cfg_path = tmp_path / "fcpd.toml"
     cfg_path.write_text(CONFIG.format(out=tmp_path / "runs", store=tmp_path / "t.sqlite",
                                       guard=REALTIME_GUARD_TOML).replace(
-        "[run]\n", f'[run]\ninterlock_path = "{interlock}"\n', 1))
+        "[run]\n", f'[run]\ninterlock_path = "{interlock}"\n', 1)
+                        # Gentle first gains: the paper's Kp = Ki = 50 can reach the hard
+                        # limit on a loaded box, and the windows after the re-arm count.
+                        + "[tuner.manual_gains]\nkp = 20.0\nki = 20.0\n")
     procs: list[subprocess.Popen[str]] = []
     try:
         proc, logs = _serve(cfg_path)
         procs.append(proc)
         base = logs.wait_for("status endpoint listening")["url"].rsplit("/", 1)[0]
-        _status_when(base, lambda s: s["state"] == "armed" and s["force"]["feed_mm3_s"])
+        # Under way (a loaded box may latch a real fault meanwhile: the restart must be
+        # faulted either way).
+        _status_when(base, lambda s: s["loop"]["ticks"] >= 500)
         # A second daemon on the same interlock file refuses to start.
         second = subprocess.run([sys.executable, "-m", "fcpd", "run", "--config",
                                  str(cfg_path)], capture_output=True, text=True,
@@ -268,13 +273,12 @@ def test_a_restart_after_a_kill_starts_faulted_until_rearmed(tmp_path: Path) -> 
         proc, logs = _serve(cfg_path)
         procs.append(proc)
         base = logs.wait_for("status endpoint listening")["url"].rsplit("/", 1)[0]
-        started = logs.wait_for("started faulted by the restart interlock: the extruder"
-                                " stays stopped")
-        assert f"pid {procs[0].pid}" in started["reason"]
+        logs.wait_for("started faulted by the restart interlock: the extruder stays stopped")
         # A second of control ticks: time to extrude, had it armed.
         status = _status_when(base, lambda s: s["loop"]["ticks"] >= 1000)
         assert status["state"] == "faulted", status
         assert status["fault"]["kind"] == "restart_interlock"
+        assert status["fault"]["previous_pid"] == procs[0].pid
         assert status["force"]["feed_mm3_s"] == 0.0 and status["window"]["completed"] == 0
         req = urllib.request.Request(f"{base}/rearm", method="POST")
         try:
@@ -300,3 +304,34 @@ def test_a_restart_after_a_kill_starts_faulted_until_rearmed(tmp_path: Path) -> 
                 p.kill()
                 p.wait()
             _kill_session(p.pid)
+
+
+def test_a_stop_while_the_links_come_up_is_a_clean_stop(tmp_path: Path) -> None:
+    # SIGTERM before the daemon runs (systemctl stop while the printer is off and the
+    # links wait for it) used to kill the process, and the interlock then faulted the next
+    # start for a stop someone had asked for.
+    with socket.socket() as s:  # a port with nobody listening
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    interlock = tmp_path / "interlock.json"
+    cfg_path = tmp_path / "fcpd.toml"
+    cfg_path.write_text(
+        f'[run]\ninterlock_path = "{interlock}"\n[links.sensor]\n'
+        f'url = "tcp://127.0.0.1:{port}"\nrate_hz = 1000.0\n[links.stepper]\n'
+        f'url = "tcp://127.0.0.1:{port}"\n[log]\nformat = "json"\n')
+    proc, logs = _serve(cfg_path)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not (
+                interlock.exists() and json.loads(interlock.read_text())["pid"] == proc.pid):
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+        logs.wait_for("stopped while starting (SIGTERM/SIGINT); nothing was extruded")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        _kill_session(proc.pid)
+    state = json.loads(interlock.read_text())
+    assert state["clean_exit"] is True and state["fault"] is None
