@@ -12,6 +12,7 @@ limits"); the soft limit and the hard limit stay as configured.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -32,12 +33,13 @@ def _config(first: str, tmp: Path) -> Path:
     if first == "manual":
         text = text.replace('initial = "relay"', 'initial = "manual"')
     path = tmp / f"{first}.toml"
-    path.write_text(text + LOOSE, encoding="utf-8")
+    path.write_text(text + LOOSE + '\n[log]\nformat = "json"\n', encoding="utf-8")
     return path
 
 
-def one_run(first: str, windows: int) -> list[dict[str, Any]]:
-    """The first ``windows`` windows of one run, as windows.jsonl records them."""
+def one_run(first: str, windows: int) -> tuple[list[dict[str, Any]], list[str]]:
+    """The first ``windows`` windows of one run, as windows.jsonl records them, and the
+    kinds of the faults the daemon latched meanwhile."""
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         cfg = _config(first, tmp)
@@ -64,9 +66,13 @@ def one_run(first: str, windows: int) -> list[dict[str, Any]]:
             for proc in (run, emu):
                 proc.send_signal(signal.SIGTERM)
                 proc.wait(timeout=30)
-        if len(rows) < windows:
-            sys.stderr.write((tmp / "run.log").read_text()[-3000:])
-        return rows[:windows]
+        faults = []
+        for line in (tmp / "run.log").read_text().splitlines():
+            with contextlib.suppress(ValueError):
+                event = json.loads(line)
+                if str(event.get("event", "")).startswith("FAULT "):
+                    faults.append(str(event.get("fault")))
+        return rows[:windows], faults
 
 
 def main() -> None:
@@ -76,10 +82,21 @@ def main() -> None:
     args = ap.parse_args()
     for first in ("manual", "relay"):
         for i in range(args.runs):
-            rows = one_run(first, args.windows)
-            cells = [f"#{r['index']} {r['status']} RMSE {float(r.get('rmse_n') or 0):.3f} N"
-                     f" peak {float(r.get('force_max_n') or 0):.3f} N" for r in rows]
+            rows, faults = one_run(first, args.windows)
+            cells = [_cell(r) for r in rows]
+            if faults:
+                cells.append("FAULT " + ", ".join(faults))
             print(f"{first:6s} run {i + 1}: " + "; ".join(cells), flush=True)
+
+
+def _cell(r: dict[str, Any]) -> str:
+    text = f"#{r['index']} {r['status']}"
+    if r.get("rmse_n") is not None:
+        text += f" RMSE {r['rmse_n']:.3f} N peak {r['force_max_n']:.3f} N"
+    else:
+        text += " (ended before its settle time: nothing scored)"
+    reason = r.get("extra", {}).get("abort_reason")
+    return text + (f" ({reason})" if reason else "")
 
 
 if __name__ == "__main__":
