@@ -43,7 +43,7 @@ class InterlockError(Exception):
 
 
 class InterlockBusyError(InterlockError):
-    """Another running fcpd holds the interlock file."""
+    """Another running fcpd (or an ``fcpd interlock clear``) holds the interlock file."""
 
 
 @dataclass(frozen=True)
@@ -68,7 +68,7 @@ def default_interlock_path() -> Path:
 
 def read_state(path: Path) -> InterlockState | None:
     """The state in ``path``; None if there is no file. Raises InterlockError, naming the
-    file and the fault in it, if it cannot be read."""
+    file and what is wrong with it, if it cannot be read."""
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
