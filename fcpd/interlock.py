@@ -274,6 +274,10 @@ def clear(path: Path) -> tuple[bool, InterlockState | None]:
     Returns whether there was a file and what it held (None if it was unreadable; it is
     then kept as ``interlock.json.bad``). Raises InterlockBusyError while a daemon runs on
     the file: then ``fcpd rearm`` is the way, through the checks a re-arm makes."""
+    if not path.exists():
+        # Nothing to acknowledge (a running daemon always has its file): and no stray lock
+        # file or directory is made where the operator looked by mistake.
+        return False, None
     lock = _take_lock(path, owner=False)
     try:
         try:

@@ -193,6 +193,8 @@ def test_fcpd_interlock_show_and_clear(tmp_path: Path) -> None:
     assert out.returncode == 3 and "no interlock file here, nothing cleared" in out.stderr
     out = _fcpd("clear")  # this user's own state directory: the service's file is named
     assert out.returncode == 3 and "/var/lib/fcpd/interlock.json" in out.stderr
+    # Nothing made where it looked (no stray lock file, no directory).
+    assert not (Path(os.environ["XDG_STATE_HOME"]) / "fcpd").exists()
     path.write_text("{")
     out = _fcpd("--path", str(path), "show")
     assert out.returncode == 2 and "not JSON" in out.stderr
