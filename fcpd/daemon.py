@@ -261,10 +261,13 @@ class Daemon:
         self._unwritten: WindowRecord | None = None
         self._writing: asyncio.Future[None] | None = None  # the window handler under way
         self.result = DaemonResult(stats=self.loop.stats)
+        self._stopping = asyncio.Event()
 
     def request_stop(self) -> None:
-        """Stop at the next tick; the window in progress is kept as partial."""
+        """Stop at the next tick; the window in progress is kept as partial. Before the
+        loop runs: it does not start (no worker, no arming of the feed drive)."""
         self.result.interrupted = True
+        self._stopping.set()
         self.loop.request_stop()
 
     # -- faults --------------------------------------------------------------------------
@@ -507,19 +510,29 @@ class Daemon:
                 self.notifier.watchdog()
             seen = stats.ticks_n
 
-    @staticmethod
-    async def _worker_ready(pool: ProcessPoolExecutor) -> None:
+    async def _worker_ready(self, pool: ProcessPoolExecutor) -> None:
         """Wait, without blocking the event loop, until the tuner's worker has started and
         imported the GP stack, so that its 1-2 s of start-up CPU is spent before the loop
         controls. On a 2-core machine, 2 of 18 solo runs of tests/test_service.py faulted
         with an overrun burst (10+ missed cycles) in window 1 while the worker started;
         waiting for it, none of 45 did in window 1 (one faulted in window 2, 2026-12-17)."""
+        ready: asyncio.Future[Any] = asyncio.wrap_future(pool.submit(int))
+        # A stop asked meanwhile does not wait for the worker (up to 30 s, longer than
+        # systemd's stop timeout).
+        stopping: asyncio.Future[Any] = asyncio.ensure_future(self._stopping.wait())
         try:
-            await asyncio.wait_for(asyncio.wrap_future(pool.submit(int)),
-                                   WORKER_START_TIMEOUT_S)
+            done, _ = await asyncio.wait({ready, stopping}, timeout=WORKER_START_TIMEOUT_S,
+                                         return_when=asyncio.FIRST_COMPLETED)
+            error = ready.exception() if ready in done else None
+            if error is not None:
+                raise error
+            if not done:
+                raise TimeoutError(f"not ready after {WORKER_START_TIMEOUT_S:g} s")
         except Exception as exc:  # _tune's fallback handles a worker that cannot start
             log.warning("tuner worker not ready; controlling without waiting for it",
                         error=repr(exc))
+        finally:
+            stopping.cancel()
 
     async def _run(self) -> DaemonResult:
         self._aio_loop = asyncio.get_running_loop()
@@ -529,12 +542,12 @@ class Daemon:
             if self.tuner is not None:
                 self._executor = worker_pool()
                 await self._worker_ready(self._executor)
-        if self._initial_deferred:
+        if self._initial_deferred and not self.result.interrupted:
             self.loop.propose(await self._next_gains())
         if self._restored is not None and self.guard.fault is self._restored:
             # Said like any fault (log, status, the PLC's flag), once the loop is there.
             self._on_fault(self._restored)
-        if self.guard.armed:
+        if self.guard.armed and not self.result.interrupted:
             self.hal.feed.arm()
         control = asyncio.create_task(self.loop.run(), name="fcpd-control")
         tuner = asyncio.create_task(self._tune(), name="fcpd-tuner")

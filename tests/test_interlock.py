@@ -272,3 +272,54 @@ def test_a_lock_file_this_user_cannot_write_still_locks(
     asyncio.run(main())
     state = read_state(path)
     assert state is not None and state.clean_exit
+
+
+def test_a_lock_file_this_user_cannot_even_read_is_named(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "interlock.json"
+    lock_file = tmp_path / "interlock.json.lock"
+    lock_file.write_text("")
+    real_open = Path.open
+
+    def refusing_open(self: Path, mode: str = "r", *args: Any, **kw: Any) -> Any:
+        if self == lock_file:
+            raise PermissionError(13, "Permission denied", str(self))
+        return real_open(self, mode, *args, **kw)
+
+    monkeypatch.setattr(Path, "open", refusing_open)
+    with pytest.raises(InterlockError, match="neither write nor read it"):
+        asyncio.run(RestartInterlock.open(path))
+
+
+def test_a_stop_before_the_daemon_runs_arms_nothing_and_waits_for_no_worker() -> None:
+    # A SIGTERM between the daemon's creation and its run armed the feed drive, and
+    # waited up to 30 s for the tuner's worker, longer than systemd's stop timeout.
+    from concurrent.futures import Future
+
+    cfg = FcpdConfig()
+
+    class CountingFeed(TapFeed):
+        arms = 0
+
+        def arm(self) -> None:
+            CountingFeed.arms += 1
+            super().arm()
+
+    class NeverReady:
+        def submit(self, fn: Any, *args: Any) -> Future[Any]:
+            return Future()  # a worker that never starts
+
+    async def main() -> float:
+        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+        hal = Hal(printer.sensor, CountingFeed(printer), printer.motion, printer.clock)
+        daemon = Daemon(cfg, hal, virtual_time=True, max_windows=3, seed=1)
+        daemon.request_stop()
+        result = await daemon.run()
+        assert result.interrupted and not result.records
+        t0 = asyncio.get_running_loop().time()
+        await asyncio.wait_for(daemon._worker_ready(NeverReady()), 5.0)  # type: ignore[arg-type]
+        return asyncio.get_running_loop().time() - t0
+
+    waited_s = asyncio.run(main())
+    assert CountingFeed.arms == 0
+    assert waited_s < 1.0
