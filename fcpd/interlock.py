@@ -123,16 +123,26 @@ def _take_lock(path: Path, *, owner: bool) -> IO[str]:
     try:
         f = lock_path.open("a+", encoding="utf-8")
     except PermissionError:
-        # Made by another user (`sudo fcpd interlock clear` as root): flock works on a
-        # read-only descriptor too, and a lock nobody can take would keep fcpd down.
-        f = lock_path.open("r", encoding="utf-8")
+        # Made by another user (a `sudo fcpd ...` as root): flock works on a read-only
+        # descriptor too, and a lock nobody can take would keep fcpd down.
+        try:
+            f = lock_path.open("r", encoding="utf-8")
+        except PermissionError as exc:
+            raise InterlockError(
+                f"{lock_path}: this user can neither write nor read it (made by another"
+                " user, e.g. a `sudo fcpd` as root?): remove it, or give it to this user")\
+                from exc
+        if owner:
+            log.warning("interlock lock file not writable by this user: a second daemon's"
+                        " refusal cannot name this one's pid; remove the file while fcpd is"
+                        " stopped", path=str(lock_path))
     try:
         fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         f.seek(0)
         holder = f.read().strip()
         f.close()
-        who = (f"another fcpd (pid {holder})" if holder else
+        who = (f"another fcpd (the lock file names pid {holder})" if holder else
                "another fcpd or an `fcpd interlock clear`")
         raise InterlockBusyError(
             f"{path}: {who} holds this interlock file; two daemons need their own"

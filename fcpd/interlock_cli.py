@@ -92,6 +92,9 @@ def _clear(path: Path, hint: str) -> int:
         print(f"fcpd: {exc}; while it runs, `fcpd rearm` re-arms it (after checking the"
               " printer)", file=sys.stderr)
         return EXIT_BUSY
+    except InterlockError as exc:
+        print(f"fcpd: {exc}", file=sys.stderr)
+        return 2
     except OSError as exc:
         print(f"fcpd: {path}: cannot clear: {exc}", file=sys.stderr)
         return 2

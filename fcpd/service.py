@@ -32,6 +32,7 @@ from fcpd.daemon import Daemon, Hal, TaskCrashError, run_or_crash
 from fcpd.hal.clock import MonotonicClock
 from fcpd.interlock import InterlockError, RestartInterlock, default_interlock_path
 from fcpd.logs import configure_logging
+from fcpd.loop.guard import Fault
 from fcpd.recording import PrintRecorder
 from fcpd.runfolder import default_runs_dir
 from fcpd.tuner.store import StoreError
@@ -46,6 +47,8 @@ EXIT_STORE = 5
 # Exit code when the restart interlock's file cannot be used: another fcpd runs on it, or
 # the state directory cannot be written (a restart could then forget a latched fault).
 EXIT_INTERLOCK = 6
+# Exit code when the status endpoint cannot listen (its port is taken).
+EXIT_STATUS = 7
 
 
 class HalOpenError(Exception):
@@ -98,6 +101,7 @@ class _Stopper:
 
     def __init__(self) -> None:
         self.daemon: Daemon | None = None
+        self.daemon_ran = False
         self.requested = False
 
     def __call__(self) -> None:
@@ -169,16 +173,35 @@ async def _serve(cfg: FcpdConfig, config_path: Path | None,
     label = f"run-{cfg.control.reference_n:g}N"
     try:
         rec = await PrintRecorder.open(cfg, out_root, label, transfer=True)
-    except StoreError as exc:
-        log.error("cannot open the trial store", error=str(exc),
+    except (StoreError, OSError) as exc:
+        what = "the trial store" if isinstance(exc, StoreError) else "the run folder"
+        log.error(f"cannot open {what}", error=str(exc),
                   hint="[store] path or url in the config; `fcpd trials --store ... list`"
-                  " checks a store")
+                  " checks a store" if isinstance(exc, StoreError) else
+                  f"[run] out_dir in the config ({out_root}) must be a writable directory")
         await opened.close()
         return EXIT_STORE
+    except BaseException:
+        await opened.close()
+        raise
     if stopper.stopped_while_starting():
         await rec.close()
         await opened.close()
         return 0
+    try:
+        return await _run_daemon(cfg, config_path, interlock, stopper, opened, rec, restored)
+    except BaseException:
+        if not stopper.daemon_ran:
+            # Failed before the daemon ran (it closes all this itself once it has).
+            await rec.close()
+            with contextlib.suppress(Exception):
+                await opened.close()
+        raise
+
+
+async def _run_daemon(cfg: FcpdConfig, config_path: Path | None,
+                      interlock: RestartInterlock | None, stopper: _Stopper,
+                      opened: OpenedHal, rec: PrintRecorder, restored: Fault | None) -> int:
     daemon = Daemon(cfg, opened.hal, virtual_time=False, max_windows=None,
                     seed=int.from_bytes(os.urandom(4), "little"), on_window=rec.on_window,
                     on_record=rec.on_record,
@@ -215,7 +238,15 @@ async def _serve(cfg: FcpdConfig, config_path: Path | None,
         from fcpd.status import StatusServer
 
         server = StatusServer(cfg.status.host, cfg.status.port, daemon.snapshot, daemon.rearm)
-        port = await server.start()
+        try:
+            port = await server.start()
+        except OSError as exc:
+            log.error("cannot serve the status endpoint", error=str(exc),
+                      hint=f"another process on {cfg.status.host}:{cfg.status.port} (a"
+                      " second fcpd?): [status] port in the config")
+            await rec.close()
+            await opened.close()
+            return EXIT_STATUS
         log.info("status endpoint listening", url=f"http://{cfg.status.host}:{port}/status",
                  metrics=f"http://{cfg.status.host}:{port}/metrics")
     if restored is not None:
@@ -226,6 +257,7 @@ async def _serve(cfg: FcpdConfig, config_path: Path | None,
              run_dir=str(rec.folder.path), store=rec.store.location if rec.store else None,
              transfer_prior_trials=len(rec.prior), armed=daemon.guard.armed)
     started = time.perf_counter()
+    stopper.daemon_ran = True  # from here the finally below closes the HAL and the records
     try:
         # After a crash (the extruder stopped) the run folder still gets its summary
         # (below); then the crash goes on up: exit status 1 (and, for the service,

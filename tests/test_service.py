@@ -259,7 +259,7 @@ def test_a_restart_after_a_kill_starts_faulted_until_rearmed(tmp_path: Path) -> 
                                  str(cfg_path)], capture_output=True, text=True,
                                 timeout=60, check=False)
         assert second.returncode == 6, second.stderr
-        assert f"another fcpd (pid {proc.pid})" in second.stderr
+        assert f"another fcpd (the lock file names pid {proc.pid})" in second.stderr
         assert len(_alive_in_session(proc.pid)) > 1  # the tuner's worker, its forkserver
         proc.kill()
         proc.wait(timeout=10)
@@ -333,5 +333,26 @@ def test_a_stop_while_the_links_come_up_is_a_clean_stop(tmp_path: Path) -> None:
             proc.kill()
             proc.wait()
         _kill_session(proc.pid)
+    state = json.loads(interlock.read_text())
+    assert state["clean_exit"] is True and state["fault"] is None
+
+
+def test_a_status_port_in_use_is_named_and_leaves_nothing_open(tmp_path: Path) -> None:
+    # It escaped as a traceback (exit 1) with the hardware and the store left open.
+    interlock = tmp_path / "interlock.json"
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        cfg_path = tmp_path / "fcpd.toml"
+        cfg_path.write_text(CONFIG.format(out=tmp_path / "runs", store=tmp_path / "t.sqlite",
+                                          guard=REALTIME_GUARD_TOML)
+                            .replace("port = 0", f"port = {port}")
+                            .replace("[run]\n", f'[run]\ninterlock_path = "{interlock}"\n', 1))
+        out = subprocess.run([sys.executable, "-m", "fcpd", "run", "--config", str(cfg_path)],
+                             capture_output=True, text=True, timeout=60, check=False,
+                             start_new_session=True)
+    assert out.returncode == 7, out.stderr
+    assert "cannot serve the status endpoint" in out.stderr and "Traceback" not in out.stderr
     state = json.loads(interlock.read_text())
     assert state["clean_exit"] is True and state["fault"] is None
