@@ -212,9 +212,10 @@ class RestartInterlock:
         self._started_at = datetime.now(UTC).isoformat(timespec="seconds")
         # The fault this start comes up with (None: start as configured).
         self.restored = restored_fault(previous, problem, 0.0)
-        self._fault: dict[str, Any] | None = None
-        # The fault latched now, as last recorded (what close() keeps by default).
-        self.current: Fault | None = None
+        # The fault latched now, as last recorded. At first the inherited one, so that the
+        # first write has it: a start that dies before its daemon runs (a power cut, a
+        # kill) must not forget it.
+        self.current: Fault | None = self.restored
         self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fcpd-interlock")
 
     @classmethod
@@ -225,9 +226,7 @@ class RestartInterlock:
         def blocking() -> RestartInterlock:
             try:
                 lock = _take_lock(path, owner=True)
-            except InterlockBusyError:
-                raise
-            except OSError as exc:
+            except OSError as exc:  # InterlockError (busy, unreadable) goes on up as it is
                 raise InterlockError(f"{path}: cannot lock: {exc}") from exc
             problem = None
             try:
@@ -239,9 +238,6 @@ class RestartInterlock:
                 with contextlib.suppress(OSError):
                     os.replace(path, path.with_name(path.name + ".bad"))
             self = cls(path, lock, previous, problem)
-            # The inherited fault goes into the first write: a start that dies before
-            # the daemon runs (a power cut, a kill) must not forget it.
-            self.latched(self.restored, write=False)
             try:
                 write_state(path, self._state(clean_exit=False))
             except OSError as exc:
@@ -252,7 +248,8 @@ class RestartInterlock:
         return await asyncio.to_thread(blocking)
 
     def _state(self, *, clean_exit: bool) -> InterlockState:
-        return InterlockState(self._pid, self._started_at, clean_exit, self._fault)
+        fault = None if self.current is None else self.current.as_dict()
+        return InterlockState(self._pid, self._started_at, clean_exit, fault)
 
     def _write(self, state: InterlockState) -> None:
         try:
@@ -261,18 +258,16 @@ class RestartInterlock:
             # The guard still holds the extruder; only the memory across a restart is lost.
             log.error("interlock file not written", path=str(self.path), error=str(exc))
 
-    def latched(self, fault: Fault | None, *, write: bool = True) -> None:
+    def latched(self, fault: Fault | None) -> None:
         """Record the fault latched now (None: re-armed). Returns at once: the file is
         written on the interlock's own thread, in the order of the calls."""
         self.current = fault
-        self._fault = None if fault is None else fault.as_dict()
-        if write:
-            self._writer.submit(self._write, self._state(clean_exit=False))
+        self._writer.submit(self._write, self._state(clean_exit=False))
 
     async def close(self, fault: Fault | None) -> None:
         """Record a clean stop with ``fault`` (the one still latched, if any), wait for the
         writes and let go of the lock."""
-        self._fault = None if fault is None else fault.as_dict()
+        self.current = fault
         last = self._writer.submit(self._write, self._state(clean_exit=True))
         await asyncio.wrap_future(last)
         self._writer.shutdown(wait=False)
