@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import socket
 import time
 from collections.abc import Callable, Coroutine
 from typing import Any, TypeVar
@@ -11,6 +12,14 @@ T = TypeVar("T")
 
 # Quick back-off for tests that are not about the back-off itself.
 FAST = {"backoff_initial_s": 0.01, "backoff_max_s": 0.05, "connect_timeout_s": 1.0}
+
+
+def closed_port() -> int:
+    """A port on 127.0.0.1 with nobody listening (bound once, then let go)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+    return port
 
 
 def run(coro: Coroutine[Any, Any, T], timeout_s: float = 15.0) -> T:

@@ -246,22 +246,29 @@ def test_the_inherited_fault_is_written_before_the_daemon_runs(tmp_path: Path) -
     assert again.details["restarts_n"] == 2
 
 
-def test_a_lock_file_this_user_cannot_write_still_locks(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    # `sudo fcpd interlock clear` made it as root: the service's user opens it read-only
-    # (flock needs no write access) instead of failing every start. Opening for writing
-    # is refused as the kernel would refuse it (the tests may run as root).
-    path = tmp_path / "interlock.json"
+def _refuse_lock_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                      *, read_too: bool) -> Path:
+    """The interlock file's path, its lock file made and refused to this user as the kernel
+    would refuse another user's file: for writing, and with ``read_too`` for reading (the
+    tests may run as root, for whom chmod refuses nothing)."""
     lock_file = tmp_path / "interlock.json.lock"
     lock_file.write_text("")
     real_open = Path.open
 
     def refusing_open(self: Path, mode: str = "r", *args: Any, **kw: Any) -> Any:
-        if self == lock_file and mode != "r":
+        if self == lock_file and (read_too or mode != "r"):
             raise PermissionError(13, "Permission denied", str(self))
         return real_open(self, mode, *args, **kw)
 
     monkeypatch.setattr(Path, "open", refusing_open)
+    return tmp_path / "interlock.json"
+
+
+def test_a_lock_file_this_user_cannot_write_still_locks(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A `sudo fcpd ...` made it as root: the service's user opens it read-only (flock
+    # needs no write access) instead of failing every start.
+    path = _refuse_lock_file(tmp_path, monkeypatch, read_too=False)
 
     async def main() -> None:
         lock = await RestartInterlock.open(path)
@@ -276,17 +283,7 @@ def test_a_lock_file_this_user_cannot_write_still_locks(
 
 def test_a_lock_file_this_user_cannot_even_read_is_named(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    path = tmp_path / "interlock.json"
-    lock_file = tmp_path / "interlock.json.lock"
-    lock_file.write_text("")
-    real_open = Path.open
-
-    def refusing_open(self: Path, mode: str = "r", *args: Any, **kw: Any) -> Any:
-        if self == lock_file:
-            raise PermissionError(13, "Permission denied", str(self))
-        return real_open(self, mode, *args, **kw)
-
-    monkeypatch.setattr(Path, "open", refusing_open)
+    path = _refuse_lock_file(tmp_path, monkeypatch, read_too=True)
     with pytest.raises(InterlockError, match="neither write nor read it"):
         asyncio.run(RestartInterlock.open(path))
 

@@ -15,7 +15,7 @@ from fcpd.drivers.link import Link, LinkState
 from fcpd.drivers.messages import SensorSample, encode_sensor_sample
 from fcpd.drivers.sensor import LinkForceSensor, SensorDropoutError, SensorLinkDownError
 from fcpd.hal.clock import MonotonicClock
-from tests.linkkit import FAST, run, wait_for
+from tests.linkkit import FAST, closed_port, run, wait_for
 
 
 async def _stream(dev: TcpServerEndpoint, period_s: float = 0.002) -> None:
@@ -141,9 +141,7 @@ def test_writes_to_a_peer_that_does_not_read_stay_bounded(overflow: str) -> None
 
 def test_give_up_after_n_attempts_reports_failed() -> None:
     async def main() -> None:
-        with socket.socket() as s:  # a port with nobody listening
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
+        port = closed_port()
         cfg = LinkConfig(url=f"tcp://127.0.0.1:{port}", give_up_after_n=3, **FAST)
         link = Link(cfg, lambda data: None, name="nobody")
         link.start()
@@ -207,9 +205,7 @@ def test_wait_ready_returns_at_once_when_the_link_has_failed() -> None:
     from fcpd.drivers.factory import open_feed_drive, open_force_sensor
 
     async def main() -> None:
-        with socket.socket() as s:  # a port with nobody listening
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
+        port = closed_port()
         url = f"tcp://127.0.0.1:{port}"
         sensor = open_force_sensor(
             SensorLinkConfig(url=url, rate_hz=500.0, give_up_after_n=2, **FAST),

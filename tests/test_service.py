@@ -21,6 +21,7 @@ from typing import IO, Any
 
 from prometheus_client.parser import text_string_to_metric_families
 
+from tests.linkkit import closed_port
 from tests.realtime import REALTIME_GUARD_TOML
 
 CONFIG = """\
@@ -310,9 +311,7 @@ def test_a_stop_while_the_links_come_up_is_a_clean_stop(tmp_path: Path) -> None:
     # SIGTERM before the daemon runs (systemctl stop while the printer is off and the
     # links wait for it) used to kill the process, and the interlock then faulted the next
     # start for a stop someone had asked for.
-    with socket.socket() as s:  # a port with nobody listening
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = closed_port()
     interlock = tmp_path / "interlock.json"
     cfg_path = tmp_path / "fcpd.toml"
     cfg_path.write_text(
