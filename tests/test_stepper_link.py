@@ -17,10 +17,12 @@ from fcpd.drivers.framing import FrameDecoder
 from fcpd.drivers.messages import (
     AgentFault,
     AgentState,
+    AgentStatus,
     FeedCommand,
     FeedFlags,
     MsgType,
     encode_feed,
+    encode_status,
     parse_feed,
 )
 from fcpd.drivers.stepper import StepperEvent, StepperEventKind, StepperFeedDrive
@@ -173,6 +175,105 @@ def test_a_lost_reset_frame_is_sent_again_with_the_next_feed() -> None:
         assert lost and drive.armed and agent.faults == AgentFault.NONE
         pc.cancel()
         await _close(agent, drive)
+
+    run(main())
+
+
+def _status(ack_seq: int, ack_type: int, state: AgentState,
+            faults: AgentFault = AgentFault.NONE) -> AgentStatus:
+    return AgentStatus(ack_seq, ack_type, state, faults, 20, 0.0, 0.0, 0, 0)
+
+
+class _ScriptedAgent:
+    """A stand-in agent on loopback TCP whose STATUS frames the test writes by hand, in
+    the order it wants (``writer``); the FEEDs the drive sends arrive on ``feeds``."""
+
+    def __init__(self, server: asyncio.Server, drive: StepperFeedDrive,
+                 writer: asyncio.StreamWriter,
+                 feeds: asyncio.Queue[tuple[int, FeedCommand]]) -> None:
+        self.server, self.drive, self.writer, self.feeds = server, drive, writer, feeds
+
+    @classmethod
+    async def start(cls) -> _ScriptedAgent:
+        feeds: asyncio.Queue[tuple[int, FeedCommand]] = asyncio.Queue()
+        writers: list[asyncio.StreamWriter] = []
+
+        async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+            writers.append(writer)
+            writer.write(encode_status(0, _status(0, 0, AgentState.STOPPED)))
+            decoder = FrameDecoder()
+            while data := await reader.read(4096):
+                for frame in decoder.feed(data):
+                    cmd = parse_feed(frame.payload) if frame.type == MsgType.FEED else None
+                    if cmd is not None:
+                        feeds.put_nowait((frame.seq, cmd))
+
+        server = await asyncio.start_server(serve, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        # Slow heartbeats: the test's FEEDs are the only frames in the script.
+        drive = StepperFeedDrive(StepperLinkConfig.model_validate(
+            {"url": f"tcp://127.0.0.1:{port}", "steps_per_mm": 400.0, "deadman_ms": 20,
+             "idle_timeout_s": 0, "heartbeat_s": 1.0, "ack_timeout_s": 5.0, **FAST}),
+            MonotonicClock())
+        drive.start()
+        assert await drive.wait_ready(3.0)
+        (writer,) = writers
+        return cls(server, drive, writer, feeds)
+
+    async def close(self) -> None:
+        await self.drive.close()
+        self.server.close()
+        await self.server.wait_closed()
+
+
+def test_a_fault_latched_after_a_reset_is_seen_though_the_reset_answer_is_lost() -> None:
+    # While RESET repeats after an arm, a FAULT counted only once a STATUS had answered a
+    # RESET. With that STATUS lost (a corrupt frame on serial), the agent's unsolicited
+    # FAULT for a fault latched just after the RESET was ignored, the next FEED's RESET
+    # cleared it, and the drive never heard of it. A scripted agent on loopback TCP
+    # plays exactly that order.
+    async def main() -> None:
+        sa = await _ScriptedAgent.start()
+        drive, w, feeds = sa.drive, sa.writer, sa.feeds
+        drive.arm()
+        drive.send(AREA_MM2, 0.0)
+        seq1, cmd1 = await asyncio.wait_for(feeds.get(), 1.0)
+        assert FeedFlags.RESET in cmd1.flags
+        # The agent clears, runs, answers seq1 (that STATUS is lost), then its backend
+        # fails: the unsolicited FAULT names seq1, the last frame it received.
+        w.write(encode_status(1, _status(seq1, 0, AgentState.FAULT, AgentFault.BACKEND)))
+        await wait_for(lambda: drive.status is not None
+                       and drive.status.state is AgentState.FAULT, what="the FAULT status")
+        drive.send(AREA_MM2, 0.0)  # a later FEED's RESET clears it, and the agent runs
+        seq2, _cmd2 = await asyncio.wait_for(feeds.get(), 1.0)
+        w.write(encode_status(2, _status(seq2, MsgType.FEED, AgentState.RUNNING)))
+        await wait_for(lambda: drive.status is not None
+                       and drive.status.state is AgentState.RUNNING, what="RUNNING")
+        assert not drive.armed, "the fault latched after the RESET went unseen"
+        assert "agent fault" in drive.self_disarmed
+        await sa.close()
+
+    run(main())
+
+
+def test_a_fault_from_before_the_reset_does_not_disarm() -> None:
+    # The other side of the rule: an unsolicited FAULT naming a frame sent before the arm
+    # (no RESET on it) is the old fault, which the RESET on its way clears.
+    async def main() -> None:
+        sa = await _ScriptedAgent.start()
+        drive, w, feeds = sa.drive, sa.writer, sa.feeds
+        drive.send(0.0, 0.0)  # disarmed: no ENABLE, no RESET
+        seq0, cmd0 = await asyncio.wait_for(feeds.get(), 1.0)
+        assert cmd0.flags == FeedFlags(0)
+        drive.arm()
+        drive.send(AREA_MM2, 0.0)
+        seq1, _cmd1 = await asyncio.wait_for(feeds.get(), 1.0)
+        w.write(encode_status(1, _status(seq0, 0, AgentState.FAULT, AgentFault.DEADMAN)))
+        w.write(encode_status(2, _status(seq1, MsgType.FEED, AgentState.RUNNING)))
+        await wait_for(lambda: drive.status is not None
+                       and drive.status.state is AgentState.RUNNING, what="RUNNING")
+        assert drive.armed
+        await sa.close()
 
     run(main())
 

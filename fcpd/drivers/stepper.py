@@ -273,6 +273,7 @@ class StepperFeedDrive(FeedDrive):
         frame = encode_heartbeat(seq, int(self.clock.now_s() * 1e3))
         self._sent_s[seq] = time.perf_counter()
         self._sent_type[seq] = MsgType.HEARTBEAT
+        self._sent_reset[seq] = False  # not a FEED's from 256 frames ago
         if self.link.write(frame):
             self.counters.heartbeats_n += 1
 
@@ -349,6 +350,12 @@ class StepperFeedDrive(FeedDrive):
         if answers_reset and self._armed:
             self._reset_pending = False  # the agent has taken a RESET: its state counts now
         faulted = st.state is AgentState.FAULT
+        if faulted and st.ack_type == 0 and self._armed and self._sent_reset[st.ack_seq]:
+            # An unsolicited FAULT names the last frame the agent had received: one that
+            # carried RESET means the fault latched after a RESET had cleared the old ones,
+            # so it is new. Were the STATUS answering that RESET lost, the drive would still
+            # wait for one, and the next RESET would clear this fault unseen.
+            self._reset_pending = False
         # Armed, any FAULT disarms: a new fault, or one that a re-arm's RESET did not clear
         # (its cause persists). Compared with the previous status alone, the latter went
         # unnoticed, the drive staying armed while the agent held the motor.
