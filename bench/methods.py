@@ -253,17 +253,57 @@ class RelayAutotune:
         return self.gains
 
 
+class FcpdRelay(FcpdMethod):
+    """fcpd as the daemon runs ``initial = "relay"``: the warm-up on
+    ``[tuner.relay] warmup_gains``, a relay autotune in window 1 (never told to the tuner),
+    then the Tuner with the relay's controller at the head of its cold design
+    (``Tuner.seed_first``), or with the warm-up gains there when the relay gave none."""
+
+    def __init__(self, cfg: FcpdConfig, seed: int) -> None:
+        super().__init__(cfg, seed, tuner_overrides={"initial": "relay"})
+        self.cfg = cfg
+        self.warmup_gains = Gains(**cfg.tuner.relay.warmup_gains.model_dump())
+
+    def relay_window(self, lane: Lane) -> WindowResult:
+        relay = self.cfg.tuner.relay
+        bias = min(max(lane.integral_mm3_s, 0.0), self.cfg.control.u_max_mm3_s)
+        amp = relay.amplitude_fraction * min(bias, self.cfg.control.u_max_mm3_s - bias)
+        hyst = relay.hysteresis_fraction * lane.reference_n
+        if amp <= 0.0:
+            # No room for a swing: the daemon runs the warm-up gains as a PID window.
+            self.tuner.seed_first(self.warmup_gains)
+            res = lane.window(self.warmup_gains)
+            self.tell(self.warmup_gains, res)
+            return res
+        res = lane.relay_window(bias, amp, hyst)
+        assert res.trace is not None
+        est = relay_estimate(res.trace[round(relay.skip_s / lane.period_s):], lane.period_s,
+                             lane.reference_n, amp, hyst)
+        seed = self.warmup_gains if est is None else rule_gains(
+            est.ultimate_gain, est.period_s, relay.rule, self.cfg.tuner.bounds,
+            self.cfg.control.derivative_scale)
+        self.tuner.seed_first(seed)
+        self._inc = seed  # what the daemon would run if tuning stopped after window 1
+        return res
+
+    def incumbent(self) -> Gains:
+        if self._inc is None and self.tuner.n_observations == 0:
+            raise RuntimeError("fcpd-relay: no incumbent before the relay window")
+        return super().incumbent()
+
+
 # fcpd without its epsilon-PF exploration steps: expected improvement on every GP step,
 # as in the paper (docs/tuner.md).
 PURE_EI = {"explore_probability": 0.0}
 # fcpd without the drift model (no time input): what the default costs, or saves, on a
 # plant whose windows do not drift, such as one a user brings through the Python API.
 NO_DRIFT_MODEL = {"model_drift": False}
-FACTORIES: dict[str, Callable[[FcpdConfig, int], Method | RelayAutotune]] = {
+FACTORIES: dict[str, Callable[[FcpdConfig, int], Method | RelayAutotune | FcpdRelay]] = {
     "fcpd": FcpdMethod,
     "fcpd-pure-ei": lambda cfg, seed: FcpdMethod(cfg, seed, tuner_overrides=PURE_EI),
     "fcpd-no-drift-model": lambda cfg, seed: FcpdMethod(cfg, seed,
                                                         tuner_overrides=NO_DRIFT_MODEL),
+    "fcpd-relay": FcpdRelay,
     "random": RandomSearch,
     "optuna-tpe": OptunaTpe,
     "skopt-gp": Skopt,
@@ -274,27 +314,31 @@ FACTORIES: dict[str, Callable[[FcpdConfig, int], Method | RelayAutotune]] = {
 METHODS = tuple(FACTORIES)
 
 
-def make(name: str, cfg: FcpdConfig, seed: int) -> Method | RelayAutotune:
+def make(name: str, cfg: FcpdConfig, seed: int) -> Method | RelayAutotune | FcpdRelay:
     """The method ``name`` for one run at ``seed``."""
     if name not in FACTORIES:
         raise ValueError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
     return FACTORIES[name](cfg, seed)
 
 
-def run(method: Method | RelayAutotune, cfg: FcpdConfig, seed: int,
+def run(method: Method | RelayAutotune | FcpdRelay, cfg: FcpdConfig, seed: int,
         windows: int, window: Callable[[Gains], WindowResult] | None = None,
         ) -> list[dict[str, Any]]:
     """One simulated print tuned by ``method``: a record per window. ``window``: what a
     window with given gains returns, instead of the simulated print (bench.noise_ceiling's
     synthetic costs; no relay window then)."""
+    relay = isinstance(method, (RelayAutotune, FcpdRelay))
     lane: Lane | None = None
     if window is None:
         lane = Lane(cfg, seed)
-        lane.warmup()
+        # fcpd's relay warms up on its gentle gains; the relay peers on the manual
+        # controller, as their published rows were measured.
+        lane.warmup(method.warmup_gains if isinstance(method, FcpdRelay) else None)
         window = lane.window
     out: list[dict[str, Any]] = []
     for w in range(windows):
-        if isinstance(method, RelayAutotune) and w == 0:
+        if relay and w == 0:
+            assert isinstance(method, (RelayAutotune, FcpdRelay))
             if lane is None:
                 raise ValueError("a relay window needs the simulated print")
             res = method.relay_window(lane)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from bench import methods
 from bench.methods import FcpdMethod
 from fcpd.config import FcpdConfig
@@ -47,3 +49,28 @@ def test_the_bo_peers_take_their_first_model_step_at_window_6_as_fcpd_does() -> 
             first_model_window = window
         opt.tell(g, Result(0.05 + 0.001 * window))
     assert first_model_window == methods.N_DESIGN + 1
+
+
+def test_fcpd_relay_runs_the_relay_then_seeds_the_tuner_with_its_controller() -> None:
+    # The daemon's initial = "relay" on the benchmark's print: window 1 is the relay (not
+    # told), window 2 deploys the relay's controller, the Latin hypercube follows.
+    from bench.fastplant import Lane
+    from fcpd.loop.gains import Gains
+
+    cfg = FcpdConfig()
+    m = methods.make("fcpd-relay", cfg, 1)
+    assert isinstance(m, methods.FcpdRelay)
+    rows = methods.run(m, cfg, 1, 4)
+    seed = Gains(*rows[1]["gains"])
+    # (window 2 deploys the seed as the tuner's unit cube rounds it)
+    assert rows[0]["gains"] == [0, 0, 0, 0]
+    assert rows[0]["incumbent"] == pytest.approx(list(seed.as_tuple()), rel=1e-6)
+    assert m.tuner.n_observations == 3  # the relay window was not told
+    assert seed != m.warmup_gains and 0 < seed.kp < 50  # a measured controller
+    # The same seed as the daemon's rule on the same print: a second lane, warmed up
+    # on the gentle gains, gives the relay the same bias.
+    lane = Lane(cfg, 1)
+    lane.warmup(m.warmup_gains)
+    again = methods.FcpdRelay(cfg, 1)
+    again.relay_window(lane)
+    assert again.ask() == seed
