@@ -109,7 +109,7 @@ class RandomSearch(BestObserved):
         super().__init__()
         self.space = SearchSpace(cfg.tuner.bounds)
         self.rng = np.random.default_rng(seed)
-        self.first: Gains | None = Gains(**cfg.tuner.manual_gains.model_dump())
+        self.first: Gains | None = Gains(**cfg.tuner.hand_gains.model_dump())
 
     def ask(self) -> Gains:
         if self.first is not None:
@@ -133,7 +133,7 @@ class OptunaTpe(BestObserved):
         self.study = optuna.create_study(
             sampler=optuna.samplers.TPESampler(seed=seed, multivariate=True,
                                                n_startup_trials=N_DESIGN))
-        self.study.enqueue_trial(cfg.tuner.manual_gains.model_dump())
+        self.study.enqueue_trial(cfg.tuner.hand_gains.model_dump())
         self._trial: Any = None
 
     def ask(self) -> Gains:
@@ -158,7 +158,7 @@ class Skopt(BestObserved):
         # N_DESIGN - 1 its first GP step came at window 5, the others' at window 6.
         self.opt = Optimizer([tuple(getattr(b, n)) for n in GAIN_NAMES], base_estimator="GP",
                              acq_func="EI", n_initial_points=N_DESIGN, random_state=seed)
-        self.first: Gains | None = Gains(**cfg.tuner.manual_gains.model_dump())
+        self.first: Gains | None = Gains(**cfg.tuner.hand_gains.model_dump())
 
     def ask(self) -> Gains:
         if self.first is not None:
@@ -183,7 +183,7 @@ class BayesOpt(BestObserved):
                                                          for n in GAIN_NAMES},
                                         random_state=seed, verbose=0,
                                         allow_duplicate_points=True)
-        self.first: Gains | None = Gains(**cfg.tuner.manual_gains.model_dump())
+        self.first: Gains | None = Gains(**cfg.tuner.hand_gains.model_dump())
         self.n = 0
 
     def ask(self) -> Gains:
@@ -214,7 +214,7 @@ def relay_gains(trace_n: np.ndarray, period_s: float, reference_n: float, amp_mm
     est = relay_estimate(trace_n[round(skip_s / period_s):], period_s, reference_n,
                          amp_mm3_s, hyst_n)
     if est is None:  # no oscillation: fall back to the manual controller
-        return Gains(**cfg.tuner.manual_gains.model_dump())
+        return Gains(**cfg.tuner.hand_gains.model_dump())
     return rule_gains(est.ultimate_gain, est.period_s, rule, cfg.tuner.bounds,
                       cfg.control.derivative_scale)
 

@@ -126,6 +126,11 @@ class RelayConfig(_Section):
     warmup_gains: GainsConfig = GainsConfig(kp=5.0, ki=10.0, kd=0.0, kdd=0.0)
 
 
+# The paper's starting controller, a practitioner's aggressive hand tuning: what
+# ``initial = "manual"`` runs when no ``manual_gains`` are given.
+PAPER_HAND_TUNING = GainsConfig(kp=50.0, ki=50.0, kd=0.0, kdd=0.0)
+
+
 class TunerConfig(_Section):
     """Continuous Bayesian optimisation of the four gains."""
 
@@ -137,8 +142,15 @@ class TunerConfig(_Section):
     xi: float = Field(default=1e-3, ge=0.0, le=1.0)
     # The first controller: manual_gains, a random point, or a relay autotune's result
     # ("relay": window 1 is a relay experiment, window 2 deploys what it measured).
-    initial: Literal["manual", "random", "relay"] = "manual"
-    manual_gains: GainsConfig = GainsConfig(kp=50.0, ki=50.0, kd=0.0, kdd=0.0)
+    # "auto": manual_gains when they are given, else the relay. No gains known should not
+    # mean the paper's aggressive hand tuning (PAPER_HAND_TUNING), which tripped the hard
+    # force limit over the emulated links in 3 of 11 runs (docs/tuner.md). The daemon
+    # resolves "auto" (FcpdConfig.first_controller); a Tuner on its own, which cannot run a
+    # relay window, takes it as "manual".
+    initial: Literal["auto", "manual", "random", "relay"] = "auto"
+    # A known good controller for this printer; left out (None), "manual" runs the paper's
+    # hand tuning and "auto" a relay autotune.
+    manual_gains: GainsConfig | None = None
     # Space-filling windows after the first controller, before the GP takes over.
     n_initial: int = Field(default=4, ge=1, le=50)
     n_restarts: int = Field(default=2, ge=0, le=20)
@@ -224,7 +236,8 @@ class TunerConfig(_Section):
     def _manual_inside_bounds(self) -> Self:
         # The GP sees points of the box only; a first controller outside it would be
         # recorded at the wrong place. The relay falls back to its warm-up gains.
-        checked = {"manual": ("manual_gains", self.manual_gains),
+        checked = {"manual": ("manual_gains", self.hand_gains),
+                   "auto": ("manual_gains", self.hand_gains),
                    "relay": ("relay.warmup_gains", self.relay.warmup_gains)}.get(self.initial)
         if checked is not None:
             label, gains = checked
@@ -241,8 +254,14 @@ class TunerConfig(_Section):
     def first_gains(self) -> GainsConfig:
         """The controller a print starts on before the tuner's first choice: the warm-up's,
         and the cold start's first design point (a relay's fallback): ``manual_gains``,
-        or ``relay.warmup_gains`` with ``initial = "relay"`` (no manual gains assumed)."""
-        return self.relay.warmup_gains if self.initial == "relay" else self.manual_gains
+        or ``relay.warmup_gains`` with ``initial = "relay"`` (no manual gains assumed).
+        ``"auto"`` counts as ``"manual"`` here; the daemon resolves it first."""
+        return self.relay.warmup_gains if self.initial == "relay" else self.hand_gains
+
+    @property
+    def hand_gains(self) -> GainsConfig:
+        """``manual_gains``, or the paper's hand tuning when they are not given."""
+        return self.manual_gains if self.manual_gains is not None else PAPER_HAND_TUNING
 
     @model_validator(mode="after")
     def _integral_rule_can_be_met(self) -> Self:
@@ -455,6 +474,26 @@ class FcpdConfig(_Section):
     context: ContextConfig = ContextConfig()
     log: LogConfig = LogConfig()
 
+    @property
+    def first_controller(self) -> Literal["manual", "random", "relay"]:
+        """``[tuner] initial`` as the daemon runs it: ``"auto"`` is ``"manual"`` when
+        ``manual_gains`` are given or the window is too short for the relay to measure
+        (``relay.skip_s`` ≥ ``duration_s``), else ``"relay"``."""
+        tuner = self.tuner
+        if tuner.initial != "auto":
+            return tuner.initial
+        if tuner.manual_gains is not None or tuner.relay.skip_s >= self.window.duration_s:
+            return "manual"
+        return "relay"
+
+    def resolved(self) -> FcpdConfig:
+        """This config with ``[tuner] initial = "auto"`` replaced by
+        :attr:`first_controller`: what the daemon runs and a run folder records."""
+        if self.tuner.initial == "auto":
+            tuner = self.tuner.model_copy(update={"initial": self.first_controller})
+            return self.model_copy(update={"tuner": tuner})
+        return self
+
     @model_validator(mode="after")
     def _relay_skip_inside_window(self) -> Self:
         skip_s = self.tuner.relay.skip_s
@@ -563,7 +602,8 @@ def load_default_config() -> FcpdConfig:
 
 
 def dump_config(cfg: FcpdConfig) -> str:
-    """Serialise a config back to TOML (what a run folder stores as ``config.toml``)."""
-    # TOML has no null: an unset optional section (a link not configured) is left out,
-    # which reads back as the same None.
-    return tomli_w.dumps(cfg.model_dump(mode="json", exclude_none=True))
+    """Serialise a config back to TOML (what a run folder stores as ``config.toml``), with
+    ``initial = "auto"`` resolved, so the file reruns the same first controller."""
+    # TOML has no null: an unset optional section (a link not configured, manual gains
+    # not given) is left out, which reads back as the same None.
+    return tomli_w.dumps(cfg.resolved().model_dump(mode="json", exclude_none=True))

@@ -201,7 +201,15 @@ class Daemon:
     ) -> None:
         """``latched``: start with this fault latched (the restart interlock), whatever
         ``arm_on_start`` says. ``on_latch`` hears every fault latched and every re-arm
-        (None), on the event loop, to keep them across a restart."""
+        (None), on the event loop, to keep them across a restart. ``[tuner] initial =
+        "auto"`` is resolved here (``FcpdConfig.first_controller``)."""
+        if cfg.tuner.initial == "auto":
+            first = cfg.first_controller
+            why = ("[tuner.manual_gains] is given" if cfg.tuner.manual_gains is not None
+                   else "no [tuner.manual_gains] given" if first == "relay"
+                   else "the window is too short for a relay to measure")
+            log.info("first controller", initial=first, because=why)
+        cfg = cfg.resolved()
         self.cfg = cfg
         self.hal = hal
         self.virtual_time = virtual_time

@@ -167,12 +167,30 @@ def test_with_the_tuner_disabled_the_print_runs_the_manual_gains(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     cfg = tmp_path / "untuned.toml"
-    cfg.write_text("[tuner]\nenabled = false\n")
+    cfg.write_text("[tuner]\nenabled = false\n[tuner.manual_gains]\nkp = 40\nki = 30\n")
     assert main(["--simulate", "--config", str(cfg), "--windows", "3", "--out",
                  str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "tuner disabled" in out
-    assert out.count("Kp=50.00 Ki=50.00 Kd=0.00 Kdd=0.00") == 3
+    assert out.count("Kp=40.00 Ki=30.00 Kd=0.00 Kdd=0.00") == 3
+
+
+def test_with_no_gains_given_the_print_starts_with_a_relay_autotune(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # No [tuner.manual_gains]: the first controller is found, not the paper's Kp = Ki = 50
+    # assumed. With the tuner disabled the relay's controller then stays, as M303's does.
+    cfg = tmp_path / "untuned.toml"
+    cfg.write_text("[tuner]\nenabled = false\n")
+    assert main(["--simulate", "--config", str(cfg), "--windows", "3", "--out",
+                 str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "window   1/3  relay autotune" in out
+    (seed,) = {line.split("-> ")[1].strip() for line in out.splitlines()
+               if line.startswith("window   1/3")}
+    assert out.count(seed) >= 3 and "Kp=50.00 Ki=50.00" not in out
+    (run_dir,) = [p for p in tmp_path.iterdir() if p.is_dir()]
+    assert 'initial = "relay"' in (run_dir / "config.toml").read_text()
 
 
 def test_ctrl_c_in_real_time_reaches_the_whole_process_group_and_still_stops_cleanly(

@@ -8,8 +8,10 @@ from pathlib import Path
 import pytest
 
 from fcpd.config import (
+    PAPER_HAND_TUNING,
     ConfigError,
     FcpdConfig,
+    TunerConfig,
     default_config_text,
     dump_config,
     load_config,
@@ -22,12 +24,48 @@ REPO = Path(__file__).resolve().parent.parent
 
 def test_embedded_default_is_the_repository_file_and_spells_out_the_defaults() -> None:
     assert default_config_text() == (REPO / "configs" / "simulate.toml").read_text()
-    assert load_default_config() == FcpdConfig()
+    # Every default, except that the simulation starts from the paper's hand tuning, as
+    # the paper does, where a config without gains starts with a relay autotune.
+    paper = FcpdConfig(tuner=TunerConfig(initial="manual", manual_gains=PAPER_HAND_TUNING))
+    assert load_default_config() == paper
+    assert FcpdConfig().first_controller == "relay"
 
 
 def test_dumped_config_loads_back_identically() -> None:
-    cfg = FcpdConfig().with_overrides({"control": {"reference_n": 0.2}, "sim": {"seed": 9}})
+    cfg = load_default_config().with_overrides({"control": {"reference_n": 0.2},
+                                                "sim": {"seed": 9}})
     assert parse_config(dump_config(cfg), "dumped") == cfg
+
+
+def test_a_dumped_auto_config_records_the_first_controller_it_resolved_to() -> None:
+    # A run folder's config.toml reruns the same print: "auto" is written as what it ran.
+    for cfg, first in [(FcpdConfig(), "relay"),
+                       (FcpdConfig(tuner=TunerConfig(manual_gains=PAPER_HAND_TUNING)),
+                        "manual"),
+                       (FcpdConfig().with_overrides({"window": {"duration_s": 2.0}}),
+                        "manual")]:
+        assert cfg.tuner.initial == "auto" and cfg.first_controller == first
+        again = parse_config(dump_config(cfg), "dumped")
+        assert again == cfg.resolved() and again.tuner.initial == first
+
+
+def test_auto_runs_the_given_gains_else_a_relay_and_the_tuner_alone_the_hand_tuning(
+        tmp_path: Path) -> None:
+    path = tmp_path / "c.toml"
+    path.write_text("[tuner]\nxi = 0.01\n")  # no first controller named
+    assert load_config(path).first_controller == "relay"
+    path.write_text("[tuner.manual_gains]\nkp = 20\nki = 20\n")
+    assert load_config(path).first_controller == "manual"
+    path.write_text('[tuner]\ninitial = "manual"\n')  # manual, no gains: the paper's
+    cfg = load_config(path)
+    assert cfg.first_controller == "manual" and cfg.tuner.first_gains() == PAPER_HAND_TUNING
+    path.write_text("[window]\nduration_s = 1.5\nsettle_s = 0.2\n")  # relay: 2 s skip
+    assert load_config(path).first_controller == "manual"
+    # A Tuner on its own cannot run a relay window: "auto" is the hand tuning there.
+    from fcpd.loop.gains import Gains
+    from fcpd.tuner.bo import Tuner
+
+    assert Tuner(TunerConfig(), seed=1).ask() == Gains(**PAPER_HAND_TUNING.model_dump())
 
 
 def test_empty_file_means_all_defaults(tmp_path: Path) -> None:
@@ -63,7 +101,7 @@ BAD_CONFIGS = [
     ("[tuner]\nderivative_log_knee = -0.1\n",
      "[tuner] derivative_log_knee: Input should be greater than or equal to 0 (got -0.1)"),
     ("[tuner]\ninitial = \"best\"\n",
-     "[tuner] initial: Input should be 'manual', 'random' or 'relay' (got 'best')"),
+     "[tuner] initial: Input should be 'auto', 'manual', 'random' or 'relay' (got 'best')"),
     ("[sim.plant]\nn = \"abc\"\n",
      "[sim.plant] n: Input should be a valid number, unable to parse string as a number"
      " (got 'abc')"),
@@ -120,6 +158,7 @@ def test_gains_left_out_of_manual_gains_are_zero(tmp_path: Path) -> None:
     path = tmp_path / "g.toml"
     path.write_text("[tuner.manual_gains]\nkp = 20\nki = 30\n")
     g = load_config(path).tuner.manual_gains
+    assert g is not None
     assert (g.kp, g.ki, g.kd, g.kdd) == (20.0, 30.0, 0.0, 0.0)
 
 

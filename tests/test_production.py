@@ -26,7 +26,8 @@ ROOT = Path(__file__).resolve().parent.parent
 def test_kill_9_mid_print_loses_at_most_the_window_in_progress(tmp_path: Path) -> None:
     store = tmp_path / "trials.sqlite"
     cfg = tmp_path / "c.toml"
-    cfg.write_text(f'[store]\npath = "{store}"\n')
+    # The paper's hand tuning first: window 1 is then a trial too (a relay's is not).
+    cfg.write_text(f'[store]\npath = "{store}"\n[tuner]\ninitial = "manual"\n')
     proc = subprocess.Popen(
         [sys.executable, "-m", "fcpd", "--simulate", "--json", "--no-report", "--config",
          str(cfg), "--windows", "60", "--out", str(tmp_path)],

@@ -252,7 +252,7 @@ def test_seed_first_replaces_the_first_design_point_only_before_a_tell() -> None
     ("[tuner.relay]\nskip = 1", "[tuner.relay] skip: unknown key"),
     ('[tuner]\ninitial = "relay"\n[tuner.relay]\nskip_s = 12',
      "[tuner.relay] skip_s: must be shorter than [window] duration_s (10.0)"),
-    ('[tuner]\ninitial = "relays"', "[tuner] initial: Input should be 'manual', 'random'"),
+    ('[tuner]\ninitial = "relays"', "[tuner] initial: Input should be 'auto', 'manual', 'random'"),
 ])
 def test_bad_relay_settings_are_named(body: str, expected: str) -> None:
     with pytest.raises(ConfigError) as info:

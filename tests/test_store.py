@@ -146,7 +146,7 @@ def test_simulated_print_stores_one_trial_per_window(tmp_path: Path,
     store_path = tmp_path / "trials.sqlite"
     cfg = tmp_path / "c.toml"
     cfg.write_text(f'[store]\npath = "{store_path}"\nprinter_id = "bench-1"\n'
-                   '[context]\nmaterial = "PETG"\n')
+                   '[context]\nmaterial = "PETG"\n[tuner]\ninitial = "manual"\n')
     assert main(["--simulate", "--config", str(cfg), "--windows", "3", "--json",
                  "--out", str(tmp_path)]) == 0
     summary = json.loads(capsys.readouterr().out)
@@ -195,7 +195,7 @@ def test_a_window_is_committed_before_the_tuner_fits_the_next(
 
     monkeypatch.setattr(Tuner, "ask", counting_ask)
     cfg = tmp_path / "c.toml"
-    cfg.write_text(f'[store]\npath = "{store_path}"\n')
+    cfg.write_text(f'[store]\npath = "{store_path}"\n[tuner]\ninitial = "manual"\n')
     assert main(["--simulate", "--config", str(cfg), "--windows", "3", "--json",
                  "--no-report", "--out", str(tmp_path)]) == 0
     capsys.readouterr()
@@ -311,7 +311,8 @@ def test_transfer_without_earlier_trials_tunes_as_usual(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     cfg = tmp_path / "c.toml"
-    cfg.write_text(f'[store]\npath = "{tmp_path / "empty.sqlite"}"\n')
+    cfg.write_text(f'[store]\npath = "{tmp_path / "empty.sqlite"}"\n'
+                   '[tuner]\ninitial = "manual"\n')
     assert main(["--simulate", "--config", str(cfg), "--json", "--windows", "1",
                  "--transfer", "--out", str(tmp_path)]) == 0
     s = json.loads(capsys.readouterr().out)
