@@ -224,6 +224,20 @@ class PrintRecorder:
         if self.store is not None:
             self._left_n = await self.store.close()
 
+    async def abandon(self) -> None:
+        """Close, for a start that ended before the print ran: the run folder goes too if
+        nothing but its config reached it (a folder with windows stays)."""
+        await self.close()
+        try:
+            removed = await asyncio.to_thread(self.folder.remove_if_unused)
+        except OSError as exc:
+            log.warning("cannot remove the unused run folder", path=str(self.folder.path),
+                        error=str(exc))
+            return
+        if removed:
+            log.info("start ended before the print ran; its run folder is removed",
+                     path=str(self.folder.path))
+
     async def finish(self, summary: dict[str, Any]) -> None:
         """Add the record's notes and locations to ``summary`` and write summary.json."""
         notes = summary.setdefault("notes", [])

@@ -39,6 +39,16 @@ class RunFolder:
         self.windows_path = path / "windows.jsonl"
         self.summary_path = path / "summary.json"
 
+    def remove_if_unused(self) -> bool:
+        """Remove the folder if it holds nothing but ``config.toml`` (a start that ended
+        before the print ran), so it is not read as a killed run; True if removed."""
+        entries = {p.name for p in self.path.iterdir()}
+        if not entries <= {"config.toml"}:
+            return False
+        (self.path / "config.toml").unlink(missing_ok=True)
+        self.path.rmdir()
+        return True
+
     def write_config(self, cfg: FcpdConfig) -> None:
         (self.path / "config.toml").write_text(dump_config(cfg), encoding="utf-8")
 

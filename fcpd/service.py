@@ -185,7 +185,7 @@ async def _serve(cfg: FcpdConfig, config_path: Path | None,
         await opened.close()
         raise
     if stopper.stopped_while_starting():
-        await rec.close()
+        await rec.abandon()
         await opened.close()
         return 0
     try:
@@ -193,7 +193,7 @@ async def _serve(cfg: FcpdConfig, config_path: Path | None,
     except BaseException:
         if not stopper.daemon_ran:
             # Failed before the daemon ran (it closes all this itself once it has).
-            await rec.close()
+            await rec.abandon()
             with contextlib.suppress(Exception):
                 await opened.close()
         raise
@@ -244,7 +244,7 @@ async def _run_daemon(cfg: FcpdConfig, config_path: Path | None,
             log.error("cannot serve the status endpoint", error=str(exc),
                       hint=f"another process on {cfg.status.host}:{cfg.status.port} (a"
                       " second fcpd?): [status] port in the config")
-            await rec.close()
+            await rec.abandon()
             await opened.close()
             return EXIT_STATUS
         log.info("status endpoint listening", url=f"http://{cfg.status.host}:{port}/status",

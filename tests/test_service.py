@@ -353,5 +353,8 @@ def test_a_status_port_in_use_is_named_and_leaves_nothing_open(tmp_path: Path) -
                              start_new_session=True)
     assert out.returncode == 7, out.stderr
     assert "cannot serve the status endpoint" in out.stderr and "Traceback" not in out.stderr
+    # No print ran, so no run folder is left for `fcpd report` to read as a killed run.
+    assert list((tmp_path / "runs").iterdir()) == []
+    assert "its run folder is removed" in out.stderr
     state = json.loads(interlock.read_text())
     assert state["clean_exit"] is True and state["fault"] is None
