@@ -8,6 +8,7 @@ import itertools
 import math
 from pathlib import Path
 
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -250,6 +251,33 @@ def test_a_fault_latched_after_a_reset_is_seen_though_the_reset_answer_is_lost()
         await wait_for(lambda: drive.status is not None
                        and drive.status.state is AgentState.RUNNING, what="RUNNING")
         assert not drive.armed, "the fault latched after the RESET went unseen"
+        assert "agent fault" in drive.self_disarmed
+        await sa.close()
+
+    run(main())
+
+
+@pytest.mark.parametrize("between", ["heartbeat", "stop"])
+def test_a_fault_named_after_a_later_frame_than_the_reset_is_seen_too(between: str) -> None:
+    # The same lost answer, but the agent's last frame before the fault was a HEARTBEAT
+    # (the control thread stalled past the dead-man while the event loop beat) or a stop
+    # FEED, neither carrying RESET: the rule looked at RESET FEEDs only and missed it.
+    async def main() -> None:
+        sa = await _ScriptedAgent.start()
+        drive, w, feeds = sa.drive, sa.writer, sa.feeds
+        drive.arm()
+        drive.send(AREA_MM2, 0.0)
+        _seq1, cmd1 = await asyncio.wait_for(feeds.get(), 1.0)
+        assert FeedFlags.RESET in cmd1.flags  # its answer is lost
+        if between == "heartbeat":
+            drive._write_heartbeat()  # the heartbeat task's frame, sent at once
+            last = drive._seq
+        else:
+            drive.stop()
+            last, cmd = await asyncio.wait_for(feeds.get(), 1.0)
+            assert FeedFlags.RESET not in cmd.flags
+        w.write(encode_status(1, _status(last, 0, AgentState.FAULT, AgentFault.DEADMAN)))
+        await wait_for(lambda: not drive.armed, what="the new fault to disarm")
         assert "agent fault" in drive.self_disarmed
         await sa.close()
 

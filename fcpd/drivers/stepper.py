@@ -104,7 +104,11 @@ class StepperFeedDrive(FeedDrive):
         # Send time per SEQ (perf_counter), for the round-trip time of each ack.
         self._sent_s: list[float] = [math.nan] * 256
         self._sent_type: list[int] = [0] * 256
-        self._sent_reset: list[bool] = [False] * 256  # the FEED of this seq carried RESET
+        # The frame of this seq was written after a FEED that carried this arm's RESET:
+        # a STATUS naming it (an answer, or an unsolicited one's "last frame received")
+        # comes from an agent that has taken the RESET, the link being ordered.
+        self._after_reset: list[bool] = [False] * 256
+        self._reset_sent = False  # a FEED with RESET has gone out since the arm
         self._listeners: list[Callable[[StepperEvent], None]] = []
         self._heartbeat: asyncio.Task[None] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -154,6 +158,8 @@ class StepperFeedDrive(FeedDrive):
             raise RuntimeError("cannot arm the stepper: its link is not connected")
         self._armed = True
         self._reset_pending = True
+        self._reset_sent = False
+        self._after_reset = [False] * 256  # nothing of an earlier arm counts
         self.self_disarmed = ""
         self._emit(StepperEventKind.ARMED, "armed")
 
@@ -263,7 +269,9 @@ class StepperFeedDrive(FeedDrive):
         frame = encode_feed(seq, FeedCommand(rate_steps_s, self.cfg.deadman_ms, flags))
         self._sent_s[seq] = time.perf_counter()
         self._sent_type[seq] = MsgType.FEED
-        self._sent_reset[seq] = FeedFlags.RESET in flags
+        if FeedFlags.RESET in flags:
+            self._reset_sent = True
+        self._after_reset[seq] = self._reset_pending and self._reset_sent
         self.last_rate_steps_s = rate_steps_s
         if self.link.write(frame):
             self.counters.feeds_n += 1
@@ -273,7 +281,7 @@ class StepperFeedDrive(FeedDrive):
         frame = encode_heartbeat(seq, int(self.clock.now_s() * 1e3))
         self._sent_s[seq] = time.perf_counter()
         self._sent_type[seq] = MsgType.HEARTBEAT
-        self._sent_reset[seq] = False  # not a FEED's from 256 frames ago
+        self._after_reset[seq] = self._reset_pending and self._reset_sent
         if self.link.write(frame):
             self.counters.heartbeats_n += 1
 
@@ -328,7 +336,12 @@ class StepperFeedDrive(FeedDrive):
         c.statuses_n += 1
         now = time.perf_counter()
         answers = st.ack_type != 0 and self._sent_type[st.ack_seq] == st.ack_type
-        answers_reset = answers and st.ack_type == MsgType.FEED and self._sent_reset[st.ack_seq]
+        # An answer to a frame written after the RESET, or an unsolicited STATUS whose
+        # last frame received was one: the agent has taken the RESET, so its state counts.
+        # Unsolicited FAULTs matter most: with the STATUS answering the RESET lost, the
+        # next RESET would clear a fault latched since, unseen (a dead-man trip after a
+        # heartbeat, say).
+        took_reset = (answers or st.ack_type == 0) and self._after_reset[st.ack_seq]
         if st.ack_type == 0:
             c.unsolicited_n += 1
         elif answers:
@@ -347,15 +360,9 @@ class StepperFeedDrive(FeedDrive):
         self._silent = False
         for waiter in self._status_waiters:
             waiter.set()
-        if answers_reset and self._armed:
+        if took_reset and self._armed:
             self._reset_pending = False  # the agent has taken a RESET: its state counts now
         faulted = st.state is AgentState.FAULT
-        if faulted and st.ack_type == 0 and self._armed and self._sent_reset[st.ack_seq]:
-            # An unsolicited FAULT names the last frame the agent had received: one that
-            # carried RESET means the fault latched after a RESET had cleared the old ones,
-            # so it is new. Were the STATUS answering that RESET lost, the drive would still
-            # wait for one, and the next RESET would clear this fault unseen.
-            self._reset_pending = False
         # Armed, any FAULT disarms: a new fault, or one that a re-arm's RESET did not clear
         # (its cause persists). Compared with the previous status alone, the latter went
         # unnoticed, the drive staying armed while the agent held the motor.
