@@ -296,7 +296,7 @@ class Lane:
         self.period_s = period
         self.duration_s, self.settle_s, self.warmup_s = win.duration_s, win.settle_s, win.warmup_s
         self._max_ticks = round(max(win.duration_s, win.warmup_s) / period) + 16
-        self.manual = Gains(**cfg.tuner.hand_gains.model_dump())
+        self.manual = Gains(**cfg.tuner.first_gains().model_dump())
 
     def copy(self) -> Lane:
         """An independent lane in the same state (the print forks here)."""
@@ -370,7 +370,7 @@ def reference_rmses(cfg: FcpdConfig, seed: int, gains: list[Gains]) -> list[floa
     sim = cfg.sim.model_copy(update={"seed": seed})
     printer = SimulatedPrinter(sim, cfg.control.rate_hz)
     period = printer.period_s
-    pid = DualDerivativePid(cfg.control, Gains(**cfg.tuner.hand_gains.model_dump()), period)
+    pid = DualDerivativePid(cfg.control, Gains(**cfg.tuner.first_gains().model_dump()), period)
     ref = cfg.control.reference_n
     t_first: float | None = None
     pending = list(gains)

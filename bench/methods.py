@@ -109,7 +109,7 @@ class RandomSearch(BestObserved):
         super().__init__()
         self.space = SearchSpace(cfg.tuner.bounds)
         self.rng = np.random.default_rng(seed)
-        self.first: Gains | None = Gains(**cfg.tuner.hand_gains.model_dump())
+        self.first: Gains | None = Gains(**cfg.tuner.first_gains().model_dump())
 
     def ask(self) -> Gains:
         if self.first is not None:
@@ -133,7 +133,7 @@ class OptunaTpe(BestObserved):
         self.study = optuna.create_study(
             sampler=optuna.samplers.TPESampler(seed=seed, multivariate=True,
                                                n_startup_trials=N_DESIGN))
-        self.study.enqueue_trial(cfg.tuner.hand_gains.model_dump())
+        self.study.enqueue_trial(cfg.tuner.first_gains().model_dump())
         self._trial: Any = None
 
     def ask(self) -> Gains:
@@ -158,7 +158,7 @@ class Skopt(BestObserved):
         # N_DESIGN - 1 its first GP step came at window 5, the others' at window 6.
         self.opt = Optimizer([tuple(getattr(b, n)) for n in GAIN_NAMES], base_estimator="GP",
                              acq_func="EI", n_initial_points=N_DESIGN, random_state=seed)
-        self.first: Gains | None = Gains(**cfg.tuner.hand_gains.model_dump())
+        self.first: Gains | None = Gains(**cfg.tuner.first_gains().model_dump())
 
     def ask(self) -> Gains:
         if self.first is not None:
@@ -183,7 +183,7 @@ class BayesOpt(BestObserved):
                                                          for n in GAIN_NAMES},
                                         random_state=seed, verbose=0,
                                         allow_duplicate_points=True)
-        self.first: Gains | None = Gains(**cfg.tuner.hand_gains.model_dump())
+        self.first: Gains | None = Gains(**cfg.tuner.first_gains().model_dump())
         self.n = 0
 
     def ask(self) -> Gains:
@@ -214,7 +214,7 @@ def relay_gains(trace_n: np.ndarray, period_s: float, reference_n: float, amp_mm
     est = relay_estimate(trace_n[round(skip_s / period_s):], period_s, reference_n,
                          amp_mm3_s, hyst_n)
     if est is None:  # no oscillation: fall back to the manual controller
-        return Gains(**cfg.tuner.hand_gains.model_dump())
+        return Gains(**cfg.tuner.first_gains().model_dump())
     return rule_gains(est.ultimate_gain, est.period_s, rule, cfg.tuner.bounds,
                       cfg.control.derivative_scale)
 
@@ -263,6 +263,8 @@ class FcpdRelay(FcpdMethod):
         super().__init__(cfg, seed, tuner_overrides={"initial": "relay"})
         self.cfg = cfg
         self.warmup_gains = Gains(**cfg.tuner.relay.warmup_gains.model_dump())
+        # The PID window 1 ran instead of a relay (no room for a swing), if it did.
+        self.window1_gains: Gains | None = None
 
     def relay_window(self, lane: Lane) -> WindowResult:
         relay = self.cfg.tuner.relay
@@ -274,6 +276,7 @@ class FcpdRelay(FcpdMethod):
             self.tuner.seed_first(self.warmup_gains)
             res = lane.window(self.warmup_gains)
             self.tell(self.warmup_gains, res)
+            self.window1_gains = self.warmup_gains
             return res
         res = lane.relay_window(bias, amp, hyst)
         assert res.trace is not None
@@ -342,7 +345,10 @@ def run(method: Method | RelayAutotune | FcpdRelay, cfg: FcpdConfig, seed: int,
             if lane is None:
                 raise ValueError("a relay window needs the simulated print")
             res = method.relay_window(lane)
-            g = Gains(0, 0, 0, 0)
+            # A relay's record has zero gains, as the daemon's has; a PID run instead
+            # records its own.
+            ran = method.window1_gains if isinstance(method, FcpdRelay) else None
+            g = ran or Gains(0, 0, 0, 0)
         else:
             g = method.ask()
             # The incumbent after the previous window, read after this ask: fcpd's ask has

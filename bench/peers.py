@@ -184,7 +184,7 @@ def _score_group(item: tuple[tuple[str, float], list[dict[str, Any]]],
                 # Scores are then below 0 % regret: say so rather than hide it.
                 print(f"note: an incumbent of these runs costs {cheapest:.4f} N at {plant}"
                       f" {ref:g} N, below the given f* {f_star:.4f} N", flush=True)
-        manual = tc(Gains(**tc.cfg.tuner.hand_gains.model_dump()))
+        manual = tc(Gains(**tc.cfg.tuner.first_gains().model_dump()))
         runs = []
         for r in recs:
             c = curves[(r["method"], r["seed"])]

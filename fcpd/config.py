@@ -145,8 +145,8 @@ class TunerConfig(_Section):
     # "auto": manual_gains when they are given, else the relay. No gains known should not
     # mean the paper's aggressive hand tuning (PAPER_HAND_TUNING), which tripped the hard
     # force limit over the emulated links in 3 of 11 runs (docs/tuner.md). The daemon
-    # resolves "auto" (FcpdConfig.first_controller); a Tuner on its own, which cannot run a
-    # relay window, takes it as "manual".
+    # resolves "auto" (FcpdConfig.first_controller); where no relay can run (a window
+    # shorter than relay.skip_s, or a Tuner on its own) it starts on relay.warmup_gains.
     initial: Literal["auto", "manual", "random", "relay"] = "auto"
     # A known good controller for this printer; left out (None), "manual" runs the paper's
     # hand tuning and "auto" a relay autotune.
@@ -237,7 +237,8 @@ class TunerConfig(_Section):
         # The GP sees points of the box only; a first controller outside it would be
         # recorded at the wrong place. The relay falls back to its warm-up gains.
         checked = {"manual": ("manual_gains", self.hand_gains),
-                   "auto": ("manual_gains", self.hand_gains),
+                   "auto": ("manual_gains" if self.manual_gains is not None
+                            else "relay.warmup_gains", self.first_gains()),
                    "relay": ("relay.warmup_gains", self.relay.warmup_gains)}.get(self.initial)
         if checked is not None:
             label, gains = checked
@@ -245,18 +246,23 @@ class TunerConfig(_Section):
                 low, high = getattr(self.bounds, name)
                 value = getattr(gains, name)
                 if not low <= value <= high:
+                    why = (" (initial = \"auto\" without manual_gains starts on these;"
+                           " give manual_gains or warmup_gains inside the box)"
+                           if self.initial == "auto" and self.manual_gains is None else "")
                     raise ValueError(
                         f"{label}: {name} = {value} is outside bounds.{name}"
-                        f" [{low}, {high}]"
+                        f" [{low}, {high}]{why}"
                     )
         return self
 
     def first_gains(self) -> GainsConfig:
         """The controller a print starts on before the tuner's first choice: the warm-up's,
         and the cold start's first design point (a relay's fallback): ``manual_gains``,
-        or ``relay.warmup_gains`` with ``initial = "relay"`` (no manual gains assumed).
-        ``"auto"`` counts as ``"manual"`` here; the daemon resolves it first."""
-        return self.relay.warmup_gains if self.initial == "relay" else self.hand_gains
+        or ``relay.warmup_gains`` with ``initial = "relay"`` (no manual gains assumed),
+        and with ``"auto"`` ``manual_gains`` if given, else ``relay.warmup_gains``."""
+        if self.initial == "relay" or (self.initial == "auto" and self.manual_gains is None):
+            return self.relay.warmup_gains
+        return self.hand_gains
 
     @property
     def hand_gains(self) -> GainsConfig:
@@ -478,7 +484,8 @@ class FcpdConfig(_Section):
     def first_controller(self) -> Literal["manual", "random", "relay"]:
         """``[tuner] initial`` as the daemon runs it: ``"auto"`` is ``"manual"`` when
         ``manual_gains`` are given or the window is too short for the relay to measure
-        (``relay.skip_s`` ≥ ``duration_s``), else ``"relay"``."""
+        (``relay.skip_s`` ≥ ``duration_s``; then on ``relay.warmup_gains``), else
+        ``"relay"``."""
         tuner = self.tuner
         if tuner.initial != "auto":
             return tuner.initial
@@ -487,12 +494,16 @@ class FcpdConfig(_Section):
         return "relay"
 
     def resolved(self) -> FcpdConfig:
-        """This config with ``[tuner] initial = "auto"`` replaced by
-        :attr:`first_controller`: what the daemon runs and a run folder records."""
-        if self.tuner.initial == "auto":
-            tuner = self.tuner.model_copy(update={"initial": self.first_controller})
-            return self.model_copy(update={"tuner": tuner})
-        return self
+        """This config with ``[tuner] initial = "auto"`` made explicit: what the daemon
+        runs and a run folder records. Without manual gains and too short a window for
+        the relay, that is ``"manual"`` on ``relay.warmup_gains``, written out."""
+        tuner = self.tuner
+        if tuner.initial != "auto":
+            return self
+        update: dict[str, Any] = {"initial": self.first_controller}
+        if tuner.manual_gains is None and update["initial"] == "manual":
+            update["manual_gains"] = tuner.relay.warmup_gains.model_dump()
+        return self.with_overrides({"tuner": update}, "[tuner] initial = \"auto\"")
 
     @model_validator(mode="after")
     def _relay_skip_inside_window(self) -> Self:

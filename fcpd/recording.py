@@ -6,6 +6,7 @@ transfer prior. Shared by ``fcpd --simulate`` and ``fcpd run``.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import socket
 from datetime import UTC, datetime, timedelta
@@ -149,10 +150,14 @@ class PrintRecorder:
         raises :class:`StoreError` before any run folder is made."""
         store = (await asyncio.to_thread(open_writer, cfg)
                  if cfg.store.enabled or transfer else None)
+        folder: RunFolder | None = None
         try:
             folder = await asyncio.to_thread(RunFolder, out_root, label)
             await asyncio.to_thread(folder.write_config, cfg)
         except BaseException:
+            if folder is not None:  # its config could not be written (a full disk, say)
+                with contextlib.suppress(OSError):
+                    await asyncio.to_thread(folder.remove_if_unused)
             if store is not None:
                 await store.close()
             raise

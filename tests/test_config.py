@@ -59,13 +59,31 @@ def test_auto_runs_the_given_gains_else_a_relay_and_the_tuner_alone_the_hand_tun
     path.write_text('[tuner]\ninitial = "manual"\n')  # manual, no gains: the paper's
     cfg = load_config(path)
     assert cfg.first_controller == "manual" and cfg.tuner.first_gains() == PAPER_HAND_TUNING
-    path.write_text("[window]\nduration_s = 1.5\nsettle_s = 0.2\n")  # relay: 2 s skip
-    assert load_config(path).first_controller == "manual"
-    # A Tuner on its own cannot run a relay window: "auto" is the hand tuning there.
+    # Too short a window for the relay (2 s skip): the relay's gentle gains, not the
+    # paper's, written out as manual gains.
+    path.write_text("[window]\nduration_s = 1.5\nsettle_s = 0.2\n")
+    cfg = load_config(path)
+    gentle = cfg.tuner.relay.warmup_gains
+    assert cfg.first_controller == "manual" and cfg.tuner.first_gains() == gentle
+    assert cfg.resolved().tuner.manual_gains == gentle
+    # A Tuner on its own runs no relay window: "auto" starts on the gentle gains there,
+    # and a harness may seed a relay's controller (seed_first).
     from fcpd.loop.gains import Gains
     from fcpd.tuner.bo import Tuner
 
-    assert Tuner(TunerConfig(), seed=1).ask() == Gains(**PAPER_HAND_TUNING.model_dump())
+    assert Tuner(TunerConfig(), seed=1).ask() == Gains(**gentle.model_dump())
+
+
+def test_auto_checks_the_gains_it_will_run_against_the_box(tmp_path: Path) -> None:
+    # It checked the paper's Kp = 50 (never run without manual gains) and let the relay's
+    # warm-up gains outside the box through, so the run folder's config would not load.
+    path = tmp_path / "c.toml"
+    path.write_text("[tuner.bounds]\nkp = [0.0, 40.0]\n")
+    assert load_config(path).first_controller == "relay"
+    path.write_text("[tuner.bounds]\nkp = [10.0, 50.0]\n")
+    with pytest.raises(ConfigError, match=r"relay.warmup_gains: kp = 5.0 is outside"
+                                          r" bounds.kp \[10.0, 50.0\] \(initial = \"auto\""):
+        load_config(path)
 
 
 def test_empty_file_means_all_defaults(tmp_path: Path) -> None:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import asyncio
 from pathlib import Path
 
+import pytest
+
 from fcpd.config import FcpdConfig, StoreConfig
 from fcpd.recording import PrintRecorder
 from fcpd.runfolder import RunFolder
@@ -34,3 +36,16 @@ def test_an_abandoned_recorder_closes_its_store_and_removes_its_folder(tmp_path:
     path = asyncio.run(main())
     assert not path.exists() and list((tmp_path / "runs").iterdir()) == []
     assert (tmp_path / "t.sqlite").exists()  # the store itself is kept
+
+
+def test_a_config_that_cannot_be_written_leaves_no_folder(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    def full_disk(self: RunFolder, cfg: FcpdConfig) -> None:
+        (self.path / "config.toml").write_text("[control]\n")  # cut short
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(RunFolder, "write_config", full_disk)
+    cfg = FcpdConfig(store=StoreConfig(enabled=False))
+    with pytest.raises(OSError, match="No space left"):
+        asyncio.run(PrintRecorder.open(cfg, tmp_path / "runs", "run-0.3N", transfer=False))
+    assert list((tmp_path / "runs").iterdir()) == []

@@ -253,7 +253,7 @@ def test_a_rejected_prior_leaves_the_print_to_the_cold_start_design(
     assert true_rmse(asked[0], 0.3) > 5 * 0.1 * 0.3
     assert tuner.prior_dropped_at == 1
     cold_design = [cold.space.from_unit(x) for x in cold._design[:3]]  # its first windows
-    assert cold_design[0] == Gains(**cfg.hand_gains.model_dump())
+    assert cold_design[0] == Gains(**cfg.first_gains().model_dump())
     assert asked[1:] == cold_design
     # Without the guard the same prior keeps the print in the wrong place.
     unguarded = Tuner(linear_cfg(transfer_guard="none"), seed=11, reference_n=0.3,

@@ -42,7 +42,10 @@ def test_a_diverged_first_window_is_capped_once_windows_complete_in_any_unit() -
     # all in mN, where it then stayed the incumbent.
     picks = []
     for scale in (1.0, 1000.0):
-        tuner = Tuner(TunerConfig(), seed=2)
+        # The paper's start, as when this was written: from the gentle first controller
+        # (initial = "auto") these ten windows end in a near-tie, where rounding sends the
+        # refit in mN to other hyperparameters and the other of the two (docs/tuner.md).
+        tuner = Tuner(TunerConfig(initial="manual"), seed=2)
         first = tuner.ask()
         tuner.tell(first, math.inf)
         assert tuner.best() is None  # no controller has run a whole window

@@ -477,11 +477,12 @@ class PriorTrial:
 class Tuner:
     """Proposes gains (``ask``) and learns from each window's cost (``tell``).
 
-    Without a prior: the first controller is ``cfg.manual_gains`` when ``cfg.initial`` is
-    ``"manual"`` or ``"auto"`` (a Tuner cannot run the relay window that ``"auto"`` means
-    in the daemon), ``relay.warmup_gains`` with ``"relay"`` until :meth:`seed_first` puts
-    the relay's controller there, else a random point; then ``cfg.n_initial``
-    Latin-hypercube points; then GP + EI.
+    Without a prior: the first controller is ``cfg.first_gains()``: ``manual_gains``
+    (with ``"manual"``: the paper's hand tuning if none are given); with ``"relay"``, or
+    ``"auto"`` and no manual gains, the relay's gentle ``relay.warmup_gains`` until
+    :meth:`seed_first` puts a relay's controller there (a Tuner runs no relay window
+    itself); with ``"random"`` a random point. Then ``cfg.n_initial`` Latin-hypercube
+    points; then GP + EI.
 
     With a ``prior`` (transfer learning, as in the paper): F_r becomes a fifth input and the
     modelled cost is RMSE/F_r, so trials at other references inform this one. The first
@@ -558,7 +559,7 @@ class Tuner:
             qmc.LatinHypercube(d=self.space.dim, seed=self._rng).random(cfg.n_initial))
         first = (
             self.space.to_unit(Gains(**cfg.first_gains().model_dump()))
-            # A relay seeds it later (seed_first); "auto" without the daemon is "manual".
+            # A relay seeds it later (seed_first).
             if cfg.initial in ("manual", "auto", "relay")
             else self.rule.lift(self._rng.random(self.space.dim))
         )
