@@ -30,6 +30,7 @@ LOOSE = "\n[guard]\ndropout_periods = 200\noverrun_burst_cycles = 200\n"
 def _config(first: str, tmp: Path) -> Path:
     text = (REPO / "configs" / "emulated.toml").read_text(encoding="utf-8")
     text = text.replace("deadman_ms = 10 ", "deadman_ms = 200")
+    text = text.replace("port = 8767", "port = 0")  # any free port: a service may hold 8767
     if first == "manual":
         text = text.replace('initial = "relay"', 'initial = "manual"')
     path = tmp / f"{first}.toml"
