@@ -203,3 +203,13 @@ def test_a_nan_or_an_infinity_is_named_as_not_finite() -> None:
                  "[links.sensor]\nurl = \"tcp://127.0.0.1:9\"\nconnect_timeout_s = nan\n"):
         with pytest.raises(ConfigError, match="Input should be a finite number"):
             parse_config(text, "c.toml")
+
+
+def test_the_service_template_serves_status_on_loopback_only() -> None:
+    # The template the README installs turns the endpoint on for `fcpd rearm`; it has no
+    # authentication, so it must stay on loopback.
+    from fcpd.status import is_loopback
+
+    cfg = load_config(REPO / "configs" / "emulated.toml")
+    assert cfg.status.enabled and is_loopback(cfg.status.host)
+    assert not load_default_config().status.enabled
