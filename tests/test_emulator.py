@@ -7,6 +7,7 @@ import asyncio
 import re
 import signal
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -98,12 +99,29 @@ def test_fcpd_stepper_rejects_a_bad_url(capsys: pytest.CaptureFixture[str]) -> N
     assert "unknown scheme 'udp'" in capsys.readouterr().err
 
 
+class _FakeSocket:
+    def __init__(self) -> None:
+        self.timeout_s: float | None = None
+
+    def settimeout(self, timeout_s: float) -> None:
+        self.timeout_s = timeout_s
+
+
+class _FakeSockLock:
+    def __init__(self) -> None:
+        self.s = _FakeSocket()
+
+
 class _FakePi:
     """Records what the backend asks of pigpio."""
 
-    def __init__(self, fail_on_pwm: bool = False) -> None:
+    def __init__(self, fail_on_pwm: bool = False, stall_s: float = 0.0,
+                 timeout_on_pwm: bool = False) -> None:
         self.calls: list[tuple[object, ...]] = []
         self.fail_on_pwm = fail_on_pwm
+        self.stall_s = stall_s  # a slow pigpiod: each nonzero PWM call takes this long
+        self.timeout_on_pwm = timeout_on_pwm  # a stalled one: the socket times out
+        self.sl = _FakeSockLock()
 
     def set_mode(self, pin: int, mode: int) -> None:
         self.calls.append(("mode", pin, mode))
@@ -114,6 +132,10 @@ class _FakePi:
     def hardware_PWM(self, pin: int, freq: int, duty: int) -> None:  # noqa: N802 - pigpio's name
         if self.fail_on_pwm and freq:
             raise RuntimeError("GPIO 18 busy")
+        if self.timeout_on_pwm and freq:
+            raise TimeoutError("timed out")  # what socket.timeout is since Python 3.10
+        if self.stall_s and freq:
+            time.sleep(self.stall_s)
         self.calls.append(("pwm", pin, freq, duty))
 
     def stop(self) -> None:
@@ -140,3 +162,23 @@ def test_pigpio_backend_logic_against_a_stand_in() -> None:
     broken = PigpioStepper(18, 23, pi=_FakePi(fail_on_pwm=True))
     broken.apply(100.0, 0.0)
     assert broken.fault() is not None and "busy" in (broken.fault() or "")
+
+
+@pytest.mark.parametrize("pigpiod", ["stalled", "slow"])
+def test_a_pigpiod_that_does_not_answer_in_time_faults_the_backend_for_good(
+        pigpiod: str) -> None:
+    # pigpio's socket has no timeout: a stalled pigpiod held the agent's event loop (its
+    # dead-man and its answers to the PC) for as long as it stalled.
+    pi = (_FakePi(timeout_on_pwm=True) if pigpiod == "stalled"
+          else _FakePi(stall_s=0.03))
+    motor = PigpioStepper(18, 23, pi=pi, call_timeout_s=0.02)
+    assert motor.timeout_set and pi.sl.s.timeout_s == 0.02
+    motor.apply(1000.0, 0.0)
+    assert "did not answer within 20 ms" in (motor.fault() or "")
+    pi.timeout_on_pwm, pi.stall_s = False, 0.0  # pigpiod is back: too late
+    pi.calls.clear()
+    motor.apply(1000.0, 0.1)  # the agent re-armed, say: no pulses on a broken stream
+    motor.apply(0.0, 0.2)
+    # Only stopping is sent (a slow call may have started the pulses), once.
+    assert [c for c in pi.calls if c[0] == "pwm"] == [("pwm", 18, 0, 0)]
+    assert motor.fault() is not None

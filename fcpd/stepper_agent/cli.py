@@ -41,6 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--enable-pin", type=int, default=None)
     p.add_argument("--enable-active-high", action="store_true",
                    help="the driver's enable input is active high (default: active low)")
+    p.add_argument("--pigpio-timeout-ms", type=float, default=20.0,
+                   help="longest pigpiod round trip before the backend faults for good"
+                   " (normally 0.1-0.2 ms; pigpio's own socket would wait forever)")
     p.add_argument("--max-rate", type=float, default=_DEFAULTS.max_rate_steps_s,
                    help="steps/s the agent never exceeds")
     p.add_argument("--max-accel", type=float, default=_DEFAULTS.max_accel_steps_s2,
@@ -59,7 +62,8 @@ def make_backend(args: argparse.Namespace) -> StepperBackend:
         from fcpd.stepper_agent.gpio import PigpioStepper
 
         return PigpioStepper(args.step_pin, args.dir_pin, args.enable_pin,
-                             enable_active_low=not args.enable_active_high)
+                             enable_active_low=not args.enable_active_high,
+                             call_timeout_s=args.pigpio_timeout_ms / 1e3)
     return SimulatedStepper(keep_history=False)
 
 

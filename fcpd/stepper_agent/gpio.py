@@ -13,6 +13,7 @@ and its logic is exercised against a stand-in ``pi`` object in the tests.
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
 from fcpd.stepper_agent.backends import StepperBackend
@@ -26,7 +27,11 @@ class PigpioStepper(StepperBackend):
 
     def __init__(self, step_pin: int, dir_pin: int, enable_pin: int | None = None, *,
                  enable_active_low: bool = True, host: str = "localhost", port: int = 8888,
-                 min_rate_steps_s: float = 1.0, pi: Any = None) -> None:
+                 min_rate_steps_s: float = 1.0, call_timeout_s: float = 0.02,
+                 pi: Any = None) -> None:
+        """``call_timeout_s`` bounds each pigpiod round trip (normally 0.1-0.2 ms on the
+        Pi): pigpio's socket blocks forever by default, and a stalled pigpiod would hold
+        the agent's event loop, its dead-man and its STATUS answers with it."""
         if step_pin not in HARDWARE_PWM_PINS:
             raise ValueError(f"step pin GPIO{step_pin} has no hardware PWM; use one of"
                              f" {sorted(HARDWARE_PWM_PINS)}")
@@ -40,6 +45,15 @@ class PigpioStepper(StepperBackend):
             self._output = pigpio.OUTPUT
         else:
             self._output = 1
+        self.call_timeout_s = call_timeout_s
+        # pigpio.pi keeps its command socket as pi.sl.s, made with no timeout.
+        sock = getattr(getattr(pi, "sl", None), "s", None)
+        self.timeout_set = sock is not None and hasattr(sock, "settimeout")
+        if self.timeout_set:
+            sock.settimeout(call_timeout_s)
+        # A call that timed out leaves pigpio's request/answer stream out of step: from
+        # then on only stopping is tried, and the fault stays until the agent restarts.
+        self._broken = False
         self._pi = pi
         self.step_pin, self.dir_pin, self.enable_pin = step_pin, dir_pin, enable_pin
         self._enable_level = 0 if enable_active_low else 1
@@ -69,16 +83,36 @@ class PigpioStepper(StepperBackend):
             freq = 0
         direction = 1 if rate_steps_s >= 0 else 0
         self._rate = math.copysign(freq, rate_steps_s) if freq else 0.0
+        if self._broken:
+            freq = 0  # never run again on a stream out of step; stopping is still tried
+            self._rate = 0.0
         try:
             if freq and direction != self._dir:
                 # Direction first, then pulses (the ramp passes through zero on a reversal).
-                self._pi.write(self.dir_pin, direction)
+                self._timed(self._pi.write, self.dir_pin, direction)
                 self._dir = direction
             if freq != self._freq_hz:
-                self._pi.hardware_PWM(self.step_pin, freq, _DUTY_HALF if freq else 0)
+                self._timed(self._pi.hardware_PWM, self.step_pin, freq,
+                            _DUTY_HALF if freq else 0)
                 self._freq_hz = freq
+        except TimeoutError:
+            # A slow call may have applied, a timed-out one may yet: the frequency is
+            # unknown, so the next call (a zero) is sent whatever it was.
+            self._freq_hz = -1
+            self._broken = True
+            self._fault = (f"pigpiod did not answer within {self.call_timeout_s * 1e3:g} ms;"
+                           " restart pigpiod and fcpd-stepper")
         except Exception as exc:
             self._fault = f"pigpio: {exc}"
+
+    def _timed(self, call: Any, *args: int) -> None:
+        # The socket's timeout bounds a stalled pigpiod; this catches a slow one (or a
+        # pigpio whose socket could not be given a timeout) after the fact.
+        t0 = time.perf_counter()
+        call(*args)
+        took_s = time.perf_counter() - t0
+        if took_s > self.call_timeout_s:
+            raise TimeoutError(f"took {took_s * 1e3:.1f} ms")
 
     @property
     def position_steps(self) -> int:
