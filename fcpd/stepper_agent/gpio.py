@@ -47,10 +47,10 @@ class PigpioStepper(StepperBackend):
             self._output = 1
         self.call_timeout_s = call_timeout_s
         # pigpio.pi keeps its command socket as pi.sl.s, made with no timeout.
-        sock = getattr(getattr(pi, "sl", None), "s", None)
-        self.timeout_set = sock is not None and hasattr(sock, "settimeout")
-        if self.timeout_set:
-            sock.settimeout(call_timeout_s)
+        settimeout = getattr(getattr(getattr(pi, "sl", None), "s", None), "settimeout", None)
+        self.timeout_set = settimeout is not None
+        if settimeout is not None:
+            settimeout(call_timeout_s)
         # A call that timed out leaves pigpio's request/answer stream out of step: from
         # then on only stopping is tried, and the fault stays until the agent restarts.
         self._broken = False
