@@ -257,8 +257,10 @@ async def simulate(
         on_window=on_window,
         on_record=rec.on_record,
         prior=prior,
-        # Without the status API nothing could re-arm a fault, so a fault ends the run.
-        stop_on_fault=not cfg.status.enabled,
+        # A simulation serves no status endpoint, so nothing could re-arm a fault: it ends
+        # the run, whatever [status] says. (It waited when [status] was on, for good:
+        # simulating the service's template, which turns the endpoint on, hung there.)
+        stop_on_fault=True,
     )
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):

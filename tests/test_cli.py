@@ -228,3 +228,20 @@ def test_ctrl_c_in_real_time_reaches_the_whole_process_group_and_still_stops_cle
     summary = json.loads(out)
     assert summary["interrupted"] is True
     assert summary["windows"] >= 4
+
+
+def test_a_fault_ends_a_simulation_even_with_status_on(tmp_path: Path) -> None:
+    # It waited for a re-arm when [status] was on, but a simulation serves no endpoint:
+    # simulating the service's template (status on) hung after a fault until killed.
+    import subprocess
+    import sys
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[status]\nenabled = true\nport = 0\n[tuner]\ninitial = "manual"\n'
+                   "[store]\nenabled = false\n")
+    out = subprocess.run(
+        [sys.executable, "-m", "fcpd", "--simulate", "--config", str(cfg), "--windows", "4",
+         "--inject", "dropout@15", "--no-report", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=60, check=False)  # ~1 s; it hung before
+    assert out.returncode == 3, out.stderr[-2000:]
+    assert "sensor_dropout" in out.stdout + out.stderr
