@@ -90,6 +90,13 @@ def _text(status: HTTPStatus, text: str) -> Response:
     return Response(status, text.encode() + b"\n")
 
 
+def _host_name(host_header: str) -> str:
+    """The name in a ``Host`` header, without its port (``[::1]:8767`` -> ``::1``)."""
+    if host_header.startswith("["):
+        return host_header[1:].partition("]")[0]
+    return host_header.rpartition(":")[0] if host_header.count(":") == 1 else host_header
+
+
 def is_loopback(host: str) -> bool:
     """True for a loopback address or ``localhost``."""
     if host == "localhost":
@@ -183,7 +190,8 @@ class StatusServer:
         method = "GET"
         try:
             async with asyncio.timeout(self.read_timeout_s):
-                method, path = await self._read_request(reader)
+                method, path, headers = await self._read_request(reader)
+            self._refuse_web_pages(method, headers)
             self.requests_n += 1
             return method, self._route(method, path)
         except BadRequestError as exc:
@@ -193,7 +201,23 @@ class StatusServer:
             self.rejected_n += 1
             return method, _text(HTTPStatus.REQUEST_TIMEOUT, "request not received in time")
 
-    async def _read_request(self, reader: asyncio.StreamReader) -> tuple[str, str]:
+    def _refuse_web_pages(self, method: str, headers: dict[str, str]) -> None:
+        """Loopback keeps other machines out, not a web page open in a browser here: a
+        page may POST to 127.0.0.1 without asking (a "simple" request needs no CORS
+        preflight), and one on a rebound DNS name may read it. Browsers name the page in
+        ``Origin`` on every POST and send the page's host as ``Host``; ``fcpd rearm``,
+        curl and Prometheus send no ``Origin`` and a loopback ``Host``."""
+        if method == "POST" and ("origin" in headers or "sec-fetch-site" in headers):
+            raise BadRequestError(HTTPStatus.FORBIDDEN,
+                                  "requests from web pages are refused; use `fcpd rearm`")
+        host = headers.get("host")
+        if host is not None and is_loopback(self.host) and not is_loopback(_host_name(host)):
+            raise BadRequestError(HTTPStatus.FORBIDDEN,
+                                  f"Host {host[:80]!r} is not a loopback name (this endpoint"
+                                  " answers only for 127.0.0.1, ::1 or localhost)")
+
+    async def _read_request(
+            self, reader: asyncio.StreamReader) -> tuple[str, str, dict[str, str]]:
         try:
             head = await reader.readuntil(b"\r\n\r\n")
         except asyncio.LimitOverrunError as exc:
@@ -228,7 +252,7 @@ class StatusServer:
                                   f"request body over {MAX_BODY_BYTES} bytes")
         if int(length_text):
             await reader.readexactly(int(length_text))  # read and ignored
-        return method, target.split("?", 1)[0]
+        return method, target.split("?", 1)[0], headers
 
     def _route(self, method: str, path: str) -> Response:
         allowed = ROUTES.get(path)

@@ -187,6 +187,39 @@ def test_unknown_paths_and_wrong_methods() -> None:
     run(main())
 
 
+def test_a_web_page_can_neither_rearm_nor_read_it() -> None:
+    # Loopback kept other machines out, not a page in a browser on this one: a no-cors
+    # fetch POST (no preflight) re-armed the extruder, and a rebound DNS name could read
+    # the status.
+    fake = FakeDaemon(faulted_snapshot())
+
+    async def main() -> None:
+        async with serving(fake.snapshot, fake.rearm) as (server, port):
+            page = [
+                b"POST /rearm HTTP/1.1\r\nHost: 127.0.0.1:%d\r\nOrigin: https://evil.example"
+                b"\r\nContent-Type: text/plain\r\nContent-Length: 0\r\n\r\n" % port,
+                b"POST /rearm HTTP/1.1\r\nHost: 127.0.0.1:%d\r\nSec-Fetch-Site: cross-site"
+                b"\r\n\r\n" % port,
+                b"GET /status HTTP/1.1\r\nHost: evil.example:%d\r\n\r\n" % port,
+                b"POST /rearm HTTP/1.1\r\nHost: rebound.example\r\n\r\n",
+            ]
+            for data in page:
+                code, _, body = parse_response(await raw_request(port, data))
+                assert code == 403, (data[:60], body)
+            assert fake.rearm_calls == 0
+            # What fcpd rearm, curl and Prometheus send still works, IPv6 and localhost too.
+            for host in (b"127.0.0.1:%d" % port, b"localhost:%d" % port, b"[::1]:%d" % port,
+                         b"localhost"):
+                code, _, _ = parse_response(await raw_request(
+                    port, b"GET /status HTTP/1.1\r\nHost: " + host + b"\r\n\r\n"))
+                assert code == 200, host
+            code, _, _ = await http(port, "POST", "/rearm")
+            assert code == 200 and fake.rearm_calls == 1
+            assert server.rejected_n == len(page)
+
+    run(main())
+
+
 def test_malformed_and_oversized_requests_get_an_answer_and_the_server_goes_on() -> None:
     fake = FakeDaemon(daemon_snapshot())
 
