@@ -184,7 +184,10 @@ def _score_group(item: tuple[tuple[str, float], list[dict[str, Any]]],
                 # Scores are then below 0 % regret: say so rather than hide it.
                 print(f"note: an incumbent of these runs costs {cheapest:.4f} N at {plant}"
                       f" {ref:g} N, below the given f* {f_star:.4f} N", flush=True)
-        manual = tc(Gains(**tc.cfg.tuner.first_gains().model_dump()))
+        # The first controller of these runs: their --set overrides may name another.
+        overrides = recs[0].get("tuner_overrides") or {}
+        first_cfg = tc.cfg.with_overrides({"tuner": overrides}, "--set") if overrides else tc.cfg
+        manual = tc(Gains(**first_cfg.tuner.first_gains().model_dump()))
         runs = []
         for r in recs:
             c = curves[(r["method"], r["seed"])]

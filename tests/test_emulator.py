@@ -177,8 +177,31 @@ def test_a_pigpiod_that_does_not_answer_in_time_faults_the_backend_for_good(
     assert "did not answer within 20 ms" in (motor.fault() or "")
     pi.timeout_on_pwm, pi.stall_s = False, 0.0  # pigpiod is back: too late
     pi.calls.clear()
-    motor.apply(1000.0, 0.1)  # the agent re-armed, say: no pulses on a broken stream
-    motor.apply(0.0, 0.2)
+    motor.apply(1000.0, 1.1)  # the agent re-armed, say: no pulses on a broken stream
+    motor.apply(0.0, 1.2)
     # Only stopping is sent (a slow call may have started the pulses), once.
     assert [c for c in pi.calls if c[0] == "pwm"] == [("pwm", 18, 0, 0)]
     assert motor.fault() is not None
+
+
+class _StalledPi(_FakePi):
+    """A pigpiod that stopped answering: every PWM call times out, the stop too."""
+
+    def hardware_PWM(self, pin: int, freq: int, duty: int) -> None:  # noqa: N802
+        self.calls.append(("pwm", pin, freq, duty))
+        raise TimeoutError("timed out")
+
+
+def test_a_stalled_pigpiod_is_asked_to_stop_once_a_second_not_every_tick() -> None:
+    # Each try blocks the agent's loop for the timeout: on every 1 ms tick, 50 ticks took
+    # 1 s and the loop was 95 % blocked.
+    pi = _StalledPi()
+    motor = PigpioStepper(18, 23, 24, pi=pi, call_timeout_s=0.02)  # setup times out
+    assert "did not answer" in (motor.fault() or "")
+    pi.calls.clear()
+    for k in range(1, 2001):  # 2 s of 1 ms agent ticks, the PC still asking for steps
+        motor.apply(1000.0, k * 1e-3)
+    assert pi.calls == [("pwm", 18, 0, 0)] * 2  # at 1 ms and at 1.001 s; never nonzero
+    pi.calls.clear()
+    motor.close()  # a failing stop still releases the enable line and pigpio
+    assert pi.calls == [("pwm", 18, 0, 0), ("write", 24, 1), ("stop",)]

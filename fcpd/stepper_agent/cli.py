@@ -30,6 +30,16 @@ log = structlog.get_logger("fcpd.stepper")
 _DEFAULTS = AgentLimits()
 
 
+def _positive_ms(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.1 <= value <= 10_000:
+        raise argparse.ArgumentTypeError(f"must be 0.1-10000 ms (got {text})")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="fcpd-stepper", description="fcpd's stepper agent (docs/protocols.md).")
@@ -41,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--enable-pin", type=int, default=None)
     p.add_argument("--enable-active-high", action="store_true",
                    help="the driver's enable input is active high (default: active low)")
-    p.add_argument("--pigpio-timeout-ms", type=float, default=20.0,
+    p.add_argument("--pigpio-timeout-ms", type=_positive_ms, default=20.0,
                    help="longest pigpiod round trip before the backend faults for good"
                    " (normally 0.1-0.2 ms; pigpio's own socket would wait forever)")
     p.add_argument("--max-rate", type=float, default=_DEFAULTS.max_rate_steps_s,

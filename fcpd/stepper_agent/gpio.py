@@ -12,6 +12,7 @@ and its logic is exercised against a stand-in ``pi`` object in the tests.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from typing import Any
@@ -20,6 +21,9 @@ from fcpd.stepper_agent.backends import StepperBackend
 
 HARDWARE_PWM_PINS = frozenset({12, 13, 18, 19})
 _DUTY_HALF = 500_000  # pigpio's hardware_PWM duty is in millionths
+# After a pigpiod timeout, how often a stop is tried again: each try may block the agent's
+# loop for the call timeout, so not on every 1 ms tick.
+STOP_RETRY_S = 1.0
 
 
 class PigpioStepper(StepperBackend):
@@ -52,8 +56,10 @@ class PigpioStepper(StepperBackend):
         if settimeout is not None:
             settimeout(call_timeout_s)
         # A call that timed out leaves pigpio's request/answer stream out of step: from
-        # then on only stopping is tried, and the fault stays until the agent restarts.
+        # then on only stopping is tried, at most every STOP_RETRY_S (each try may block
+        # for call_timeout_s), and the fault stays until the agent restarts.
         self._broken = False
+        self._next_stop_try_s = -math.inf
         self._pi = pi
         self.step_pin, self.dir_pin, self.enable_pin = step_pin, dir_pin, enable_pin
         self._enable_level = 0 if enable_active_low else 1
@@ -71,6 +77,8 @@ class PigpioStepper(StepperBackend):
                 pi.set_mode(enable_pin, self._output)
                 pi.write(enable_pin, self._enable_level)
             pi.hardware_PWM(step_pin, 0, 0)
+        except TimeoutError:
+            self._timed_out(-math.inf)
         except Exception as exc:
             self._fault = f"pigpio setup failed: {exc}"
 
@@ -86,6 +94,8 @@ class PigpioStepper(StepperBackend):
         if self._broken:
             freq = 0  # never run again on a stream out of step; stopping is still tried
             self._rate = 0.0
+            if self._freq_hz == 0 or t_s < self._next_stop_try_s:
+                return  # stopped, or the last try failed too recently
         try:
             if freq and direction != self._dir:
                 # Direction first, then pulses (the ramp passes through zero on a reversal).
@@ -96,14 +106,18 @@ class PigpioStepper(StepperBackend):
                             _DUTY_HALF if freq else 0)
                 self._freq_hz = freq
         except TimeoutError:
-            # A slow call may have applied, a timed-out one may yet: the frequency is
-            # unknown, so the next call (a zero) is sent whatever it was.
-            self._freq_hz = -1
-            self._broken = True
-            self._fault = (f"pigpiod did not answer within {self.call_timeout_s * 1e3:g} ms;"
-                           " restart pigpiod and fcpd-stepper")
+            self._timed_out(t_s)
         except Exception as exc:
             self._fault = f"pigpio: {exc}"
+
+    def _timed_out(self, t_s: float) -> None:
+        # A slow call may have applied, a timed-out one may yet: the frequency is unknown,
+        # so a zero is sent whatever it was (from t_s + STOP_RETRY_S on).
+        self._freq_hz = -1
+        self._broken = True
+        self._next_stop_try_s = t_s + STOP_RETRY_S
+        self._fault = (f"pigpiod did not answer within {self.call_timeout_s * 1e3:g} ms;"
+                       " restart pigpiod and fcpd-stepper")
 
     def _timed(self, call: Any, *args: int) -> None:
         # The socket's timeout bounds a stalled pigpiod; this catches a slow one (or a
@@ -122,10 +136,11 @@ class PigpioStepper(StepperBackend):
         return self._fault
 
     def close(self) -> None:
-        try:
+        # Each step on its own: a stop that fails must not keep the enable line asserted.
+        with contextlib.suppress(Exception):
             self._pi.hardware_PWM(self.step_pin, 0, 0)
-            if self.enable_pin is not None:
+        if self.enable_pin is not None:
+            with contextlib.suppress(Exception):
                 self._pi.write(self.enable_pin, 1 - self._enable_level)
+        with contextlib.suppress(Exception):
             self._pi.stop()
-        except Exception:
-            pass
