@@ -127,6 +127,29 @@ def test_loop_keeps_the_last_controller_while_the_tuner_is_silent() -> None:
     assert feed.commands[-1][1] == 0.0
 
 
+def test_a_proposal_that_arrives_while_a_window_is_open_waits_for_it_to_end() -> None:
+    # The loop opens windows of its own (the first, the retry after a re-arm); a proposal
+    # landing in one of them (a fit started before a fault, finished after the re-arm)
+    # replaced the open window, which vanished without a record.
+    late = Gains(kp=7.0, ki=10.0, kd=0.0, kdd=0.0)
+    loops: list[ControlLoop] = []
+
+    def force_n(t_s: float) -> float:
+        if round(t_s * 1e3) == 500:  # window 1 runs from 0.2 s to 1.2 s
+            loops[0].propose(late)
+        return 0.25
+
+    clock = VirtualClock()
+    sensor = ScriptedSensor(clock, PERIOD_S, force_n, n_samples=2600)
+    loops.append(make_loop(sensor, RecordingFeed(), wait=False))
+    records = asyncio.run(run_with_tuner(loops[0], propose=False))
+    first, second = records[0], records[1]
+    assert (first.index, first.gains, first.status) == (1, G0, "ok")
+    assert first.t_end_s - first.t_start_s == pytest.approx(1.0)
+    assert (second.index, second.gains) == (2, late)
+    assert second.t_start_s == pytest.approx(first.t_end_s, abs=2 * PERIOD_S)
+
+
 def test_request_stop_ends_with_zero_feed_and_keeps_the_partial_window() -> None:
     clock = VirtualClock()
     sensor = ScriptedSensor(clock, PERIOD_S, lambda t: 0.25, n_samples=100_000)

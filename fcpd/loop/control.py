@@ -8,9 +8,9 @@ in time show up as gaps in the sequence numbers and are counted as missed cycles
 replayed in a burst.
 
 Gains. The loop is the only writer of feed commands. New gains arrive from the tuner through
-:meth:`ControlLoop.propose`; they are swapped in at the next tick, and that tick opens the
-next window. Until then the previous controller keeps running, so the loop is never without
-a controller.
+:meth:`ControlLoop.propose`; they are swapped in at the next tick with no window open, and
+that tick opens the next window (a window in progress is never cut short for them). Until
+then the previous controller keeps running, so the loop is never without a controller.
 """
 
 from __future__ import annotations
@@ -163,7 +163,9 @@ class ControlLoop:
         return self._push_lock
 
     def propose(self, gains: Gains) -> None:
-        """Deploy ``gains`` from the next tick on; that tick opens a new window."""
+        """Deploy ``gains`` from the next tick with no window open, which opens a new
+        window: at once between windows (where the daemon proposes), else once the window
+        in progress ends. A later proposal replaces one still waiting."""
         with self._push_lock:  # a tick in the sensor's thread reads and clears it
             self._pending = gains
         self._gains_ready.set()
@@ -279,7 +281,9 @@ class ControlLoop:
         # abort run the last good gains, and only the hard limit applies there.
         if abort is not None and self._acc is not None:
             return self._abort_window(abort, t, sample.force_n)
-        if self._pending is not None and t >= self._t_first_window_s:
+        # Never into an open window: one the loop opened itself (the first, the retry
+        # after a re-arm) runs to its end, and a proposal made meanwhile waits for it.
+        if self._pending is not None and self._acc is None and t >= self._t_first_window_s:
             gains = self._pending
             self._pending = None
             relay_cfg = self._relay_cfg
