@@ -208,15 +208,26 @@ RELAY_SKIP_S = RelayConfig().skip_s
 
 def relay_gains(trace_n: np.ndarray, period_s: float, reference_n: float, amp_mm3_s: float,
                 hyst_n: float, rule: RelayRule, cfg: FcpdConfig,
-                skip_s: float = RELAY_SKIP_S) -> Gains:
+                skip_s: float = RELAY_SKIP_S, fallback: Gains | None = None) -> Gains:
     """Ultimate gain and period from a relay trace, mapped to (Kp, Ki, Kd, 0) by ``rule``:
-    the daemon's own math (fcpd.tuner.relay) run over the recorded trace."""
+    the daemon's own math (fcpd.tuner.relay) run over the recorded trace. No oscillation:
+    ``fallback``, by default the config's first controller."""
     est = relay_estimate(trace_n[round(skip_s / period_s):], period_s, reference_n,
                          amp_mm3_s, hyst_n)
-    if est is None:  # no oscillation: fall back to the manual controller
-        return Gains(**cfg.tuner.first_gains().model_dump())
+    if est is None:
+        return fallback or Gains(**cfg.tuner.first_gains().model_dump())
     return rule_gains(est.ultimate_gain, est.period_s, rule, cfg.tuner.bounds,
                       cfg.control.derivative_scale)
+
+
+def relay_swing(cfg: FcpdConfig, lane: Lane) -> tuple[float, float, float]:
+    """The relay's bias (the feed level the warm-up's integral found, clamped), amplitude
+    and hysteresis band, as the daemon's relay sets them."""
+    u_max = cfg.control.u_max_mm3_s
+    bias = min(max(lane.integral_mm3_s, 0.0), u_max)
+    relay = cfg.tuner.relay
+    amp = relay.amplitude_fraction * min(bias, u_max - bias)
+    return bias, amp, relay.hysteresis_fraction * lane.reference_n
 
 
 class RelayAutotune:
@@ -229,16 +240,11 @@ class RelayAutotune:
         self.gains: Gains | None = None
 
     def relay_window(self, lane: Lane) -> WindowResult:
-        bias = lane.integral_mm3_s  # the feed level the warm-up's integral found
-        u_max = self.cfg.control.u_max_mm3_s
-        bias = min(max(bias, 0.0), u_max)
-        relay = self.cfg.tuner.relay
-        amp = relay.amplitude_fraction * min(bias, u_max - bias)
-        hyst = relay.hysteresis_fraction * lane.reference_n
+        bias, amp, hyst = relay_swing(self.cfg, lane)
         res = lane.relay_window(bias, amp, hyst)
         assert res.trace is not None
         self.gains = relay_gains(res.trace, lane.period_s, lane.reference_n, amp, hyst,
-                                 self.rule, self.cfg, relay.skip_s)
+                                 self.rule, self.cfg, self.cfg.tuner.relay.skip_s)
         return res
 
     def ask(self) -> Gains:
@@ -267,10 +273,7 @@ class FcpdRelay(FcpdMethod):
         self.window1_gains: Gains | None = None
 
     def relay_window(self, lane: Lane) -> WindowResult:
-        relay = self.cfg.tuner.relay
-        bias = min(max(lane.integral_mm3_s, 0.0), self.cfg.control.u_max_mm3_s)
-        amp = relay.amplitude_fraction * min(bias, self.cfg.control.u_max_mm3_s - bias)
-        hyst = relay.hysteresis_fraction * lane.reference_n
+        bias, amp, hyst = relay_swing(self.cfg, lane)
         if amp <= 0.0:
             # No room for a swing: the daemon runs the warm-up gains as a PID window.
             self.tuner.seed_first(self.warmup_gains)
@@ -280,11 +283,9 @@ class FcpdRelay(FcpdMethod):
             return res
         res = lane.relay_window(bias, amp, hyst)
         assert res.trace is not None
-        est = relay_estimate(res.trace[round(relay.skip_s / lane.period_s):], lane.period_s,
-                             lane.reference_n, amp, hyst)
-        seed = self.warmup_gains if est is None else rule_gains(
-            est.ultimate_gain, est.period_s, relay.rule, self.cfg.tuner.bounds,
-            self.cfg.control.derivative_scale)
+        relay = self.cfg.tuner.relay
+        seed = relay_gains(res.trace, lane.period_s, lane.reference_n, amp, hyst, relay.rule,
+                           self.cfg, relay.skip_s, fallback=self.warmup_gains)
         self.tuner.seed_first(seed)
         self._inc = seed  # what the daemon would run if tuning stopped after window 1
         return res
