@@ -264,24 +264,27 @@ class StepperFeedDrive(FeedDrive):
             flags |= FeedFlags.RESET
         self._write_feed(rate, flags)
 
-    def _write_feed(self, rate_steps_s: float, flags: FeedFlags) -> None:
+    def _next_seq(self, msg_type: MsgType) -> int:
+        """The SEQ of the frame about to be written, with what an answer to it is matched
+        against: its send time, its type, and whether it follows this arm's RESET."""
         seq = self._seq = (self._seq + 1) & 0xFF
-        frame = encode_feed(seq, FeedCommand(rate_steps_s, self.cfg.deadman_ms, flags))
         self._sent_s[seq] = time.perf_counter()
-        self._sent_type[seq] = MsgType.FEED
-        if FeedFlags.RESET in flags:
-            self._reset_sent = True
+        self._sent_type[seq] = msg_type
         self._after_reset[seq] = self._reset_pending and self._reset_sent
+        return seq
+
+    def _write_feed(self, rate_steps_s: float, flags: FeedFlags) -> None:
+        if FeedFlags.RESET in flags:
+            self._reset_sent = True  # before the SEQ: this FEED is marked too
+        seq = self._next_seq(MsgType.FEED)
+        frame = encode_feed(seq, FeedCommand(rate_steps_s, self.cfg.deadman_ms, flags))
         self.last_rate_steps_s = rate_steps_s
         if self.link.write(frame):
             self.counters.feeds_n += 1
 
     def _write_heartbeat(self) -> None:
-        seq = self._seq = (self._seq + 1) & 0xFF
+        seq = self._next_seq(MsgType.HEARTBEAT)
         frame = encode_heartbeat(seq, int(self.clock.now_s() * 1e3))
-        self._sent_s[seq] = time.perf_counter()
-        self._sent_type[seq] = MsgType.HEARTBEAT
-        self._after_reset[seq] = self._reset_pending and self._reset_sent
         if self.link.write(frame):
             self.counters.heartbeats_n += 1
 
