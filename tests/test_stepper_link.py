@@ -221,6 +221,14 @@ class _ScriptedAgent:
         (writer,) = writers
         return cls(server, drive, writer, feeds)
 
+    async def arm(self) -> int:
+        """Arm the drive and let it send one FEED: that FEED carries RESET; its SEQ."""
+        self.drive.arm()
+        self.drive.send(AREA_MM2, 0.0)
+        seq, cmd = await asyncio.wait_for(self.feeds.get(), 1.0)
+        assert FeedFlags.RESET in cmd.flags
+        return seq
+
     async def close(self) -> None:
         await self.drive.close()
         self.server.close()
@@ -236,10 +244,7 @@ def test_a_fault_latched_after_a_reset_is_seen_though_the_reset_answer_is_lost()
     async def main() -> None:
         sa = await _ScriptedAgent.start()
         drive, w, feeds = sa.drive, sa.writer, sa.feeds
-        drive.arm()
-        drive.send(AREA_MM2, 0.0)
-        seq1, cmd1 = await asyncio.wait_for(feeds.get(), 1.0)
-        assert FeedFlags.RESET in cmd1.flags
+        seq1 = await sa.arm()
         # The agent clears, runs, answers seq1 (that STATUS is lost), then its backend
         # fails: the unsolicited FAULT names seq1, the last frame it received.
         w.write(encode_status(1, _status(seq1, 0, AgentState.FAULT, AgentFault.BACKEND)))
@@ -265,10 +270,7 @@ def test_a_fault_named_after_a_later_frame_than_the_reset_is_seen_too(between: s
     async def main() -> None:
         sa = await _ScriptedAgent.start()
         drive, w, feeds = sa.drive, sa.writer, sa.feeds
-        drive.arm()
-        drive.send(AREA_MM2, 0.0)
-        _seq1, cmd1 = await asyncio.wait_for(feeds.get(), 1.0)
-        assert FeedFlags.RESET in cmd1.flags  # its answer is lost
+        await sa.arm()  # the answer to that RESET FEED is lost
         if between == "heartbeat":
             drive._write_heartbeat()  # the heartbeat task's frame, sent at once
             last = drive._seq
@@ -293,9 +295,7 @@ def test_a_fault_from_before_the_reset_does_not_disarm() -> None:
         drive.send(0.0, 0.0)  # disarmed: no ENABLE, no RESET
         seq0, cmd0 = await asyncio.wait_for(feeds.get(), 1.0)
         assert cmd0.flags == FeedFlags(0)
-        drive.arm()
-        drive.send(AREA_MM2, 0.0)
-        seq1, _cmd1 = await asyncio.wait_for(feeds.get(), 1.0)
+        seq1 = await sa.arm()
         w.write(encode_status(1, _status(seq0, 0, AgentState.FAULT, AgentFault.DEADMAN)))
         w.write(encode_status(2, _status(seq1, MsgType.FEED, AgentState.RUNNING)))
         await wait_for(lambda: drive.status is not None
