@@ -11,6 +11,7 @@
 #     --cap-add SYS_NICE --ulimit rtprio=60 \
 #     -v /etc/fcpd:/etc/fcpd:ro -v fcpd-state:/home/fcpd/state \
 #     -p 127.0.0.1:8767:8767 fcpd run --config /etc/fcpd/fcpd.toml
+# After a fault: docker exec fcpd fcpd rearm (it reads the re-arm cookie in the volume).
 # (--network host instead of -p when the PLC's ADS route must see the host's own address.)
 # systemd's watchdog does not reach into a container; docs/safety.md says what covers it.
 

@@ -461,6 +461,13 @@ class StatusConfig(_Section):
     enabled: bool = False
     host: str = Field(default="127.0.0.1", min_length=1, max_length=255)
     port: int = Field(default=8767, ge=0, le=65535)
+    # "cookie": POST /rearm needs the secret the daemon writes at each start to a file
+    # only its user and group can read (`fcpd rearm` reads it); "none": anyone who can
+    # reach the port may re-arm. The reads (status, metrics) need nothing either way.
+    rearm_auth: Literal["cookie", "none"] = "cookie"
+    # Empty: $XDG_STATE_HOME/fcpd/status-<port>.cookie (/var/lib/fcpd/... for the
+    # service).
+    cookie_path: str = ""
 
 
 class FcpdConfig(_Section):

@@ -35,6 +35,7 @@ from fcpd.logs import configure_logging
 from fcpd.loop.guard import Fault
 from fcpd.recording import PrintRecorder
 from fcpd.runfolder import default_runs_dir
+from fcpd.status_cookie import default_cookie_path
 from fcpd.tuner.store import StoreError
 
 log = structlog.get_logger("fcpd.service")
@@ -144,6 +145,14 @@ async def serve(cfg: FcpdConfig, config_path: Path | None) -> int:
             loop.remove_signal_handler(sig)
 
 
+def _cookie_path(cfg: FcpdConfig) -> Path | Callable[[int], Path] | None:
+    """The status endpoint's re-arm cookie: none for ``rearm_auth = "none"``, else the
+    configured file or the default for the port it binds."""
+    if cfg.status.rearm_auth == "none":
+        return None
+    return Path(cfg.status.cookie_path) if cfg.status.cookie_path else default_cookie_path
+
+
 def _clear_hint(cfg: FcpdConfig, interlock: RestartInterlock | None) -> str:
     if cfg.status.enabled:
         return "fcpd rearm"
@@ -236,19 +245,20 @@ async def _run_daemon(cfg: FcpdConfig, config_path: Path | None,
     server: Any = None
     if cfg.status.enabled:
         from fcpd.status import StatusServer
+        from fcpd.status_cookie import CookieError
 
-        server = StatusServer(cfg.status.host, cfg.status.port, daemon.snapshot, daemon.rearm)
+        server = StatusServer(cfg.status.host, cfg.status.port, daemon.snapshot, daemon.rearm,
+                              cookie_path=_cookie_path(cfg))
         try:
-            port = await server.start()
-        except OSError as exc:
+            await server.start()  # it logs its URLs and cookie
+        except (OSError, CookieError) as exc:
             log.error("cannot serve the status endpoint", error=str(exc),
-                      hint=f"another process on {cfg.status.host}:{cfg.status.port} (a"
+                      hint=str(exc) if isinstance(exc, CookieError) else
+                      f"another process on {cfg.status.host}:{cfg.status.port} (a"
                       " second fcpd?): [status] port in the config")
             await rec.abandon()
             await opened.close()
             return EXIT_STATUS
-        log.info("status endpoint listening", url=f"http://{cfg.status.host}:{port}/status",
-                 metrics=f"http://{cfg.status.host}:{port}/metrics")
     if restored is not None:
         log.error("started faulted by the restart interlock: the extruder stays stopped",
                   reason=restored.message, interlock=str(interlock.path) if interlock else None,

@@ -5,8 +5,9 @@ and ``GET /healthz``. One request per connection (``Connection: close``), no kee
 no framework: the server is a few dozen lines over ``asyncio.start_server`` so that what it
 does to the event loop is plain to see. A client gets a bounded request size, a deadline
 for its whole request and for reading the answer, and a bounded number of connections at
-once, so a slow or hostile client cannot hold the daemon. There is no authentication: it
-listens on loopback by default (docs/observability.md, "Security").
+once, so a slow or hostile client cannot hold the daemon. It listens on loopback by
+default; ``POST /rearm`` needs the secret in the daemon's cookie file
+(``fcpd.status_cookie``), the reads need nothing (docs/observability.md, "Security").
 """
 
 from __future__ import annotations
@@ -19,12 +20,14 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from http import HTTPStatus
+from pathlib import Path
 from typing import Any
 
 import structlog
 
 from fcpd.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from fcpd.metrics import metrics_registry, render_metrics
+from fcpd.status_cookie import remove_cookie, tokens_match, write_cookie
 
 log = structlog.get_logger("fcpd.status")
 
@@ -60,6 +63,7 @@ class Response:
     body: bytes
     content_type: str = TEXT_TYPE
     allow: str | None = None
+    www_authenticate: str | None = None
 
 
 class BadRequestError(Exception):
@@ -113,6 +117,10 @@ class StatusServer:
     ``snapshot`` and ``rearm`` are called on the event loop, one request at a time; both
     must be cheap (``Daemon.snapshot`` and ``Daemon.rearm`` are). ``rearm`` returns None
     when armed, else the reason it was refused.
+
+    ``cookie_path`` (a file, or a function of the bound port that names it): when given,
+    ``start`` writes a new secret there and ``POST /rearm`` must carry it as
+    ``Authorization: Bearer <secret>``; None lets anyone who reaches the port re-arm.
     """
 
     def __init__(
@@ -124,6 +132,7 @@ class StatusServer:
         *,
         read_timeout_s: float = READ_TIMEOUT_S,
         max_connections: int = MAX_CONNECTIONS,
+        cookie_path: Path | Callable[[int], Path] | None = None,
     ) -> None:
         self.host = host
         self.port = port
@@ -132,26 +141,49 @@ class StatusServer:
         self._registry = metrics_registry(snapshot)
         self.read_timeout_s = read_timeout_s
         self.max_connections = max_connections
+        self._cookie_where = cookie_path
+        self.cookie_path: Path | None = None  # the file written, once started
+        self._token: str | None = None
         self._server: asyncio.Server | None = None
         self._handlers: set[asyncio.Task[None]] = set()
         self.requests_n = 0
         self.rejected_n = 0  # malformed, oversized, too slow or over the connection cap
+        self.unauthorised_n = 0  # re-arms without the cookie's secret
 
     async def start(self) -> int:
-        """Listen; returns the bound port (useful with ``port=0``, an ephemeral port)."""
+        """Listen, then write the cookie (if any); returns the bound port (useful with
+        ``port=0``, an ephemeral port). Raises OSError if the port is taken and
+        ``fcpd.status_cookie.CookieError`` if the cookie cannot be written (then nothing
+        listens). The port is bound first, so a second daemon on a taken port never
+        overwrites the first one's cookie."""
         if not is_loopback(self.host):
-            log.warning("status endpoint listens beyond loopback and has no authentication;"
-                        " anyone who can reach it can re-arm the extruder",
+            log.warning("status endpoint listens beyond loopback: anyone who can reach it"
+                        " can read the status and metrics, and"
+                        + (" a re-arm needs only the cookie's secret (sent in clear text)"
+                           if self._cookie_where is not None else
+                           " re-arm the extruder (no authentication)"),
                         host=self.host, port=self.port)
         self._server = await asyncio.start_server(
             self._handle, self.host, self.port, limit=MAX_HEAD_BYTES)
         port = int(self._server.sockets[0].getsockname()[1])
+        where = self._cookie_where
+        if where is not None:
+            path = where if isinstance(where, Path) else where(port)
+            try:
+                self._token = await asyncio.to_thread(write_cookie, path)
+            except BaseException:
+                await self.close()
+                raise
+            self.cookie_path = path
         host = f"[{self.host}]" if ":" in self.host else self.host  # IPv6 in a URL
-        log.info("status endpoint listening", url=f"http://{host}:{port}/status")
+        log.info("status endpoint listening", url=f"http://{host}:{port}/status",
+                 metrics=f"http://{host}:{port}/metrics",
+                 rearm_cookie=str(self.cookie_path) if self.cookie_path else None)
         return port
 
     async def close(self) -> None:
-        """Stop listening and drop the connections in progress; safe to call twice."""
+        """Stop listening, drop the connections in progress and remove the cookie (if it
+        is still this server's); safe to call twice."""
         server, self._server = self._server, None
         if server is None:
             return
@@ -160,6 +192,9 @@ class StatusServer:
             task.cancel()
         await asyncio.gather(*self._handlers, return_exceptions=True)
         await server.wait_closed()
+        path, token, self._token = self.cookie_path, self._token, None
+        if path is not None and token is not None:
+            await asyncio.to_thread(remove_cookie, path, token)
 
     # -- one connection ------------------------------------------------------------------
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
@@ -193,7 +228,7 @@ class StatusServer:
                 method, path, headers = await self._read_request(reader)
             self._refuse_web_pages(method, headers)
             self.requests_n += 1
-            return method, self._route(method, path)
+            return method, self._route(method, path, headers)
         except BadRequestError as exc:
             self.rejected_n += 1
             return method, _text(exc.status, str(exc))
@@ -254,7 +289,7 @@ class StatusServer:
             await reader.readexactly(int(length_text))  # read and ignored
         return method, target.split("?", 1)[0], headers
 
-    def _route(self, method: str, path: str) -> Response:
+    def _route(self, method: str, path: str, headers: dict[str, str]) -> Response:
         allowed = ROUTES.get(path)
         if allowed is None:
             return _text(HTTPStatus.NOT_FOUND,
@@ -264,6 +299,8 @@ class StatusServer:
             return Response(HTTPStatus.METHOD_NOT_ALLOWED,
                             f"{method[:16]} not allowed on {path}\n".encode(),
                             allow=", ".join(allowed))
+        if path == "/rearm" and (refused := self._unauthorised(headers)) is not None:
+            return refused
         try:
             return self._answer(path)
         except Exception as exc:  # a broken snapshot must not take the server down
@@ -282,6 +319,26 @@ class StatusServer:
             kind = (snap.get("fault") or {}).get("kind", "unknown")
             return _text(HTTPStatus.SERVICE_UNAVAILABLE, f"faulted: {kind}")
         return _text(HTTPStatus.OK, "ok")
+
+    def _unauthorised(self, headers: dict[str, str]) -> Response | None:
+        """None when a re-arm may go ahead: no cookie is in use, or the request carries
+        its secret. Else the 401 (no secret) or 403 (a wrong one) to answer."""
+        if self._token is None:
+            return None
+        scheme, _, given = headers.get("authorization", "").partition(" ")
+        if scheme.lower() == "bearer" and tokens_match(given.strip(), self._token):
+            return None
+        self.unauthorised_n += 1
+        where = f"the secret in {self.cookie_path}"
+        if not scheme:
+            log.warning("re-arm refused: no cookie", cookie=str(self.cookie_path))
+            return Response(HTTPStatus.UNAUTHORIZED,
+                            f"re-arm needs {where}: use `fcpd rearm`, as a user who can"
+                            " read that file\n".encode(), www_authenticate="Bearer")
+        log.warning("re-arm refused: wrong cookie", cookie=str(self.cookie_path))
+        return _text(HTTPStatus.FORBIDDEN,
+                     f"the secret sent is not {where} (a copy from before the daemon"
+                     " restarted?)")
 
     def _do_rearm(self) -> Response:
         why = self._rearm()
@@ -315,6 +372,8 @@ class StatusServer:
         ]
         if response.allow is not None:
             head.append(f"Allow: {response.allow}")
+        if response.www_authenticate is not None:
+            head.append(f"WWW-Authenticate: {response.www_authenticate}")
         writer.write(("\r\n".join(head) + "\r\n\r\n").encode("ascii"))
         if not head_only:
             writer.write(response.body)

@@ -3,7 +3,8 @@
 Both talk HTTP to a running daemon's status endpoint (``[status]`` in its config) with the
 standard library; a command line may block. Exit codes of ``fcpd status``: 0 armed,
 1 disarmed (waiting for ``fcpd rearm``), 3 faulted, 2 the daemon cannot be reached.
-``fcpd rearm``: 0 armed, 1 refused (the reason is printed), 2 cannot be reached.
+``fcpd rearm``: 0 armed, 1 refused (the reason is printed: the fault persists, or this
+user cannot read the daemon's re-arm cookie), 2 cannot be reached.
 """
 
 from __future__ import annotations
@@ -13,9 +14,13 @@ import json
 import math
 import sys
 import urllib.error
+import urllib.parse
 import urllib.request
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any, TextIO
+
+from fcpd.status_cookie import CookieError, candidate_paths, read_cookie
 
 DEFAULT_URL = "http://127.0.0.1:8767"
 TIMEOUT_S = 5.0
@@ -55,26 +60,40 @@ def add_status_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]
         description="Ask a running fcpd (its [status] endpoint must be enabled) what it is"
         " doing. Exit 0 armed, 1 disarmed, 3 faulted, 2 the daemon cannot be reached.",
     )
-    st.add_argument("--url", default=DEFAULT_URL,
-                    help=f"the status endpoint (default: {DEFAULT_URL})")
+    _add_where(st)
     st.add_argument("--json", action="store_true",
                     help="print the daemon's snapshot as JSON instead of the summary")
     ra = sub.add_parser(
         "rearm", help="re-arm a running fcpd after a fault (the extruder resumes)",
         description="Re-arm a running fcpd after a latched fault. Refused while the cause"
-        " persists (no samples, force above the soft limit). Exit 0 armed, 1 refused,"
-        " 2 the daemon cannot be reached.",
+        " persists (no samples, force above the soft limit). It sends the secret in the"
+        " daemon's re-arm cookie, so it must run as a user who can read that file (the"
+        " daemon's user or group; for the service: sudo, or group fcpd). Exit 0 armed,"
+        " 1 refused, 2 the daemon cannot be reached.",
     )
-    ra.add_argument("--url", default=DEFAULT_URL,
-                    help=f"the status endpoint (default: {DEFAULT_URL})")
+    _add_where(ra)
+    ra.add_argument("--cookie", metavar="FILE",
+                    help="the daemon's re-arm cookie (default: the config's [status]"
+                    " cookie_path, else status-<port>.cookie in $XDG_STATE_HOME/fcpd,"
+                    " then in /var/lib/fcpd)")
+
+
+def _add_where(parser: argparse.ArgumentParser) -> None:
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--url", help=f"the status endpoint (default: {DEFAULT_URL}, or the"
+                       " one --config names)")
+    where.add_argument("--config", metavar="FILE",
+                       help="the daemon's config: its [status] host, port and cookie")
 
 
 class UnreachableError(Exception):
     """No answer we can use from the endpoint; the message says what was tried."""
 
 
-def _request(url: str, method: str) -> tuple[int, bytes]:
-    req = urllib.request.Request(url, method=method, data=b"" if method == "POST" else None)
+def _request(url: str, method: str, token: str | None = None) -> tuple[int, bytes]:
+    headers = {"Authorization": f"Bearer {token}"} if token is not None else {}
+    req = urllib.request.Request(url, method=method, data=b"" if method == "POST" else None,
+                                 headers=headers)
     try:
         with urllib.request.urlopen(req, timeout=TIMEOUT_S) as resp:
             return int(resp.status), bytes(resp.read())
@@ -181,8 +200,54 @@ def format_status(snap: Mapping[str, Any], url: str) -> str:
     return "\n".join(lines)
 
 
+def _where(args: argparse.Namespace) -> tuple[str, Any]:
+    """The endpoint's base URL, and the daemon's [status] section if --config gave one.
+    Raises ConfigError."""
+    if not args.config:
+        return args.url or DEFAULT_URL, None
+    from fcpd.config import load_config
+
+    status = load_config(args.config).status
+    host = status.host
+    if host in ("0.0.0.0", "::", ""):  # listening everywhere: ask on loopback
+        host = "127.0.0.1"
+    return f"http://[{host}]:{status.port}" if ":" in host else f"http://{host}:{status.port}", \
+        status
+
+
+def _cookie(args: argparse.Namespace, base: str, status: Any) -> tuple[str | None, list[Path]]:
+    """The re-arm secret to send (None: none found, or the daemon needs none) and the
+    files looked at. Raises CookieError for a file that exists but cannot be read."""
+    if args.cookie:
+        return read_cookie(Path(args.cookie)), [Path(args.cookie)]
+    if status is not None and status.rearm_auth == "none":
+        return None, []
+    if status is not None and status.cookie_path:
+        paths = [Path(status.cookie_path)]
+    else:
+        split = urllib.parse.urlsplit(_endpoint(base, ""))
+        try:
+            port = split.port or (443 if split.scheme == "https" else 80)
+        except ValueError:  # a bad port: the request will say so
+            return None, []
+        paths = candidate_paths(port)
+    for path in paths:
+        try:
+            return read_cookie(path), paths
+        except FileNotFoundError:
+            continue
+    return None, paths
+
+
 def _status(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
-    url = _endpoint(args.url, "/status")
+    from fcpd.config import ConfigError
+
+    try:
+        base, _ = _where(args)
+    except ConfigError as exc:
+        print(f"fcpd: {exc}", file=err)
+        return EXIT_UNREACHABLE
+    url = _endpoint(base, "/status")
     try:
         code, body = _request(url, "GET")
         if code != 200:
@@ -199,18 +264,33 @@ def _status(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     if args.json:
         print(json.dumps(snap, indent=2), file=out)
     else:
-        print(format_status(snap, args.url), file=out)
+        print(format_status(snap, base), file=out)
     state = snap.get("state")
     return {"armed": EXIT_ARMED, "faulted": EXIT_FAULTED}.get(str(state), EXIT_DISARMED)
 
 
 def _rearm(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
-    url = _endpoint(args.url, "/rearm")
+    from fcpd.config import ConfigError
+
     try:
-        code, body = _request(url, "POST")
-    except UnreachableError as exc:
-        print(exc, file=err)
+        base, status = _where(args)
+        url = _endpoint(base, "/rearm")
+        token, looked_at = _cookie(args, base, status)
+        code, body = _request(url, "POST", token)
+    except (ConfigError, UnreachableError) as exc:
+        print(exc if isinstance(exc, UnreachableError) else f"fcpd: {exc}", file=err)
         return EXIT_UNREACHABLE
+    except CookieError as exc:
+        print(f"fcpd: {exc}", file=err)
+        return EXIT_REFUSED
+    if code in (401, 403):
+        text = body.decode("utf-8", "replace").strip()[:300]
+        hint = ""
+        if token is None and looked_at:
+            hint = ("\nNo re-arm cookie found at " + ", ".join(map(str, looked_at))
+                    + ": pass --cookie FILE or --config FILE (the daemon's config)")
+        print(f"re-arm refused: {text}{hint}", file=err)
+        return EXIT_REFUSED
     try:
         answer = json.loads(body)
     except ValueError:

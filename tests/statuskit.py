@@ -7,6 +7,7 @@ import copy
 import functools
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Any
 
 from fcpd.config import FcpdConfig
@@ -58,6 +59,14 @@ def faulted_snapshot() -> dict[str, Any]:
     return snap
 
 
+def current_umask() -> int:
+    """This process's umask, read without changing it (Linux)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("Umask:"):
+            return int(line.split()[1], 8)
+    raise AssertionError("no Umask in /proc/self/status")
+
+
 class FakeDaemon:
     """What StatusServer needs from a daemon, with a snapshot and re-arm the test sets."""
 
@@ -104,11 +113,13 @@ async def raw_request(port: int, data: bytes, timeout_s: float = 5.0) -> bytes:
         await writer.wait_closed()
 
 
-async def http(port: int, method: str, path: str) -> tuple[int, dict[str, str], bytes]:
-    """One HTTP/1.1 request; the status code, headers (lower-case names) and body."""
+async def http(port: int, method: str, path: str, extra: str = ""
+               ) -> tuple[int, dict[str, str], bytes]:
+    """One HTTP/1.1 request (``extra``: more header lines, each ending in CRLF); the
+    status code, headers (lower-case names) and body."""
     answer = await raw_request(
-        port, f"{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 0\r\n\r\n"
-        .encode())
+        port, f"{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 0\r\n"
+        f"{extra}\r\n".encode())
     return parse_response(answer)
 
 

@@ -19,10 +19,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
+import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
 from tests.linkkit import closed_port
 from tests.realtime import REALTIME_GUARD_TOML
+from tests.statuskit import current_umask
 
 CONFIG = """\
 [run]
@@ -273,7 +275,13 @@ def test_a_restart_after_a_kill_starts_faulted_until_rearmed(tmp_path: Path) -> 
 
         proc, logs = _serve(cfg_path)
         procs.append(proc)
-        base = logs.wait_for("status endpoint listening")["url"].rsplit("/", 1)[0]
+        listening = logs.wait_for("status endpoint listening")
+        base = listening["url"].rsplit("/", 1)[0]
+        cookie = Path(listening["rearm_cookie"])
+        port = int(base.rsplit(":", 1)[1])
+        # The default cookie: this user's state directory, one file per port, 0640.
+        assert cookie == Path(os.environ["XDG_STATE_HOME"]) / f"fcpd/status-{port}.cookie"
+        assert cookie.stat().st_mode & 0o777 == 0o640 & ~current_umask()
         logs.wait_for("started faulted by the restart interlock: the extruder stays stopped")
         # A second of control ticks: time to extrude, had it armed.
         status = _status_when(base, lambda s: s["loop"]["ticks"] >= 1000)
@@ -282,6 +290,10 @@ def test_a_restart_after_a_kill_starts_faulted_until_rearmed(tmp_path: Path) -> 
         assert status["fault"]["previous_pid"] == procs[0].pid
         assert status["force"]["feed_mm3_s"] == 0.0 and status["window"]["completed"] == 0
         req = urllib.request.Request(f"{base}/rearm", method="POST")
+        with pytest.raises(urllib.error.HTTPError) as refused:  # no cookie, no re-arm
+            urllib.request.urlopen(req, timeout=5)
+        assert refused.value.code == 401
+        req.add_header("Authorization", f"Bearer {cookie.read_text().strip()}")
         try:
             with urllib.request.urlopen(req, timeout=5) as resp:
                 assert json.loads(resp.read()) == {"armed": True}
@@ -292,6 +304,7 @@ def test_a_restart_after_a_kill_starts_faulted_until_rearmed(tmp_path: Path) -> 
         assert proc.wait(timeout=20) == 0
         state = json.loads(interlock.read_text())
         assert state["clean_exit"] is True and state["fault"] is None
+        assert not cookie.exists()  # a clean stop removes it
 
         proc, logs = _serve(cfg_path)  # after a clean stop: armed at once
         procs.append(proc)

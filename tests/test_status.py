@@ -6,13 +6,18 @@ import asyncio
 import json
 import math
 import time
+from pathlib import Path
 from typing import Any
 
+import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
 from fcpd.metrics import CONTENT_TYPE
+from fcpd.status import StatusServer
+from fcpd.status_cookie import CookieError, read_cookie
 from tests.statuskit import (
     FakeDaemon,
+    current_umask,
     daemon_snapshot,
     faulted_snapshot,
     http,
@@ -169,6 +174,103 @@ def test_a_refused_rearm_is_409_with_the_reason() -> None:
             assert json.loads(body)["state"] == "faulted"
 
     run(main())
+
+
+def test_rearm_needs_the_cookies_secret(tmp_path: Path) -> None:
+    fake = FakeDaemon(faulted_snapshot())
+    cookie = tmp_path / "state" / "status.cookie"  # its directory is made for it
+
+    async def main() -> None:
+        async with serving(fake.snapshot, fake.rearm, cookie_path=cookie) as (server, port):
+            assert server.cookie_path == cookie
+            assert cookie.stat().st_mode & 0o777 == 0o640 & ~current_umask()
+            token = read_cookie(cookie)
+            # No secret: 401 with the challenge, naming the file; nothing re-armed.
+            code, headers, body = await http(port, "POST", "/rearm")
+            assert (code, headers["www-authenticate"]) == (401, "Bearer")
+            assert str(cookie) in body.decode() and "fcpd rearm" in body.decode()
+            # A wrong one, another scheme, the secret with a byte more: 403 or 401.
+            for header, want in ((f"Bearer {'0' * len(token)}", 403),
+                                 (f"Bearer {token}0", 403), (f"Basic {token}", 403),
+                                 ("Bearer", 403)):
+                code, _, body = await http(port, "POST", "/rearm",
+                                           f"Authorization: {header}\r\n")
+                assert code == want, (header, code, body)
+            assert fake.rearm_calls == 0 and server.unauthorised_n == 5
+            # The reads need nothing.
+            code, _, body = await http(port, "GET", "/status")
+            assert code == 200 and json.loads(body)["state"] == "faulted"
+            # The secret, in either case of the scheme's name: re-armed.
+            code, _, body = await http(port, "POST", "/rearm",
+                                       f"Authorization: bearer {token}\r\n")
+            assert (code, json.loads(body)) == (200, {"armed": True})
+            assert fake.rearm_calls == 1
+        assert not cookie.exists()  # removed at close
+
+    run(main())
+
+
+def test_each_start_has_a_new_secret_and_a_stop_keeps_a_newer_one(tmp_path: Path) -> None:
+    fake = FakeDaemon(faulted_snapshot())
+    cookie = tmp_path / "status.cookie"
+
+    async def main() -> None:
+        first = StatusServer("127.0.0.1", 0, fake.snapshot, fake.rearm, cookie_path=cookie)
+        first_port = await first.start()
+        old = read_cookie(cookie)
+        # A second server on a taken port fails before it writes: the cookie is kept.
+        taken = StatusServer("127.0.0.1", first_port, fake.snapshot, fake.rearm,
+                             cookie_path=cookie)
+        with pytest.raises(OSError):
+            await taken.start()
+        assert read_cookie(cookie) == old
+        await first.close()
+        assert not cookie.exists()
+        # A restart: the old secret is worth nothing.
+        async with serving(fake.snapshot, fake.rearm, cookie_path=cookie) as (_, port):
+            new = read_cookie(cookie)
+            assert new != old
+            code, _, _ = await http(port, "POST", "/rearm", f"Authorization: Bearer {old}\r\n")
+            assert code == 403 and fake.rearm_calls == 0
+            # A second daemon configured with the same file takes it over; when the
+            # first stops, the second's secret stays.
+            later = StatusServer("127.0.0.1", 0, fake.snapshot, fake.rearm,
+                                 cookie_path=cookie)
+            await later.start()
+            newest = read_cookie(cookie)
+            assert newest != new
+        assert read_cookie(cookie) == newest
+        await later.close()
+        assert not cookie.exists()
+        # The default names the file by the port bound (two daemons, two files).
+        by_port = StatusServer("127.0.0.1", 0, fake.snapshot, fake.rearm,
+                               cookie_path=lambda p: tmp_path / f"status-{p}.cookie")
+        port = await by_port.start()
+        assert by_port.cookie_path == tmp_path / f"status-{port}.cookie"
+        assert read_cookie(by_port.cookie_path)
+        await by_port.close()
+
+    run(main())
+
+
+def test_a_cookie_that_cannot_be_written_means_no_endpoint(tmp_path: Path) -> None:
+    fake = FakeDaemon(faulted_snapshot())
+    (tmp_path / "file").write_text("not a directory\n")
+
+    async def main() -> None:
+        server = StatusServer("127.0.0.1", 0, fake.snapshot, fake.rearm,
+                              cookie_path=tmp_path / "file" / "status.cookie")
+        with pytest.raises(CookieError, match=r"cannot write the status cookie .*file"):
+            await server.start()
+        assert server._server is None  # closed: it answers nothing
+
+    run(main())
+    # Not a cookie of ours: refused without echoing what the file holds.
+    bad = tmp_path / "bad.cookie"
+    bad.write_text("s3cret-of-something-else\n")
+    with pytest.raises(CookieError, match="is not a status cookie") as exc:
+        read_cookie(bad)
+    assert "s3cret" not in str(exc.value)
 
 
 def test_unknown_paths_and_wrong_methods() -> None:

@@ -7,9 +7,14 @@ import asyncio
 import io
 import json
 import socket
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
-from fcpd.status_cli import add_status_commands, run_status_command
+import pytest
+
+from fcpd.status_cli import DEFAULT_URL, _where, add_status_commands, run_status_command
+from fcpd.status_cookie import default_cookie_path
 from tests.statuskit import FakeDaemon, daemon_snapshot, faulted_snapshot, serving
 
 
@@ -20,16 +25,20 @@ def parse(argv: list[str]) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def cli(fake: FakeDaemon | None, argv: list[str]) -> tuple[int, str, str]:
+def cli(fake: FakeDaemon | None, argv: list[str], before: Callable[[int], None] | None = None,
+        **server: Any) -> tuple[int, str, str]:
     """Run the command in a thread (it blocks on urllib) while the server runs here.
-    ``{url}`` in argv is the live server's URL."""
+    ``{url}`` in argv is the live server's URL; ``before`` is called with its port before
+    the command runs; ``server`` goes to the StatusServer."""
 
     async def main() -> tuple[int, str, str]:
         out, err = io.StringIO(), io.StringIO()
         if fake is None:
             code = await asyncio.to_thread(run_status_command, parse(argv), out, err)
             return code, out.getvalue(), err.getvalue()
-        async with serving(fake.snapshot, fake.rearm) as (_, port):
+        async with serving(fake.snapshot, fake.rearm, **server) as (_, port):
+            if before is not None:
+                before(port)
             args = parse([a.replace("{url}", f"http://127.0.0.1:{port}") for a in argv])
             code = await asyncio.to_thread(run_status_command, args, out, err)
         return code, out.getvalue(), err.getvalue()
@@ -117,8 +126,87 @@ def test_rearm_accepted_and_refused() -> None:
     assert fake.snap["state"] == "faulted"
 
 
+def test_rearm_reads_the_daemons_cookie(tmp_path: Path) -> None:
+    # Found where the daemon writes it by default ($XDG_STATE_HOME, set per test).
+    fake = FakeDaemon(faulted_snapshot())
+    code, out, err = cli(fake, ["rearm", "--url", "{url}"], cookie_path=default_cookie_path)
+    assert (code, out, err) == (0, "re-armed: fcpd is controlling again\n", "")
+    # Named on the command line.
+    fake = FakeDaemon(faulted_snapshot())
+    cookie = tmp_path / "elsewhere.cookie"
+    code, _, err = cli(fake, ["rearm", "--url", "{url}", "--cookie", str(cookie)],
+                       cookie_path=cookie)
+    assert (code, err, fake.rearm_calls) == (0, "", 1)
+    # Not found: refused, and the message names where it looked and what to pass.
+    fake = FakeDaemon(faulted_snapshot())
+    ports: list[int] = []
+    code, out, err = cli(fake, ["rearm", "--url", "{url}"], before=ports.append,
+                         cookie_path=cookie)
+    assert (code, out, fake.rearm_calls) == (1, "", 0)
+    assert err.startswith(f"re-arm refused: re-arm needs the secret in {cookie}")
+    assert (f"No re-arm cookie found at {default_cookie_path(ports[0])},"
+            f" /var/lib/fcpd/status-{ports[0]}.cookie: pass --cookie FILE") in err
+    # A file that is not the daemon's cookie (a stale copy is one kind): 403, refused.
+    cookie.with_name("stale.cookie").write_text("ab" * 32 + "\n")
+    code, _, err = cli(fake, ["rearm", "--url", "{url}", "--cookie",
+                              str(cookie.with_name("stale.cookie"))], cookie_path=cookie)
+    assert (code, fake.rearm_calls) == (1, 0)
+    assert err == (f"re-arm refused: the secret sent is not the secret in {cookie} (a copy"
+                   " from before the daemon restarted?)\n")
+
+
+def test_rearm_without_permission_to_read_the_cookie(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    fake = FakeDaemon(faulted_snapshot())
+    cookie = tmp_path / "status.cookie"
+
+    def deny(_: int) -> None:
+        # chmod 0 would do as a user; tests may run as root, who reads it anyway.
+        real = Path.read_text
+
+        def read_text(self: Path, *args: Any, **kwargs: Any) -> str:
+            if self == cookie:
+                raise PermissionError(13, "Permission denied", str(self))
+            return real(self, *args, **kwargs)
+
+        monkeypatch.setattr(Path, "read_text", read_text)
+
+    code, out, err = cli(fake, ["rearm", "--url", "{url}", "--cookie", str(cookie)],
+                         before=deny, cookie_path=cookie)
+    assert (code, out, fake.rearm_calls) == (1, "", 0)
+    assert f"cannot read the status cookie {cookie}: permission denied" in err
+    assert "sudo fcpd rearm" in err
+
+
+def test_status_and_rearm_find_the_endpoint_and_cookie_in_the_config(tmp_path: Path) -> None:
+    cfg = tmp_path / "fcpd.toml"
+    cookie = tmp_path / "c" / "rearm.cookie"
+
+    def write_config(port: int, extra: str = "") -> None:
+        cfg.write_text(f'[status]\nenabled = true\nhost = "0.0.0.0"\nport = {port}\n'
+                       f'cookie_path = "{cookie}"\n{extra}')
+
+    fake = FakeDaemon(faulted_snapshot())
+    code, out, _ = cli(fake, ["status", "--config", str(cfg)], before=write_config)
+    assert code == 3 and "FAULTED" in out  # 0.0.0.0 is asked on 127.0.0.1
+    code, _, err = cli(fake, ["rearm", "--config", str(cfg)], before=write_config,
+                       cookie_path=cookie)
+    assert (code, err, fake.rearm_calls) == (0, "", 1)
+    # rearm_auth = "none": nothing to read, nothing sent.
+    fake = FakeDaemon(faulted_snapshot())
+    code, _, err = cli(fake, ["rearm", "--config", str(cfg)],
+                       before=lambda p: write_config(p, 'rearm_auth = "none"\n'))
+    assert (code, err, fake.rearm_calls) == (0, "", 1)
+    # A config with an error: said, exit 2, nothing sent.
+    cfg.write_text("[status]\nport = -1\n")
+    for command in ("status", "rearm"):
+        code, out, err = cli(None, [command, "--config", str(cfg)])
+        assert (code, out) == (2, "")
+        assert "[status] port" in err and str(cfg) in err
+
+
 def test_url_without_scheme_and_default() -> None:
-    assert parse(["status"]).url == "http://127.0.0.1:8767"
+    assert _where(parse(["status"]))[0] == DEFAULT_URL == "http://127.0.0.1:8767"
     fake = FakeDaemon(daemon_snapshot())
     code, _, _ = cli(fake, ["status", "--url", "{url}/".replace("http://", "")])
     assert code == 0
