@@ -23,6 +23,7 @@ import contextlib
 import fcntl
 import json
 import os
+import stat
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
@@ -46,6 +47,15 @@ class InterlockBusyError(InterlockError):
     """Another running fcpd (or an ``fcpd interlock clear``) holds the interlock file."""
 
 
+class NotInterlockError(InterlockError):
+    """The path holds something that is not an interlock file, damaged or whole (a
+    directory, a config, a trial store): it is never moved aside or replaced."""
+
+
+# An interlock file is under 1 kB; a bigger file is something else.
+MAX_FILE_BYTES = 64 * 1024
+
+
 @dataclass(frozen=True)
 class InterlockState:
     """What one ``fcpd run`` left behind."""
@@ -66,19 +76,44 @@ def default_interlock_path() -> Path:
     return Path(state) / "fcpd" / "interlock.json"
 
 
+def _not_ours(path: Path, what: str) -> NotInterlockError:
+    return NotInterlockError(
+        f"{path}: {what}, not an fcpd interlock file; nothing was changed. Check the path"
+        " ([run] interlock_path, or `fcpd interlock --path`; --config takes the daemon's"
+        " config). If it is the interlock file, damaged: check the printer, then remove it")
+
+
 def read_state(path: Path) -> InterlockState | None:
     """The state in ``path``; None if there is no file. Raises InterlockError, naming the
-    file and what is wrong with it, if it cannot be read."""
+    file and what is wrong with it, if it cannot be read, and NotInterlockError if what is
+    there is something else: not a regular file, too big, or content no interlock file
+    could have become (only empty, NUL-filled or JSON-object text is a damaged one)."""
     try:
-        text = path.read_text(encoding="utf-8")
+        st = path.stat()
     except FileNotFoundError:
         return None
-    except (OSError, UnicodeError) as exc:
+    except OSError as exc:
         raise InterlockError(f"{path}: cannot be read: {exc}") from exc
+    if not stat.S_ISREG(st.st_mode):
+        raise _not_ours(path, "a directory" if stat.S_ISDIR(st.st_mode) else "not a file")
+    if st.st_size > MAX_FILE_BYTES:
+        raise _not_ours(path, f"a file of {st.st_size} bytes")
     try:
-        raw = json.loads(text)
-    except ValueError as exc:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        raise InterlockError(f"{path}: cannot be read: {exc}") from exc
+    # A power cut may leave an empty or zero-filled file, a cut write a JSON prefix.
+    head = data.strip(b" \t\r\n\x00")
+    if head and not head.startswith(b"{"):
+        raise _not_ours(path, "a file that holds something else")
+    try:
+        raw = json.loads(data.decode("utf-8"))
+    except (ValueError, UnicodeError) as exc:
         raise InterlockError(f"{path}: not JSON: {exc}") from exc
+    if isinstance(raw, dict) and not {"version", "pid"} & raw.keys():
+        raise _not_ours(path, "a JSON file of something else")
     if not isinstance(raw, dict) or raw.get("version") != VERSION:
         version = raw.get("version") if isinstance(raw, dict) else None
         raise InterlockError(f"{path}: not an fcpd interlock file of version {VERSION}"
@@ -224,6 +259,7 @@ class RestartInterlock:
         loop). Raises InterlockBusyError if another fcpd holds it, InterlockError if the
         directory cannot be written."""
         def blocking() -> RestartInterlock:
+            _check_ours(path)  # before a lock file is made beside it
             try:
                 lock = _take_lock(path, owner=True)
             except OSError as exc:  # InterlockError (busy, unreadable) goes on up as it is
@@ -231,6 +267,9 @@ class RestartInterlock:
             problem = None
             try:
                 previous = read_state(path)
+            except NotInterlockError:
+                lock.close()
+                raise
             except InterlockError as exc:
                 # Kept for whoever looks into it; this start is faulted because of it.
                 problem = str(exc)
@@ -274,6 +313,17 @@ class RestartInterlock:
         self._lock.close()
 
 
+def _check_ours(path: Path) -> None:
+    """Raise NotInterlockError if ``path`` holds something that is not an interlock file
+    (other errors wait for the read under the lock)."""
+    try:
+        read_state(path)
+    except NotInterlockError:
+        raise
+    except InterlockError:
+        pass  # damaged or unreadable: handled under the lock, as before
+
+
 def clear(path: Path) -> tuple[bool, InterlockState | None]:
     """Acknowledge offline (``fcpd interlock clear``): the next start arms as configured.
     Returns whether there was a file and what it held (None if it was unreadable; it is
@@ -283,10 +333,13 @@ def clear(path: Path) -> tuple[bool, InterlockState | None]:
         # Nothing to acknowledge (a running daemon always has its file): and no stray lock
         # file or directory is made where the operator looked by mistake.
         return False, None
+    _check_ours(path)
     lock = _take_lock(path, owner=False)
     try:
         try:
             previous = read_state(path)
+        except NotInterlockError:
+            raise
         except InterlockError:
             os.replace(path, path.with_name(path.name + ".bad"))
             return True, None

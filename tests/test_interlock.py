@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import sqlite3
 import subprocess
 import sys
 from pathlib import Path
@@ -20,6 +21,7 @@ from fcpd.interlock import (
     InterlockBusyError,
     InterlockError,
     InterlockState,
+    NotInterlockError,
     RestartInterlock,
     clear,
     read_state,
@@ -115,7 +117,7 @@ def test_open_records_this_start_and_close_a_clean_stop(tmp_path: Path) -> None:
 
 def test_a_damaged_file_faults_the_start_and_is_kept(tmp_path: Path) -> None:
     path = tmp_path / "interlock.json"
-    path.write_text("garbage")
+    path.write_text('{"version": 1, "pi')  # a write cut short
 
     async def main() -> RestartInterlock:
         lock = await RestartInterlock.open(path)
@@ -124,7 +126,7 @@ def test_a_damaged_file_faults_the_start_and_is_kept(tmp_path: Path) -> None:
 
     lock = asyncio.run(main())
     assert lock.problem is not None and "not JSON" in lock.problem
-    assert (tmp_path / "interlock.json.bad").read_text() == "garbage"
+    assert (tmp_path / "interlock.json.bad").read_text() == '{"version": 1, "pi'
     fault = restored_fault(lock.previous, lock.problem, 0.0)
     assert fault is not None and fault.kind is FaultKind.RESTART_INTERLOCK
 
@@ -172,6 +174,45 @@ def test_a_daemon_started_latched_holds_the_feed_until_a_rearm() -> None:
 def _fcpd(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "fcpd", "interlock", *args],
                           capture_output=True, text=True, timeout=60, check=False)
+
+
+def test_what_is_not_an_interlock_file_is_never_moved_or_replaced(tmp_path: Path) -> None:
+    # Paths a slip of the hand may give: the state directory itself, the config (for
+    # --config), the trial store, another program's JSON, a big file.
+    (tmp_path / "state").mkdir()
+    (tmp_path / "state" / "keep").write_text("a run folder\n")
+    (tmp_path / "fcpd.toml").write_text('[run]\nhal = "simulated"\n')
+    sqlite3.connect(tmp_path / "trials.sqlite").execute("CREATE TABLE t (x)").connection.close()
+    (tmp_path / "other.json").write_text('{"name": "not ours"}\n')
+    (tmp_path / "big.json").write_text("{" + " " * 70_000 + "}")
+    damaged = {"empty": "", "zeros": "\x00" * 512, "cut": '{"version": 1, "pid": 4'}
+    for name, text in damaged.items():
+        (tmp_path / name).write_text(text)
+
+    def snapshot() -> dict[str, bytes | None]:
+        return {str(p.relative_to(tmp_path)): None if p.is_dir() else p.read_bytes()
+                for p in sorted(tmp_path.rglob("*"))}
+
+    before = snapshot()
+    for name, what in (("state", "a directory"), ("fcpd.toml", "holds something else"),
+                       ("trials.sqlite", "holds something else"),
+                       ("other.json", "a JSON file of something else"),
+                       ("big.json", "a file of 70002 bytes")):
+        path = tmp_path / name
+        with pytest.raises(NotInterlockError, match=what) as info:
+            read_state(path)
+        assert "nothing was changed" in str(info.value)
+        with pytest.raises(NotInterlockError):
+            clear(path)
+        with pytest.raises(NotInterlockError):
+            asyncio.run(RestartInterlock.open(path))
+        out = _fcpd("--path", str(path), "clear")
+        assert out.returncode == 2 and what in out.stderr, out.stderr
+        assert snapshot() == before, name  # nothing renamed, no lock file beside it
+    # What a power cut or a cut write may leave is damaged, and kept aside as before.
+    for name in damaged:
+        assert clear(tmp_path / name) == (True, None)
+        assert (tmp_path / f"{name}.bad").exists() and not (tmp_path / name).exists()
 
 
 def test_fcpd_interlock_show_and_clear(tmp_path: Path) -> None:
