@@ -534,6 +534,37 @@ def test_a_constant_reading_bars_a_rearm_only_after_a_frozen_fault() -> None:
     assert g.rearm(160 * P) is None
 
 
+def test_a_restart_after_a_frozen_fault_is_refused_while_the_sensor_stays_frozen() -> None:
+    # After a restart the frozen fault is inside the restart interlock's; the re-arm was
+    # granted on a still frozen sensor, and the loop controlled on a stale value.
+    from fcpd.interlock import InterlockState, restored_fault
+
+    frozen = Fault(FaultKind.SENSOR_FROZEN, "the force sensor repeats itself", 5.0, {})
+    previous = InterlockState(4242, "2026-12-20T10:00:00+00:00", False, frozen.as_dict())
+    once = restored_fault(previous, None, 0.0)
+    assert once is not None
+    twice = restored_fault(InterlockState(4243, "t", False, once.as_dict()), None, 0.0)
+    assert twice is not None and twice.details["restarts_n"] == 2
+    for fault in (once, twice):
+        g, _ = _guard(frozen_samples=50)
+        g.restore(fault)
+        for seq in range(1, 61):
+            g.check_sample(seq * P, seq, 0.2)  # the same value, 60 times
+        why = g.rearm(60 * P)
+        assert why is not None and "still repeats one value" in why
+        _feed(g, 60, start=61)  # it reads again
+        assert g.rearm(120 * P) is None
+    # A restart after another fault is not barred by a constant reading at rest.
+    dropout = Fault(FaultKind.SENSOR_DROPOUT, "no sample", 5.0, {})
+    other = restored_fault(InterlockState(1, "t", False, dropout.as_dict()), None, 0.0)
+    assert other is not None
+    g, _ = _guard(frozen_samples=50)
+    g.restore(other)
+    for seq in range(1, 61):
+        g.check_sample(seq * P, seq, 0.0)
+    assert g.rearm(60 * P) is None
+
+
 def test_the_feed_is_armed_under_the_tick_lock_in_a_rearm() -> None:
     # The drive was armed after the re-arm let the tick lock go; the watchdog, taking the
     # lock in between, saw an armed guard over a self-disarmed drive and latched link_lost

@@ -83,6 +83,16 @@ OSC_MEAN_TAU_S = 0.05
 SLOPE_TAU_S = 0.005
 
 
+def _cause_kind(fault: Fault | None) -> str | None:
+    """The kind of fault behind ``fault``: the one a restart interlock carries over from
+    before the restart (``previous_fault``), else its own."""
+    if fault is None:
+        return None
+    previous = fault.details.get("previous_fault")
+    if fault.kind is FaultKind.RESTART_INTERLOCK and isinstance(previous, dict):
+        return str(previous.get("kind"))
+    return str(fault.kind)
+
 class Guard:
     """Limits, detectors and the fault latch for one control loop.
 
@@ -294,8 +304,10 @@ class Guard:
                         f" {self.soft_limit_n:.3f} N")
             cfg = self.cfg
             # Only after a frozen fault: a sensor that reads exactly constant at rest (the
-            # extruder stopped by another fault) must not bar the re-arm for good.
-            frozen_fault = self.fault is not None and self.fault.kind is FaultKind.SENSOR_FROZEN
+            # extruder stopped by another fault) must not bar the re-arm for good. A
+            # restart carries the fault inside its restart_interlock: the same check (a
+            # restart re-armed on a still frozen sensor, found by review 2026-12-20).
+            frozen_fault = _cause_kind(self.fault) == FaultKind.SENSOR_FROZEN
             if frozen_fault and cfg.frozen_samples and self._same_n >= cfg.frozen_samples - 1:
                 return (f"the force sensor still repeats one value ({self._last_force} N)")
             if bad_frames_in_row >= cfg.bad_frames_in_row:
