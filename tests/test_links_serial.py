@@ -49,17 +49,21 @@ def test_binary_sensor_over_pty_survives_split_merged_corrupt_and_garbage(
         for b in b"".join(_frame(i) for i in range(1, 6)):  # split: one byte per write
             dev.write(bytes([b]))
             await asyncio.sleep(0)
+        await wait_for(lambda: bool(got) and got[-1].seq == 5, what="sample 5")
         dev.write(b"".join(_frame(i) for i in range(6, 16)))  # merged
+        await wait_for(lambda: got[-1].seq == 15, what="sample 15")
         corrupt = bytearray(_frame(16))
         corrupt[7] ^= 0x40
         dev.write(b"\x00\xffnoise\xa5" + bytes(corrupt) + b"\xa5\x5a\x03"
                   + b"".join(_frame(i) for i in range(17, 31)))
-        await wait_for(lambda: len(got) == 29, what="29 samples")
+        await wait_for(lambda: bool(got) and got[-1].seq == 30, what="sample 30")
+        # Every frame decoded is counted; of those that came in one read only the newest
+        # is handed over (the others are superseded: a loop takes one tick per read).
+        assert len(got) + sensor.stats.superseded_n == 29
         counters = [round(s.force_n / 0.01) for s in got]
-        assert counters == [i for i in range(1, 31) if i != 16]
         seqs = [s.seq for s in got]
-        assert seqs == [i for i in range(1, 31) if i != 16]  # the lost one is a gap
-        assert sensor.stats.missed_n == 1
+        assert counters == seqs and seqs == sorted(set(seqs)) and 16 not in seqs
+        assert sensor.stats.missed_n == 1  # the corrupt one: a counter gap
         assert sensor.counters.bad_frames_n >= 2
         assert sensor.counters.resyncs_n >= 1
         assert sensor.counters.consecutive_bad_n == 0
@@ -147,12 +151,21 @@ def test_ascii_sensor_over_pty_with_counter_and_average_tare(tmp_path: Path) -> 
     async def main() -> None:
         dev, sensor, got = await _hx711_over_pty(tmp_path, "?baudrate=57600")
         # First line is dropped (it may be a tail); four tare lines of 100 counts.
-        lines = ["junk", *(f"{i} raw 100" for i in range(1, 5)), "5 raw 350", "5 raw 350",
-                 "7 raw 600", "bad line", "8 raw 1100"]
-        dev.write(("\n".join(lines) + "\n").encode())
+        dev.write(("\n".join(["junk", *(f"{i} raw 100" for i in range(1, 5))]) + "\n")
+                  .encode())
+        await wait_for(lambda: sensor.tare_n == pytest.approx(0.1), what="the tare")
+        # One line per write, as a sensor sends them, so each sample is handed over (of
+        # lines read together only the newest is: the loop takes one tick per read).
+        steps = [("5 raw 350", lambda: len(got) == 1),
+                 ("5 raw 350", lambda: sensor.stats.frozen_n == 1),
+                 ("7 raw 600", lambda: len(got) == 2),
+                 ("bad line", lambda: sensor.counters.bad_frames_n == 1),
+                 ("8 raw 1100", lambda: len(got) == 3)]
+        for line, done in steps:
+            dev.write(f"{line}\n".encode())
+            await wait_for(done, what=f"{line!r} read")
         assert await sensor.wait_ready(2.0)
-        assert sensor.tare_n == pytest.approx(0.1)
-        await wait_for(lambda: len(got) == 3, what="3 samples")
+        assert sensor.stats.superseded_n == 0
         # counts * 0.001 - 0.1 tare
         assert [s.force_n for s in got] == pytest.approx([0.25, 0.5, 1.0])
         assert [s.seq for s in got] == [5, 7, 8]  # 6 never came: a gap

@@ -224,3 +224,77 @@ def test_wait_ready_returns_at_once_when_the_link_has_failed() -> None:
             await feed.close()
 
     run(main(), timeout_s=40.0)
+
+
+def test_samples_that_queued_up_reach_the_loop_as_one_tick_and_a_burst_is_an_overrun() -> None:
+    # The event loop was late to read (a stall): the samples that queued up in the socket
+    # arrive in one read. The loop gets the newest as one tick, the sequence gap counts the
+    # rest as missed cycles, and a gap of overrun_burst_cycles is a loop overrun. Until
+    # 2026-12-20 every queued sample was a tick of its own: a burst of stale commands
+    # within microseconds, no missed cycle, no overrun fault.
+    from fcpd.config import FcpdConfig
+    from fcpd.hal.interfaces import FeedDrive, MotionMonitor
+    from fcpd.hal.types import MotionState
+    from fcpd.loop.control import ControlLoop
+    from fcpd.loop.gains import Gains
+    from fcpd.loop.guard import FaultKind, Guard
+
+    clock = MonotonicClock()
+
+    class Feed(FeedDrive):
+        def __init__(self) -> None:
+            self.sent: list[float] = []
+
+        def send(self, q_mm3_s: float, t_s: float) -> None:
+            self.sent.append(q_mm3_s)
+
+    class Motion(MotionMonitor):
+        def state(self) -> MotionState:
+            return MotionState(t_s=clock.now_s(), printing=True, head_speed_mm_s=0.0)
+
+    def frames(first: int, n: int) -> bytes:
+        return b"".join(encode_sensor_sample(k & 0xFF, SensorSample(k, k * 1000,
+                                                                    0.3 + 1e-4 * (k % 7)))
+                        for k in range(first, first + n))
+
+    async def main() -> None:
+        dev = TcpServerEndpoint("127.0.0.1", 0)
+        await dev.start()
+        cfg = FcpdConfig().with_overrides({"guard": {"dropout_periods": 1000,
+                                                     "overrun_burst_cycles": 10}})
+        scfg = SensorLinkConfig(url=dev.url, idle_timeout_s=0)
+        sensor = LinkForceSensor(scfg, clock)
+        sensor.start()
+        await wait_for(lambda: sensor.link.connected, 3.0, "the connection")
+        guard = Guard(cfg.guard, cfg.control.reference_n, scfg.period_s)
+        feed = Feed()
+        loop = ControlLoop(cfg.control, cfg.window, sensor, feed, Motion(), clock,
+                           Gains(10, 20, 0, 0), wait_for_gains=False, guard=guard)
+        task = asyncio.create_task(loop.run())
+        k = 1
+        for _ in range(20):  # one sample per write, as a sensor sends them
+            dev.write(frames(k, 1))
+            k += 1
+            await asyncio.sleep(0.002)
+        await wait_for(lambda: loop.stats.ticks_n == 20, 2.0, "20 ticks")
+        assert (loop.stats.missed_cycles_n, sensor.stats.superseded_n) == (0, 0)
+        # Five samples queued up: one tick, four missed cycles, no fault.
+        dev.write(frames(k, 5))
+        k += 5
+        await wait_for(lambda: loop.stats.ticks_n == 21, 2.0, "the batch's tick")
+        await asyncio.sleep(0.05)
+        assert (loop.stats.ticks_n, len(feed.sent)) == (21, 21)
+        assert loop.stats.missed_cycles_n == 4 and sensor.stats.superseded_n == 4
+        assert guard.fault is None
+        # Fifteen: one tick, and fourteen cycles missed in one gap is an overrun.
+        dev.write(frames(k, 15))
+        await wait_for(lambda: guard.fault is not None, 2.0, "the overrun fault")
+        assert guard.fault is not None and guard.fault.kind is FaultKind.LOOP_OVERRUN
+        assert guard.fault.details["missed_cycles"] == 14
+        assert loop.stats.ticks_n == 22
+        loop.request_stop()
+        await task
+        await sensor.close()
+        await dev.close()
+
+    run(main())

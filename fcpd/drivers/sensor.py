@@ -76,6 +76,9 @@ class SensorStats:
     frozen_n: int = 0  # samples dropped because the counter did not advance
     sensor_restarts_n: int = 0  # the counter or the clock jumped backwards
     push_errors_n: int = 0
+    # Samples that arrived in one read with a newer one (the event loop was late to read):
+    # only the newest is handed over; the loop counts the rest as missed cycles.
+    superseded_n: int = 0
 
 
 class LinkForceSensor(ForceSensor):
@@ -259,10 +262,20 @@ class LinkForceSensor(ForceSensor):
         if not samples:
             return
         arrival_s = self.clock.now_s()
+        # Every sample goes through the bookkeeping (counter, sequence, tare), but only the
+        # newest of one read reaches the loop. Several in one read means the event loop was
+        # late (a stall, a load spike): replaying them would send a burst of stale
+        # commands, and their sequence gap is how the loop counts the missed cycles (and
+        # the guard a loop overrun). Until 2026-12-20 all were handed over, back to back.
+        newest: ForceSample | None = None
         for raw in samples:
             sample = self._to_sample(raw, arrival_s)
             if sample is not None:
-                self._deliver(sample)
+                if newest is not None:
+                    self.stats.superseded_n += 1
+                newest = sample
+        if newest is not None:
+            self._deliver(newest)
 
     def _to_sample(self, raw: RawSample, arrival_s: float) -> ForceSample | None:
         stats = self.stats

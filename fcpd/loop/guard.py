@@ -173,7 +173,8 @@ class Guard:
         if gap >= cfg.overrun_burst_cycles:
             self.trip(FaultKind.LOOP_OVERRUN, now_s,
                       f"{gap} control cycles missed in one burst: the loop could not keep"
-                      f" up (machine overloaded?)", missed_cycles=gap)
+                      f" up (machine overloaded?), or the sensor's samples arrive in"
+                      f" batches (a serial adapter's latency timer)", missed_cycles=gap)
             return None
 
         # Hard limit, early by the rise the delays will still bring.
