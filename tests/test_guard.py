@@ -89,6 +89,22 @@ def test_bad_frames_link_loss_and_stale_motion_are_faults() -> None:
         assert [f.kind for f in faults] == [kind]
 
 
+def test_a_non_finite_force_is_a_fault_and_non_finite_gains_are_refused() -> None:
+    for bad in (math.nan, math.inf, -math.inf):
+        g, faults = _guard()
+        _feed(g, 10)
+        g.check_sample(11 * P, 11, bad)  # every limit compares False with NaN
+        assert [f.kind for f in faults] == [FaultKind.SENSOR_BAD_FRAMES]
+        assert "non-finite force" in faults[0].message
+    cfg = FcpdConfig()
+    printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+    loop = ControlLoop(cfg.control, cfg.window, printer.sensor, printer.feed, printer.motion,
+                       printer.clock, Gains(20, 40, 10, 0), wait_for_gains=False)
+    with pytest.raises(ValueError, match="gains must be finite"):
+        loop.propose(Gains(20, math.nan, 10, 0))
+    loop.propose(Gains(20, 40, 10, 0))
+
+
 def test_an_overrun_burst_is_a_fault_but_a_few_missed_cycles_are_not() -> None:
     g, faults = _guard(overrun_burst_cycles=10)
     _feed(g, 10)

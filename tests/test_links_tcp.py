@@ -4,17 +4,27 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import socket
 import time
+from dataclasses import dataclass
+from typing import Any
 
 import pytest
 
+from fcpd.config import FcpdConfig
 from fcpd.drivers.config import LinkConfig, SensorLinkConfig
 from fcpd.drivers.endpoint import TcpServerEndpoint
 from fcpd.drivers.link import Link, LinkState
 from fcpd.drivers.messages import SensorSample, encode_sensor_sample
 from fcpd.drivers.sensor import LinkForceSensor, SensorDropoutError, SensorLinkDownError
 from fcpd.hal.clock import MonotonicClock
+from fcpd.hal.interfaces import FeedDrive, MotionMonitor
+from fcpd.hal.types import MotionState
+from fcpd.loop.control import ControlLoop
+from fcpd.loop.gains import Gains
+from fcpd.loop.guard import FaultKind, Guard
+from fcpd.loop.watchdog import Watchdog
 from tests.linkkit import FAST, closed_port, run, wait_for
 
 
@@ -226,75 +236,150 @@ def test_wait_ready_returns_at_once_when_the_link_has_failed() -> None:
     run(main(), timeout_s=40.0)
 
 
+
+# -- the control loop on a sensor link -------------------------------------------------
+class _TapFeed(FeedDrive):
+    def __init__(self) -> None:
+        self.sent: list[float] = []
+
+    def send(self, q_mm3_s: float, t_s: float) -> None:
+        self.sent.append(q_mm3_s)
+
+
+class _Motion(MotionMonitor):
+    def __init__(self, clock: MonotonicClock) -> None:
+        self.clock = clock
+
+    def state(self) -> MotionState:
+        return MotionState(t_s=self.clock.now_s(), printing=True, head_speed_mm_s=0.0)
+
+
+def _frames(first: int, n: int, *, corrupt: bool = False) -> bytes:
+    out = bytearray()
+    for k in range(first, first + n):
+        frame = bytearray(encode_sensor_sample(k & 0xFF,
+                                               SensorSample(k, k * 1000, 0.3 + 1e-4 * (k % 7))))
+        if corrupt:
+            frame[-2] ^= 0xFF  # the CRC
+        out += frame
+    return bytes(out)
+
+
+@dataclass
+class _LinkLoop:
+    sensor: LinkForceSensor
+    loop: ControlLoop
+    guard: Guard
+    feed: _TapFeed
+    task: asyncio.Task[None]
+
+    async def close(self) -> None:
+        self.loop.request_stop()
+        await self.task
+        await self.sensor.close()
+
+
+async def _link_loop(dev: TcpServerEndpoint, guard: dict[str, int],
+                     **sensor: Any) -> _LinkLoop:
+    """fcpd run's sensor path: a LinkForceSensor pushing to a ControlLoop with a guard."""
+    clock = MonotonicClock()
+    cfg = FcpdConfig().with_overrides({"guard": guard})
+    scfg = SensorLinkConfig.model_validate({"url": dev.url, "idle_timeout_s": 0, **sensor})
+    link_sensor = LinkForceSensor(scfg, clock)
+    link_sensor.start()
+    await wait_for(lambda: link_sensor.link.connected, 3.0, "the connection")
+    g = Guard(cfg.guard, cfg.control.reference_n, scfg.period_s)
+    feed = _TapFeed()
+    loop = ControlLoop(cfg.control, cfg.window, link_sensor, feed, _Motion(clock), clock,
+                       Gains(10, 20, 0, 0), wait_for_gains=False, guard=g)
+    return _LinkLoop(link_sensor, loop, g, feed, asyncio.create_task(loop.run()))
+
+
 def test_samples_that_queued_up_reach_the_loop_as_one_tick_and_a_burst_is_an_overrun() -> None:
     # The event loop was late to read (a stall): the samples that queued up in the socket
     # arrive in one read. The loop gets the newest as one tick, the sequence gap counts the
     # rest as missed cycles, and a gap of overrun_burst_cycles is a loop overrun. Until
     # 2026-12-20 every queued sample was a tick of its own: a burst of stale commands
     # within microseconds, no missed cycle, no overrun fault.
-    from fcpd.config import FcpdConfig
-    from fcpd.hal.interfaces import FeedDrive, MotionMonitor
-    from fcpd.hal.types import MotionState
-    from fcpd.loop.control import ControlLoop
-    from fcpd.loop.gains import Gains
-    from fcpd.loop.guard import FaultKind, Guard
-
-    clock = MonotonicClock()
-
-    class Feed(FeedDrive):
-        def __init__(self) -> None:
-            self.sent: list[float] = []
-
-        def send(self, q_mm3_s: float, t_s: float) -> None:
-            self.sent.append(q_mm3_s)
-
-    class Motion(MotionMonitor):
-        def state(self) -> MotionState:
-            return MotionState(t_s=clock.now_s(), printing=True, head_speed_mm_s=0.0)
-
-    def frames(first: int, n: int) -> bytes:
-        return b"".join(encode_sensor_sample(k & 0xFF, SensorSample(k, k * 1000,
-                                                                    0.3 + 1e-4 * (k % 7)))
-                        for k in range(first, first + n))
-
     async def main() -> None:
         dev = TcpServerEndpoint("127.0.0.1", 0)
         await dev.start()
-        cfg = FcpdConfig().with_overrides({"guard": {"dropout_periods": 1000,
-                                                     "overrun_burst_cycles": 10}})
-        scfg = SensorLinkConfig(url=dev.url, idle_timeout_s=0)
-        sensor = LinkForceSensor(scfg, clock)
-        sensor.start()
-        await wait_for(lambda: sensor.link.connected, 3.0, "the connection")
-        guard = Guard(cfg.guard, cfg.control.reference_n, scfg.period_s)
-        feed = Feed()
-        loop = ControlLoop(cfg.control, cfg.window, sensor, feed, Motion(), clock,
-                           Gains(10, 20, 0, 0), wait_for_gains=False, guard=guard)
-        task = asyncio.create_task(loop.run())
+        ll = await _link_loop(dev, {"dropout_periods": 1000, "overrun_burst_cycles": 10})
+        loop, sensor, guard = ll.loop, ll.sensor, ll.guard
         k = 1
         for _ in range(20):  # one sample per write, as a sensor sends them
-            dev.write(frames(k, 1))
+            dev.write(_frames(k, 1))
             k += 1
             await asyncio.sleep(0.002)
         await wait_for(lambda: loop.stats.ticks_n == 20, 2.0, "20 ticks")
         assert (loop.stats.missed_cycles_n, sensor.stats.superseded_n) == (0, 0)
         # Five samples queued up: one tick, four missed cycles, no fault.
-        dev.write(frames(k, 5))
+        dev.write(_frames(k, 5))
         k += 5
         await wait_for(lambda: loop.stats.ticks_n == 21, 2.0, "the batch's tick")
         await asyncio.sleep(0.05)
-        assert (loop.stats.ticks_n, len(feed.sent)) == (21, 21)
+        assert (loop.stats.ticks_n, len(ll.feed.sent)) == (21, 21)
         assert loop.stats.missed_cycles_n == 4 and sensor.stats.superseded_n == 4
         assert guard.fault is None
         # Fifteen: one tick, and fourteen cycles missed in one gap is an overrun.
-        dev.write(frames(k, 15))
+        dev.write(_frames(k, 15))
         await wait_for(lambda: guard.fault is not None, 2.0, "the overrun fault")
         assert guard.fault is not None and guard.fault.kind is FaultKind.LOOP_OVERRUN
         assert guard.fault.details["missed_cycles"] == 14
         assert loop.stats.ticks_n == 22
-        loop.request_stop()
-        await task
-        await sensor.close()
+        await ll.close()
+        await dev.close()
+
+    run(main())
+
+
+def test_a_stream_of_corrupt_frames_is_bad_frames_not_a_dropout() -> None:
+    # Frames keep arriving, none sound: with one frame a period the silence passes the
+    # dropout deadline (3.5 periods) long before 20 bad frames, and the fault was always
+    # reported as sensor_dropout, pointing at the wrong cause.
+    async def main() -> None:
+        dev = TcpServerEndpoint("127.0.0.1", 0)
+        await dev.start()
+        # A 50-period deadline, so that this writer's own jitter on a loaded box is no
+        # dropout, and a threshold of bad frames the stream never reaches first.
+        ll = await _link_loop(dev, {"dropout_periods": 50, "bad_frames_in_row": 100_000})
+        watchdog = Watchdog(ll.loop, ll.loop.clock)
+        watchdog.start()
+        try:
+            k = 1
+            while ll.guard.fault is None and k < 2000:
+                dev.write(_frames(k, 1, corrupt=k > 200))
+                k += 1
+                await asyncio.sleep(0.001)
+        finally:
+            watchdog.stop()
+        fault = ll.guard.fault
+        assert fault is not None and fault.kind is FaultKind.SENSOR_BAD_FRAMES, fault
+        assert "no sound force sample for" in fault.message
+        assert "corrupt sensor frames in a row" in fault.message
+        await ll.close()
+        await dev.close()
+
+    run(main())
+
+
+def test_a_force_that_overflows_its_scaling_is_a_bad_frame_never_a_nan() -> None:
+    # 1.7e308 × scale -2 is -inf: it passed the decoder (finite), turned the PID's
+    # filters NaN for good and the stepper driver sent FEED 0 without a fault.
+    async def main() -> None:
+        dev = TcpServerEndpoint("127.0.0.1", 0)
+        await dev.start()
+        ll = await _link_loop(dev, {"dropout_periods": 1000}, format="ascii", scale=-2.0,
+                              tare={"mode": "none"})
+        dev.write(b"junk\n")  # the first line may be a tail: dropped
+        for i in range(200):
+            dev.write(b"1.7e308\n" if i == 100 else b"-0.15%d\n" % (i % 7))
+            await asyncio.sleep(0.001)
+        await wait_for(lambda: ll.loop.stats.ticks_n >= 199, 3.0, "199 ticks")
+        assert ll.sensor.counters.bad_frames_n == 1
+        assert all(math.isfinite(q) for q in ll.feed.sent)
+        assert ll.guard.fault is None and math.isfinite(ll.guard.oscillation_rms_n)
+        await ll.close()
         await dev.close()
 
     run(main())

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import asyncio
 import codecs
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -306,6 +307,13 @@ class LinkForceSensor(ForceSensor):
             t_s = self._last_t_s
         self._last_t_s = t_s
         force = raw.value * self.cfg.scale + self.cfg.offset_n
+        if not math.isfinite(force - self.tare_n):
+            # The decoder passes finite values only, but scaling may overflow (1.7e308 ×
+            # 2): a bad frame, never a force (a NaN in the PID stopped the drive silently).
+            c = self.decoder.counters
+            c.bad_frames_n += 1
+            c.consecutive_bad_n += 1
+            return None
         taring = self._taring
         if taring is not None:
             taring.append(force)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -165,7 +166,10 @@ class ControlLoop:
     def propose(self, gains: Gains) -> None:
         """Deploy ``gains`` from the next tick with no window open, which opens a new
         window: at once between windows (where the daemon proposes), else once the window
-        in progress ends. A later proposal replaces one still waiting."""
+        in progress ends. A later proposal replaces one still waiting. Raises ValueError
+        for a gain that is not finite (it would poison the PID and stall the drive)."""
+        if not all(math.isfinite(g) for g in gains.as_tuple()):
+            raise ValueError(f"gains must be finite, got {gains.as_dict()}")
         with self._push_lock:  # a tick in the sensor's thread reads and clears it
             self._pending = gains
         self._gains_ready.set()

@@ -147,6 +147,13 @@ class Guard:
 
         A hard violation latches a fault instead (see :attr:`state`).
         """
+        if not math.isfinite(force_n):
+            # Every comparison below is False for NaN: it would pass every limit and
+            # poison the PID's filters. A driver should never hand one over.
+            self.trip(FaultKind.SENSOR_BAD_FRAMES, now_s,
+                      f"a non-finite force ({force_n}) reached the loop (sequence {seq}):"
+                      " check the sensor's scale and frame format")
+            return None
         self.last_arrival_s = now_s
         self.history.append((now_s, force_n))
         cfg = self.cfg
@@ -233,6 +240,14 @@ class Guard:
             self.trip(FaultKind.LINK_LOST, now_s,
                       "link lost: sensor; extrusion stays stopped until re-armed",
                       links=list(links_down), silent_s=silent_s)
+        elif silent and bad_frames_in_row > 0:
+            # Frames arrive but none is sound: the check below needs bad_frames_in_row of
+            # them, which at one frame a period comes only after the dropout deadline, so
+            # a corrupt stream was always reported as a dropout (found by review).
+            self.trip(FaultKind.SENSOR_BAD_FRAMES, now_s,
+                      f"no sound force sample for {silent_s / self.period_s:.1f} periods:"
+                      f" {bad_frames_in_row} corrupt sensor frames in a row; check the baud"
+                      " rate, the cable and the frame format", silent_s=silent_s)
         elif silent:
             self.trip(FaultKind.SENSOR_DROPOUT, now_s,
                       f"no force sample reached the loop for {silent_s / self.period_s:.1f}"
