@@ -427,3 +427,24 @@ def test_fuzz_agent_never_raises_on_bytes(chunks: list[bytes]) -> None:
     for chunk in chunks:
         agent._on_data(chunk)
     assert agent.actual_steps_s == 0.0  # random bytes never carry a valid enabled FEED
+
+
+def test_a_feed_with_a_shorter_deadman_moves_the_pending_deadline_earlier() -> None:
+    # The timer was only ever scheduled when none was pending: a FEED with 100 ms, then
+    # one with 5 ms and silence, stopped the motor 100 ms later, not 5 ms.
+    async def main() -> None:
+        agent = StepperAgent(_NullEndpoint(), SimulatedStepper(),
+                             AgentLimits(max_deadman_ms=200))
+        await agent.start()
+        enable = FeedFlags.ENABLE | FeedFlags.RESET
+        agent._on_data(encode_feed(1, FeedCommand(1000.0, 100, enable)))
+        await asyncio.sleep(0.002)
+        agent._on_data(encode_feed(2, FeedCommand(1000.0, 5, FeedFlags.ENABLE)))
+        assert agent.state is AgentState.RUNNING
+        await asyncio.wait_for(agent.tripped.wait(), 1.0)
+        assert agent.faults & AgentFault.DEADMAN
+        stop_after_s = agent.stopped_s - agent.last_run_feed_s
+        assert 0.005 <= stop_after_s < 0.005 + 0.030, stop_after_s
+        await agent.close()
+
+    run(main())

@@ -168,7 +168,12 @@ class StepperAgent:
             self.last_run_feed_s = now
             self.deadman_ms = min(cmd.deadman_ms, limits.max_deadman_ms)
             self._deadline_s = now + self.deadman_ms * 1e-3
-            if self._deadman_timer is None and self._loop is not None:
+            timer = self._deadman_timer
+            # A FEED with a shorter dead-man than the timer pending moves the timer
+            # earlier (it only ever moved later: 100 ms, then 5 ms, stopped after 100 ms).
+            if self._loop is not None and (timer is None or timer.when() > self._deadline_s):
+                if timer is not None:
+                    timer.cancel()
                 self._deadman_timer = self._loop.call_at(self._deadline_s, self._check_deadman)
         else:
             self.target_steps_s = 0.0
