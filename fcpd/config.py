@@ -7,6 +7,7 @@ parsed models, never raw dictionaries.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -520,6 +521,21 @@ class FcpdConfig(_Section):
                 f"tuner.relay.skip_s: must be shorter than [window] duration_s"
                 f" ({self.window.duration_s}), or the relay measures nothing (got {skip_s})"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _deadman_spans_feeds(self) -> Self:
+        # One FEED goes out per control period; a dead-man shorter than two of them trips
+        # the agent between ordinary FEEDs, and the service could never extrude (100 Hz
+        # with the 5 ms default was accepted; found by review 2026-12-20).
+        stepper = self.links.stepper
+        period_ms = 1e3 / self.control.rate_hz
+        if stepper is not None and stepper.deadman_ms < 2 * period_ms:
+            raise ValueError(
+                f"links.stepper.deadman_ms: must span at least two control periods,"
+                f" {2 * period_ms:g} ms at [control] rate_hz = {self.control.rate_hz:g}, or"
+                f" the agent stops the motor between FEEDs; 5 periods"
+                f" ({math.ceil(5 * period_ms)} ms) is the rule (got {stepper.deadman_ms})")
         return self
 
     @model_validator(mode="after")

@@ -213,3 +213,19 @@ def test_the_service_template_serves_status_on_loopback_only() -> None:
     cfg = load_config(REPO / "configs" / "emulated.toml")
     assert cfg.status.enabled and is_loopback(cfg.status.host)
     assert not load_default_config().status.enabled
+
+
+def test_a_deadman_shorter_than_two_control_periods_is_refused(tmp_path: Path) -> None:
+    # At 100 Hz one FEED goes out every 10 ms: the 5 ms default tripped the agent between
+    # FEEDs and the service could never extrude.
+    path = tmp_path / "c.toml"
+    link = '[links.stepper]\nurl = "tcp://127.0.0.1:8766"\n'
+    path.write_text("[control]\nrate_hz = 100.0\n" + link)
+    with pytest.raises(ConfigError, match=r"deadman_ms: must span at least two control"
+                       r" periods, 20 ms at \[control\] rate_hz = 100.*\(got 5\)"):
+        load_config(path)
+    path.write_text("[control]\nrate_hz = 100.0\n" + link + "deadman_ms = 50\n")
+    stepper = load_config(path).links.stepper
+    assert stepper is not None and stepper.deadman_ms == 50
+    path.write_text(link)  # 1 kHz and 5 ms: 5 periods
+    assert load_config(path).links.stepper is not None
