@@ -131,6 +131,7 @@ class FaultSignalMotion(MotionMonitor):
         self.inner = inner
         self.feed = feed
         self._loop = asyncio.get_running_loop()
+        self._signals_n = 0  # every call counts: a queued disarm checks nothing came since
 
     def state(self) -> MotionState:
         return self.inner.state()
@@ -141,9 +142,17 @@ class FaultSignalMotion(MotionMonitor):
 
     def signal_fault(self, active: bool) -> None:
         self.inner.signal_fault(active)
+        self._signals_n += 1
         if active:
-            # The drive's methods belong to the event loop's thread.
-            self._loop.call_soon_threadsafe(self.feed.disarm, "fcpd fault")
+            # The drive's methods belong to the event loop's thread, so the disarm is
+            # queued; a re-arm handled before it runs (the daemon then signals False)
+            # makes it stale: run anyway, it disarmed the drive the re-arm had just armed,
+            # under an armed guard (found by review 2026-12-20).
+            self._loop.call_soon_threadsafe(self._disarm_unless_cleared, self._signals_n)
+
+    def _disarm_unless_cleared(self, signal_n: int) -> None:
+        if signal_n == self._signals_n:
+            self.feed.disarm("fcpd fault")
 
 
 @dataclass

@@ -357,3 +357,43 @@ def test_pty_links_without_a_plc(tmp_path: Path) -> None:
         assert st["sensor"]["url"].startswith("serial://")
 
     run(main(), timeout_s=20.0)
+
+
+def test_a_rearm_before_the_queued_disarm_runs_keeps_the_drive_armed() -> None:
+    # The fault's disarm is queued to the event loop; a re-arm handled before it ran was
+    # undone by it: the guard armed, the drive disarmed, the motor still, no fault.
+    from fcpd.hal_links import FaultSignalMotion, NoPlcMotion
+
+    class Inner(NoPlcMotion):
+        def __init__(self) -> None:
+            super().__init__(MonotonicClock())
+            self.flags: list[bool] = []
+
+        def signal_fault(self, active: bool) -> None:
+            self.flags.append(active)
+
+    class Drive:
+        def __init__(self) -> None:
+            self.armed = True
+            self.disarms: list[str] = []
+
+        def arm(self) -> None:
+            self.armed = True
+
+        def disarm(self, reason: str) -> None:
+            self.armed = False
+            self.disarms.append(reason)
+
+    async def main() -> None:
+        inner, drive = Inner(), Drive()
+        motion = FaultSignalMotion(inner, drive)  # type: ignore[arg-type]
+        motion.signal_fault(True)  # a fault ...
+        drive.arm()  # ... and a re-arm in the same pass of the event loop
+        motion.signal_fault(False)
+        await asyncio.sleep(0.01)
+        assert drive.armed and drive.disarms == [] and inner.flags == [True, False]
+        motion.signal_fault(True)  # a fault nobody re-arms: disarmed
+        await asyncio.sleep(0.01)
+        assert not drive.armed and drive.disarms == ["fcpd fault"]
+
+    run(main())
