@@ -373,6 +373,11 @@ class RunConfig(_Section):
     # `fcpd run`: "links" drives the printer through [links]; "simulated" runs the
     # simulated printer ([sim]) on the real clock, to try the service without hardware.
     hal: Literal["links", "simulated"] = "links"
+    # Warm-start each print from the store's earlier prints with the same context
+    # ([context]: material, nozzle, geometry, temperature within 5 °C) and source (a
+    # printer learns from real prints only, a simulated run from simulated ones); false:
+    # every print starts cold. `fcpd --simulate` asks with --transfer instead.
+    transfer: bool = True
     # The restart interlock (docs/safety.md): after a fault nobody re-armed, or an exit
     # without a clean stop (a crash, a kill, a hang, a power cut), the next `fcpd run`
     # starts faulted and waits for `fcpd rearm`. Off only on a bench with nothing to harm.

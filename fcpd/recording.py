@@ -11,7 +11,7 @@ import math
 import socket
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import structlog
 
@@ -34,6 +34,9 @@ from fcpd.tuner.store import (
 from fcpd.tuner.store_writer import TrialWriter
 
 log = structlog.get_logger("fcpd.recording")
+
+# Where a trial's window ran: on a real printer (`fcpd run` on the links) or in a simulation.
+Source = Literal["printer", "simulated"]
 
 
 def open_store(cfg: FcpdConfig) -> TrialStore:
@@ -60,8 +63,10 @@ def open_writer(cfg: FcpdConfig) -> TrialWriter:
     return TrialWriter(store, outbox)
 
 
-def trial_of(rec: WindowRecord, cfg: FcpdConfig, print_id: str, printer_id: str) -> Trial:
-    """The stored form of a finished window.
+def trial_of(rec: WindowRecord, cfg: FcpdConfig, print_id: str, printer_id: str,
+             source: Source = "simulated") -> Trial:
+    """The stored form of a finished window; ``source`` (a real printer or a simulation)
+    goes into its stats, so that transfer keeps the two apart.
 
     ``started_at`` is wall-clock time: on real time, now minus the window's length; on
     virtual time a simulated window has no wall-clock start, so it is the recording time.
@@ -78,6 +83,7 @@ def trial_of(rec: WindowRecord, cfg: FcpdConfig, print_id: str, printer_id: str)
     reason = str(rec.extra.get("abort_reason") or rec.extra.get("fault") or "")
     if "abort_force_n" in rec.extra:
         stats["abort_force_n"] = rec.extra["abort_force_n"]
+    stats["source"] = source
     return Trial(
         print_id=print_id, printer_id=printer_id, window_index=rec.index,
         material=ctx.material, nozzle_mm=ctx.nozzle_mm, temperature_c=ctx.temperature_c,
@@ -96,19 +102,24 @@ def trial_of(rec: WindowRecord, cfg: FcpdConfig, print_id: str, printer_id: str)
 TRANSFER_TEMPERATURE_TOL_C = 5.0
 
 
-def prior_selection(store: TrialStore,
-                    cfg: FcpdConfig) -> tuple[list[PriorTrial], dict[str, int]]:
+def prior_selection(store: TrialStore, cfg: FcpdConfig, source: Source = "simulated"
+                    ) -> tuple[list[PriorTrial], dict[str, int]]:
     """The transfer prior: scored trials of earlier prints with this print's material,
-    nozzle and geometry, and a temperature within TRANSFER_TEMPERATURE_TOL_C, at any
-    reference force; and how many trials of this material, nozzle and geometry were left
-    out and why: ``not_ok`` (aborted or partial windows), ``temperature`` (more than
-    TRANSFER_TEMPERATURE_TOL_C away), ``no_cost`` (an ok trial without a positive RMSE)."""
+    nozzle and geometry, a temperature within TRANSFER_TEMPERATURE_TOL_C and the same
+    ``source`` (a real printer learns from real prints, a simulation from simulations),
+    at any reference force; and how many trials of this material, nozzle and geometry
+    were left out and why: ``other_source``, ``not_ok`` (aborted or partial windows),
+    ``temperature`` (more than TRANSFER_TEMPERATURE_TOL_C away), ``no_cost`` (an ok trial
+    without a positive RMSE). A trial stored before sources were recorded (2026-12-20)
+    has none and counts for either."""
     ctx = cfg.context
     used: list[PriorTrial] = []
-    left = {"not_ok": 0, "temperature": 0, "no_cost": 0}
+    left = {"other_source": 0, "not_ok": 0, "temperature": 0, "no_cost": 0}
     for t in store.trials(material=ctx.material, nozzle_mm=ctx.nozzle_mm,
                           geometry=ctx.geometry):
-        if t.status != "ok":
+        if t.stats.get("source", source) != source:
+            left["other_source"] += 1
+        elif t.status != "ok":
             left["not_ok"] += 1
         elif abs(t.temperature_c - ctx.temperature_c) > TRANSFER_TEMPERATURE_TOL_C:
             left["temperature"] += 1
@@ -125,8 +136,10 @@ class PrintRecorder:
     (threads), so a slow disk or database never holds up control."""
 
     def __init__(self, cfg: FcpdConfig, folder: RunFolder, store: TrialWriter | None,
-                 prior: list[PriorTrial], trace: TraceRecorder | None) -> None:
+                 prior: list[PriorTrial], trace: TraceRecorder | None,
+                 source: Source = "simulated") -> None:
         self.cfg = cfg
+        self.source: Source = source
         self.folder = folder
         self.store = store
         self.prior = prior
@@ -144,8 +157,11 @@ class PrintRecorder:
 
     @classmethod
     async def open(cls, cfg: FcpdConfig, out_root: Path, label: str, *, transfer: bool,
-                   trace: TraceRecorder | None = None) -> PrintRecorder:
+                   trace: TraceRecorder | None = None,
+                   source: Source = "simulated") -> PrintRecorder:
         """A new run folder under ``out_root``; the store if enabled (or for transfer).
+        ``source``: ``"printer"`` for ``fcpd run`` on the real links, else
+        ``"simulated"``; stored with every trial and matched by the transfer prior.
         A store that cannot be opened (a newer schema, a damaged file, no permission)
         raises :class:`StoreError` before any run folder is made."""
         store = (await asyncio.to_thread(open_writer, cfg)
@@ -167,7 +183,8 @@ class PrintRecorder:
             await store.start()
         if transfer and store is not None:
             try:
-                prior, left = await asyncio.to_thread(prior_selection, store.store, cfg)
+                prior, left = await asyncio.to_thread(prior_selection, store.store, cfg,
+                                                      source)
             except StoreError as exc:
                 log.warning("cannot read earlier trials; tuning without transfer",
                             error=str(exc))
@@ -176,8 +193,14 @@ class PrintRecorder:
                 log.warning("no usable earlier trials with this context; tuning without"
                             " transfer", store=store.location, material=ctx.material,
                             nozzle_mm=ctx.nozzle_mm, geometry=ctx.geometry,
-                            temperature_c=ctx.temperature_c, **left)
-        recorder = cls(cfg, folder, store, prior, trace)
+                            temperature_c=ctx.temperature_c, source=source, **left)
+            else:
+                ctx = cfg.context
+                log.info("transfer: warm start from earlier prints of this context",
+                         trials=len(prior), store=store.location, material=ctx.material,
+                         nozzle_mm=ctx.nozzle_mm, geometry=ctx.geometry,
+                         temperature_c=ctx.temperature_c, source=source, **left)
+        recorder = cls(cfg, folder, store, prior, trace, source)
         recorder.prior_left_out = left
         return recorder
 
@@ -195,7 +218,7 @@ class PrintRecorder:
 
     async def _store(self, rec: WindowRecord) -> None:
         assert self.store is not None
-        trial = trial_of(rec, self.cfg, self.print_id, self.printer_id)
+        trial = trial_of(rec, self.cfg, self.print_id, self.printer_id, self.source)
         try:
             # The writer commits off the event loop, to the outbox if the database is
             # unreachable; this runs beside the tuner's task, never in the control loop's.

@@ -181,7 +181,9 @@ async def _serve(cfg: FcpdConfig, config_path: Path | None,
     out_root = Path(cfg.run.out_dir or default_runs_dir())
     label = f"run-{cfg.control.reference_n:g}N"
     try:
-        rec = await PrintRecorder.open(cfg, out_root, label, transfer=True)
+        rec = await PrintRecorder.open(
+            cfg, out_root, label, transfer=cfg.run.transfer,
+            source="printer" if cfg.run.hal == "links" else "simulated")
     except (StoreError, OSError) as exc:
         what = "the trial store" if isinstance(exc, StoreError) else "the run folder"
         log.error(f"cannot open {what}", error=str(exc),

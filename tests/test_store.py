@@ -247,6 +247,27 @@ def test_simulate_transfer_warm_starts_from_earlier_prints_in_the_store(
     assert s["transfer_gain_exponent"] in EXPONENT_GRID
     # The first controller is the model's zero-shot choice, not the manual gains.
     assert s["initial_gains"] != {"kp": 50.0, "ki": 50.0, "kd": 0.0, "kdd": 0.0}
+    # Every trial says it came from a simulation.
+    assert {t.stats["source"] for t in SqliteTrialStore(store).trials()} == {"simulated"}
+
+
+def test_a_printer_learns_from_real_prints_and_a_simulation_from_simulated_ones(
+        tmp_path: Path) -> None:
+    # A store a laptop's `fcpd --simulate` and the printer's `fcpd run` share: the
+    # simulated plant's trials must not warm-start the real printer (found by review:
+    # `fcpd run` took 15 trials of simulated prints as its prior, and said nothing).
+    from fcpd.recording import prior_selection
+
+    store = SqliteTrialStore(tmp_path / "t.sqlite")
+    store.add_many([trial(1, stats={"source": "printer"}), trial(2, stats={"source": "printer"}),
+                    trial(3, stats={"source": "simulated"}),
+                    trial(4, stats={})])  # stored before sources were: counts for either
+    cfg = FcpdConfig()
+    used, left = prior_selection(store, cfg, "printer")
+    assert [p.gains.kp for p in used] == [21.0, 22.0, 24.0] and left["other_source"] == 1
+    used, left = prior_selection(store, cfg, "simulated")
+    assert [p.gains.kp for p in used] == [23.0, 24.0] and left["other_source"] == 2
+    store.close()
 
 
 def test_transfer_leaves_out_earlier_trials_outside_this_box_and_says_so(
