@@ -105,6 +105,17 @@ def test_a_non_finite_force_is_a_fault_and_non_finite_gains_are_refused() -> Non
     loop.propose(Gains(20, 40, 10, 0))
 
 
+def test_the_peak_of_superseded_samples_meets_the_soft_and_hard_limits() -> None:
+    g, faults = _guard(hard_limit_n=2.5, soft_limit_factor=2.0)  # soft 0.6 N
+    _feed(g, 100)
+    assert g.check_sample(101 * P, 101, REF, peak_n=0.5) is None
+    assert g.check_sample(102 * P, 102, REF, peak_n=0.7) is AbortReason.SOFT_FORCE_LIMIT
+    assert not faults
+    g.check_sample(103 * P, 103, REF, peak_n=3.0)
+    assert [f.kind for f in faults] == [FaultKind.HARD_FORCE_LIMIT]
+    assert "together with a newer one" in faults[0].message
+
+
 def test_an_overrun_burst_is_a_fault_but_a_few_missed_cycles_are_not() -> None:
     g, faults = _guard(overrun_burst_cycles=10)
     _feed(g, 10)

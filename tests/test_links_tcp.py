@@ -254,11 +254,12 @@ class _Motion(MotionMonitor):
         return MotionState(t_s=self.clock.now_s(), printing=True, head_speed_mm_s=0.0)
 
 
-def _frames(first: int, n: int, *, corrupt: bool = False) -> bytes:
+def _frames(first: int, n: int, *, corrupt: bool = False,
+            forces_n: list[float] | None = None) -> bytes:
     out = bytearray()
-    for k in range(first, first + n):
-        frame = bytearray(encode_sensor_sample(k & 0xFF,
-                                               SensorSample(k, k * 1000, 0.3 + 1e-4 * (k % 7))))
+    for i, k in enumerate(range(first, first + n)):
+        force_n = forces_n[i] if forces_n is not None else 0.3 + 1e-4 * (k % 7)
+        frame = bytearray(encode_sensor_sample(k & 0xFF, SensorSample(k, k * 1000, force_n)))
         if corrupt:
             frame[-2] ^= 0xFF  # the CRC
         out += frame
@@ -333,6 +334,31 @@ def test_samples_that_queued_up_reach_the_loop_as_one_tick_and_a_burst_is_an_ove
     run(main())
 
 
+def test_a_spike_in_samples_that_queued_up_still_trips_the_hard_limit() -> None:
+    # Only the newest of one read is a tick; the others' forces must still meet the
+    # limits (a spike to 4 N between two 0.3 N samples of one read passed unseen).
+    async def main() -> None:
+        dev = TcpServerEndpoint("127.0.0.1", 0)
+        await dev.start()
+        ll = await _link_loop(dev, {"dropout_periods": 1000})
+        k = 1
+        for _ in range(20):
+            dev.write(_frames(k, 1))
+            k += 1
+            await asyncio.sleep(0.002)
+        await wait_for(lambda: ll.loop.stats.ticks_n == 20, 2.0, "20 ticks")
+        dev.write(_frames(k, 4, forces_n=[0.3, 4.0, 4.0, 0.3]))
+        await wait_for(lambda: ll.guard.fault is not None, 2.0, "the hard-limit fault")
+        fault = ll.guard.fault
+        assert fault is not None and fault.kind is FaultKind.HARD_FORCE_LIMIT, fault
+        assert fault.details["force_n"] == pytest.approx(4.0)
+        assert ll.sensor.link_status()["superseded_samples"] == 3
+        await ll.close()
+        await dev.close()
+
+    run(main())
+
+
 def test_a_stream_of_corrupt_frames_is_bad_frames_not_a_dropout() -> None:
     # Frames keep arriving, none sound: with one frame a period the silence passes the
     # dropout deadline (3.5 periods) long before 20 bad frames, and the fault was always
@@ -379,6 +405,11 @@ def test_a_force_that_overflows_its_scaling_is_a_bad_frame_never_a_nan() -> None
         assert ll.sensor.counters.bad_frames_n == 1
         assert all(math.isfinite(q) for q in ll.feed.sent)
         assert ll.guard.fault is None and math.isfinite(ll.guard.oscillation_rms_n)
+        # A run of them counts as bad frames in a row, like any corrupt frame.
+        for _ in range(25):
+            dev.write(b"1.7e308\n")
+            await asyncio.sleep(0.001)
+        await wait_for(lambda: ll.sensor.bad_frames_in_row == 25, 2.0, "25 in a row")
         await ll.close()
         await dev.close()
 

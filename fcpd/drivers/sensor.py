@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import asyncio
 import codecs
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -89,8 +90,15 @@ class LinkForceSensor(ForceSensor):
     def __init__(self, cfg: SensorLinkConfig, clock: Clock) -> None:
         self.cfg = cfg
         self.clock = clock
+        # A value whose force overflows its scaling (1.7e308 × 2) is a bad frame: counted
+        # by the decoder with the others, never a force (a NaN in the PID stopped the
+        # drive silently, found by review 2026-12-20).
+        def value_ok(value: float) -> bool:
+            return math.isfinite(value * cfg.scale + cfg.offset_n)
+
         self.decoder: SampleDecoder = (
-            BinarySampleDecoder() if cfg.format == "binary" else AsciiLineDecoder(cfg.ascii))
+            BinarySampleDecoder(value_ok) if cfg.format == "binary"
+            else AsciiLineDecoder(cfg.ascii, value_ok))
         self.link = Link(cfg, self._on_bytes, name="sensor", clock=clock)
         self.link.on_connect(self._before_connect)
         self.link.add_listener(self._on_link)
@@ -227,6 +235,7 @@ class LinkForceSensor(ForceSensor):
             "idle_timeouts": lc.idle_timeouts_n, "rx_bytes": lc.rx_bytes_n,
             "samples": st.samples_n, "missed_samples": st.missed_n,
             "frozen_samples": st.frozen_n, "sensor_restarts": st.sensor_restarts_n,
+            "superseded_samples": st.superseded_n,
             "frames": dc.frames_n, "bad_frames": dc.bad_frames_n,
             "bad_frames_in_row": dc.consecutive_bad_n, "resyncs": dc.resyncs_n,
             "tare_n": self.tare_n,
@@ -268,14 +277,20 @@ class LinkForceSensor(ForceSensor):
         # late (a stall, a load spike): replaying them would send a burst of stale
         # commands, and their sequence gap is how the loop counts the missed cycles (and
         # the guard a loop overrun). Until 2026-12-20 all were handed over, back to back.
+        # The newest carries the peak of the ones it supersedes: the guard's force limits
+        # must see every sample, handed over or not.
         newest: ForceSample | None = None
+        peak_n = -math.inf
         for raw in samples:
             sample = self._to_sample(raw, arrival_s)
             if sample is not None:
                 if newest is not None:
                     self.stats.superseded_n += 1
+                    peak_n = max(peak_n, newest.force_n)
                 newest = sample
         if newest is not None:
+            if peak_n > -math.inf:
+                newest = dataclasses.replace(newest, peak_n=peak_n)
             self._deliver(newest)
 
     def _to_sample(self, raw: RawSample, arrival_s: float) -> ForceSample | None:
@@ -307,13 +322,6 @@ class LinkForceSensor(ForceSensor):
             t_s = self._last_t_s
         self._last_t_s = t_s
         force = raw.value * self.cfg.scale + self.cfg.offset_n
-        if not math.isfinite(force - self.tare_n):
-            # The decoder passes finite values only, but scaling may overflow (1.7e308 ×
-            # 2): a bad frame, never a force (a NaN in the PID stopped the drive silently).
-            c = self.decoder.counters
-            c.bad_frames_n += 1
-            c.consecutive_bad_n += 1
-            return None
         taring = self._taring
         if taring is not None:
             taring.append(force)

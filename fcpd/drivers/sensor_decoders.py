@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -41,14 +42,19 @@ class SampleDecoder(Protocol):
     def reset(self) -> None: ...
 
 
+def _any_finite(value: float) -> bool:
+    return True
+
+
 class BinarySampleDecoder:
     """fcpd's SENSOR_SAMPLE frames (docs/protocols.md). Frames of other types are valid
     but ignored (counted in ``ignored_frames_n``); a SENSOR_SAMPLE with the wrong payload
-    size or a non-finite value is a bad frame."""
+    size, a non-finite value or one ``value_ok`` refuses is a bad frame."""
 
     counter_modulo = 1 << 32
 
-    def __init__(self) -> None:
+    def __init__(self, value_ok: Callable[[float], bool] = _any_finite) -> None:
+        self._value_ok = value_ok
         self._frames = FrameDecoder(accept=self._accept)
         self.counters = self._frames.counters
         self.ignored_frames_n = 0
@@ -62,7 +68,7 @@ class BinarySampleDecoder:
             self.ignored_frames_n += 1
             return True
         s = parse_sensor_sample(frame.payload)
-        if s is None:
+        if s is None or not self._value_ok(s.value):
             return False
         self._out.append(RawSample(s.value, s.counter, s.t_us))
         return True
@@ -77,11 +83,14 @@ class AsciiLineDecoder:
     """One sample per line; the fields are chosen by :class:`AsciiFormatConfig`.
 
     Lines end in LF (a CR before it is ignored); blank lines are skipped; a line that does
-    not parse, or is longer than ``max_line_bytes``, is a bad line and counted.
+    not parse, is longer than ``max_line_bytes`` or has a value ``value_ok`` refuses, is a
+    bad line and counted.
     """
 
-    def __init__(self, cfg: AsciiFormatConfig) -> None:
+    def __init__(self, cfg: AsciiFormatConfig,
+                 value_ok: Callable[[float], bool] = _any_finite) -> None:
         self.cfg = cfg
+        self._value_ok = value_ok
         self.counters = DecoderCounters()
         self.counter_modulo = cfg.counter_modulo
         self._sep: bytes | None = cfg.separator.encode() if cfg.separator else None
@@ -155,7 +164,7 @@ class AsciiLineDecoder:
             return None
         value = float(value_text)
         counter = int(counter_text) if counter_text is not None else None
-        if not math.isfinite(value):  # an exponent too large: 1e999
+        if not math.isfinite(value) or not self._value_ok(value):  # 1e999, or scaled
             self._bad(len(line) + 1)
             return None
         c = self.counters

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 
@@ -11,11 +12,15 @@ class ForceSample:
 
     ``t_s`` is the monotonic time the sample was taken (sensor clock mapped to the daemon's
     clock); ``seq`` increases by one per sample period, so a gap means lost samples.
+    ``peak_n`` is the largest force of the samples this one superseded (those that came
+    with it, too late to be ticks of their own; −inf when none), so that the force limits
+    still see every sample the loop skips.
     """
 
     t_s: float
     seq: int
     force_n: float
+    peak_n: float = -math.inf
 
 
 @dataclass(frozen=True, slots=True)

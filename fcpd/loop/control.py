@@ -272,7 +272,7 @@ class ControlLoop:
         guard = self.guard
         abort: AbortReason | None = None
         if guard is not None:
-            abort = guard.check_sample(now, sample.seq, sample.force_n)
+            abort = guard.check_sample(now, sample.seq, sample.force_n, sample.peak_n)
             if guard.state is not GuardState.ARMED:
                 # Faulted or disarmed: explicit zeros keep the drive (and the Pi's dead-man)
                 # stopped; no controller runs, no window is open.
@@ -284,7 +284,7 @@ class ControlLoop:
         # Soft limits judge trial controllers only: the warm-up and the recovery after an
         # abort run the last good gains, and only the hard limit applies there.
         if abort is not None and self._acc is not None:
-            return self._abort_window(abort, t, sample.force_n)
+            return self._abort_window(abort, t, max(sample.force_n, sample.peak_n))
         # Never into an open window: one the loop opened itself (the first, the retry
         # after a re-arm) runs to its end, and a proposal made meanwhile waits for it.
         if self._pending is not None and self._acc is None and t >= self._t_first_window_s:

@@ -141,11 +141,13 @@ class Guard:
 
     # -- per sample ----------------------------------------------------------------------
     def check_sample(  # noqa: PLR0911 - one return per check reads best here
-        self, now_s: float, seq: int, force_n: float
+        self, now_s: float, seq: int, force_n: float, peak_n: float = -math.inf
     ) -> AbortReason | None:
         """Check one sample; return why the window must end early, if it must.
 
-        A hard violation latches a fault instead (see :attr:`state`).
+        ``peak_n``: the largest force of the samples this one superseded
+        (``ForceSample.peak_n``); the force limits apply to it too. A hard violation
+        latches a fault instead (see :attr:`state`).
         """
         if not math.isfinite(force_n):
             # Every comparison below is False for NaN: it would pass every limit and
@@ -192,6 +194,12 @@ class Guard:
         self.slope_n_s = (new_smooth - smooth) / self.period_s
         self._smooth = new_smooth
         rising_n = max(0.0, self.slope_n_s) * cfg.lookahead_s
+        if peak_n >= cfg.hard_limit_n:
+            self.trip(FaultKind.HARD_FORCE_LIMIT, now_s,
+                      f"force {peak_n:.3f} N reached the hard limit {cfg.hard_limit_n:g} N"
+                      " (in a sample the loop took together with a newer one)",
+                      force_n=peak_n, slope_n_s=self.slope_n_s)
+            return None
         if force_n + rising_n >= cfg.hard_limit_n:
             self.trip(FaultKind.HARD_FORCE_LIMIT, now_s,
                       f"force {force_n:.3f} N (rising {self.slope_n_s:.1f} N/s) reached the"
@@ -206,7 +214,7 @@ class Guard:
         d = force_n - mean
         self._var += self._a_var * (d * d - self._var)
 
-        if force_n > self.soft_limit_n:
+        if max(force_n, peak_n) > self.soft_limit_n:
             return self._abort(AbortReason.SOFT_FORCE_LIMIT)
         if cfg.oscillation_rms_factor > 0 and self._var > self._osc_var_limit:
             return self._abort(AbortReason.OSCILLATION)

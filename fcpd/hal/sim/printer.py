@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import math
 import threading
 import time
@@ -115,9 +116,13 @@ class SimulatedPrinter:
             # Physics never skips: step the plant for every period that has passed, but
             # hand over only the newest sample (the older ones are stale for a controller).
             sample = self._tick()
+            peak_n = -math.inf
             while time.perf_counter() - deadline >= period:
                 deadline += period
+                peak_n = max(peak_n, sample.force_n)  # skipped, but the limits see it
                 sample = self._tick()
+            if peak_n > -math.inf:
+                sample = dataclasses.replace(sample, peak_n=peak_n)
             push = self._push
             if push is not None:
                 push(sample)  # the control tick runs right here, in this thread
