@@ -203,6 +203,7 @@ def _simulate(args: argparse.Namespace) -> int:
     from fcpd.gcode import GcodeError
     from fcpd.hal.sim.faults import FaultSpecError, InjectedFault
     from fcpd.logs import configure_logging
+    from fcpd.runfolder import RunFolderCreateError
     from fcpd.simulate import run_simulation
     from fcpd.tuner.store import StoreError
 
@@ -216,11 +217,12 @@ def _simulate(args: argparse.Namespace) -> int:
     try:
         summary = run_simulation(cfg, args.out, args.json, args.transfer, inject,
                                  report=not args.no_report)
-    except GcodeError as exc:
-        print(f"fcpd: bad G-code: {exc}", file=sys.stderr)
-        return 2
-    except StoreError as exc:
-        print(f"fcpd: cannot open the trial store: {exc}", file=sys.stderr)
+    except (GcodeError, StoreError, RunFolderCreateError) as exc:
+        # Setup errors: nothing was printed yet (fcpd run exits 5 for the store and the
+        # run folder; here they are bad input, like the config's).
+        what = ("bad G-code: " if isinstance(exc, GcodeError) else
+                "cannot open the trial store: " if isinstance(exc, StoreError) else "")
+        print(f"fcpd: {what}{exc}", file=sys.stderr)
         return 2
     except TaskCrashError as exc:
         print(f"fcpd: {exc}", file=sys.stderr)

@@ -23,6 +23,11 @@ def default_runs_dir() -> Path:
     return Path(state) / "fcpd" / "runs"
 
 
+class RunFolderCreateError(Exception):
+    """A run folder could not be made under its parent (a file in the way, no permission,
+    a read-only file system); the message names the parent and the OS's reason."""
+
+
 class RunFolder:
     """Writes one run's records. Methods do blocking file I/O: call them off the event loop
     (``asyncio.to_thread``) when real time matters."""

@@ -21,7 +21,7 @@ from fcpd.hal.sim.motion import PathProfile
 from fcpd.hal.sim.printer import SimulatedPrinter
 from fcpd.loop.gains import Gains
 from fcpd.recording import PrintRecorder
-from fcpd.runfolder import RunFolder, default_runs_dir
+from fcpd.runfolder import RunFolder, RunFolderCreateError, default_runs_dir
 from fcpd.trace import TraceRecorder
 
 log = structlog.get_logger("fcpd.simulate")
@@ -215,7 +215,8 @@ async def simulate(
     """Run one simulated print into a new run folder under ``out_root``; return its summary.
 
     ``transfer`` warm-starts the tuner from earlier prints in the trial store; ``inject``
-    makes the simulated hardware fail on schedule (docs/safety.md).
+    makes the simulated hardware fail on schedule (docs/safety.md). A run folder that
+    cannot be made raises :class:`RunFolderCreateError` before the print starts.
     """
     sim = cfg.sim
     motion_model: PathProfile | None = None
@@ -237,6 +238,12 @@ async def simulate(
     label = f"sim-{cfg.control.reference_n:g}N-seed{sim.seed}"
     try:
         rec = await PrintRecorder.open(cfg, out_root, label, transfer=transfer, trace=trace)
+    except OSError as exc:
+        # The store's own errors are StoreError; an OSError here is the run folder's.
+        printer.close()
+        raise RunFolderCreateError(
+            f"cannot make the run folder under {out_root}: {exc} (--out or [run] out_dir"
+            " must name a directory fcpd can write)") from exc
     except BaseException:
         printer.close()
         raise

@@ -245,3 +245,16 @@ def test_a_fault_ends_a_simulation_even_with_status_on(tmp_path: Path) -> None:
         capture_output=True, text=True, timeout=60, check=False)  # ~1 s; it hung before
     assert out.returncode == 3, out.stderr[-2000:]
     assert "sensor_dropout" in out.stdout + out.stderr
+
+
+def test_an_out_that_is_a_file_is_a_clear_error_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # It crashed with a NotADirectoryError traceback from the run folder's mkdir.
+    afile = tmp_path / "afile"
+    afile.write_text("not a folder\n")
+    assert main(["--simulate", "--windows", "1", "--no-report", "--out", str(afile)]) == 2
+    err = capsys.readouterr().err
+    assert f"fcpd: cannot make the run folder under {afile}" in err
+    assert "Not a directory" in err and "--out" in err
+    assert afile.read_text() == "not a folder\n"
