@@ -256,12 +256,12 @@ def _report(args: argparse.Namespace) -> int:
     except ReportUnavailableError as exc:
         print(exc, file=sys.stderr)
         return 3
-    from fcpd.report.render import render_report
+    from fcpd.report.render import ReportWriteError, render_report
     from fcpd.report.run import RunFolderError
 
     try:
         report = render_report(args.run, args.compare, args.out)
-    except RunFolderError as exc:
+    except (RunFolderError, ReportWriteError) as exc:
         print(f"fcpd: {exc}", file=sys.stderr)
         return 2
     print(report.html_path)
@@ -284,7 +284,12 @@ def _gcode(args: argparse.Namespace) -> int:
     if args.output:
         from pathlib import Path
 
-        Path(args.output).write_text(text, encoding="utf-8")
+        try:
+            Path(args.output).write_text(text, encoding="utf-8")
+        except OSError as exc:  # a file where a folder should be, no permission
+            # As fcpd trials export -o says it.
+            print(f"{args.output}: cannot write: {exc.strerror or exc}", file=sys.stderr)
+            return 2
     else:
         sys.stdout.write(text)
     return 0

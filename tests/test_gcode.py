@@ -180,6 +180,17 @@ def test_gcode_cli_writes_a_plannable_tower(tmp_path: Path) -> None:
     assert m.period_s == pytest.approx(4 * TowerMotion(MotionConfig()).layer_s, abs=1e-3)
 
 
+def test_gcode_cli_into_a_path_that_cannot_be_written_is_a_clear_error_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # It crashed with a NotADirectoryError traceback.
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    out = afile / "x.gcode"
+    assert main(["gcode", "tower", "--layers", "1", "-o", str(out)]) == 2
+    assert capsys.readouterr().err.strip() == f"{out}: cannot write: Not a directory"
+
+
 def test_simulate_rejects_a_bad_gcode_file(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -180,6 +180,25 @@ def test_report_of_a_folder_that_is_not_a_run(
         load_run(tmp_path)
 
 
+def test_report_into_a_folder_that_cannot_be_written_is_a_clear_error_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A file as --out crashed with a FileExistsError traceback.
+    s = simulate(capsys, tmp_path, "--windows", "1", "--no-report")
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    assert main(["report", s["run_dir"], "--out", str(afile)]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"fcpd: {afile}: cannot make the report folder: a file is in the way")
+    assert main(["report", s["run_dir"], "--out", str(afile / "sub")]) == 2
+    assert "sub: cannot make the report folder: Not a directory" in capsys.readouterr().err
+    blocked = tmp_path / "blocked"
+    (blocked / "convergence.png").mkdir(parents=True)  # a folder where a PNG goes
+    assert main(["report", s["run_dir"], "--out", str(blocked)]) == 2
+    err = capsys.readouterr().err
+    assert "convergence.png: cannot write the report: Is a directory" in err
+
+
 def test_without_matplotlib_report_says_how_to_get_it_and_simulate_still_works(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:

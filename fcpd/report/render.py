@@ -19,6 +19,11 @@ from fcpd.report.run import RunData, load_run
 DPI = 110
 
 
+class ReportWriteError(Exception):
+    """The report's folder or files cannot be written (a file where the folder should be,
+    no permission); the message names the path and the reason."""
+
+
 @dataclass
 class Report:
     """What was written, and the figures (kept for tests and callers that want them)."""
@@ -105,7 +110,8 @@ def render_report(run_dir: str | Path, compare: Sequence[str | Path] = (),
     """Draw the report of ``run_dir`` (compared with ``compare`` in the convergence plot)
     into ``out_dir`` (default ``run_dir/report``). Blocking; raises
     :class:`fcpd.report.ReportUnavailableError` without matplotlib and
-    :class:`fcpd.report.run.RunFolderError` for a folder that is not a run."""
+    :class:`fcpd.report.run.RunFolderError` for a folder that is not a run and
+    :class:`ReportWriteError` for an ``out_dir`` that cannot be written."""
     require_matplotlib()
     from fcpd.report.figures import convergence_figure, gains_figure, trace_figure
 
@@ -113,7 +119,12 @@ def render_report(run_dir: str | Path, compare: Sequence[str | Path] = (),
     run = load_run(run_dir)
     others = [load_run(p) for p in compare]
     out = Path(out_dir) if out_dir is not None else run.path / "report"
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        # FileExistsError when a file of that name is there: its "File exists" misleads.
+        why = "a file is in the way" if out.exists() else (exc.strerror or str(exc))
+        raise ReportWriteError(f"{out}: cannot make the report folder: {why}") from exc
     figures = {
         "convergence": convergence_figure([run, *others]),
         "gains": gains_figure(run),
@@ -126,10 +137,15 @@ def render_report(run_dir: str | Path, compare: Sequence[str | Path] = (),
         fig.savefig(buf, format="png", dpi=DPI)
         pngs[name] = buf.getvalue()
         paths[name] = out / f"{name}.png"
-        paths[name].write_bytes(pngs[name])
     page = _page(run, others, pngs, CAPTIONS)
     html_path = out / "index.html"
     tmp = html_path.with_suffix(".tmp")
-    tmp.write_text(page, encoding="utf-8")
-    tmp.replace(html_path)
+    try:
+        for name, path in paths.items():
+            path.write_bytes(pngs[name])
+        tmp.write_text(page, encoding="utf-8")
+        tmp.replace(html_path)
+    except OSError as exc:  # a read-only folder, a full disk
+        raise ReportWriteError(f"{exc.filename or out}: cannot write the report:"
+                               f" {exc.strerror or exc}") from exc
     return Report(html_path, paths, figures, time.perf_counter() - started)
