@@ -2,9 +2,9 @@
 
 Both talk HTTP to a running daemon's status endpoint (``[status]`` in its config) with the
 standard library; a command line may block. Exit codes of ``fcpd status``: 0 armed,
-1 disarmed (waiting for ``fcpd rearm``), 3 faulted, 2 the daemon cannot be reached.
-``fcpd rearm``: 0 armed, 1 refused (the reason is printed: the fault persists, or this
-user cannot read the daemon's re-arm cookie), 2 cannot be reached.
+1 disarmed (waiting for ``fcpd rearm``), 3 faulted, 2 the daemon cannot be reached (or
+the URL is malformed). ``fcpd rearm``: 0 armed, 1 refused (the reason is printed: the fault
+persists, or this user cannot read the daemon's re-arm cookie), 2 cannot be reached.
 """
 
 from __future__ import annotations
@@ -90,10 +90,34 @@ class UnreachableError(Exception):
     """No answer we can use from the endpoint; the message says what was tried."""
 
 
+class MalformedUrlError(UnreachableError):
+    """The endpoint's URL cannot be parsed, so nothing was asked; the message names it."""
+
+
+def _check_url(base: str) -> None:
+    """Raise :class:`MalformedUrlError` unless ``base`` (as ``_endpoint`` completes it) is
+    an http(s) URL with a host and a valid port: caught here, a typo is not reported as a
+    daemon that did not answer."""
+    scheme = base.split("://", 1)[0] if "://" in base else "http"
+    try:
+        split = urllib.parse.urlsplit(_endpoint(base, ""))
+        split.port  # noqa: B018 - raises ValueError for a port that is no number 0-65535
+        reason = (f"scheme {scheme!r}, not http or https" if scheme not in ("http", "https")
+                  else "" if split.hostname else "no host")
+    except ValueError as exc:
+        reason = str(exc)
+    if reason:
+        raise MalformedUrlError(f"fcpd: the status URL {base!r} is malformed ({reason});"
+                                f" --url takes e.g. {DEFAULT_URL}")
+
+
 def _request(url: str, method: str, token: str | None = None) -> tuple[int, bytes]:
     headers = {"Authorization": f"Bearer {token}"} if token is not None else {}
-    req = urllib.request.Request(url, method=method, data=b"" if method == "POST" else None,
-                                 headers=headers)
+    try:
+        req = urllib.request.Request(url, method=method,
+                                     data=b"" if method == "POST" else None, headers=headers)
+    except ValueError as exc:  # what _check_url did not catch: still not a daemon's fault
+        raise MalformedUrlError(f"fcpd: the status URL {url!r} is malformed ({exc})") from exc
     try:
         with urllib.request.urlopen(req, timeout=TIMEOUT_S) as resp:
             return int(resp.status), bytes(resp.read())
@@ -244,8 +268,12 @@ def _status(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
 
     try:
         base, _ = _where(args)
+        _check_url(base)
     except ConfigError as exc:
         print(f"fcpd: {exc}", file=err)
+        return EXIT_UNREACHABLE
+    except MalformedUrlError as exc:
+        print(exc, file=err)
         return EXIT_UNREACHABLE
     url = _endpoint(base, "/status")
     try:
@@ -274,6 +302,7 @@ def _rearm(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
 
     try:
         base, status = _where(args)
+        _check_url(base)  # before the cookie's path, which needs the URL's port
         url = _endpoint(base, "/rearm")
         token, looked_at = _cookie(args, base, status)
         code, body = _request(url, "POST", token)

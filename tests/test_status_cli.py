@@ -212,6 +212,22 @@ def test_url_without_scheme_and_default() -> None:
     assert code == 0
 
 
+@pytest.mark.parametrize(("url", "reason"), [
+    ("http://[::1", "Invalid IPv6 URL"),
+    ("http://127.0.0.1:99999", "Port out of range"),
+    ("http://", "no host"),
+    ("ftp://127.0.0.1:8767", "scheme 'ftp', not http or https"),
+])
+def test_a_malformed_url_is_said_to_be_malformed(url: str, reason: str) -> None:
+    # rearm crashed with a ValueError traceback on 'http://[::1'; status said the daemon
+    # "did not answer with a status", though nothing had been asked.
+    for command in ("status", "rearm"):
+        code, out, err = cli(None, [command, "--url", url])
+        assert (code, out) == (2, "")
+        assert err.startswith(f"fcpd: the status URL {url!r} is malformed ({reason}")
+        assert "did not answer" not in err and "Is fcpd running" not in err
+
+
 def test_every_fault_kind_has_advice() -> None:
     from fcpd.loop.guard import FaultKind
     from fcpd.status_cli import FAULT_ADVICE
