@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -43,6 +44,10 @@ class RunFolder:
         self.path = path
         self.windows_path = path / "windows.jsonl"
         self.summary_path = path / "summary.json"
+        # When set, its value is subtracted from each window's t_start_s and t_end_s: on
+        # real time the loop's clock is perf_counter, whose seconds mean nothing to a
+        # reader, so a simulation records seconds into the print as virtual time does.
+        self.time_origin_s: Callable[[], float] | None = None
 
     def remove_if_unused(self) -> bool:
         """Remove the folder if it holds nothing but ``config.toml`` (a start that ended
@@ -58,7 +63,13 @@ class RunFolder:
         (self.path / "config.toml").write_text(dump_config(cfg), encoding="utf-8")
 
     def append_window(self, rec: WindowRecord, extra: dict[str, Any]) -> None:
-        line = json.dumps({**rec.as_dict(), **extra}, allow_nan=True)
+        """Append one window's line to windows.jsonl (times less ``time_origin_s()``)."""
+        row = {**rec.as_dict(), **extra}
+        if self.time_origin_s is not None:
+            origin_s = self.time_origin_s()
+            row["t_start_s"] -= origin_s
+            row["t_end_s"] -= origin_s
+        line = json.dumps(row, allow_nan=True)
         with self.windows_path.open("a", encoding="utf-8") as f:
             f.write(line + "\n")
 

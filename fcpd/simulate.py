@@ -6,7 +6,7 @@ import asyncio
 import signal
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -15,22 +15,24 @@ import structlog
 from fcpd import __version__
 from fcpd.config import FcpdConfig
 from fcpd.daemon import Daemon, DaemonResult, Hal, WindowEvent, run_or_crash
-from fcpd.hal.interfaces import ForceSensor, MotionMonitor
+from fcpd.hal.interfaces import FeedDrive, ForceSensor, MotionMonitor
 from fcpd.hal.sim.faults import FaultyMotion, FaultySensor, InjectedFault
 from fcpd.hal.sim.motion import PathProfile
 from fcpd.hal.sim.printer import SimulatedPrinter
 from fcpd.loop.gains import Gains
 from fcpd.recording import PrintRecorder
 from fcpd.runfolder import RunFolder, RunFolderCreateError, default_runs_dir
-from fcpd.trace import TraceRecorder
+from fcpd.trace import Row, TraceRecorder
 
 log = structlog.get_logger("fcpd.simulate")
 
 
 def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float,
-              crash: BaseException | None = None) -> dict[str, Any]:
+              crash: BaseException | None = None,
+              time_origin_s: float | None = None) -> dict[str, Any]:
     """The run's summary as plain data (what ``--json`` prints and summary.json holds);
-    ``crash`` is the TaskCrashError that ended the run, if one did."""
+    ``crash`` is the TaskCrashError that ended the run, if one did. ``time_origin_s``, if
+    given, is subtracted from the faults' times (see :func:`print_time_origin`)."""
     ok = [r for r in result.records if r.scored]
     first = ok[0] if ok else None
     best = result.best
@@ -80,11 +82,37 @@ def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float,
         "best_window": best_rec.index if best_rec else None,
         "missed_cycles": result.stats.missed_cycles_n,
         "aborted_windows": result.stats.aborted_windows_n,
-        "faults": [f.as_dict() for f in result.faults],
+        "faults": [f.as_dict() if time_origin_s is None
+                   else {**f.as_dict(), "t_s": f.t_s - time_origin_s} for f in result.faults],
         "sim_s": round(result.stats.elapsed_s, 6),
         "wall_s": round(wall_s, 3),
         "notes": notes,
     }
+
+
+def print_time_origin(printer: SimulatedPrinter) -> Callable[[], float] | None:
+    """On real time, the perf_counter time at which the sample clock began (read when it
+    is needed: the clock starts with the print); subtracted from what the run records and
+    prints, its times count seconds into the print, as virtual time's do (that clock
+    starts at 0, and what --inject KIND@S counts). None on virtual time: nothing changes."""
+    if not printer.realtime:
+        return None
+    # SimulatedPrinter keeps the origin as its samples' base time (t_s = origin + plant t).
+    return lambda: printer._t0_s
+
+
+class _PrintTimeTrace(TraceRecorder):
+    """A trace whose rows leave in seconds into the print (``origin()`` subtracted), to
+    match the run folder's window times; rows are kept and taken in the loop's time."""
+
+    def __init__(self, sensor: ForceSensor, feed: FeedDrive, motion: MotionMonitor,
+                 reference_n: float, origin: Callable[[], float]) -> None:
+        super().__init__(sensor, feed, motion, reference_n)
+        self._origin = origin
+
+    def take_until(self, t_end_s: float) -> list[Row]:
+        origin_s = self._origin()
+        return [(t - origin_s, f, r, q, v) for t, f, r, q, v in super().take_until(t_end_s)]
 
 
 class Display:
@@ -234,7 +262,10 @@ async def simulate(
         sensor = faulty
         motion = FaultyMotion(printer.motion, list(inject), lambda: faulty.t0_s)
     # The report's force traces are recorded here, from the HAL the loop really drives.
-    trace = TraceRecorder(sensor, printer.feed, motion, cfg.control.reference_n)
+    origin = print_time_origin(printer)
+    trace = (TraceRecorder(sensor, printer.feed, motion, cfg.control.reference_n)
+             if origin is None else
+             _PrintTimeTrace(sensor, printer.feed, motion, cfg.control.reference_n, origin))
     label = f"sim-{cfg.control.reference_n:g}N-seed{sim.seed}"
     try:
         rec = await PrintRecorder.open(cfg, out_root, label, transfer=transfer, trace=trace)
@@ -248,6 +279,7 @@ async def simulate(
         printer.close()
         raise
     prior = rec.prior
+    rec.folder.time_origin_s = origin
 
     async def on_window(ev: WindowEvent) -> None:
         await rec.on_window(ev)
@@ -285,7 +317,8 @@ async def simulate(
             loop.remove_signal_handler(sig)
         printer.close()
         await rec.close()
-    summary = summarise(result, cfg, time.perf_counter() - started, crash)
+    summary = summarise(result, cfg, time.perf_counter() - started, crash,
+                        origin() if origin is not None else None)
     tuner = daemon.tuner
     summary["transfer_prior_trials"] = tuner.prior_used if tuner else 0
     # Earlier trials whose gains lie outside this config's box are left out (fcpd.tuner.bo),

@@ -258,3 +258,33 @@ def test_an_out_that_is_a_file_is_a_clear_error_exit_2(
     assert f"fcpd: cannot make the run folder under {afile}" in err
     assert "Not a directory" in err and "--out" in err
     assert afile.read_text() == "not a folder\n"
+
+
+def test_real_time_records_and_prints_seconds_into_the_print(tmp_path: Path) -> None:
+    # The fault line said "sensor_frozen at 31585.510 s" (perf_counter), and windows.jsonl
+    # and the traces carried the same clock; virtual time counts from the print's start.
+    import subprocess
+    import sys
+
+    from fcpd.trace import read_window
+
+    cfg = tmp_path / "fast.toml"
+    cfg.write_text("[window]\nduration_s = 1.0\nsettle_s = 0.1\nwarmup_s = 0.1\n"
+                   "[tuner]\nn_initial = 1\n[guard]\n" + REALTIME_GUARD_TOML)
+    out = subprocess.run(
+        [sys.executable, "-m", "fcpd", "--simulate", "--realtime", "--config", str(cfg),
+         "--windows", "5", "--inject", "frozen@1.5", "--no-report", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=60, check=False)
+    assert out.returncode == 3, out.stderr[-2000:]
+    (run,) = [p for p in tmp_path.iterdir() if p.is_dir()]
+    (fault,) = json.loads((run / "summary.json").read_text())["faults"]
+    assert fault["kind"] == "sensor_frozen" and 1.5 <= fault["t_s"] < 2.5
+    assert f"sensor_frozen at {fault['t_s']:.3f} s" in out.stdout
+    windows = [json.loads(x) for x in (run / "windows.jsonl").read_text().splitlines()]
+    assert 0.0 < windows[0]["t_start_s"] < 0.5  # after the 0.1 s warm-up
+    assert windows[-1]["t_end_s"] == pytest.approx(fault["t_s"], abs=0.5)
+    for w in windows:  # the traces are on the same time base as the windows
+        trace = read_window(run, w["index"])
+        assert trace is not None
+        # 1e-6: the trace keeps its times as float32 offsets from the first (fcpd.trace).
+        assert w["t_start_s"] < trace["t_s"][-1] <= w["t_end_s"] + 1e-6
