@@ -288,3 +288,24 @@ def test_real_time_records_and_prints_seconds_into_the_print(tmp_path: Path) -> 
         assert trace is not None
         # 1e-6: the trace keeps its times as float32 offsets from the first (fcpd.trace).
         assert w["t_start_s"] < trace["t_s"][-1] <= w["t_end_s"] + 1e-6
+
+
+def test_an_injected_fault_that_could_never_happen_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Both ran a normal print and exited 0, as if the guard had passed the test.
+    cfg = tmp_path / "short.toml"
+    cfg.write_text("[window]\nduration_s = 5.0\nwarmup_s = 1.0\n[store]\nenabled = false\n")
+    base = ["--simulate", "--config", str(cfg), "--windows", "3", "--no-report",
+            "--out", str(tmp_path / "runs")]
+    assert main([*base, "--inject", "dropout@16.001"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        "--inject dropout@16.001: starts at 16.001 s, but the print lasts 16 s (1 s warm-up + 3"
+        " windows × 5 s), so it would never happen; inject it earlier or ask for more"
+        " --windows")
+    assert main([*base, "--inject", "plc@1", "--inject", "frozen@5+0"]) == 2
+    assert "--inject 'frozen@5+0': the duration must be > 0 s" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists(), "refused before any run folder is made"
+    # At the very end it still meets the last sample: it happens, so it is let through.
+    assert main([*base, "--inject", "dropout@16"]) == 3
+    assert "FAULT                sensor_dropout at 16.00" in capsys.readouterr().out

@@ -13,7 +13,7 @@ import asyncio
 import dataclasses
 import math
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from fcpd.hal.interfaces import ForceSensor, MotionMonitor
@@ -27,7 +27,7 @@ _SPEC = re.compile(r"^(?P<kind>[a-z]+)@(?P<at>\d+(\.\d*)?)(\+(?P<dur>\d+(\.\d*)?
 
 
 class FaultSpecError(ValueError):
-    """An ``--inject`` value that does not parse."""
+    """An ``--inject`` value that does not parse, or a fault that could never happen."""
 
 
 @dataclass(frozen=True)
@@ -41,8 +41,16 @@ class InjectedFault:
     def active(self, t_s: float) -> bool:
         return self.at_s <= t_s < self.at_s + self.duration_s
 
+    @property
+    def spec(self) -> str:
+        """The ``KIND@S[+D]`` text of this fault."""
+        dur = f"+{self.duration_s:g}" if math.isfinite(self.duration_s) else ""
+        return f"{self.kind}@{self.at_s:g}{dur}"
+
     @classmethod
     def parse(cls, text: str) -> InjectedFault:
+        """Parse ``KIND@S[+D]``; raise :class:`FaultSpecError` for anything else, and for a
+        zero duration (a fault active for no time never happens)."""
         m = _SPEC.match(text.strip())
         if m is None or m["kind"] not in KINDS:
             raise FaultSpecError(
@@ -50,7 +58,30 @@ class InjectedFault:
                 f" {', '.join(KINDS)} (e.g. dropout@30 or frozen@30+2)"
             )
         dur = float(m["dur"]) if m["dur"] else math.inf
+        if dur == 0.0:
+            raise FaultSpecError(
+                f"--inject {text!r}: the duration must be > 0 s (a fault that lasts no"
+                f" time never happens); leave +D out for one that lasts to the end")
         return cls(m["kind"], float(m["at"]), dur)
+
+
+def check_schedule(faults: Sequence[InjectedFault], warmup_s: float, windows_n: int,
+                   window_s: float) -> None:
+    """Raise :class:`FaultSpecError` for a fault that starts after the print's end, so a
+    test of the guard cannot pass by never running. The print lasts the warm-up plus its
+    windows, on printer time from the first sample (what ``at_s`` counts); a fault at
+    exactly that time still meets the last sample, so it may happen and is let through.
+    (A guard's abort, with its recovery second, or real time's gain swaps can lengthen a
+    print a little; that tail is not counted on.)"""
+    print_s = warmup_s + windows_n * window_s
+    for f in faults:
+        if f.at_s > print_s:
+            raise FaultSpecError(
+                f"--inject {f.spec}: starts at {f.at_s:g} s, but the print lasts"
+                f" {print_s:g} s ({warmup_s:g} s warm-up + {windows_n}"
+                f" window{'s' if windows_n != 1 else ''} × {window_s:g} s), so it would"
+                " never happen; inject it earlier or ask"
+                " for more --windows")
 
 
 class FaultySensor(ForceSensor):
