@@ -67,6 +67,17 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _add_store_options(parser: argparse.ArgumentParser, default: Any) -> None:
+    """``--store`` or ``--config``: which trial store ``fcpd trials`` uses."""
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--store", metavar="PATH|URL", default=default,
+                       help="SQLite file (default: $XDG_STATE_HOME/fcpd/trials.sqlite) or a"
+                       " PostgreSQL URL, postgresql://user@host:port/db")
+    where.add_argument("--config", metavar="FILE", default=default,
+                       help="the store a daemon's config names ([store] url or path), e.g."
+                       " /etc/fcpd/fcpd.toml")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="fcpd", description=DESCRIPTION, epilog=EPILOG,
@@ -132,13 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser("trials", help="list, export or import stored trials",
                         description="The trial store: every window of every print.")
-    where = tr.add_mutually_exclusive_group()
-    where.add_argument("--store", metavar="PATH|URL",
-                       help="SQLite file (default: $XDG_STATE_HOME/fcpd/trials.sqlite) or a"
-                       " PostgreSQL URL, postgresql://user@host:port/db")
-    where.add_argument("--config", metavar="FILE",
-                       help="the store a daemon's config names ([store] url or path), e.g."
-                       " /etc/fcpd/fcpd.toml")
+    _add_store_options(tr, default=None)
     trs = tr.add_subparsers(dest="trials_command", metavar="ACTION", required=True)
     tl = trs.add_parser("list", help="one line per trial, newest last")
     tl.add_argument("--material")
@@ -150,6 +155,10 @@ def build_parser() -> argparse.ArgumentParser:
     te.add_argument("-o", "--output", metavar="FILE", help="file to write (default: stdout)")
     ti = trs.add_parser("import", help="add trials from a CSV or JSON export")
     ti.add_argument("file", metavar="FILE")
+    for action in (tl, te, ti):
+        # Also after the action (`fcpd trials list --store X`); SUPPRESS keeps one given
+        # before it (the sub-parser's values win, so an absent one must not be None).
+        _add_store_options(action, default=argparse.SUPPRESS)
 
     run = sub.add_parser(
         "run", help="drive a printer: the service (systemd runs this)",
@@ -318,6 +327,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     if args.command == "trials":
         from fcpd.trials_cli import run_trials
+
+        if args.store and args.config:  # one before the action and one after it
+            parser.error("trials: argument --store: not allowed with argument --config")
 
         return run_trials(args)
 

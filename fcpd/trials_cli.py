@@ -14,6 +14,7 @@ from fcpd.tuner.store import (
     default_store_path,
     is_postgres_url,
     open_trial_store,
+    parse_trials,
 )
 
 
@@ -48,20 +49,23 @@ def _export(store: TrialStore, args: argparse.Namespace) -> int:
     return 0
 
 
-def _read_import(path: Path) -> str:
-    """The import file's text, read before any store is opened (a typo must not leave an
-    empty store behind). Bytes, decoded: a quoted CSV field keeps its \\r."""
+def _read_import(path: Path) -> list[Trial]:
+    """The import file's trials, read and checked before any store is opened (a typo or a
+    bad record must not leave an empty store behind). Bytes, decoded: a quoted CSV field
+    keeps its \\r."""
     try:
-        return path.read_bytes().decode("utf-8")
+        text = path.read_bytes().decode("utf-8")
     except OSError as exc:
         raise StoreError(f"{path}: cannot read: {exc.strerror or exc}") from exc
     except UnicodeDecodeError as exc:
         raise StoreError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from exc
+    return parse_trials(text, str(path))
 
 
 def _import(store: TrialStore, args: argparse.Namespace) -> int:
-    # All or nothing: a bad record anywhere means nothing is added.
-    ids = store.import_text(args.import_text, str(args.file))
+    # All or nothing: a bad record anywhere means nothing is added (the file's own checks
+    # ran in _read_import; the store still refuses a window it already has).
+    ids = store.add_many(args.import_trials)
     print(f"imported {len(ids)} trial(s) into {store.location}")
     return 0
 
@@ -90,7 +94,7 @@ def run_trials(args: argparse.Namespace) -> int:
         return 2
     try:
         if args.trials_command == "import":
-            args.import_text = _read_import(Path(args.file))
+            args.import_trials = _read_import(Path(args.file))
         store = open_trial_store(where, interactive=True)
     except StoreError as exc:
         print(exc, file=sys.stderr)

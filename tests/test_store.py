@@ -448,6 +448,44 @@ def test_a_failed_import_leaves_no_store_behind(
     assert not dest.exists()
 
 
+def test_an_import_file_with_a_bad_record_leaves_no_store_behind(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # The file was checked only once the store was open: a fresh state directory got an
+    # empty trials.sqlite from an import that added nothing.
+    from fcpd.tuner.store import default_store_path
+
+    bad = tmp_path / "bad.json"
+    bad.write_text(export_trials([replace(trial(1), kp=-1.0)], "json"))
+    assert main(["trials", "import", str(bad)]) == 2
+    assert "record 1: kp: must be >= 0" in capsys.readouterr().err
+    assert not default_store_path().exists()
+
+
+def test_trials_takes_the_store_after_the_action_too(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # `fcpd trials list --store X` failed with a bare "unrecognized arguments".
+    path = tmp_path / "t.sqlite"
+    SqliteTrialStore(path).add_many([trial(1), trial(2)])
+    assert main(["trials", "list", "--store", str(path), "--last", "1"]) == 0
+    captured = capsys.readouterr()
+    assert len(captured.out.splitlines()) == 1 and str(path) in captured.err
+    export = tmp_path / "x.json"
+    assert main(["trials", "export", "--format", "json", "--store", str(path),
+                 "-o", str(export)]) == 0
+    dest = tmp_path / "dest.sqlite"
+    assert main(["trials", "import", str(export), "--store", str(dest)]) == 0
+    assert len(SqliteTrialStore(dest).trials()) == 2
+    cfg = tmp_path / "fcpd.toml"
+    cfg.write_text(f'[store]\npath = "{path}"\n')
+    assert main(["trials", "list", "--config", str(cfg)]) == 0
+    capsys.readouterr()
+    # Named twice, once on each side of the action: refused, not silently one of them.
+    with pytest.raises(SystemExit) as info:
+        main(["trials", "--config", str(cfg), "list", "--store", str(dest)])
+    assert info.value.code == 2
+    assert "--store: not allowed with argument --config" in capsys.readouterr().err
+
+
 def test_a_damaged_store_is_a_clear_error(tmp_path: Path,
                                           capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "t.sqlite"
