@@ -275,6 +275,8 @@ def _report(args: argparse.Namespace) -> int:
     except (RunFolderError, ReportWriteError) as exc:
         print(f"fcpd: {exc}", file=sys.stderr)
         return 2
+    for note in report.notes:
+        print(f"fcpd: note: {note}", file=sys.stderr)
     print(report.html_path)
     return 0
 

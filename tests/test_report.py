@@ -180,6 +180,30 @@ def test_report_of_a_folder_that_is_not_a_run(
         load_run(tmp_path)
 
 
+def test_a_last_record_cut_short_is_left_out_and_said(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A run killed while writing a window's line was refused: "windows.jsonl:3: not JSON".
+    s = simulate(capsys, tmp_path, "--windows", "2", "--no-report")
+    run = Path(s["run_dir"])
+    jsonl = run / "windows.jsonl"
+    whole = jsonl.read_text()
+    assert whole.count("\n") == 2
+    jsonl.write_text(whole + whole.splitlines()[-1][:60])  # a third line, cut short
+    assert main(["report", str(run)]) == 0
+    captured = capsys.readouterr()
+    assert captured.out.strip() == str(run / "report" / "index.html")
+    assert f"the last record of {jsonl} (line 3) is incomplete" in captured.err
+    assert f"the last record of {jsonl} (line 3) is incomplete" in (
+        (run / "report" / "index.html").read_text())
+    assert [w["index"] for w in load_run(run).windows] == [1, 2]
+    # Cut short anywhere else it is damage, not a killed run: still refused.
+    lines = whole.splitlines()
+    jsonl.write_text(lines[0][:60] + "\n" + lines[1] + "\n")
+    assert main(["report", str(run)]) == 2
+    assert "windows.jsonl:1: not JSON" in capsys.readouterr().err
+
+
 def test_report_into_a_folder_that_cannot_be_written_is_a_clear_error_exit_2(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

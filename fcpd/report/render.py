@@ -32,6 +32,8 @@ class Report:
     png_paths: dict[str, Path]
     figures: dict[str, Figure] = field(repr=False)
     render_s: float = 0.0
+    # What the reader should know about the runs drawn (a last record cut short).
+    notes: list[str] = field(default_factory=list)
 
 
 def _summary_rows(run: RunData) -> list[tuple[str, str]]:
@@ -62,6 +64,13 @@ def _summary_rows(run: RunData) -> list[tuple[str, str]]:
     return rows
 
 
+def incomplete_notes(runs: Sequence[RunData]) -> list[str]:
+    """One note per run whose windows.jsonl ends in a record cut short."""
+    return [f"the last record of {r.path / 'windows.jsonl'} (line {r.incomplete_line}) is"
+            " incomplete, the run was likely killed while writing it; it is left out"
+            for r in runs if r.incomplete_line is not None]
+
+
 def _page(run: RunData, others: Sequence[RunData], pngs: dict[str, bytes],
           captions: dict[str, str]) -> str:
     esc = html.escape
@@ -83,7 +92,7 @@ def _page(run: RunData, others: Sequence[RunData], pngs: dict[str, bytes],
     if others:
         parts.append("<p>Compared with: " + ", ".join(
             f"<code>{esc(o.label)}</code>" for o in others) + "</p>")
-    for note in run.summary.get("notes", []):
+    for note in [*run.summary.get("notes", []), *incomplete_notes([run, *others])]:
         parts.append(f"<p><b>Note:</b> {esc(str(note))}</p>")
     for name, png in pngs.items():
         b64 = base64.b64encode(png).decode("ascii")
@@ -148,4 +157,5 @@ def render_report(run_dir: str | Path, compare: Sequence[str | Path] = (),
     except OSError as exc:  # a read-only folder, a full disk
         raise ReportWriteError(f"{exc.filename or out}: cannot write the report:"
                                f" {exc.strerror or exc}") from exc
-    return Report(html_path, paths, figures, time.perf_counter() - started)
+    return Report(html_path, paths, figures, time.perf_counter() - started,
+                  incomplete_notes([run, *others]))

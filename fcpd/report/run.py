@@ -24,6 +24,8 @@ class RunData:
     path: Path
     windows: list[dict[str, Any]]  # every line of windows.jsonl, in order
     summary: dict[str, Any]  # {} when the run has no summary.json (it was killed)
+    # The line number of a last line cut short (a run killed while writing it), left out.
+    incomplete_line: int | None = None
 
     @property
     def name(self) -> str:
@@ -75,7 +77,9 @@ class RunData:
 
 
 def load_run(path: str | Path) -> RunData:
-    """Read a run folder written by ``fcpd --simulate``."""
+    """Read a run folder written by ``fcpd --simulate``. A last line of windows.jsonl cut
+    short (no newline; a killed run) is left out and named in ``incomplete_line``; any
+    other line that is not a window record raises :class:`RunFolderError`."""
     p = Path(path)
     windows_path = p / "windows.jsonl"
     if not p.is_dir():
@@ -83,12 +87,20 @@ def load_run(path: str | Path) -> RunData:
     if not windows_path.is_file():
         raise RunFolderError(f"{p}: not a run folder (no windows.jsonl)")
     windows: list[dict[str, Any]] = []
-    for lineno, line in enumerate(windows_path.read_text(encoding="utf-8").splitlines(), 1):
+    text = windows_path.read_text(encoding="utf-8")
+    lines = text.splitlines()
+    incomplete: int | None = None
+    for lineno, line in enumerate(lines, 1):
         if not line.strip():
             continue
         try:
             rec = json.loads(line)
         except json.JSONDecodeError as exc:
+            # Each line is written whole with its newline: a last line without one is a
+            # write cut short (a killed run), not damage, and only that line is lost.
+            if lineno == len(lines) and not text.endswith("\n"):
+                incomplete = lineno
+                break
             raise RunFolderError(f"{windows_path}:{lineno}: not JSON: {exc.msg}") from exc
         if not isinstance(rec, dict) or not isinstance(rec.get("index"), int):
             raise RunFolderError(f"{windows_path}:{lineno}: not a window record")
@@ -102,4 +114,4 @@ def load_run(path: str | Path) -> RunData:
             summary = json.loads(summary_path.read_text(encoding="utf-8"))
         except json.JSONDecodeError as exc:
             raise RunFolderError(f"{summary_path}: not JSON: {exc.msg}") from exc
-    return RunData(p, windows, summary)
+    return RunData(p, windows, summary, incomplete)
