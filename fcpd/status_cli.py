@@ -166,6 +166,20 @@ def _link(name: str, info: Any) -> str:
     return text + (f" ({', '.join(extra)})" if extra else "")
 
 
+def _best(best: Any, last: Any) -> str:
+    """The best controller, or why there is none without contradicting the last window."""
+    if isinstance(best, Mapping):
+        return (f"{_gains(best.get('gains'))}, RMSE {_fmt(best.get('rmse_n'), 4, ' N')}"
+                f" (window {best.get('window', '-')})")
+    if isinstance(last, Mapping) and last.get("status") == "ok":
+        if last.get("relay"):  # measured, but not a PID trial: nothing to be best
+            return f"none yet (window #{last.get('index')} was the relay autotune)"
+        # The daemon names the best once the window is told (with a tuner, after its
+        # next proposal), so for a moment a scored window has no judgement yet.
+        return f"not judged yet (window #{last.get('index')} has just ended)"
+    return "none yet (no window scored)"
+
+
 def format_status(snap: Mapping[str, Any], url: str) -> str:
     """The summary ``fcpd status`` prints: plain words, units, what to do next."""
     state = str(snap.get("state"))
@@ -197,12 +211,7 @@ def format_status(snap: Mapping[str, Any], url: str) -> str:
                  f" {_fmt(last.get('force_max_n'), unit=' N')}")
     lines.append(text)
     lines.append(f"  gains now  {_gains(snap.get('gains'))}")
-    best = snap.get("best")
-    if isinstance(best, Mapping):
-        lines.append(f"  best       {_gains(best.get('gains'))}, RMSE"
-                     f" {_fmt(best.get('rmse_n'), 4, ' N')} (window {best.get('window', '-')})")
-    else:
-        lines.append("  best       none yet (no window scored)")
+    lines.append(f"  best       {_best(snap.get('best'), last)}")
     loop = snap.get("loop") or {}
     period_ms, jitter_ms = (_ms(loop.get(k)) for k in ("period_mean_s", "jitter_max_s"))
     lines.append(f"  loop       {_fmt(loop.get('rate_hz'), 0, ' Hz')}, {loop.get('ticks', 0)}"

@@ -78,9 +78,27 @@ def test_status_of_a_disarmed_daemon() -> None:
     snap = daemon_snapshot()
     snap["state"] = "disarmed"
     snap["best"] = None
+    snap["window"].update(current=1, completed=0, last=None)  # before any window
     code, out, _ = cli(FakeDaemon(snap), ["status", "--url", "{url}"])
     assert code == 1
-    assert "DISARMED" in out and "fcpd rearm" in out and "none yet" in out
+    assert "DISARMED" in out and "fcpd rearm" in out
+    assert "best       none yet (no window scored)" in out
+
+
+def test_a_window_not_judged_yet_is_not_called_unscored() -> None:
+    # Between a window's end and the tuner's answer the snapshot has a last window that
+    # scored but no best yet: the status said "none yet (no window scored)" beside it.
+    snap = daemon_snapshot()
+    snap["best"] = None
+    last = snap["window"]["last"]
+    _, out, _ = cli(FakeDaemon(snap), ["status", "--url", "{url}"])
+    assert f"last #{last['index']} ok, RMSE {last['rmse_n']:.4f} N" in out
+    assert f"best       not judged yet (window #{last['index']} has just ended)" in out
+    assert "no window scored" not in out
+    # A relay autotune's window is measured but is no PID trial.
+    last.update(index=1, relay=True)
+    _, out, _ = cli(FakeDaemon(snap), ["status", "--url", "{url}"])
+    assert "best       none yet (window #1 was the relay autotune)" in out
 
 
 def test_status_json_is_the_snapshot() -> None:
