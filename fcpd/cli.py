@@ -67,6 +67,17 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _add_store_options(parser: argparse.ArgumentParser, default: Any) -> None:
+    """``--store`` or ``--config``: which trial store ``fcpd trials`` uses."""
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--store", metavar="PATH|URL", default=default,
+                       help="SQLite file (default: $XDG_STATE_HOME/fcpd/trials.sqlite) or a"
+                       " PostgreSQL URL, postgresql://user@host:port/db")
+    where.add_argument("--config", metavar="FILE", default=default,
+                       help="the store a daemon's config names ([store] url or path), e.g."
+                       " /etc/fcpd/fcpd.toml")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="fcpd", description=DESCRIPTION, epilog=EPILOG,
@@ -94,7 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
                      " material, nozzle, geometry and temperature (any reference force)")
     sim.add_argument("--inject", action="append", default=[], metavar="KIND@S[+D]",
                      help="make the simulated hardware fail S seconds into the print (for D"
-                     " seconds): dropout, frozen, plc or overrun; repeatable")
+                     " > 0 seconds): dropout, frozen, plc or overrun; repeatable. S must"
+                     " not pass the print's end (warm-up + windows × window duration)")
     sim.add_argument("--json", action="store_true",
                      help="print the summary as one JSON object on stdout")
     sim.add_argument("--out", metavar="DIR",
@@ -131,13 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser("trials", help="list, export or import stored trials",
                         description="The trial store: every window of every print.")
-    where = tr.add_mutually_exclusive_group()
-    where.add_argument("--store", metavar="PATH|URL",
-                       help="SQLite file (default: $XDG_STATE_HOME/fcpd/trials.sqlite) or a"
-                       " PostgreSQL URL, postgresql://user@host:port/db")
-    where.add_argument("--config", metavar="FILE",
-                       help="the store a daemon's config names ([store] url or path), e.g."
-                       " /etc/fcpd/fcpd.toml")
+    _add_store_options(tr, default=None)
     trs = tr.add_subparsers(dest="trials_command", metavar="ACTION", required=True)
     tl = trs.add_parser("list", help="one line per trial, newest last")
     tl.add_argument("--material")
@@ -149,6 +155,10 @@ def build_parser() -> argparse.ArgumentParser:
     te.add_argument("-o", "--output", metavar="FILE", help="file to write (default: stdout)")
     ti = trs.add_parser("import", help="add trials from a CSV or JSON export")
     ti.add_argument("file", metavar="FILE")
+    for action in (tl, te, ti):
+        # Also after the action (`fcpd trials list --store X`); SUPPRESS keeps one given
+        # before it (the sub-parser's values win, so an absent one must not be None).
+        _add_store_options(action, default=argparse.SUPPRESS)
 
     run = sub.add_parser(
         "run", help="drive a printer: the service (systemd runs this)",
@@ -201,14 +211,16 @@ def _simulate_config(args: argparse.Namespace) -> FcpdConfig:
 def _simulate(args: argparse.Namespace) -> int:
     from fcpd.daemon import TaskCrashError
     from fcpd.gcode import GcodeError
-    from fcpd.hal.sim.faults import FaultSpecError, InjectedFault
+    from fcpd.hal.sim.faults import FaultSpecError, InjectedFault, check_schedule
     from fcpd.logs import configure_logging
+    from fcpd.runfolder import RunFolderCreateError
     from fcpd.simulate import run_simulation
     from fcpd.tuner.store import StoreError
 
     try:
         cfg = _simulate_config(args)
         inject = [InjectedFault.parse(x) for x in args.inject]
+        check_schedule(inject, cfg.window.warmup_s, cfg.sim.windows, cfg.window.duration_s)
     except (ConfigError, FaultSpecError) as exc:
         print(exc, file=sys.stderr)
         return 2
@@ -216,11 +228,12 @@ def _simulate(args: argparse.Namespace) -> int:
     try:
         summary = run_simulation(cfg, args.out, args.json, args.transfer, inject,
                                  report=not args.no_report)
-    except GcodeError as exc:
-        print(f"fcpd: bad G-code: {exc}", file=sys.stderr)
-        return 2
-    except StoreError as exc:
-        print(f"fcpd: cannot open the trial store: {exc}", file=sys.stderr)
+    except (GcodeError, StoreError, RunFolderCreateError) as exc:
+        # Setup errors: nothing was printed yet (fcpd run exits 5 for the store and the
+        # run folder; here they are bad input, like the config's).
+        what = ("bad G-code: " if isinstance(exc, GcodeError) else
+                "cannot open the trial store: " if isinstance(exc, StoreError) else "")
+        print(f"fcpd: {what}{exc}", file=sys.stderr)
         return 2
     except TaskCrashError as exc:
         print(f"fcpd: {exc}", file=sys.stderr)
@@ -254,14 +267,16 @@ def _report(args: argparse.Namespace) -> int:
     except ReportUnavailableError as exc:
         print(exc, file=sys.stderr)
         return 3
-    from fcpd.report.render import render_report
+    from fcpd.report.render import ReportWriteError, render_report
     from fcpd.report.run import RunFolderError
 
     try:
         report = render_report(args.run, args.compare, args.out)
-    except RunFolderError as exc:
+    except (RunFolderError, ReportWriteError) as exc:
         print(f"fcpd: {exc}", file=sys.stderr)
         return 2
+    for note in report.notes:
+        print(f"fcpd: note: {note}", file=sys.stderr)
     print(report.html_path)
     return 0
 
@@ -282,7 +297,12 @@ def _gcode(args: argparse.Namespace) -> int:
     if args.output:
         from pathlib import Path
 
-        Path(args.output).write_text(text, encoding="utf-8")
+        try:
+            Path(args.output).write_text(text, encoding="utf-8")
+        except OSError as exc:  # a file where a folder should be, no permission
+            # As fcpd trials export -o says it.
+            print(f"{args.output}: cannot write: {exc.strerror or exc}", file=sys.stderr)
+            return 2
     else:
         sys.stdout.write(text)
     return 0
@@ -309,6 +329,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     if args.command == "trials":
         from fcpd.trials_cli import run_trials
+
+        if args.store and args.config:  # one before the action and one after it
+            parser.error("trials: argument --store: not allowed with argument --config")
 
         return run_trials(args)
 

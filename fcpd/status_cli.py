@@ -2,9 +2,9 @@
 
 Both talk HTTP to a running daemon's status endpoint (``[status]`` in its config) with the
 standard library; a command line may block. Exit codes of ``fcpd status``: 0 armed,
-1 disarmed (waiting for ``fcpd rearm``), 3 faulted, 2 the daemon cannot be reached.
-``fcpd rearm``: 0 armed, 1 refused (the reason is printed: the fault persists, or this
-user cannot read the daemon's re-arm cookie), 2 cannot be reached.
+1 disarmed (waiting for ``fcpd rearm``), 3 faulted, 2 the daemon cannot be reached (or
+the URL is malformed). ``fcpd rearm``: 0 armed, 1 refused (the reason is printed: the fault
+persists, or this user cannot read the daemon's re-arm cookie), 2 cannot be reached.
 """
 
 from __future__ import annotations
@@ -90,10 +90,34 @@ class UnreachableError(Exception):
     """No answer we can use from the endpoint; the message says what was tried."""
 
 
+class MalformedUrlError(UnreachableError):
+    """The endpoint's URL cannot be parsed, so nothing was asked; the message names it."""
+
+
+def _check_url(base: str) -> None:
+    """Raise :class:`MalformedUrlError` unless ``base`` (as ``_endpoint`` completes it) is
+    an http(s) URL with a host and a valid port: caught here, a typo is not reported as a
+    daemon that did not answer."""
+    scheme = base.split("://", 1)[0] if "://" in base else "http"
+    try:
+        split = urllib.parse.urlsplit(_endpoint(base, ""))
+        split.port  # noqa: B018 - raises ValueError for a port that is no number 0-65535
+        reason = (f"scheme {scheme!r}, not http or https" if scheme not in ("http", "https")
+                  else "" if split.hostname else "no host")
+    except ValueError as exc:
+        reason = str(exc)
+    if reason:
+        raise MalformedUrlError(f"fcpd: the status URL {base!r} is malformed ({reason});"
+                                f" --url takes e.g. {DEFAULT_URL}")
+
+
 def _request(url: str, method: str, token: str | None = None) -> tuple[int, bytes]:
     headers = {"Authorization": f"Bearer {token}"} if token is not None else {}
-    req = urllib.request.Request(url, method=method, data=b"" if method == "POST" else None,
-                                 headers=headers)
+    try:
+        req = urllib.request.Request(url, method=method,
+                                     data=b"" if method == "POST" else None, headers=headers)
+    except ValueError as exc:  # what _check_url did not catch: still not a daemon's fault
+        raise MalformedUrlError(f"fcpd: the status URL {url!r} is malformed ({exc})") from exc
     try:
         with urllib.request.urlopen(req, timeout=TIMEOUT_S) as resp:
             return int(resp.status), bytes(resp.read())
@@ -142,6 +166,20 @@ def _link(name: str, info: Any) -> str:
     return text + (f" ({', '.join(extra)})" if extra else "")
 
 
+def _best(best: Any, last: Any) -> str:
+    """The best controller, or why there is none without contradicting the last window."""
+    if isinstance(best, Mapping):
+        return (f"{_gains(best.get('gains'))}, RMSE {_fmt(best.get('rmse_n'), 4, ' N')}"
+                f" (window {best.get('window', '-')})")
+    if isinstance(last, Mapping) and last.get("status") == "ok":
+        if last.get("relay"):  # measured, but not a PID trial: nothing to be best
+            return f"none yet (window #{last.get('index')} was the relay autotune)"
+        # The daemon names the best once the window is told (with a tuner, after its
+        # next proposal), so for a moment a scored window has no judgement yet.
+        return f"not judged yet (window #{last.get('index')} has just ended)"
+    return "none yet (no window scored)"
+
+
 def format_status(snap: Mapping[str, Any], url: str) -> str:
     """The summary ``fcpd status`` prints: plain words, units, what to do next."""
     state = str(snap.get("state"))
@@ -173,12 +211,7 @@ def format_status(snap: Mapping[str, Any], url: str) -> str:
                  f" {_fmt(last.get('force_max_n'), unit=' N')}")
     lines.append(text)
     lines.append(f"  gains now  {_gains(snap.get('gains'))}")
-    best = snap.get("best")
-    if isinstance(best, Mapping):
-        lines.append(f"  best       {_gains(best.get('gains'))}, RMSE"
-                     f" {_fmt(best.get('rmse_n'), 4, ' N')} (window {best.get('window', '-')})")
-    else:
-        lines.append("  best       none yet (no window scored)")
+    lines.append(f"  best       {_best(snap.get('best'), last)}")
     loop = snap.get("loop") or {}
     period_ms, jitter_ms = (_ms(loop.get(k)) for k in ("period_mean_s", "jitter_max_s"))
     lines.append(f"  loop       {_fmt(loop.get('rate_hz'), 0, ' Hz')}, {loop.get('ticks', 0)}"
@@ -244,8 +277,12 @@ def _status(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
 
     try:
         base, _ = _where(args)
+        _check_url(base)
     except ConfigError as exc:
         print(f"fcpd: {exc}", file=err)
+        return EXIT_UNREACHABLE
+    except MalformedUrlError as exc:
+        print(exc, file=err)
         return EXIT_UNREACHABLE
     url = _endpoint(base, "/status")
     try:
@@ -274,6 +311,7 @@ def _rearm(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
 
     try:
         base, status = _where(args)
+        _check_url(base)  # before the cookie's path, which needs the URL's port
         url = _endpoint(base, "/rearm")
         token, looked_at = _cookie(args, base, status)
         code, body = _request(url, "POST", token)

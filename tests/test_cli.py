@@ -245,3 +245,67 @@ def test_a_fault_ends_a_simulation_even_with_status_on(tmp_path: Path) -> None:
         capture_output=True, text=True, timeout=60, check=False)  # ~1 s; it hung before
     assert out.returncode == 3, out.stderr[-2000:]
     assert "sensor_dropout" in out.stdout + out.stderr
+
+
+def test_an_out_that_is_a_file_is_a_clear_error_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # It crashed with a NotADirectoryError traceback from the run folder's mkdir.
+    afile = tmp_path / "afile"
+    afile.write_text("not a folder\n")
+    assert main(["--simulate", "--windows", "1", "--no-report", "--out", str(afile)]) == 2
+    err = capsys.readouterr().err
+    assert f"fcpd: cannot make the run folder under {afile}" in err
+    assert "Not a directory" in err and "--out" in err
+    assert afile.read_text() == "not a folder\n"
+
+
+def test_real_time_records_and_prints_seconds_into_the_print(tmp_path: Path) -> None:
+    # The fault line said "sensor_frozen at 31585.510 s" (perf_counter), and windows.jsonl
+    # and the traces carried the same clock; virtual time counts from the print's start.
+    import subprocess
+    import sys
+
+    from fcpd.trace import read_window
+
+    cfg = tmp_path / "fast.toml"
+    cfg.write_text("[window]\nduration_s = 1.0\nsettle_s = 0.1\nwarmup_s = 0.1\n"
+                   "[tuner]\nn_initial = 1\n[guard]\n" + REALTIME_GUARD_TOML)
+    out = subprocess.run(
+        [sys.executable, "-m", "fcpd", "--simulate", "--realtime", "--config", str(cfg),
+         "--windows", "5", "--inject", "frozen@1.5", "--no-report", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=60, check=False)
+    assert out.returncode == 3, out.stderr[-2000:]
+    (run,) = [p for p in tmp_path.iterdir() if p.is_dir()]
+    (fault,) = json.loads((run / "summary.json").read_text())["faults"]
+    assert fault["kind"] == "sensor_frozen" and 1.5 <= fault["t_s"] < 2.5
+    assert f"sensor_frozen at {fault['t_s']:.3f} s" in out.stdout
+    windows = [json.loads(x) for x in (run / "windows.jsonl").read_text().splitlines()]
+    assert 0.0 < windows[0]["t_start_s"] < 0.5  # after the 0.1 s warm-up
+    assert windows[-1]["t_end_s"] == pytest.approx(fault["t_s"], abs=0.5)
+    for w in windows:  # the traces are on the same time base as the windows
+        trace = read_window(run, w["index"])
+        assert trace is not None
+        # 1e-6: the trace keeps its times as float32 offsets from the first (fcpd.trace).
+        assert w["t_start_s"] < trace["t_s"][-1] <= w["t_end_s"] + 1e-6
+
+
+def test_an_injected_fault_that_could_never_happen_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Both ran a normal print and exited 0, as if the guard had passed the test.
+    cfg = tmp_path / "short.toml"
+    cfg.write_text("[window]\nduration_s = 5.0\nwarmup_s = 1.0\n[store]\nenabled = false\n")
+    base = ["--simulate", "--config", str(cfg), "--windows", "3", "--no-report",
+            "--out", str(tmp_path / "runs")]
+    assert main([*base, "--inject", "dropout@16.001"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        "--inject dropout@16.001: starts at 16.001 s, but the print lasts 16 s (1 s warm-up + 3"
+        " windows × 5 s), so it would never happen; inject it earlier or ask for more"
+        " --windows")
+    assert main([*base, "--inject", "plc@1", "--inject", "frozen@5+0"]) == 2
+    assert "--inject 'frozen@5+0': the duration must be > 0 s" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists(), "refused before any run folder is made"
+    # At the very end it still meets the last sample: it happens, so it is let through.
+    assert main([*base, "--inject", "dropout@16"]) == 3
+    assert "FAULT                sensor_dropout at 16.00" in capsys.readouterr().out
