@@ -89,7 +89,9 @@ def trial_of(rec: WindowRecord, cfg: FcpdConfig, print_id: str, printer_id: str,
         material=ctx.material, nozzle_mm=ctx.nozzle_mm, temperature_c=ctx.temperature_c,
         geometry=ctx.geometry, reference_n=rec.reference_n,
         kp=g.kp, ki=g.ki, kd=g.kd, kdd=g.kdd,
-        rmse_n=None if math.isnan(rec.rmse_n) else rec.rmse_n,
+        # An aborted window's RMSE covers only the part before the abort: not its cost
+        # (the tuner was told a capped one), so it is not stored as one (docs/store.md).
+        rmse_n=None if math.isnan(rec.rmse_n) or rec.status == "aborted" else rec.rmse_n,
         status="ok" if rec.scored else ("aborted" if rec.status == "aborted" else "partial"),
         fcpd_version=__version__,
         started_at=now.isoformat(timespec="milliseconds"),
@@ -111,13 +113,14 @@ def prior_selection(store: TrialStore, cfg: FcpdConfig, source: Source = "simula
     were left out and why: ``other_source``, ``not_ok`` (aborted or partial windows),
     ``temperature`` (more than TRANSFER_TEMPERATURE_TOL_C away), ``no_cost`` (an ok trial
     without a positive RMSE). A trial stored before sources were recorded (2026-12-20)
-    has none and counts for either."""
+    has none: it is a simulation's when its print id says so (``fcpd --simulate`` names
+    its run folders ``...-sim-...``), else it counts for either."""
     ctx = cfg.context
     used: list[PriorTrial] = []
     left = {"other_source": 0, "not_ok": 0, "temperature": 0, "no_cost": 0}
     for t in store.trials(material=ctx.material, nozzle_mm=ctx.nozzle_mm,
                           geometry=ctx.geometry):
-        if t.stats.get("source", source) != source:
+        if _source_of(t, source) != source:
             left["other_source"] += 1
         elif t.status != "ok":
             left["not_ok"] += 1
@@ -129,6 +132,13 @@ def prior_selection(store: TrialStore, cfg: FcpdConfig, source: Source = "simula
             used.append(PriorTrial(Gains(t.kp, t.ki, t.kd, t.kdd), t.reference_n,
                                    t.rmse_n / t.reference_n))
     return used, left
+
+
+def _source_of(t: Trial, unknown: Source) -> str:
+    recorded = t.stats.get("source")
+    if isinstance(recorded, str):
+        return recorded
+    return "simulated" if "-sim-" in t.print_id else unknown
 
 
 class PrintRecorder:

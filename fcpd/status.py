@@ -322,9 +322,14 @@ class StatusServer:
 
     def _unauthorised(self, headers: dict[str, str]) -> Response | None:
         """None when a re-arm may go ahead: no cookie is in use, or the request carries
-        its secret. Else the 401 (no secret) or 403 (a wrong one) to answer."""
-        if self._token is None:
+        its secret. Else the 401 (no secret) or 403 (a wrong one) to answer, or 503 while
+        the cookie is still being written (the port is bound first: a re-arm then went
+        through with no secret at all; found by review)."""
+        if self._cookie_where is None:
             return None
+        if self._token is None:
+            return _text(HTTPStatus.SERVICE_UNAVAILABLE,
+                         "starting: the re-arm cookie is not written yet; try again")
         scheme, _, given = headers.get("authorization", "").partition(" ")
         if scheme.lower() == "bearer" and tokens_match(given.strip(), self._token):
             return None

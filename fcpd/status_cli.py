@@ -17,6 +17,7 @@ import urllib.error
 import urllib.parse
 import urllib.request
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -242,34 +243,65 @@ def _where(args: argparse.Namespace) -> tuple[str, Any]:
 
     status = load_config(args.config).status
     host = status.host
-    if host in ("0.0.0.0", "::", ""):  # listening everywhere: ask on loopback
-        host = "127.0.0.1"
+    # Listening everywhere: ask on loopback, of the same family (asyncio binds "::" with
+    # IPV6_V6ONLY, so 127.0.0.1 would find nothing there).
+    host = {"0.0.0.0": "127.0.0.1", "": "127.0.0.1", "::": "::1"}.get(host, host)
     return f"http://[{host}]:{status.port}" if ":" in host else f"http://{host}:{status.port}", \
         status
 
 
-def _cookie(args: argparse.Namespace, base: str, status: Any) -> tuple[str | None, list[Path]]:
-    """The re-arm secret to send (None: none found, or the daemon needs none) and the
-    files looked at. Raises CookieError for a file that exists but cannot be read."""
+@dataclass
+class _Cookies:
+    """The re-arm secrets to try, in order, and what was looked at."""
+
+    tokens: list[str]
+    looked_at: list[Path]
+    unreadable: CookieError | None = None  # a file that exists but cannot be read
+
+
+def _cookies(args: argparse.Namespace, base: str, status: Any) -> _Cookies:
+    """Every readable cookie where the daemon's may be (none: the daemon needs none, or
+    none was found). Raises CookieError for a --cookie that cannot be read."""
     if args.cookie:
-        return read_cookie(Path(args.cookie)), [Path(args.cookie)]
+        path = Path(args.cookie)
+        try:
+            return _Cookies([read_cookie(path)], [path])
+        except FileNotFoundError:
+            raise CookieError(f"no status cookie at {path} (the daemon writes it when it"
+                              " starts; [status] cookie_path names it)") from None
     if status is not None and status.rearm_auth == "none":
-        return None, []
+        return _Cookies([], [])
     if status is not None and status.cookie_path:
         paths = [Path(status.cookie_path)]
     else:
-        split = urllib.parse.urlsplit(_endpoint(base, ""))
-        try:
-            port = split.port or (443 if split.scheme == "https" else 80)
-        except ValueError:  # a bad port: the request will say so
-            return None, []
-        paths = candidate_paths(port)
+        paths = candidate_paths(urllib.parse.urlsplit(_endpoint(base, "")).port or 80)
+    found = _Cookies([], paths)
     for path in paths:
         try:
-            return read_cookie(path), paths
+            found.tokens.append(read_cookie(path))
         except FileNotFoundError:
             continue
-    return None, paths
+        except CookieError as exc:  # kept: the daemon's may be the one it cannot read
+            found.unreadable = found.unreadable or exc
+    return found
+
+
+def _post_rearm(url: str, found: _Cookies) -> tuple[int, bytes]:
+    """POST /rearm with each cookie found until one is not refused as wrong (a stale
+    cookie of an earlier daemon, in this user's state directory, must not hide the
+    service's), or with none. Raises CookieError when nothing was sent that could work:
+    no cookie could be read and one exists that cannot."""
+    if not found.tokens and found.unreadable is not None:
+        raise found.unreadable
+    code, body = 0, b""
+    tries: list[str | None] = list(found.tokens) or [None]
+    for token in tries:
+        code, body = _request(url, "POST", token)
+        if code != 403:
+            break
+    if code == 403 and found.unreadable is not None:
+        raise found.unreadable
+    return code, body
 
 
 def _status(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
@@ -313,8 +345,8 @@ def _rearm(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         base, status = _where(args)
         _check_url(base)  # before the cookie's path, which needs the URL's port
         url = _endpoint(base, "/rearm")
-        token, looked_at = _cookie(args, base, status)
-        code, body = _request(url, "POST", token)
+        found = _cookies(args, base, status)
+        code, body = _post_rearm(url, found)
     except (ConfigError, UnreachableError) as exc:
         print(exc if isinstance(exc, UnreachableError) else f"fcpd: {exc}", file=err)
         return EXIT_UNREACHABLE
@@ -324,8 +356,8 @@ def _rearm(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     if code in (401, 403):
         text = body.decode("utf-8", "replace").strip()[:300]
         hint = ""
-        if token is None and looked_at:
-            hint = ("\nNo re-arm cookie found at " + ", ".join(map(str, looked_at))
+        if not found.tokens and found.looked_at:
+            hint = ("\nNo re-arm cookie found at " + ", ".join(map(str, found.looked_at))
                     + ": pass --cookie FILE or --config FILE (the daemon's config)")
         print(f"re-arm refused: {text}{hint}", file=err)
         return EXIT_REFUSED

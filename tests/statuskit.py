@@ -89,10 +89,11 @@ class FakeDaemon:
 
 @asynccontextmanager
 async def serving(
-    snapshot: Callable[[], dict[str, Any]], rearm: Callable[[], str | None], **kw: Any
+    snapshot: Callable[[], dict[str, Any]], rearm: Callable[[], str | None],
+    host: str = "127.0.0.1", **kw: Any
 ) -> AsyncIterator[tuple[StatusServer, int]]:
-    """A StatusServer on an ephemeral loopback port, closed afterwards."""
-    server = StatusServer("127.0.0.1", 0, snapshot, rearm, **kw)
+    """A StatusServer on an ephemeral port of ``host`` (loopback), closed afterwards."""
+    server = StatusServer(host, 0, snapshot, rearm, **kw)
     port = await server.start()
     try:
         yield server, port

@@ -105,6 +105,19 @@ def test_a_non_finite_force_is_a_fault_and_non_finite_gains_are_refused() -> Non
     loop.propose(Gains(20, 40, 10, 0))
 
 
+def test_silence_is_bad_frames_only_while_corrupt_frames_keep_coming() -> None:
+    # One corrupt frame and then nothing (a cable cut): a dropout. Corrupt frames
+    # arriving all through the silence: bad frames.
+    for bad_n, kind in ((1, FaultKind.SENSOR_DROPOUT), (3, FaultKind.SENSOR_BAD_FRAMES)):
+        g, faults = _guard()
+        _feed(g, 100)
+        t = 100 * P
+        while not faults:
+            t += P / 10
+            g.poll(t, bad_frames_in_row=bad_n)
+        assert [f.kind for f in faults] == [kind]
+
+
 def test_the_peak_of_superseded_samples_meets_the_soft_and_hard_limits() -> None:
     g, faults = _guard(hard_limit_n=2.5, soft_limit_factor=2.0)  # soft 0.6 N
     _feed(g, 100)

@@ -15,6 +15,7 @@ from prometheus_client.parser import text_string_to_metric_families
 from fcpd.metrics import CONTENT_TYPE
 from fcpd.status import StatusServer
 from fcpd.status_cookie import CookieError, read_cookie
+from tests.linkkit import wait_for
 from tests.statuskit import (
     FakeDaemon,
     current_umask,
@@ -494,3 +495,36 @@ def test_start_logs_the_status_url_and_warns_beyond_loopback() -> None:
     run(main())
     assert is_loopback("localhost") and is_loopback("127.0.0.2") and is_loopback("::1")
     assert not is_loopback("0.0.0.0") and not is_loopback("printer.local")
+
+
+def test_a_rearm_while_the_cookie_is_being_written_is_refused(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The port is bound before the cookie is written (so a second daemon never overwrites
+    # it); meanwhile "no token yet" read as "no authentication" and a re-arm went through.
+    import fcpd.status as status_module
+    from fcpd.status_cookie import write_cookie as real_write
+
+    def slow_write(path: Path) -> str:
+        time.sleep(0.5)
+        return real_write(path)
+
+    monkeypatch.setattr(status_module, "write_cookie", slow_write)
+    fake = FakeDaemon(faulted_snapshot())
+
+    async def main() -> None:
+        server = StatusServer("127.0.0.1", 0, fake.snapshot, fake.rearm,
+                              cookie_path=tmp_path / "status.cookie")
+        starting = asyncio.create_task(server.start())
+        await wait_for(lambda: server._server is not None, 2.0, "the port bound")
+        assert server._server is not None
+        port = int(server._server.sockets[0].getsockname()[1])
+        code, _, body = await http(port, "POST", "/rearm")
+        assert code == 503 and b"not written yet" in body and fake.rearm_calls == 0
+        await starting
+        assert server.cookie_path is not None
+        code, _, _ = await http(port, "POST", "/rearm",
+                                f"Authorization: Bearer {read_cookie(server.cookie_path)}\r\n")
+        assert code == 200 and fake.rearm_calls == 1
+        await server.close()
+
+    run(main())

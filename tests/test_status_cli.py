@@ -173,6 +173,32 @@ def test_rearm_reads_the_daemons_cookie(tmp_path: Path) -> None:
                    " from before the daemon restarted?)\n")
 
 
+def test_a_stale_cookie_of_this_user_does_not_hide_the_services(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A cookie left in this user's state directory (a killed `fcpd run` of one's own) was
+    # sent, refused, and the service's in /var/lib/fcpd never tried.
+    import fcpd.status_cookie as cookies
+
+    service_dir = tmp_path / "var-lib-fcpd"
+    monkeypatch.setattr(cookies, "SERVICE_STATE_DIR", service_dir)
+    fake = FakeDaemon(faulted_snapshot())
+
+    def stale(port: int) -> None:
+        cookies.default_cookie_path(port).parent.mkdir(parents=True, exist_ok=True)
+        cookies.default_cookie_path(port).write_text("ab" * 32 + "\n")
+
+    code, out, err = cli(fake, ["rearm", "--url", "{url}"], before=stale,
+                         cookie_path=lambda p: service_dir / cookies.cookie_name(p))
+    assert (code, out, err, fake.rearm_calls) == (0, "re-armed: fcpd is controlling again\n",
+                                                  "", 1)
+    # A --cookie that is not there: said, refused, nothing sent (it was a traceback).
+    missing = tmp_path / "nowhere.cookie"
+    code, out, err = cli(fake, ["rearm", "--url", "{url}", "--cookie", str(missing)],
+                         cookie_path=tmp_path / "c.cookie")
+    assert (code, out, fake.rearm_calls) == (1, "", 1)
+    assert f"no status cookie at {missing}" in err and "Traceback" not in err
+
+
 def test_rearm_without_permission_to_read_the_cookie(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     fake = FakeDaemon(faulted_snapshot())
@@ -221,6 +247,30 @@ def test_status_and_rearm_find_the_endpoint_and_cookie_in_the_config(tmp_path: P
         code, out, err = cli(None, [command, "--config", str(cfg)])
         assert (code, out) == (2, "")
         assert "[status] port" in err and str(cfg) in err
+
+
+def _ipv6_loopback() -> bool:
+    try:
+        with socket.socket(socket.AF_INET6) as s:
+            s.bind(("::1", 0))
+    except OSError:
+        return False
+    return True
+
+
+@pytest.mark.skipif(not _ipv6_loopback(), reason="no IPv6 loopback on this machine")
+def test_a_config_listening_on_all_ipv6_addresses_is_asked_on_ipv6_loopback(
+        tmp_path: Path) -> None:
+    # "::" was asked on 127.0.0.1, where nothing listens (asyncio binds it IPv6-only).
+    cfg = tmp_path / "fcpd.toml"
+    fake = FakeDaemon(faulted_snapshot())
+
+    def write_config(port: int) -> None:
+        cfg.write_text(f'[status]\nenabled = true\nhost = "::"\nport = {port}\n')
+
+    code, out, err = cli(fake, ["status", "--config", str(cfg)], host="::",
+                         before=write_config)
+    assert code == 3 and "FAULTED" in out, err
 
 
 def test_url_without_scheme_and_default() -> None:

@@ -166,7 +166,8 @@ def test_an_aborted_window_is_stored_with_why(tmp_path: Path,
     cfg = tmp_path / "c.toml"
     cfg.write_text(f'[store]\npath = "{store_path}"\n'
                    "[guard]\nsoft_limit_factor = 1.05\noscillation_rms_factor = 0.05\n"
-                   "[window]\nduration_s = 2.0\nsettle_s = 0.5\n")
+                   # No settle time: an abort comes after some scored samples.
+                   "[window]\nduration_s = 2.0\nsettle_s = 0.0\n")
     assert main(["--simulate", "--config", str(cfg), "--windows", "3", "--json",
                  "--no-report", "--out", str(tmp_path)]) == 0
     capsys.readouterr()
@@ -174,6 +175,9 @@ def test_an_aborted_window_is_stored_with_why(tmp_path: Path,
     assert aborted, "the tight guard aborts windows"
     assert all(t.abort_reason in ("soft_force_limit", "oscillation") for t in aborted)
     assert all(isinstance(t.stats.get("abort_force_n"), float) for t in aborted)
+    # Its RMSE before the abort is not its cost: null, as docs/store.md says (an abort
+    # after the settle time stored the part's RMSE until 2026-12-20).
+    assert all(t.rmse_n is None for t in aborted)
 
 
 def test_a_window_is_committed_before_the_tuner_fits_the_next(
@@ -261,12 +265,14 @@ def test_a_printer_learns_from_real_prints_and_a_simulation_from_simulated_ones(
     store = SqliteTrialStore(tmp_path / "t.sqlite")
     store.add_many([trial(1, stats={"source": "printer"}), trial(2, stats={"source": "printer"}),
                     trial(3, stats={"source": "simulated"}),
-                    trial(4, stats={})])  # stored before sources were: counts for either
+                    trial(4, stats={}),  # stored before sources were: counts for either
+                    # ... unless its print id names a simulation (fcpd --simulate's folders)
+                    trial(5, stats={}, print_id="20261219T080000Z-sim-0.3N-seed1")])
     cfg = FcpdConfig()
     used, left = prior_selection(store, cfg, "printer")
-    assert [p.gains.kp for p in used] == [21.0, 22.0, 24.0] and left["other_source"] == 1
+    assert [p.gains.kp for p in used] == [21.0, 22.0, 24.0] and left["other_source"] == 2
     used, left = prior_selection(store, cfg, "simulated")
-    assert [p.gains.kp for p in used] == [23.0, 24.0] and left["other_source"] == 2
+    assert [p.gains.kp for p in used] == [23.0, 24.0, 25.0] and left["other_source"] == 2
     store.close()
 
 

@@ -248,10 +248,12 @@ class Guard:
             self.trip(FaultKind.LINK_LOST, now_s,
                       "link lost: sensor; extrusion stays stopped until re-armed",
                       links=list(links_down), silent_s=silent_s)
-        elif silent and bad_frames_in_row > 0:
+        elif silent and bad_frames_in_row >= max(2, int(silent_s / self.period_s) // 2):
             # Frames arrive but none is sound: the check below needs bad_frames_in_row of
             # them, which at one frame a period comes only after the dropout deadline, so
-            # a corrupt stream was always reported as a dropout (found by review).
+            # a corrupt stream was always reported as a dropout (found by review). At
+            # least half a frame per silent period: one corrupt frame before a cable
+            # is cut is still a dropout.
             self.trip(FaultKind.SENSOR_BAD_FRAMES, now_s,
                       f"no sound force sample for {silent_s / self.period_s:.1f} periods:"
                       f" {bad_frames_in_row} corrupt sensor frames in a row; check the baud"
