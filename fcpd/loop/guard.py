@@ -93,6 +93,7 @@ def _cause_kind(fault: Fault | None) -> str | None:
         return str(previous.get("kind"))
     return str(fault.kind)
 
+
 class Guard:
     """Limits, detectors and the fault latch for one control loop.
 
