@@ -105,8 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
                      " material, nozzle, geometry and temperature (any reference force)")
     sim.add_argument("--inject", action="append", default=[], metavar="KIND@S[+D]",
                      help="make the simulated hardware fail S seconds into the print (for D"
-                     " > 0 seconds): dropout, frozen, plc or overrun; repeatable. S must"
-                     " not pass the print's end (warm-up + windows × window duration)")
+                     " > 0 seconds): dropout, frozen, plc or overrun; repeatable. One the"
+                     " guard never latched is named in the summary (NOT SEEN)")
     sim.add_argument("--json", action="store_true",
                      help="print the summary as one JSON object on stdout")
     sim.add_argument("--out", metavar="DIR",
@@ -211,7 +211,7 @@ def _simulate_config(args: argparse.Namespace) -> FcpdConfig:
 def _simulate(args: argparse.Namespace) -> int:
     from fcpd.daemon import TaskCrashError
     from fcpd.gcode import GcodeError
-    from fcpd.hal.sim.faults import FaultSpecError, InjectedFault, check_schedule
+    from fcpd.hal.sim.faults import FaultSpecError, InjectedFault
     from fcpd.logs import configure_logging
     from fcpd.runfolder import RunFolderCreateError
     from fcpd.simulate import run_simulation
@@ -220,7 +220,6 @@ def _simulate(args: argparse.Namespace) -> int:
     try:
         cfg = _simulate_config(args)
         inject = [InjectedFault.parse(x) for x in args.inject]
-        check_schedule(inject, cfg.window.warmup_s, cfg.sim.windows, cfg.window.duration_s)
     except (ConfigError, FaultSpecError) as exc:
         print(exc, file=sys.stderr)
         return 2

@@ -16,7 +16,7 @@ from fcpd import __version__
 from fcpd.config import FcpdConfig
 from fcpd.daemon import Daemon, DaemonResult, Hal, WindowEvent, run_or_crash
 from fcpd.hal.interfaces import FeedDrive, ForceSensor, MotionMonitor
-from fcpd.hal.sim.faults import FaultyMotion, FaultySensor, InjectedFault
+from fcpd.hal.sim.faults import FaultyMotion, FaultySensor, InjectedFault, unseen
 from fcpd.hal.sim.motion import PathProfile
 from fcpd.hal.sim.printer import SimulatedPrinter
 from fcpd.loop.gains import Gains
@@ -221,6 +221,9 @@ class Display:
         for f in s.get("faults", []):
             w(f"FAULT                {f['kind']} at {f['t_s']:.3f} s: {f['message']}"
               " (extruder stopped)\n")
+        for miss in s.get("inject_unseen", []):
+            w(f"NOT SEEN             --inject {miss['inject']} never latched a fault:"
+              f" {miss['why']}\n")
         if s.get("aborted_windows"):
             w(f"Aborted windows      {s['aborted_windows']} (ended early by the guard;"
               " last good gains restored)\n")
@@ -257,6 +260,7 @@ async def simulate(
                                rt_priority=cfg.control.rt_priority, motion_model=motion_model)
     sensor: ForceSensor = printer.sensor
     motion: MotionMonitor = printer.motion
+    faulty: FaultySensor | None = None
     if inject:
         faulty = FaultySensor(printer.sensor, list(inject))
         sensor = faulty
@@ -342,6 +346,14 @@ async def simulate(
         # reference at the last step (fcpd.tuner.scaling); null when it is off.
         summary["transfer_gain_exponent"] = (tuner.scale_exponent
                                              if tuner.cfg.transfer_gain_scaling else None)
+    if inject:
+        # The faults' times count from the first sample the faulty sensor passed.
+        t0_s = faulty.t0_s if faulty is not None and faulty.t0_s is not None else (
+            result.stats.first_t_s)
+        summary["inject_unseen"] = unseen(inject, [str(f.kind) for f in result.faults],
+                                          result.stats.last_t_s - t0_s)
+        for miss in summary["inject_unseen"]:
+            log.warning("injected fault never latched", **miss)
     summary["gcode"] = sim.motion.gcode or None
     summary["report"] = None
     await rec.finish(summary)

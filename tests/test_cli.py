@@ -290,22 +290,35 @@ def test_real_time_records_and_prints_seconds_into_the_print(tmp_path: Path) -> 
         assert w["t_start_s"] < trace["t_s"][-1] <= w["t_end_s"] + 1e-6
 
 
-def test_an_injected_fault_that_could_never_happen_is_refused(
+def test_an_injected_fault_the_guard_never_latched_is_said(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    # Both ran a normal print and exited 0, as if the guard had passed the test.
+    # Both ran a normal print and exited 0 without a word, as if the guard had passed the
+    # test. A check of the start before the run refused faults that did fire (real time's
+    # gain swaps lengthen a print) and let through ones no detector could see in time.
     cfg = tmp_path / "short.toml"
     cfg.write_text("[window]\nduration_s = 5.0\nwarmup_s = 1.0\n[store]\nenabled = false\n")
     base = ["--simulate", "--config", str(cfg), "--windows", "3", "--no-report",
             "--out", str(tmp_path / "runs")]
-    assert main([*base, "--inject", "dropout@16.001"]) == 2
-    assert capsys.readouterr().err.strip() == (
-        "--inject dropout@16.001: starts at 16.001 s, but the print lasts 16 s (1 s warm-up + 3"
-        " windows × 5 s), so it would never happen; inject it earlier or ask for more"
-        " --windows")
     assert main([*base, "--inject", "plc@1", "--inject", "frozen@5+0"]) == 2
     assert "--inject 'frozen@5+0': the duration must be > 0 s" in capsys.readouterr().err
     assert not (tmp_path / "runs").exists(), "refused before any run folder is made"
-    # At the very end it still meets the last sample: it happens, so it is let through.
+    assert main([*base, "--inject", "dropout@16.5"]) == 0
+    out = capsys.readouterr().out
+    assert ("NOT SEEN             --inject dropout@16.5 never latched a fault: it starts at"
+            " 16.5 s; the print ended at 1") in out
+    # Started inside the print, but too late for the detector (0.2 s without motion).
+    assert main([*base, "--json", "--inject", "plc@15.9"]) == 0
+    (miss,) = json.loads(capsys.readouterr().out)["inject_unseen"]
+    assert miss == {"inject": "plc@15.9", "why": "the print ended at 16.000 s, 0.100 s"
+                    " after it started, before the guard saw it"}
+    # One that fires is not listed; one after the print ended on it is, with why.
+    assert main([*base, "--json", "--inject", "dropout@8", "--inject", "frozen@12"]) == 3
+    summary = json.loads(capsys.readouterr().out)
+    assert [f["kind"] for f in summary["faults"]] == ["sensor_dropout"]
+    assert summary["inject_unseen"] == [
+        {"inject": "frozen@12", "why": "the print ended on sensor_dropout at 8.000 s first"}]
+    # At the very end it still meets the last sample: it happens.
     assert main([*base, "--inject", "dropout@16"]) == 3
-    assert "FAULT                sensor_dropout at 16.00" in capsys.readouterr().out
+    assert "NOT SEEN" not in capsys.readouterr().out
+

@@ -65,23 +65,33 @@ class InjectedFault:
         return cls(m["kind"], float(m["at"]), dur)
 
 
-def check_schedule(faults: Sequence[InjectedFault], warmup_s: float, windows_n: int,
-                   window_s: float) -> None:
-    """Raise :class:`FaultSpecError` for a fault that starts after the print's end, so a
-    test of the guard cannot pass by never running. The print lasts the warm-up plus its
-    windows, on printer time from the first sample (what ``at_s`` counts); a fault at
-    exactly that time still meets the last sample, so it may happen and is let through.
-    (A guard's abort, with its recovery second, or real time's gain swaps can lengthen a
-    print a little; that tail is not counted on.)"""
-    print_s = warmup_s + windows_n * window_s
+# The fault the guard latches for each injected kind.
+GUARD_FAULT = {"dropout": "sensor_dropout", "frozen": "sensor_frozen", "plc": "plc_lost",
+               "overrun": "loop_overrun"}
+
+
+def unseen(faults: Sequence[InjectedFault], latched: Sequence[str],
+           end_s: float) -> list[dict[str, str]]:
+    """The injected faults the guard never latched, each with why, so a run meant to test
+    the guard cannot pass by never testing it. ``latched``: the kinds the run latched;
+    ``end_s``: the print's last sample, in the faults' time (seconds from the first). A
+    schedule cannot be judged before the run: real time's gain swaps and the guard's
+    aborts lengthen a print, and a detector needs time after the fault starts (50 samples
+    for frozen, 0.2 s for plc); a first check of the start alone refused faults that did
+    fire and let through ones that could not."""
+    out = []
     for f in faults:
-        if f.at_s > print_s:
-            raise FaultSpecError(
-                f"--inject {f.spec}: starts at {f.at_s:g} s, but the print lasts"
-                f" {print_s:g} s ({warmup_s:g} s warm-up + {windows_n}"
-                f" window{'s' if windows_n != 1 else ''} × {window_s:g} s), so it would"
-                " never happen; inject it earlier or ask"
-                " for more --windows")
+        if GUARD_FAULT[f.kind] in latched:
+            continue
+        if latched:
+            why = f"the print ended on {', '.join(latched)} at {end_s:.3f} s first"
+        elif f.at_s >= end_s:
+            why = f"it starts at {f.at_s:g} s; the print ended at {end_s:.3f} s"
+        else:
+            why = (f"the print ended at {end_s:.3f} s, {end_s - f.at_s:.3f} s after it"
+                   " started, before the guard saw it")
+        out.append({"inject": f.spec, "why": why})
+    return out
 
 
 class FaultySensor(ForceSensor):
