@@ -414,3 +414,37 @@ def test_a_force_that_overflows_its_scaling_is_a_bad_frame_never_a_nan() -> None
         await dev.close()
 
     run(main())
+
+
+def test_in_pull_mode_a_sample_not_read_in_time_leaves_its_peak_to_the_next() -> None:
+    # The one-slot mailbox replaced a sample nobody read by the next one: a spike in it
+    # never met the force limits (pull mode: benchmarks, virtual time).
+    from fcpd.config import SimConfig
+    from fcpd.hal.sim.printer import SimulatedPrinter
+    from fcpd.hal.types import ForceSample
+
+    async def main() -> None:
+        dev = TcpServerEndpoint("127.0.0.1", 0)
+        await dev.start()
+        sensor = LinkForceSensor(SensorLinkConfig(url=dev.url, idle_timeout_s=0,
+                                                  tare={"mode": "none"}), MonotonicClock())
+        sensor.start()
+        await wait_for(lambda: sensor.link.connected, 3.0, "the connection")
+        for i, force_n in enumerate([0.3, 4.0, 0.31]):  # one write each, none read
+            dev.write(_frames(1 + i, 1, forces_n=[force_n]))
+            await wait_for(lambda i=i: sensor.stats.samples_n == i + 1,  # type: ignore[misc]
+                           2.0, "the sample")
+        sample = await sensor.read()
+        assert sample.seq == 3 and sample.force_n == pytest.approx(0.31)
+        assert sample.peak_n == pytest.approx(4.0)
+        await sensor.close()
+        await dev.close()
+        # The simulator's mailbox, on real time without push, the same.
+        printer = SimulatedPrinter(SimConfig(), 1000.0, realtime=True)
+        printer._fresh = asyncio.Event()  # as start() makes it, without the clock thread
+        for seq, force_n in ((1, 0.3), (2, 4.0), (3, 0.31)):
+            printer._deliver(ForceSample(seq * 1e-3, seq, force_n))
+        sample = await printer.sensor.read()
+        assert (sample.seq, sample.peak_n) == (3, 4.0)
+
+    run(main())

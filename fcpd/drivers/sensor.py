@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import asyncio
 import codecs
-import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -54,7 +53,7 @@ from fcpd.drivers.sensor_decoders import (
 from fcpd.drivers.timemap import SensorClockMap
 from fcpd.hal.clock import Clock
 from fcpd.hal.interfaces import ForceSensor, SensorClosedError
-from fcpd.hal.types import ForceSample
+from fcpd.hal.types import ForceSample, with_superseded_peak
 
 log = structlog.get_logger("fcpd.links")
 
@@ -280,17 +279,14 @@ class LinkForceSensor(ForceSensor):
         # The newest carries the peak of the ones it supersedes: the guard's force limits
         # must see every sample, handed over or not.
         newest: ForceSample | None = None
-        peak_n = -math.inf
         for raw in samples:
             sample = self._to_sample(raw, arrival_s)
             if sample is not None:
                 if newest is not None:
                     self.stats.superseded_n += 1
-                    peak_n = max(peak_n, newest.force_n)
+                    sample = with_superseded_peak(sample, newest)
                 newest = sample
         if newest is not None:
-            if peak_n > -math.inf:
-                newest = dataclasses.replace(newest, peak_n=peak_n)
             self._deliver(newest)
 
     def _to_sample(self, raw: RawSample, arrival_s: float) -> ForceSample | None:
@@ -343,6 +339,8 @@ class LinkForceSensor(ForceSensor):
 
     def _deliver(self, sample: ForceSample) -> None:
         self.stats.samples_n += 1
+        if self._push is None and self._fresh and self._latest is not None:
+            sample = with_superseded_peak(sample, self._latest)  # pull: not read in time
         self._latest = sample
         push = self._push
         if push is not None:

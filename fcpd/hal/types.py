@@ -2,8 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
+
+
+def with_superseded_peak(newer: ForceSample, older: ForceSample) -> ForceSample:
+    """``newer``, carrying ``older``'s force (and the peak it carried) in its
+    ``peak_n``: ``older`` will never be a tick of its own."""
+    peak_n = max(newer.peak_n, older.peak_n, older.force_n)
+    return newer if peak_n == newer.peak_n else dataclasses.replace(newer, peak_n=peak_n)
 
 
 @dataclass(frozen=True, slots=True)

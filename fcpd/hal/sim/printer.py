@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import math
 import threading
 import time
@@ -30,7 +29,7 @@ from fcpd.hal.interfaces import FeedDrive, ForceSensor, MotionMonitor, SensorClo
 from fcpd.hal.sim.motion import PathProfile, TowerMotion
 from fcpd.hal.sim.plant import ExtruderPlant
 from fcpd.hal.sim.sensor import SensorModel
-from fcpd.hal.types import ForceSample, MotionState
+from fcpd.hal.types import ForceSample, MotionState, with_superseded_peak
 from fcpd.rt import TIMER_SLACK_NS, set_thread_fifo, set_thread_timer_slack
 
 log = structlog.get_logger("fcpd.sim")
@@ -116,13 +115,10 @@ class SimulatedPrinter:
             # Physics never skips: step the plant for every period that has passed, but
             # hand over only the newest sample (the older ones are stale for a controller).
             sample = self._tick()
-            peak_n = -math.inf
             while time.perf_counter() - deadline >= period:
                 deadline += period
-                peak_n = max(peak_n, sample.force_n)  # skipped, but the limits see it
-                sample = self._tick()
-            if peak_n > -math.inf:
-                sample = dataclasses.replace(sample, peak_n=peak_n)
+                # Skipped, but the force limits see it (in the newer one's peak).
+                sample = with_superseded_peak(self._tick(), sample)
             push = self._push
             if push is not None:
                 push(sample)  # the control tick runs right here, in this thread
@@ -131,9 +127,12 @@ class SimulatedPrinter:
                 self._loop.call_soon_threadsafe(self._deliver, sample)
 
     def _deliver(self, sample: ForceSample) -> None:
-        # A one-slot mailbox: a sample not yet taken is replaced by the newer one.
-        self._latest = sample
+        # A one-slot mailbox: a sample not yet taken is replaced by the newer one, which
+        # carries its peak for the force limits.
         assert self._fresh is not None
+        if self._fresh.is_set() and self._latest is not None:
+            sample = with_superseded_peak(sample, self._latest)
+        self._latest = sample
         self._fresh.set()
 
     def close(self) -> None:
