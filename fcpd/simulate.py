@@ -348,10 +348,12 @@ async def simulate(
                                              if tuner.cfg.transfer_gain_scaling else None)
     if inject:
         # The faults' times count from the first sample the faulty sensor passed.
-        t0_s = faulty.t0_s if faulty is not None and faulty.t0_s is not None else (
-            result.stats.first_t_s)
-        summary["inject_unseen"] = unseen(inject, [str(f.kind) for f in result.faults],
-                                          result.stats.last_t_s - t0_s)
+        st = result.stats
+        t0_s = (faulty.t0_s if faulty is not None and faulty.t0_s is not None
+                else st.first_t_s if st.ticks_n else origin() if origin is not None else 0.0)
+        summary["inject_unseen"] = unseen(
+            inject, [(str(f.kind), f.t_s - t0_s) for f in result.faults],
+            st.last_t_s - t0_s if st.ticks_n else None)
         for miss in summary["inject_unseen"]:
             log.warning("injected fault never latched", **miss)
     summary["gcode"] = sim.motion.gcode or None

@@ -316,8 +316,20 @@ def test_an_injected_fault_the_guard_never_latched_is_said(
     assert main([*base, "--json", "--inject", "dropout@8", "--inject", "frozen@12"]) == 3
     summary = json.loads(capsys.readouterr().out)
     assert [f["kind"] for f in summary["faults"]] == ["sensor_dropout"]
-    assert summary["inject_unseen"] == [
-        {"inject": "frozen@12", "why": "the print ended on sensor_dropout at 8.000 s first"}]
+    (miss,) = summary["inject_unseen"]
+    assert miss["inject"] == "frozen@12"
+    assert miss["why"].startswith("the print ended on sensor_dropout at 8.00")
+    assert miss["why"].endswith(" s, before it started")
+    # A fault of the same kind later is not this one's: matched by time, not kind.
+    assert main([*base, "--json", "--inject", "dropout@5+0.001", "--inject", "dropout@8"]) == 3
+    assert json.loads(capsys.readouterr().out)["inject_unseen"] == [
+        {"inject": "dropout@5+0.001", "why": "it was over at 5.001 s, too short for the"
+                                             " guard to see"}]
+    # A sensor silent from the start is a dropout (it ran for ever on virtual time).
+    assert main([*base, "--json", "--inject", "dropout@0"]) == 3
+    summary = json.loads(capsys.readouterr().out)
+    assert [f["kind"] for f in summary["faults"]] == ["sensor_dropout"]
+    assert summary["inject_unseen"] == []
     # At the very end it still meets the last sample: it happens.
     assert main([*base, "--inject", "dropout@16"]) == 3
     assert "NOT SEEN" not in capsys.readouterr().out

@@ -105,6 +105,20 @@ def test_a_non_finite_force_is_a_fault_and_non_finite_gains_are_refused() -> Non
     loop.propose(Gains(20, 40, 10, 0))
 
 
+def test_a_sensor_silent_from_the_start_is_a_dropout_after_the_start_up_allowance() -> None:
+    # A dropout counted from the last sample, so one that never sent any was never one.
+    from fcpd.loop.guard import FIRST_SAMPLE_TIMEOUT_S
+
+    g, faults = _guard()
+    start_s = 5.0  # the loop's clock need not start at 0
+    for i in range(100):  # polls up to the allowance: no fault
+        g.poll(start_s + i * FIRST_SAMPLE_TIMEOUT_S / 100)
+    g.poll(start_s + FIRST_SAMPLE_TIMEOUT_S)
+    assert not faults
+    g.poll(start_s + FIRST_SAMPLE_TIMEOUT_S + 0.01)
+    assert [f.kind for f in faults] == [FaultKind.SENSOR_DROPOUT]
+
+
 def test_silence_is_bad_frames_only_while_corrupt_frames_keep_coming() -> None:
     # One corrupt frame and then nothing (a cable cut): a dropout. Corrupt frames
     # arriving all through the silence: bad frames.

@@ -81,6 +81,8 @@ OSC_MEAN_TAU_S = 0.05
 # The hard trip's force-slope filter: long enough to tame sensor noise, short against the
 # drive and sensor delays the look-ahead covers.
 SLOPE_TAU_S = 0.005
+# Armed with no sample yet: how long until that silence is a dropout.
+FIRST_SAMPLE_TIMEOUT_S = 1.0
 
 
 def _cause_kind(fault: Fault | None) -> str | None:
@@ -119,6 +121,7 @@ class Guard:
         self.last_arrival_s: float | None = None
         self._lock = threading.Lock()
         self._dropout_s = (cfg.dropout_periods + 0.5) * period_s
+        self._first_poll_s: float | None = None  # armed, before any sample: since when
         self._a_mean = 1.0 - math.exp(-period_s / OSC_MEAN_TAU_S)
         # The variance filter's time constant is half the window, so a clear oscillation
         # is flagged well within one window length.
@@ -241,8 +244,18 @@ class Guard:
         if self.state is not GuardState.ARMED:
             return
         last = self.last_arrival_s
-        silent_s = now_s - last if last is not None else 0.0
-        silent = silent_s > self._dropout_s
+        if last is None:
+            # No sample yet: the silence counts from the first check while armed, with a
+            # start-up allowance (a loop may take a moment to its first sample). A sensor
+            # silent from the start was never a dropout (nothing is commanded then, but
+            # `--simulate --inject dropout@0` ran for ever; found by review 2026-12-20).
+            if self._first_poll_s is None:
+                self._first_poll_s = now_s
+            silent_s = now_s - self._first_poll_s
+            silent = silent_s > max(self._dropout_s, FIRST_SAMPLE_TIMEOUT_S)
+        else:
+            silent_s = now_s - last
+            silent = silent_s > self._dropout_s
         if silent and "sensor" in links_down:
             # No samples because the sensor's link is down: say so, not "dropout" (an
             # unplugged sensor was reported as a dropout, the link check coming second).

@@ -70,23 +70,44 @@ GUARD_FAULT = {"dropout": "sensor_dropout", "frozen": "sensor_frozen", "plc": "p
                "overrun": "loop_overrun"}
 
 
-def unseen(faults: Sequence[InjectedFault], latched: Sequence[str],
-           end_s: float) -> list[dict[str, str]]:
+# How long after an injected fault's start (or end) the guard may latch it and it still
+# counts as this fault's: the slowest detector is the start-up allowance for a sensor
+# that never sends (1 s); frozen needs 50 samples, plc 0.2 s, dropout 3.5 periods.
+SEEN_WITHIN_S = 1.5
+
+
+def unseen(faults: Sequence[InjectedFault], latched: Sequence[tuple[str, float]],
+           end_s: float | None) -> list[dict[str, str]]:
     """The injected faults the guard never latched, each with why, so a run meant to test
-    the guard cannot pass by never testing it. ``latched``: the kinds the run latched;
-    ``end_s``: the print's last sample, in the faults' time (seconds from the first). A
-    schedule cannot be judged before the run: real time's gain swaps and the guard's
-    aborts lengthen a print, and a detector needs time after the fault starts (50 samples
-    for frozen, 0.2 s for plc); a first check of the start alone refused faults that did
-    fire and let through ones that could not."""
+    the guard cannot pass by never testing it. ``latched``: the kind and time of each
+    fault the run latched; ``end_s``: the print's last sample (None: no sample reached
+    the loop); times in seconds from the first sample, as ``at_s``. An injection counts as
+    seen only by a fault of its kind latched while it was active or within SEEN_WITHIN_S
+    after (another injection of that kind, or the machine's own, is not it).
+
+    A schedule cannot be judged before the run: real time's gain swaps and the guard's
+    aborts lengthen a print, and a detector needs time after the fault starts; a first
+    check of the start alone refused faults that did fire and let through ones that
+    could not."""
     out = []
     for f in faults:
-        if GUARD_FAULT[f.kind] in latched:
+        until_s = f.at_s + f.duration_s + SEEN_WITHIN_S
+        if any(kind == GUARD_FAULT[f.kind] and f.at_s - 0.01 <= t_s <= until_s
+               for kind, t_s in latched):
             continue
-        if latched:
-            why = f"the print ended on {', '.join(latched)} at {end_s:.3f} s first"
+        first = min(latched, key=lambda kt: kt[1]) if latched else None
+        if first is not None and first[1] <= f.at_s:
+            why = f"the print ended on {first[0]} at {first[1]:.3f} s, before it started"
+        elif end_s is None:
+            why = "no force sample reached the loop"
         elif f.at_s >= end_s:
             why = f"it starts at {f.at_s:g} s; the print ended at {end_s:.3f} s"
+        elif f.at_s + f.duration_s < end_s:
+            why = (f"it was over at {f.at_s + f.duration_s:g} s, too short for the guard to"
+                   " see")
+        elif first is not None:
+            why = (f"the print ended on {first[0]} at {first[1]:.3f} s,"
+                   f" {first[1] - f.at_s:.3f} s after it started, before the guard saw it")
         else:
             why = (f"the print ended at {end_s:.3f} s, {end_s - f.at_s:.3f} s after it"
                    " started, before the guard saw it")
