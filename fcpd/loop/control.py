@@ -284,7 +284,8 @@ class ControlLoop:
         # Soft limits judge trial controllers only: the warm-up and the recovery after an
         # abort run the last good gains, and only the hard limit applies there.
         if abort is not None and self._acc is not None:
-            return self._abort_window(abort, t, max(sample.force_n, sample.peak_n))
+            return self._abort_window(abort, t, sample.force_n,
+                                      max(sample.force_n, sample.peak_n))
         # Never into an open window: one the loop opened itself (the first, the retry
         # after a re-arm) runs to its end, and a proposal made meanwhile waits for it.
         if self._pending is not None and self._acc is None and t >= self._t_first_window_s:
@@ -380,8 +381,11 @@ class ControlLoop:
         else:
             self.windows.put_nowait(rec)
 
-    def _abort_window(self, reason: AbortReason, t: float, force_n: float) -> bool:
-        """The guard ended the window early: record it, bring the last good gains back."""
+    def _abort_window(self, reason: AbortReason, t: float, force_n: float,
+                      tripped_n: float) -> bool:
+        """The guard ended the window early: record it, bring the last good gains back.
+        ``force_n`` is this tick's force (the PID steps on it); ``tripped_n`` the force
+        that tripped the guard (a superseded sample's peak, perhaps)."""
         acc = self._acc
         assert acc is not None
         self._acc = None
@@ -392,9 +396,9 @@ class ControlLoop:
             counts[reason] = counts.get(reason, 0) + 1
         rec = self._finish(acc, "aborted", str(reason))
         rec = dataclasses.replace(rec, extra={**rec.extra, "abort_reason": str(reason),
-                                              "abort_force_n": force_n})
+                                              "abort_force_n": tripped_n})
         log.warning("window aborted by the guard; last good gains restored",
-                    window=rec.index, reason=str(reason), force_n=round(force_n, 4),
+                    window=rec.index, reason=str(reason), force_n=round(tripped_n, 4),
                     gains=str(acc.gains), restored=str(self.last_good_gains))
         self.pid.set_gains(self.last_good_gains)
         self._t_first_window_s = t + self.recover_s
