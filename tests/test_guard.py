@@ -8,6 +8,7 @@ feed drive, and when.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import random
 from collections.abc import Callable
@@ -17,9 +18,10 @@ import pytest
 from fcpd.config import FcpdConfig, GuardConfig
 from fcpd.daemon import Daemon, Hal
 from fcpd.hal.clock import VirtualClock
-from fcpd.hal.interfaces import FeedDrive, MotionMonitor
+from fcpd.hal.interfaces import FeedDrive, ForceSensor, MotionMonitor
 from fcpd.hal.sim.faults import FaultyMotion, FaultySensor, InjectedFault
 from fcpd.hal.sim.printer import SimulatedPrinter
+from fcpd.hal.types import ForceSample
 from fcpd.loop.control import ControlLoop
 from fcpd.loop.gains import Gains
 from fcpd.loop.guard import AbortReason, Fault, FaultKind, Guard, GuardState
@@ -708,3 +710,45 @@ def test_silence_with_the_sensor_link_down_is_a_lost_link_not_a_dropout() -> Non
     _feed(g2, 100)
     g2.poll(100 * P + 0.01)
     assert [f.kind for f in faults2] == [FaultKind.SENSOR_DROPOUT]
+
+
+def test_an_abort_on_a_superseded_peak_records_the_peak_and_steps_on_the_ticks_force() -> None:
+    # The recovery step after a soft-limit abort stepped the PID on the peak that tripped
+    # the guard, a force no tick measured.
+    cfg = FcpdConfig().with_overrides({"window": {"duration_s": 2.0, "warmup_s": 1.0},
+                                       "guard": {"soft_limit_factor": 2.0}})  # soft 0.6 N
+    printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+    inner = printer.sensor
+    spiked: list[ForceSample] = []
+
+    class PeakSensor(ForceSensor):
+        @property
+        def period_s(self) -> float:
+            return inner.period_s
+
+        async def read(self) -> ForceSample:
+            sample = await inner.read()
+            if not spiked and sample.t_s >= 1.5:  # inside window 1
+                sample = dataclasses.replace(sample, peak_n=0.7)
+                spiked.append(sample)
+            return sample
+
+    guard = Guard(cfg.guard, cfg.control.reference_n, printer.period_s)
+    loop = ControlLoop(cfg.control, cfg.window, PeakSensor(), TapFeed(printer),
+                       printer.motion, printer.clock, Gains(10, 20, 0, 0),
+                       wait_for_gains=False, guard=guard, max_windows=1)
+    stepped: list[float] = []
+    step = loop.pid.step
+
+    def recording_step(ref_n: float, force_n: float, periods: int = 1) -> float:
+        stepped.append(force_n)
+        return step(ref_n, force_n, periods)
+
+    loop.pid.step = recording_step  # type: ignore[method-assign,assignment]
+    asyncio.run(loop.run())
+    rec = loop.windows.get_nowait()
+    assert rec is not None and rec.status == "aborted"
+    assert rec.extra["abort_reason"] == "soft_force_limit"
+    assert rec.extra["abort_force_n"] == 0.7
+    (sample,) = spiked
+    assert 0.7 not in stepped and sample.force_n in stepped
