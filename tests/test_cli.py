@@ -321,10 +321,16 @@ def test_an_injected_fault_the_guard_never_latched_is_said(
     assert miss["why"].startswith("the print ended on sensor_dropout at 8.00")
     assert miss["why"].endswith(" s, before it started")
     # A fault of the same kind later is not this one's: matched by time, not kind.
-    assert main([*base, "--json", "--inject", "dropout@5+0.001", "--inject", "dropout@8"]) == 3
+    # (1 s later: a first version credited it with any of its kind up to 1.5 s after.)
+    assert main([*base, "--json", "--inject", "dropout@5+0.001", "--inject", "dropout@6"]) == 3
     assert json.loads(capsys.readouterr().out)["inject_unseen"] == [
         {"inject": "dropout@5+0.001", "why": "it was over at 5.001 s, too short for the"
                                              " guard to see"}]
+    # A jump at the very first sample has nothing to be a gap from: said so.
+    assert main([*base, "--json", "--inject", "overrun@0"]) == 0
+    assert json.loads(capsys.readouterr().out)["inject_unseen"] == [
+        {"inject": "overrun@0", "why": "a jump at the first sample is no gap: there is no"
+                                       " sample before it"}]
     # A sensor silent from the start is a dropout (it ran for ever on virtual time).
     assert main([*base, "--json", "--inject", "dropout@0"]) == 3
     summary = json.loads(capsys.readouterr().out)

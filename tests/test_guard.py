@@ -720,6 +720,8 @@ def test_an_abort_on_a_superseded_peak_records_the_peak_and_steps_on_the_ticks_f
     printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
     inner = printer.sensor
     spiked: list[ForceSample] = []
+    steps_before: list[int] = []
+    stepped: list[float] = []
 
     class PeakSensor(ForceSensor):
         @property
@@ -729,19 +731,23 @@ def test_an_abort_on_a_superseded_peak_records_the_peak_and_steps_on_the_ticks_f
         async def read(self) -> ForceSample:
             sample = await inner.read()
             if not spiked and sample.t_s >= 1.5:  # inside window 1
-                sample = dataclasses.replace(sample, peak_n=0.7)
+                for _ in range(3):  # with this one, 4 superseded: 5 periods pass
+                    sample = await inner.read()
+                sample = dataclasses.replace(await inner.read(), peak_n=0.7)
                 spiked.append(sample)
+                steps_before.append(len(stepped))  # the next step is this tick's
             return sample
 
     guard = Guard(cfg.guard, cfg.control.reference_n, printer.period_s)
     loop = ControlLoop(cfg.control, cfg.window, PeakSensor(), TapFeed(printer),
                        printer.motion, printer.clock, Gains(10, 20, 0, 0),
                        wait_for_gains=False, guard=guard, max_windows=1)
-    stepped: list[float] = []
+    step_periods: list[int] = []
     step = loop.pid.step
 
     def recording_step(ref_n: float, force_n: float, periods: int = 1) -> float:
         stepped.append(force_n)
+        step_periods.append(periods)
         return step(ref_n, force_n, periods)
 
     loop.pid.step = recording_step  # type: ignore[method-assign,assignment]
@@ -751,4 +757,7 @@ def test_an_abort_on_a_superseded_peak_records_the_peak_and_steps_on_the_ticks_f
     assert rec.extra["abort_reason"] == "soft_force_limit"
     assert rec.extra["abort_force_n"] == 0.7
     (sample,) = spiked
-    assert 0.7 not in stepped and sample.force_n in stepped
+    (i,) = steps_before
+    assert 0.7 not in stepped and stepped[i] == sample.force_n
+    # ... over the periods that passed, as every tick steps (it stepped one).
+    assert step_periods[i] == 5

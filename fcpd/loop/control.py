@@ -285,7 +285,7 @@ class ControlLoop:
         # abort run the last good gains, and only the hard limit applies there.
         if abort is not None and self._acc is not None:
             return self._abort_window(abort, t, sample.force_n,
-                                      max(sample.force_n, sample.peak_n))
+                                      max(sample.force_n, sample.peak_n), periods)
         # Never into an open window: one the loop opened itself (the first, the retry
         # after a re-arm) runs to its end, and a proposal made meanwhile waits for it.
         if self._pending is not None and self._acc is None and t >= self._t_first_window_s:
@@ -382,10 +382,11 @@ class ControlLoop:
             self.windows.put_nowait(rec)
 
     def _abort_window(self, reason: AbortReason, t: float, force_n: float,
-                      tripped_n: float) -> bool:
+                      tripped_n: float, periods: int) -> bool:
         """The guard ended the window early: record it, bring the last good gains back.
-        ``force_n`` is this tick's force (the PID steps on it); ``tripped_n`` the force
-        that tripped the guard (a superseded sample's peak, perhaps)."""
+        ``force_n`` is this tick's force (the PID steps on it, over ``periods``, as
+        every tick does); ``tripped_n`` the force that tripped the guard (a superseded
+        sample's peak, perhaps)."""
         acc = self._acc
         assert acc is not None
         self._acc = None
@@ -402,7 +403,7 @@ class ControlLoop:
                     gains=str(acc.gains), restored=str(self.last_good_gains))
         self.pid.set_gains(self.last_good_gains)
         self._t_first_window_s = t + self.recover_s
-        u = self.pid.step(self.reference_n, force_n, 1)
+        u = self.pid.step(self.reference_n, force_n, periods)
         self.feed.send(u, t)
         self._emit(rec)
         return True

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 from fcpd.hal.interfaces import ForceSensor, MotionMonitor
 from fcpd.hal.types import ForceSample, MotionState
+from fcpd.loop.guard import FIRST_SAMPLE_TIMEOUT_S
 
 KINDS = ("dropout", "frozen", "plc", "overrun")
 # Sequence numbers an injected overrun skips in one burst.
@@ -70,10 +71,12 @@ GUARD_FAULT = {"dropout": "sensor_dropout", "frozen": "sensor_frozen", "plc": "p
                "overrun": "loop_overrun"}
 
 
-# How long after an injected fault's start (or end) the guard may latch it and it still
-# counts as this fault's: the slowest detector is the start-up allowance for a sensor
-# that never sends (1 s); frozen needs 50 samples, plc 0.2 s, dropout 3.5 periods.
-SEEN_WITHIN_S = 1.5
+# How long after an injected fault's end the guard may still latch it: every detector
+# latches while its fault is active (overrun at the jump, frozen at the repeated
+# sequence number, dropout after 3.5 periods, plc after 0.2 s); this covers the
+# watchdog's check interval only. (1.5 s, the first version, credited a short fault
+# with a later one of its kind.)
+SEEN_WITHIN_S = 0.05
 
 
 def unseen(faults: Sequence[InjectedFault], latched: Sequence[tuple[str, float]],
@@ -92,12 +95,17 @@ def unseen(faults: Sequence[InjectedFault], latched: Sequence[tuple[str, float]]
     out = []
     for f in faults:
         until_s = f.at_s + f.duration_s + SEEN_WITHIN_S
-        if any(kind == GUARD_FAULT[f.kind] and f.at_s - 0.01 <= t_s <= until_s
+        if any(kind == GUARD_FAULT[f.kind] and f.at_s <= t_s <= until_s
                for kind, t_s in latched):
             continue
         first = min(latched, key=lambda kt: kt[1]) if latched else None
-        if first is not None and first[1] <= f.at_s:
+        if first is not None and first[1] < f.at_s:
             why = f"the print ended on {first[0]} at {first[1]:.3f} s, before it started"
+        elif f.kind == "overrun" and f.at_s <= 0:
+            why = "a jump at the first sample is no gap: there is no sample before it"
+        elif f.kind == "dropout" and f.at_s <= 0 and f.duration_s < FIRST_SAMPLE_TIMEOUT_S:
+            why = (f"a sensor silent from the start is a dropout only after"
+                   f" {FIRST_SAMPLE_TIMEOUT_S:g} s (the loop's start-up allowance)")
         elif end_s is None:
             why = "no force sample reached the loop"
         elif f.at_s >= end_s:
