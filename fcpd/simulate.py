@@ -192,7 +192,7 @@ class Display:
         left = s.get("transfer_prior_left_out") or {}
         if left:
             why = {"not_ok": "aborted or partial", "temperature": "at another temperature",
-                   "no_cost": "without a cost"}
+                   "no_cost": "without a cost", "other_source": "from a real printer"}
             w(f"Transfer             {sum(left.values())} earlier trials of this context left"
               " out: " + ", ".join(f"{n} {why.get(k, k)}" for k, n in left.items()) + "\n")
         if s.get("transfer_prior_trials"):

@@ -315,7 +315,9 @@ def test_transfer_says_which_trials_of_this_context_it_left_out_and_why(
         + [trial(i, reference_n=0.2, print_id="pa", status="aborted",
                  abort_reason="oscillation", rmse_n=None) for i in range(1, 3)]
         + [trial(i, reference_n=0.2, print_id="pt", temperature_c=310.0)
-           for i in range(1, 4)])
+           for i in range(1, 4)]
+        + [trial(i, reference_n=0.2, print_id="pp", stats={"source": "printer"})
+           for i in range(1, 2)])
     cfg = tmp_path / "c.toml"
     cfg.write_text(f'[store]\npath = "{store}"\n[window]\nduration_s = 2.0\nsettle_s = 0.5\n'
                    "[tuner]\ntransfer_max_prior = 5\n")
@@ -323,12 +325,12 @@ def test_transfer_says_which_trials_of_this_context_it_left_out_and_why(
             "0.3", "--windows", "1", "--transfer", "--no-report"]
     assert main([*args, "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
-    assert s["transfer_prior_left_out"] == {"not_ok": 2, "temperature": 3}
+    assert s["transfer_prior_left_out"] == {"not_ok": 2, "temperature": 3, "other_source": 1}
     assert s["transfer_prior_trials"] == 5 and s["transfer_prior_capped_from"] == 7
     assert main(args) == 0
     out = capsys.readouterr().out
-    assert ("5 earlier trials of this context left out: 2 aborted or partial,"
-            " 3 at another temperature") in out
+    assert ("6 earlier trials of this context left out: 1 from a real printer,"
+            " 2 aborted or partial, 3 at another temperature") in out
     # (This run's store also holds the first run's window, so the count is 8 now.)
     assert re.search(r"5 earlier trials \(F_r = [\d., ]+ N\), the nearest in F_r of 8"
                      r" \(transfer_max_prior\)", out)
