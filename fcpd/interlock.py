@@ -33,6 +33,7 @@ from typing import IO, Any
 import structlog
 
 from fcpd.loop.guard import Fault, FaultKind
+from fcpd.statedir import state_dir
 
 log = structlog.get_logger("fcpd.interlock")
 
@@ -72,8 +73,7 @@ class InterlockState:
 def default_interlock_path() -> Path:
     """``$XDG_STATE_HOME/fcpd/interlock.json`` (``/var/lib/fcpd/interlock.json`` for the
     service, whose unit sets ``XDG_STATE_HOME=/var/lib``)."""
-    state = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
-    return Path(state) / "fcpd" / "interlock.json"
+    return state_dir() / "interlock.json"
 
 
 def _not_ours(path: Path, what: str) -> NotInterlockError:

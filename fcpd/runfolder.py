@@ -8,7 +8,6 @@ window it completed.
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
@@ -16,12 +15,12 @@ from typing import Any
 
 from fcpd.config import FcpdConfig, dump_config
 from fcpd.loop.window import WindowRecord
+from fcpd.statedir import state_dir
 
 
 def default_runs_dir() -> Path:
     """``$XDG_STATE_HOME/fcpd/runs``, i.e. ``~/.local/state/fcpd/runs`` by default."""
-    state = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
-    return Path(state) / "fcpd" / "runs"
+    return state_dir() / "runs"
 
 
 class RunFolderCreateError(Exception):

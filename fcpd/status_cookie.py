@@ -16,6 +16,8 @@ import os
 import secrets
 from pathlib import Path
 
+from fcpd.statedir import state_dir
+
 # The file: the daemon's user reads and writes it, its group reads it (the service's
 # operators, in group fcpd), nobody else. The service's UMask=0027 agrees.
 COOKIE_MODE = 0o640
@@ -33,11 +35,6 @@ class CookieError(Exception):
     """The cookie cannot be written or read; the message names the file and why."""
 
 
-def _state_dir() -> Path:
-    state = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
-    return Path(state) / "fcpd"
-
-
 def cookie_name(port: int) -> str:
     """One file per port, so two daemons on one machine (two printers) keep theirs."""
     return f"status-{port}.cookie"
@@ -46,7 +43,7 @@ def cookie_name(port: int) -> str:
 def default_cookie_path(port: int) -> Path:
     """``$XDG_STATE_HOME/fcpd/status-<port>.cookie`` (``/var/lib/fcpd/...`` for the
     service)."""
-    return _state_dir() / cookie_name(port)
+    return state_dir() / cookie_name(port)
 
 
 def candidate_paths(port: int) -> list[Path]:

@@ -24,7 +24,6 @@ import csv
 import io
 import json
 import math
-import os
 import sqlite3
 import threading
 from abc import ABC, abstractmethod
@@ -33,6 +32,8 @@ from dataclasses import asdict, dataclass, field, fields
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Literal
+
+from fcpd.statedir import state_dir
 
 TrialStatus = Literal["ok", "aborted", "partial"]
 STATUSES = ("ok", "aborted", "partial")
@@ -315,8 +316,7 @@ def is_postgres_url(where: str) -> bool:
 
 def default_store_path() -> Path:
     """``$XDG_STATE_HOME/fcpd/trials.sqlite`` (``~/.local/state/...``) for a user."""
-    state = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
-    return Path(state) / "fcpd" / "trials.sqlite"
+    return state_dir() / "trials.sqlite"
 
 
 def select_trials_sql(
