@@ -235,19 +235,23 @@ def format_status(snap: Mapping[str, Any], url: str) -> str:
 
 
 def _where(args: argparse.Namespace) -> tuple[str, Any]:
-    """The endpoint's base URL, and the daemon's [status] section if --config gave one.
-    Raises ConfigError."""
+    """The endpoint's base URL, checked, and the daemon's [status] section if --config
+    gave one. Raises ConfigError, or MalformedUrlError before anything is asked (and
+    before the cookie's path, which needs the URL's port)."""
     if not args.config:
-        return args.url or DEFAULT_URL, None
-    from fcpd.config import load_config
+        base, status = args.url or DEFAULT_URL, None
+    else:
+        from fcpd.config import load_config
 
-    status = load_config(args.config).status
-    host = status.host
-    # Listening everywhere: ask on loopback, of the same family (asyncio binds "::" with
-    # IPV6_V6ONLY, so 127.0.0.1 would find nothing there).
-    host = {"0.0.0.0": "127.0.0.1", "": "127.0.0.1", "::": "::1"}.get(host, host)
-    return f"http://[{host}]:{status.port}" if ":" in host else f"http://{host}:{status.port}", \
-        status
+        status = load_config(args.config).status
+        # Listening everywhere: ask on loopback, of the same family (asyncio binds "::"
+        # with IPV6_V6ONLY, so 127.0.0.1 would find nothing there).
+        host = {"0.0.0.0": "127.0.0.1", "": "127.0.0.1", "::": "::1"}.get(status.host,
+                                                                          status.host)
+        base = (f"http://[{host}]:{status.port}" if ":" in host
+                else f"http://{host}:{status.port}")
+    _check_url(base)
+    return base, status
 
 
 @dataclass
@@ -309,12 +313,8 @@ def _status(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
 
     try:
         base, _ = _where(args)
-        _check_url(base)
-    except ConfigError as exc:
-        print(f"fcpd: {exc}", file=err)
-        return EXIT_UNREACHABLE
-    except MalformedUrlError as exc:
-        print(exc, file=err)
+    except (ConfigError, MalformedUrlError) as exc:
+        print(exc if isinstance(exc, MalformedUrlError) else f"fcpd: {exc}", file=err)
         return EXIT_UNREACHABLE
     url = _endpoint(base, "/status")
     try:
@@ -343,7 +343,6 @@ def _rearm(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
 
     try:
         base, status = _where(args)
-        _check_url(base)  # before the cookie's path, which needs the URL's port
         url = _endpoint(base, "/rearm")
         found = _cookies(args, base, status)
         code, body = _post_rearm(url, found)
