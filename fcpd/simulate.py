@@ -97,8 +97,7 @@ def print_time_origin(printer: SimulatedPrinter) -> Callable[[], float] | None:
     starts at 0, and what --inject KIND@S counts). None on virtual time: nothing changes."""
     if not printer.realtime:
         return None
-    # SimulatedPrinter keeps the origin as its samples' base time (t_s = origin + plant t).
-    return lambda: printer._t0_s
+    return lambda: printer.origin_s
 
 
 class _PrintTimeTrace(TraceRecorder):

@@ -77,6 +77,12 @@ class SimulatedPrinter:
         self.rt_priority = rt_priority
         self.rt_priority_applied = False
 
+    @property
+    def origin_s(self) -> float:
+        """The clock's time of the print's start: samples carry ``origin_s`` plus the
+        plant's time (on real time set when the sample clock starts, with the print)."""
+        return self._t0_s
+
     # -- one sample period ------------------------------------------------------------
     def _tick(self) -> ForceSample:
         true_f = self.plant.step(self.command_mm3_s)
