@@ -136,6 +136,7 @@ def test_a_rearm_whose_fault_persists_disarms_again() -> None:
         await wait_for(lambda: agent.state is AgentState.RUNNING)
         motor.fault_text = "driver overtemperature"  # and it stays hot
         await wait_for(lambda: not drive.armed, what="the first fault to disarm")
+        stopped_at = len(motor.history)
         events.clear()
         drive.arm()
         await wait_for(lambda: not drive.armed, what="the persisting fault to disarm again")
@@ -143,6 +144,30 @@ def test_a_rearm_whose_fault_persists_disarms_again() -> None:
                                             StepperEventKind.AGENT_FAULT]
         assert not drive.link_up and "agent fault" in drive.self_disarmed
         assert motor.rate_steps_s == 0.0
+        # The RESET did not clear BACKEND while the backend still reported it, so the
+        # re-arm's ENABLE never reached the faulty backend (it had for one ramp step).
+        assert [r for _t, r in motor.history[stopped_at:] if r != 0.0] == []
+        assert agent.faults & AgentFault.BACKEND and agent.state is AgentState.FAULT
+        pc.cancel()
+        await _close(agent, drive)
+
+    run(main())
+
+
+def test_a_rearm_after_the_backend_recovers_runs_again() -> None:
+    # The other side of keeping BACKEND through a RESET: once the backend no longer
+    # reports its problem, the RESET clears the latch and the motor runs.
+    async def main() -> None:
+        agent, motor, drive = await _pair(deadman_ms=50)
+        drive.arm()
+        pc = asyncio.create_task(_keep_sending(drive, AREA_MM2))
+        await wait_for(lambda: agent.state is AgentState.RUNNING)
+        motor.fault_text = "driver overtemperature"
+        await wait_for(lambda: not drive.armed, what="the fault to disarm")
+        motor.fault_text = None  # it cooled down
+        drive.arm()
+        await wait_for(lambda: motor.rate_steps_s == 400.0, what="the motor to run again")
+        assert drive.armed and agent.faults == AgentFault.NONE
         pc.cancel()
         await _close(agent, drive)
 

@@ -13,7 +13,8 @@ Rules (docs/protocols.md, "Stepper link"):
   once (no ramp), DEADMAN is latched and the state is FAULT. Heartbeats do not feed it;
 * the PC's link dropping while running also stops the motor at once (LINK_LOST); so does a
   backend fault (BACKEND) or a FEED with a non-finite rate or a zero dead-man
-  (BAD_COMMAND). Latched faults hold the motor until a FEED carries RESET.
+  (BAD_COMMAND). Latched faults hold the motor until a FEED carries RESET; BACKEND stays
+  latched through a RESET while the backend still reports its problem.
 """
 
 from __future__ import annotations
@@ -146,9 +147,19 @@ class StepperAgent:
         now = self._now()
         limits = self.limits
         if FeedFlags.RESET in cmd.flags and self.faults & LATCHED_FAULTS:
-            log.info("faults reset by the PC", faults=str(self.faults))
-            self.faults = AgentFault.NONE
-            self.state = AgentState.STOPPED
+            # A backend that still reports its problem keeps BACKEND latched: clearing it
+            # let this FEED's ENABLE reach the broken backend for one ramp step before it
+            # re-latched (a generic pigpio error then sent one nonzero rate per RESET).
+            problem = self.backend.fault()
+            if problem is None:
+                log.info("faults reset by the PC", faults=str(self.faults))
+                self.faults = AgentFault.NONE
+                self.state = AgentState.STOPPED
+            else:
+                log.warning("reset refused: the backend still reports a fault",
+                            faults=str(self.faults), problem=problem)
+                self.faults = (self.faults & ~LATCHED_FAULTS) | AgentFault.BACKEND
+                self.state = AgentState.FAULT
         if FeedFlags.ENABLE in cmd.flags and (
                 not math.isfinite(cmd.rate_steps_s) or cmd.deadman_ms == 0):
             self._latch(AgentFault.BAD_COMMAND,
