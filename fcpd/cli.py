@@ -51,6 +51,9 @@ examples:
 
 # A latched safety fault ended the run (the extruder was stopped).
 EXIT_FAULT = 3
+# --simulate --inject: a fault injected to test the guard that the guard never latched (a
+# check of the guard that fails must not read as a pass; exit 0 hid it in scripts and CI).
+EXIT_INJECT_UNSEEN = 4
 
 
 def _positive_float(text: str) -> float:
@@ -106,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--inject", action="append", default=[], metavar="KIND@S[+D]",
                      help="make the simulated hardware fail S seconds into the print (for D"
                      " > 0 seconds): dropout, frozen, plc or overrun; repeatable. One the"
-                     " guard never latched is named in the summary (NOT SEEN)")
+                     " guard never latched is named in the summary (NOT SEEN) and exits 4")
     sim.add_argument("--json", action="store_true",
                      help="print the summary as one JSON object on stdout")
     sim.add_argument("--out", metavar="DIR",
@@ -240,7 +243,9 @@ def _simulate(args: argparse.Namespace) -> int:
     if summary["faults"]:
         return EXIT_FAULT
     # 130: the shell's code for "stopped by Ctrl-C"; what was done is kept.
-    return 130 if summary["interrupted"] else 0
+    if summary["interrupted"]:
+        return 130
+    return EXIT_INJECT_UNSEEN if summary.get("inject_unseen") else 0
 
 
 def _run(args: argparse.Namespace) -> int:

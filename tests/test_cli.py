@@ -303,12 +303,12 @@ def test_an_injected_fault_the_guard_never_latched_is_said(
     assert main([*base, "--inject", "plc@1", "--inject", "frozen@5+0"]) == 2
     assert "--inject 'frozen@5+0': the duration must be > 0 s" in capsys.readouterr().err
     assert not (tmp_path / "runs").exists(), "refused before any run folder is made"
-    assert main([*base, "--inject", "dropout@16.5"]) == 0
+    assert main([*base, "--inject", "dropout@16.5"]) == 4
     out = capsys.readouterr().out
     assert ("NOT SEEN             --inject dropout@16.5 never latched a fault: it starts at"
             " 16.5 s; the print ended at 1") in out
     # Started inside the print, but too late for the detector (0.2 s without motion).
-    assert main([*base, "--json", "--inject", "plc@15.9"]) == 0
+    assert main([*base, "--json", "--inject", "plc@15.9"]) == 4
     (miss,) = json.loads(capsys.readouterr().out)["inject_unseen"]
     assert miss == {"inject": "plc@15.9", "why": "the print ended at 16.000 s, 0.100 s"
                     " after it started, before the guard saw it"}
@@ -327,7 +327,7 @@ def test_an_injected_fault_the_guard_never_latched_is_said(
         {"inject": "dropout@5+0.001", "why": "it was over at 5.001 s, too short for the"
                                              " guard to see"}]
     # A jump at the very first sample has nothing to be a gap from: said so.
-    assert main([*base, "--json", "--inject", "overrun@0"]) == 0
+    assert main([*base, "--json", "--inject", "overrun@0"]) == 4
     assert json.loads(capsys.readouterr().out)["inject_unseen"] == [
         {"inject": "overrun@0", "why": "a jump at the first sample is no gap: there is no"
                                        " sample before it"}]
