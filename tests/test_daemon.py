@@ -143,6 +143,36 @@ def test_a_failing_tuner_never_leaves_the_loop_without_a_controller() -> None:
     asyncio.run(main())
 
 
+@pytest.mark.parametrize("bad", [math.nan, -1.0, 50.5])
+def test_a_proposal_outside_the_box_is_a_tuner_failure_not_a_crash(bad: float) -> None:
+    # A non-finite proposal ended the daemon as a crashed task (the loop refuses it), and
+    # one below the box (a negative Kp feeds the force back) or above it was deployed.
+    cfg = FcpdConfig().with_overrides(SHORT_WINDOWS)
+
+    async def main() -> None:
+        daemon = virtual_daemon(cfg, max_windows=5)
+        tuner = daemon.tuner
+        assert tuner is not None
+        real_ask = tuner.ask
+        calls = {"n": 0}
+
+        def wild_ask() -> Gains:
+            calls["n"] += 1
+            gains = real_ask()
+            return Gains(bad, gains.ki, gains.kd, gains.kdd) if calls["n"] == 3 else gains
+
+        tuner.ask = wild_ask  # type: ignore[method-assign]
+        result = await daemon.run()
+        ok = [r for r in result.records if r.status == "ok"]
+        assert len(ok) == 5  # the print went on
+        assert daemon.tuner_failures == 0  # counted, then reset by the next good proposal
+        assert all(0.0 <= r.gains.kp <= 50.0 for r in ok)
+        # Window 4 ran the best controller of the first three instead.
+        assert ok[3].gains == min(ok[:3], key=lambda r: r.rmse_n).gains
+
+    asyncio.run(main())
+
+
 def test_a_window_the_tuner_refuses_does_not_stop_the_print() -> None:
     # tell() raising used to crash the tuner task, which stops the extruder (a proposal
     # rounded just outside its box did it).
