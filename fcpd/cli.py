@@ -29,7 +29,7 @@ commands:
   fcpd interlock show|clear   the restart interlock: after a fault not re-armed or an
                               unclean exit, fcpd run starts faulted; clear it offline
   fcpd check-config FILE      validate a config file and name every problem
-  fcpd trials list|export|import
+  fcpd trials list|export|import|migrate
                               the trial store: every window of every print
   fcpd report RUN [--compare RUN2]
                               plots of a run: convergence, gains, force traces
@@ -158,7 +158,9 @@ def build_parser() -> argparse.ArgumentParser:
     te.add_argument("-o", "--output", metavar="FILE", help="file to write (default: stdout)")
     ti = trs.add_parser("import", help="add trials from a CSV or JSON export")
     ti.add_argument("file", metavar="FILE")
-    for action in (tl, te, ti):
+    tm = trs.add_parser("migrate", help="create the store, or bring it to this fcpd's"
+                        " schema version (list and export only read)")
+    for action in (tl, te, ti, tm):
         # Also after the action (`fcpd trials list --store X`); SUPPRESS keeps one given
         # before it (the sub-parser's values win, so an absent one must not be None).
         _add_store_options(action, default=argparse.SUPPRESS)

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from fcpd.tuner.store import (
+    SqliteTrialStore,
     StoreError,
     Trial,
     TrialStore,
@@ -37,6 +38,12 @@ def _list(store: TrialStore, args: argparse.Namespace) -> int:
 
 
 def _export(store: TrialStore, args: argparse.Namespace) -> int:
+    if args.output and isinstance(store, SqliteTrialStore) and _is_store_file(
+            Path(args.output), store.path):
+        # It wrote the export over the store and said nothing (exit 0).
+        print(f"{args.output}: that is the trial store itself (or one of its files);"
+              " export to another file", file=sys.stderr)
+        return 2
     text = store.export(args.format)
     if args.output:
         try:
@@ -46,6 +53,24 @@ def _export(store: TrialStore, args: argparse.Namespace) -> int:
             return 2
     else:
         sys.stdout.write(text)
+    return 0
+
+
+def _is_store_file(out: Path, store: Path) -> bool:
+    """Whether ``out`` is the SQLite store or its WAL, shared-memory or journal file."""
+    for suffix in ("", "-wal", "-shm", "-journal"):
+        twin = store.with_name(store.name + suffix)
+        try:
+            if out.resolve() == twin.resolve() or (out.exists() and out.samefile(twin)):
+                return True
+        except OSError:
+            continue
+    return False
+
+
+def _migrate(store: TrialStore, args: argparse.Namespace) -> int:
+    # Opening the store for writing created or migrated it; say where it stands.
+    print(f"{store.location}: schema version {store.schema_version}")
     return 0
 
 
@@ -70,7 +95,11 @@ def _import(store: TrialStore, args: argparse.Namespace) -> int:
     return 0
 
 
-ACTIONS = {"list": _list, "export": _export, "import": _import}
+ACTIONS = {"list": _list, "export": _export, "import": _import, "migrate": _migrate}
+# list and export open the store read-only: no write lock taken, no writer waited for,
+# nothing created or migrated (until 2026-12-20 a list gave any SQLite file fcpd's tables,
+# and failed after 10 s while an import held the write lock).
+READ_ONLY = ("list", "export")
 
 
 def run_trials(args: argparse.Namespace) -> int:
@@ -87,7 +116,7 @@ def run_trials(args: argparse.Namespace) -> int:
         # Without [store] path the daemon's default is the state directory of the user it
         # runs as (the service: XDG_STATE_HOME=/var/lib), which this user may not share.
         where = cfg.store.url or cfg.store.path or default_store_path()
-    if (not is_postgres_url(str(where)) and args.trials_command != "import"
+    if (not is_postgres_url(str(where)) and args.trials_command in READ_ONLY
             and not Path(where).exists()):
         print(f"{where}: no trial store yet (run fcpd --simulate, or pass --store)",
               file=sys.stderr)
@@ -95,7 +124,8 @@ def run_trials(args: argparse.Namespace) -> int:
     try:
         if args.trials_command == "import":
             args.import_trials = _read_import(Path(args.file))
-        store = open_trial_store(where, interactive=True)
+        store = open_trial_store(where, interactive=True,
+                                 read_only=args.trials_command in READ_ONLY)
     except StoreError as exc:
         print(exc, file=sys.stderr)
         return 2

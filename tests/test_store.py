@@ -728,3 +728,161 @@ def test_a_window_retried_after_a_fault_is_stored_under_its_own_index(tmp_path: 
     assert rec.store_failures == []
     rows = [(t.window_index, t.status) for t in SqliteTrialStore(path).trials()]
     assert rows == [(1, "ok"), (2, "partial"), (3, "ok"), (4, "ok")]
+
+
+def _sha(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_a_newer_store_and_another_program_s_database_are_refused_untouched(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # WAL mode was set before the version check (a newer store's header changed), and any
+    # file, another program's database or an empty one, got fcpd's tables from a list.
+    newer = tmp_path / "newer.sqlite"
+    db = sqlite3.connect(newer)
+    db.execute("CREATE TABLE trials (id INTEGER PRIMARY KEY, whatever TEXT)")
+    db.execute(f"PRAGMA user_version = {SCHEMA_VERSION + 1}")
+    db.commit()
+    db.close()
+    foreign = tmp_path / "notes.sqlite"
+    db = sqlite3.connect(foreign)
+    db.execute("CREATE TABLE notes (body TEXT)")
+    db.execute("INSERT INTO notes VALUES ('keep me')")
+    db.commit()
+    db.close()
+    empty = tmp_path / "empty.sqlite"
+    empty.write_bytes(b"")
+    before = {p: _sha(p) for p in (newer, foreign, empty)}
+    with pytest.raises(StoreError, match="is newer than this fcpd understands"):
+        SqliteTrialStore(newer)
+    with pytest.raises(StoreError, match=r"not an fcpd trial store \(no schema version, and"
+                                         r" tables of its own: notes\)"):
+        SqliteTrialStore(foreign)
+    for path in (newer, foreign, empty):
+        assert main(["trials", "--store", str(path), "list"]) == 2
+    err = capsys.readouterr().err
+    assert "an empty database" in err and "tables of its own: notes" in err
+    assert main(["trials", "--store", str(foreign), "export", "-o",
+                 str(tmp_path / "x.csv")]) == 2
+    assert {p: _sha(p) for p in before} == before
+    assert sorted(q.name for q in tmp_path.iterdir()) == [
+        "empty.sqlite", "newer.sqlite", "notes.sqlite"]  # no -wal, no export
+
+
+def test_list_and_export_read_while_a_writer_holds_the_lock(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # Opening always took the write lock, so a list (or a daemon's start) waited 10 s for a
+    # long import and failed with "database is locked".
+    import time
+
+    path = tmp_path / "t.sqlite"
+    SqliteTrialStore(path).add_many([trial(1), trial(2)])
+    holder = sqlite3.connect(path, isolation_level=None)
+    holder.execute("BEGIN IMMEDIATE")
+    holder.execute("DELETE FROM trials WHERE window_index = 2")  # not yet committed
+    try:
+        t0 = time.monotonic()
+        assert main(["trials", "--store", str(path), "list"]) == 0
+        assert main(["trials", "--store", str(path), "export", "--format", "json"]) == 0
+        store = SqliteTrialStore(path)  # up to date: opened without the lock too
+        assert len(store.trials()) == 2
+        store.close()
+        assert time.monotonic() - t0 < 3.0
+    finally:
+        holder.execute("ROLLBACK")
+        holder.close()
+    out = capsys.readouterr()
+    assert "2 trial(s) in" in out.err
+    ro = SqliteTrialStore(path, read_only=True)
+    with pytest.raises(StoreError, match="readonly"):
+        ro.add(trial(3))
+    ro.close()
+
+
+def test_an_export_onto_the_store_itself_is_refused(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "t.sqlite"
+    SqliteTrialStore(path).add_many([trial(1)])
+    for target in (path, tmp_path / "t.sqlite-wal", tmp_path / "." / "t.sqlite"):
+        assert main(["trials", "--store", str(path), "export", "-o", str(target)]) == 2
+        assert "that is the trial store itself" in capsys.readouterr().err
+    assert len(SqliteTrialStore(path).trials()) == 1  # it had become CSV text
+
+
+def test_trials_migrate_brings_an_old_store_up_and_list_reads_it_as_it_is(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from fcpd.tuner.store import MIGRATIONS
+
+    path = tmp_path / "v1.sqlite"
+    db = sqlite3.connect(path, isolation_level=None)
+    db.executescript(MIGRATIONS[1])
+    row = SqliteTrialStore(tmp_path / "src.sqlite")
+    for i in range(1, 6):
+        r = trial(i)
+        vals = {**{c: getattr(r, c) for c in ("print_id", "printer_id", "window_index",
+                                              "material", "nozzle_mm", "temperature_c",
+                                              "geometry", "reference_n", "kp", "ki", "kd",
+                                              "kdd", "rmse_n", "status", "fcpd_version",
+                                              "started_at")},
+                "recorded_at": "2026-12-13T05:00:00+00:00"}
+        db.execute(f"INSERT INTO trials ({', '.join(vals)}) VALUES"
+                   f" ({', '.join('?' for _ in vals)})", list(vals.values()))
+    row.close()
+    # The newest rows gone, as the outbox deletes what it delivered.
+    db.execute("DELETE FROM trials WHERE window_index > 3")
+    db.execute("PRAGMA user_version = 1")
+    db.close()
+    assert main(["trials", "--store", str(path), "list"]) == 0
+    assert "3 trial(s)" in capsys.readouterr().err
+    assert sqlite3.connect(path).execute("PRAGMA user_version").fetchone()[0] == 1
+    assert main(["trials", "--store", str(path), "migrate"]) == 0
+    assert f"{path}: schema version {SCHEMA_VERSION}" in capsys.readouterr().out
+    store = SqliteTrialStore(path)
+    # The id counter survives the table's rebuild: ids of deleted rows are not given
+    # again (the copy alone had reset it to 3, so this got id 4).
+    assert store.add(trial(9)) == 6
+    store.close()
+
+
+def test_an_import_refuses_what_it_would_store_as_something_else(
+        tmp_path: Path) -> None:
+    good = json.loads(export_trials([trial(1)], "json"))[0]
+
+    def refused(records: object, message: str, raw: str | None = None) -> None:
+        text = raw if raw is not None else json.dumps(records)
+        with pytest.raises(StoreError, match=re.escape(message)):
+            parse_trials(text, "x.json")
+
+    # Tracebacks (exit 1) before: OverflowError, the 4300-digit limit, RecursionError.
+    refused(None, "kp: not a number (1000000000", raw=json.dumps([good]).replace(
+        '"kp": 21.0', '"kp": 1' + "0" * 400))
+    refused(None, "x.json: not valid JSON", raw=json.dumps([good]).replace(
+        '"kp": 21.0', '"kp": 1' + "0" * 5000))
+    refused(None, "x.json: not valid JSON: nested too deeply",
+            raw=json.dumps([dict(good, stats={"a": 0})]).replace(
+                '"a": 0', '"a": ' + "[" * 200_000 + "]" * 200_000))
+    # Stored as something else before.
+    refused([dict(good, abort_reason={"x": 1})], "abort_reason: must be a string")
+    refused([dict(good, recorded_at=12345)], "recorded_at: must be a string")
+    refused([dict(good, stats=[])], "stats: must be an object (got list)")
+    refused([dict(good, humidity_pct=40)], "unknown field(s): humidity_pct")
+    refused([dict(good, window_index="1_0")], "window_index: not an integer ('1_0')")
+    refused([dict(good, kp="2_1")], "kp: not a number ('2_1')")
+    # null stats and a missing one are "no statistics", as before.
+    assert parse_trials(json.dumps([dict(good, stats=None)]), "x.json")[0].stats == {}
+    # CSV: the same number rule, and a header that names a column twice.
+    csv_text = export_trials([trial(1)], "csv")
+    header, line = csv_text.splitlines()
+    cols = header.split(",")
+    values = next(csv.reader([line]))
+    values[cols.index("window_index")] = "1_0"
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="\n").writerows([cols, values])
+    with pytest.raises(StoreError, match=re.escape("window_index: not an integer ('1_0')")):
+        parse_trials(buf.getvalue(), "x.csv")
+    twice = header + ",kp\n" + line + ",99\n"
+    with pytest.raises(StoreError, match="the header names 'kp' more than once"):
+        parse_trials(twice, "x.csv")
+

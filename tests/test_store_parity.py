@@ -325,3 +325,13 @@ def test_a_farm_store_upgraded_by_a_newer_fcpd_keeps_this_daemon_s_windows_in_th
 
     assert asyncio.run(main()) == "queued"
     assert [t.window_index for t in SqliteTrialStore(tmp_path / "outbox.sqlite").trials()] == [2]
+
+
+def test_minus_zero_comes_back_as_zero(open_store: Callable[[], TrialStore]) -> None:
+    # SQLite gave 0.0 back for -0.0 and PostgreSQL -0.0, so their exports differed.
+    store = open_store()
+    store.add(trial(1, temperature_c=-0.0, kdd=-0.0, rmse_n=-0.0))
+    (back,) = store.trials()
+    signs = [math.copysign(1.0, v) for v in (back.temperature_c, back.kdd, back.rmse_n or 0.0)]
+    assert signs == [1.0, 1.0, 1.0]
+    assert "-0.0" not in store.export("csv") and "-0.0" not in store.export("json")

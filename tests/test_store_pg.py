@@ -375,3 +375,53 @@ def test_fcpd_s_server_timeouts_join_the_url_s_own_options(
     assert "statement_timeout" not in options(base, interactive=True)
     monkeypatch.setenv("PGOPTIONS", "-c search_path=farm")
     assert "search_path=farm" in options(base)  # libpq's variable is kept, not replaced
+
+
+def test_a_role_that_may_not_migrate_an_older_schema_queues_rather_than_loses(
+        pg_url: str, capsys: pytest.CaptureFixture[str]) -> None:
+    # A farm upgraded before its owner migrated: the printers' role may only read and
+    # insert, and its first write raised a plain StoreError (the window neither stored nor
+    # kept in the outbox). It is unavailable now, and names the command that migrates.
+    from fcpd.tuner.store_pg import MIGRATIONS
+
+    schema = dict(parse_qsl(urlsplit(pg_url).query))["options"].split("=", 1)[1]
+    with psycopg.connect(pg_url, autocommit=True) as conn:
+        conn.execute(MIGRATIONS[1].split(";")[0])
+        conn.execute("CREATE TABLE schema_version (one BOOLEAN PRIMARY KEY DEFAULT TRUE"
+                     " CHECK (one), version INTEGER NOT NULL)")
+        conn.execute("INSERT INTO schema_version (version) VALUES (1)")
+        role = f"fcpd_app_{uuid.uuid4().hex[:8]}"
+        password = uuid.uuid4().hex
+        try:
+            conn.execute(f"CREATE ROLE {role} LOGIN PASSWORD '{password}'")
+        except psycopg.errors.InsufficientPrivilege:
+            pytest.skip("the test server's role may not create roles (.ci/postgres-start's"
+                        " may)")
+        conn.execute(f"GRANT USAGE ON SCHEMA {schema} TO {role}")
+        conn.execute(f"GRANT SELECT, INSERT ON ALL TABLES IN SCHEMA {schema} TO {role}")
+        conn.execute(f"GRANT USAGE ON ALL SEQUENCES IN SCHEMA {schema} TO {role}")
+    parts = urlsplit(pg_url)
+    app_url = urlunsplit(parts._replace(
+        netloc=f"{role}:{password}@{parts.hostname}:{parts.port}"))
+    try:
+        store = open_trial_store(app_url)
+        with pytest.raises(StoreUnavailableError,
+                           match=r"schema version 1, older than this fcpd's \(2\), and this"
+                                 r" role may not create or migrate it .*trials --store"
+                                 r" .* migrate"):
+            store.add(trial(1))
+        store.close()
+        # Reading needs no migration: list reads the old schema as it is.
+        assert main(["trials", "--store", app_url, "list"]) == 0
+        assert "0 trial(s)" in capsys.readouterr().err
+        assert main(["trials", "--store", pg_url, "migrate"]) == 0
+        assert f"schema version {SCHEMA_VERSION}" in capsys.readouterr().out
+        store = open_trial_store(app_url)
+        assert store.add(trial(1))
+        store.close()
+    finally:
+        with psycopg.connect(pg_url, autocommit=True) as conn:
+            conn.execute(f"REVOKE ALL ON ALL TABLES IN SCHEMA {schema} FROM {role}")
+            conn.execute(f"REVOKE ALL ON ALL SEQUENCES IN SCHEMA {schema} FROM {role}")
+            conn.execute(f"REVOKE ALL ON SCHEMA {schema} FROM {role}")
+            conn.execute(f"DROP ROLE {role}")

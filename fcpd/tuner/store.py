@@ -24,6 +24,7 @@ import csv
 import io
 import json
 import math
+import re
 import sqlite3
 import threading
 from abc import ABC, abstractmethod
@@ -70,7 +71,9 @@ MIGRATIONS: dict[int, str] = {
     """,
     # Version 2: the key includes the printer, so two printers of a farm whose print ids
     # happen to agree (run folders named by the second and the label) do not collide.
-    # SQLite cannot change a table constraint in place: rebuild the table, keeping ids.
+    # SQLite cannot change a table constraint in place: rebuild the table, keeping ids and
+    # the id counter (the copy alone set it to the highest id left, so ids of deleted
+    # rows, as the outbox deletes, were given again; until 2026-12-20).
     2: """
     CREATE TABLE trials_v2 (
         id             INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -94,6 +97,9 @@ MIGRATIONS: dict[int, str] = {
         UNIQUE (printer_id, print_id, window_index)
     );
     INSERT INTO trials_v2 SELECT * FROM trials;
+    DELETE FROM sqlite_sequence WHERE name = 'trials_v2';
+    INSERT INTO sqlite_sequence (name, seq)
+        SELECT 'trials_v2', seq FROM sqlite_sequence WHERE name = 'trials';
     DROP TABLE trials;
     ALTER TABLE trials_v2 RENAME TO trials;
     CREATE INDEX trials_context ON trials (material, nozzle_mm, geometry, reference_n);
@@ -175,6 +181,11 @@ def trial_row(t: Trial) -> dict[str, Any]:
     row = {c: getattr(t, c) for c in _COLUMNS}
     row["recorded_at"] = t.recorded_at or _now()
     row["cost_norm"] = t.cost_norm
+    for c in (*_FINITE, "rmse_n", "cost_norm"):
+        if row[c] is not None:
+            # float, and -0.0 as 0.0: SQLite stores -0.0 as 0.0 and PostgreSQL keeps it,
+            # so the two exports differed (until 2026-12-20).
+            row[c] = float(row[c]) + 0.0
     for c, v in row.items():
         if isinstance(v, str):
             _check_text(c, v)
@@ -296,17 +307,19 @@ class TrialStore(ABC):
         return self.add_many(parse_trials(text, source))
 
 
-def open_trial_store(where: str | Path, *, interactive: bool = False) -> TrialStore:
+def open_trial_store(where: str | Path, *, interactive: bool = False,
+                     read_only: bool = False) -> TrialStore:
     """A PostgreSQL store for a ``postgresql://`` or ``postgres://`` URL, else SQLite
-    (``interactive``: a person's command; see :class:`PostgresTrialStore`)."""
+    (``interactive``: a person's command; see :class:`PostgresTrialStore`; ``read_only``:
+    for reading only, nothing created or migrated)."""
     if is_postgres_url(str(where)):
         try:
             from fcpd.tuner.store_pg import PostgresTrialStore
         except ImportError as exc:
             raise StoreError("the PostgreSQL trial store needs psycopg 3: pip install"
                              " 'fcpd[postgres]'") from exc
-        return PostgresTrialStore(str(where), interactive=interactive)
-    return SqliteTrialStore(where)
+        return PostgresTrialStore(str(where), interactive=interactive, read_only=read_only)
+    return SqliteTrialStore(where, read_only=read_only)
 
 
 def is_postgres_url(where: str) -> bool:
@@ -339,33 +352,74 @@ def select_trials_sql(
 
 
 class SqliteTrialStore(TrialStore):
-    """Trials in one SQLite file. Safe to share between processes on one machine."""
+    """Trials in one SQLite file. Safe to share between processes on one machine.
 
-    def __init__(self, path: str | Path) -> None:
+    ``read_only`` (``fcpd trials list`` and ``export``): the file is opened with
+    ``mode=ro``, so reading takes no write lock, waits for no writer and changes nothing;
+    a store at an older version is read as it is. Otherwise an up-to-date store is opened
+    without the write lock too; only a migration takes it.
+    """
+
+    def __init__(self, path: str | Path, *, read_only: bool = False) -> None:
         self.path = Path(path)
         self._lock = threading.Lock()
+        self.read_only = read_only
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            # The daemon calls the store from worker threads (asyncio.to_thread), one call
-            # at a time; the lock below keeps it that way even if callers overlap.
-            self._db = sqlite3.connect(self.path, timeout=10.0, isolation_level=None,
-                                       check_same_thread=False)
+            if read_only:
+                # mode=ro: a missing file is an error, never a new empty store.
+                uri = f"{self.path.resolve().as_uri()}?mode=ro"
+                self._db = sqlite3.connect(uri, uri=True, timeout=10.0, isolation_level=None,
+                                           check_same_thread=False)
+            else:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                # The daemon calls the store from worker threads (asyncio.to_thread), one
+                # call at a time; the lock below keeps it that way even if callers overlap.
+                self._db = sqlite3.connect(self.path, timeout=10.0, isolation_level=None,
+                                           check_same_thread=False)
             self._db.row_factory = sqlite3.Row
-            self._db.execute("PRAGMA journal_mode = WAL")
-            self._db.execute("PRAGMA synchronous = FULL")
-            self._migrate()
+            try:
+                # Checked before anything is written: a store from a newer fcpd, or another
+                # program's database, is refused untouched (until 2026-12-20 WAL mode was
+                # set first, and any file got fcpd's tables).
+                version = self._check_version()
+                if not read_only:
+                    self._db.execute("PRAGMA journal_mode = WAL")
+                    self._db.execute("PRAGMA synchronous = FULL")
+                    if version < SCHEMA_VERSION:
+                        self._migrate()
+            except BaseException:
+                self._db.close()
+                raise
         except (OSError, sqlite3.Error) as exc:
             raise StoreError(f"{self.path}: cannot open the trial store: {exc}") from exc
+
+    def _check_version(self) -> int:
+        """The store's schema version; a StoreError for one newer than this fcpd's, or for
+        a database of another program (no version, but tables of its own)."""
+        version = int(self._db.execute("PRAGMA user_version").fetchone()[0])
+        if version > SCHEMA_VERSION:
+            raise StoreError(f"{self.path}: schema version {version} is newer than this"
+                             f" fcpd understands ({SCHEMA_VERSION}); upgrade fcpd")
+        tables = [r[0] for r in self._db.execute(
+            "SELECT name FROM sqlite_master WHERE type = 'table'"
+            " AND name NOT LIKE 'sqlite_%' ORDER BY name")]
+        if version == 0 and tables:
+            raise StoreError(f"{self.path}: not an fcpd trial store (no schema version, and"
+                             f" tables of its own: {', '.join(tables[:5])}); name another"
+                             " file")
+        if version == 0 and self.read_only:
+            raise StoreError(f"{self.path}: not an fcpd trial store (an empty database)")
+        if version > 0 and "trials" not in tables:
+            raise StoreError(f"{self.path}: not an fcpd trial store (schema version"
+                             f" {version}, but no trials table)")
+        return version
 
     def _migrate(self) -> None:
         # Under the write lock, and reading the version only once holding it, so several
         # daemons opening a new store at once migrate it exactly once.
         self._db.execute("BEGIN IMMEDIATE")
         try:
-            version = int(self._db.execute("PRAGMA user_version").fetchone()[0])
-            if version > SCHEMA_VERSION:
-                raise StoreError(f"{self.path}: schema version {version} is newer than this"
-                                 f" fcpd understands ({SCHEMA_VERSION}); upgrade fcpd")
+            version = self._check_version()
             for v in range(version + 1, SCHEMA_VERSION + 1):
                 for statement in MIGRATIONS[v].split(";"):
                     if statement.strip():
@@ -485,6 +539,7 @@ def export_trials(trials: Iterable[Trial], fmt: Literal["csv", "json"]) -> str:
 
 
 _FLOATS = ("nozzle_mm", "temperature_c", "reference_n", "kp", "ki", "kd", "kdd")
+_IMPORT_FIELDS = frozenset(EXPORT_FIELDS)
 _STRINGS = ("print_id", "printer_id", "material", "geometry", "fcpd_version", "started_at")
 
 
@@ -502,8 +557,11 @@ def parse_trials(text: str, source: str) -> list[Trial]:
     if stripped.startswith(("[", "{")):
         try:
             records = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise StoreError(f"{source}: not valid JSON: {exc}") from exc
+        except (ValueError, RecursionError) as exc:
+            # ValueError: JSONDecodeError, and an integer past Python's 4300 digits;
+            # RecursionError: arrays nested past the parser's depth.
+            what = "nested too deeply" if isinstance(exc, RecursionError) else exc
+            raise StoreError(f"{source}: not valid JSON: {what}") from None
         if isinstance(records, dict):
             raise StoreError(f"{source}: expected a JSON list of trials, got one object"
                              " (an export is a list: [ {...}, ... ])")
@@ -522,6 +580,11 @@ def parse_trials(text: str, source: str) -> list[Trial]:
         if not records:
             raise StoreError(f"{source}: no trials found (expected CSV with a header or JSON)")
         header = list(reader.fieldnames or [])
+        twice = sorted({c for c in header if header.count(c) > 1})
+        if twice:
+            # csv keeps the last of two same-named columns, silently.
+            raise StoreError(f"{source}: the header names {', '.join(map(repr, twice))}"
+                             " more than once; nothing imported")
     out, errors = [], []
     seen: dict[tuple[str, str, int], int] = {}
     for n, rec in enumerate(records, start=1):
@@ -556,17 +619,40 @@ def _check_csv_row(rec: dict[Any, Any], fields_n: int) -> None:
                          f" (no {', '.join(missing)}): cut short?")
 
 
+# A number written as text (every CSV field): decimal notation only. Python's float() and
+# int() also take "1_0" (as 10), which an import stored as another number.
+_DECIMAL = re.compile(r"\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*")
+_INTEGER = re.compile(r"\s*[+-]?\d+\s*")
+
+
 def _number(f: str, v: Any) -> float:
     # JSON true/false and null are not numbers, even though Python would coerce them.
     if isinstance(v, bool) or v is None or isinstance(v, list | dict):
         raise ValueError(f"{f}: not a number ({v!r})")
+    if isinstance(v, str) and not _DECIMAL.fullmatch(v):
+        raise ValueError(f"{f}: not a number ({v!r})")
     try:
         x = float(v)
-    except (TypeError, ValueError):
-        raise ValueError(f"{f}: not a number ({v!r})") from None
+    except (TypeError, ValueError, OverflowError):
+        # OverflowError: an integer too large for a float (JSON allows any number of digits)
+        raise ValueError(f"{f}: not a number ({_short(v)})") from None
     if not math.isfinite(x):
         raise ValueError(f"{f}: not finite ({v!r})")
     return x
+
+
+def _short(v: Any) -> str:
+    """``repr(v)``, cut to a readable length (a 5000-digit number, say)."""
+    text = repr(v)
+    return text if len(text) <= 40 else f"{text[:30]}... ({len(text)} characters)"
+
+
+def _text_or_empty(f: str, v: Any) -> str:
+    if v is None:
+        return ""
+    if not isinstance(v, str):
+        raise ValueError(f"{f}: must be a string (got {_short(v)})")
+    return v
 
 
 def _trial_from_record(rec: dict[str, Any]) -> Trial:
@@ -574,6 +660,11 @@ def _trial_from_record(rec: dict[str, Any]) -> Trial:
     missing = [f for f in required if f not in rec]
     if missing:
         raise ValueError(f"missing field(s): {', '.join(missing)}")
+    # A field this fcpd does not know (a typo, or a newer fcpd's) would be dropped unseen.
+    unknown = [str(f) for f in rec if f not in _IMPORT_FIELDS]
+    if unknown:
+        raise ValueError(f"unknown field(s): {', '.join(unknown)} (this fcpd imports"
+                         f" {', '.join(EXPORT_FIELDS)})")
     values: dict[str, Any] = {}
     for f in _FLOATS:
         values[f] = _number(f, rec[f])
@@ -588,11 +679,12 @@ def _trial_from_record(rec: dict[str, Any]) -> Trial:
         values[f] = rec[f]
     index = rec["window_index"]
     try:
-        if isinstance(index, bool) or (isinstance(index, float) and not index.is_integer()):
+        if (isinstance(index, bool) or (isinstance(index, float) and not index.is_integer())
+                or (isinstance(index, str) and not _INTEGER.fullmatch(index))):
             raise ValueError
         values["window_index"] = int(index)
-    except (TypeError, ValueError):
-        raise ValueError(f"window_index: not an integer ({index!r})") from None
+    except (TypeError, ValueError, OverflowError):
+        raise ValueError(f"window_index: not an integer ({_short(index)})") from None
     if rec["status"] not in STATUSES:
         raise ValueError(f"status: must be one of {', '.join(STATUSES)} (got {rec['status']!r})")
     values["status"] = rec["status"]
@@ -605,15 +697,17 @@ def _trial_from_record(rec: dict[str, Any]) -> Trial:
         values["rmse_n"] = _number("rmse_n", rmse)
         if values["rmse_n"] < 0:
             raise ValueError(f"rmse_n: must be >= 0 (got {rmse!r})")
-    stats = rec.get("stats") or {}
-    if isinstance(stats, str):
+    stats = rec.get("stats")
+    if stats is None or stats == "":
+        stats = {}  # left out (a hand-made file): no statistics
+    elif isinstance(stats, str):
         try:
             stats = json.loads(stats)
-        except json.JSONDecodeError:
+        except (ValueError, RecursionError):
             raise ValueError("stats: not valid JSON") from None
     if not isinstance(stats, dict):
         raise ValueError(f"stats: must be an object (got {type(stats).__name__})")
     values["stats"] = stats
-    values["abort_reason"] = str(rec.get("abort_reason") or "")
-    values["recorded_at"] = str(rec.get("recorded_at") or "")
+    values["abort_reason"] = _text_or_empty("abort_reason", rec.get("abort_reason"))
+    values["recorded_at"] = _text_or_empty("recorded_at", rec.get("recorded_at"))
     return Trial(**values)

@@ -124,10 +124,13 @@ class PostgresTrialStore(TrialStore):
     and taken from ``~/.pgpass`` / ``PGPASSFILE`` or ``PGPASSWORD``, as libpq does.
     """
 
-    def __init__(self, conninfo: str, *, interactive: bool = False) -> None:
+    def __init__(self, conninfo: str, *, interactive: bool = False,
+                 read_only: bool = False) -> None:
         """``interactive``: for a person's command (``fcpd trials``), whose long export may
         take longer than a daemon's statements may: no statement timeout (the lock
-        timeout stays)."""
+        timeout stays). ``read_only``: never create or migrate the schema (``fcpd trials
+        list`` and ``export``); a store at an older version is read as it is."""
+        self.read_only = read_only
         try:
             params: dict[str, Any] = conninfo_to_dict(conninfo)
         except psycopg.ProgrammingError as exc:
@@ -196,6 +199,7 @@ class PostgresTrialStore(TrialStore):
         return StoreError(f"{self._location}: {what}: {_one_line(exc)}")
 
     def _migrate(self, conn: psycopg.Connection[Any]) -> int:
+        row = None
         try:
             # Up to date (every connection but a farm's first): read only, so a role that
             # may only SELECT and INSERT (no CREATE, no UPDATE) can run the store.
@@ -205,6 +209,11 @@ class PostgresTrialStore(TrialStore):
                        if found is not None and found[0] is not None else None)
             if row is not None and int(row[0]) >= SCHEMA_VERSION:
                 return self._check_not_newer(int(row[0]))
+            if self.read_only:
+                if row is None:
+                    raise StoreError(f"{self._location}: no fcpd trial store here yet"
+                                     " (no schema_version table)")
+                return int(row[0])
             with conn.transaction():
                 # The lock first, then the version: whoever waits reads the winner's result.
                 conn.execute("SELECT pg_advisory_xact_lock(%s,"
@@ -221,6 +230,17 @@ class PostgresTrialStore(TrialStore):
                 conn.execute("INSERT INTO schema_version (version) VALUES (%s)"
                              " ON CONFLICT (one) DO UPDATE SET version = EXCLUDED.version",
                              (max(version, SCHEMA_VERSION),))
+        except psycopg.errors.InsufficientPrivilege as exc:
+            # A printer's role that may only read and insert, on a schema older than this
+            # fcpd's (a farm upgraded before its owner migrated): unavailable, not bad
+            # data, so the windows wait in the outbox until the owner migrates (until
+            # 2026-12-20 they were neither stored nor kept).
+            found = ("no schema yet" if row is None else
+                     f"schema version {int(row[0])}, older than this fcpd's ({SCHEMA_VERSION})")
+            raise StoreUnavailableError(
+                f"{self._location}: {found}, and this role may not create or migrate it"
+                f" ({_one_line(exc)}); run fcpd trials --store postgresql://OWNER@HOST/DB"
+                " migrate once as the database's owner") from exc
         except psycopg.Error as exc:
             failure = self._failure(exc, "cannot open the trial store")
             raise failure from exc
