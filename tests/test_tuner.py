@@ -219,13 +219,25 @@ def test_the_cost_s_unit_changes_no_proposal_and_no_incumbent() -> None:
     base, base_tuner = drive(1.0)
     best = base_tuner.best()
     assert best is not None
-    for unit in (1e3, 1e-2):
+    # 1e-12: costs below 1e-9 were floored there before the log, so all were alike.
+    for unit in (1e3, 1e-2, 1e-12):
         asked, tuner = drive(unit)
         assert np.array_equal(asked[:5], base[:5])  # the manual gains and the design
         assert np.abs(asked - base).max() < 2e-3
         other = tuner.best()
         assert other is not None and other.index == best.index
         assert other.predicted_cost == pytest.approx(unit * best.predicted_cost, rel=1e-3)
+
+
+def test_a_cost_that_is_not_a_number_is_refused_and_one_of_numpy_s_comes_back_a_float(
+) -> None:
+    tuner = Tuner(TunerConfig(), seed=5, prior=(p for p in ()))  # any iterable prior
+    g = tuner.ask()
+    with pytest.raises(ValueError, match="cost must be a number, got True"):
+        tuner.tell(g, True)  # type: ignore[arg-type]  # was told as a cost of 1
+    tuner.tell(g, np.float64(0.03))
+    best = tuner.best()
+    assert best is not None and type(best.observed_cost) is float
 
 
 def test_aborted_windows_get_a_capped_cost_and_steer_the_search_away() -> None:
@@ -398,3 +410,24 @@ def test_the_tuner_fits_with_the_length_scale_prior_unless_turned_off() -> None:
     # bound, 10); the prior keeps every one near the unit cube's scale.
     assert without[1:].max() > 5.0
     assert with_prior[1:].max() < 4.0
+
+
+def test_a_tuner_pickled_mid_run_goes_on_with_the_same_proposals() -> None:
+    # The way to keep a harness's tuning run across processes (docs/tuner.md, Python API).
+    import pickle
+
+    tuner = Tuner(TunerConfig(), seed=3)
+    rng = np.random.default_rng(3)
+    centre = np.array([0.45, 0.3, 0.1, 0.05])
+    for _ in range(7):
+        g = tuner.ask()
+        tuner.tell(g, quadratic_cost(tuner.space, centre, rng, g))
+    copy = pickle.loads(pickle.dumps(tuner))
+    for _ in range(3):
+        a, b = tuner.ask(), copy.ask()
+        assert a == b
+        cost = quadratic_cost(tuner.space, centre, rng, a)
+        tuner.tell(a, cost)
+        copy.tell(b, cost)
+    best, other = tuner.best(), copy.best()
+    assert best is not None and other is not None and best.gains == other.gains

@@ -23,7 +23,7 @@ from __future__ import annotations
 import asyncio
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass
 from typing import Any
@@ -67,10 +67,6 @@ def deployable_argmin(values: np.ndarray, X_unit: np.ndarray, rule: IntegralRule
             return int(np.argmin(values))
     idx = np.flatnonzero(ok)
     return int(idx[np.argmin(values[idx])])
-
-
-# A cost of 0 or below cannot be logged; no real RMSE is that small.
-_MIN_COST = 1e-9
 
 
 @dataclass(frozen=True)
@@ -498,8 +494,9 @@ class Tuner:
         space: SearchSpace | None = None,
         *,
         reference_n: float | None = None,
-        prior: Sequence[PriorTrial] = (),
+        prior: Iterable[PriorTrial] = (),
     ) -> None:
+        prior = tuple(prior)  # any iterable: a generator failed on len()
         self.cfg = cfg
         if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
             raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
@@ -643,6 +640,11 @@ class Tuner:
         told; so are gains outside the search box (``cfg.bounds``), which the GP could
         only file at the box's face.
         """
+        if isinstance(cost, bool) or not isinstance(cost, int | float | np.floating
+                                                    | np.integer):
+            # True was told as a cost of 1.
+            raise ValueError(f"cost must be a number, got {cost!r}; nothing was told")
+        cost = float(cost)  # observed_cost comes back as a float, whatever was told
         if cost == math.inf:
             self.tell_aborted(gains)
             return
@@ -731,7 +733,9 @@ class Tuner:
         return self.cfg.cost_model == "log"
 
     def _model_cost(self, cost: float) -> float:
-        return math.log(max(cost, _MIN_COST)) if self._log_cost else cost
+        # Any cost > 0 (tell refuses 0 with the log cost): a floor here (1e-9, until
+        # 2026-12-20) made costs in a small unit (RMSE in 1e-10 N) all alike.
+        return math.log(cost) if self._log_cost else cost
 
     def _cost_of_model(self, y: float) -> float:
         return math.exp(y) if self._log_cost else y
