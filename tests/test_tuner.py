@@ -14,7 +14,7 @@ import pytest
 
 from fcpd.config import BoundsConfig, GainsConfig, TunerConfig
 from fcpd.loop.gains import Gains
-from fcpd.tuner import Tuner
+from fcpd.tuner import PriorTrial, Tuner
 from fcpd.tuner.acquisition import expected_improvement
 from fcpd.tuner.gp import fit_gp
 from fcpd.tuner.space import SearchSpace
@@ -231,10 +231,11 @@ def test_the_cost_s_unit_changes_no_proposal_and_no_incumbent() -> None:
 
 def test_a_cost_that_is_not_a_number_is_refused_and_one_of_numpy_s_comes_back_a_float(
 ) -> None:
-    tuner = Tuner(TunerConfig(), seed=5, prior=(p for p in ()))  # any iterable prior
+    no_prior: list[PriorTrial] = []
+    tuner = Tuner(TunerConfig(), seed=5, prior=iter(no_prior))  # any iterable prior
     g = tuner.ask()
     with pytest.raises(ValueError, match="cost must be a number, got True"):
-        tuner.tell(g, True)  # type: ignore[arg-type]  # was told as a cost of 1
+        tuner.tell(g, True)  # was told as a cost of 1
     tuner.tell(g, np.float64(0.03))
     best = tuner.best()
     assert best is not None and type(best.observed_cost) is float
