@@ -126,8 +126,10 @@ def test_the_password_never_appears_in_messages(pg_url: str) -> None:
     url = url.replace(f"{parts.username}:{parts.password}@" if parts.password
                       else f"{parts.username}@", f"{parts.username}:{password}@", 1)
     store = open_trial_store(url)
-    assert store.location == f"postgresql://{parts.username}@127.0.0.1:{parts.port}/" + (
-        parts.path.lstrip("/"))
+    schema = dict(parse_qsl(parts.query))["options"].split("=", 1)[1]
+    # With the schema the options choose: two stores of one database told apart.
+    assert store.location == (f"postgresql://{parts.username}@127.0.0.1:{parts.port}/"
+                              f"{parts.path.lstrip('/')} (schema {schema})")
     assert password not in store.location
     down = open_trial_store(with_address(url, "127.0.0.1", closed_port()))
     with pytest.raises(StoreUnavailableError) as info:

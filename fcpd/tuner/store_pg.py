@@ -114,7 +114,10 @@ def display_url(params: dict[str, Any]) -> str:
     where = f"{user}@{host}" if user else host
     if port:
         where += f":{port}"
-    return f"postgresql://{where}/{params.get('dbname', '')}"
+    url = f"postgresql://{where}/{params.get('dbname', '')}"
+    # The schema, when the options choose one: two stores in one database told apart.
+    schema = re.search(r"search_path\s*=\s*([^\s,]+)", str(params.get("options") or ""))
+    return f"{url} (schema {schema.group(1)})" if schema else url
 
 
 class PostgresTrialStore(TrialStore):
