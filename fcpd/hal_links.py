@@ -276,6 +276,9 @@ async def open_link_hal(
             c = plc.client
             m = links.plc.motion
             what = m.struct_symbol if m.source == "struct" else "the per-field symbols"
+            missing = plc.missing_symbols()
+            if missing and c.state == AdsLinkState.CONNECTED:
+                what = f"the PLC does not serve {', '.join(missing)}"
             raise LinkOpenError(
                 f"PLC link {links.plc.host}:{links.plc.tcp_port} (AMS {links.plc.target_net_id}"
                 f":{links.plc.target_port}) not ready after {ready_timeout_s:g} s (state"

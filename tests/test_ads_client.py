@@ -244,7 +244,9 @@ def test_connection_refused_backs_off_and_connects_when_the_plc_appears() -> Non
         await c.start()
         try:
             await until(lambda: c.counters.connect_failures >= 3, what="failed connects")
-            assert "cannot connect to 127.0.0.1" in (c.last_error or "")
+            # The errno's meaning, as docs/ads.md's table says (asyncio's text said
+            # "Connect call failed", until 2026-12-20).
+            assert f"cannot connect to 127.0.0.1:{port}: Connection refused" in (c.last_error or "")
             assert c.state in (LinkState.DISCONNECTED, LinkState.CONNECTING)
             plc = new_plc(port=port)
             await plc.start()

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import asyncio
 import math
+import struct
 import threading
 from typing import Any
 
@@ -10,7 +12,8 @@ import pytest
 from pydantic import ValidationError
 
 from fcpd.config import MotionConfig
-from fcpd.drivers.ads import LinkState, PlcConfig, PlcMotionMonitor
+from fcpd.drivers.ads import LinkState, PlcConfig, PlcMotionMonitor, fakeplc
+from fcpd.drivers.ads.ams import Command, IndexGroup
 from fcpd.drivers.ads.config import DEFAULT_STRUCT_FIELDS
 from fcpd.drivers.ads.fakeplc import (
     FAULT_SYMBOL,
@@ -273,3 +276,160 @@ def test_the_fault_flag_retry_waits_double_up_to_a_second_for_ever() -> None:
     assert [fault_retry_delay_s(n) for n in (1, 2, 3, 4, 5)] == pytest.approx(
         [0.1, 0.2, 0.4, 0.8, 1.0])
     assert fault_retry_delay_s(2000) == 1.0  # 2 ** 1999 would overflow
+
+
+# -- a motion feed that dies while the link lives (review, 2026-12-20) ------------------
+def test_a_motion_symbol_removed_by_a_download_goes_stale_then_comes_back() -> None:
+    # on_change: answered heartbeats kept refreshing the state after a download removed
+    # the struct (0x710 on re-acquire), so the guard's plc_lost never tripped.
+    async def main() -> None:
+        plc, writers = _plc()
+        port = await plc.start()
+        mon = _monitor(port, {"source": "struct", "update": "on_change",
+                              "stale_after_s": 0.1})
+        await mon.start()
+        try:
+            _write_all(writers, {"printing": True, "head_speed_mm_s": 42.0, "layer": 7})
+            await until(lambda: mon.state().layer == 7 and not mon.stale(), what="fresh")
+            removed = plc.symbols.pop("gvl_fcpd.stmotion")
+            plc.bump_symbol_version()
+            await until(mon.stale, timeout_s=1.0, what="stale after the removal")
+            await asyncio.sleep(0.3)  # heartbeats go on; it must stay stale
+            assert mon.stale() and mon.link_up
+            assert mon.missing_symbols() and "GVL_Fcpd.stMotion" in mon.missing_symbols()[0]
+            plc.symbols["gvl_fcpd.stmotion"] = removed  # the next download brings it back
+            await until(lambda: not mon.stale(), timeout_s=2.0, what="restored and fresh")
+            assert mon.missing_symbols() == []
+        finally:
+            await mon.close()
+            await plc.stop()
+
+    run(main)
+
+
+def test_a_lost_handle_request_in_an_online_change_is_retried() -> None:
+    # The new symbol version was stored before the re-acquisition, so after one lost
+    # handle request nothing tried again: no handle, no samples, for good.
+    async def main() -> None:
+        plc, writers = _plc()
+        port = await plc.start()
+        real = plc._on_request
+        lose = {"n": 0}
+
+        def lossy(conn: Any, frame: Any) -> None:
+            h = frame.header
+            if (lose["n"] > 0 and h.command == Command.READ_WRITE
+                    and struct.unpack_from("<I", frame.data, 0)[0]
+                    == IndexGroup.SYM_HANDLE_BY_NAME):
+                lose["n"] -= 1
+                return  # never answered
+            real(conn, frame)
+
+        plc._on_request = lossy  # type: ignore[method-assign]
+        mon = _monitor(port, {"source": "struct", "update": "cyclic", "cycle_s": 0.01,
+                              "stale_after_s": 0.1})
+        await mon.start()
+        try:
+            _write_all(writers, {"printing": True, "head_speed_mm_s": 10.0})
+            await until(lambda: not mon.stale(), what="fresh")
+            lose["n"] = 1
+            plc.bump_symbol_version()
+            await until(mon.stale, timeout_s=1.0, what="stale in the change")
+            await until(lambda: not mon.stale(), timeout_s=3.0, what="fresh again")
+            assert mon.client.symbol_version == plc.symbol_version and lose["n"] == 0
+        finally:
+            await mon.close()
+            await plc.stop()
+
+    run(main)
+
+
+def test_the_version_watch_goes_on_after_an_error_answer() -> None:
+    # One 0x708 answer to the version poll stopped the watch for the connection: a later
+    # online change went unseen.
+    async def main() -> None:
+        plc, _writers = _plc()
+        port = await plc.start()
+        real_read = plc._read
+        busy = {"n": 0}
+
+        def busy_once(ig: int, io: int, length: int) -> bytes:
+            if busy["n"] and ig == IndexGroup.SYM_VERSION:
+                busy["n"] -= 1
+                raise fakeplc._AdsFailError(0x708)
+            return real_read(ig, io, length)
+
+        plc._read = busy_once  # type: ignore[method-assign]
+        mon = _monitor(port, {"source": "struct", "update": "cyclic", "cycle_s": 0.01})
+        await mon.start()
+        try:
+            await until(lambda: mon.samples_n > 0, what="samples")
+            busy["n"] = 1
+            await until(lambda: busy["n"] == 0, what="the error answer")
+            plc.bump_symbol_version()
+            await until(lambda: mon.client.counters.reacquisitions >= 1, what="re-acquired")
+            assert mon.client.symbol_version == plc.symbol_version
+        finally:
+            await mon.close()
+            await plc.stop()
+
+    run(main)
+
+
+def test_a_field_the_plc_does_not_serve_makes_the_state_stale_not_kept() -> None:
+    # source = "symbols": a field whose symbol is missing (a typo at start, or removed by a
+    # download) kept its last value, and the other fields' samples kept the state fresh.
+    async def main() -> None:
+        plc, writers = _plc()
+        port = await plc.start()
+        typo = {**SYMBOLS_MOTION, "update": "cyclic", "cycle_s": 0.01,
+                "printing": {"name": "MAIN.bPrintng", "type": "BOOL"}}
+        mon = _monitor(port, typo)
+        await mon.start()
+        try:
+            _write_all(writers, {"printing": True, "head_speed_mm_s": 0.01, "layer": 3})
+            await until(lambda: mon.state().layer == 3, what="the other fields")
+            await asyncio.sleep(0.3)
+            assert mon.stale(), "a state missing a field is never fresh"
+            assert [m.split(" (")[0] for m in mon.missing_symbols()] == ["MAIN.bPrintng"]
+        finally:
+            await mon.close()
+            await plc.stop()
+
+    run(main)
+
+
+def test_the_fault_flag_is_set_again_after_a_reconnect_whose_write_is_refused() -> None:
+    # The connect hook wrote the flag once; one error answer (a PLC still starting) left
+    # the restarted PLC without it while the monitor wanted it set.
+    async def main() -> None:
+        plc, _writers = _plc()
+        port = await plc.start()
+        real_write = plc._write
+        busy = {"n": 0}
+
+        def busy_once(ig: int, io: int, value: bytes) -> None:
+            if busy["n"] and ig == IndexGroup.SYM_VALUE_BY_HANDLE:
+                busy["n"] -= 1
+                raise fakeplc._AdsFailError(0x708)
+            real_write(ig, io, value)
+
+        plc._write = busy_once  # type: ignore[method-assign]
+        mon = _monitor(port, {"source": "struct", "update": "cyclic", "cycle_s": 0.01},
+                       fault={"symbol": FAULT_SYMBOL})
+        await mon.start()
+        try:
+            await mon.client.wait_connected(2.0)
+            mon.signal_fault(True)
+            await until(lambda: plc.get(FAULT_SYMBOL) is True, what="the flag")
+            busy["n"] = 1
+            await plc.restart()
+            plc.set(FAULT_SYMBOL, False)  # the restarted PLC forgot it
+            await until(lambda: busy["n"] == 0, what="the refused write")
+            await until(lambda: plc.get(FAULT_SYMBOL) is True, timeout_s=2.0,
+                        what="the flag set again")
+        finally:
+            await mon.close()
+            await plc.stop()
+
+    run(main)

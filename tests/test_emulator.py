@@ -205,3 +205,26 @@ def test_a_stalled_pigpiod_is_asked_to_stop_once_a_second_not_every_tick() -> No
     pi.calls.clear()
     motor.close()  # a failing stop still releases the enable line and pigpio
     assert pi.calls == [("pwm", 18, 0, 0), ("write", 24, 1), ("stop",)]
+
+
+def test_the_emulated_plc_sends_positions_in_each_symbol_s_own_scale() -> None:
+    # Per-field symbols: x_mm's scale was ignored, so with scale 1000 the monitor read
+    # 50 000 mm for the plant's 50 mm (speeds were scaled, positions not).
+    from types import SimpleNamespace
+
+    from fcpd.drivers.ads import PlcConfig
+    from fcpd.emulate.printer import _plc_motion_source
+    from fcpd.hal.types import MotionState
+
+    cfg = PlcConfig(motion={
+        "source": "symbols", "update": "cyclic",
+        "printing": {"name": "MAIN.bPrinting", "type": "BOOL"},
+        "head_speed_mm_s": {"name": "MAIN.fHeadSpeed", "type": "LREAL", "scale": 1000.0},
+        "x_mm": {"name": "MAIN.fPosX", "type": "LREAL", "scale": 1000.0},
+        "y_mm": {"name": "MAIN.fPosY", "type": "LREAL", "scale": 10.0}})
+    plant = SimpleNamespace(motion_state=lambda: MotionState(
+        t_s=0.0, printing=True, head_speed_mm_s=20.0, x_mm=50.0, y_mm=30.0, layer=1))
+    v = _plc_motion_source(plant, cfg)  # type: ignore[arg-type]
+    # What the monitor reads back: the PLC's value times the symbol's scale.
+    assert float(v["head_speed_mm_s"]) * 1000.0 == 20.0
+    assert float(v["x_mm"]) * 1000.0 == 50.0 and float(v["y_mm"]) * 10.0 == 30.0

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from fcpd.config import FcpdConfig
-from fcpd.drivers.ads.config import PlcConfig
+from fcpd.drivers.ads.config import PlcConfig, SymbolRef
 from fcpd.drivers.ads.fakeplc import FAULT_SYMBOL, MOTION_SYMBOLS, FakePlc, install_motion_symbols
 from fcpd.drivers.ads.plctypes import StructLayout, Value
 from fcpd.drivers.url import SerialUrl, TcpUrl
@@ -93,11 +93,20 @@ def _pty(url: str, section: str) -> SerialUrl:
 def _plc_motion_source(plant: EmulatedPlant, plc: PlcConfig) -> dict[str, Value]:
     """The plant's tower motion now, in the PLC's units."""
     m = plant.motion_state()
-    speed_scale = plc.motion.speed_scale if plc.motion.source == "struct" else (
-        plc.motion.head_speed_mm_s.scale if plc.motion.head_speed_mm_s else 1.0)
-    pos_scale = plc.motion.position_scale if plc.motion.source == "struct" else 1.0
+    mc = plc.motion
+
+    def field_scale(ref: SymbolRef | None) -> float:
+        return ref.scale if ref is not None else 1.0
+
+    if mc.source == "struct":
+        speed_scale, x_scale, y_scale = mc.speed_scale, mc.position_scale, mc.position_scale
+    else:
+        # Each symbol's own scale, positions too (until 2026-12-20 they were sent in mm
+        # whatever x_mm's scale said, so the monitor read 1000 × the plant's position).
+        speed_scale = field_scale(mc.head_speed_mm_s)
+        x_scale, y_scale = field_scale(mc.x_mm), field_scale(mc.y_mm)
     return {"printing": m.printing, "head_speed_mm_s": m.head_speed_mm_s / speed_scale,
-            "x_mm": m.x_mm / pos_scale, "y_mm": m.y_mm / pos_scale, "layer": m.layer,
+            "x_mm": m.x_mm / x_scale, "y_mm": m.y_mm / y_scale, "layer": m.layer,
             "gcode_line": 1 + 4 * m.layer}
 
 

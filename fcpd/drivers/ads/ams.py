@@ -247,8 +247,15 @@ class AmsStreamDecoder:
             if ok is None:
                 break
             if not ok:
-                pos += 1
-                self.bad_bytes += 1
+                # A frame starts with its two reserved zero bytes: jump to the next pair
+                # (or keep the last byte, which may start one). Stepping byte by byte in
+                # Python held the event loop ~100 ms per 256 KiB of garbage.
+                nxt = pos + 1
+                if buf[nxt:nxt + 2] != b"\x00\x00":  # a run of zeros steps on
+                    found = buf.find(b"\x00\x00", nxt)
+                    nxt = found if found >= 0 else max(nxt, len(buf) - 1)
+                self.bad_bytes += nxt - pos
+                pos = nxt
                 if not skipping:
                     skipping = True
                     self.resyncs += 1

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 import socket
 import struct
 from collections.abc import Awaitable, Callable
@@ -237,6 +238,10 @@ class AdsClient:
         self._closing = False
         self._reacquire_lock: asyncio.Lock | None = None
         self._state_changed: asyncio.Event | None = None
+        # Counts the registrations' lives: one more at every connection lost and at the
+        # start of every restore (connect, online change). A notification that arrived in
+        # this epoch was sent through this epoch's registrations.
+        self.registration_epoch = 0
 
     # -- addresses and observation ---------------------------------------------------------
     @property
@@ -376,7 +381,8 @@ class AdsClient:
             tasks = []
             if cfg.heartbeat_interval_s > 0:
                 tasks.append(asyncio.create_task(self._heartbeat(conn), name="fcpd-ads-hb"))
-            if cfg.symbol_version_poll_s > 0 and self.symbol_version is not None:
+            if cfg.symbol_version_poll_s > 0:
+                # Also when the version cannot be read: it restores what is missing.
                 tasks.append(asyncio.create_task(self._version_watch(conn),
                                                  name="fcpd-ads-version"))
             try:
@@ -409,8 +415,11 @@ class AdsClient:
                 " check host, network and that the PLC's firewall lets TCP 48898 in"
             ) from None
         except OSError as exc:
+            # asyncio's strerror is "Connect call failed (...)": name the errno's meaning
+            # ("Connection refused"), as the docs' table of messages says.
+            why = os.strerror(exc.errno) if exc.errno else (exc.strerror or str(exc))
             raise AdsConnectionError(
-                f"cannot connect to {host}:{port}: {exc.strerror or exc}: check host and"
+                f"cannot connect to {host}:{port}: {why}: check host and"
                 " tcp_port, and that the TwinCAT router is running") from None
         sock = transport.get_extra_info("socket")
         _tune_socket(sock)
@@ -438,6 +447,7 @@ class AdsClient:
         # The PLC forgets handles and notifications with the connection (and a restarted
         # PLC has none): mark everything for re-registration.
         self._notes.clear()
+        self.registration_epoch += 1
         for sym in self._symbols:
             sym.handle = None
         for sub in self._subs:
@@ -471,21 +481,48 @@ class AdsClient:
                 log.exception("ads connect hook failed")
 
     async def _restore_all(self) -> None:
+        # First: a first on-change sample can arrive while the rest is restored.
+        self.registration_epoch += 1
         for sym in self._symbols:
             await self._acquire(sym, raise_on_error=False)
         for sub in self._subs:
             await self._arm(sub)
 
+    def missing(self) -> list[str]:
+        """The names of registered symbols without a handle and subscriptions without a
+        notification on the PLC (a symbol removed by a download, a lost request)."""
+        out = [sym.name for sym in self._symbols if sym.handle is None]
+        out += [f"{sub.symbol.name} (notification)" for sub in self._subs
+                if sub.server_handle is None and sub.symbol.handle is not None]
+        return out
+
+    async def _restore_missing(self) -> None:
+        """Acquire the handles and add the notifications that are missing, nothing else
+        (retried by the version watch; until 2026-12-20 they stayed missing until the next
+        reconnect)."""
+        assert self._reacquire_lock is not None
+        async with self._reacquire_lock:
+            for sym in self._symbols:
+                if sym.handle is None:
+                    await self._acquire(sym, raise_on_error=False)
+            for sub in self._subs:
+                if sub.server_handle is None:
+                    await self._arm(sub)
+
     async def _acquire(self, sym: Symbol, *, raise_on_error: bool = True) -> None:
         try:
             sym.handle = await self.get_handle(sym.name)
+            if sym.error is not None:
+                log.info("ads symbol available again", symbol=sym.name)
             sym.error = None
         except (AdsTimeoutError, AdsConnectionError):
             raise
         except AdsError as exc:
             sym.handle = None
+            if sym.error is None or str(sym.error) != str(exc):
+                # Once per cause: the version watch retries every poll.
+                log.error("ads symbol unavailable", symbol=sym.name, error=str(exc))
             sym.error = exc
-            log.error("ads symbol unavailable", symbol=sym.name, error=str(exc))
             if raise_on_error:
                 raise
 
@@ -561,24 +598,41 @@ class AdsClient:
                 next_t = loop.time()  # never a burst of catch-up beats
 
     async def _version_watch(self, conn: _Connection) -> None:
+        """Each ``symbol_version_poll_s``: re-acquire everything after an online change,
+        and restore whatever is missing (a symbol a download removed and brought back, a
+        notification whose request was lost). The new version is kept only once the
+        re-acquisition has gone through, so one lost request is retried at the next poll
+        (until 2026-12-20 it was not, and neither did the watch go on after one error
+        answer)."""
+        errors = 0
         while self._conn is conn:
             await asyncio.sleep(self.cfg.symbol_version_poll_s)
             try:
-                version = await self.read_symbol_version()
-            except AdsTimeoutError:
-                continue  # liveness is the heartbeat's job
+                if self.symbol_version is not None:
+                    try:
+                        version: int | None = await self.read_symbol_version()
+                    except AdsTimeoutError:
+                        continue  # liveness is the heartbeat's job
+                    except (AdsConnectionError, AdsProtocolError):
+                        raise
+                    except AdsError as exc:
+                        errors += 1
+                        if errors in (1, 10, 100) or errors % 1000 == 0:
+                            log.warning("ads symbol version not read; the watch goes on",
+                                        error=str(exc), count=errors)
+                        version = None
+                    if version is not None and version != self.symbol_version:
+                        await self._reacquire(
+                            f"symbol version {self.symbol_version} -> {version}")
+                        self.symbol_version = version
+                        self.counters.symbol_version_changes += 1
+                        continue
+                if self.missing():
+                    await self._restore_missing()
             except AdsConnectionError:
                 return
-            except AdsError as exc:
-                log.warning("ads symbol version watch stopped", error=str(exc))
-                return
-            if version != self.symbol_version:
-                self.counters.symbol_version_changes += 1
-                old, self.symbol_version = self.symbol_version, version
-                try:
-                    await self._reacquire(f"symbol version {old} -> {version}")
-                except (AdsTimeoutError, AdsConnectionError):
-                    continue
+            except (AdsTimeoutError, AdsProtocolError):
+                continue  # a lost or garbled request: the next poll tries again
 
     # -- frames ----------------------------------------------------------------------------
     def _on_frame(self, conn: _Connection, frame: AmsFrame) -> None:

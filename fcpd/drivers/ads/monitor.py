@@ -18,9 +18,15 @@ from dataclasses import dataclass
 import structlog
 
 from fcpd.drivers.ads.ams import AdsState
-from fcpd.drivers.ads.client import AdsClient, LinkState, NotificationCallback, Symbol
+from fcpd.drivers.ads.client import (
+    AdsClient,
+    LinkState,
+    NotificationCallback,
+    Subscription,
+    Symbol,
+)
 from fcpd.drivers.ads.config import PlcConfig, SymbolRef
-from fcpd.drivers.ads.errors import AdsError
+from fcpd.drivers.ads.errors import AdsConnectionError, AdsError, AdsTimeoutError
 from fcpd.drivers.ads.notification import TransmissionMode
 from fcpd.drivers.ads.plctypes import StructLayout, Value, decode_value, encode_value, type_size
 from fcpd.hal.clock import Clock, MonotonicClock
@@ -82,6 +88,10 @@ class PlcMotionMonitor(MotionMonitor):
         self._fault_sym: Symbol | None = None
         self._struct_sym: Symbol | None = None
         self._field_syms: dict[str, tuple[Symbol, SymbolRef]] = {}
+        self._subs: list[Subscription] = []
+        # The client's registration epoch of the last sample: a heartbeat confirms the
+        # state only if it came through the registrations now in place.
+        self._sample_epoch = -1
 
     # -- MotionMonitor ---------------------------------------------------------------------
     def state(self) -> MotionState:
@@ -135,8 +145,8 @@ class PlcMotionMonitor(MotionMonitor):
         if self._layout is not None:
             self._struct_sym = client.symbol(m.struct_symbol, self._layout.size)
             if mode is not None:
-                await client.subscribe(self._struct_sym, mode, m.cycle_s,
-                                       self._on_struct, m.max_delay_s)
+                self._subs.append(await client.subscribe(
+                    self._struct_sym, mode, m.cycle_s, self._on_struct, m.max_delay_s))
         else:
             for name in _FIELDS:
                 ref: SymbolRef | None = getattr(m, name)
@@ -145,8 +155,8 @@ class PlcMotionMonitor(MotionMonitor):
                 sym = client.symbol(ref.name, type_size(ref.type))
                 self._field_syms[name] = (sym, ref)
                 if mode is not None:
-                    await client.subscribe(sym, mode, m.cycle_s, self._field_callback(name),
-                                           m.max_delay_s)
+                    self._subs.append(await client.subscribe(
+                        sym, mode, m.cycle_s, self._field_callback(name), m.max_delay_s))
         if self.cfg.fault is not None:
             self._fault_sym = client.symbol(self.cfg.fault.symbol, 1)
             client.add_connect_hook(self._reassert_fault)
@@ -168,8 +178,29 @@ class PlcMotionMonitor(MotionMonitor):
         await self.client.close()
 
     # -- decoding --------------------------------------------------------------------------
+    def _registered(self) -> bool:
+        """Every motion subscription has its notification on the PLC (poll mode: every
+        symbol its handle, which a poll that succeeds needs anyway)."""
+        if self._subs:
+            return all(sub.server_handle is not None for sub in self._subs)
+        syms = [self._struct_sym] if self._struct_sym is not None else [
+            sym for sym, _ref in self._field_syms.values()]
+        return all(sym is not None and sym.handle is not None for sym in syms)
+
+    def missing_symbols(self) -> list[str]:
+        """The motion symbols the PLC does not serve now (for start-up's error message)."""
+        syms = [self._struct_sym] if self._struct_sym is not None else [
+            sym for sym, _ref in self._field_syms.values()]
+        return [f"{sym.name} ({sym.error})" if sym.error else sym.name
+                for sym in syms if sym is not None and sym.handle is None]
+
     def _confirm(self, t_s: float) -> None:
-        if self._state.t_s != float("-inf"):
+        # Only while every motion notification is in place and the last sample came
+        # through them: heartbeats alone kept a state fresh whose symbol a download had
+        # removed, or whose notification was never restored (until 2026-12-20), so a dead
+        # motion feed never became plc_lost.
+        if (self._state.t_s != float("-inf") and self._registered()
+                and self._sample_epoch == self.client.registration_epoch):
             self._state = dataclasses.replace(self._state, t_s=t_s)
 
     def _on_struct(self, _filetime: int, data: bytes) -> None:
@@ -217,11 +248,17 @@ class PlcMotionMonitor(MotionMonitor):
             self._bad(f"non-finite value: speed {speed}, x {x}, y {y}")
             return
         self.samples_n += 1
+        self._sample_epoch = self.client.registration_epoch
         self._gcode_line = int(values.get("gcode_line", 0))
+        # A state with a field the PLC no longer sends (its symbol removed, its
+        # notification lost) keeps that field's last value: it is published, but not as
+        # fresh, so it ages into staleness (until 2026-12-20 the other fields' samples kept
+        # it fresh for good).
+        t_s = self.clock.now_s() if self._registered() else self._state.t_s
         # One new immutable object, assigned once: a reader in another thread sees either
         # the previous state or this one.
         self._state = MotionState(
-            t_s=self.clock.now_s(), printing=bool(values.get("printing", False)),
+            t_s=t_s, printing=bool(values.get("printing", False)),
             head_speed_mm_s=speed, x_mm=x, y_mm=y, layer=int(values.get("layer", 0)))
 
     async def _poll(self) -> None:
@@ -297,8 +334,21 @@ class PlcMotionMonitor(MotionMonitor):
 
     async def _reassert_fault(self) -> None:
         """After a reconnect the PLC may have restarted: set an active fault again. A
-        cleared fault is never written here, so a reconnect cannot release a paused print."""
+        cleared fault is never written here, so a reconnect cannot release a paused print.
+        A write the PLC refuses is handed to the retrying writer (until 2026-12-20 it was
+        written once, and one error answer left the PLC without the flag)."""
         self._fault_written = None
         if self._fault_wanted and self._fault_sym is not None:
-            await self.client.write_symbol(self._fault_sym, encode_value("BOOL", True))
+            try:
+                await self.client.write_symbol(self._fault_sym, encode_value("BOOL", True))
+            except (AdsTimeoutError, AdsConnectionError):
+                raise
+            except AdsError as exc:
+                log.error("plc fault flag not written after the reconnect; retrying",
+                          symbol=self._fault_sym.name, error=str(exc))
+                # Once the link is up (this hook runs while it connects): the writer stops
+                # when it finds the link down.
+                assert self._loop is not None
+                self._loop.call_later(FAULT_RETRY_S, self._kick_fault_writer)
+                return
             self._fault_written = True
