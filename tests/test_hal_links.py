@@ -294,6 +294,27 @@ def test_open_link_hal_names_the_link_that_does_not_answer(dead: str) -> None:
     run(main(), timeout_s=15.0)
 
 
+def test_open_link_hal_names_a_motion_symbol_the_plc_does_not_serve() -> None:
+    # A mistyped symbol passed start-up: the field read as its default (printing false)
+    # while the PLC printed. Its state is never fresh now, and the error names it.
+    async def main() -> None:
+        cfg = _config()
+        printer = await start_emulated_printer(cfg, any_port=True)
+        try:
+            cfg = _link_config(cfg, printer)
+            links = cfg.links.model_dump()
+            links["plc"]["motion"]["struct_symbol"] = "GVL_Fcpd.stMotio"
+            cfg = cfg.with_overrides({"links": links})
+            with pytest.raises(LinkOpenError) as err:
+                await open_link_hal(cfg, MonotonicClock(), ready_timeout_s=0.5)
+            assert "the PLC does not serve GVL_Fcpd.stMotio (symbol 'GVL_Fcpd.stMotio' not" \
+                " found" in str(err.value), str(err.value)
+        finally:
+            await printer.close()
+
+    run(main(), timeout_s=15.0)
+
+
 def test_open_link_hal_refuses_a_config_without_links() -> None:
     async def main() -> None:
         cfg = _config().with_overrides({"links": {"sensor": None}})
