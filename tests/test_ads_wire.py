@@ -127,6 +127,28 @@ def test_good_frames_after_garbage_still_decode(garbage: bytes) -> None:
     assert d.bad_bytes == len(garbage) and d.resyncs == 1
 
 
+# Garbage with zeros in it (runs of them too), cut anywhere: the decoder jumps to the next
+# place a frame could start (since 2026-12-20; it stepped one byte at a time), and must
+# still find every good frame, in whatever pieces it arrives.
+@FUZZ
+@given(st.lists(st.sampled_from([b"\0", b"\0\0", b"\0" * 7, b"\x01", b"\x20", b"\xff"]),
+                max_size=40).map(b"".join),
+       st.lists(st.integers(1, 30), max_size=10))
+def test_good_frames_after_garbage_with_zeros_decode_however_cut(
+        garbage: bytes, cuts: list[int]) -> None:
+    good = _frames(3)
+    wire = good[0] + garbage + good[1] + good[2]
+    d = AmsStreamDecoder()
+    got = []
+    pos = 0
+    for c in cuts:
+        got += d.feed(wire[pos:pos + c])
+        pos += c
+    got += d.feed(wire[pos:])
+    ids = [f.header.invoke_id for f in got]
+    assert ids[0] == 1 and ids[-2:] == [2, 3], ids
+
+
 def test_corrupt_length_is_skipped_and_counted() -> None:
     good = _frames(2)
     bad = bytearray(good[0])

@@ -223,6 +223,11 @@ def decode_frame(raw: bytes) -> AmsFrame:
     return AmsFrame(header, bytes(raw[start + AMS_HEADER_BYTES:]))
 
 
+# Where a frame can start: its two reserved zero bytes, then a length that is not 0 (a
+# run of zeros holds none).
+_CANDIDATE = re.compile(rb"\x00\x00(?!\x00{4})")
+
+
 class AmsStreamDecoder:
     """Cuts a TCP byte stream into AMS frames; never raises on bytes.
 
@@ -247,13 +252,11 @@ class AmsStreamDecoder:
             if ok is None:
                 break
             if not ok:
-                # A frame starts with its two reserved zero bytes: jump to the next pair
-                # (or keep the last byte, which may start one). Stepping byte by byte in
-                # Python held the event loop ~100 ms per 256 KiB of garbage.
-                nxt = pos + 1
-                if buf[nxt:nxt + 2] != b"\x00\x00":  # a run of zeros steps on
-                    found = buf.find(b"\x00\x00", nxt)
-                    nxt = found if found >= 0 else max(nxt, len(buf) - 1)
+                # Jump to the next place a frame could start (or keep the last byte, which
+                # may start one). Stepping byte by byte in Python held the event loop
+                # 50-100 ms per 256 KiB of garbage.
+                found = _CANDIDATE.search(buf, pos + 1)
+                nxt = found.start() if found else max(pos + 1, len(buf) - 1)
                 self.bad_bytes += nxt - pos
                 pos = nxt
                 if not skipping:
