@@ -14,7 +14,7 @@ from fcpd.drivers.ads import (
     LinkState,
     TransmissionMode,
 )
-from fcpd.drivers.ads.ams import AdsState, IndexGroup
+from fcpd.drivers.ads.ams import AdsState, AmsAddress, IndexGroup
 from fcpd.drivers.ads.commands import SumItem
 from fcpd.drivers.ads.fakeplc import MEMORY_GROUP
 from fcpd.drivers.ads.notification import filetime_to_unix_s
@@ -179,6 +179,18 @@ def test_heartbeat_loss_after_three_misses() -> None:
             plc.silent = False
             await c.wait_connected(2.0)
             assert c.counters.reconnects == 1
+    run(main)
+
+
+def test_a_runtime_gone_behind_an_answering_router_is_not_in_run() -> None:
+    # The router answers ReadState with 0x6 (no runtime on that port) once the PLC runtime
+    # has stopped: alive, but the status kept the last answer's RUN.
+    async def main() -> None:
+        async with plc_and_client() as (plc, c):
+            assert c.device_state is not None and c.device_state.ads_state == AdsState.RUN
+            plc.address = AmsAddress(plc.address.net_id, plc.address.port + 1)
+            await until(lambda: c.device_state is None, what="no device state")
+            assert c.state == LinkState.CONNECTED  # an answer still proves the router
     run(main)
 
 

@@ -38,6 +38,8 @@ from fcpd.drivers.ads.config import AdsLinkConfig
 from fcpd.drivers.ads.errors import (
     ERR_SYMBOL_NOT_FOUND,
     ERR_SYMBOL_VERSION_INVALID,
+    ERR_TARGET_MACHINE_NOT_FOUND,
+    ERR_TARGET_PORT_NOT_FOUND,
     AdsConnectionError,
     AdsError,
     AdsProtocolError,
@@ -580,8 +582,12 @@ class AdsClient:
                     return
             except AdsConnectionError:
                 return
-            except AdsError:
+            except AdsError as exc:
                 misses = 0  # an error answer still proves the PLC is there
+                if exc.code in (ERR_TARGET_PORT_NOT_FOUND, ERR_TARGET_MACHINE_NOT_FOUND):
+                    # The router answers, but no runtime: not in RUN, whatever the last
+                    # answer said (it kept showing RUN after the runtime had stopped).
+                    self.device_state = None
             else:
                 misses = 0
                 now_s = self.clock.now_s()
