@@ -16,6 +16,7 @@ from fcpd.drivers.ads.ams import (
     STATE_RESPONSE,
     AmsAddress,
     AmsDecodeError,
+    AmsFrame,
     AmsHeader,
     AmsStreamDecoder,
     Command,
@@ -99,17 +100,23 @@ def _frames(n: int) -> list[bytes]:
             for i in range(1, n + 1)]
 
 
-@FUZZ
-@given(st.lists(st.integers(1, 40), max_size=30))
-def test_split_and_merged_frames_decode_in_order(cuts: list[int]) -> None:
-    wire = b"".join(_frames(5))
-    d = AmsStreamDecoder()
+def _feed_in_pieces(d: AmsStreamDecoder, wire: bytes, cuts: list[int]) -> list[AmsFrame]:
+    """Every frame ``d`` decodes from ``wire`` fed in pieces of the ``cuts`` sizes, then
+    the rest."""
     got = []
     pos = 0
     for c in cuts:
         got += d.feed(wire[pos:pos + c])
         pos += c
-    got += d.feed(wire[pos:])
+    return got + d.feed(wire[pos:])
+
+
+@FUZZ
+@given(st.lists(st.integers(1, 40), max_size=30))
+def test_split_and_merged_frames_decode_in_order(cuts: list[int]) -> None:
+    wire = b"".join(_frames(5))
+    d = AmsStreamDecoder()
+    got = _feed_in_pieces(d, wire, cuts)
     assert [f.header.invoke_id for f in got] == [1, 2, 3, 4, 5]
     assert all(f.data == bytes([f.header.invoke_id]) * f.header.invoke_id for f in got)
     assert d.bad_bytes == 0 and d.buffered == 0
@@ -137,14 +144,7 @@ def test_good_frames_after_garbage_still_decode(garbage: bytes) -> None:
 def test_good_frames_after_garbage_with_zeros_decode_however_cut(
         garbage: bytes, cuts: list[int]) -> None:
     good = _frames(3)
-    wire = good[0] + garbage + good[1] + good[2]
-    d = AmsStreamDecoder()
-    got = []
-    pos = 0
-    for c in cuts:
-        got += d.feed(wire[pos:pos + c])
-        pos += c
-    got += d.feed(wire[pos:])
+    got = _feed_in_pieces(AmsStreamDecoder(), good[0] + garbage + good[1] + good[2], cuts)
     ids = [f.header.invoke_id for f in got]
     assert ids[0] == 1 and ids[-2:] == [2, 3], ids
 

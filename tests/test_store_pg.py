@@ -5,6 +5,7 @@ and the config."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import signal
 import socket
@@ -13,6 +14,7 @@ import sys
 import textwrap
 import time
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 from urllib.parse import parse_qsl, urlsplit, urlunsplit
 
@@ -303,13 +305,10 @@ def test_store_config_validation() -> None:
         assert "secret" not in str(info.value)
 
 
-def test_a_role_that_may_only_read_and_insert_runs_a_migrated_store(pg_url: str) -> None:
-    # A farm's daemons need not own the schema: once it is migrated, opening the store
-    # runs no DDL and writes no schema_version (it used to run CREATE TABLE IF NOT EXISTS
-    # and an upsert on every connection, which such a role may not).
-    owner = open_trial_store(pg_url)
-    assert owner.trials() == []  # connects, so the owner migrates the schema
-    owner.close()
+@contextlib.contextmanager
+def read_insert_role(pg_url: str) -> Iterator[str]:
+    """A login role that may only read and insert in the test's schema (a farm printer's,
+    docs/store.md); yields its URL and drops the role afterwards."""
     role = f"fcpd_app_{uuid.uuid4().hex[:8]}"
     password = uuid.uuid4().hex
     schema = dict(parse_qsl(urlsplit(pg_url).query))["options"].split("=", 1)[1]
@@ -323,20 +322,30 @@ def test_a_role_that_may_only_read_and_insert_runs_a_migrated_store(pg_url: str)
         conn.execute(f"GRANT SELECT, INSERT ON ALL TABLES IN SCHEMA {schema} TO {role}")
         conn.execute(f"GRANT USAGE ON ALL SEQUENCES IN SCHEMA {schema} TO {role}")
     parts = urlsplit(pg_url)
-    app_url = urlunsplit(parts._replace(
-        netloc=f"{role}:{password}@{parts.hostname}:{parts.port}"))
     try:
-        store = open_trial_store(app_url)
-        assert store.add_many([trial(1), trial(2)])
-        assert [t.window_index for t in store.trials()] == [1, 2]
-        assert store.schema_version == SCHEMA_VERSION
-        store.close()
+        yield urlunsplit(parts._replace(
+            netloc=f"{role}:{password}@{parts.hostname}:{parts.port}"))
     finally:
         with psycopg.connect(pg_url, autocommit=True) as conn:
             conn.execute(f"REVOKE ALL ON ALL TABLES IN SCHEMA {schema} FROM {role}")
             conn.execute(f"REVOKE ALL ON ALL SEQUENCES IN SCHEMA {schema} FROM {role}")
             conn.execute(f"REVOKE ALL ON SCHEMA {schema} FROM {role}")
             conn.execute(f"DROP ROLE {role}")
+
+
+def test_a_role_that_may_only_read_and_insert_runs_a_migrated_store(pg_url: str) -> None:
+    # A farm's daemons need not own the schema: once it is migrated, opening the store
+    # runs no DDL and writes no schema_version (it used to run CREATE TABLE IF NOT EXISTS
+    # and an upsert on every connection, which such a role may not).
+    owner = open_trial_store(pg_url)
+    assert owner.trials() == []  # connects, so the owner migrates the schema
+    owner.close()
+    with read_insert_role(pg_url) as app_url:
+        store = open_trial_store(app_url)
+        assert store.add_many([trial(1), trial(2)])
+        assert [t.window_index for t in store.trials()] == [1, 2]
+        assert store.schema_version == SCHEMA_VERSION
+        store.close()
 
 
 def test_a_server_that_blocks_fails_the_write_as_unavailable_in_seconds(
@@ -386,26 +395,12 @@ def test_a_role_that_may_not_migrate_an_older_schema_queues_rather_than_loses(
     # kept in the outbox). It is unavailable now, and names the command that migrates.
     from fcpd.tuner.store_pg import MIGRATIONS
 
-    schema = dict(parse_qsl(urlsplit(pg_url).query))["options"].split("=", 1)[1]
     with psycopg.connect(pg_url, autocommit=True) as conn:
         conn.execute(MIGRATIONS[1].split(";")[0])
         conn.execute("CREATE TABLE schema_version (one BOOLEAN PRIMARY KEY DEFAULT TRUE"
                      " CHECK (one), version INTEGER NOT NULL)")
         conn.execute("INSERT INTO schema_version (version) VALUES (1)")
-        role = f"fcpd_app_{uuid.uuid4().hex[:8]}"
-        password = uuid.uuid4().hex
-        try:
-            conn.execute(f"CREATE ROLE {role} LOGIN PASSWORD '{password}'")
-        except psycopg.errors.InsufficientPrivilege:
-            pytest.skip("the test server's role may not create roles (.ci/postgres-start's"
-                        " may)")
-        conn.execute(f"GRANT USAGE ON SCHEMA {schema} TO {role}")
-        conn.execute(f"GRANT SELECT, INSERT ON ALL TABLES IN SCHEMA {schema} TO {role}")
-        conn.execute(f"GRANT USAGE ON ALL SEQUENCES IN SCHEMA {schema} TO {role}")
-    parts = urlsplit(pg_url)
-    app_url = urlunsplit(parts._replace(
-        netloc=f"{role}:{password}@{parts.hostname}:{parts.port}"))
-    try:
+    with read_insert_role(pg_url) as app_url:
         store = open_trial_store(app_url)
         with pytest.raises(StoreUnavailableError,
                            match=r"schema version 1, older than this fcpd's \(2\), and this"
@@ -421,9 +416,3 @@ def test_a_role_that_may_not_migrate_an_older_schema_queues_rather_than_loses(
         store = open_trial_store(app_url)
         assert store.add(trial(1))
         store.close()
-    finally:
-        with psycopg.connect(pg_url, autocommit=True) as conn:
-            conn.execute(f"REVOKE ALL ON ALL TABLES IN SCHEMA {schema} FROM {role}")
-            conn.execute(f"REVOKE ALL ON ALL SEQUENCES IN SCHEMA {schema} FROM {role}")
-            conn.execute(f"REVOKE ALL ON SCHEMA {schema} FROM {role}")
-            conn.execute(f"DROP ROLE {role}")
