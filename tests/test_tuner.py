@@ -236,9 +236,31 @@ def test_a_cost_that_is_not_a_number_is_refused_and_one_of_numpy_s_comes_back_a_
     g = tuner.ask()
     with pytest.raises(ValueError, match="cost must be a number, got True"):
         tuner.tell(g, True)  # was told as a cost of 1
+    with pytest.raises(ValueError, match="cost must be a number, got '0.03'"):
+        tuner.tell(g, "0.03")  # type: ignore[arg-type]
     tuner.tell(g, np.float64(0.03))
     best = tuner.best()
     assert best is not None and type(best.observed_cost) is float
+    # Other real numbers are numbers (the first version of the check refused them).
+    from decimal import Decimal
+    from fractions import Fraction
+
+    for cost in (np.array(0.031), Fraction(31, 1000), Decimal("0.032")):
+        tuner.tell(tuner.ask(), cost)  # type: ignore[arg-type]
+    assert tuner.n_observations == 4
+
+
+def test_a_subnormal_cost_with_transfer_is_refused_and_nothing_is_told() -> None:
+    # 5e-324 / F_r is 0: ln failed with "math domain error" after the cost was counted.
+    prior = [PriorTrial(Gains(20.0, 20.0, 10.0, 0.0), 2.0, 0.1),
+             PriorTrial(Gains(30.0, 25.0, 20.0, 5.0), 4.0, 0.12)]
+    tuner = Tuner(TunerConfig(), seed=5, reference_n=3.0, prior=prior)  # 5e-324 / 3 == 0
+    g = tuner.ask()
+    with pytest.raises(ValueError, match="must be > 0"):
+        tuner.tell(g, 5e-324)
+    assert tuner.n_observations == 0
+    tuner.tell(g, 0.03)  # and the tuner goes on
+    assert tuner.n_observations == 1
 
 
 def test_aborted_windows_get_a_capped_cost_and_steer_the_search_away() -> None:

@@ -640,11 +640,14 @@ class Tuner:
         told; so are gains outside the search box (``cfg.bounds``), which the GP could
         only file at the box's face.
         """
-        if isinstance(cost, bool) or not isinstance(cost, int | float | np.floating
-                                                    | np.integer):
-            # True was told as a cost of 1.
+        # Any real number (numpy, a 0-d array, Fraction, Decimal), but not a bool (True was
+        # told as a cost of 1) or text; observed_cost comes back as a float.
+        if isinstance(cost, bool | np.bool_ | str | bytes):
             raise ValueError(f"cost must be a number, got {cost!r}; nothing was told")
-        cost = float(cost)  # observed_cost comes back as a float, whatever was told
+        try:
+            cost = float(cost)
+        except (TypeError, ValueError):
+            raise ValueError(f"cost must be a number, got {cost!r}; nothing was told") from None
         if cost == math.inf:
             self.tell_aborted(gains)
             return
@@ -652,9 +655,11 @@ class Tuner:
         if not math.isfinite(cost) or cost < 0:
             raise ValueError(f"cost must be a number >= 0 (math.inf for a window that"
                              f" diverged), got {cost!r}; nothing was told")
-        if cost == 0 and self._log_cost:
-            raise ValueError("cost 0: with cost_model = \"log\" the cost must be > 0 (a"
-                             " window's RMSE is never exactly 0; ln 0 would outweigh every"
+        if self._log_cost and (cost == 0 or (self._context is not None
+                                             and cost / (self.reference_n or 1.0) == 0)):
+            # (A subnormal cost divided by F_r is 0 too: ln failed after it was counted.)
+            raise ValueError(f"cost {cost!r}: with cost_model = \"log\" the cost must be > 0"
+                             " (a window's RMSE is never exactly 0; ln 0 would outweigh every"
                              " other window); nothing was told")
         self._complete_costs.append(cost)
         self._tell(gains, cost)
