@@ -867,7 +867,13 @@ def test_an_import_refuses_what_it_would_store_as_something_else(
     refused([dict(good, abort_reason={"x": 1})], "abort_reason: must be a string")
     refused([dict(good, recorded_at=12345)], "recorded_at: must be a string")
     refused([dict(good, stats=[])], "stats: must be an object (got list)")
-    refused([dict(good, humidity_pct=40)], "unknown field(s): humidity_pct")
+    refused([dict(good, humidity_pct=40)], "unknown field(s): 'humidity_pct'")
+    # Statistics nested deeper than the store keeps (an export of the store then died of
+    # a RecursionError).
+    deep: object = 0
+    for _ in range(40):
+        deep = [deep]
+    refused([dict(good, stats={"a": deep})], "stats: nested more than 32 levels deep")
     refused([dict(good, window_index="1_0")], "window_index: not an integer ('1_0')")
     refused([dict(good, kp="2_1")], "kp: not a number ('2_1')")
     # null stats and a missing one are "no statistics", as before.
@@ -885,4 +891,20 @@ def test_an_import_refuses_what_it_would_store_as_something_else(
     twice = header + ",kp\n" + line + ",99\n"
     with pytest.raises(StoreError, match="the header names 'kp' more than once"):
         parse_trials(twice, "x.csv")
+    # A nameless column (pandas' index, a trailing comma) is named once, for the file.
+    with pytest.raises(StoreError, match=re.escape(
+            "x.csv: the header names column(s) this fcpd does not import: '' (a nameless"
+            " column: a pandas index, to_csv(index=False)")):
+        parse_trials("," + header + "\n0," + line + "\n", "x.csv")
+
+
+def test_a_long_run_of_digits_is_refused_at_once() -> None:
+    # The number pattern backtracked: 8000 digits and an "x" took 2.8 s per field.
+    import time
+
+    good = json.loads(export_trials([trial(1)], "json"))[0]
+    t0 = time.perf_counter()
+    with pytest.raises(StoreError, match=r"kp: not a number \('1111111111"):
+        parse_trials(json.dumps([dict(good, kp="1" * 20000 + "x")]), "x.json")
+    assert time.perf_counter() - t0 < 0.5
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import re
 import signal
 import socket
 import subprocess
@@ -405,13 +406,21 @@ def test_a_role_that_may_not_migrate_an_older_schema_queues_rather_than_loses(
         with pytest.raises(StoreUnavailableError,
                            match=r"schema version 1, older than this fcpd's \(2\), and this"
                                  r" role may not create or migrate it .*trials --store"
-                                 r" .* migrate"):
+                                 r" '(.*)' migrate") as info:
             store.add(trial(1))
         store.close()
         # Reading needs no migration: list reads the old schema as it is.
         assert main(["trials", "--store", app_url, "list"]) == 0
         assert "0 trial(s)" in capsys.readouterr().err
-        assert main(["trials", "--store", pg_url, "migrate"]) == 0
+        # The hint, followed as it says (the owner's name filled in), migrates this
+        # schema: it kept the URL's options (without them it migrated a new store in
+        # public, and this one stayed at version 1).
+        hint = re.search(r"--store '([^']+)' migrate", str(info.value))
+        assert hint is not None and "OWNER@" in hint.group(1)
+        owner = urlsplit(pg_url)
+        who = (owner.username or "") + (f":{owner.password}" if owner.password else "")
+        assert main(["trials", "--store", hint.group(1).replace("OWNER", who, 1),
+                     "migrate"]) == 0
         assert f"schema version {SCHEMA_VERSION}" in capsys.readouterr().out
         store = open_trial_store(app_url)
         assert store.add(trial(1))

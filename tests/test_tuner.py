@@ -236,7 +236,7 @@ def test_a_cost_that_is_not_a_number_is_refused_and_one_of_numpy_s_comes_back_a_
     g = tuner.ask()
     with pytest.raises(ValueError, match="cost must be a number, got True"):
         tuner.tell(g, True)  # was told as a cost of 1
-    with pytest.raises(ValueError, match="cost must be a number, got '0.03'"):
+    with pytest.raises(ValueError, match=r"cost must be a number, got '0\.03'"):
         tuner.tell(g, "0.03")  # type: ignore[arg-type]
     tuner.tell(g, np.float64(0.03))
     best = tuner.best()

@@ -28,6 +28,7 @@ import re
 import sqlite3
 import threading
 from abc import ABC, abstractmethod
+from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from datetime import UTC, datetime
@@ -213,17 +214,25 @@ def _check_text(field: str, v: str) -> None:
         raise ValueError(f"{field}: not valid Unicode (a lone surrogate)") from None
 
 
-def _check_texts_in(field: str, v: Any) -> None:
-    """:func:`_check_text` on every key and string inside a JSON-like value."""
+# How deep a trial's statistics may nest: the daemon's are 2 levels deep. Deeper ones
+# (an import's) were stored, and then every export of the store died of a RecursionError.
+MAX_STATS_DEPTH = 32
+
+
+def _check_texts_in(field: str, v: Any, depth: int = 0) -> None:
+    """:func:`_check_text` on every key and string inside a JSON-like value, which may
+    nest at most :data:`MAX_STATS_DEPTH` levels."""
+    if depth > MAX_STATS_DEPTH:
+        raise ValueError(f"{field}: nested more than {MAX_STATS_DEPTH} levels deep")
     if isinstance(v, str):
         _check_text(field, v)
     elif isinstance(v, dict):
         for k, x in v.items():
-            _check_texts_in(field, str(k))
-            _check_texts_in(field, x)
+            _check_texts_in(field, str(k), depth + 1)
+            _check_texts_in(field, x, depth + 1)
     elif isinstance(v, list | tuple):
         for x in v:
-            _check_texts_in(field, x)
+            _check_texts_in(field, x, depth + 1)
 
 
 def checked_rows(trials: Sequence[Trial], location: str) -> list[dict[str, Any]]:
@@ -580,11 +589,20 @@ def parse_trials(text: str, source: str) -> list[Trial]:
         if not records:
             raise StoreError(f"{source}: no trials found (expected CSV with a header or JSON)")
         header = list(reader.fieldnames or [])
-        twice = sorted({c for c in header if header.count(c) > 1})
+        twice = sorted(c for c, n in Counter(header).items() if n > 1)
         if twice:
             # csv keeps the last of two same-named columns, silently.
             raise StoreError(f"{source}: the header names {', '.join(map(repr, twice))}"
                              " more than once; nothing imported")
+        unknown = [c for c in dict.fromkeys(header) if c not in _IMPORT_FIELDS]
+        if unknown:
+            # Once for the file, not once per record; a nameless column is what a pandas
+            # index (to_csv's default) or a trailing comma leaves.
+            hint = (" (a nameless column: a pandas index, to_csv(index=False), or a"
+                    " trailing comma)" if "" in unknown else "")
+            raise StoreError(f"{source}: the header names column(s) this fcpd does not"
+                             f" import: {', '.join(map(repr, unknown))}{hint}; it imports"
+                             f" {', '.join(EXPORT_FIELDS)}; nothing imported")
     out, errors = [], []
     seen: dict[tuple[str, str, int], int] = {}
     for n, rec in enumerate(records, start=1):
@@ -621,7 +639,8 @@ def _check_csv_row(rec: dict[Any, Any], fields_n: int) -> None:
 
 # A number written as text (every CSV field): decimal notation only. Python's float() and
 # int() also take "1_0" (as 10), which an import stored as another number.
-_DECIMAL = re.compile(r"\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*")
+# (\d+(\.\d*)? and not \d+\.?\d*, which backtracks quadratically on a long digit run.)
+_DECIMAL = re.compile(r"\s*[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?\s*")
 _INTEGER = re.compile(r"\s*[+-]?\d+\s*")
 
 
@@ -630,7 +649,7 @@ def _number(f: str, v: Any) -> float:
     if isinstance(v, bool) or v is None or isinstance(v, list | dict):
         raise ValueError(f"{f}: not a number ({v!r})")
     if isinstance(v, str) and not _DECIMAL.fullmatch(v):
-        raise ValueError(f"{f}: not a number ({v!r})")
+        raise ValueError(f"{f}: not a number ({_short(v)})")
     try:
         x = float(v)
     except (TypeError, ValueError, OverflowError):
@@ -663,8 +682,8 @@ def _trial_from_record(rec: dict[str, Any]) -> Trial:
     # A field this fcpd does not know (a typo, or a newer fcpd's) would be dropped unseen.
     unknown = [str(f) for f in rec if f not in _IMPORT_FIELDS]
     if unknown:
-        raise ValueError(f"unknown field(s): {', '.join(unknown)} (this fcpd imports"
-                         f" {', '.join(EXPORT_FIELDS)})")
+        raise ValueError(f"unknown field(s): {', '.join(map(repr, unknown))} (this fcpd"
+                         f" imports {', '.join(EXPORT_FIELDS)})")
     values: dict[str, Any] = {}
     for f in _FLOATS:
         values[f] = _number(f, rec[f])

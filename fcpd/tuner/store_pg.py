@@ -26,6 +26,7 @@ import re
 import threading
 from collections.abc import Sequence
 from typing import Any
+from urllib.parse import urlencode
 
 import psycopg
 from psycopg.conninfo import conninfo_to_dict, make_conninfo
@@ -120,6 +121,17 @@ def display_url(params: dict[str, Any]) -> str:
     return f"{url} (schema {schema.group(1)})" if schema else url
 
 
+def owner_url_hint(params: dict[str, Any]) -> str:
+    """This store's URL with the user left for the owner to fill in (OWNER) and no
+    password, keeping the options: a hint that dropped them named another schema, and
+    the owner following it migrated a new store in ``public`` instead."""
+    host = params.get("host") or params.get("hostaddr") or "HOST"
+    port = params.get("port")
+    url = f"postgresql://OWNER@{host}{':' + str(port) if port else ''}/{params.get('dbname', '')}"
+    options = params.get("options")
+    return f"{url}?{urlencode({'options': options})}" if options else url
+
+
 class PostgresTrialStore(TrialStore):
     """Trials in a PostgreSQL database, written by any number of daemons at once.
 
@@ -139,6 +151,7 @@ class PostgresTrialStore(TrialStore):
         except psycopg.ProgrammingError as exc:
             raise StoreError(f"not a valid PostgreSQL URL ({exc})".replace("\n", " ")) from exc
         self._location = display_url(params)
+        self._owner_url = owner_url_hint(params)
         for key, value in _CONNECT_DEFAULTS.items():
             params.setdefault(key, value)
         # The URL's options, else libpq's PGOPTIONS (which a given options would replace).
@@ -242,8 +255,8 @@ class PostgresTrialStore(TrialStore):
                      f"schema version {int(row[0])}, older than this fcpd's ({SCHEMA_VERSION})")
             raise StoreUnavailableError(
                 f"{self._location}: {found}, and this role may not create or migrate it"
-                f" ({_one_line(exc)}); run fcpd trials --store postgresql://OWNER@HOST/DB"
-                " migrate once as the database's owner") from exc
+                f" ({_one_line(exc)}); run fcpd trials --store '{self._owner_url}' migrate"
+                " once, as the database's owner (OWNER)") from exc
         except psycopg.Error as exc:
             failure = self._failure(exc, "cannot open the trial store")
             raise failure from exc
