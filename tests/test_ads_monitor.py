@@ -433,3 +433,75 @@ def test_the_fault_flag_is_set_again_after_a_reconnect_whose_write_is_refused() 
             await plc.stop()
 
     run(main)
+
+
+def test_an_idle_on_change_state_sampled_with_the_add_answer_becomes_fresh() -> None:
+    # A first sample in the same read as the AddNotification answer (a PLC that sends it
+    # at once, a busy loop) came before the notification was counted in place; with
+    # nothing moving no other sample came, and the state stayed stale for good (start-up
+    # then failed with "PLC link not ready").
+    async def main() -> None:
+        plc, writers = _plc()
+        _write_all(writers, {"printing": False, "head_speed_mm_s": 0.0, "layer": 3})
+        real = plc._add_note
+
+        def add_note_and_send_at_once(conn: Any, frame: Any) -> Any:
+            payload, after = real(conn, frame)
+            if after is None:
+                return payload, None
+            note = plc._notes[max(plc._notes)]
+
+            def now() -> None:
+                conn.queue_change(note)
+                conn._flush_changes()
+            return payload, now
+
+        plc._add_note = add_note_and_send_at_once  # type: ignore[method-assign]
+        port = await plc.start()
+        mon = _monitor(port, {"source": "struct", "update": "on_change", "cycle_s": 0.01,
+                              "stale_after_s": 0.1})
+        await mon.start()
+        try:
+            await until(lambda: not mon.stale(), timeout_s=1.0, what="fresh while idle")
+            assert mon.samples_n == 1 and mon.state().layer == 3
+        finally:
+            await mon.close()
+            await plc.stop()
+
+    run(main)
+
+
+def test_a_symbol_version_not_read_at_connect_is_read_later_and_watched() -> None:
+    # One error answer to the connect's version read left the watch off for the whole
+    # connection: a later online change went unseen, and heartbeats kept the dead on-change
+    # feed fresh.
+    async def main() -> None:
+        plc, writers = _plc()
+        real_read = plc._read
+        busy = {"n": 1}
+
+        def busy_once(ig: int, io: int, length: int) -> bytes:
+            if busy["n"] and ig == IndexGroup.SYM_VERSION:
+                busy["n"] -= 1
+                raise fakeplc._AdsFailError(0x708)
+            return real_read(ig, io, length)
+
+        plc._read = busy_once  # type: ignore[method-assign]
+        port = await plc.start()
+        mon = _monitor(port, {"source": "struct", "update": "on_change",
+                              "stale_after_s": 0.1})
+        await mon.start()
+        try:
+            _write_all(writers, {"printing": True, "head_speed_mm_s": 5.0, "layer": 2})
+            await until(lambda: not mon.stale(), what="fresh")
+            await until(lambda: mon.client.symbol_version == plc.symbol_version,
+                        what="the version read late")
+            plc.bump_symbol_version()  # the online change drops the notification
+            await asyncio.sleep(0.3)
+            _write_all(writers, {"printing": True, "head_speed_mm_s": 9.0, "layer": 3})
+            await until(lambda: mon.state().layer == 3, what="the new registration's sample")
+        finally:
+            await mon.close()
+            await plc.stop()
+
+    run(main)

@@ -129,6 +129,7 @@ class Subscription:
         self.max_delay_s = max_delay_s
         self.callback = callback
         self.server_handle: int | None = None
+        self.error: AdsError | None = None  # why the last add failed
 
 
 @dataclass
@@ -471,7 +472,7 @@ class AdsClient:
                 raise
             except AdsError as exc:
                 self.symbol_version = None
-                log.warning("ads symbol version not readable; no online-change watch",
+                log.warning("ads symbol version not readable; the watch tries again",
                             error=str(exc))
         await self._restore_all()
         for hook in self._connect_hooks:
@@ -540,7 +541,12 @@ class AdsClient:
             raise
         except AdsError as exc:
             sub.server_handle = None
-            log.error("ads notification not added", symbol=sym.name, error=str(exc))
+            if sub.error is None or str(sub.error) != str(exc):
+                # Once per cause: the version watch retries every poll.
+                log.error("ads notification not added", symbol=sym.name, error=str(exc))
+            sub.error = exc
+            return
+        sub.error = None
 
     async def _reacquire(self, reason: str) -> None:
         """New handles and notifications for everything registered (after an online change).
@@ -614,6 +620,24 @@ class AdsClient:
         while self._conn is conn:
             await asyncio.sleep(self.cfg.symbol_version_poll_s)
             try:
+                if self.symbol_version is None:
+                    # Not read at connect (one error answer): read it now, and re-acquire,
+                    # since an online change may have come since the handles were taken
+                    # (until 2026-12-20 the watch then never ran on this connection).
+                    try:
+                        self.symbol_version = await self.read_symbol_version()
+                    except AdsTimeoutError:
+                        continue
+                    except (AdsConnectionError, AdsProtocolError):
+                        raise
+                    except AdsError as exc:
+                        errors += 1
+                        if errors in (1, 10, 100) or errors % 1000 == 0:
+                            log.warning("ads symbol version still not readable",
+                                        error=str(exc), count=errors)
+                    else:
+                        await self._reacquire("symbol version read late")
+                        continue
                 if self.symbol_version is not None:
                     try:
                         version: int | None = await self.read_symbol_version()

@@ -89,9 +89,10 @@ class PlcMotionMonitor(MotionMonitor):
         self._struct_sym: Symbol | None = None
         self._field_syms: dict[str, tuple[Symbol, SymbolRef]] = {}
         self._subs: list[Subscription] = []
-        # The client's registration epoch of the last sample: a heartbeat confirms the
-        # state only if it came through the registrations now in place.
-        self._sample_epoch = -1
+        # The client's registration epoch of each field's (or the struct's) last sample:
+        # the state is current only when every one came through the registrations now in
+        # place.
+        self._sample_epochs: dict[str, int] = {}
 
     # -- MotionMonitor ---------------------------------------------------------------------
     def state(self) -> MotionState:
@@ -178,11 +179,16 @@ class PlcMotionMonitor(MotionMonitor):
         await self.client.close()
 
     # -- decoding --------------------------------------------------------------------------
-    def _registered(self) -> bool:
-        """Every motion subscription has its notification on the PLC (poll mode: every
-        symbol its handle, which a poll that succeeds needs anyway)."""
+    def _current(self) -> bool:
+        """Whether the values held are the PLC's now: with notifications, every field (or
+        the struct) has had a sample since the last reconnect or re-acquisition and every
+        notification is in place; polling, every symbol has its handle (which a poll that
+        succeeds needs anyway)."""
         if self._subs:
-            return all(sub.server_handle is not None for sub in self._subs)
+            epoch = self.client.registration_epoch
+            keys = ["struct"] if self._struct_sym is not None else list(self._field_syms)
+            return (all(self._sample_epochs.get(k) == epoch for k in keys)
+                    and all(sub.server_handle is not None for sub in self._subs))
         syms = [self._struct_sym] if self._struct_sym is not None else [
             sym for sym, _ref in self._field_syms.values()]
         return all(sym is not None and sym.handle is not None for sym in syms)
@@ -195,12 +201,12 @@ class PlcMotionMonitor(MotionMonitor):
                 for sym in syms if sym is not None and sym.handle is None]
 
     def _confirm(self, t_s: float) -> None:
-        # Only while every motion notification is in place and the last sample came
-        # through them: heartbeats alone kept a state fresh whose symbol a download had
-        # removed, or whose notification was never restored (until 2026-12-20), so a dead
-        # motion feed never became plc_lost.
-        if (self._state.t_s != float("-inf") and self._registered()
-                and self._sample_epoch == self.client.registration_epoch):
+        # Only while the values are current (every notification in place, every field
+        # sampled through them): heartbeats alone kept a state fresh whose symbol a
+        # download had removed, or whose notification was never restored (until
+        # 2026-12-20), so a dead motion feed never became plc_lost. A state first sampled
+        # while the last notification was still being added is confirmed here too.
+        if self._current():
             self._state = dataclasses.replace(self._state, t_s=t_s)
 
     def _on_struct(self, _filetime: int, data: bytes) -> None:
@@ -217,7 +223,7 @@ class PlcMotionMonitor(MotionMonitor):
         for key in ("x_mm", "y_mm"):
             if key in values:
                 values[key] = float(values[key]) * m.position_scale
-        self._publish(values)
+        self._publish(values, "struct")
 
     def _field_callback(self, name: str) -> NotificationCallback:
         def on_sample(_filetime: int, data: bytes) -> None:
@@ -234,27 +240,29 @@ class PlcMotionMonitor(MotionMonitor):
         if name in ("head_speed_mm_s", "x_mm", "y_mm"):
             v = float(v) * ref.scale
         self._values[name] = v
-        self._publish(self._values)
+        self._publish(self._values, name)
 
     def _bad(self, why: str) -> None:
         self.bad_samples_n += 1
         if self.bad_samples_n in (1, 10, 100, 1000):
             log.warning("plc motion sample rejected", why=why, count=self.bad_samples_n)
 
-    def _publish(self, values: dict[str, Value]) -> None:
+    def _publish(self, values: dict[str, Value], key: str) -> None:
+        """Publish ``values``, a sample of ``key`` (a field's name, or "struct") having
+        come in."""
         speed = float(values.get("head_speed_mm_s", 0.0))
         x, y = float(values.get("x_mm", 0.0)), float(values.get("y_mm", 0.0))
         if not (math.isfinite(speed) and math.isfinite(x) and math.isfinite(y)):
             self._bad(f"non-finite value: speed {speed}, x {x}, y {y}")
             return
+        self._sample_epochs[key] = self.client.registration_epoch
         self.samples_n += 1
-        self._sample_epoch = self.client.registration_epoch
         self._gcode_line = int(values.get("gcode_line", 0))
         # A state with a field the PLC no longer sends (its symbol removed, its
         # notification lost) keeps that field's last value: it is published, but not as
         # fresh, so it ages into staleness (until 2026-12-20 the other fields' samples kept
         # it fresh for good).
-        t_s = self.clock.now_s() if self._registered() else self._state.t_s
+        t_s = self.clock.now_s() if self._current() else self._state.t_s
         # One new immutable object, assigned once: a reader in another thread sees either
         # the previous state or this one.
         self._state = MotionState(
