@@ -112,8 +112,9 @@ class RelayConfig(_Section):
     # RMS simulated) at any reference, as Klipper's PID_CALIBRATE switches a few degrees off.
     hysteresis_fraction: float = Field(default=0.05, gt=0.0, le=0.5)
     # The relay swing as a fraction of the largest symmetric one, min(bias, u_max - bias).
-    # A full swing rejects the corners' flow changes best: its force peaked at 2.0-2.7 x F_r
-    # on the simulated tower at 0.1-0.4 N (a half swing: up to 3.1 x), under the soft limit.
+    # A full swing rejects the corners' flow changes best: its force peaked at 2.0-2.3 x F_r
+    # on the simulated tower at 0.1-0.4 N (a half swing: up to 2.8 x), under the soft limit
+    # (docs/tuner.md, "Relay autotune").
     amplitude_fraction: float = Field(default=1.0, gt=0.0, le=1.0)
     # Ziegler-Nichols ("zn") or the gentler Tyreus-Luyben ("tl").
     rule: Literal["zn", "tl"] = "zn"

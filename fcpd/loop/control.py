@@ -295,14 +295,16 @@ class ControlLoop:
             if relay_cfg is not None and self.relay_result is None and stats.windows_n == 0:
                 # Window 1 of a relay autotune: a relay around the feed level the warm-up's
                 # integral found; the PID waits, and takes over after it.
+                # The bias starts at the warm-up's last command (its integral alone left
+                # out the proportional part, a third of the level after a 2 s warm-up).
                 trial = RelayController(self.control, relay_cfg, self.sensor.period_s,
-                                        self.reference_n, pid.integral, pid.u)
-                if trial.amp > 0.0:
+                                        self.reference_n, pid.u, pid.u, sample.force_n)
+                if trial.why_not() is None:
                     self._relay = trial
                     gains = RELAY_GAINS
                 else:
-                    # No room for a swing (the warm-up found no feed level, as with
-                    # warmup_s = 0): a relay would hold the feed at its bias, nothing, for
+                    # No room for a swing, or a warm-up that left the force far below F_r
+                    # (warmup_s = 0 or too short): a relay would hold the feed near 0 for
                     # the whole window. Window 1 runs the PID it would fall back to instead.
                     self.relay_result = trial.result(self.last_good_gains)
                     log.warning("relay autotune skipped; window 1 runs the warm-up gains",
