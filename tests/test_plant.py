@@ -133,3 +133,16 @@ def test_slow_adc_holds_each_conversion_noise_and_all() -> None:
     # An 80 Hz ADC read at 1 kHz: a new value every 1/80 s ≈ 12.5 → 12 or 13 samples.
     assert set(np.diff(changes)) <= {12, 13}
     assert len(changes) == pytest.approx(80 - 1, abs=2)
+
+
+def test_delays_the_simulation_rounds_away_are_said() -> None:
+    # The plant and the sensor model delay by whole sample periods: at 100 Hz the 5 ms
+    # actuator and the 2 ms sensor delays were 0, silently (a review measured it).
+    from fcpd.config import SimConfig
+    from fcpd.hal.sim.printer import rounded_delays
+
+    cfg = SimConfig()
+    assert rounded_delays(cfg, 0.001) == []  # 1 kHz: whole periods
+    assert rounded_delays(cfg, 0.01) == ["actuator 5 ms -> 0 ms", "sensor 2 ms -> 0 ms"]
+    assert rounded_delays(cfg, 0.004) == ["actuator 5 ms -> 4 ms", "sensor 2 ms -> 0 ms"]
+    assert rounded_delays(cfg, 0.002) == ["actuator 5 ms -> 4 ms"]  # 500 Hz (emulated)

@@ -39,6 +39,21 @@ log = structlog.get_logger("fcpd.sim")
 _YIELD_EVERY_N = 1000
 
 
+def rounded_delays(cfg: SimConfig, period_s: float) -> list[str]:
+    """The plant's delays that the simulation rounds to whole sample periods at this rate
+    by more than a tenth of themselves ("actuator 5 ms -> 0 ms"): the plant and the sensor
+    model delay by whole periods only, so at 100 Hz both default delays vanish. Said
+    rather than interpolated: a two-sample interpolation damps what oscillates at the
+    Nyquist frequency, which made 100 Hz look better controlled than at 1 kHz (measured:
+    docs/plant-model.md)."""
+    out = []
+    for name, delay_s in (("actuator", cfg.actuator.delay_s), ("sensor", cfg.sensor.delay_s)):
+        kept_s = round(delay_s / period_s) * period_s
+        if abs(kept_s - delay_s) > 0.1 * delay_s:
+            out.append(f"{name} {delay_s * 1e3:g} ms -> {kept_s * 1e3:g} ms")
+    return out
+
+
 class SimulatedPrinter:
     """Plant + tower motion + sensor model, exposed as the three HAL interfaces."""
 
@@ -57,6 +72,10 @@ class SimulatedPrinter:
             cfg.plant, cfg.actuator, self.motion_model, self.period_s, ripple_phases=phases
         )
         self.sensor_model = SensorModel(cfg.sensor, self.period_s, rng)
+        self.rounded_delays = rounded_delays(cfg, self.period_s)
+        for what in self.rounded_delays:
+            log.warning("simulated delay rounded to whole sample periods", delay=what,
+                        rate_hz=rate_hz)
         self.clock: Clock = MonotonicClock() if realtime else VirtualClock()
         self.command_mm3_s = 0.0
         self.seq = 0
