@@ -761,3 +761,18 @@ def test_an_abort_on_a_superseded_peak_records_the_peak_and_steps_on_the_ticks_f
     assert 0.7 not in stepped and stepped[i] == sample.force_n
     # ... over the periods that passed, as every tick steps (it stepped one).
     assert step_periods[i] == 5
+
+
+@pytest.mark.parametrize("step", [1, 3, 5, 9])
+def test_the_hard_limit_s_look_ahead_reads_a_ramp_alike_across_sample_gaps(step: int) -> None:
+    # The slope filter took one period per sample: with samples 9 periods apart (a link
+    # that batches them, below the overrun fault's 10) a 5 N/s ramp read as 45 N/s and
+    # latched hard_force_limit at 2.06 N instead of about 2.45 N.
+    guard = Guard(GuardConfig(), 0.3, 1e-3)
+    seq = 0
+    while guard.fault is None and seq < 100_000:
+        seq += step
+        guard.check_sample(seq * 1e-3, seq, 0.3 + 5.0 * seq * 1e-3)
+    assert guard.fault is not None and guard.fault.kind is FaultKind.HARD_FORCE_LIMIT
+    assert guard.slope_n_s == pytest.approx(5.0, rel=0.02)
+    assert 2.44 <= 0.3 + 5.0 * seq * 1e-3 <= 2.5

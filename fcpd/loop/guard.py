@@ -190,12 +190,21 @@ class Guard:
                       f" batches (a serial adapter's latency timer)", missed_cycles=gap)
             return None
 
+        # The filters below advance by the periods this sample covers: a gap (samples the
+        # loop missed, or a link that batches them) is time, as for the PID. Per sample,
+        # a 9-period gap read a 5 N/s ramp as 45 N/s and latched the hard limit early.
+        periods = gap + 1 if gap > 0 else 1
+        a_slope, a_mean, a_var = ((self._a_slope, self._a_mean, self._a_var) if periods == 1
+                                  else (1.0 - (1.0 - self._a_slope) ** periods,
+                                        1.0 - (1.0 - self._a_mean) ** periods,
+                                        1.0 - (1.0 - self._a_var) ** periods))
+
         # Hard limit, early by the rise the delays will still bring.
         smooth = self._smooth
         if smooth is None:
             smooth = force_n
-        new_smooth = smooth + self._a_slope * (force_n - smooth)
-        self.slope_n_s = (new_smooth - smooth) / self.period_s
+        new_smooth = smooth + a_slope * (force_n - smooth)
+        self.slope_n_s = (new_smooth - smooth) / (periods * self.period_s)
         self._smooth = new_smooth
         rising_n = max(0.0, self.slope_n_s) * cfg.lookahead_s
         if peak_n >= cfg.hard_limit_n:
@@ -213,10 +222,10 @@ class Guard:
 
         # Oscillation: running variance of the force about its running mean.
         mean = self._mean if self._mean is not None else force_n
-        mean += self._a_mean * (force_n - mean)
+        mean += a_mean * (force_n - mean)
         self._mean = mean
         d = force_n - mean
-        self._var += self._a_var * (d * d - self._var)
+        self._var += a_var * (d * d - self._var)
 
         if max(force_n, peak_n) > self.soft_limit_n:
             return self._abort(AbortReason.SOFT_FORCE_LIMIT)
