@@ -73,6 +73,16 @@ def test_output_clamped_to_zero_and_u_max() -> None:
     assert pid.step(0.0, 1.0) == 0.0
 
 
+@pytest.mark.parametrize("periods", [0, -1, -5])
+def test_a_repeated_or_backward_sequence_keeps_the_clamp(periods: int) -> None:
+    # periods = 0 divided by zero; -1 made the slew limit negative and commanded a
+    # retract (-5 mm3/s) from rest, where the clamp says [0, u_max].
+    pid = make(Gains(kp=20.0, ki=30.0, kd=10.0, kdd=5.0), slew_mm3_s2=5000.0)
+    pid.step(0.3, 0.1)
+    u = pid.step(0.3, 0.1, periods=periods)
+    assert 0.0 <= u <= 12.0
+
+
 def test_slew_limit() -> None:
     pid = make(Gains(kp=1000.0, ki=0.0, kd=0.0, kdd=0.0), slew_mm3_s2=5000.0)
     outputs = [pid.step(1.0, 0.0) for _ in range(5)]

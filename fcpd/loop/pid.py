@@ -61,6 +61,10 @@ class DualDerivativePid:
         after missed samples), so the filters, derivatives and integral use the real
         elapsed time.
         """
+        # A repeated or backward sequence number is no time passed: one period, so the
+        # clamp to [0, u_max] holds (0 divided by zero; -1 made the slew limit negative
+        # and commanded a retract). The guard latches sensor_frozen for those anyway.
+        periods = max(1, periods)
         g = self.gains
         if self._fast is None:  # first sample: start the filters at rest on it
             self._fast = self._slow = measured_n

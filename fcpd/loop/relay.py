@@ -123,6 +123,7 @@ class RelayController:
 
     def step(self, reference_n: float, measured_n: float, periods: int = 1) -> float:
         """One tick: the new feed command in mm³/s (``periods`` as for the PID)."""
+        periods = max(1, periods)  # as the PID: a repeated sequence is no time passed
         self._elapsed_s += periods * self.period_s
         e = reference_n - measured_n
         sign = 1.0 if e > self.hyst_n else -1.0 if e < -self.hyst_n else self._sign
