@@ -26,6 +26,7 @@ from fcpd.loop.control import ControlLoop
 from fcpd.loop.gains import Gains
 from fcpd.loop.guard import AbortReason, Fault, FaultKind, Guard, GuardState
 from fcpd.loop.watchdog import Watchdog
+from tests.test_loop import run_with_tuner
 
 P = 1e-3  # sample period of these tests (1 kHz)
 REF = 0.3
@@ -776,3 +777,29 @@ def test_the_hard_limit_s_look_ahead_reads_a_ramp_alike_across_sample_gaps(step:
     assert guard.fault is not None and guard.fault.kind is FaultKind.HARD_FORCE_LIMIT
     assert guard.slope_n_s == pytest.approx(5.0, rel=0.02)
     assert 2.44 <= 0.3 + 5.0 * seq * 1e-3 <= 2.5
+
+
+def test_a_new_controller_starts_with_a_clean_oscillation_detector() -> None:
+    # The variance carried across the gain swap: a predecessor's oscillation, just under
+    # the limit, was charged to the next controller in its first milliseconds.
+    g, _ = _guard(oscillation_rms_factor=1.0, oscillation_window_s=0.25)
+    _feed(g, 500)
+    amplitude = 0.95 * math.sqrt(2) * REF  # just under the limit: no abort
+    for s in range(501, 1500):
+        assert g.check_sample(s * P, s, REF + amplitude * math.sin(2 * math.pi * 30 * s * P)) \
+            is None
+    assert g.oscillation_rms_n > 0.8 * REF
+    g.new_controller()
+    assert g.oscillation_rms_n == 0.0
+    # In the daemon's loop: every window that opens on new gains calls it.
+    cfg = FcpdConfig().with_overrides({"window": {"duration_s": 1.0, "settle_s": 0.2,
+                                                  "warmup_s": 0.5}})
+    printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+    guard = Guard(cfg.guard, cfg.control.reference_n, printer.period_s)
+    opened: list[int] = []
+    guard.new_controller = lambda: opened.append(1)  # type: ignore[method-assign]
+    loop = ControlLoop(cfg.control, cfg.window, printer.sensor, printer.feed, printer.motion,
+                       printer.clock, Gains(10, 20, 10, 10), wait_for_gains=True,
+                       guard=guard, max_windows=3)
+    records = asyncio.run(run_with_tuner(loop))
+    assert len(records) == 3 and len(opened) == 3

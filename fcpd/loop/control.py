@@ -317,6 +317,8 @@ class ControlLoop:
                 self.window.duration_s, self.window.settle_s, self.sensor.period_s,
             )
             self._next_index += 1
+            if guard is not None:
+                guard.new_controller()
 
         ref = self.reference_n
         ramp_s = self.control.start_ramp_s

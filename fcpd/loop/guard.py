@@ -233,6 +233,13 @@ class Guard:
             return self._abort(AbortReason.OSCILLATION)
         return None
 
+    def new_controller(self) -> None:
+        """A window opens on new gains: its oscillation detector starts clean, as after an
+        abort, so a predecessor's oscillation is not charged to it (the variance carried
+        across the swap, and a soft abort in a window's first milliseconds blamed the new
+        gains; until 2026-12-20)."""
+        self._var = 0.0
+
     def _abort(self, reason: AbortReason) -> AbortReason:
         # The next controller starts with a clean detector, not this one's oscillation.
         self._var = 0.0
