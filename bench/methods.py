@@ -227,7 +227,8 @@ def relay_swing(cfg: FcpdConfig, lane: Lane) -> tuple[float, float, float]:
     bias = min(max(lane.integral_mm3_s, 0.0), u_max)
     relay = cfg.tuner.relay
     amp = relay.amplitude_fraction * min(bias, u_max - bias)
-    return bias, amp, relay.hysteresis_fraction * lane.reference_n
+    return bias, amp, max(relay.hysteresis_fraction * lane.reference_n,
+                          relay.min_hysteresis_n)
 
 
 class RelayAutotune:

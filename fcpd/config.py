@@ -108,9 +108,12 @@ class BoundsConfig(_Section):
 class RelayConfig(_Section):
     """The relay autotune of ``initial = "relay"`` (docs/tuner.md, "Relay autotune")."""
 
-    # The switching band around F_r, as a fraction of F_r: above the sensor noise (3 mN
-    # RMS simulated) at any reference, as Klipper's PID_CALIBRATE switches a few degrees off.
+    # The switching band around F_r, as a fraction of F_r, as Klipper's PID_CALIBRATE
+    # switches a few degrees off; and at least min_hysteresis_n, above the sensor's noise
+    # (3 mN RMS simulated): at 0.03 N the 5 % band alone was 1.5 mN, and noise made 611
+    # "cycles" of 13 ms. At F_r >= 0.1 N the fraction is the larger.
     hysteresis_fraction: float = Field(default=0.05, gt=0.0, le=0.5)
+    min_hysteresis_n: float = Field(default=0.005, ge=0.0, le=1.0)
     # The relay swing as a fraction of the largest symmetric one, min(bias, u_max - bias).
     # A full swing rejects the corners' flow changes best: its force peaked at 2.0-2.3 x F_r
     # on the simulated tower at 0.1-0.4 N (a half swing: up to 2.8 x), under the soft limit

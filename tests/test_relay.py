@@ -90,6 +90,16 @@ def test_relay_switches_with_hysteresis_and_is_clamped_and_slew_limited() -> Non
     assert RelayController(cfg.control, half, 1e-3, 0.3, 3.0, 3.0).amp == 1.5
 
 
+def test_the_hysteresis_band_is_never_below_the_sensor_noise_floor() -> None:
+    # At 0.03 N the 5 % band was 1.5 mN, under the 3 mN noise: the relay chattered, and
+    # noise counted 611 "cycles" of 13 ms.
+    cfg = FcpdConfig()
+    low = RelayController(cfg.control, cfg.tuner, 1e-3, 0.03, bias_mm3_s=0.5, u_mm3_s=0.5)
+    assert low.hyst_n == pytest.approx(0.005)
+    at_01 = RelayController(cfg.control, cfg.tuner, 1e-3, 0.1, bias_mm3_s=1.0, u_mm3_s=1.0)
+    assert at_01.hyst_n == pytest.approx(0.005)  # the fraction's, unchanged from 0.1 N up
+
+
 def test_the_bias_is_balanced_during_skip_s_then_held() -> None:
     # A relay that spends three times as long high as low (its bias too low for the
     # plant) moves its bias up, by BALANCE_GAIN x d x the imbalance per cycle; after

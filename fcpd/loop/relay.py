@@ -75,7 +75,7 @@ class RelayController:
         self.bias = min(max(bias_mm3_s, 0.0), self.u_max)
         self.start_bias = self.bias
         self.amp = self._swing()
-        self.hyst_n = cfg.hysteresis_fraction * reference_n
+        self.hyst_n = max(cfg.hysteresis_fraction * reference_n, cfg.min_hysteresis_n)
         self.reference_n = reference_n
         self.start_force_n = force_n
         self.u = u_mm3_s  # the warm-up's last command: the slew limit starts from it
