@@ -4,7 +4,6 @@ the daemon on the simulated printer (virtual time)."""
 from __future__ import annotations
 
 import asyncio
-import itertools
 import json
 import math
 from pathlib import Path
@@ -98,26 +97,6 @@ def test_the_hysteresis_band_is_never_below_the_sensor_noise_floor() -> None:
     assert low.hyst_n == pytest.approx(0.005)
     at_01 = RelayController(cfg.control, cfg.tuner, 1e-3, 0.1, bias_mm3_s=1.0, u_mm3_s=1.0)
     assert at_01.hyst_n == pytest.approx(0.005)  # the fraction's, unchanged from 0.1 N up
-
-
-def test_the_bias_is_balanced_during_skip_s_then_held() -> None:
-    # A relay that spends three times as long high as low (its bias too low for the
-    # plant) moves its bias up, by BALANCE_GAIN x d x the imbalance per cycle; after
-    # skip_s it holds bias and swing for the measurement.
-    cfg = FcpdConfig().with_overrides({"tuner": {"relay": {"skip_s": 1.0}}})
-    relay = RelayController(cfg.control, cfg.tuner, 1e-3, 0.3, bias_mm3_s=2.0, u_mm3_s=2.0)
-    biases = []
-    for _cycle in range(40):  # 40 ms cycles: 25 of them in skip_s
-        for f in [0.2] * 30 + [0.4] * 10:  # 30 ms below the band, 10 ms above
-            relay.step(0.3, f)
-        biases.append(relay.bias)
-    # The first full cycle (a high phase timed, then a low one) ends as cycle 3 begins:
-    # 2 + 0.1 x 2 x (30 - 10) / 40 = 2.1.
-    assert biases[:2] == [2.0, 2.0] and biases[2] == pytest.approx(2.1, rel=1e-9)
-    in_skip = biases[1:25]
-    assert all(b2 > b1 for b1, b2 in itertools.pairwise(in_skip))
-    assert len(set(biases[24:])) == 1 and relay.balance_steps == 23  # held after skip_s
-    assert relay.amp == pytest.approx(min(relay.bias, 12.0 - relay.bias))
 
 
 # -- in the daemon ----------------------------------------------------------------------
@@ -425,19 +404,17 @@ def test_a_warm_up_too_short_to_reach_f_r_skips_the_relay() -> None:
     assert first.force_mean_n > 0.2 and told[0] == WARMUP
 
 
-def test_a_relay_after_the_default_warm_up_measures_what_it_does_after_a_long_one() -> None:
-    # The 2 s warm-up had built 58-78 % of the feed level: the relay started below it,
-    # spent up to 81 % of its time high, and measured another cycle (0.3 N: Pu 36.9 ms
-    # against 32.0 ms after an 8 s warm-up; 0.1 N: 47.7 against 32). Starting from the
-    # warm-up's last command and balancing the bias during skip_s, both agree.
-    periods = []
-    for warm in (2.0, 8.0):
-        cfg = relay_cfg(0.1).with_overrides({"window": {"warmup_s": warm}})
-        daemon, _result, _, _ = run_daemon(cfg, 1)
-        res = daemon.loop.relay_result
-        assert res is not None and res.estimate is not None
-        periods.append(res.estimate.period_s)
-    assert periods[0] == pytest.approx(periods[1], rel=0.03), periods
+@pytest.mark.parametrize("sim", [{"sensor": {"adc_rate_hz": 80.0}},
+                                 {"plant": {"k_ref_n_mm": 40.0}}], ids=["hx711", "stiff2x"])
+def test_the_relay_completes_with_a_slow_adc_and_a_stiffer_plant(sim: dict[str, Any]) -> None:
+    # A relay whose bias was balanced to the feed level swung further and aborted at the
+    # soft limit on an 80 Hz (HX711-class) sensor and on a twice stiffer plant, where the
+    # relay about the warm-up's integral completes: the balancing was not kept.
+    cfg = relay_cfg(0.3).with_overrides({"sim": sim})
+    daemon, result, _peak, _ = run_daemon(cfg, 1)
+    res = daemon.loop.relay_result
+    assert result.records[0].status == "ok", result.records[0].extra
+    assert res is not None and res.estimate is not None and res.fallback is None
 
 
 def test_a_skipped_relay_is_in_the_summary(tmp_path: Path,

@@ -295,10 +295,9 @@ class ControlLoop:
             if relay_cfg is not None and self.relay_result is None and stats.windows_n == 0:
                 # Window 1 of a relay autotune: a relay around the feed level the warm-up's
                 # integral found; the PID waits, and takes over after it.
-                # The bias starts at the warm-up's last command (its integral alone left
-                # out the proportional part, a third of the level after a 2 s warm-up).
                 trial = RelayController(self.control, relay_cfg, self.sensor.period_s,
-                                        self.reference_n, pid.u, pid.u, sample.force_n)
+                                        self.reference_n, pid.integral, pid.u,
+                                        sample.force_n)
                 if trial.why_not() is None:
                     self._relay = trial
                     gains = RELAY_GAINS
