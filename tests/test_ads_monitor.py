@@ -505,3 +505,27 @@ def test_a_symbol_version_not_read_at_connect_is_read_later_and_watched() -> Non
             await plc.stop()
 
     run(main)
+
+
+def test_a_non_finite_field_sample_does_not_block_the_other_fields() -> None:
+    # symbols mode: a NaN was kept in the field's value before the publish refused it, so
+    # every later sample of the other fields was refused too, until that field changed.
+    async def main() -> None:
+        plc, writers = _plc()
+        port = await plc.start()
+        mon = _monitor(port, {**SYMBOLS_MOTION, "update": "on_change"})
+        await mon.start()
+        try:
+            _write_all(writers, {"printing": True, "head_speed_mm_s": 0.01, "x_mm": 1.0,
+                                 "layer": 1})
+            await until(lambda: mon.state().layer == 1, what="first state")
+            plc.set_raw("MAIN.fPosX", struct.pack("<d", math.nan))  # set() refuses NaN
+            await until(lambda: mon.bad_samples_n >= 1, what="the NaN refused")
+            _write_all(writers, {"layer": 2})
+            await until(lambda: mon.state().layer == 2, what="the next field's sample")
+            assert mon.state().x_mm == 1.0
+        finally:
+            await mon.close()
+            await plc.stop()
+
+    run(main)

@@ -238,6 +238,9 @@ def test_a_cost_that_is_not_a_number_is_refused_and_one_of_numpy_s_comes_back_a_
         tuner.tell(g, True)  # was told as a cost of 1
     with pytest.raises(ValueError, match=r"cost must be a number, got '0\.03'"):
         tuner.tell(g, "0.03")  # type: ignore[arg-type]
+    for odd in (0.03 + 1j, np.complex128(0.03), np.array([0.03])):
+        with pytest.raises(ValueError, match="cost must be a number"):
+            tuner.tell(g, odd)  # type: ignore[arg-type]
     tuner.tell(g, np.float64(0.03))
     best = tuner.best()
     assert best is not None and type(best.observed_cost) is float
@@ -454,3 +457,14 @@ def test_a_tuner_pickled_mid_run_goes_on_with_the_same_proposals() -> None:
         copy.tell(b, cost)
     best, other = tuner.best(), copy.best()
     assert best is not None and other is not None and best.gains == other.gains
+
+
+def test_a_cost_that_overflows_once_divided_by_f_r_is_refused() -> None:
+    # 1e307 / 0.01 is inf: modelled as ln(inf), it broke the model after being counted.
+    prior = [PriorTrial(Gains(20.0, 20.0, 10.0, 0.0), 0.02, 0.1),
+             PriorTrial(Gains(30.0, 25.0, 20.0, 5.0), 0.04, 0.12)]
+    tuner = Tuner(TunerConfig(), seed=5, reference_n=0.01, prior=prior)
+    g = tuner.ask()
+    with pytest.raises(ValueError, match="divided by F_r is not a finite number"):
+        tuner.tell(g, 1e307)
+    assert tuner.n_observations == 0

@@ -642,7 +642,9 @@ class Tuner:
         """
         # Any real number (numpy, a 0-d array, Fraction, Decimal), but not a bool (True was
         # told as a cost of 1) or text; observed_cost comes back as a float.
-        if isinstance(cost, bool | np.bool_ | str | bytes):
+        if (isinstance(cost, bool | np.bool_ | str | bytes | complex | np.complexfloating)
+                or np.ndim(cost) != 0):
+            # (A complex's imaginary part, or an array's shape, would be dropped unseen.)
             raise ValueError(f"cost must be a number, got {cost!r}; nothing was told")
         try:
             cost = float(cost)
@@ -655,6 +657,10 @@ class Tuner:
         if not math.isfinite(cost) or cost < 0:
             raise ValueError(f"cost must be a number >= 0 (math.inf for a window that"
                              f" diverged), got {cost!r}; nothing was told")
+        if self._context is not None and math.isfinite(cost) and not math.isfinite(
+                cost / (self.reference_n or 1.0)):
+            raise ValueError(f"cost {cost!r} divided by F_r is not a finite number; nothing"
+                             " was told (math.inf says the window diverged)")
         if self._log_cost and (cost == 0 or (self._context is not None
                                              and cost / (self.reference_n or 1.0) == 0)):
             # (A subnormal cost divided by F_r is 0 too: ln failed after it was counted.)

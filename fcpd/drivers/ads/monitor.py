@@ -239,6 +239,11 @@ class PlcMotionMonitor(MotionMonitor):
             return
         if name in ("head_speed_mm_s", "x_mm", "y_mm"):
             v = float(v) * ref.scale
+            if not math.isfinite(v):
+                # Rejected before it is kept: stored, it failed every later publish of the
+                # other fields too, until this one sent a finite value again.
+                self._bad(f"{ref.name}: non-finite value {v}")
+                return
         self._values[name] = v
         self._publish(self._values, name)
 
