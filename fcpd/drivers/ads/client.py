@@ -245,6 +245,7 @@ class AdsClient:
         # start of every restore (connect, online change). A notification that arrived in
         # this epoch was sent through this epoch's registrations.
         self.registration_epoch = 0
+        self._version_read_errors = 0  # error answers to the version watch's reads
 
     # -- addresses and observation ---------------------------------------------------------
     @property
@@ -616,53 +617,48 @@ class AdsClient:
         re-acquisition has gone through, so one lost request is retried at the next poll
         (until 2026-12-20 it was not, and neither did the watch go on after one error
         answer)."""
-        errors = 0
+        self._version_read_errors = 0
         while self._conn is conn:
             await asyncio.sleep(self.cfg.symbol_version_poll_s)
             try:
+                version = await self._poll_symbol_version()
                 if self.symbol_version is None:
-                    # Not read at connect (one error answer): read it now, and re-acquire,
-                    # since an online change may have come since the handles were taken
-                    # (until 2026-12-20 the watch then never ran on this connection).
-                    try:
-                        self.symbol_version = await self.read_symbol_version()
-                    except AdsTimeoutError:
-                        continue
-                    except (AdsConnectionError, AdsProtocolError):
-                        raise
-                    except AdsError as exc:
-                        errors += 1
-                        if errors in (1, 10, 100) or errors % 1000 == 0:
-                            log.warning("ads symbol version still not readable",
-                                        error=str(exc), count=errors)
-                    else:
+                    if version is not None:
+                        # Not read at connect (one error answer): re-acquire now, since an
+                        # online change may have come since the handles were taken (until
+                        # 2026-12-20 the watch then never ran on this connection).
+                        self.symbol_version = version
                         await self._reacquire("symbol version read late")
                         continue
-                if self.symbol_version is not None:
-                    try:
-                        version: int | None = await self.read_symbol_version()
-                    except AdsTimeoutError:
-                        continue  # liveness is the heartbeat's job
-                    except (AdsConnectionError, AdsProtocolError):
-                        raise
-                    except AdsError as exc:
-                        errors += 1
-                        if errors in (1, 10, 100) or errors % 1000 == 0:
-                            log.warning("ads symbol version not read; the watch goes on",
-                                        error=str(exc), count=errors)
-                        version = None
-                    if version is not None and version != self.symbol_version:
-                        await self._reacquire(
-                            f"symbol version {self.symbol_version} -> {version}")
-                        self.symbol_version = version
-                        self.counters.symbol_version_changes += 1
-                        continue
+                elif version is not None and version != self.symbol_version:
+                    await self._reacquire(f"symbol version {self.symbol_version} -> {version}")
+                    self.symbol_version = version
+                    self.counters.symbol_version_changes += 1
+                    continue
                 if self.missing():
                     await self._restore_missing()
             except AdsConnectionError:
                 return
             except (AdsTimeoutError, AdsProtocolError):
                 continue  # a lost or garbled request: the next poll tries again
+
+    async def _poll_symbol_version(self) -> int | None:
+        """The symbol version now, or None when this poll got no answer (liveness is the
+        heartbeat's job) or an error answer (counted, logged now and then); a lost
+        connection or a garbled answer raises."""
+        try:
+            return await self.read_symbol_version()
+        except AdsTimeoutError:
+            return None
+        except (AdsConnectionError, AdsProtocolError):
+            raise
+        except AdsError as exc:
+            self._version_read_errors += 1
+            n = self._version_read_errors
+            if n in (1, 10, 100) or n % 1000 == 0:
+                log.warning("ads symbol version not read; the watch goes on",
+                            error=str(exc), count=n)
+            return None
 
     # -- frames ----------------------------------------------------------------------------
     def _on_frame(self, conn: _Connection, frame: AmsFrame) -> None:
