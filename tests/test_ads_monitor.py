@@ -278,6 +278,22 @@ def test_the_fault_flag_retry_waits_double_up_to_a_second_for_ever() -> None:
     assert fault_retry_delay_s(2000) == 1.0  # 2 ** 1999 would overflow
 
 
+def _busy(plc: FakePlc, what: str, index_group: int, n: int = 0) -> dict[str, int]:
+    """Make the fake PLC answer the next ``busy["n"]`` reads or writes (``what``) of
+    ``index_group`` with 0x708 (device busy); returns the counter to set."""
+    busy = {"n": n}
+    real = getattr(plc, what)
+
+    def maybe_busy(ig: int, *args: Any) -> Any:
+        if busy["n"] and ig == index_group:
+            busy["n"] -= 1
+            raise fakeplc._AdsFailError(0x708)
+        return real(ig, *args)
+
+    setattr(plc, what, maybe_busy)
+    return busy
+
+
 # -- a motion feed that dies while the link lives (review, 2026-12-20) ------------------
 def test_a_motion_symbol_removed_by_a_download_goes_stale_then_comes_back() -> None:
     # on_change: answered heartbeats kept refreshing the state after a download removed
@@ -350,16 +366,7 @@ def test_the_version_watch_goes_on_after_an_error_answer() -> None:
     async def main() -> None:
         plc, _writers = _plc()
         port = await plc.start()
-        real_read = plc._read
-        busy = {"n": 0}
-
-        def busy_once(ig: int, io: int, length: int) -> bytes:
-            if busy["n"] and ig == IndexGroup.SYM_VERSION:
-                busy["n"] -= 1
-                raise fakeplc._AdsFailError(0x708)
-            return real_read(ig, io, length)
-
-        plc._read = busy_once  # type: ignore[method-assign]
+        busy = _busy(plc, "_read", IndexGroup.SYM_VERSION)
         mon = _monitor(port, {"source": "struct", "update": "cyclic", "cycle_s": 0.01})
         await mon.start()
         try:
@@ -405,16 +412,7 @@ def test_the_fault_flag_is_set_again_after_a_reconnect_whose_write_is_refused() 
     async def main() -> None:
         plc, _writers = _plc()
         port = await plc.start()
-        real_write = plc._write
-        busy = {"n": 0}
-
-        def busy_once(ig: int, io: int, value: bytes) -> None:
-            if busy["n"] and ig == IndexGroup.SYM_VALUE_BY_HANDLE:
-                busy["n"] -= 1
-                raise fakeplc._AdsFailError(0x708)
-            real_write(ig, io, value)
-
-        plc._write = busy_once  # type: ignore[method-assign]
+        busy = _busy(plc, "_write", IndexGroup.SYM_VALUE_BY_HANDLE)
         mon = _monitor(port, {"source": "struct", "update": "cyclic", "cycle_s": 0.01},
                        fault={"symbol": FAULT_SYMBOL})
         await mon.start()
@@ -477,16 +475,7 @@ def test_a_symbol_version_not_read_at_connect_is_read_later_and_watched() -> Non
     # feed fresh.
     async def main() -> None:
         plc, writers = _plc()
-        real_read = plc._read
-        busy = {"n": 1}
-
-        def busy_once(ig: int, io: int, length: int) -> bytes:
-            if busy["n"] and ig == IndexGroup.SYM_VERSION:
-                busy["n"] -= 1
-                raise fakeplc._AdsFailError(0x708)
-            return real_read(ig, io, length)
-
-        plc._read = busy_once  # type: ignore[method-assign]
+        _busy(plc, "_read", IndexGroup.SYM_VERSION, n=1)  # the connect's version read
         port = await plc.start()
         mon = _monitor(port, {"source": "struct", "update": "on_change",
                               "stale_after_s": 0.1})
