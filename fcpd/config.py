@@ -117,7 +117,8 @@ class RelayConfig(_Section):
     # The relay swing as a fraction of the largest symmetric one, min(bias, u_max - bias).
     # A full swing rejects the corners' flow changes best: its force peaked at 1.7-2.0 x F_r
     # on the simulated tower at 0.1-0.4 N, under the soft limit; a smaller swing did not
-    # lower the peak (docs/tuner.md, "Relay autotune").
+    # lower the peak, when it was measured with the manual warm-up (docs/tuner.md, "Relay
+    # autotune").
     amplitude_fraction: float = Field(default=1.0, gt=0.0, le=1.0)
     # Ziegler-Nichols ("zn") or the gentler Tyreus-Luyben ("tl").
     rule: Literal["zn", "tl"] = "zn"

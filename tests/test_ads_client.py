@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import struct
 
 import pytest
@@ -290,3 +291,31 @@ def test_no_net_id_is_derived_from_an_ipv6_address() -> None:
     assert str(net_id_of_local_address("10.0.0.7")) == "10.0.0.7.1.1"
     with pytest.raises(AdsConnectionError, match=r"set \[links\.plc\] local_net_id"):
         net_id_of_local_address("::1")
+
+
+@pytest.mark.parametrize("known_version", [None, 7])
+def test_a_version_poll_that_times_out_sends_nothing_more(known_version: int | None) -> None:
+    # No answer is the heartbeat's business: the poll sends no restore requests on a link
+    # that is timing out (a refactor had made a timeout fall through to them).
+    async def main() -> None:
+        client = AdsClient(fast_config(1, symbol_version_poll_s=0.01))
+        conn = object()
+        client._conn = conn  # type: ignore[assignment]
+        client.symbol_version = known_version
+        restores: list[int] = []
+
+        async def no_answer() -> int:
+            raise AdsTimeoutError("no answer")
+
+        async def restore() -> None:
+            restores.append(1)
+
+        client.read_symbol_version = no_answer  # type: ignore[method-assign]
+        client.missing = lambda: ["MAIN.x"]  # type: ignore[method-assign]
+        client._restore_missing = restore  # type: ignore[method-assign]
+        watch = asyncio.create_task(client._version_watch(conn))  # type: ignore[arg-type]
+        await asyncio.sleep(0.1)
+        client._conn = None
+        await asyncio.wait_for(watch, 1.0)
+        assert restores == []
+    run(main)

@@ -516,5 +516,24 @@ def test_a_non_finite_field_sample_does_not_block_the_other_fields() -> None:
         finally:
             await mon.close()
             await plc.stop()
+        # The same for a REAL layer field (int(NaN) raised on every later sample).
+        plc, writers = _plc()
+        plc.add_symbol("MAIN.fLayer", "LREAL", 1.0)
+        port = await plc.start()
+        motion = {**SYMBOLS_MOTION, "update": "on_change",
+                  "layer": {"name": "MAIN.fLayer", "type": "LREAL"}}
+        mon = _monitor(port, motion)
+        await mon.start()
+        try:
+            _write_all(writers, {"printing": True, "head_speed_mm_s": 0.01, "x_mm": 1.0})
+            await until(lambda: mon.state().layer == 1, what="first state")
+            plc.set_raw("MAIN.fLayer", struct.pack("<d", math.nan))
+            await until(lambda: mon.bad_samples_n >= 1, what="the NaN layer refused")
+            _write_all(writers, {"x_mm": 2.0})
+            await until(lambda: mon.state().x_mm == 2.0, what="the next field's sample")
+            assert mon.state().layer == 1
+        finally:
+            await mon.close()
+            await plc.stop()
 
     run(main)

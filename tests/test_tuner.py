@@ -238,9 +238,13 @@ def test_a_cost_that_is_not_a_number_is_refused_and_one_of_numpy_s_comes_back_a_
         tuner.tell(g, True)  # was told as a cost of 1
     with pytest.raises(ValueError, match=r"cost must be a number, got '0\.03'"):
         tuner.tell(g, "0.03")  # type: ignore[arg-type]
-    for odd in (0.03 + 1j, np.complex128(0.03), np.array([0.03])):
+    for odd in (0.03 + 1j, np.complex128(0.03), np.array([0.03]), 10**400):
         with pytest.raises(ValueError, match="cost must be a number"):
             tuner.tell(g, odd)  # type: ignore[arg-type]
+    from decimal import Decimal as Dec
+
+    with pytest.raises(ValueError, match="too large for a float"):
+        tuner.tell(g, Dec("1e400"))  # type: ignore[arg-type]  # was told as diverged
     tuner.tell(g, np.float64(0.03))
     best = tuner.best()
     assert best is not None and type(best.observed_cost) is float

@@ -647,9 +647,13 @@ class Tuner:
             # (A complex's imaginary part, or an array's shape, would be dropped unseen.)
             raise ValueError(f"cost must be a number, got {cost!r}; nothing was told")
         try:
-            cost = float(cost)
-        except (TypeError, ValueError):
-            raise ValueError(f"cost must be a number, got {cost!r}; nothing was told") from None
+            told, cost = cost, float(cost)
+        except (TypeError, ValueError, OverflowError):
+            raise ValueError(f"cost must be a number a float can hold, got {cost!r};"
+                             " nothing was told") from None
+        if math.isinf(cost) and told not in (math.inf, -math.inf):
+            # Decimal("1e400") became inf: it would have been told as a diverged window.
+            raise ValueError(f"cost {told!r} is too large for a float; nothing was told")
         if cost == math.inf:
             self.tell_aborted(gains)
             return

@@ -643,14 +643,12 @@ class AdsClient:
                 continue  # a lost or garbled request: the next poll tries again
 
     async def _poll_symbol_version(self) -> int | None:
-        """The symbol version now, or None when this poll got no answer (liveness is the
-        heartbeat's job) or an error answer (counted, logged now and then); a lost
-        connection or a garbled answer raises."""
+        """The symbol version now, or None after an error answer (counted, logged now and
+        then). No answer (AdsTimeoutError: liveness is the heartbeat's job, and this poll
+        sends nothing more), a lost connection or a garbled answer raises."""
         try:
             return await self.read_symbol_version()
-        except AdsTimeoutError:
-            return None
-        except (AdsConnectionError, AdsProtocolError):
+        except (AdsTimeoutError, AdsConnectionError, AdsProtocolError):
             raise
         except AdsError as exc:
             self._version_read_errors += 1

@@ -216,6 +216,10 @@ class PlcMotionMonitor(MotionMonitor):
         except ValueError as exc:
             self._bad(str(exc))
             return
+        bad = [k for k, x in values.items() if isinstance(x, float) and not math.isfinite(x)]
+        if bad:
+            self._bad(f"non-finite struct field(s): {', '.join(bad)}")
+            return
         m = self.cfg.motion
         for key in ("head_speed_mm_s",):
             if key in values:
@@ -239,11 +243,12 @@ class PlcMotionMonitor(MotionMonitor):
             return
         if name in ("head_speed_mm_s", "x_mm", "y_mm"):
             v = float(v) * ref.scale
-            if not math.isfinite(v):
-                # Rejected before it is kept: stored, it failed every later publish of the
-                # other fields too, until this one sent a finite value again.
-                self._bad(f"{ref.name}: non-finite value {v}")
-                return
+        if isinstance(v, float) and not math.isfinite(v):
+            # Rejected before it is kept (any REAL field, layer and gcode_line too): stored,
+            # it failed every later publish of the other fields, until this one sent a
+            # finite value again.
+            self._bad(f"{ref.name}: non-finite value {v}")
+            return
         self._values[name] = v
         self._publish(self._values, name)
 
