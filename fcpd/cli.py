@@ -251,6 +251,12 @@ def _simulate(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    import signal
+
+    # Until the service's own handler is in place (after the imports and the config): a
+    # SIGHUP (logrotate, a script) in the first seconds killed the process, and systemd
+    # counted the failure. The service logs one that comes while it starts.
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
     from pathlib import Path
 
     from fcpd.logs import configure_logging
@@ -326,11 +332,23 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     if args.command == "check-config":
         try:
-            load_config(args.file)
+            checked = load_config(args.file)
         except ConfigError as exc:
             print(exc, file=sys.stderr)
             return 2
         print(f"{args.file}: OK")
+        # Valid for fcpd --simulate, but fcpd run would stop at start-up (it said OK, and
+        # fcpd run exited 4 on a config without links).
+        links = checked.links
+        if checked.run.hal == "links" and (links.sensor is None or links.stepper is None):
+            missing = [n for n, v in (("sensor", links.sensor), ("stepper", links.stepper))
+                       if v is None]
+            print(f"{args.file}: note: fcpd run would refuse it: [run] hal = \"links\""
+                  f" needs {' and '.join(f'[links.{m}]' for m in missing)} (fcpd --simulate"
+                  " does not)", file=sys.stderr)
+        if checked.sim.motion.gcode:
+            print(f"{args.file}: note: [sim.motion] gcode is read by fcpd --simulate only",
+                  file=sys.stderr)
         return 0
 
     if args.command == "trials":

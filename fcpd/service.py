@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import os
 import signal
 import time
@@ -64,6 +65,11 @@ class OpenedHal:
 
 async def open_hal(cfg: FcpdConfig) -> OpenedHal:
     """The HAL ``[run] hal`` names."""
+    if cfg.sim.motion.gcode:
+        # Planned by fcpd --simulate only: here the simulated printer (and fcpd emulate)
+        # prints the tower, and a path was taken without a word, even one that did not exist.
+        log.warning("[sim.motion] gcode is read by fcpd --simulate only; fcpd run ignores it",
+                    gcode=cfg.sim.motion.gcode)
     if cfg.run.hal == "simulated":
         from fcpd.hal.sim.printer import SimulatedPrinter
 
@@ -238,9 +244,12 @@ async def _run_daemon(cfg: FcpdConfig, config_path: Path | None,
         if "log" in changed:
             configure_logging(new.log)
         pending = [c for c in changed if c != "log"]
-        log.info("SIGHUP: config reloaded", applied=["log"] if "log" in changed else [],
-                 need_restart=pending,
-                 hint="systemctl restart fcpd to apply" if pending else None)
+        # At warning when something waits for a restart: at [log] level = "warning" the
+        # info line was never seen, and the operator could not tell the change was pending.
+        report = log.warning if pending else log.info
+        report("SIGHUP: config reloaded", applied=["log"] if "log" in changed else [],
+               need_restart=pending,
+               hint="systemctl restart fcpd to apply" if pending else None)
         current["cfg"] = new.model_copy(update={n: getattr(old, n) for n in pending})
 
     loop.add_signal_handler(signal.SIGHUP, reload)
@@ -254,10 +263,13 @@ async def _run_daemon(cfg: FcpdConfig, config_path: Path | None,
         try:
             await server.start()  # it logs its URLs and cookie
         except (OSError, CookieError) as exc:
+            taken = isinstance(exc, OSError) and exc.errno == errno.EADDRINUSE
             log.error("cannot serve the status endpoint", error=str(exc),
                       hint=str(exc) if isinstance(exc, CookieError) else
                       f"another process on {cfg.status.host}:{cfg.status.port} (a"
-                      " second fcpd?): [status] port in the config")
+                      " second fcpd?): [status] port in the config" if taken else
+                      f"check [status] host = {cfg.status.host!r} (it must be an address"
+                      " of this machine, or a name that resolves to one)")
             await rec.abandon()
             await opened.close()
             return EXIT_STATUS

@@ -48,6 +48,12 @@ def test_check_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     bad.write_text("[control]\nreference = 0.2\n")
     assert main(["check-config", str(bad)]) == 2
     assert "[control] reference: unknown key" in capsys.readouterr().err
+    # Valid, but not for fcpd run: said (it said OK, and fcpd run exited 4).
+    assert main(["check-config", str(good)]) == 0
+    assert ("note: fcpd run would refuse it: [run] hal = \"links\" needs [links.sensor] and"
+            " [links.stepper]") in capsys.readouterr().err
+    assert main(["check-config", "configs/emulated.toml"]) == 0
+    assert "note" not in capsys.readouterr().err
 
 
 def test_simulated_print_cuts_rmse_far_below_the_initial_controller(

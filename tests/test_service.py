@@ -3,6 +3,7 @@ on 127.0.0.1, sd_notify to a real Unix datagram socket, SIGHUP and SIGTERM."""
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import json
 import os
@@ -106,6 +107,18 @@ def test_fcpd_run_serves_status_reloads_and_stops_cleanly(tmp_path: Path) -> Non
     assert proc.stderr is not None
     logs = LogReader(proc.stderr)
     try:
+        # A SIGHUP while it starts (before the service's handler): ignored, not fatal. It
+        # killed the process in its first 1.5-2.5 s, and systemd counted a failure.
+        # Sent as soon as the process ignores SIGHUP (bit 0 of /proc's SigIgn mask).
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and proc.poll() is None:
+            status_text = Path(f"/proc/{proc.pid}/status").read_text()
+            ignored = int(next(line.split()[1] for line in status_text.splitlines()
+                               if line.startswith("SigIgn:")), 16)
+            if ignored & 1:
+                break
+            time.sleep(0.005)
+        proc.send_signal(signal.SIGHUP)
         url = logs.wait_for("status endpoint listening")["url"]
         base = url.rsplit("/", 1)[0]
         messages: list[str] = []
@@ -145,6 +158,8 @@ def test_fcpd_run_serves_status_reloads_and_stops_cleanly(tmp_path: Path) -> Non
         proc.send_signal(signal.SIGHUP)
         reloaded = logs.wait_for("SIGHUP: config reloaded")
         assert reloaded["need_restart"] == ["window"]
+        # At warning: at [log] level = "warning" an info line was never seen.
+        assert reloaded["level"] == "warning"
 
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=20) == 0
@@ -366,8 +381,45 @@ def test_a_status_port_in_use_is_named_and_leaves_nothing_open(tmp_path: Path) -
                              start_new_session=True)
     assert out.returncode == 7, out.stderr
     assert "cannot serve the status endpoint" in out.stderr and "Traceback" not in out.stderr
+    assert "a second fcpd?" in out.stderr
     # No print ran, so no run folder is left for `fcpd report` to read as a killed run.
     assert list((tmp_path / "runs").iterdir()) == []
     assert "its run folder is removed" in out.stderr
     state = json.loads(interlock.read_text())
     assert state["clean_exit"] is True and state["fault"] is None
+
+
+def test_a_status_host_that_does_not_resolve_is_not_called_a_taken_port(
+        tmp_path: Path) -> None:
+    # The hint said "another process on no.such.host.invalid:0 (a second fcpd?)".
+    cfg_path = tmp_path / "fcpd.toml"
+    cfg_path.write_text(CONFIG.format(out=tmp_path / "runs", store=tmp_path / "t.sqlite",
+                                      guard=REALTIME_GUARD_TOML)
+                        .replace('[status]\n', '[status]\nhost = "no.such.host.invalid"\n', 1))
+    out = subprocess.run([sys.executable, "-m", "fcpd", "run", "--config", str(cfg_path)],
+                         capture_output=True, text=True, timeout=60, check=False,
+                         start_new_session=True)
+    assert out.returncode == 7, out.stderr
+    assert "check [status] host = 'no.such.host.invalid'" in out.stderr
+    assert "a second fcpd?" not in out.stderr
+
+
+def test_fcpd_run_says_it_ignores_a_gcode_file(tmp_path: Path) -> None:
+    # [sim.motion] gcode is planned by fcpd --simulate only; fcpd run printed the tower
+    # without a word, even for a path that did not exist.
+    from structlog.testing import capture_logs
+
+    from fcpd.config import FcpdConfig
+    from fcpd.service import open_hal
+
+    cfg = FcpdConfig().with_overrides({"run": {"hal": "simulated"},
+                                       "sim": {"motion": {"gcode": str(tmp_path / "no.gcode")}}})
+
+    async def main() -> None:
+        opened = await open_hal(cfg)
+        await opened.close()
+
+    with capture_logs() as logs:
+        asyncio.run(main())
+    assert any(e["event"].startswith("[sim.motion] gcode is read by fcpd --simulate only")
+               and e["log_level"] == "warning" for e in logs)
