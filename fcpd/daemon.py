@@ -396,7 +396,13 @@ class Daemon:
                 gains = tuner.ask()
             else:
                 gains = await tuner.ask_async(self._executor)
-            self._check_in_box(gains)
+            # Not finite, or off the box: a tuner failure like any other (the loop refuses
+            # non-finite gains itself, but that ended the daemon as a crashed task, and
+            # nothing stopped a gain below the box: a negative Kp feeds the force back).
+            outside = tuner.space.outside(gains)
+            if outside:
+                raise ValueError(f"the tuner proposed gains outside [tuner.bounds]:"
+                                 f" {'; '.join(outside)}")
         except Exception as exc:
             self.tuner_failures += 1
             fallback = self._fallback_gains()
@@ -410,20 +416,6 @@ class Daemon:
         if not self._refused:
             self.tuner_failures = 0
         return gains
-
-    def _check_in_box(self, gains: Gains) -> None:
-        """Raise ValueError for a proposal that is not finite or leaves the configured box:
-        a tuner failure like any other (the best controller so far runs instead). The loop
-        refuses non-finite gains itself, but that ended the daemon as a crashed task, and
-        nothing stopped a gain below the box (a negative Kp feeds the force back)."""
-        bounds = self.cfg.tuner.bounds
-        for name, value in gains.as_dict().items():
-            low, high = getattr(bounds, name)
-            # A hair of slack: the box's edges come back through the unit-cube scaling.
-            slack = 1e-9 * (high - low)
-            if not (math.isfinite(value) and low - slack <= value <= high + slack):
-                raise ValueError(f"the tuner proposed {name} = {value}, outside"
-                                 f" [tuner.bounds] {name} = [{low:g}, {high:g}]")
 
     def _tell(self, rec: WindowRecord, relay: RelayResult | None) -> None:
         """Tell the tuner a finished window. A tuner that refuses it (or fails) counts as
