@@ -189,16 +189,18 @@ class PlcMotionMonitor(MotionMonitor):
             keys = ["struct"] if self._struct_sym is not None else list(self._field_syms)
             return (all(self._sample_epochs.get(k) == epoch for k in keys)
                     and all(sub.server_handle is not None for sub in self._subs))
-        syms = [self._struct_sym] if self._struct_sym is not None else [
-            sym for sym, _ref in self._field_syms.values()]
-        return all(sym is not None and sym.handle is not None for sym in syms)
+        return all(sym.handle is not None for sym in self._motion_syms())
+
+    def _motion_syms(self) -> list[Symbol]:
+        """The struct's symbol, or the per-field ones."""
+        if self._struct_sym is not None:
+            return [self._struct_sym]
+        return [sym for sym, _ref in self._field_syms.values()]
 
     def missing_symbols(self) -> list[str]:
         """The motion symbols the PLC does not serve now (for start-up's error message)."""
-        syms = [self._struct_sym] if self._struct_sym is not None else [
-            sym for sym, _ref in self._field_syms.values()]
         return [f"{sym.name} ({sym.error})" if sym.error else sym.name
-                for sym in syms if sym is not None and sym.handle is None]
+                for sym in self._motion_syms() if sym.handle is None]
 
     def _confirm(self, t_s: float) -> None:
         # Only while the values are current (every notification in place, every field
