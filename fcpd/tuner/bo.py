@@ -661,12 +661,16 @@ class Tuner:
         if not math.isfinite(cost) or cost < 0:
             raise ValueError(f"cost must be a number >= 0 (math.inf for a window that"
                              f" diverged), got {cost!r}; nothing was told")
-        if self._context is not None and math.isfinite(cost) and not math.isfinite(
-                cost / (self.reference_n or 1.0)):
+        # What the model takes (per F_r with transfer, as _observed divides), checked
+        # before anything is told: it may overflow or underflow where the cost does not.
+        per_fr = cost
+        if self._context is not None:
+            assert self.reference_n is not None
+            per_fr = cost / self.reference_n
+        if not math.isfinite(per_fr):
             raise ValueError(f"cost {cost!r} divided by F_r is not a finite number; nothing"
                              " was told (math.inf says the window diverged)")
-        if self._log_cost and (cost == 0 or (self._context is not None
-                                             and cost / (self.reference_n or 1.0) == 0)):
+        if self._log_cost and per_fr == 0:
             # (A subnormal cost divided by F_r is 0 too: ln failed after it was counted.)
             raise ValueError(f"cost {cost!r}: with cost_model = \"log\" the cost must be > 0"
                              " (a window's RMSE is never exactly 0; ln 0 would outweigh every"
