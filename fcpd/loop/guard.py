@@ -27,6 +27,7 @@ from enum import StrEnum
 from typing import Any
 
 from fcpd.config import GuardConfig
+from fcpd.loop.pid import over_periods
 
 
 class GuardState(StrEnum):
@@ -194,10 +195,9 @@ class Guard:
         # loop missed, or a link that batches them) is time, as for the PID. Per sample,
         # a 9-period gap read a 5 N/s ramp as 45 N/s and latched the hard limit early.
         periods = gap + 1 if gap > 0 else 1
-        a_slope, a_mean, a_var = ((self._a_slope, self._a_mean, self._a_var) if periods == 1
-                                  else (1.0 - (1.0 - self._a_slope) ** periods,
-                                        1.0 - (1.0 - self._a_mean) ** periods,
-                                        1.0 - (1.0 - self._a_var) ** periods))
+        a_slope = over_periods(self._a_slope, periods)
+        a_mean = over_periods(self._a_mean, periods)
+        a_var = over_periods(self._a_var, periods)
 
         # Hard limit, early by the rise the delays will still bring.
         smooth = self._smooth

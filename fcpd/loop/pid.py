@@ -18,6 +18,12 @@ from fcpd.config import ControlConfig
 from fcpd.loop.gains import Gains
 
 
+def over_periods(alpha: float, periods: int) -> float:
+    """The factor of a one-period exponential filter step (``alpha``) over ``periods``
+    periods at once: a gap in the samples is time, not one step."""
+    return alpha if periods == 1 else 1.0 - (1.0 - alpha) ** periods
+
+
 class DualDerivativePid:
     """Discrete PID with two filtered measurement derivatives, clamp, slew and anti-windup."""
 
@@ -72,8 +78,8 @@ class DualDerivativePid:
         a_fast, a_slow = self.a_fast, self.a_slow
         if periods != 1:
             dt *= periods
-            a_fast = 1.0 - (1.0 - a_fast) ** periods
-            a_slow = 1.0 - (1.0 - a_slow) ** periods
+            a_fast = over_periods(a_fast, periods)
+            a_slow = over_periods(a_slow, periods)
         prev_fast, prev_slow = self._fast, self._slow
         fast = prev_fast + a_fast * (measured_n - prev_fast)
         slow = prev_slow + a_slow * (measured_n - prev_slow)
