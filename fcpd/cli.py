@@ -252,11 +252,14 @@ def _simulate(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     import signal
+    import threading
 
     # Until the service's own handler is in place (after the imports and the config): a
     # SIGHUP (logrotate, a script) in the first seconds killed the process, and systemd
-    # counted the failure. The service logs one that comes while it starts.
-    signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    # counted the failure. One that comes while fcpd starts is remembered, and the service
+    # re-reads the config once the daemon runs (the file may have changed after it was read).
+    hup = threading.Event()
+    signal.signal(signal.SIGHUP, lambda _signum, _frame: hup.set())
     from pathlib import Path
 
     from fcpd.logs import configure_logging
@@ -268,7 +271,7 @@ def _run(args: argparse.Namespace) -> int:
         print(exc, file=sys.stderr)
         return 2
     configure_logging(cfg.log)
-    return run_service(cfg, Path(args.config) if args.config else None)
+    return run_service(cfg, Path(args.config) if args.config else None, hup)
 
 
 def _report(args: argparse.Namespace) -> int:
@@ -346,6 +349,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"{args.file}: note: fcpd run would refuse it: [run] hal = \"links\""
                   f" needs {' and '.join(f'[links.{m}]' for m in missing)} (fcpd --simulate"
                   " does not)", file=sys.stderr)
+        for advice in checked.advisories():
+            print(f"{args.file}: note: {advice}", file=sys.stderr)
         if checked.sim.motion.gcode:
             print(f"{args.file}: note: [sim.motion] gcode is read by fcpd --simulate only",
                   file=sys.stderr)

@@ -523,6 +523,24 @@ class FcpdConfig(_Section):
             update["manual_gains"] = tuner.relay.warmup_gains.model_dump()
         return self.with_overrides({"tuner": update}, "[tuner] initial = \"auto\"")
 
+    def advisories(self) -> list[str]:
+        """Valid settings that probably do not do what was meant, one sentence each.
+
+        ``fcpd check-config`` prints them as notes and the daemon logs them at warning
+        when it starts; neither refuses the file (short test prints use them on purpose).
+        """
+        notes = []
+        scored_from_s = self.window.warmup_s + self.window.settle_s
+        ramp_s = self.control.start_ramp_s
+        if scored_from_s < ramp_s:
+            # The first window's score then includes the ramp, which no gain set causes.
+            notes.append(
+                f"[window] warmup_s + settle_s = {scored_from_s:g} s is shorter than"
+                f" [control] start_ramp_s = {ramp_s:g} s: the first window (and the first"
+                " after a re-arm) is scored while the reference still ramps up, and its"
+                " cost blames the gains for the ramp")
+        return notes
+
     @model_validator(mode="after")
     def _relay_skip_inside_window(self) -> Self:
         skip_s = self.tuner.relay.skip_s

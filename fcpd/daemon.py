@@ -209,6 +209,8 @@ class Daemon:
                    else "no [tuner.manual_gains] given" if first == "relay"
                    else "the window is too short for a relay to measure")
             log.info("first controller", initial=first, because=why)
+        for advice in cfg.advisories():
+            log.warning("config", advice=advice)
         cfg = cfg.resolved()
         self.cfg = cfg
         self.hal = hal

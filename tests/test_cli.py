@@ -10,6 +10,7 @@ import pytest
 
 from fcpd import __version__
 from fcpd.cli import main
+from fcpd.config import FcpdConfig
 from tests.realtime import REALTIME_GUARD_TOML
 
 SUMMARY_KEYS = {"initial_rmse_n", "best_rmse_n", "reduction_pct", "best_gains", "best_window",
@@ -54,6 +55,25 @@ def test_check_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
             " [links.stepper]") in capsys.readouterr().err
     assert main(["check-config", "configs/emulated.toml"]) == 0
     assert "note" not in capsys.readouterr().err
+
+
+def test_check_config_notes_a_first_window_scored_on_the_ramp(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Valid (short test prints do it), but the first window's cost would include the
+    # reference ramp, which no gain set causes: said, not refused.
+    cfg = tmp_path / "ramp.toml"
+    cfg.write_text("[control]\nstart_ramp_s = 1.0\n[window]\nwarmup_s = 0.3\n"
+                   "settle_s = 0.5\n")
+    assert main(["check-config", str(cfg)]) == 0
+    err = capsys.readouterr().err
+    assert ("note: [window] warmup_s + settle_s = 0.8 s is shorter than [control]"
+            " start_ramp_s = 1 s") in err
+    # The defaults (2 s + 1 s against 1 s) and a ramp that ends as scoring starts: nothing.
+    assert FcpdConfig().advisories() == []
+    cfg.write_text("[window]\nwarmup_s = 0.0\nsettle_s = 1.0\n")
+    assert main(["check-config", str(cfg)]) == 0
+    assert "start_ramp_s" not in capsys.readouterr().err
 
 
 def test_simulated_print_cuts_rmse_far_below_the_initial_controller(

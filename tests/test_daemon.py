@@ -11,6 +11,7 @@ from concurrent.futures import Executor
 
 import numpy as np
 import pytest
+from structlog.testing import capture_logs
 
 from fcpd.config import FcpdConfig
 from fcpd.daemon import Daemon, Hal
@@ -35,6 +36,21 @@ def test_daemon_leaves_no_task_behind() -> None:
         assert asyncio.all_tasks() == {asyncio.current_task()}
 
     asyncio.run(main())
+
+
+def test_daemon_warns_of_a_first_window_scored_on_the_ramp() -> None:
+    def warnings(cfg: FcpdConfig) -> list[str]:
+        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+        hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
+        with capture_logs() as logs:
+            Daemon(cfg, hal, virtual_time=True, max_windows=1, seed=1)
+        return [e["advice"] for e in logs if e["log_level"] == "warning"]
+
+    short = FcpdConfig().with_overrides({"window": {"warmup_s": 0.1, "settle_s": 0.1}})
+    (advice,) = warnings(short)
+    assert advice.startswith("[window] warmup_s + settle_s = 0.2 s is shorter than"
+                             " [control] start_ramp_s = 1 s")
+    assert warnings(FcpdConfig()) == []
 
 
 def test_realtime_mode_tunes_with_the_numerics_in_a_worker_process() -> None:
