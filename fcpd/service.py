@@ -4,10 +4,12 @@ What it adds to the daemon: the HAL from config (the real links, or the simulate
 on the real clock), the run folder and trial store, the status endpoint, and signals:
 
 * SIGTERM / SIGINT: zero feed, finish the store's writes, exit 0;
-* SIGHUP: re-read the config file. Only ``[log]`` is applied while printing; any other
-  change is reported and waits for a restart, because changing the controller, the
-  guard's limits, the tuner or the links under a running print would change the safety
-  case and the experiment mid-window (docs/safety.md, "Reloading").
+* SIGHUP: re-read the config file (in a worker thread, never on the event loop). Only
+  ``[log]`` is applied while printing; any other change is reported and waits for a
+  restart, because changing the controller, the guard's limits, the tuner or the links
+  under a running print would change the safety case and the experiment mid-window
+  (docs/safety.md, "Reloading"). One that comes while fcpd starts is remembered and
+  applied once the daemon runs.
 
 A latched fault does not end the service: the extruder stays stopped and the status
 endpoint (``fcpd status``, ``fcpd rearm``) says why and re-arms it.
@@ -20,6 +22,8 @@ import contextlib
 import errno
 import os
 import signal
+import stat
+import threading
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
@@ -106,10 +110,18 @@ class _Stopper:
     signal in the start-up's first seconds killed the process outright, and the next start
     came up faulted by the interlock for a stop someone had asked for.)"""
 
-    def __init__(self) -> None:
+    def __init__(self, hup: threading.Event | None = None) -> None:
         self.daemon: Daemon | None = None
         self.daemon_ran = False
         self.requested = False
+        # A SIGHUP before the daemon runs, from the first moment of `fcpd run` (the CLI's
+        # handler sets it too): the reload happens once there is a daemon.
+        self.hup = hup if hup is not None else threading.Event()
+
+    def hup_while_starting(self) -> None:
+        if not self.hup.is_set():
+            log.info("SIGHUP while starting: the config is re-read once fcpd runs")
+        self.hup.set()
 
     def __call__(self) -> None:
         self.requested = True
@@ -122,14 +134,16 @@ class _Stopper:
         return self.requested
 
 
-async def serve(cfg: FcpdConfig, config_path: Path | None) -> int:
-    """Run until SIGTERM/SIGINT; return the exit code."""
+async def serve(cfg: FcpdConfig, config_path: Path | None,
+                hup: threading.Event | None = None) -> int:
+    """Run until SIGTERM/SIGINT; return the exit code. ``hup`` is set by a SIGHUP that
+    came before this (the CLI's handler): the daemon re-reads the config once it runs."""
     loop = asyncio.get_running_loop()
-    stopper = _Stopper()
+    stopper = _Stopper(hup)
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stopper)
     # _serve installs the reload once there is a daemon to keep running.
-    loop.add_signal_handler(signal.SIGHUP, lambda: log.info("SIGHUP while starting: ignored"))
+    loop.add_signal_handler(signal.SIGHUP, stopper.hup_while_starting)
     try:
         try:
             interlock = await _open_interlock(cfg)
@@ -149,6 +163,9 @@ async def serve(cfg: FcpdConfig, config_path: Path | None) -> int:
     finally:
         for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
             loop.remove_signal_handler(sig)
+        # Removing the handler restores the default action, which for SIGHUP is to die:
+        # one during the exit would turn a clean stop into a failure.
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)
 
 
 def _cookie_path(cfg: FcpdConfig) -> Path | Callable[[int], Path] | None:
@@ -227,15 +244,18 @@ async def _run_daemon(cfg: FcpdConfig, config_path: Path | None,
     stopper.daemon = daemon  # from here a stop request stops the daemon
     loop = asyncio.get_running_loop()
     current = {"cfg": cfg}
+    reloading: dict[str, Any] = {"task": None, "again": False}
 
-    def reload() -> None:
+    async def reload_once() -> None:
         if config_path is None:
             log.warning("SIGHUP: running on the embedded defaults, nothing to reload")
             return
         try:
-            new = load_config(config_path)
+            # In a thread: a file on a slow or hung mount must not stall the control
+            # loop's event loop (a FIFO is refused before it is opened, below).
+            new = await asyncio.to_thread(_load_for_reload, config_path)
         except ConfigError as exc:
-            log.error("SIGHUP: config not reloaded, it has errors; running on as before",
+            log.error("SIGHUP: config not reloaded; running on as before",
                       error=str(exc))
             return
         old = current["cfg"]
@@ -251,6 +271,23 @@ async def _run_daemon(cfg: FcpdConfig, config_path: Path | None,
                need_restart=pending,
                hint="systemctl restart fcpd to apply" if pending else None)
         current["cfg"] = new.model_copy(update={n: getattr(old, n) for n in pending})
+
+    async def reload_until_current() -> None:
+        try:
+            while True:
+                reloading["again"] = False
+                await reload_once()
+                if not reloading["again"]:
+                    return
+        finally:
+            reloading["task"] = None
+
+    def reload() -> None:
+        # One reload at a time; signals meanwhile read the file once more after it.
+        if reloading["task"] is not None:
+            reloading["again"] = True
+            return
+        reloading["task"] = loop.create_task(reload_until_current())
 
     loop.add_signal_handler(signal.SIGHUP, reload)
     server: Any = None
@@ -282,6 +319,9 @@ async def _run_daemon(cfg: FcpdConfig, config_path: Path | None,
              transfer_prior_trials=len(rec.prior), armed=daemon.guard.armed)
     started = time.perf_counter()
     stopper.daemon_ran = True  # from here the finally below closes the HAL and the records
+    if stopper.hup.is_set():
+        log.info("SIGHUP while starting: re-reading the config now")
+        reload()
     try:
         # After a crash (the extruder stopped) the run folder still gets its summary
         # (below); then the crash goes on up: exit status 1 (and, for the service,
@@ -292,6 +332,8 @@ async def _run_daemon(cfg: FcpdConfig, config_path: Path | None,
             # The guard is the truth: a trip in another thread may not have reached the
             # event loop's handler yet.
             interlock.current = daemon.guard.fault
+        if reloading["task"] is not None:
+            reloading["task"].cancel()
         if server is not None:
             await server.close()
         with contextlib.suppress(Exception):
@@ -308,10 +350,24 @@ async def _run_daemon(cfg: FcpdConfig, config_path: Path | None,
     return 0
 
 
-def run_service(cfg: FcpdConfig, config_path: Path | None) -> int:
-    """The ``fcpd run`` entry point (logging already configured)."""
+def _load_for_reload(path: Path) -> FcpdConfig:
+    """``load_config`` for a reload: a path that is not a regular file (a FIFO, a device)
+    is refused before it is opened, since opening a FIFO blocks until a writer comes."""
     try:
-        return asyncio.run(serve(cfg, config_path))
+        mode = path.stat().st_mode
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from exc
+    if not stat.S_ISREG(mode):
+        raise ConfigError(f"{path}: not a regular file, so it is not read on a reload")
+    return load_config(path)
+
+
+def run_service(cfg: FcpdConfig, config_path: Path | None,
+                hup: threading.Event | None = None) -> int:
+    """The ``fcpd run`` entry point (logging already configured). ``hup``: set by a SIGHUP
+    before the event loop runs (see :func:`serve`)."""
+    try:
+        return asyncio.run(serve(cfg, config_path, hup))
     except TaskCrashError as exc:
         log.error("fcpd stopped after a crash", error=str(exc))
         return 1

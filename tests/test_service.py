@@ -72,13 +72,14 @@ class LogReader:
             with self._lock:
                 self.events.append(event)
 
-    def wait_for(self, event: str, timeout_s: float = 30.0) -> dict[str, Any]:
+    def wait_for(self, event: str, timeout_s: float = 30.0, skip: int = 0) -> dict[str, Any]:
+        """The first ``event`` logged after ``skip`` earlier ones."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             with self._lock:
-                for e in self.events:
-                    if e.get("event") == event:
-                        return e
+                found = [e for e in self.events if e.get("event") == event]
+                if len(found) > skip:
+                    return found[skip]
             time.sleep(0.02)
         raise AssertionError(f"no {event!r} in {[e.get('event') for e in self.events]}")
 
@@ -107,18 +108,22 @@ def test_fcpd_run_serves_status_reloads_and_stops_cleanly(tmp_path: Path) -> Non
     assert proc.stderr is not None
     logs = LogReader(proc.stderr)
     try:
-        # A SIGHUP while it starts (before the service's handler): ignored, not fatal. It
-        # killed the process in its first 1.5-2.5 s, and systemd counted a failure.
-        # Sent as soon as the process ignores SIGHUP (bit 0 of /proc's SigIgn mask).
+        # A SIGHUP while it starts (before the service's handler): not fatal, and applied
+        # once the daemon runs. It killed the process in its first 1.5-2.5 s, and systemd
+        # counted a failure; then it was ignored, and the reload it asked for was lost.
+        # Sent as soon as the process catches SIGHUP (bit 0 of /proc's SigCgt mask).
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline and proc.poll() is None:
             status_text = Path(f"/proc/{proc.pid}/status").read_text()
-            ignored = int(next(line.split()[1] for line in status_text.splitlines()
-                               if line.startswith("SigIgn:")), 16)
-            if ignored & 1:
+            caught = int(next(line.split()[1] for line in status_text.splitlines()
+                              if line.startswith("SigCgt:")), 16)
+            if caught & 1:
                 break
             time.sleep(0.005)
         proc.send_signal(signal.SIGHUP)
+        logs.wait_for("SIGHUP while starting: re-reading the config now")
+        early = logs.wait_for("SIGHUP: config reloaded")
+        assert early["need_restart"] == [] and early["level"] == "info"
         url = logs.wait_for("status endpoint listening")["url"]
         base = url.rsplit("/", 1)[0]
         messages: list[str] = []
@@ -149,14 +154,25 @@ def test_fcpd_run_serves_status_reloads_and_stops_cleanly(tmp_path: Path) -> Non
         assert any(name.startswith("fcpd_") for name in families)
 
         # SIGHUP with a broken file: refused, the daemon runs on.
-        cfg_path.write_text(cfg_text + "\n[guard]\nhard_limit_n = -1\n")
+        # (An invalid value: the broken file used to be a TOML error, a [guard] twice.)
+        cfg_path.write_text(cfg_text.replace("duration_s = 1.0", "duration_s = -1.0"))
         proc.send_signal(signal.SIGHUP)
-        logs.wait_for("SIGHUP: config not reloaded, it has errors; running on as before")
+        refused = logs.wait_for("SIGHUP: config not reloaded; running on as before")
+        assert "[window] duration_s" in refused["error"]
         assert proc.poll() is None
+        # A FIFO at the config path: refused unopened (opening one blocks until a writer
+        # comes, and the reload used to read the file on the event loop).
+        cfg_path.unlink()
+        os.mkfifo(cfg_path)
+        proc.send_signal(signal.SIGHUP)
+        refused = logs.wait_for("SIGHUP: config not reloaded; running on as before", skip=1)
+        assert "not a regular file" in refused["error"]
+        assert json.loads(_get(f"{base}/status"))["state"] == "armed"
+        cfg_path.unlink()
         # SIGHUP with a valid change: [log] applies, [window] waits for a restart.
         cfg_path.write_text(cfg_text.replace("duration_s = 1.0", "duration_s = 2.0"))
         proc.send_signal(signal.SIGHUP)
-        reloaded = logs.wait_for("SIGHUP: config reloaded")
+        reloaded = logs.wait_for("SIGHUP: config reloaded", skip=1)
         assert reloaded["need_restart"] == ["window"]
         # At warning: at [log] level = "warning" an info line was never seen.
         assert reloaded["level"] == "warning"
