@@ -2,7 +2,8 @@
 
 Under ``Type=notify`` systemd passes ``NOTIFY_SOCKET`` (a Unix datagram socket, possibly in
 the abstract namespace when it starts with ``@``) and, with ``WatchdogSec=``,
-``WATCHDOG_USEC``. Outside systemd both are absent and every call is a cheap no-op.
+``WATCHDOG_USEC`` (and ``WATCHDOG_PID``, the process it is meant for). Outside systemd
+they are absent and every call is a cheap no-op.
 Sends never block: a full or missing socket loses the message, never the control loop.
 """
 
@@ -23,6 +24,12 @@ class Notifier:
             self.address = "\0" + path[1:] if path.startswith("@") else path
         usec = env.get("WATCHDOG_USEC", "")
         self.watchdog_s: float | None = int(usec) / 1e6 if usec.isdigit() and int(usec) else None
+        # As sd_watchdog_enabled(3): a WATCHDOG_PID that is not this process (a wrapper
+        # script's, inherited) means the watchdog is someone else's, and so are its pings.
+        pid = env.get("WATCHDOG_PID", "")
+        self._watchdog_ours = not pid or (pid.isdigit() and int(pid) == os.getpid())
+        if not self._watchdog_ours:
+            self.watchdog_s = None
         self._sock: socket.socket | None = None
 
     @property
@@ -49,7 +56,8 @@ class Notifier:
         return self.send(f"STATUS={text}")
 
     def watchdog(self) -> bool:
-        return self.send("WATCHDOG=1")
+        """Ping the watchdog; nothing when ``WATCHDOG_PID`` names another process."""
+        return self._watchdog_ours and self.send("WATCHDOG=1")
 
     def stopping(self) -> bool:
         return self.send("STOPPING=1")

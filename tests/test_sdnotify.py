@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import socket
 import threading
 import time
@@ -58,6 +59,26 @@ def test_messages_reach_a_real_notify_socket(tmp_path: Path) -> None:
     assert n.stopping()
     assert sock.recv(4096) == b"STOPPING=1"
     n.close()
+    sock.close()
+
+
+def test_a_watchdog_meant_for_another_process_is_not_pinged(tmp_path: Path) -> None:
+    # sd_watchdog_enabled(3): WATCHDOG_PID names the process the watchdog is for; a child
+    # that inherited it (fcpd under a wrapper script) must not ping in its place.
+    path = str(tmp_path / "notify")
+    sock = listener(path)
+    env = {"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "3000000"}
+    other = Notifier({**env, "WATCHDOG_PID": str(os.getppid())})
+    assert other.watchdog_s is None and not other.watchdog()
+    assert other.ready()  # the rest of the protocol is still ours to speak
+    assert sock.recv(4096) == b"READY=1"
+    garbled = Notifier({**env, "WATCHDOG_PID": "12x"})
+    assert garbled.watchdog_s is None and not garbled.watchdog()
+    ours = Notifier({**env, "WATCHDOG_PID": str(os.getpid())})
+    assert ours.watchdog_s == 3.0 and ours.watchdog()
+    assert sock.recv(4096) == b"WATCHDOG=1"
+    for n in (other, garbled, ours):
+        n.close()
     sock.close()
 
 
