@@ -44,6 +44,8 @@ LINGER_S = 0.5
 LINGER_MAX_BYTES = 65536
 # Connections served at once; more are answered 503 at once and closed.
 MAX_CONNECTIONS = 16
+# Connections over the cap being answered 503 (each lingers LINGER_S, outside the cap).
+MAX_REFUSALS = 64
 
 JSON_TYPE = "application/json"
 TEXT_TYPE = "text/plain; charset=utf-8"
@@ -146,6 +148,7 @@ class StatusServer:
         self._token: str | None = None
         self._server: asyncio.Server | None = None
         self._handlers: set[asyncio.Task[None]] = set()
+        self._rejecting: set[asyncio.Task[None]] = set()  # over the cap, being answered 503
         self.requests_n = 0
         self.rejected_n = 0  # malformed, oversized, too slow or over the connection cap
         self.unauthorised_n = 0  # re-arms without the cookie's secret
@@ -188,9 +191,10 @@ class StatusServer:
         if server is None:
             return
         server.close()
-        for task in list(self._handlers):
+        tasks = self._handlers | self._rejecting
+        for task in tasks:
             task.cancel()
-        await asyncio.gather(*self._handlers, return_exceptions=True)
+        await asyncio.gather(*tasks, return_exceptions=True)
         await server.wait_closed()
         path, token, self._token = self.cookie_path, self._token, None
         if path is not None and token is not None:
@@ -200,14 +204,20 @@ class StatusServer:
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         task = asyncio.current_task()
         assert task is not None
-        self._handlers.add(task)
+        over_cap = len(self._handlers) >= self.max_connections
+        (self._rejecting if over_cap else self._handlers).add(task)
         try:
-            if len(self._handlers) > self.max_connections:
+            if over_cap:
+                # Outside the cap: a refusal lingering inside it (as it did) held a slot of
+                # its own, and a client reconnecting in a loop kept /rearm and /healthz out
+                # of reach. Past a bound on refusals in flight, closed unanswered.
                 self.rejected_n += 1
-                response = _text(HTTPStatus.SERVICE_UNAVAILABLE, "too many connections")
-                method = "GET"
-            else:
-                method, response = await self._serve(reader)
+                if len(self._rejecting) <= MAX_REFUSALS:
+                    await self._send(writer, _text(HTTPStatus.SERVICE_UNAVAILABLE,
+                                                   "too many connections"), head_only=False)
+                    await self._linger(reader, writer)
+                return
+            method, response = await self._serve(reader)
             await self._send(writer, response, head_only=method == "HEAD")
             if response.status >= HTTPStatus.BAD_REQUEST:
                 await self._linger(reader, writer)
@@ -215,8 +225,12 @@ class StatusServer:
             pass  # the client went away or would not take the answer: nothing to tell it
         except asyncio.CancelledError:
             pass  # close() drops this connection; the server is going away
+        except Exception:  # a bug here must not print a bare traceback per request
+            self.rejected_n += 1
+            log.exception("status connection failed")
         finally:
             self._handlers.discard(task)
+            self._rejecting.discard(task)
             writer.close()
             with contextlib.suppress(Exception):
                 await writer.wait_closed()
@@ -282,7 +296,10 @@ class StatusServer:
         if not length_text.isdigit():
             raise BadRequestError(HTTPStatus.BAD_REQUEST,
                                   f"bad Content-Length {length_text[:20]!r}")
-        if int(length_text) > MAX_BODY_BYTES:
+        # Before int(): past 4300 digits it raises ValueError (Python's conversion limit),
+        # which escaped the handler with a traceback and no answer.
+        if len(length_text.lstrip("0")) > len(str(MAX_BODY_BYTES)) or int(
+                length_text) > MAX_BODY_BYTES:
             raise BadRequestError(HTTPStatus.REQUEST_ENTITY_TOO_LARGE,
                                   f"request body over {MAX_BODY_BYTES} bytes")
         if int(length_text):

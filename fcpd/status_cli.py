@@ -112,6 +112,12 @@ def _check_url(base: str) -> None:
                                 f" --url takes e.g. {DEFAULT_URL}")
 
 
+# Never through http_proxy / HTTPS_PROXY: urlopen honours them even for 127.0.0.1 without a
+# no_proxy entry, and a re-arm's Authorization header (the cookie's secret) then went to the
+# proxy in clear text, which also answered in fcpd's place (found by review 2026-12-21).
+_NO_PROXY = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+
+
 def _request(url: str, method: str, token: str | None = None) -> tuple[int, bytes]:
     headers = {"Authorization": f"Bearer {token}"} if token is not None else {}
     try:
@@ -120,7 +126,7 @@ def _request(url: str, method: str, token: str | None = None) -> tuple[int, byte
     except ValueError as exc:  # what _check_url did not catch: still not a daemon's fault
         raise MalformedUrlError(f"fcpd: the status URL {url!r} is malformed ({exc})") from exc
     try:
-        with urllib.request.urlopen(req, timeout=TIMEOUT_S) as resp:
+        with _NO_PROXY.open(req, timeout=TIMEOUT_S) as resp:
             return int(resp.status), bytes(resp.read())
     except urllib.error.HTTPError as exc:  # an answer, with a status code that says no
         return int(exc.code), bytes(exc.read())

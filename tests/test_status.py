@@ -104,7 +104,8 @@ def test_metrics_parse_back_to_the_snapshot_values() -> None:
             assert one["fcpd_feed_mm3_per_second"] == snap["force"]["feed_mm3_s"]
             assert one["fcpd_oscillation_rms_newtons"] == snap["force"]["oscillation_rms_n"]
             assert one["fcpd_best_rmse_newtons"] == snap["best"]["rmse_n"]
-            assert one["fcpd_last_window_rmse_newtons"] == snap["window"]["last"]["rmse_n"]
+            assert (one["fcpd_last_window_rmse_newtons"]
+                    == snap["window"]["last_scored"]["rmse_n"])
             assert one["fcpd_tuner_observations"] == snap["tuner"]["observations"]
             for gain, value in snap["gains"].items():
                 assert samples["fcpd_gain"][(("gain", gain),)] == value
@@ -336,6 +337,10 @@ def test_malformed_and_oversized_requests_get_an_answer_and_the_server_goes_on()
                 (b"GET /status HTTP/1.1\r\nContent-Length: -5\r\n\r\n", 400),
                 (b"GET /status HTTP/1.1\r\nX-Big: " + b"a" * 20_000 + b"\r\n\r\n", 431),
                 (b"POST /rearm HTTP/1.1\r\nContent-Length: 1000000\r\n\r\n", 413),
+                # Past Python's 4300-digit int() limit: it escaped with no answer.
+                (b"POST /rearm HTTP/1.1\r\nContent-Length: " + b"9" * 5000 + b"\r\n\r\n",
+                 413),
+                (b"GET /nowhere HTTP/1.1\r\nContent-Length: 0000000000002\r\n\r\n{}", 404),
                 (b"POST /rearm HTTP/1.1\r\nTransfer-Encoding: chunked\r\n\r\n", 501),
             ]
             for data, expected in cases:
@@ -354,7 +359,7 @@ def test_malformed_and_oversized_requests_get_an_answer_and_the_server_goes_on()
             assert fake.rearm_calls == 1  # the refused requests never re-armed
             code, _, body = await http(port, "GET", "/status")
             assert code == 200 and json.loads(body) == fake.snap
-            assert server.rejected_n == len(cases)
+            assert server.rejected_n == sum(code != 404 for _, code in cases)
 
     run(main())
 
@@ -396,6 +401,33 @@ def test_connections_over_the_cap_are_refused_at_once() -> None:
                 await writer.wait_closed()
             code, _, _ = await http(port, "GET", "/status")
             assert code == 200
+
+    run(main())
+
+
+def test_refused_connections_hold_no_slot() -> None:
+    # A client reconnecting in a loop while the cap is full: each refusal lingered 0.5 s
+    # inside the cap, so slots freed by others went to the refusals and every legitimate
+    # request was refused too.
+    fake = FakeDaemon(daemon_snapshot())
+
+    async def main() -> None:
+        async with serving(fake.snapshot, fake.rearm, max_connections=2) as (_, port):
+            held = [await asyncio.open_connection("127.0.0.1", port) for _ in range(2)]
+            await asyncio.sleep(0.05)
+            # Refused, and kept open (the server lingers on each for LINGER_S).
+            refused = [await asyncio.open_connection("127.0.0.1", port) for _ in range(3)]
+            for reader, _ in refused:
+                assert (await reader.readuntil(b"\r\n")).startswith(b"HTTP/1.1 503")
+            for _, writer in held:
+                writer.close()
+                await writer.wait_closed()
+            await asyncio.sleep(0.05)  # the server sees the two hang up
+            code, _, _ = await http(port, "GET", "/status")
+            assert code == 200
+            for _, writer in refused:
+                writer.close()
+                await writer.wait_closed()
 
     run(main())
 

@@ -173,6 +173,29 @@ def test_rearm_reads_the_daemons_cookie(tmp_path: Path) -> None:
                    " from before the daemon restarted?)\n")
 
 
+def test_rearm_never_goes_through_an_http_proxy(monkeypatch: pytest.MonkeyPatch) -> None:
+    # urllib honours http_proxy even for 127.0.0.1: the cookie's secret went to the proxy
+    # in clear text, and the proxy answered in fcpd's place.
+    proxy = socket.socket()
+    proxy.bind(("127.0.0.1", 0))
+    proxy.listen()
+    proxy.settimeout(0.2)
+    for name in ("http_proxy", "HTTP_PROXY", "https_proxy", "HTTPS_PROXY"):
+        monkeypatch.setenv(name, f"http://127.0.0.1:{proxy.getsockname()[1]}")
+    monkeypatch.delenv("no_proxy", raising=False)
+    monkeypatch.delenv("NO_PROXY", raising=False)
+    fake = FakeDaemon(faulted_snapshot())
+    try:
+        code, out, err = cli(fake, ["rearm", "--url", "{url}"], cookie_path=default_cookie_path)
+        assert (code, out, err, fake.rearm_calls) == (
+            0, "re-armed: fcpd is controlling again\n", "", 1)
+        assert cli(FakeDaemon(daemon_snapshot()), ["status", "--url", "{url}"])[0] == 0
+        with pytest.raises(TimeoutError):
+            proxy.accept()  # nobody called on the proxy
+    finally:
+        proxy.close()
+
+
 def test_a_stale_cookie_of_this_user_does_not_hide_the_services(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # A cookie left in this user's state directory (a killed `fcpd run` of one's own) was
