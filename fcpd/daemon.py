@@ -12,6 +12,7 @@ The same code runs in production and in simulation; only the HAL differs. Two ta
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import dataclasses
 import math
@@ -113,6 +114,9 @@ RecordHandler = Callable[[WindowRecord], "asyncio.Task[None] | None"]
 # After this many tuner failures in a row the print goes on with the best controller so
 # far, untuned, rather than asking a broken tuner again every window.
 MAX_TUNER_FAILURES = 3
+# The snapshot's jitter peak is the largest of this long: longer than a Prometheus scrape
+# interval, so a scrape sees every peak whoever else reads the status.
+JITTER_HOLD_S = 60.0
 
 
 # The worker's scheduling priority relative to the daemon (higher = yields more readily).
@@ -264,6 +268,9 @@ class Daemon:
         self._on_record = on_record
         self._executor: Executor | None = None
         self.notifier = Notifier()
+        # (time, peak) of each snapshot's jitter, decreasing: the peak of the last
+        # JITTER_HOLD_S is at the front.
+        self._jitter_peaks: collections.deque[tuple[float, float]] = collections.deque()
         self.tuner_failures = 0
         self._refused = False  # the last window told was refused by the tuner
         # The window the tuner task has handed to the record handler but not yet to the
@@ -327,7 +334,8 @@ class Daemon:
         if self.hal.links_status is not None:
             for name, info in self.hal.links_status().items():
                 links.setdefault(name, {}).update(info)
-        jitter_s, st.jitter_max_s = st.jitter_max_s, 0.0  # the largest since the last read
+        jitter_s = self._jitter_held(st)
+        scored = next((r for r in reversed(self.result.records) if r.scored), None)
         return {
             "state": str(g.state),
             "fault": g.fault.as_dict() if g.fault is not None else None,
@@ -349,7 +357,10 @@ class Daemon:
                            "relay": last.relay,
                            "rmse_n": None if math.isnan(last.rmse_n) else last.rmse_n,
                            "force_max_n": (None if math.isnan(last.force_max_n)
-                                           else last.force_max_n)}},
+                                           else last.force_max_n)},
+                       # The last cost: an aborted window's RMSE covers only its start.
+                       "last_scored": None if scored is None else {
+                           "index": scored.index, "rmse_n": scored.rmse_n}},
             "force": {"last_n": None if math.isnan(st.last_force_n) else st.last_force_n,
                       "feed_mm3_s": st.last_feed_mm3_s,
                       "oscillation_rms_n": g.oscillation_rms_n},
@@ -359,6 +370,20 @@ class Daemon:
             "tuner": {"enabled": self.tuner is not None, "failures": self.tuner_failures,
                       "observations": self.tuner.n_observations if self.tuner else 0},
         }
+
+    def _jitter_held(self, st: LoopStats) -> float:
+        """The largest period jitter of the last JITTER_HOLD_S. Every reader sees the same
+        peak: when each snapshot took and reset it, a /healthz probe or a status read
+        erased the peak the next Prometheus scrape should have exported."""
+        now_s = self.hal.clock.now_s()
+        taken_s, st.jitter_max_s = st.jitter_max_s, 0.0
+        peaks = self._jitter_peaks
+        while peaks and peaks[-1][1] <= taken_s:
+            peaks.pop()
+        peaks.append((now_s, taken_s))
+        while peaks[0][0] < now_s - JITTER_HOLD_S:
+            peaks.popleft()
+        return peaks[0][1]
 
     def rearm(self) -> str | None:
         """Re-arm after a fault: None when armed, else why not (the fault persists)."""

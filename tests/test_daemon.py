@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import itertools
 import math
 import os
@@ -15,6 +16,7 @@ from structlog.testing import capture_logs
 
 from fcpd.config import FcpdConfig
 from fcpd.daemon import Daemon, Hal
+from fcpd.hal.clock import VirtualClock
 from fcpd.hal.interfaces import FeedDrive, ForceSensor, MotionMonitor
 from fcpd.hal.sim.printer import SimulatedPrinter
 from fcpd.hal.types import ForceSample, MotionState
@@ -51,6 +53,48 @@ def test_daemon_warns_of_a_first_window_scored_on_the_ramp() -> None:
     assert advice.startswith("[window] warmup_s + settle_s = 0.2 s is shorter than"
                              " [control] start_ramp_s = 1 s")
     assert warnings(FcpdConfig()) == []
+
+
+def test_every_snapshot_reader_sees_the_last_minutes_jitter_peak() -> None:
+    # Each snapshot used to hand out the peak and reset it: a /healthz probe or a status
+    # read between two scrapes erased what Prometheus should have seen.
+    cfg = FcpdConfig()
+    printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+    hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
+    daemon = Daemon(cfg, hal, virtual_time=True, max_windows=1, seed=1)
+    clock = printer.clock
+    assert isinstance(clock, VirtualClock)
+    st = daemon.loop.stats
+    st.jitter_max_s = 0.012
+    assert daemon.snapshot()["loop"]["jitter_max_s"] == 0.012  # a probe
+    assert daemon.snapshot()["loop"]["jitter_max_s"] == 0.012  # the scrape after it
+    clock.advance_to(clock.now_s() + 30.0)
+    st.jitter_max_s = 0.004  # a smaller peak later does not hide the larger one
+    assert daemon.snapshot()["loop"]["jitter_max_s"] == 0.012
+    clock.advance_to(clock.now_s() + 31.0)
+    assert daemon.snapshot()["loop"]["jitter_max_s"] == 0.004  # the first is 61 s old
+    clock.advance_to(clock.now_s() + 61.0)
+    assert daemon.snapshot()["loop"]["jitter_max_s"] == 0.0
+
+
+def test_an_aborted_windows_partial_rmse_is_not_the_last_cost() -> None:
+    cfg = FcpdConfig().with_overrides({"window": {"duration_s": 2.0}})
+
+    async def main() -> None:
+        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+        hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
+        daemon = Daemon(cfg, hal, virtual_time=True, max_windows=3, seed=1)
+        await daemon.run()
+        ok = daemon.result.records[-1]
+        assert ok.scored
+        # As if the guard had cut the next window short after a few samples.
+        daemon.result.records.append(dataclasses.replace(
+            ok, index=ok.index + 1, status="aborted", rmse_n=0.001, samples_n=97))
+        window = daemon.snapshot()["window"]
+        assert window["last"]["status"] == "aborted"
+        assert window["last_scored"] == {"index": ok.index, "rmse_n": ok.rmse_n}
+
+    asyncio.run(main())
 
 
 def test_realtime_mode_tunes_with_the_numerics_in_a_worker_process() -> None:
