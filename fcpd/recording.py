@@ -157,6 +157,7 @@ class PrintRecorder:
         self.print_id = folder.path.name
         self.printer_id = cfg.store.printer_id or socket.gethostname()
         self.store_failures: list[str] = []
+        self.folder_failures: list[str] = []  # run-folder writes that failed (a full disk)
         self.windows_n = 0
         self._left_n = 0
         # Earlier trials of this context left out of the prior, by reason (prior_selection).
@@ -246,11 +247,18 @@ class PrintRecorder:
             await asyncio.shield(storing)
         extra = {"best_window": ev.best_window,
                  "next_gains": ev.next_gains.as_dict() if ev.next_gains else None}
-        await asyncio.to_thread(self.folder.append_window, ev.record, extra)
-        if self.trace is not None:
-            rows = self.trace.take_until(ev.record.t_end_s)
-            await asyncio.to_thread(write_window, self.folder.path, ev.record.index, rows)
         self.windows_n += 1
+        try:
+            await asyncio.to_thread(self.folder.append_window, ev.record, extra)
+            if self.trace is not None:
+                rows = self.trace.take_until(ev.record.t_end_s)
+                await asyncio.to_thread(write_window, self.folder.path, ev.record.index, rows)
+        except OSError as exc:
+            # A full disk or a folder gone: as with the store, losing a record must not
+            # stop a print (it crashed the tuner's task, and the extruder stopped).
+            self.folder_failures.append(str(exc))
+            log.error("run folder write failed; printing on", error=str(exc),
+                      window=ev.record.index, path=str(self.folder.path))
 
     async def close(self) -> None:
         """Finish the store's writes (and deliveries); safe to call once."""
@@ -288,6 +296,13 @@ class PrintRecorder:
             notes.append(f"{self._left_n} trial(s) wait in the outbox"
                          f" {store.outbox.location if store and store.outbox else ''}"
                          " for the trial store to come back; the next start delivers them.")
+        if self.folder_failures:
+            notes.append(f"{len(self.folder_failures)} window(s) could not be written to"
+                         f" this folder (first: {self.folder_failures[0]}); the trial store"
+                         " has those it could store.")
         summary["run_dir"] = str(self.folder.path)
         summary["store"] = store.location if store is not None else None
-        await asyncio.to_thread(self.folder.write_summary, summary)
+        try:
+            await asyncio.to_thread(self.folder.write_summary, summary)
+        except OSError as exc:  # the print is over: say so, and let the exit code stand
+            log.error("summary.json not written", error=str(exc), path=str(self.folder.path))

@@ -236,8 +236,11 @@ async def _serve(cfg: FcpdConfig, config_path: Path | None,
 async def _run_daemon(cfg: FcpdConfig, config_path: Path | None,
                       interlock: RestartInterlock | None, stopper: _Stopper,
                       opened: OpenedHal, rec: PrintRecorder, restored: Fault | None) -> int:
+    # A fresh seed per print (its exploration differs), recorded in the log and the
+    # summary so the run folder says what ran.
+    seed = int.from_bytes(os.urandom(4), "little")
     daemon = Daemon(cfg, opened.hal, virtual_time=False, max_windows=None,
-                    seed=int.from_bytes(os.urandom(4), "little"), on_window=rec.on_window,
+                    seed=seed, on_window=rec.on_window,
                     on_record=rec.on_record,
                     prior=rec.prior, stop_on_fault=False, latched=restored,
                     on_latch=None if interlock is None else interlock.latched)
@@ -316,7 +319,7 @@ async def _run_daemon(cfg: FcpdConfig, config_path: Path | None,
                   rearm=_clear_hint(cfg, interlock))
     log.info("fcpd running", hal=cfg.run.hal, reference_n=cfg.control.reference_n,
              run_dir=str(rec.folder.path), store=rec.store.location if rec.store else None,
-             transfer_prior_trials=len(rec.prior), armed=daemon.guard.armed)
+             transfer_prior_trials=len(rec.prior), armed=daemon.guard.armed, seed=seed)
     started = time.perf_counter()
     stopper.daemon_ran = True  # from here the finally below closes the HAL and the records
     if stopper.hup.is_set():
@@ -341,7 +344,8 @@ async def _run_daemon(cfg: FcpdConfig, config_path: Path | None,
         await rec.close()
     from fcpd.simulate import summarise
 
-    summary = summarise(result, cfg, time.perf_counter() - started, crash)
+    summary = summarise(result, cfg, time.perf_counter() - started, crash, seed=seed,
+                        windows_planned=None)
     await rec.finish(summary)
     if crash is not None:
         raise crash

@@ -29,10 +29,13 @@ log = structlog.get_logger("fcpd.simulate")
 
 def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float,
               crash: BaseException | None = None,
-              time_origin_s: float | None = None) -> dict[str, Any]:
+              time_origin_s: float | None = None, *, seed: int | None = None,
+              windows_planned: int | None = -1) -> dict[str, Any]:
     """The run's summary as plain data (what ``--json`` prints and summary.json holds);
     ``crash`` is the TaskCrashError that ended the run, if one did. ``time_origin_s``, if
-    given, is subtracted from the faults' times (see :func:`print_time_origin`)."""
+    given, is subtracted from the faults' times (see :func:`print_time_origin`). ``seed``
+    and ``windows_planned`` are the tuner's seed and the window budget the daemon ran with
+    (``fcpd run`` draws a seed and has no budget: None); by default ``[sim]``'s."""
     ok = [r for r in result.records if r.scored]
     first = ok[0] if ok else None
     best = result.best
@@ -66,9 +69,9 @@ def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float,
     return {
         "fcpd_version": __version__,
         "reference_n": cfg.control.reference_n,
-        "seed": cfg.sim.seed,
+        "seed": cfg.sim.seed if seed is None else seed,
         "windows": len(ok),
-        "windows_planned": cfg.sim.windows,
+        "windows_planned": cfg.sim.windows if windows_planned == -1 else windows_planned,
         "relay": relay,
         "interrupted": result.interrupted,
         "crashed": str(crash) if crash is not None else None,

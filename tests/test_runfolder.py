@@ -3,13 +3,20 @@
 from __future__ import annotations
 
 import asyncio
+import sqlite3
 from pathlib import Path
+from typing import Any
 
 import pytest
+from structlog.testing import capture_logs
 
 from fcpd.config import FcpdConfig, StoreConfig
+from fcpd.daemon import Daemon, DaemonResult, Hal
+from fcpd.hal.sim.printer import SimulatedPrinter
+from fcpd.loop.window import WindowRecord
 from fcpd.recording import PrintRecorder
 from fcpd.runfolder import RunFolder
+from fcpd.simulate import summarise
 
 
 def test_a_folder_holding_only_its_config_is_removed_and_one_with_windows_stays(
@@ -49,3 +56,51 @@ def test_a_config_that_cannot_be_written_leaves_no_folder(
     with pytest.raises(OSError, match="No space left"):
         asyncio.run(PrintRecorder.open(cfg, tmp_path / "runs", "run-0.3N", transfer=False))
     assert list((tmp_path / "runs").iterdir()) == []
+
+
+def test_a_full_disk_under_the_run_folder_does_not_stop_the_print(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A write error in the run folder escaped the window handler: the tuner's task crashed,
+    # the extruder stopped, and the exit was a bare traceback with no summary. Like a
+    # trial-store failure, it is now logged and noted, and the print goes on.
+    appended: list[int] = []
+    original = RunFolder.append_window
+
+    def full_from_window_2(self: RunFolder, rec: WindowRecord, extra: dict[str, Any]) -> None:
+        if rec.index >= 2:
+            raise OSError(28, "No space left on device")
+        appended.append(rec.index)
+        original(self, rec, extra)
+
+    def no_summary(self: RunFolder, summary: dict[str, Any]) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(RunFolder, "append_window", full_from_window_2)
+    monkeypatch.setattr(RunFolder, "write_summary", no_summary)
+    store_path = tmp_path / "t.sqlite"
+    cfg = FcpdConfig().with_overrides({"window": {"duration_s": 2.0},
+                                       "store": {"path": str(store_path)}})
+
+    async def main() -> tuple[PrintRecorder, dict[str, Any], DaemonResult]:
+        rec = await PrintRecorder.open(cfg, tmp_path / "runs", "run-0.3N", transfer=False)
+        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+        hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
+        with capture_logs() as logs:
+            result = await Daemon(cfg, hal, virtual_time=True, max_windows=4, seed=1,
+                                  on_window=rec.on_window, on_record=rec.on_record).run()
+            await rec.close()
+            summary = summarise(result, cfg, 0.0)
+            await rec.finish(summary)  # its own write fails too: logged, not raised
+        errors = [e["event"] for e in logs if e["log_level"] == "error"]
+        assert errors == ["run folder write failed; printing on"] * 3 + [
+            "summary.json not written"]
+        return rec, summary, result
+
+    rec, summary, result = asyncio.run(main())
+    assert result.faults == [] and len(result.records) == 4
+    assert appended == [1]
+    assert rec.windows_n == 4 and len(rec.folder_failures) == 3
+    assert any("3 window(s) could not be written to this folder" in n
+               for n in summary["notes"])
+    with sqlite3.connect(store_path) as db:
+        assert db.execute("SELECT count(*) FROM trials").fetchone() == (4,)

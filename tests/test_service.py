@@ -196,6 +196,11 @@ def test_fcpd_run_serves_status_reloads_and_stops_cleanly(tmp_path: Path) -> Non
     run_dir = Path(stopped["run_dir"])
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["windows"] >= 2
+    # The seed the tuner ran on (drawn per print, logged) and no window budget: it used to
+    # record [sim]'s seed 1 and 60 planned windows, which the service never used.
+    seed = logs.wait_for("fcpd running")["seed"]
+    assert isinstance(seed, int) and summary["seed"] == seed
+    assert summary["windows_planned"] is None
     import sqlite3
 
     with sqlite3.connect(store) as db:
