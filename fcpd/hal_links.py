@@ -92,8 +92,15 @@ class TolerantSensor(ForceSensor):
                     log.warning("force sensor not delivering; waiting for samples",
                                 error=str(exc))
                 if not driver.link.connected:
-                    # Down: read() would fail at once again. Look once per period.
+                    # Down: read() would fail at once again. Look once per period, and
+                    # yield that long even when wait_ready answers at once: for a link
+                    # that has given up it does, and this loop froze the event loop.
+                    clock = asyncio.get_running_loop().time
+                    start_s = clock()
                     await driver.wait_ready(driver.period_s)
+                    left_s = driver.period_s - (clock() - start_s)
+                    if left_s > 0:
+                        await asyncio.sleep(left_s)
                 continue
             self._in_outage = False
             return sample

@@ -15,14 +15,17 @@ import pytest
 
 from fcpd.config import FcpdConfig
 from fcpd.daemon import Daemon
+from fcpd.drivers.config import SensorLinkConfig
+from fcpd.drivers.link import LinkState
 from fcpd.drivers.messages import AgentState
-from fcpd.drivers.sensor import SensorLinkDownError
+from fcpd.drivers.sensor import LinkForceSensor, SensorLinkDownError
 from fcpd.emulate.cli import emulated_config
 from fcpd.emulate.printer import EmulatedPrinter, start_emulated_printer
 from fcpd.hal.clock import MonotonicClock
+from fcpd.hal.types import ForceSample
 from fcpd.hal_links import LinkHal, LinkOpenError, TolerantSensor, open_link_hal
 from fcpd.loop.guard import FaultKind, GuardState
-from tests.linkkit import run, wait_for
+from tests.linkkit import closed_port, run, wait_for
 
 # Short windows so a test sees several in a few seconds.
 SHORT_WINDOWS: dict[str, dict[str, Any]] = {
@@ -326,6 +329,46 @@ def test_open_link_hal_refuses_a_config_without_links() -> None:
             await open_link_hal(FcpdConfig.model_validate(bad), MonotonicClock())
 
     run(main(), timeout_s=5.0)
+
+
+def test_tolerant_sensor_yields_to_the_event_loop_once_the_link_has_given_up() -> None:
+    # A link past give_up_after_n fails read() and wait_ready() at once, without awaiting:
+    # the retry loop never yielded, and froze the event loop (the reviewer's probe counted
+    # 215,271 attempts in 2 s and no tick of any other task).
+    async def main() -> None:
+        cfg = SensorLinkConfig(url=f"tcp://127.0.0.1:{closed_port()}", give_up_after_n=1,
+                               backoff_initial_s=0.01, backoff_max_s=0.05)
+        driver = LinkForceSensor(cfg, MonotonicClock())
+        driver.start()
+        try:
+            await wait_for(lambda: driver.link.state is LinkState.FAILED, 2.0, "given up")
+            calls = {"n": 0}
+            inner_read = driver.read
+
+            async def counted_read() -> ForceSample:
+                calls["n"] += 1
+                if calls["n"] > 5000:  # a spin: end it, or the test hangs with the loop
+                    raise RuntimeError("read() retried without yielding")
+                return await inner_read()
+
+            driver.read = counted_read  # type: ignore[method-assign]
+            ticks = {"n": 0}
+
+            async def ticker() -> None:
+                while True:
+                    ticks["n"] += 1
+                    await asyncio.sleep(0.01)
+
+            tick_task = asyncio.create_task(ticker())
+            with pytest.raises(TimeoutError):
+                await asyncio.wait_for(TolerantSensor(driver).read(), 0.3)
+            tick_task.cancel()
+            assert ticks["n"] >= 10  # the event loop ran meanwhile
+            assert calls["n"] <= 1.5 * 0.3 * cfg.rate_hz  # about once per sample period
+        finally:
+            await driver.close()
+
+    run(main())
 
 
 def test_tolerant_sensor_read_waits_through_a_lost_link() -> None:
