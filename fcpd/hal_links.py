@@ -232,6 +232,11 @@ def _check_sensor_hint(sensor: LinkForceSensor) -> str:
     if sensor.counters.bad_frames_n or sensor.counters.resyncs_n:
         return ("bytes arrive but no valid sample: check [links.sensor] format"
                 f" ({sensor.cfg.format}) and the baud rate")
+    taring = sensor.taring_n
+    if taring is not None:
+        return (f"still taring: {taring} of [links.sensor.tare] samples_n ="
+                f" {sensor.cfg.tare.samples_n} samples so far (does the sensor stream at"
+                f" rate_hz = {sensor.cfg.rate_hz:g}?)")
     return "connected but no sample arrived: check that the sensor streams"
 
 
@@ -253,6 +258,12 @@ async def open_link_hal(
         raise LinkOpenError(
             f"[links.sensor] rate_hz ({links.sensor.rate_hz:g}) differs from [control]"
             f" rate_hz ({cfg.control.rate_hz:g}): the sensor paces the loop, they must match")
+    # An average tare withholds its samples_n samples before the first one counts: the
+    # wait is that much longer (1,000 samples at 100 Hz never fit in 5 s, and the hint
+    # blamed a sensor that streamed fine).
+    tare = links.sensor.tare
+    sensor_timeout_s = ready_timeout_s + (tare.samples_n / links.sensor.rate_hz
+                                          if tare.mode == "average" else 0.0)
     sensor = open_force_sensor(links.sensor, clock)
     feed = open_feed_drive(links.stepper, clock)
     plc: PlcMotionMonitor | None = None
@@ -261,11 +272,11 @@ async def open_link_hal(
             plc = PlcMotionMonitor(links.plc, clock)
             await plc.start()
         sensor_ok, feed_ok, plc_ok = await asyncio.gather(
-            sensor.wait_ready(ready_timeout_s), feed.wait_ready(ready_timeout_s),
+            sensor.wait_ready(sensor_timeout_s), feed.wait_ready(ready_timeout_s),
             _plc_ready(plc, ready_timeout_s))
         if not sensor_ok:
             raise LinkOpenError(
-                f"force sensor link {links.sensor.url} not ready after {ready_timeout_s:g} s"
+                f"force sensor link {links.sensor.url} not ready after {sensor_timeout_s:g} s"
                 f" (state {sensor.link.state.value}"
                 f"{': ' + sensor.link.last_error if sensor.link.last_error else ''}):"
                 f" {_check_sensor_hint(sensor)}")

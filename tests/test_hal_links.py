@@ -297,6 +297,28 @@ def test_open_link_hal_names_the_link_that_does_not_answer(dead: str) -> None:
     run(main(), timeout_s=15.0)
 
 
+def test_open_link_hal_waits_for_an_average_tare_longer_than_its_timeout() -> None:
+    # 400 tare samples at 500 Hz take 0.8 s, more than the 0.5 s ready timeout: that start
+    # always failed, and the hint said no sample arrived.
+    async def main() -> None:
+        cfg = _config()
+        printer = await start_emulated_printer(cfg, any_port=True)
+        try:
+            cfg = _link_config(cfg, printer)
+            links = cfg.links.model_dump()
+            assert links["sensor"]["rate_hz"] == 500.0
+            links["sensor"]["tare"] = {"mode": "average", "samples_n": 400}
+            cfg = cfg.with_overrides({"links": links})
+            opened = await open_link_hal(cfg, MonotonicClock(), ready_timeout_s=0.5)
+            sensor = opened.sensor
+            assert sensor.taring_n is None and sensor.tare_n != 0.0
+            await opened.close()
+        finally:
+            await printer.close()
+
+    run(main(), timeout_s=15.0)
+
+
 def test_open_link_hal_names_a_motion_symbol_the_plc_does_not_serve() -> None:
     # A mistyped symbol passed start-up: the field read as its default (printing false)
     # while the PLC printed. Its state is never fresh now, and the error names it.

@@ -60,6 +60,14 @@ def test_config_errors_name_section_and_field() -> None:
     assert "[links.sensor] baud: unknown key" in msg
     msg = _errors({"links": {"sensor": {"url": "tcp://h:1", "tare": {"mode": "command"}}}})
     assert "[links.sensor.tare] command:" in msg
+    # A bad escape: refused here (decoded at connect it failed in the link's listener,
+    # the sensor was never tared, and fcpd started anyway).
+    msg = _errors({"links": {"sensor": {"url": "tcp://h:1",
+                                        "tare": {"mode": "command", "command": "TARE\\x"}}}})
+    assert "[links.sensor.tare] command: truncated \\xXX escape in 'TARE\\\\x'" in msg
+    msg = _errors({"links": {"sensor": {"url": "tcp://h:1",
+                                        "tare": {"mode": "command", "command": "T\\u20ac"}}}})
+    assert "[links.sensor.tare] command: ordinal not in range(256)" in msg
     msg = _errors({"links": {"sensor": {"url": "tcp://h:1", "backoff_max_s": 5}}})
     assert "[links.sensor] backoff_max_s:" in msg
     msg = _errors({"links": {"sensor": {"url": "tcp://h:1", "rate_hz": 2,

@@ -7,6 +7,7 @@ field. :class:`LinksConfig` is the ``[links]`` section the daemon's config hooks
 
 from __future__ import annotations
 
+import codecs
 import math
 from typing import Annotated, Literal, Self
 
@@ -99,7 +100,20 @@ class TareConfig(_Section):
     def _command_given(self) -> Self:
         if self.mode == "command" and not self.command:
             raise ValueError('command: tare mode "command" needs the command string to send')
+        # Decoded here, so a bad escape is a config error: decoded at connect, it failed
+        # inside the link's listener, the sensor was never tared, and fcpd started anyway.
+        self.command_bytes()
         return self
+
+    def command_bytes(self) -> bytes:
+        """``command`` as sent: UTF-8, with backslash escapes (``\\r``, ``\\x1b``) decoded
+        to the bytes they name. Raises ValueError naming a bad escape."""
+        try:
+            return codecs.decode(self.command, "unicode_escape").encode("latin-1")
+        except (UnicodeDecodeError, UnicodeEncodeError) as exc:
+            raise ValueError(
+                f"command: {exc.reason} in {self.command!r} (escapes: \\r, \\n, \\t,"
+                " \\xHH for one byte)") from exc
 
 
 class SensorLinkConfig(LinkConfig):

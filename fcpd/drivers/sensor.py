@@ -34,7 +34,6 @@ reconnect does not re-tare (the nozzle may be loaded then).
 from __future__ import annotations
 
 import asyncio
-import codecs
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -167,6 +166,12 @@ class LinkForceSensor(ForceSensor):
         """Start the link (connects in the background)."""
         self.link.start()
 
+    @property
+    def taring_n(self) -> int | None:
+        """Samples an average tare has collected so far; None when no tare is collecting."""
+        taring = self._taring
+        return None if taring is None else len(taring)
+
     async def wait_ready(self, timeout_s: float) -> bool:
         """Wait until connected, tared and one sample has arrived; False on timeout, or
         at once when the link has failed (a config error, or ``give_up_after_n`` reached)."""
@@ -262,7 +267,7 @@ class LinkForceSensor(ForceSensor):
         self._wake.set()
 
     def _send_tare_command(self) -> None:
-        raw = codecs.decode(self.cfg.tare.command, "unicode_escape").encode("latin-1")
+        raw = self.cfg.tare.command_bytes()
         if not self.link.write(raw):
             log.warning("tare command not sent: sensor link not connected")
 
