@@ -8,6 +8,7 @@ import contextlib
 import itertools
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 from structlog.testing import capture_logs
@@ -123,6 +124,49 @@ def test_pty_unplug_and_replug_reconnects_within_2_s(tmp_path: Path) -> None:
             await writer
         await sensor.close()
         await dev2.close()
+
+    run(main())
+
+
+def test_a_serial_open_that_outlives_its_timeout_leaves_the_port_free(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The timeout cancelled the wait, not the executor thread: it went on to open the port
+    # (exclusive=True) for nobody, and the retries failed "Could not exclusively lock port"
+    # while it held it, or until the garbage collector closed it. Now a retry waits for
+    # that thread (saying so), and the port it opened is closed when it returns.
+    slow = {"n": 0}
+    real_tune = lowlatency.tune_serial_port
+
+    def slow_once(port: Any, dev: str) -> list[str]:
+        slow["n"] += 1
+        if slow["n"] == 1:
+            time.sleep(0.6)  # a hung adapter, once
+        result: list[str] = real_tune(port, dev)
+        return result
+
+    monkeypatch.setattr("fcpd.drivers.link.tune_serial_port", slow_once)
+
+    async def main() -> None:
+        dev = PtyEndpoint(tmp_path / "sensor.tty")
+        await dev.start()
+        cfg = SensorLinkConfig(url=dev.url, rate_hz=500, idle_timeout_s=0,
+                               connect_timeout_s=0.3, backoff_initial_s=0.05,
+                               backoff_max_s=0.05)
+        sensor = LinkForceSensor(cfg, MonotonicClock())
+        errors: list[str] = []
+        sensor.add_link_listener(lambda ev: errors.append(ev.error or sensor.link.last_error))
+        writer = asyncio.create_task(_stream(dev, 1))
+        with capture_logs():
+            sensor.start()
+            assert await sensor.wait_ready(3.0)
+        assert slow["n"] >= 2
+        assert not any("lock" in e for e in errors), errors
+        assert any("the previous open has not returned yet" in e for e in errors), errors
+        writer.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await writer
+        await sensor.close()
+        await dev.close()
 
     run(main())
 

@@ -125,6 +125,8 @@ class Link:
         self._state = LinkState.DISCONNECTED
         self._error = ""
         self._proto: _Protocol | None = None
+        # A serial open the connect timeout gave up on, still running in its thread.
+        self._late_open: asyncio.Future[serial.Serial] | None = None
         self._transport: asyncio.WriteTransport | None = None
         self._paused = False
         self._pending: deque[bytes] = deque()
@@ -307,7 +309,22 @@ class Link:
             transport, _ = await loop.create_connection(lambda: proto, url.host, url.port)
             _tune_tcp(transport)
         else:
-            port = await loop.run_in_executor(None, _open_serial, url)
+            late = self._late_open
+            if late is not None and not late.done():
+                # Opening again while that thread holds the port's exclusive lock failed
+                # with "Could not exclusively lock port", which sent the operator looking
+                # for another process.
+                raise OSError(f"{url.path}: the previous open has not returned yet (a hung"
+                              " adapter or driver?)")
+            opening = loop.run_in_executor(None, _open_serial, url)
+            try:
+                # Shielded: a timeout cannot stop the thread, which then opened the port
+                # for nobody; it is closed as soon as the thread returns it.
+                port = await asyncio.shield(opening)
+            except asyncio.CancelledError:
+                self._late_open = opening
+                opening.add_done_callback(_close_late_port)
+                raise
             transport, _ = await connection_for_serial(loop, lambda: proto, port)
         assert isinstance(transport, asyncio.WriteTransport)
         transport.set_write_buffer_limits(high=self.cfg.write_buffer_bytes,
@@ -424,6 +441,12 @@ def _describe(exc: BaseException) -> str:
         return "timed out connecting"
     text = str(exc) or type(exc).__name__
     return text
+
+
+def _close_late_port(opening: asyncio.Future[serial.Serial]) -> None:
+    """Close a port whose open finished after the link stopped waiting for it."""
+    if not opening.cancelled() and opening.exception() is None:
+        opening.result().close()
 
 
 def _open_serial(url: SerialUrl) -> serial.Serial:
