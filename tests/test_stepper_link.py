@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -206,8 +207,8 @@ def test_a_lost_reset_frame_is_sent_again_with_the_next_feed() -> None:
 
 
 def _status(ack_seq: int, ack_type: int, state: AgentState,
-            faults: AgentFault = AgentFault.NONE) -> AgentStatus:
-    return AgentStatus(ack_seq, ack_type, state, faults, 20, 0.0, 0.0, 0, 0)
+            faults: AgentFault = AgentFault.NONE, uptime_ms: int = 0) -> AgentStatus:
+    return AgentStatus(ack_seq, ack_type, state, faults, 20, 0.0, 0.0, 0, uptime_ms)
 
 
 class _ScriptedAgent:
@@ -220,7 +221,8 @@ class _ScriptedAgent:
         self.server, self.drive, self.writer, self.feeds = server, drive, writer, feeds
 
     @classmethod
-    async def start(cls) -> _ScriptedAgent:
+    async def start(cls, ack_timeout_s: float = 5.0, heartbeat_s: float = 1.0
+                    ) -> _ScriptedAgent:
         feeds: asyncio.Queue[tuple[int, FeedCommand]] = asyncio.Queue()
         writers: list[asyncio.StreamWriter] = []
 
@@ -239,7 +241,8 @@ class _ScriptedAgent:
         # Slow heartbeats: the test's FEEDs are the only frames in the script.
         drive = StepperFeedDrive(StepperLinkConfig.model_validate(
             {"url": f"tcp://127.0.0.1:{port}", "steps_per_mm": 400.0, "deadman_ms": 20,
-             "idle_timeout_s": 0, "heartbeat_s": 1.0, "ack_timeout_s": 5.0, **FAST}),
+             "idle_timeout_s": 0, "heartbeat_s": heartbeat_s, "ack_timeout_s": ack_timeout_s,
+             **FAST}),
             MonotonicClock())
         drive.start()
         assert await drive.wait_ready(3.0)
@@ -326,6 +329,56 @@ def test_a_fault_from_before_the_reset_does_not_disarm() -> None:
         await wait_for(lambda: drive.status is not None
                        and drive.status.state is AgentState.RUNNING, what="RUNNING")
         assert drive.armed
+        await sa.close()
+
+    run(main())
+
+
+@pytest.mark.parametrize("before_ms", [60_000, (1 << 32) - 10])
+def test_an_agent_restart_under_a_live_link_disarms(before_ms: int) -> None:
+    # On a UART the link stays up while the agent restarts: the motor stopped meanwhile,
+    # the PID went on integrating, and the fresh agent (no fault latched) obeyed the next
+    # FEED without a RESET. Its uptime going back tells; the u32 wrap does not.
+    async def main() -> None:
+        sa = await _ScriptedAgent.start()
+        drive, w = sa.drive, sa.writer
+        seq1 = await sa.arm()
+        w.write(encode_status(1, _status(seq1, MsgType.FEED, AgentState.RUNNING,
+                                         uptime_ms=before_ms)))
+        await wait_for(lambda: drive.status is not None
+                       and drive.status.uptime_ms == before_ms, what="the first status")
+        w.write(encode_status(2, _status(0, 0, AgentState.STOPPED, uptime_ms=5)))
+        await wait_for(lambda: drive.status is not None and drive.status.uptime_ms == 5,
+                       what="the fresh agent's status")
+        if before_ms == 60_000:
+            assert not drive.armed
+            assert drive.self_disarmed == ("the stepper agent restarted (uptime 60000 ms,"
+                                           " then 5 ms)")
+        else:
+            assert drive.armed  # 49.7 days of uptime wrapped
+        await sa.close()
+
+    run(main())
+
+
+def test_late_answers_disarm_like_silence() -> None:
+    # A link too slow for the traffic: STATUS frames keep arriving, but they answer FEEDs
+    # sent long ago. Silence was judged by when the last STATUS arrived, so a 0.5 s
+    # backlog passed as a live link.
+    async def main() -> None:
+        sa = await _ScriptedAgent.start(ack_timeout_s=0.2, heartbeat_s=0.1)
+        drive, w = sa.drive, sa.writer
+        seq1 = await sa.arm()
+        for i in range(6):  # fresh, unsolicited: the drive does not find the agent silent
+            w.write(encode_status(10 + i, _status(0, 0, AgentState.RUNNING)))
+            await asyncio.sleep(0.05)
+        assert drive.armed
+        w.write(encode_status(20, _status(seq1, MsgType.FEED, AgentState.RUNNING)))
+        await wait_for(lambda: not drive.armed, what="the late answer to disarm")
+        late = re.fullmatch(r"the stepper agent answers (\d+) ms late \(ack_timeout_s 0\.2"
+                            r" s\): is the link fast enough for the control rate\?",
+                            drive.self_disarmed)
+        assert late is not None and int(late[1]) >= 300, drive.self_disarmed
         await sa.close()
 
     run(main())

@@ -345,6 +345,7 @@ class StepperFeedDrive(FeedDrive):
         # next RESET would clear a fault latched since, unseen (a dead-man trip after a
         # heartbeat, say).
         took_reset = (answers or st.ack_type == 0) and self._after_reset[st.ack_seq]
+        late_s = math.nan
         if st.ack_type == 0:
             c.unsolicited_n += 1
         elif answers:
@@ -356,8 +357,27 @@ class StepperFeedDrive(FeedDrive):
                 c.rtt_samples.append(rtt)
                 if len(c.rtt_samples) > _RTT_KEEP_N:
                     del c.rtt_samples[: _RTT_KEEP_N // 2]
+                late_s = rtt
             self._sent_s[st.ack_seq] = math.nan  # one RTT per frame
         previous = self.status
+        if self._armed and late_s > self.cfg.ack_timeout_s:
+            # Answers that arrive, but late: a link too slow for the traffic (1 kHz FEEDs
+            # and their STATUS need about 46 kB/s; 115200 baud carries 11.5). Silence was
+            # judged by when the last STATUS arrived, so a 0.5 s backlog passed as live.
+            self.self_disarmed = (f"the stepper agent answers {late_s * 1e3:.0f} ms late"
+                                  f" (ack_timeout_s {self.cfg.ack_timeout_s:g} s): is the"
+                                  " link fast enough for the control rate?")
+            self.disarm(self.self_disarmed)
+            self._emit(StepperEventKind.AGENT_SILENT, self.self_disarmed)
+        if (self._armed and previous is not None and st.uptime_ms < previous.uptime_ms
+                and previous.uptime_ms - st.uptime_ms < 1 << 31):  # not the u32 wrap
+            # The agent restarted under a link that stayed up (a UART): the motor stopped
+            # meanwhile while the PID went on integrating, and the fresh agent would obey
+            # the next FEED without a RESET. A restart is a fault the operator re-arms.
+            self.self_disarmed = (f"the stepper agent restarted (uptime {previous.uptime_ms}"
+                                  f" ms, then {st.uptime_ms} ms)")
+            self.disarm(self.self_disarmed)
+            self._emit(StepperEventKind.AGENT_FAULT, self.self_disarmed)
         self.status = st
         self.status_t_s = self.clock.now_s()
         self._silent = False
