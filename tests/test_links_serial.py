@@ -83,6 +83,41 @@ async def _stream(dev: PtyEndpoint, start: int, period_s: float = 0.002) -> None
         await asyncio.sleep(period_s)
 
 
+def test_a_stopped_sensor_clock_is_said_and_sample_times_follow_arrival(
+        tmp_path: Path) -> None:
+    # The counter advances, the µs clock does not: mapped times stood nearly still (5 ms in
+    # 10 s), and the loop's warm-up, ramp and windows, which run on sample time, with them.
+    async def main() -> None:
+        dev = PtyEndpoint(tmp_path / "sensor.tty")
+        await dev.start()
+        sensor = LinkForceSensor(SensorLinkConfig(url=dev.url, rate_hz=500, idle_timeout_s=0),
+                                 MonotonicClock())
+
+        async def stream() -> None:
+            for i in itertools.count(1):
+                dev.write(encode_sensor_sample(i, SensorSample(i, 5000, 0.1)))
+                await asyncio.sleep(0.002)
+
+        with capture_logs() as logs:
+            sensor.start()
+            writer = asyncio.create_task(stream())
+            assert await sensor.wait_ready(3.0)
+            first = await sensor.read()
+            await asyncio.sleep(1.5)
+            last = await sensor.read()
+        writer.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await writer
+        assert last.t_s - first.t_s > 0.7  # 1.5 s went by; a stopped map gave ~0
+        warned = [e for e in logs if e["event"].startswith("sensor clock falls behind")]
+        assert len(warned) == 1
+        assert int(sensor.link_status()["clock_lag_resets"]) >= 2
+        await sensor.close()
+        await dev.close()
+
+    run(main())
+
+
 def test_pty_unplug_and_replug_reconnects_within_2_s(tmp_path: Path) -> None:
     async def main() -> None:
         path = tmp_path / "sensor.tty"

@@ -140,6 +140,30 @@ def test_clock_map_tracks_a_slow_sensor_clock_and_unwraps() -> None:
     assert t == pytest.approx(host, abs=1e-3)
 
 
+@pytest.mark.parametrize("rate", [0.0, 0.99, 0.998])
+def test_clock_map_keeps_up_with_a_stopped_or_much_too_slow_sensor_clock(rate: float) -> None:
+    # A stopped clock (samples still coming) advanced the mapped time 5 ms in 10 s, and a
+    # 1 % slow one (a ceramic resonator) fell behind 0.57 s a minute, without a word.
+    cmap = SensorClockMap()
+    for i in range(20_000):
+        host = 10.0 + i * 1e-3
+        t = cmap.map(round(i * 1e3 * rate), host + 1e-4)
+    assert cmap.lag_resets_n > 0
+    assert host - t < 2 * cmap.lag_block_s + 2 * cmap.max_lag_s
+
+
+def test_clock_map_does_not_move_for_late_samples_alone() -> None:
+    # Bursts of late samples (a busy PC, USB batching) are not a slow clock: as long as
+    # some sample of each block arrives on time, the offset keeps to the delay floor.
+    rng = random.Random(5)
+    cmap = SensorClockMap()
+    for i in range(20_000):
+        late = 0.08 if rng.random() < 0.3 else 0.0
+        t = cmap.map(i * 1000, 50.0 + i * 1e-3 + 2e-4 + late)
+    assert cmap.lag_resets_n == 0
+    assert t == pytest.approx(50.0 + 19_999e-3, abs=1e-3)
+
+
 def test_clock_map_reanchors_when_the_sensor_restarts() -> None:
     cmap = SensorClockMap()
     for i in range(100):

@@ -102,6 +102,7 @@ class LinkForceSensor(ForceSensor):
         self.link.add_listener(self._on_link)
         self.stats = SensorStats()
         self.clock_map = SensorClockMap()
+        self._lag_resets_told_n = 0
         self.tare_n = 0.0
         self._period_s = cfg.period_s
         self._seq = 0
@@ -239,6 +240,7 @@ class LinkForceSensor(ForceSensor):
             "idle_timeouts": lc.idle_timeouts_n, "rx_bytes": lc.rx_bytes_n,
             "samples": st.samples_n, "missed_samples": st.missed_n,
             "frozen_samples": st.frozen_n, "sensor_restarts": st.sensor_restarts_n,
+            "clock_lag_resets": self.clock_map.lag_resets_n,
             "superseded_samples": st.superseded_n,
             "frames": dc.frames_n, "bad_frames": dc.bad_frames_n,
             "bad_frames_in_row": dc.consecutive_bad_n, "resyncs": dc.resyncs_n,
@@ -319,6 +321,12 @@ class LinkForceSensor(ForceSensor):
         # Time.
         t_s = arrival_s if raw.t_us is None else min(
             arrival_s, self.clock_map.map(raw.t_us, arrival_s))
+        if self.clock_map.lag_resets_n > self._lag_resets_told_n:
+            if self._lag_resets_told_n == 0:  # once: after that the counter says it
+                log.warning("sensor clock falls behind the PC's: it runs much too slow or"
+                            " has stopped; sample times follow arrival instead",
+                            lag_resets=self.clock_map.lag_resets_n)
+            self._lag_resets_told_n = self.clock_map.lag_resets_n
         if self._last_t_s is not None and t_s < self._last_t_s:
             t_s = self._last_t_s
         self._last_t_s = t_s
