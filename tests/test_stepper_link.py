@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from structlog.testing import capture_logs
 
 from fcpd.drivers.config import StepperLinkConfig
 from fcpd.drivers.endpoint import PeerEndpoint, PtyEndpoint, TcpServerEndpoint
@@ -207,8 +208,9 @@ def test_a_lost_reset_frame_is_sent_again_with_the_next_feed() -> None:
 
 
 def _status(ack_seq: int, ack_type: int, state: AgentState,
-            faults: AgentFault = AgentFault.NONE, uptime_ms: int = 0) -> AgentStatus:
-    return AgentStatus(ack_seq, ack_type, state, faults, 20, 0.0, 0.0, 0, uptime_ms)
+            faults: AgentFault = AgentFault.NONE, uptime_ms: int = 0,
+            deadman_ms: int = 20) -> AgentStatus:
+    return AgentStatus(ack_seq, ack_type, state, faults, deadman_ms, 0.0, 0.0, 0, uptime_ms)
 
 
 class _ScriptedAgent:
@@ -356,6 +358,32 @@ def test_an_agent_restart_under_a_live_link_disarms(before_ms: int) -> None:
                                            " then 5 ms)")
         else:
             assert drive.armed  # 49.7 days of uptime wrapped
+        await sa.close()
+
+    run(main())
+
+
+def test_an_agent_that_caps_the_deadman_below_the_one_asked_is_named() -> None:
+    # The agent's --max-deadman-ms has the last word; under the FEED period it showed only
+    # as endless "agent fault DEADMAN".
+    async def main() -> None:
+        sa = await _ScriptedAgent.start()
+        drive, w = sa.drive, sa.writer
+        with capture_logs() as logs:
+            seq1 = await sa.arm()
+            w.write(encode_status(1, _status(seq1, MsgType.FEED, AgentState.RUNNING)))
+            drive.send(AREA_MM2, 0.0)
+            seq2, _ = await asyncio.wait_for(sa.feeds.get(), 1.0)
+            w.write(encode_status(2, _status(seq2, MsgType.FEED, AgentState.RUNNING,
+                                             deadman_ms=1)))
+            drive.send(AREA_MM2, 0.0)
+            seq3, _ = await asyncio.wait_for(sa.feeds.get(), 1.0)
+            w.write(encode_status(3, _status(seq3, MsgType.FEED, AgentState.RUNNING,
+                                             deadman_ms=1)))
+            await wait_for(lambda: drive.counters.statuses_n >= 4, what="the statuses")
+        capped = [e for e in logs if e["event"].startswith("the stepper agent caps")]
+        assert len(capped) == 1  # once per connection
+        assert (capped[0]["agent_deadman_ms"], capped[0]["deadman_ms"]) == (1, 20)
         await sa.close()
 
     run(main())

@@ -114,6 +114,7 @@ class StepperFeedDrive(FeedDrive):
         self._loop: asyncio.AbstractEventLoop | None = None
         self._loop_thread = 0
         self._silent = False
+        self._told_deadman_cap = False  # warned that the agent caps our dead-man
         self._status_waiters: list[asyncio.Event] = []
         self.last_rate_steps_s = 0.0
 
@@ -318,6 +319,7 @@ class StepperFeedDrive(FeedDrive):
             self.status = None
             self._silent = False
             self.status_t_s = math.nan
+            self._told_deadman_cap = False  # the next agent may be another one
         if event.state is LinkState.FAILED:
             for waiter in self._status_waiters:  # no answer will come: wait_ready says so
                 waiter.set()
@@ -360,6 +362,15 @@ class StepperFeedDrive(FeedDrive):
                 late_s = rtt
             self._sent_s[st.ack_seq] = math.nan  # one RTT per frame
         previous = self.status
+        if (answers and st.ack_type == MsgType.FEED and st.deadman_ms < self.cfg.deadman_ms
+                and not self._told_deadman_cap):
+            # The agent keeps the last word on its dead-man; a cap under the FEED period
+            # showed only as an endless "agent fault DEADMAN".
+            self._told_deadman_cap = True
+            log.warning("the stepper agent caps the dead-man below the one asked",
+                        agent_deadman_ms=st.deadman_ms, deadman_ms=self.cfg.deadman_ms,
+                        hint="raise the agent's --max-deadman-ms, or lower [links.stepper]"
+                        " deadman_ms; it must span at least two control periods")
         if self._armed and late_s > self.cfg.ack_timeout_s:
             # Answers that arrive, but late: a link too slow for the traffic (1 kHz FEEDs
             # and their STATUS need about 46 kB/s; 115200 baud carries 11.5). Silence was
