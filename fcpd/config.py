@@ -16,7 +16,9 @@ from typing import Annotated, Any, Literal, Self
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from fcpd.drivers.config import LinksConfig
+from fcpd.drivers.config import LinkConfig, LinksConfig
+from fcpd.drivers.messages import SENSOR_FRAME_BYTES, STATUS_FRAME_BYTES
+from fcpd.drivers.url import SerialUrl
 
 PositiveFloat = Annotated[float, Field(gt=0)]
 
@@ -564,6 +566,27 @@ class FcpdConfig(_Section):
                 f" {2 * period_ms:g} ms at [control] rate_hz = {self.control.rate_hz:g}, or"
                 f" the agent stops the motor between FEEDs; 5 periods"
                 f" ({math.ceil(5 * period_ms)} ms) is the rule (got {stepper.deadman_ms})")
+        return self
+
+    @model_validator(mode="after")
+    def _serial_links_fast_enough(self) -> Self:
+        # A serial line carries baud / 10 bytes/s each way (8N1). The agent answers every
+        # FEED with a 31-byte STATUS and the sensor sends a 19-byte frame per sample: at the
+        # default 115200 baud and 1 kHz neither fits, and the backlog grew unseen (review
+        # 2026-12-21). ASCII lines have no fixed size, so they are not checked.
+        links, rate_hz = self.links, self.control.rate_hz
+        checks: list[tuple[str, LinkConfig | None, int, float]] = [
+            ("stepper", links.stepper, STATUS_FRAME_BYTES, rate_hz)]
+        if links.sensor is not None and links.sensor.format == "binary":
+            checks.append(("sensor", links.sensor, SENSOR_FRAME_BYTES, links.sensor.rate_hz))
+        for name, link, frame_bytes, per_s in checks:
+            url = link.parsed_url if link is not None else None
+            if isinstance(url, SerialUrl) and frame_bytes * 10 * per_s > url.baudrate:
+                need = frame_bytes * 10 * per_s
+                raise ValueError(
+                    f"links.{name}.url: baudrate={url.baudrate} carries {url.baudrate // 10}"
+                    f" bytes/s, and {per_s:g} frames/s of {frame_bytes} bytes need"
+                    f" {need:g} baud: raise the baud rate (e.g. 921600) or lower the rate")
         return self
 
     @model_validator(mode="after")

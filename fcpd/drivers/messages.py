@@ -12,7 +12,7 @@ import struct
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 
-from fcpd.drivers.framing import encode_frame
+from fcpd.drivers.framing import OVERHEAD_N, encode_frame
 
 
 class MsgType(IntEnum):
@@ -112,6 +112,9 @@ LATCHED_FAULTS = AgentFault.DEADMAN | AgentFault.LINK_LOST | AgentFault.BACKEND 
 # ack seq, ack type, state, reserved, faults, dead-man ms in force, target and actual
 # rate (steps/s), position (steps), agent uptime (ms)
 _STATUS = struct.Struct("<BBBxHHffiI")
+# Whole frames on the wire, for what a serial line's baud rate must carry.
+SENSOR_FRAME_BYTES = OVERHEAD_N + _SAMPLE.size
+STATUS_FRAME_BYTES = OVERHEAD_N + _STATUS.size
 
 
 @dataclass(frozen=True, slots=True)

@@ -372,8 +372,8 @@ class StepperFeedDrive(FeedDrive):
                         hint="raise the agent's --max-deadman-ms, or lower [links.stepper]"
                         " deadman_ms; it must span at least two control periods")
         if self._armed and late_s > self.cfg.ack_timeout_s:
-            # Answers that arrive, but late: a link too slow for the traffic (1 kHz FEEDs
-            # and their STATUS need about 46 kB/s; 115200 baud carries 11.5). Silence was
+            # Answers that arrive, but late: a path too slow for the traffic (at 1 kHz the
+            # STATUS frames alone are 31 kB/s; 115200 baud carries 11.5). Silence was
             # judged by when the last STATUS arrived, so a 0.5 s backlog passed as live.
             self.self_disarmed = (f"the stepper agent answers {late_s * 1e3:.0f} ms late"
                                   f" (ack_timeout_s {self.cfg.ack_timeout_s:g} s): is the"
