@@ -303,11 +303,12 @@ class RestartInterlock:
         self.current = fault
         self._writer.submit(self._write, self._state(clean_exit=False))
 
-    async def close(self, fault: Fault | None) -> None:
-        """Record a clean stop with ``fault`` (the one still latched, if any), wait for the
-        writes and let go of the lock."""
+    async def close(self, fault: Fault | None, clean: bool = True) -> None:
+        """Record the stop with ``fault`` (the one still latched, if any), wait for the
+        writes and let go of the lock. ``clean`` False (an error escaped the service)
+        records it as an exit without a clean stop, as a kill would leave it."""
         self.current = fault
-        last = self._writer.submit(self._write, self._state(clean_exit=True))
+        last = self._writer.submit(self._write, self._state(clean_exit=clean))
         await asyncio.wrap_future(last)
         self._writer.shutdown(wait=False)
         self._lock.close()

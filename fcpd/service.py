@@ -152,14 +152,20 @@ async def serve(cfg: FcpdConfig, config_path: Path | None,
                       hint="[run] interlock_path in the config; the state directory must be"
                       " writable, and each daemon needs its own file")
             return EXIT_INTERLOCK
+        clean = False
         try:
             if stopper.stopped_while_starting():
+                clean = True
                 return 0
-            return await _serve(cfg, config_path, interlock, stopper)
+            code = await _serve(cfg, config_path, interlock, stopper)
+            clean = True
+            return code
         finally:
             if interlock is not None:
-                # Whatever ended the run, an unacknowledged fault stays for the next start.
-                await interlock.close(interlock.current)
+                # Whatever ended the run, an unacknowledged fault stays for the next start;
+                # an error that escaped (after the loop had stopped, in the summary, say)
+                # is no clean stop either: it was recorded as one, and the next start armed.
+                await interlock.close(interlock.current, clean=clean)
     finally:
         for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
             loop.remove_signal_handler(sig)

@@ -361,3 +361,25 @@ def test_a_stop_before_the_daemon_runs_arms_nothing_and_waits_for_no_worker() ->
     waited_s = asyncio.run(main())
     assert CountingFeed.arms == 0
     assert waited_s < 1.0
+
+
+def test_an_error_escaping_the_service_is_no_clean_stop(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Any error other than a supervised task crash (in the summary after the loop stopped,
+    # say) reached serve()'s finally with no fault latched, was recorded as a clean stop,
+    # and the next start armed without anyone's re-arm.
+    from fcpd import service
+
+    path = tmp_path / "interlock.json"
+    cfg = FcpdConfig().with_overrides({"run": {"interlock_path": str(path)}})
+
+    async def broken(*_args: Any) -> int:
+        raise RuntimeError("a bug after the print")
+
+    monkeypatch.setattr(service, "_serve", broken)
+    with pytest.raises(RuntimeError, match="a bug after the print"):
+        asyncio.run(service.serve(cfg, None))
+    state = read_state(path)
+    assert state is not None and not state.clean_exit and state.fault is None
+    again = restored_fault(state, None, 0.0)
+    assert again is not None and "ended without a clean stop" in again.message
