@@ -349,7 +349,8 @@ class Daemon:
                 "predicted_rmse_n": best.predicted_cost,
                 "window": best_rec.index if best_rec is not None else None,
             },
-            "window": {"current": self.loop.window_index, "completed": st.windows_n,
+            "window": {"current": self.loop.window_index, "open": self.loop.window_open,
+                       "completed": st.windows_n,
                        "relay_running": self.loop.relay_running,
                        "aborted": st.aborted_windows_n,
                        "last": None if last is None else {

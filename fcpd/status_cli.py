@@ -210,8 +210,11 @@ def format_status(snap: Mapping[str, Any], url: str) -> str:
                  f" {_fmt(force.get('oscillation_rms_n'), unit=' N')} rms")
     window = snap.get("window") or {}
     last = window.get("last")
-    text = (f"  window     #{window.get('current', '-')} running; {window.get('completed', 0)}"
-            f" completed, {window.get('aborted', 0)} aborted")
+    # A daemon that is faulted, disarmed or warming up has no window open: "#3 running"
+    # there told of a window that was not.
+    running = "running" if window.get("open", True) else "next, none open"
+    text = (f"  window     #{window.get('current', '-')} {running};"
+            f" {window.get('completed', 0)} completed, {window.get('aborted', 0)} aborted")
     if isinstance(last, Mapping):
         text += (f"; last #{last.get('index')} {last.get('status')}, RMSE"
                  f" {_fmt(last.get('rmse_n'), 4, ' N')}, peak"

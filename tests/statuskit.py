@@ -53,6 +53,7 @@ def faulted_snapshot() -> dict[str, Any]:
     snap["faults_total"] = {"hard_force_limit": 2, "sensor_dropout": 1}
     snap["aborts_total"] = {"oscillation": 4}
     snap["window"]["aborted"] = 4
+    snap["window"]["open"] = False  # a fault closes the window
     snap["links"]["sensor"].update({"up": False, "reconnects_n": 3, "bad-frames n": 17,
                                     "state": "reconnecting", "last_error": None})
     snap["loop"]["period_mean_s"] = float("nan")  # not known yet: left out, not NaN

@@ -451,6 +451,11 @@ class ControlLoop:
         acc = self._acc
         return acc.index if acc is not None else self._next_index
 
+    @property
+    def window_open(self) -> bool:
+        """Whether a window is open now (not during the warm-up, nor while faulted)."""
+        return self._acc is not None
+
     def rearm(self) -> str | None:
         """Resume control after a fault: None on success, else why it was refused.
 
