@@ -8,10 +8,11 @@ window it completed.
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 from fcpd.config import FcpdConfig, dump_config
 from fcpd.loop.window import WindowRecord
@@ -68,9 +69,10 @@ class RunFolder:
             origin_s = self.time_origin_s()
             row["t_start_s"] -= origin_s
             row["t_end_s"] -= origin_s
-        line = json.dumps(row, allow_nan=True)
-        with self.windows_path.open("a", encoding="utf-8") as f:
-            f.write(line + "\n")
+        line = (json.dumps(row, allow_nan=True) + "\n").encode("utf-8")
+        with self.windows_path.open("a+b") as f:
+            _drop_cut_line(f)
+            f.write(line)
 
     def write_summary(self, summary: dict[str, Any]) -> None:
         self.rewrite_summary(self.path, summary)
@@ -82,3 +84,21 @@ class RunFolder:
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
         tmp.replace(path)
+
+
+def _drop_cut_line(f: BinaryIO) -> None:
+    """Truncate a last line written only in part (a full disk cut the previous append;
+    the print goes on after one), so the next line does not run into it and the file stays
+    one record per line. Only the tail is read."""
+    size = f.seek(0, os.SEEK_END)
+    if size == 0:
+        return
+    f.seek(size - 1)
+    if f.read(1) == b"\n":
+        return
+    start = max(0, size - (1 << 20))
+    f.seek(start)
+    tail = f.read()
+    cut = tail.rfind(b"\n")
+    f.truncate(start + cut + 1 if cut >= 0 else (0 if start == 0 else size))
+    f.seek(0, os.SEEK_END)

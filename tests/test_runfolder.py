@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import sqlite3
 from pathlib import Path
 from typing import Any
@@ -104,3 +105,33 @@ def test_a_full_disk_under_the_run_folder_does_not_stop_the_print(
                for n in summary["notes"])
     with sqlite3.connect(store_path) as db:
         assert db.execute("SELECT count(*) FROM trials").fetchone() == (4,)
+
+
+def test_a_window_line_cut_by_a_full_disk_does_not_corrupt_the_next(tmp_path: Path) -> None:
+    # The print goes on after a failed append now; the next line used to be written onto
+    # the cut one, and `fcpd report` refused the whole run ("not JSON" in the middle).
+    folder = RunFolder(tmp_path, "run-0.3N")
+    folder.windows_path.write_text('{"index": 1}\n{"index": 2, "rmse')  # cut short
+    record = _record_like()
+    folder.append_window(record, {})
+    lines = folder.windows_path.read_text().splitlines()
+    assert [json.loads(line)["index"] for line in lines] == [1, record.index]
+    # A file that is only a cut line, and a whole one, are handled too.
+    folder.windows_path.write_text('{"ind')
+    folder.append_window(record, {})
+    assert [json.loads(line)["index"] for line in
+            folder.windows_path.read_text().splitlines()] == [record.index]
+    folder.append_window(record, {})
+    assert len(folder.windows_path.read_text().splitlines()) == 2
+
+
+def _record_like() -> WindowRecord:
+    cfg = FcpdConfig().with_overrides({"window": {"duration_s": 2.0}})
+
+    async def main() -> WindowRecord:
+        printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+        hal = Hal(printer.sensor, printer.feed, printer.motion, printer.clock)
+        result = await Daemon(cfg, hal, virtual_time=True, max_windows=1, seed=1).run()
+        return result.records[0]
+
+    return asyncio.run(main())
