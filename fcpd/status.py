@@ -296,10 +296,11 @@ class StatusServer:
         if not length_text.isdigit():
             raise BadRequestError(HTTPStatus.BAD_REQUEST,
                                   f"bad Content-Length {length_text[:20]!r}")
-        # Before int(): past 4300 digits it raises ValueError (Python's conversion limit),
-        # which escaped the handler with a traceback and no answer.
-        if len(length_text.lstrip("0")) > len(str(MAX_BODY_BYTES)) or int(
-                length_text) > MAX_BODY_BYTES:
+        # Checked before int(), on the digits without leading zeros (they count too): past
+        # 4300 digits int() raises ValueError (Python's conversion limit), which escaped
+        # the handler with a traceback and no answer.
+        length_text = length_text.lstrip("0") or "0"
+        if len(length_text) > len(str(MAX_BODY_BYTES)) or int(length_text) > MAX_BODY_BYTES:
             raise BadRequestError(HTTPStatus.REQUEST_ENTITY_TOO_LARGE,
                                   f"request body over {MAX_BODY_BYTES} bytes")
         if int(length_text):

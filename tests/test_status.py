@@ -340,6 +340,8 @@ def test_malformed_and_oversized_requests_get_an_answer_and_the_server_goes_on()
                 # Past Python's 4300-digit int() limit: it escaped with no answer.
                 (b"POST /rearm HTTP/1.1\r\nContent-Length: " + b"9" * 5000 + b"\r\n\r\n",
                  413),
+                (b"POST /rearm HTTP/1.1\r\nContent-Length: " + b"0" * 4400 + b"2000\r\n\r\n",
+                 413),
                 (b"GET /nowhere HTTP/1.1\r\nContent-Length: 0000000000002\r\n\r\n{}", 404),
                 (b"POST /rearm HTTP/1.1\r\nTransfer-Encoding: chunked\r\n\r\n", 501),
             ]
