@@ -248,10 +248,12 @@ class PrintRecorder:
         extra = {"best_window": ev.best_window,
                  "next_gains": ev.next_gains.as_dict() if ev.next_gains else None}
         self.windows_n += 1
+        # Taken whatever the writes do: left in the buffer after a failed write, a window's
+        # rows went into the next window's file, and a disk that stayed full grew it for good.
+        rows = self.trace.take_until(ev.record.t_end_s) if self.trace is not None else None
         try:
             await asyncio.to_thread(self.folder.append_window, ev.record, extra)
-            if self.trace is not None:
-                rows = self.trace.take_until(ev.record.t_end_s)
+            if rows is not None:
                 await asyncio.to_thread(write_window, self.folder.path, ev.record.index, rows)
         except OSError as exc:
             # A full disk or a folder gone: as with the store, losing a record must not

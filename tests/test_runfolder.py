@@ -135,3 +135,29 @@ def _record_like() -> WindowRecord:
         return result.records[0]
 
     return asyncio.run(main())
+
+
+def test_a_failed_window_write_keeps_its_trace_rows_out_of_the_next_window(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The rows were taken after the window's line was written: when that write failed they
+    # stayed buffered, and went into the next window's trace file.
+    from fcpd.cli import main
+    from fcpd.trace import read_window
+
+    original = RunFolder.append_window
+
+    def fail_window_2(self: RunFolder, rec: WindowRecord, extra: dict[str, Any]) -> None:
+        if rec.index == 2:
+            raise OSError(28, "No space left on device")
+        original(self, rec, extra)
+
+    monkeypatch.setattr(RunFolder, "append_window", fail_window_2)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[window]\nduration_s = 2.0\n[store]\nenabled = false\n")
+    with capture_logs():
+        assert main(["--simulate", "--config", str(cfg), "--windows", "4", "--no-report",
+                     "--out", str(tmp_path / "runs")]) == 0
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    rows = {i: len(w["t_s"]) for i in (1, 3, 4) if (w := read_window(run_dir, i)) is not None}
+    assert set(rows) == {1, 3, 4}
+    assert rows[3] <= 1.1 * rows[4], rows  # window 3 holds its own rows only
