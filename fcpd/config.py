@@ -659,16 +659,31 @@ def parse_config(text: str, source: str) -> FcpdConfig:
         raise ConfigError(_format_errors(source, exc)) from exc
 
 
+# A config is a few KiB; past this a path names something else (a log, a device).
+MAX_CONFIG_BYTES = 1 << 20
+
+
 def load_config(path: str | Path) -> FcpdConfig:
-    """Load and validate a TOML config file."""
+    """Load and validate a TOML config file (a pipe too: ``--config <(...)``)."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        with p.open("rb") as f:
+            data = f.read(MAX_CONFIG_BYTES + 1)
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read: {exc.strerror}") from exc
+    if len(data) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{p}: over {MAX_CONFIG_BYTES // 1024} KiB: is it a config file?")
+    return parse_config_bytes(data, str(p))
+
+
+def parse_config_bytes(data: bytes, source: str) -> FcpdConfig:
+    """:func:`parse_config` for the bytes of a file, which must be UTF-8."""
+    try:
+        text = data.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start}): is it a TOML file?") from exc
-    return parse_config(text, str(p))
+        raise ConfigError(f"{source}: not UTF-8 text (byte {exc.start}): is it a TOML"
+                          " file?") from exc
+    return parse_config(text, source)
 
 
 def default_config_text() -> str:

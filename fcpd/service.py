@@ -28,11 +28,11 @@ import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import structlog
 
-from fcpd.config import ConfigError, FcpdConfig, load_config
+from fcpd.config import MAX_CONFIG_BYTES, ConfigError, FcpdConfig, parse_config_bytes
 from fcpd.daemon import Daemon, Hal, TaskCrashError, run_or_crash
 from fcpd.hal.clock import MonotonicClock
 from fcpd.interlock import InterlockError, RestartInterlock, default_interlock_path
@@ -117,6 +117,13 @@ class _Stopper:
         # A SIGHUP before the daemon runs, from the first moment of `fcpd run` (the CLI's
         # handler sets it too): the reload happens once there is a daemon.
         self.hup = hup if hup is not None else threading.Event()
+        # What a SIGHUP does now: remember it (starting), reload (running), nothing
+        # (stopping). serve()'s Python-level handler calls it on the event loop.
+        self.on_hup: Callable[[], None] = self.hup_while_starting
+
+    def dispatch_hup(self) -> None:
+        """What the SIGHUP handler calls: whatever ``on_hup`` is at that moment."""
+        self.on_hup()
 
     def hup_while_starting(self) -> None:
         if not self.hup.is_set():
@@ -142,8 +149,11 @@ async def serve(cfg: FcpdConfig, config_path: Path | None,
     stopper = _Stopper(hup)
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stopper)
-    # _serve installs the reload once there is a daemon to keep running.
-    loop.add_signal_handler(signal.SIGHUP, stopper.hup_while_starting)
+    # SIGHUP through a Python-level handler, not loop.add_signal_handler: removing an
+    # asyncio handler restores the default action, which for SIGHUP is to die, so one at
+    # exit could still kill a clean stop. _run_daemon sets what it does once the daemon runs.
+    signal.signal(signal.SIGHUP,
+                  lambda _signum, _frame: loop.call_soon_threadsafe(stopper.dispatch_hup))
     try:
         try:
             interlock = await _open_interlock(cfg)
@@ -167,11 +177,9 @@ async def serve(cfg: FcpdConfig, config_path: Path | None,
                 # is no clean stop either: it was recorded as one, and the next start armed.
                 await interlock.close(interlock.current, clean=clean)
     finally:
-        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)  # in one step: never the default
+        for sig in (signal.SIGTERM, signal.SIGINT):
             loop.remove_signal_handler(sig)
-        # Removing the handler restores the default action, which for SIGHUP is to die:
-        # one during the exit would turn a clean stop into a failure.
-        signal.signal(signal.SIGHUP, signal.SIG_IGN)
 
 
 def _cookie_path(cfg: FcpdConfig) -> Path | Callable[[int], Path] | None:
@@ -260,9 +268,10 @@ async def _run_daemon(cfg: FcpdConfig, config_path: Path | None,
             log.warning("SIGHUP: running on the embedded defaults, nothing to reload")
             return
         try:
-            # In a thread: a file on a slow or hung mount must not stall the control
-            # loop's event loop (a FIFO is refused before it is opened, below).
-            new = await asyncio.to_thread(_load_for_reload, config_path)
+            # In a thread of its own: a file on a slow or hung mount must not stall the
+            # control loop's event loop, nor the exit (asyncio.run waits for the default
+            # executor's threads, without a timeout on 3.11). A FIFO is refused unread.
+            new = await _in_daemon_thread(_load_for_reload, config_path)
         except ConfigError as exc:
             log.error("SIGHUP: config not reloaded; running on as before",
                       error=str(exc))
@@ -298,7 +307,7 @@ async def _run_daemon(cfg: FcpdConfig, config_path: Path | None,
             return
         reloading["task"] = loop.create_task(reload_until_current())
 
-    loop.add_signal_handler(signal.SIGHUP, reload)
+    stopper.on_hup = reload
     server: Any = None
     if cfg.status.enabled:
         from fcpd.status import StatusServer
@@ -337,12 +346,16 @@ async def _run_daemon(cfg: FcpdConfig, config_path: Path | None,
         # systemd's restart policy).
         result, crash = await run_or_crash(daemon)
     finally:
+        # No reload from here on: one started during the close logged after "fcpd stopped".
+        stopper.on_hup = _hup_while_stopping
         if interlock is not None:
             # The guard is the truth: a trip in another thread may not have reached the
             # event loop's handler yet.
             interlock.current = daemon.guard.fault
         if reloading["task"] is not None:
             reloading["task"].cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await reloading["task"]
         if server is not None:
             await server.close()
         with contextlib.suppress(Exception):
@@ -360,16 +373,60 @@ async def _run_daemon(cfg: FcpdConfig, config_path: Path | None,
     return 0
 
 
+def _hup_while_stopping() -> None:
+    log.info("SIGHUP while stopping: ignored")
+
+
+_T = TypeVar("_T")
+
+
+def _in_daemon_thread(fn: Callable[[Path], _T], arg: Path) -> asyncio.Future[_T]:
+    """``fn(arg)`` in a daemon thread: a call that never returns (a hung mount) holds
+    neither the event loop nor the process's exit."""
+    loop = asyncio.get_running_loop()
+    future: asyncio.Future[_T] = loop.create_future()
+
+    def settle(result: _T | None, error: BaseException | None) -> None:
+        if future.done():  # cancelled meanwhile (the daemon stopped)
+            return
+        if error is not None:
+            future.set_exception(error)
+        else:
+            future.set_result(result)  # type: ignore[arg-type]
+
+    def run() -> None:
+        try:
+            result = fn(arg)
+        except BaseException as exc:
+            with contextlib.suppress(RuntimeError):  # the loop has closed
+                loop.call_soon_threadsafe(settle, None, exc)
+            return
+        with contextlib.suppress(RuntimeError):
+            loop.call_soon_threadsafe(settle, result, None)
+
+    threading.Thread(target=run, name="fcpd-reload", daemon=True).start()
+    return future
+
+
 def _load_for_reload(path: Path) -> FcpdConfig:
     """``load_config`` for a reload: a path that is not a regular file (a FIFO, a device)
-    is refused before it is opened, since opening a FIFO blocks until a writer comes."""
+    is refused unread, since reading a FIFO blocks until a writer comes. The file is opened
+    without blocking and checked on its descriptor, so a FIFO swapped in after a check by
+    name cannot slip through."""
     try:
-        mode = path.stat().st_mode
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc.strerror}") from exc
-    if not stat.S_ISREG(mode):
-        raise ConfigError(f"{path}: not a regular file, so it is not read on a reload")
-    return load_config(path)
+    with os.fdopen(fd, "rb") as f:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise ConfigError(f"{path}: not a regular file, so it is not read on a reload")
+        try:
+            data = f.read(MAX_CONFIG_BYTES + 1)
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot read: {exc.strerror}") from exc
+    if len(data) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{path}: over {MAX_CONFIG_BYTES // 1024} KiB: is it a config file?")
+    return parse_config_bytes(data, str(path))
 
 
 def run_service(cfg: FcpdConfig, config_path: Path | None,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import tomllib
 from pathlib import Path
 
@@ -170,6 +171,25 @@ def test_a_binary_file_is_refused_with_a_clear_message(tmp_path: Path) -> None:
     path.write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
     with pytest.raises(ConfigError, match=r"firmware.bin: not UTF-8 text"):
         load_config(path)
+
+
+def test_a_huge_file_is_refused_unread_past_the_cap(tmp_path: Path) -> None:
+    # A log or a device named by mistake: read only up to the cap, then refused.
+    path = tmp_path / "journal.log"
+    path.write_bytes(b"# x\n" * (300 * 1024))
+    with pytest.raises(ConfigError, match=r"journal.log: over 1024 KiB: is it a config"):
+        load_config(path)
+
+
+def test_a_config_can_come_through_a_pipe(tmp_path: Path) -> None:
+    # `fcpd check-config <(...)` and `--config /dev/stdin` read a pipe, not a file.
+    read_end, write_end = os.pipe()
+    os.write(write_end, b"[control]\nreference_n = 0.25\n")
+    os.close(write_end)
+    try:
+        assert load_config(f"/proc/self/fd/{read_end}").control.reference_n == 0.25
+    finally:
+        os.close(read_end)
 
 
 def test_gains_left_out_of_manual_gains_are_zero(tmp_path: Path) -> None:

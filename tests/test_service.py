@@ -23,6 +23,7 @@ from typing import IO, Any
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
+from fcpd.service import _in_daemon_thread
 from tests.linkkit import closed_port
 from tests.realtime import REALTIME_GUARD_TOML
 from tests.statuskit import current_umask
@@ -177,9 +178,20 @@ def test_fcpd_run_serves_status_reloads_and_stops_cleanly(tmp_path: Path) -> Non
         # At warning: at [log] level = "warning" an info line was never seen.
         assert reloaded["level"] == "warning"
 
+        # A stop with SIGHUPs raining on it (a logrotate at the wrong moment): a clean exit,
+        # and no reload once the stop began (one started during the close and logged
+        # after "fcpd stopped"; between asyncio's handler going and SIG_IGN, one killed).
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=20) == 0
+        deadline = time.monotonic() + 20
+        while proc.poll() is None and time.monotonic() < deadline:
+            with contextlib.suppress(ProcessLookupError):
+                proc.send_signal(signal.SIGHUP)
+            time.sleep(0.002)
+        assert proc.wait(timeout=1) == 0
         stopped = logs.wait_for("fcpd stopped")
+        names = [e.get("event") for e in logs.events]
+        assert "SIGHUP while stopping: ignored" in names
+        assert "SIGHUP: config reloaded" not in names[names.index("fcpd stopped"):]
         assert stopped["windows"] >= 2
         deadline = time.monotonic() + 5
         while time.monotonic() < deadline and "STOPPING=1" not in messages:
@@ -206,6 +218,25 @@ def test_fcpd_run_serves_status_reloads_and_stops_cleanly(tmp_path: Path) -> Non
     with sqlite3.connect(store) as db:
         (n,) = db.execute("SELECT count(*) FROM trials").fetchone()
     assert n == stopped["windows"]
+
+
+def test_a_hung_reload_read_holds_neither_the_loop_nor_the_exit() -> None:
+    # asyncio.to_thread's thread is joined when asyncio.run ends, with no timeout on 3.11:
+    # a reload read hung on a dead mount kept the process from ever exiting.
+    release = threading.Event()
+
+    async def main() -> None:
+        hung = _in_daemon_thread(lambda _path: release.wait(), Path("fcpd.toml"))
+        with pytest.raises(TimeoutError):
+            await asyncio.wait_for(hung, 0.1)
+
+    runner = threading.Thread(target=lambda: asyncio.run(main()))
+    runner.start()
+    runner.join(5.0)
+    still_running = runner.is_alive()
+    release.set()
+    runner.join()
+    assert not still_running, "asyncio.run waited for the hung read"
 
 
 def test_fcpd_run_without_links_says_what_is_missing(tmp_path: Path) -> None:
