@@ -103,12 +103,12 @@ def test_a_stopped_sensor_clock_is_said_and_sample_times_follow_arrival(
             writer = asyncio.create_task(stream())
             assert await sensor.wait_ready(3.0)
             first = await sensor.read()
-            await asyncio.sleep(1.5)
+            await asyncio.sleep(3.0)
             last = await sensor.read()
         writer.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await writer
-        assert last.t_s - first.t_s > 0.7  # 1.5 s went by; a stopped map gave ~0
+        assert last.t_s - first.t_s > 1.0  # 3 s went by; a stopped map gave ~0
         warned = [e for e in logs if e["event"].startswith("sensor clock falls behind")]
         assert len(warned) == 1
         assert int(sensor.link_status()["clock_lag_resets"]) >= 2

@@ -149,19 +149,34 @@ def test_clock_map_keeps_up_with_a_stopped_or_much_too_slow_sensor_clock(rate: f
         host = 10.0 + i * 1e-3
         t = cmap.map(round(i * 1e3 * rate), host + 1e-4)
     assert cmap.lag_resets_n > 0
-    assert host - t < 2 * cmap.lag_block_s + 2 * cmap.max_lag_s
+    assert host - t < (cmap.rising_blocks_n + 1) * cmap.block_s
+    if rate > 0:
+        assert host - t < 0.02
 
 
-def test_clock_map_does_not_move_for_late_samples_alone() -> None:
-    # Bursts of late samples (a busy PC, USB batching) are not a slow clock: as long as
-    # some sample of each block arrives on time, the offset keeps to the delay floor.
+@pytest.mark.parametrize("path", ["bursts", "tcp", "host_lag", "step"])
+def test_clock_map_does_not_move_for_latency_alone(path: str) -> None:
+    # Late samples are not a slow clock. A first version moved the offset whenever a
+    # whole block lagged the mapped time, and a review made it fire on a healthy sensor
+    # behind a 30 +- 5 ms path with a lucky 3 ms sample every 5 s, and on a host lagging
+    # 30 ms for 0.4 s every 3 s: timestamps jumped ahead, then stood still.
     rng = random.Random(5)
+
+    def latency_s(i: int) -> float:
+        if path == "bursts":
+            return 2e-4 + (0.08 if rng.random() < 0.3 else 0.0)
+        if path == "tcp":
+            return 0.003 if i % 5000 == 0 else 0.030 + rng.uniform(-0.005, 0.005)
+        if path == "host_lag":
+            return 0.031 if (i * 1e-3) % 3.0 < 0.4 else 0.001
+        return 0.001 if i < 10_000 else 0.041  # a slower path from 10 s on, for good
+
     cmap = SensorClockMap()
     for i in range(20_000):
-        late = 0.08 if rng.random() < 0.3 else 0.0
-        t = cmap.map(i * 1000, 50.0 + i * 1e-3 + 2e-4 + late)
+        t = cmap.map(i * 1000, 50.0 + i * 1e-3 + latency_s(i))
     assert cmap.lag_resets_n == 0
-    assert t == pytest.approx(50.0 + 19_999e-3, abs=1e-3)
+    taken_s = 50.0 + 19_999e-3  # the last sample's true time: the map stays within 10 ms
+    assert taken_s <= t <= taken_s + 0.01
 
 
 def test_clock_map_reanchors_when_the_sensor_restarts() -> None:

@@ -14,13 +14,17 @@ Mapped times never go backwards and never lie after the arrival time. The sensor
 microsecond counter is a u32 that wraps every 71.6 minutes; it is unwrapped here. A jump
 backwards (the sensor restarted) re-anchors the map.
 
-A sensor clock that runs slower than the slew follows, or one that stopped while the
-samples still come, leaves every mapped time further behind its arrival. When every
-sample of a block of ``lag_block_s`` arrived more than ``max_lag_s`` after its mapped time,
-no late sample explains it: the offset moves up by the smallest lag of the block, and
-``lag_resets_n`` counts it. (Before, a stopped clock advanced the mapped time by 5 ms in
-10 s, and the control loop's warm-up, ramp and windows, which run on sample time, stood
-still without a word.)
+A sensor clock that runs slower than the slew follows (a ceramic resonator 0.5 % off), or
+one that stopped while the samples still come, leaves the delay floor rising block after
+block. When the floor (the smallest ``arrival - sensor time`` of a block of
+``block_s``) has risen faster than the slew in ``rising_blocks_n`` blocks in a row, the
+offset moves up to it and ``lag_resets_n`` counts it. A latency step (a busier host, a
+slower network path) raises the floor once, not block after block, and a burst of late
+samples does not raise it at all. (Before, a stopped clock advanced the mapped time by
+5 ms in 10 s, and the control loop's warm-up, ramp and windows, which run on sample time,
+stood still without a word. A first version moved the offset whenever every sample of a
+block lagged the mapped time; a review showed it firing on a healthy sensor behind a
+30 ms network path.)
 """
 
 from __future__ import annotations
@@ -32,15 +36,22 @@ _HALF = 1 << 31
 class SensorClockMap:
     """Maps wrapping sensor microseconds to daemon seconds; see the module docstring."""
 
-    def __init__(self, slew: float = 500e-6, max_lag_s: float = 0.02,
-                 lag_block_s: float = 0.25) -> None:
+    def __init__(self, slew: float = 500e-6, *, follow_slow_clock: bool = True,
+                 block_s: float = 0.5, rising_blocks_n: int = 3,
+                 floor_tolerance_s: float = 5e-4) -> None:
+        """``follow_slow_clock`` False keeps the plain floor-and-slew map (for a clock
+        whose lag is itself what is measured: the stepper agent's answers)."""
         self.slew = slew
-        self.max_lag_s = max_lag_s
-        self.lag_block_s = lag_block_s
+        self.follow_slow_clock = follow_slow_clock
+        self.block_s = block_s
+        self.rising_blocks_n = rising_blocks_n
+        self.floor_tolerance_s = floor_tolerance_s
         self.resets_n = 0
         self.lag_resets_n = 0
         self._block_start_s: float | None = None
-        self._block_min_lag_s = float("inf")
+        self._block_floor_s = float("inf")
+        self._last_floor_s: float | None = None
+        self._rising_n = 0
         self._last_us: int | None = None
         self._sensor_s = 0.0  # unwrapped sensor time
         self._offset_s = 0.0
@@ -56,6 +67,8 @@ class SensorClockMap:
         """Forget the sensor's clock (after a reconnect it may have restarted)."""
         self._last_us = None
         self._block_start_s = None
+        self._last_floor_s = None
+        self._rising_n = 0
 
     def map(self, t_us: int, arrival_s: float) -> float:
         """Daemon time at which the sample stamped ``t_us`` was taken."""
@@ -67,6 +80,7 @@ class SensorClockMap:
             delta = (t_us - last) % _WRAP
             if delta >= _HALF:  # backwards: the sensor restarted its clock
                 self.resets_n += 1
+                self._block_start_s, self._last_floor_s, self._rising_n = None, None, 0
                 self._sensor_s = t_us * 1e-6
                 self._offset_s = arrival_s - self._sensor_s
             else:
@@ -79,21 +93,27 @@ class SensorClockMap:
                     self._offset_s = min(d, self._offset_s + rise)
         self._last_us = t_us
         self._last_arrival_s = arrival_s
+        if self.follow_slow_clock:
+            self._watch_floor(arrival_s, arrival_s - self._sensor_s)
         t = min(self._sensor_s + self._offset_s, arrival_s)  # min: float rounding
-        self._watch_lag(arrival_s, arrival_s - t)
         t = max(t, self._last_out_s)
         self._last_out_s = t
         return t
 
-    def _watch_lag(self, arrival_s: float, lag_s: float) -> None:
-        """Move the offset up when a whole block of samples lagged (module docstring)."""
+    def _watch_floor(self, arrival_s: float, d_s: float) -> None:
+        """Move the offset up when the delay floor keeps rising (module docstring)."""
         if self._block_start_s is None:
-            self._block_start_s, self._block_min_lag_s = arrival_s, lag_s
+            self._block_start_s, self._block_floor_s = arrival_s, d_s
             return
-        self._block_min_lag_s = min(self._block_min_lag_s, lag_s)
-        if arrival_s - self._block_start_s < self.lag_block_s:
+        self._block_floor_s = min(self._block_floor_s, d_s)
+        span_s = arrival_s - self._block_start_s
+        if span_s < self.block_s:
             return
-        if self._block_min_lag_s > self.max_lag_s:
-            self._offset_s += self._block_min_lag_s
+        floor_s, last = self._block_floor_s, self._last_floor_s
+        rising = last is not None and floor_s - last > self.slew * span_s + self.floor_tolerance_s
+        self._rising_n = self._rising_n + 1 if rising else 0
+        if self._rising_n >= self.rising_blocks_n and floor_s > self._offset_s:
+            self._offset_s = floor_s
             self.lag_resets_n += 1
-        self._block_start_s, self._block_min_lag_s = arrival_s, float("inf")
+        self._last_floor_s = floor_s
+        self._block_start_s, self._block_floor_s = arrival_s, float("inf")
