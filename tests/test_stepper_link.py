@@ -7,6 +7,7 @@ import asyncio
 import itertools
 import math
 import re
+import time
 from pathlib import Path
 
 import pytest
@@ -336,7 +337,7 @@ def test_a_fault_from_before_the_reset_does_not_disarm() -> None:
     run(main())
 
 
-@pytest.mark.parametrize("before_ms", [60_000, (1 << 32) - 10])
+@pytest.mark.parametrize("before_ms", [60_000, 25 * 86_400_000, (1 << 32) - 10])
 def test_an_agent_restart_under_a_live_link_disarms(before_ms: int) -> None:
     # On a UART the link stays up while the agent restarts: the motor stopped meanwhile,
     # the PID went on integrating, and the fresh agent (no fault latched) obeyed the next
@@ -352,10 +353,10 @@ def test_an_agent_restart_under_a_live_link_disarms(before_ms: int) -> None:
         w.write(encode_status(2, _status(0, 0, AgentState.STOPPED, uptime_ms=5)))
         await wait_for(lambda: drive.status is not None and drive.status.uptime_ms == 5,
                        what="the fresh agent's status")
-        if before_ms == 60_000:
+        if before_ms != (1 << 32) - 10:  # after 25 days too (taken for the wrap before)
             assert not drive.armed
-            assert drive.self_disarmed == ("the stepper agent restarted (uptime 60000 ms,"
-                                           " then 5 ms)")
+            assert drive.self_disarmed == (f"the stepper agent restarted (uptime {before_ms}"
+                                           " ms, then 5 ms)")
         else:
             assert drive.armed  # 49.7 days of uptime wrapped
         await sa.close()
@@ -389,24 +390,76 @@ def test_an_agent_that_caps_the_deadman_below_the_one_asked_is_named() -> None:
     run(main())
 
 
-def test_late_answers_disarm_like_silence() -> None:
-    # A link too slow for the traffic: STATUS frames keep arriving, but they answer FEEDs
-    # sent long ago. Silence was judged by when the last STATUS arrived, so a 0.5 s
-    # backlog passed as a live link.
+def test_no_deadman_cap_is_reported_from_a_previous_clients_setting() -> None:
+    # Answers to the stop FEEDs before this arm carry the previous client's dead-man (the
+    # agent takes a new one only from an ENABLE FEED): a first version warned of a cap
+    # against an agent that had none (review of the fix).
+    async def main() -> None:
+        agent, _motor, first = await _pair(deadman_ms=20)
+        first.arm()
+        sending = asyncio.create_task(_keep_sending(first, 1.0))
+        await wait_for(lambda: agent.state is AgentState.RUNNING, 1.0, "the first client")
+        sending.cancel()
+        await first.close()
+        second = StepperFeedDrive(StepperLinkConfig.model_validate(
+            {"url": agent.endpoint.url, "steps_per_mm": 400.0, "deadman_ms": 40,
+             "idle_timeout_s": 0, **FAST}), MonotonicClock())
+        with capture_logs() as logs:
+            second.start()
+            assert await second.wait_ready(3.0)
+            for _ in range(20):  # stop FEEDs, disarmed
+                second.send(0.0, 0.0)
+                await asyncio.sleep(0.002)
+            second.arm()
+            sending = asyncio.create_task(_keep_sending(second, 1.0))
+            await wait_for(lambda: agent.state is AgentState.RUNNING and agent.deadman_ms == 40,
+                           1.0, "the second client running")
+            await asyncio.sleep(0.05)
+            sending.cancel()
+        assert not [e for e in logs if e["event"].startswith("the stepper agent caps")]
+        await _close(agent, second)
+
+    run(main())
+
+
+@pytest.mark.parametrize("feeds_n", [1, 600])
+def test_late_answers_disarm_like_silence(feeds_n: int) -> None:
+    # A link too slow for the traffic: STATUS frames keep arriving, but each was sent long
+    # before. Silence was judged by when the last STATUS arrived, so a 0.5 s backlog passed
+    # as a live link. The lateness is read from the agent's uptime stamp, not from round
+    # trips: with 600 FEEDs the 8-bit SEQ wraps, and a round trip matched the late answer
+    # to a newer frame that had reused its SEQ (a review found the first version blind at
+    # 1 kHz, the very case it was for).
     async def main() -> None:
         sa = await _ScriptedAgent.start(ack_timeout_s=0.2, heartbeat_s=0.1)
         drive, w = sa.drive, sa.writer
-        seq1 = await sa.arm()
-        for i in range(6):  # fresh, unsolicited: the drive does not find the agent silent
-            w.write(encode_status(10 + i, _status(0, 0, AgentState.RUNNING)))
+        t0 = time.monotonic()
+
+        def uptime_ms() -> int:
+            return int((time.monotonic() - t0) * 1e3) + 1000
+
+        seq = await sa.arm()
+        for i in range(6):  # fresh answers: on time, and the drive not silent
+            w.write(encode_status(10 + i, _status(seq, MsgType.FEED, AgentState.RUNNING,
+                                                  uptime_ms=uptime_ms())))
             await asyncio.sleep(0.05)
+        for _ in range(feeds_n - 1):  # the SEQ wraps
+            drive.send(AREA_MM2, 0.0)
+            seq, _cmd = await asyncio.wait_for(sa.feeds.get(), 1.0)
         assert drive.armed
-        w.write(encode_status(20, _status(seq1, MsgType.FEED, AgentState.RUNNING)))
-        await wait_for(lambda: not drive.armed, what="the late answer to disarm")
-        late = re.fullmatch(r"the stepper agent answers (\d+) ms late \(ack_timeout_s 0\.2"
-                            r" s\): is the link fast enough for the control rate\?",
-                            drive.self_disarmed)
-        assert late is not None and int(late[1]) >= 300, drive.self_disarmed
+        # From here a growing backlog: each answer was sent half as far back as it took to
+        # arrive (the agent's stamps advance at half the speed they come in).
+        t_switch, up_switch = time.monotonic(), uptime_ms()
+        while drive.armed and time.monotonic() - t_switch < 3.0:
+            stamp = up_switch + int((time.monotonic() - t_switch) * 500)
+            w.write(encode_status(20, _status(seq, MsgType.FEED, AgentState.RUNNING,
+                                              uptime_ms=stamp)))
+            await asyncio.sleep(0.02)
+        assert not drive.armed, "the backlog was never seen"
+        late = re.fullmatch(r"the stepper agent's answers arrive (\d+) ms late"
+                            r" \(ack_timeout_s 0\.2 s\): is the link fast enough for the"
+                            r" control rate\?", drive.self_disarmed)
+        assert late is not None and 200 <= int(late[1]) <= 300, drive.self_disarmed
         await sa.close()
 
     run(main())
@@ -552,5 +605,30 @@ def test_a_feed_with_a_shorter_deadman_moves_the_pending_deadline_earlier() -> N
         stop_after_s = agent.stopped_s - agent.last_run_feed_s
         assert 0.005 <= stop_after_s < 0.005 + 0.030, stop_after_s
         await agent.close()
+
+    run(main())
+
+
+def test_a_stall_of_the_daemons_own_loop_is_not_a_late_link() -> None:
+    # Answers that waited in our own receive buffer while the event loop was busy arrive
+    # in one read; the newest of them is fresh, and only it is judged.
+    async def main() -> None:
+        sa = await _ScriptedAgent.start(ack_timeout_s=0.2, heartbeat_s=0.1)
+        drive, w = sa.drive, sa.writer
+        t0 = time.monotonic()
+        seq = await sa.arm()
+        w.write(encode_status(1, _status(seq, MsgType.FEED, AgentState.RUNNING,
+                                         uptime_ms=1000)))
+        await wait_for(lambda: drive.status is not None and drive.status.uptime_ms == 1000,
+                       what="the first answer")
+        # The agent answered every 20 ms for 0.5 s while we did not read.
+        batch = b"".join(
+            encode_status(2 + k, _status(seq, MsgType.FEED, AgentState.RUNNING,
+                                         uptime_ms=1000 + 20 * k + 1)) for k in range(25))
+        time.sleep(0.5)  # noqa: ASYNC251 - the stall under test: this event loop runs nothing
+        drive._on_bytes(batch)  # as one read after it
+        assert drive.armed, drive.self_disarmed
+        assert time.monotonic() - t0 >= 0.5
+        await sa.close()
 
     run(main())

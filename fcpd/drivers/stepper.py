@@ -40,6 +40,7 @@ from fcpd.drivers.messages import (
     encode_heartbeat,
     parse_status,
 )
+from fcpd.drivers.timemap import SensorClockMap
 from fcpd.hal.clock import Clock
 from fcpd.hal.interfaces import FeedDrive
 
@@ -115,6 +116,8 @@ class StepperFeedDrive(FeedDrive):
         self._loop_thread = 0
         self._silent = False
         self._told_deadman_cap = False  # warned that the agent caps our dead-man
+        # The agent's uptime mapped onto our clock, to see how late its answers arrive.
+        self._agent_clock = SensorClockMap(follow_slow_clock=False)
         self._status_waiters: list[asyncio.Event] = []
         self.last_rate_steps_s = 0.0
 
@@ -320,23 +323,28 @@ class StepperFeedDrive(FeedDrive):
             self._silent = False
             self.status_t_s = math.nan
             self._told_deadman_cap = False  # the next agent may be another one
+            self._agent_clock.restart()
         if event.state is LinkState.FAILED:
             for waiter in self._status_waiters:  # no answer will come: wait_ready says so
                 waiter.set()
         self._emit(StepperEventKind.LINK, event.error)
 
     def _on_bytes(self, data: bytes) -> None:
+        statuses = []
         for frame in self.decoder.feed(data):
             if frame.type != MsgType.STATUS:
                 continue
             st = parse_status(frame.payload)
-            c = self.counters
             if st is None:
-                c.bad_status_n += 1
+                self.counters.bad_status_n += 1
                 continue
-            self._on_status(st)
+            statuses.append(st)
+        # Lateness is judged on the newest STATUS of a read only: after a stall of this
+        # event loop the older ones of the batch waited in our own buffer, not on the link.
+        for i, st in enumerate(statuses):
+            self._on_status(st, judge_late=i == len(statuses) - 1)
 
-    def _on_status(self, st: AgentStatus) -> None:
+    def _on_status(self, st: AgentStatus, judge_late: bool = True) -> None:
         c = self.counters
         c.statuses_n += 1
         now = time.perf_counter()
@@ -347,7 +355,6 @@ class StepperFeedDrive(FeedDrive):
         # next RESET would clear a fault latched since, unseen (a dead-man trip after a
         # heartbeat, say).
         took_reset = (answers or st.ack_type == 0) and self._after_reset[st.ack_seq]
-        late_s = math.nan
         if st.ack_type == 0:
             c.unsolicited_n += 1
         elif answers:
@@ -359,29 +366,26 @@ class StepperFeedDrive(FeedDrive):
                 c.rtt_samples.append(rtt)
                 if len(c.rtt_samples) > _RTT_KEEP_N:
                     del c.rtt_samples[: _RTT_KEEP_N // 2]
-                late_s = rtt
             self._sent_s[st.ack_seq] = math.nan  # one RTT per frame
         previous = self.status
-        if (answers and st.ack_type == MsgType.FEED and st.deadman_ms < self.cfg.deadman_ms
-                and not self._told_deadman_cap):
-            # The agent keeps the last word on its dead-man; a cap under the FEED period
-            # showed only as an endless "agent fault DEADMAN".
-            self._told_deadman_cap = True
-            log.warning("the stepper agent caps the dead-man below the one asked",
-                        agent_deadman_ms=st.deadman_ms, deadman_ms=self.cfg.deadman_ms,
-                        hint="raise the agent's --max-deadman-ms, or lower [links.stepper]"
-                        " deadman_ms; it must span at least two control periods")
-        if self._armed and late_s > self.cfg.ack_timeout_s:
+        arrival_s = self.clock.now_s()
+        # How late this STATUS arrives, by the agent's own clock: mapped onto ours as the
+        # sensor's is (the least-delayed answers set the offset), its uptime says when it
+        # was sent. (Round trips cannot tell: the 8-bit SEQ wraps every 256 frames, 0.25 s
+        # at 1 kHz, and a late answer matched the newer frame that reused its SEQ.)
+        late_s = arrival_s - self._agent_clock.map(
+            (st.uptime_ms * 1000) & 0xFFFFFFFF, arrival_s)
+        if judge_late and self._armed and late_s > self.cfg.ack_timeout_s:
             # Answers that arrive, but late: a path too slow for the traffic (at 1 kHz the
             # STATUS frames alone are 31 kB/s; 115200 baud carries 11.5). Silence was
             # judged by when the last STATUS arrived, so a 0.5 s backlog passed as live.
-            self.self_disarmed = (f"the stepper agent answers {late_s * 1e3:.0f} ms late"
-                                  f" (ack_timeout_s {self.cfg.ack_timeout_s:g} s): is the"
+            self.self_disarmed = (f"the stepper agent's answers arrive {late_s * 1e3:.0f} ms"
+                                  f" late (ack_timeout_s {self.cfg.ack_timeout_s:g} s): is the"
                                   " link fast enough for the control rate?")
             self.disarm(self.self_disarmed)
             self._emit(StepperEventKind.AGENT_SILENT, self.self_disarmed)
-        if (self._armed and previous is not None and st.uptime_ms < previous.uptime_ms
-                and previous.uptime_ms - st.uptime_ms < 1 << 31):  # not the u32 wrap
+        if self._armed and previous is not None and _restarted(
+                previous.uptime_ms, st.uptime_ms, arrival_s - self.status_t_s):
             # The agent restarted under a link that stayed up (a UART): the motor stopped
             # meanwhile while the PID went on integrating, and the fresh agent would obey
             # the next FEED without a RESET. A restart is a fault the operator re-arms.
@@ -390,12 +394,24 @@ class StepperFeedDrive(FeedDrive):
             self.disarm(self.self_disarmed)
             self._emit(StepperEventKind.AGENT_FAULT, self.self_disarmed)
         self.status = st
-        self.status_t_s = self.clock.now_s()
+        self.status_t_s = arrival_s
         self._silent = False
         for waiter in self._status_waiters:
             waiter.set()
         if took_reset and self._armed:
             self._reset_pending = False  # the agent has taken a RESET: its state counts now
+        if (self._armed and not self._reset_pending and answers
+                and st.ack_type == MsgType.FEED and st.state is AgentState.RUNNING
+                and st.deadman_ms < self.cfg.deadman_ms and not self._told_deadman_cap):
+            # The agent keeps the last word on its dead-man; a cap under the FEED period
+            # showed only as an endless "agent fault DEADMAN". Judged only once this arm's
+            # RESET is taken and the agent runs: before, an answer still carried the
+            # previous client's dead-man.
+            self._told_deadman_cap = True
+            log.warning("the stepper agent caps the dead-man below the one asked",
+                        agent_deadman_ms=st.deadman_ms, deadman_ms=self.cfg.deadman_ms,
+                        hint="raise the agent's --max-deadman-ms, or lower [links.stepper]"
+                        " deadman_ms; it must span at least two control periods")
         faulted = st.state is AgentState.FAULT
         # Armed, any FAULT disarms: a new fault, or one that a re-arm's RESET did not clear
         # (its cause persists). Compared with the previous status alone, the latter went
@@ -407,3 +423,14 @@ class StepperFeedDrive(FeedDrive):
                 self.self_disarmed = f"agent fault {st.faults!s}"
                 self.disarm(self.self_disarmed)
             self._emit(StepperEventKind.AGENT_FAULT, str(st.faults))
+
+
+def _restarted(before_ms: int, now_ms: int, elapsed_s: float) -> bool:
+    """Whether an agent's u32 uptime going from ``before_ms`` to ``now_ms`` in
+    ``elapsed_s`` of our time is a restart, not the wrap after 49.7 days: a wrap moves it
+    forward (mod 2³²) by about the time elapsed. (Telling them apart by the size of the
+    step back missed a restart after more than 24.8 days of uptime.)"""
+    if now_ms >= before_ms:
+        return False
+    forward_ms = (now_ms - before_ms) % (1 << 32)
+    return bool(forward_ms > elapsed_s * 1e3 + 1000.0)
