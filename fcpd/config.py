@@ -541,6 +541,34 @@ class FcpdConfig(_Section):
                 f" [control] start_ramp_s = {ramp_s:g} s: the first window (and the first"
                 " after a re-arm) is scored while the reference still ramps up, and its"
                 " cost blames the gains for the ramp")
+        notes += self._serial_links_too_slow()
+        return notes
+
+    def _serial_links_too_slow(self) -> list[str]:
+        # A serial line carries baud / 10 bytes/s each way (8N1). The agent answers every
+        # FEED (and heartbeat) with a 31-byte STATUS and a binary sensor sends a 19-byte
+        # frame per sample: at the default 115200 baud and 1 kHz neither fits, and the
+        # backlog grew unseen (review 2026-12-21). Said, not refused: a USB CDC-ACM device
+        # (/dev/ttyACM*, native-USB boards) ignores the baud rate and carries far more, and
+        # a first version that refused it broke such configs. ASCII lines have no fixed
+        # size, so they are not checked.
+        links, notes = self.links, []
+        checks: list[tuple[str, LinkConfig | None, int, float]] = []
+        if links.stepper is not None:
+            checks.append(("stepper", links.stepper, STATUS_FRAME_BYTES,
+                           self.control.rate_hz + 1.0 / links.stepper.heartbeat_s))
+        if links.sensor is not None and links.sensor.format == "binary":
+            checks.append(("sensor", links.sensor, SENSOR_FRAME_BYTES, links.sensor.rate_hz))
+        for name, link, frame_bytes, per_s in checks:
+            url = link.parsed_url if link is not None else None
+            need = frame_bytes * 10 * per_s
+            if isinstance(url, SerialUrl) and need > url.baudrate:
+                notes.append(
+                    f"[links.{name}] url: baudrate={url.baudrate} carries {url.baudrate // 10}"
+                    f" bytes/s, and {per_s:g} frames/s of {frame_bytes} bytes need"
+                    f" {need:g} baud: on a UART the answers fall behind (the stepper then"
+                    " disarms: answers arrive late); raise the baud rate (e.g. 921600), or"
+                    " ignore this for a USB CDC-ACM device, which ignores it")
         return notes
 
     @model_validator(mode="after")
@@ -566,27 +594,6 @@ class FcpdConfig(_Section):
                 f" {2 * period_ms:g} ms at [control] rate_hz = {self.control.rate_hz:g}, or"
                 f" the agent stops the motor between FEEDs; 5 periods"
                 f" ({math.ceil(5 * period_ms)} ms) is the rule (got {stepper.deadman_ms})")
-        return self
-
-    @model_validator(mode="after")
-    def _serial_links_fast_enough(self) -> Self:
-        # A serial line carries baud / 10 bytes/s each way (8N1). The agent answers every
-        # FEED with a 31-byte STATUS and the sensor sends a 19-byte frame per sample: at the
-        # default 115200 baud and 1 kHz neither fits, and the backlog grew unseen (review
-        # 2026-12-21). ASCII lines have no fixed size, so they are not checked.
-        links, rate_hz = self.links, self.control.rate_hz
-        checks: list[tuple[str, LinkConfig | None, int, float]] = [
-            ("stepper", links.stepper, STATUS_FRAME_BYTES, rate_hz)]
-        if links.sensor is not None and links.sensor.format == "binary":
-            checks.append(("sensor", links.sensor, SENSOR_FRAME_BYTES, links.sensor.rate_hz))
-        for name, link, frame_bytes, per_s in checks:
-            url = link.parsed_url if link is not None else None
-            if isinstance(url, SerialUrl) and frame_bytes * 10 * per_s > url.baudrate:
-                need = frame_bytes * 10 * per_s
-                raise ValueError(
-                    f"links.{name}.url: baudrate={url.baudrate} carries {url.baudrate // 10}"
-                    f" bytes/s, and {per_s:g} frames/s of {frame_bytes} bytes need"
-                    f" {need:g} baud: raise the baud rate (e.g. 921600) or lower the rate")
         return self
 
     @model_validator(mode="after")

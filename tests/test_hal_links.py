@@ -423,7 +423,7 @@ def test_pty_links_without_a_plc(tmp_path: Path) -> None:
         cfg["links"]["plc"] = None
         cfg["links"]["sensor"].update(url=f"serial://{tmp_path}/s.tty", format="ascii",
                                       **SENSOR_LINK)
-        # (A pty ignores the baud rate; the config still must name one that carries it.)
+        # (A pty ignores the baud rate; one that carries the traffic keeps the start quiet.)
         cfg["links"]["stepper"].update(url=f"serial://{tmp_path}/p.tty?baudrate=921600",
                                        **STEPPER_LINK)
         config = FcpdConfig.model_validate(cfg)

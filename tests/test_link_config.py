@@ -42,15 +42,6 @@ def test_bad_urls_say_what_is_wrong(url: str, message: str) -> None:
         parse_link_url(url)
 
 
-def _full_errors(data: dict[str, object]) -> str:
-    """The config errors of ``data`` ("" when valid)."""
-    try:
-        FcpdConfig.model_validate(data)
-    except ValidationError as exc:
-        return _format_errors("x.toml", exc)
-    return ""
-
-
 def _errors(data: dict[str, object]) -> str:
     class _Wrap(FcpdConfig):  # [links] as the lead will hook it in
         links: LinksConfig = LinksConfig()
@@ -79,25 +70,31 @@ def test_config_errors_name_section_and_field() -> None:
     assert "[links.sensor.tare] command: ordinal not in range(256)" in msg
     msg = _errors({"links": {"sensor": {"url": "tcp://h:1", "backoff_max_s": 5}}})
     assert "[links.sensor] backoff_max_s:" in msg
-    # A serial line too slow for the traffic at [control] rate_hz (1 kHz by default): the
-    # agent's 31-byte STATUS per FEED, the sensor's 19-byte frame per sample.
-    msg = _full_errors({"links": {"stepper": {"url": "serial:///dev/ttyAMA0",
-                                              "steps_per_mm": 400.0}}})
-    assert ("[links.stepper] url: baudrate=115200 carries 11520 bytes/s, and 1000 frames/s"
-            " of 31 bytes need 310000 baud") in msg
-    msg = _full_errors({"links": {"sensor": {"url": "serial:///dev/ttyACM0?baudrate=115200"}}})
-    assert "[links.sensor] url: baudrate=115200 carries 11520 bytes/s" in msg
-    assert _full_errors({"links": {"sensor": {"url": "serial:///dev/ttyACM0?baudrate=230400"},
-                                   "stepper": {"url": "serial:///dev/ttyAMA0?baudrate=921600",
-                                               "steps_per_mm": 400.0}}}) == ""
-    assert _full_errors({"links": {"sensor": {"url": "serial:///dev/ttyACM0",
-                                              "format": "ascii"}}}) == ""
     msg = _errors({"links": {"sensor": {"url": "tcp://h:1", "rate_hz": 2,
                                         "idle_timeout_s": 1.0}}})
     assert "[links.sensor] idle_timeout_s: must be 0 or at least 3 sample periods" in msg
     msg = _errors({"links": {"sensor": {"url": "tcp://h:1",
                                         "ascii": {"value_field": 1, "counter_field": 1}}}})
     assert "[links.sensor.ascii] counter_field: must differ" in msg
+
+
+def test_a_serial_line_too_slow_for_the_traffic_is_said_not_refused() -> None:
+    # At [control] rate_hz (1 kHz by default) the agent's 31-byte STATUS per FEED and per
+    # heartbeat, and a binary sensor's 19-byte frame per sample. Said, not refused: a USB
+    # CDC-ACM device ignores the baud rate (a first version refused such configs).
+    def advice(links: dict[str, object]) -> list[str]:
+        return FcpdConfig.model_validate({"links": links}).advisories()
+
+    (note,) = advice({"stepper": {"url": "serial:///dev/ttyAMA0", "steps_per_mm": 400.0}})
+    assert note.startswith("[links.stepper] url: baudrate=115200 carries 11520 bytes/s, and"
+                           " 1020 frames/s of 31 bytes need 316200 baud")
+    (note,) = advice({"sensor": {"url": "serial:///dev/ttyACM0"}})
+    assert "USB CDC-ACM" in note and note.startswith("[links.sensor] url: baudrate=115200")
+    assert advice({"sensor": {"url": "serial:///dev/ttyACM0?baudrate=230400"},
+                   "stepper": {"url": "serial:///dev/ttyAMA0?baudrate=921600",
+                               "steps_per_mm": 400.0}}) == []
+    assert advice({"sensor": {"url": "serial:///dev/ttyACM0", "format": "ascii"},
+                   "stepper": {"url": "tcp://10.0.0.5:7010", "steps_per_mm": 400.0}}) == []
 
 
 def test_emulated_toml_links_section_validates() -> None:
