@@ -198,16 +198,21 @@ def _simulate_config(args: argparse.Namespace) -> FcpdConfig:
         overrides["sim"]["seed"] = args.seed
     if args.realtime:
         overrides["sim"]["realtime"] = True
-    if args.gcode is not None:
-        from pathlib import Path
+    from pathlib import Path
 
+    if args.gcode is not None:
         motion = cfg.sim.motion.model_dump()
         motion["gcode"] = str(Path(args.gcode).resolve())
         overrides["sim"]["motion"] = motion
+    elif args.config and cfg.sim.motion.gcode and not Path(cfg.sim.motion.gcode).is_absolute():
+        # Relative to the config file, as the file is read wherever fcpd runs, and written
+        # out whole: the run folder's config.toml, passed back with --config from another
+        # directory, named a file that was not there (or, worse, another one that was).
+        motion = cfg.sim.motion.model_dump()
+        motion["gcode"] = str((Path(args.config).parent / motion["gcode"]).resolve())
+        overrides["sim"]["motion"] = motion
     if cfg.with_overrides(overrides).sim.motion.gcode and cfg.context.geometry == "tower":
         # Trials of a G-code part must not be mixed with the tower's in transfer learning.
-        from pathlib import Path
-
         gcode = args.gcode or cfg.sim.motion.gcode
         overrides["context"] = {"geometry": f"gcode:{Path(gcode).stem}"}
     return cfg.with_overrides(overrides)
@@ -352,8 +357,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         for advice in checked.advisories():
             print(f"{args.file}: note: {advice}", file=sys.stderr)
         if checked.sim.motion.gcode:
+            from pathlib import Path
+
             print(f"{args.file}: note: [sim.motion] gcode is read by fcpd --simulate only",
                   file=sys.stderr)
+            gcode = Path(args.file).parent / checked.sim.motion.gcode  # as --simulate reads it
+            if not gcode.is_file():
+                print(f"{args.file}: note: [sim.motion] gcode {str(gcode)!r} does not exist",
+                      file=sys.stderr)
         return 0
 
     if args.command == "trials":

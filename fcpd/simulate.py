@@ -257,7 +257,11 @@ async def simulate(
         from fcpd.gcode import plan_file
 
         # Planned once, before anything is written: a bad file stops here, naming its line.
-        motion_model = await asyncio.to_thread(plan_file, sim.motion.gcode, sim.motion)
+        # Only as far as the print reaches (a long slicer file cost ~1 kB a line, all of
+        # it, before): the warm-up and the windows, with a margin.
+        print_s = cfg.window.warmup_s + sim.windows * cfg.window.duration_s
+        motion_model = await asyncio.to_thread(plan_file, sim.motion.gcode, sim.motion,
+                                               1.2 * print_s + 60.0)
     printer = SimulatedPrinter(sim, cfg.control.rate_hz, realtime=sim.realtime,
                                rt_priority=cfg.control.rt_priority, motion_model=motion_model)
     sensor: ForceSensor = printer.sensor

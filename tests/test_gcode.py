@@ -10,8 +10,9 @@ import pytest
 
 from fcpd.cli import main
 from fcpd.config import FcpdConfig, MotionConfig
-from fcpd.gcode import GcodeError, GcodeMotion, parse_gcode, plan_file
+from fcpd.gcode import GcodeError, GcodeMotion, load_gcode, parse_gcode, plan_file
 from fcpd.gcode.generate import rounded_square_gcode, tower_gcode
+from fcpd.gcode.parse import ARC_MAX_CHORDS
 from fcpd.hal.sim.motion import TowerMotion
 
 A = 2000.0  # mm/s²
@@ -122,6 +123,10 @@ def test_arcs_are_cut_into_chords_in_the_right_direction() -> None:
     ("X5", 1, "must start with a G or M"),
     ("M204 S0", 1, "M204 S must be > 0"),
     ("; only comments\nM104 S200", 0, "no head moves"),
+    # Read word by word, X1e3 was X1 and E3: an extrusion to X = 1 mm.
+    ("G1 X1e3 F600", 1, "a number with an exponent (1e3...) is not G-code"),
+    # Parsed as inf, it crashed the control task after the run folder was made.
+    ("G1 X" + "9" * 400 + " F600", 1, "the number after X is too large"),
 ])
 def test_bad_gcode_names_the_line(text: str, line: int, what: str) -> None:
     with pytest.raises(GcodeError) as info:
@@ -136,6 +141,48 @@ def test_comments_checksums_and_ignored_codes_are_skipped() -> None:
     moves = parse_gcode(text, "c", A)
     assert [mv.line for mv in moves] == [1, 5]
     assert moves[-1].end == (20.0, 0.0, 0.0)
+
+
+def test_slicer_lines_that_carry_no_motion_are_skipped_whole() -> None:
+    # Every Prusa file has M862.x; Cura's Creality end code has M84 X Y E; M117 and M486
+    # carry text. Their arguments were parsed anyway, and each failed the file.
+    text = "\n".join([
+        "%", "M862.3 P \"MK3S\"", "M862.1 P0.4", "M115 U3.10.0", "M117 Printing part",
+        'M486 S0 A"cube"', "G29.1", "G80", "G1 X10 Y10 Z5 F600", "G28 X Y",
+        "G1 X20 F600", "M84 X Y E", "%"])
+    moves = parse_gcode(text, "slicer.gcode", A)
+    assert [mv.line for mv in moves] == [9, 11]
+    # G28 X Y homed X and Y only (it was refused for the bare axis letters).
+    assert moves[1].start == (0.0, 0.0, 5.0) and moves[1].end == (20.0, 0.0, 5.0)
+
+
+def test_lines_end_at_lf_only_and_a_byte_order_mark_is_skipped(tmp_path: Path) -> None:
+    # splitlines() also split at the form feed inside the comment, and read its rest as
+    # code; the BOM made line 1 unreadable.
+    text = "\ufeffG21\r\nG1 X10 F600 ; a\x0cb\u2028c\r\nG1 X20\n"
+    assert [mv.line for mv in parse_gcode(text, "t", A)] == [2, 3]
+    path = tmp_path / "bom.gcode"
+    path.write_bytes(text.encode("utf-8"))
+    assert [mv.line for mv in load_gcode(path, A)] == [2, 3]
+    path.write_bytes(b"G1 X10 F600\n" * 2000 + b"G1 X\xff\n")
+    with pytest.raises(GcodeError, match=r"bom.gcode: not UTF-8 text \(after line \d+\)"):
+        load_gcode(path, A)
+
+
+def test_a_huge_arc_is_cut_into_a_bounded_number_of_chords() -> None:
+    # A radius of 1e6 mm made 6 million chords (53 s, 5.3 GB).
+    moves = parse_gcode("G1 X10 Y0 F600 E1\nG2 X10 Y0 I1000000 J0 E2", "arc", A)
+    assert len(moves) == 1 + ARC_MAX_CHORDS
+
+
+def test_only_the_motion_the_print_reaches_is_read(tmp_path: Path) -> None:
+    # 100,000 moves of 0.1 s each: 5 s of motion needs about 50 of them (each line cost
+    # about 1 kB, the whole file, before).
+    path = tmp_path / "long.gcode"
+    path.write_text("G1 F600\n" + "".join(f"G1 X{i % 2}\n" for i in range(100_000)))
+    moves = load_gcode(path, A, max_time_s=5.0)
+    assert 50 <= len(moves) <= 52
+    assert len(load_gcode(path, A)) == 99_999  # the first, to X0, stays put
 
 
 def test_generated_tower_reproduces_the_tower_planner() -> None:
@@ -200,3 +247,26 @@ def test_simulate_rejects_a_bad_gcode_file(
     err = capsys.readouterr().err
     assert f"{bad}:2:" in err and "does not take Q" in err
     assert not any(tmp_path.glob("*-sim-*")), "no run folder for a file that cannot be planned"
+
+
+def test_a_relative_gcode_path_in_a_config_is_the_config_files(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Read relative to wherever fcpd ran, and stored as written: the run folder's
+    # config.toml, passed back with --config from elsewhere, named a file not there.
+    job = tmp_path / "job"
+    job.mkdir()
+    (job / "part.gcode").write_text("\n".join(rounded_square_gcode(FcpdConfig(), layers=2)))
+    (job / "c.toml").write_text('[sim.motion]\ngcode = "part.gcode"\n[window]\n'
+                                'duration_s = 2.0\n[store]\nenabled = false\n')
+    monkeypatch.chdir(tmp_path)  # not the config's directory
+    assert main(["--simulate", "--config", "job/c.toml", "--windows", "1", "--json",
+                 "--no-report", "--out", str(tmp_path / "runs")]) == 0
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    recorded = FcpdConfig.model_validate(
+        __import__("tomllib").loads((run_dir / "config.toml").read_text()))
+    assert recorded.sim.motion.gcode == str(job / "part.gcode")
+    capsys.readouterr()
+    (job / "part.gcode").unlink()
+    assert main(["check-config", "job/c.toml"]) == 0
+    assert "gcode 'job/part.gcode' does not exist" in capsys.readouterr().err

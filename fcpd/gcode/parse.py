@@ -12,23 +12,42 @@ What is understood (Marlin/RepRap dialect, millimetres unless G20):
   set to 0 at once (homing is not printing; its time is not simulated).
 * ``M204`` S/P/T — accelerations (S both, P printing moves, T travel).
 
-Ignored on purpose: every other M-code and T-code (temperatures, fans: no head motion),
-``G17``, ``G29`` (bed probing), ``G10``/``G11`` (firmware retraction), ``N`` line numbers
-and ``*`` checksums. Anything else (``G18``, ``G5``, a second command on a line, a malformed
-number) is an error naming the file and line.
+Ignored on purpose: every other M-code, with whatever follows it on its line (``M117
+Printing``, ``M862.3 P "MK3S"``, ``M84 X Y E``), and T-codes (temperatures, fans,
+messages: no head motion); ``G17``, ``G29`` and its variants (bed probing), ``G80``,
+``G10``/``G11`` (firmware retraction), ``%`` program markers, ``N`` line numbers and ``*``
+checksums. ``G28 X Y`` names axes without numbers. Anything else (``G18``, ``G5``, a second
+command on a line, a malformed number, a number with an exponent such as ``1e3``, one
+too large for a float) is an error naming the file and line.
+
+Lines end at ``\n`` only (a form feed or U+2028 inside a comment is text of that
+comment); a UTF-8 byte-order mark is skipped. A program is read line by line, and only as
+far as ``max_time_s`` of motion reaches (a lower bound: each move's length over its
+feedrate, plus dwells), so a long slicer file costs memory for the part the simulation
+prints, not for the whole file. Arcs are cut into at most :data:`ARC_MAX_CHORDS` chords.
 """
 
 from __future__ import annotations
 
 import math
 import re
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 ARC_SEGMENT_MM = 1.0
+# A full circle of a 573 mm radius at 1 mm chords; larger arcs get longer chords (one line
+# with a radius of 1e6 mm had made 6 million chords, 53 s and 5.3 GB).
+ARC_MAX_CHORDS = 3600
 _INCH_MM = 25.4
-_IGNORED_G = {17, 29, 10, 11}
+_IGNORED_G = {17, 29, 10, 11, 80}
 _WORD = re.compile(r"([A-Za-z])\s*([-+]?(?:\d+\.?\d*|\.\d+))\s*")
+# A number followed at once by a lowercase exponent (1e3, 2.5e-4): G-code has none, and
+# read word by word it was X1 and E3, an extrusion.
+_EXPONENT = re.compile(r"(?:\d|\.)e[-+]?\d")
+# The command of a line, to skip ignored M-codes (and G29.1, G29.2) with all they carry.
+_HEAD = re.compile(r"\s*(?:[Nn]\s*\d+\s*)?([GgMm])\s*(\d+)(\.\d+)?")
+_AXIS_LETTERS = re.compile(r"[XYZxyz]")
 _COMMENT = re.compile(r"\([^)]*\)")
 
 Vec3 = tuple[float, float, float]
@@ -68,10 +87,17 @@ class _State:
     accel_travel_mm_s2: float = 0.0
 
 
-def _words(text: str, where: str) -> list[tuple[str, float]]:
-    """The letter/number words of a line, comments and checksum removed."""
+def _code_text(text: str) -> str:
+    """A line without its comments and checksum."""
     text = _COMMENT.sub(" ", text.split(";", 1)[0])
-    text = text.split("*", 1)[0].strip()
+    return text.split("*", 1)[0].strip()
+
+
+def _words(text: str, where: str) -> list[tuple[str, float]]:
+    """The letter/number words of a line's code text."""
+    if (e := _EXPONENT.search(text)) is not None:
+        raise GcodeError(f"{where}: a number with an exponent ({text[e.start():e.end()]}...)"
+                         " is not G-code: write it out, e.g. 1000 for 1e3")
     words: list[tuple[str, float]] = []
     pos = 0
     while pos < len(text):
@@ -79,19 +105,62 @@ def _words(text: str, where: str) -> list[tuple[str, float]]:
         if m is None:
             raise GcodeError(f"{where}: cannot read {text[pos:]!r} (expected a letter and"
                              " a number, e.g. X10.5)")
-        words.append((m.group(1).upper(), float(m.group(2))))
+        value = float(m.group(2))
+        if not math.isfinite(value):
+            raise GcodeError(f"{where}: the number after {m.group(1)} is too large")
+        words.append((m.group(1).upper(), value))
         pos = m.end()
     return words
 
 
-def parse_gcode(text: str, source: str, accel_mm_s2: float) -> list[Move]:
-    """Moves of a G-code program; ``accel_mm_s2`` until an M204 changes it."""
+def _skipped(code_text: str) -> bool:
+    """Whether a line is one of the commands skipped with all that follows them."""
+    if code_text == "%":
+        return True
+    head = _HEAD.match(code_text)
+    if head is None:
+        return False
+    letter, number, fraction = head.group(1).upper(), int(head.group(2)), head.group(3)
+    if letter == "M":
+        return not (fraction is None and number in (82, 83, 204))
+    return number == 29 and fraction is not None  # G29.1, G29.2: bed mesh variants
+
+
+def _homed_axes(code_text: str) -> list[int] | None:
+    """The axes of a ``G28`` line (all when it names none); None for any other line. Its
+    axis letters may come without numbers (``G28 X Y``)."""
+    head = _HEAD.match(code_text)
+    if (head is None or head.group(1).upper() != "G" or int(head.group(2)) != 28
+            or head.group(3) is not None):
+        return None
+    named = {"XYZ".index(a.upper()) for a in _AXIS_LETTERS.findall(code_text[head.end():])}
+    return sorted(named) or [0, 1, 2]
+
+
+def parse_gcode(lines: str | Iterable[str], source: str, accel_mm_s2: float,
+                max_time_s: float = math.inf) -> list[Move]:
+    """Moves of a G-code program (its text, or its lines); ``accel_mm_s2`` until an M204
+    changes it. Lines past ``max_time_s`` of motion (a lower bound: length over feedrate
+    plus dwells) are not read."""
     st = _State(pos=[0.0, 0.0, 0.0], accel_print_mm_s2=accel_mm_s2,
                 accel_travel_mm_s2=accel_mm_s2)
     moves: list[Move] = []
-    for lineno, raw in enumerate(text.splitlines(), start=1):
+    if isinstance(lines, str):
+        lines = lines.removeprefix("\ufeff").split("\n")
+    time_s = 0.0
+    for lineno, raw in enumerate(lines, start=1):
+        if time_s > max_time_s:
+            break
         where = f"{source}:{lineno}"
-        words = [w for w in _words(raw, where) if w[0] != "N"]
+        code_text = _code_text(raw.rstrip("\r\n"))
+        if not code_text or _skipped(code_text):
+            continue
+        homed = _homed_axes(code_text)
+        if homed is not None:
+            for i in homed:
+                st.pos[i] = 0.0
+            continue
+        words = [w for w in _words(code_text, where) if w[0] != "N"]
         if not words:
             continue
         letter, number = words[0]
@@ -114,7 +183,9 @@ def parse_gcode(text: str, source: str, accel_mm_s2: float) -> list[Move]:
         if letter == "M":
             _m_code(code, params, st, where)
         else:
-            moves.extend(_g_code(code, params, st, where, lineno))
+            new = _g_code(code, params, st, where, lineno)
+            moves.extend(new)
+            time_s += sum(m.length_mm / m.feed_mm_s + m.dwell_s for m in new)
     if not any(m.length_mm > 0 for m in moves):
         raise GcodeError(f"{source}: no head moves (G0/G1/G2/G3) found")
     return moves
@@ -205,10 +276,6 @@ def _g_code(code: int, params: dict[str, float], st: _State, where: str,
                 st.pos[i] = params[axis] * st.scale
         if "E" in params:
             st.e_mm = params["E"] * st.scale
-    elif code == 28:
-        named = [i for i, axis in enumerate("XYZ") if axis in params] or [0, 1, 2]
-        for i in named:
-            st.pos[i] = 0.0
     elif code in (18, 19):
         raise GcodeError(f"{where}: G{code} (arcs outside the XY plane) is not supported")
     elif code not in _IGNORED_G:
@@ -256,7 +323,7 @@ def _arc_points(code: int, params: dict[str, float], st: _State, end: list[float
             sweep -= 2 * math.pi
     elif sweep <= 0:
         sweep += 2 * math.pi
-    n = max(1, math.ceil(abs(sweep) * radius / ARC_SEGMENT_MM))
+    n = min(ARC_MAX_CHORDS, max(1, math.ceil(abs(sweep) * radius / ARC_SEGMENT_MM)))
     pts: list[Vec3] = []
     for k in range(1, n):
         a = a0 + sweep * k / n
@@ -266,14 +333,26 @@ def _arc_points(code: int, params: dict[str, float], st: _State, end: list[float
     return pts
 
 
-def load_gcode(path: str | Path, accel_mm_s2: float) -> list[Move]:
-    """Read and parse a G-code file; errors name ``file:line``."""
+def load_gcode(path: str | Path, accel_mm_s2: float,
+               max_time_s: float = math.inf) -> list[Move]:
+    """Read and parse a G-code file, line by line and as far as ``max_time_s`` of motion
+    reaches (see :func:`parse_gcode`); errors name ``file:line``."""
     p = Path(path)
+    lines_read = 0
+
+    def counted(f: Iterable[str]) -> Iterator[str]:
+        nonlocal lines_read
+        for line in f:
+            lines_read += 1
+            yield line
+
     try:
-        text = p.read_text(encoding="utf-8", errors="strict")
+        # newline="\n": lines end at LF only (a CR before it is stripped), never at the
+        # form feeds or U+2028 that str.splitlines() also split on.
+        with p.open(encoding="utf-8-sig", errors="strict", newline="\n") as f:
+            return parse_gcode(counted(f), str(p), accel_mm_s2, max_time_s)
     except OSError as exc:
         raise GcodeError(f"{p}: cannot read: {exc.strerror}") from exc
     except UnicodeDecodeError as exc:
-        raise GcodeError(f"{p}: not UTF-8 text (byte {exc.start}): is it a G-code file?"
-                         ) from exc
-    return parse_gcode(text, str(p), accel_mm_s2)
+        raise GcodeError(f"{p}: not UTF-8 text (after line {lines_read}): is it a G-code"
+                         " file?") from exc
