@@ -175,7 +175,8 @@ def test_report_of_a_folder_that_is_not_a_run(
 ) -> None:
     assert main(["report", str(tmp_path)]) == 2
     assert "not a run folder (no windows.jsonl)" in capsys.readouterr().err
-    (tmp_path / "windows.jsonl").write_text('{"index": 1}\nnot json\n')
+    (tmp_path / "windows.jsonl").write_text(
+        '{"index": 1, "gains": {"kp": 1, "ki": 1, "kd": 0, "kdd": 0}}\nnot json\n')
     with pytest.raises(RunFolderError, match=r"windows.jsonl:2: not JSON"):
         load_run(tmp_path)
 
@@ -202,6 +203,71 @@ def test_a_last_record_cut_short_is_left_out_and_said(
     jsonl.write_text(lines[0][:60] + "\n" + lines[1] + "\n")
     assert main(["report", str(run)]) == 2
     assert "windows.jsonl:1: not JSON" in capsys.readouterr().err
+
+
+def test_a_damaged_run_folder_is_exit_2_naming_what_is_wrong(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Each of these ended in a traceback and exit 1 (a review's damaged folders).
+    s = simulate(capsys, tmp_path / "runs", "--windows", "2", "--no-report")
+    good = Path(s["run_dir"])
+    whole = (good / "windows.jsonl").read_text()
+    first = json.loads(whole.splitlines()[0])
+
+    def damaged(name: str, change: Any) -> Path:
+        run = tmp_path / name
+        run.mkdir()
+        for file_name in ("windows.jsonl", "summary.json"):
+            (run / file_name).write_bytes((good / file_name).read_bytes())
+        (run / "traces").mkdir()
+        for trace in (good / "traces").iterdir():
+            (run / "traces" / trace.name).write_bytes(trace.read_bytes())
+        change(run)
+        return run
+
+    cases = {
+        "binary windows.jsonl": (
+            lambda run: (run / "windows.jsonl").write_bytes(b"\xff\xfe\x00garbage\n"),
+            "windows.jsonl: not UTF-8 text"),
+        "summary that is a list": (
+            lambda run: (run / "summary.json").write_text("[]"),
+            "summary.json: not a run summary"),
+        "an RMSE that is text": (
+            lambda run: (run / "windows.jsonl").write_text(
+                json.dumps({**first, "rmse_n": "x"}) + "\n"),
+            "windows.jsonl:1: rmse_n is not a number (got 'x')"),
+        "a record without gains": (
+            lambda run: (run / "windows.jsonl").write_text(
+                json.dumps({k: v for k, v in first.items() if k != "gains"}) + "\n"),
+            "windows.jsonl:1: no gains (kp, ki, kd, kdd)"),
+        "a trace that is garbage": (
+            lambda run: (run / "traces" / "w0001.npz").write_bytes(b"not an npz"),
+            "the trace of window 1 cannot be read"),
+    }
+    for name, (change, message) in cases.items():
+        run = damaged(name.replace(" ", "_"), change)
+        assert main(["report", str(run)]) == 2, name
+        assert message in capsys.readouterr().err, name
+    # An emptied windows.jsonl beside its summary: drawn, and said.
+    run = damaged("emptied", lambda run: (run / "windows.jsonl").write_text(""))
+    assert main(["report", str(run)]) == 0
+    assert ("holds 0 scored window(s) where the run's summary counted 2"
+            in capsys.readouterr().err)
+
+
+def test_a_relay_window_is_no_controller_of_the_report(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # With initial = "relay", window 1 (all gains 0) was drawn as the initial controller
+    # and counted as a cost.
+    cfg = tmp_path / "relay.toml"
+    cfg.write_text('[tuner]\ninitial = "relay"\n[store]\nenabled = false\n')
+    s = simulate(capsys, tmp_path / "runs", "--config", str(cfg), "--windows", "3",
+                 "--no-report")
+    run = load_run(Path(s["run_dir"]))
+    assert run.windows[0]["relay"] is True
+    assert [w["index"] for w in run.scored] == [2, 3] and run.initial_window == 2
+    assert s["windows"] == len(run.scored)
 
 
 def test_report_into_a_folder_that_cannot_be_written_is_a_clear_error_exit_2(

@@ -56,7 +56,8 @@ def convergence_figure(runs: Sequence[RunData]) -> Figure:
     ax.set_ylabel("force RMSE [N]")
     ax.set_title("Convergence: cost per window and best so far")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, loc="upper right")
+    if ax.get_legend_handles_labels()[0]:  # a run with no scored window has none
+        ax.legend(fontsize=7, loc="upper right")
     return fig
 
 
@@ -81,7 +82,8 @@ def gains_figure(run: RunData) -> Figure:
         ax.set_ylabel(GAIN_LABELS[name])
         ax.set_xlabel("window")
         ax.grid(True, alpha=0.3)
-    axes.flat[0].legend(fontsize=7, loc="best")
+    if axes.flat[0].get_legend_handles_labels()[0]:
+        axes.flat[0].legend(fontsize=7, loc="best")
     if mappable is not None:
         fig.colorbar(mappable, ax=list(axes.flat), label="force RMSE [N]")
     fig.suptitle(f"Gains explored — {run.name}")
@@ -128,7 +130,8 @@ def _trace_axes(ax: Axes, run: RunData, index: int, role: str, zoom: Axes) -> No
 
 def trace_figure(run: RunData) -> Figure:
     """Force, reference and head speed of the initial and the best controller, as recorded
-    during the run (100 Hz), each with a zoom on the first layer after settling."""
+    during the run (at the trace's 200 Hz), each with a zoom on the first layer after
+    settling."""
     fig = _figure(13.0, 7.0)
     grid = fig.add_gridspec(2, 2, width_ratios=[3, 1])
     rows = [("initial controller", run.initial_window), ("best controller", run.best_window)]

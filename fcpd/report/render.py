@@ -14,6 +14,7 @@ from matplotlib.figure import Figure
 
 from fcpd.report import require_matplotlib
 from fcpd.report.run import RunData, load_run
+from fcpd.trace import TRACE_RATE_HZ
 
 # PNG resolution: sharp on a laptop screen, ~100-200 kB per figure.
 DPI = 110
@@ -65,10 +66,20 @@ def _summary_rows(run: RunData) -> list[tuple[str, str]]:
 
 
 def incomplete_notes(runs: Sequence[RunData]) -> list[str]:
-    """One note per run whose windows.jsonl ends in a record cut short."""
-    return [f"the last record of {r.path / 'windows.jsonl'} (line {r.incomplete_line}) is"
-            " incomplete, the run was likely killed while writing it; it is left out"
-            for r in runs if r.incomplete_line is not None]
+    """One note per run whose windows.jsonl ends in a record cut short, or holds fewer
+    scored windows than its summary counted (an emptied or truncated file: the figures
+    then show less than the summary table)."""
+    notes = [f"the last record of {r.path / 'windows.jsonl'} (line {r.incomplete_line}) is"
+             " incomplete, the run was likely killed while writing it; it is left out"
+             for r in runs if r.incomplete_line is not None]
+    for r in runs:
+        counted = r.summary.get("windows")
+        if isinstance(counted, int) and not isinstance(counted, bool) \
+                and counted > len(r.scored):
+            notes.append(f"{r.path / 'windows.jsonl'} holds {len(r.scored)} scored"
+                         f" window(s) where the run's summary counted {counted}: the"
+                         " figures show only those the file holds")
+    return notes
 
 
 def _page(run: RunData, others: Sequence[RunData], pngs: dict[str, bytes],
@@ -108,7 +119,8 @@ CAPTIONS = {
                    "star is the controller the GP model believes best.",
     "gains": "The four gains deployed in each window, coloured by that window's RMSE; "
              "the red ring is the best controller.",
-    "traces": "Measured force, reference and head speed recorded during the run (100 Hz) "
+    "traces": "Measured force, reference and head speed recorded during the run "
+              f"({TRACE_RATE_HZ:g} Hz) "
               "for the first and the best controller; grey: the settling second, not "
               "scored.",
 }

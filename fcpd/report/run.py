@@ -39,10 +39,11 @@ class RunData:
 
     @property
     def scored(self) -> list[dict[str, Any]]:
-        """Complete windows with a cost, in order."""
+        """Complete PID windows with a cost, in order. A relay autotune's window is no
+        controller's trial (it was drawn as the "initial controller", all gains 0)."""
         return [w for w in self.windows
                 if w.get("status") == "ok" and w.get("rmse_n") is not None
-                and w.get("samples_n", 0) > 0]
+                and w.get("samples_n", 0) > 0 and not w.get("relay")]
 
     def costs(self) -> tuple[np.ndarray, np.ndarray]:
         """(window index, RMSE in N) of the scored windows."""
@@ -72,8 +73,13 @@ class RunData:
         return int(idx[int(np.argmin(cost))]) if len(cost) else None
 
     def trace(self, index: int) -> dict[str, np.ndarray] | None:
-        """The recorded trace of a window, or None (runs before traces existed)."""
-        return read_window(self.path, index)
+        """The recorded trace of a window, or None (runs before traces existed). A trace
+        file that cannot be read raises :class:`RunFolderError`."""
+        try:
+            return read_window(self.path, index)
+        except (OSError, ValueError, KeyError, EOFError) as exc:
+            raise RunFolderError(f"{self.path}: the trace of window {index} cannot be read"
+                                 f" ({exc})") from exc
 
 
 def load_run(path: str | Path) -> RunData:
@@ -87,8 +93,13 @@ def load_run(path: str | Path) -> RunData:
     if not windows_path.is_file():
         raise RunFolderError(f"{p}: not a run folder (no windows.jsonl)")
     windows: list[dict[str, Any]] = []
-    text = windows_path.read_text(encoding="utf-8")
-    lines = text.splitlines()
+    try:
+        text = windows_path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise RunFolderError(f"{windows_path}: not UTF-8 text (byte {exc.start})") from exc
+    lines = text.split("\n")
+    if lines and lines[-1] == "":
+        lines.pop()
     incomplete: int | None = None
     for lineno, line in enumerate(lines, 1):
         if not line.strip():
@@ -104,6 +115,8 @@ def load_run(path: str | Path) -> RunData:
             raise RunFolderError(f"{windows_path}:{lineno}: not JSON: {exc.msg}") from exc
         if not isinstance(rec, dict) or not isinstance(rec.get("index"), int):
             raise RunFolderError(f"{windows_path}:{lineno}: not a window record")
+        if (problem := _record_problem(rec)) is not None:
+            raise RunFolderError(f"{windows_path}:{lineno}: {problem}")
         if isinstance(rec.get("rmse_n"), float) and math.isnan(rec["rmse_n"]):
             rec["rmse_n"] = None
         windows.append(rec)
@@ -114,4 +127,26 @@ def load_run(path: str | Path) -> RunData:
             summary = json.loads(summary_path.read_text(encoding="utf-8"))
         except json.JSONDecodeError as exc:
             raise RunFolderError(f"{summary_path}: not JSON: {exc.msg}") from exc
+        except UnicodeDecodeError as exc:
+            raise RunFolderError(f"{summary_path}: not UTF-8 text (byte {exc.start})") from exc
+        if not isinstance(summary, dict):
+            raise RunFolderError(f"{summary_path}: not a run summary (a JSON object)")
     return RunData(p, windows, summary, incomplete)
+
+
+_GAINS = ("kp", "ki", "kd", "kdd")
+
+
+def _record_problem(rec: dict[str, Any]) -> str | None:
+    """What is wrong with a window record that would break the report, or None."""
+    gains = rec.get("gains")
+    if not isinstance(gains, dict) or not all(
+            isinstance(gains.get(k), int | float) and not isinstance(gains.get(k), bool)
+            for k in _GAINS):
+        return "no gains (kp, ki, kd, kdd) in this window record"
+    for key in ("rmse_n", "force_max_n", "t_start_s", "t_end_s"):
+        value = rec.get(key)
+        if value is not None and (isinstance(value, bool)
+                                  or not isinstance(value, int | float)):
+            return f"{key} is not a number (got {value!r:.40})"
+    return None
