@@ -26,9 +26,13 @@ FROM python:3.11-slim
 # A fixed, unprivileged user; its state directory is the only writable place needed.
 RUN useradd --system --create-home --uid 10001 fcpd
 COPY --from=build /wheels /wheels
-# Versions are pinned by the wheels built above, from pyproject.toml's ranges.
+# Versions are pinned by the wheels built above, from pyproject.toml's ranges. The state
+# directory is made here, owned by the user: a named volume copies the image directory's
+# ownership, where one mounted on a path the image lacks is root's, and the store could
+# not be written.
 # hadolint ignore=DL3013
-RUN pip install --no-cache-dir /wheels/*.whl && rm -rf /wheels
+RUN pip install --no-cache-dir /wheels/*.whl && rm -rf /wheels \
+    && mkdir -p /home/fcpd/state && chown 10001:10001 /home/fcpd/state
 USER 10001
 ENV XDG_STATE_HOME=/home/fcpd/state \
     PYTHONUNBUFFERED=1
