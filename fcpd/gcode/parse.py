@@ -6,7 +6,8 @@ What is understood (Marlin/RepRap dialect, millimetres unless G20):
 * ``G2``/``G3`` X Y (Z) I J or R — arcs in the XY plane (G17), cut into chords of at most
   :data:`ARC_SEGMENT_MM` (Klipper's default arc resolution); Z and E spread along the arc.
 * ``G4`` P(ms) or S(s) — dwell: the head stops, then waits.
-* ``G90``/``G91`` — absolute/relative X Y Z, and E unless M82/M83 say otherwise.
+* ``G90``/``G91`` — absolute/relative X Y Z and E, as Marlin reads them (a G90 after M83
+  makes E absolute again; Klipper would keep it relative).
 * ``M82``/``M83`` — absolute/relative E.  ``G92`` — set the position of the named axes.
 * ``G20``/``G21`` — inches/millimetres.  ``G28`` — home: the named axes (all if none) are
   set to 0 at once (homing is not printing; its time is not simulated).
