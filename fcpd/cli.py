@@ -281,14 +281,22 @@ def _run(args: argparse.Namespace) -> int:
 
 def _report(args: argparse.Namespace) -> int:
     from fcpd.report import ReportUnavailableError, require_matplotlib
+    from fcpd.report.run import RunFolderError, load_run
 
+    try:
+        # The folders first: a path that is no run is exit 2, with or without matplotlib
+        # (without it, a mistyped path was answered "install matplotlib", exit 3).
+        for run in [args.run, *(args.compare or [])]:
+            load_run(run)
+    except RunFolderError as exc:
+        print(f"fcpd: {exc}", file=sys.stderr)
+        return 2
     try:
         require_matplotlib()
     except ReportUnavailableError as exc:
         print(exc, file=sys.stderr)
         return 3
     from fcpd.report.render import ReportWriteError, render_report
-    from fcpd.report.run import RunFolderError
 
     try:
         report = render_report(args.run, args.compare, args.out)

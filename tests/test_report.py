@@ -298,6 +298,9 @@ def test_without_matplotlib_report_says_how_to_get_it_and_simulate_still_works(
     assert "pip install 'fcpd[report]'" in s["report_hint"]
     assert main(["report", s["run_dir"]]) == 3
     assert "pip install 'fcpd[report]'" in capsys.readouterr().err
+    # A path that is no run is said first, as with matplotlib (it was "install", exit 3).
+    assert main(["report", str(tmp_path / "nowhere")]) == 2
+    assert "no such folder" in capsys.readouterr().err
     assert main(["--simulate", "--windows", "1", "--out", str(tmp_path)]) == 0
     assert "pip install 'fcpd[report]'" in capsys.readouterr().out
 
