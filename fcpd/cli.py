@@ -204,10 +204,13 @@ def _simulate_config(args: argparse.Namespace) -> FcpdConfig:
         motion = cfg.sim.motion.model_dump()
         motion["gcode"] = str(Path(args.gcode).resolve())
         overrides["sim"]["motion"] = motion
-    elif args.config and cfg.sim.motion.gcode and not Path(cfg.sim.motion.gcode).is_absolute():
+    elif (args.config and cfg.sim.motion.gcode and not Path(cfg.sim.motion.gcode).is_absolute()
+          and Path(args.config).is_file()):
         # Relative to the config file, as the file is read wherever fcpd runs, and written
         # out whole: the run folder's config.toml, passed back with --config from another
-        # directory, named a file that was not there (or, worse, another one that was).
+        # directory, named a file that was not there (or, worse, another one that was). A
+        # config through a pipe (--config <(...), /dev/stdin) has no folder: the working
+        # directory, as before.
         motion = cfg.sim.motion.model_dump()
         motion["gcode"] = str((Path(args.config).parent / motion["gcode"]).resolve())
         overrides["sim"]["motion"] = motion
@@ -369,7 +372,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             print(f"{args.file}: note: [sim.motion] gcode is read by fcpd --simulate only",
                   file=sys.stderr)
-            gcode = Path(args.file).parent / checked.sim.motion.gcode  # as --simulate reads it
+            gcode = Path(checked.sim.motion.gcode)  # as --simulate reads it
+            if Path(args.file).is_file():
+                gcode = Path(args.file).parent / gcode
             if not gcode.is_file():
                 print(f"{args.file}: note: [sim.motion] gcode {str(gcode)!r} does not exist",
                       file=sys.stderr)

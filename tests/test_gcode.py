@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -127,6 +128,9 @@ def test_arcs_are_cut_into_chords_in_the_right_direction() -> None:
     ("G1 X1e3 F600", 1, "a number with an exponent (1e3...) is not G-code"),
     # Parsed as inf, it crashed the control task after the run folder was made.
     ("G1 X" + "9" * 400 + " F600", 1, "the number after X is too large"),
+    # Finite, but the arc's chord count and the junction's F² overflowed (a traceback).
+    ("G1 X10 F600\nG2 X0 Y0 I" + "9" * 308 + " J0", 2, "the number after I is too large"),
+    ("G1 X10 F" + "9" * 308, 1, "the number after F is too large"),
 ])
 def test_bad_gcode_names_the_line(text: str, line: int, what: str) -> None:
     with pytest.raises(GcodeError) as info:
@@ -148,10 +152,11 @@ def test_slicer_lines_that_carry_no_motion_are_skipped_whole() -> None:
     # carry text. Their arguments were parsed anyway, and each failed the file.
     text = "\n".join([
         "%", "M862.3 P \"MK3S\"", "M862.1 P0.4", "M115 U3.10.0", "M117 Printing part",
-        'M486 S0 A"cube"', "G29.1", "G80", "G1 X10 Y10 Z5 F600", "G28 X Y",
+        'M486 S0 A"cube"', "G29 P1 X23 Y5 W80 H20 C", "G29 A ; activate mbl", "G80",
+        "G1 X10 Y10 Z5 F600", "G28 X Y",
         "G1 X20 F600", "M84 X Y E", "%"])
     moves = parse_gcode(text, "slicer.gcode", A)
-    assert [mv.line for mv in moves] == [9, 11]
+    assert [mv.line for mv in moves] == [10, 12]
     # G28 X Y homed X and Y only (it was refused for the bare axis letters).
     assert moves[1].start == (0.0, 0.0, 5.0) and moves[1].end == (20.0, 0.0, 5.0)
 
@@ -183,6 +188,10 @@ def test_only_the_motion_the_print_reaches_is_read(tmp_path: Path) -> None:
     moves = load_gcode(path, A, max_time_s=5.0)
     assert 50 <= len(moves) <= 52
     assert len(load_gcode(path, A)) == 99_999  # the first, to X0, stays put
+    # A dwell longer than that before the first head move is not the whole program (it
+    # was "no head moves found").
+    path.write_text("G4 S200\nG1 X10 F600\nG1 X20\n")
+    assert [mv.line for mv in load_gcode(path, A, max_time_s=5.0)] == [1, 2]
 
 
 def test_generated_tower_reproduces_the_tower_planner() -> None:
@@ -266,6 +275,18 @@ def test_a_relative_gcode_path_in_a_config_is_the_config_files(
     recorded = FcpdConfig.model_validate(
         __import__("tomllib").loads((run_dir / "config.toml").read_text()))
     assert recorded.sim.motion.gcode == str(job / "part.gcode")
+    capsys.readouterr()
+    # Through a pipe the config has no folder: the working directory, as before (it was
+    # resolved against /proc/PID/fd).
+    (tmp_path / "part.gcode").write_text((job / "part.gcode").read_text())
+    read_end, write_end = os.pipe()
+    os.write(write_end, (job / "c.toml").read_bytes())
+    os.close(write_end)
+    try:
+        assert main(["--simulate", "--config", f"/proc/self/fd/{read_end}", "--windows",
+                     "1", "--json", "--no-report", "--out", str(tmp_path / "runs2")]) == 0
+    finally:
+        os.close(read_end)
     capsys.readouterr()
     (job / "part.gcode").unlink()
     assert main(["check-config", "job/c.toml"]) == 0

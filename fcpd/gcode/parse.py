@@ -41,7 +41,13 @@ ARC_SEGMENT_MM = 1.0
 # with a radius of 1e6 mm had made 6 million chords, 53 s and 5.3 GB).
 ARC_MAX_CHORDS = 3600
 _INCH_MM = 25.4
-_IGNORED_G = {17, 29, 10, 11, 80}
+_IGNORED_G = {17, 10, 11}
+# Skipped with whatever follows them: bed probing and meshes (G29 P1 X23 Y5 W80 H20 C, in
+# Prusa's stock start code, has bare letters) and G80 (Prusa's mesh, or a canned cycle end).
+_SKIPPED_G = {29, 80}
+# Larger than any coordinate or feedrate (1000 km, or mm/min): past it a value overflowed
+# the arc and junction arithmetic, and the control task crashed on the NaN.
+_MAX_VALUE = 1e9
 _WORD = re.compile(r"([A-Za-z])\s*([-+]?(?:\d+\.?\d*|\.\d+))\s*")
 # A number followed at once by a lowercase exponent (1e3, 2.5e-4): G-code has none, and
 # read word by word it was X1 and E3, an extrusion.
@@ -98,7 +104,8 @@ def _words(text: str, where: str) -> list[tuple[str, float]]:
     """The letter/number words of a line's code text."""
     if (e := _EXPONENT.search(text)) is not None:
         raise GcodeError(f"{where}: a number with an exponent ({text[e.start():e.end()]}...)"
-                         " is not G-code: write it out, e.g. 1000 for 1e3")
+                         " is not G-code: write it out, e.g. 1000 for 1e3 (an E word after a"
+                         " number, as in x10e1.5, must be a capital E)")
     words: list[tuple[str, float]] = []
     pos = 0
     while pos < len(text):
@@ -107,8 +114,9 @@ def _words(text: str, where: str) -> list[tuple[str, float]]:
             raise GcodeError(f"{where}: cannot read {text[pos:]!r} (expected a letter and"
                              " a number, e.g. X10.5)")
         value = float(m.group(2))
-        if not math.isfinite(value):
-            raise GcodeError(f"{where}: the number after {m.group(1)} is too large")
+        if not abs(value) <= _MAX_VALUE:
+            raise GcodeError(f"{where}: the number after {m.group(1)} is too large (over"
+                             f" {_MAX_VALUE:g})")
         words.append((m.group(1).upper(), value))
         pos = m.end()
     return words
@@ -124,7 +132,7 @@ def _skipped(code_text: str) -> bool:
     letter, number, fraction = head.group(1).upper(), int(head.group(2)), head.group(3)
     if letter == "M":
         return not (fraction is None and number in (82, 83, 204))
-    return number == 29 and fraction is not None  # G29.1, G29.2: bed mesh variants
+    return number in _SKIPPED_G
 
 
 def _homed_axes(code_text: str) -> list[int] | None:
@@ -148,10 +156,10 @@ def parse_gcode(lines: str | Iterable[str], source: str, accel_mm_s2: float,
     moves: list[Move] = []
     if isinstance(lines, str):
         lines = lines.removeprefix("\ufeff").split("\n")
-    time_s = 0.0
+    time_s, moved = 0.0, False
     for lineno, raw in enumerate(lines, start=1):
-        if time_s > max_time_s:
-            break
+        if time_s > max_time_s and moved:
+            break  # (not before a head move: a long dwell first is not the whole program)
         where = f"{source}:{lineno}"
         code_text = _code_text(raw.rstrip("\r\n"))
         if not code_text or _skipped(code_text):
@@ -187,7 +195,8 @@ def parse_gcode(lines: str | Iterable[str], source: str, accel_mm_s2: float,
             new = _g_code(code, params, st, where, lineno)
             moves.extend(new)
             time_s += sum(m.length_mm / m.feed_mm_s + m.dwell_s for m in new)
-    if not any(m.length_mm > 0 for m in moves):
+            moved = moved or any(m.length_mm > 0 for m in new)
+    if not moved:
         raise GcodeError(f"{source}: no head moves (G0/G1/G2/G3) found")
     return moves
 
