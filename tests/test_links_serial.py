@@ -19,6 +19,7 @@ from fcpd.drivers.endpoint import PtyEndpoint
 from fcpd.drivers.link import LinkState
 from fcpd.drivers.messages import SensorSample, encode_sensor_sample
 from fcpd.drivers.sensor import LinkForceSensor, SensorLinkDownError
+from fcpd.drivers.timemap import SensorClockMap
 from fcpd.hal.clock import MonotonicClock
 from fcpd.hal.types import ForceSample
 from tests.linkkit import FAST, run, wait_for
@@ -92,6 +93,8 @@ def test_a_stopped_sensor_clock_is_said_and_sample_times_follow_arrival(
         await dev.start()
         sensor = LinkForceSensor(SensorLinkConfig(url=dev.url, rate_hz=500, idle_timeout_s=0),
                                  MonotonicClock())
+        # Caught after 3 rising blocks instead of 8, so the test takes 3 s, not 6.
+        sensor.clock_map = SensorClockMap(rising_blocks_n=3)
 
         async def stream() -> None:
             for i in itertools.count(1):

@@ -140,7 +140,7 @@ def test_clock_map_tracks_a_slow_sensor_clock_and_unwraps() -> None:
     assert t == pytest.approx(host, abs=1e-3)
 
 
-@pytest.mark.parametrize("rate", [0.0, 0.99, 0.998])
+@pytest.mark.parametrize("rate", [0.0, 0.99, 0.998, 0.9992])  # stopped to 800 ppm slow
 def test_clock_map_keeps_up_with_a_stopped_or_much_too_slow_sensor_clock(rate: float) -> None:
     # A stopped clock (samples still coming) advanced the mapped time 5 ms in 10 s, and a
     # 1 % slow one (a ceramic resonator) fell behind 0.57 s a minute, without a word.
@@ -154,12 +154,13 @@ def test_clock_map_keeps_up_with_a_stopped_or_much_too_slow_sensor_clock(rate: f
         assert host - t < 0.02
 
 
-@pytest.mark.parametrize("path", ["bursts", "tcp", "host_lag", "step"])
+@pytest.mark.parametrize("path", ["bursts", "tcp", "host_lag", "step", "load_cycle"])
 def test_clock_map_does_not_move_for_latency_alone(path: str) -> None:
     # Late samples are not a slow clock. A first version moved the offset whenever a
     # whole block lagged the mapped time, and a review made it fire on a healthy sensor
     # behind a 30 +- 5 ms path with a lucky 3 ms sample every 5 s, and on a host lagging
-    # 30 ms for 0.4 s every 3 s: timestamps jumped ahead, then stood still.
+    # 30 ms for 0.4 s every 3 s: timestamps jumped ahead, then stood still. A second one
+    # (3 rising blocks) fired on a load cycle of 4 s.
     rng = random.Random(5)
 
     def latency_s(i: int) -> float:
@@ -169,6 +170,8 @@ def test_clock_map_does_not_move_for_latency_alone(path: str) -> None:
             return 0.003 if i % 5000 == 0 else 0.030 + rng.uniform(-0.005, 0.005)
         if path == "host_lag":
             return 0.031 if (i * 1e-3) % 3.0 < 0.4 else 0.001
+        if path == "load_cycle":  # 10 ms more latency and back, every 4 s
+            return 0.002 + 0.01 * abs((i * 1e-3 / 4.0) % 1.0 * 2.0 - 1.0)
         return 0.001 if i < 10_000 else 0.041  # a slower path from 10 s on, for good
 
     cmap = SensorClockMap()
