@@ -456,7 +456,7 @@ def test_late_answers_disarm_like_silence(feeds_n: int) -> None:
                                               uptime_ms=stamp)))
             await asyncio.sleep(0.02)
         assert not drive.armed, "the backlog was never seen"
-        late = re.fullmatch(r"the stepper agent's answers arrive (\d+) ms late"
+        late = re.fullmatch(r"the stepper agent's answers come (\d+) ms late"
                             r" \(ack_timeout_s 0\.2 s\): is the link fast enough for the"
                             r" control rate\?", drive.self_disarmed)
         assert late is not None and 200 <= int(late[1]) <= 300, drive.self_disarmed
@@ -605,6 +605,38 @@ def test_a_feed_with_a_shorter_deadman_moves_the_pending_deadline_earlier() -> N
         stop_after_s = agent.stopped_s - agent.last_run_feed_s
         assert 0.005 <= stop_after_s < 0.005 + 0.030, stop_after_s
         await agent.close()
+
+    run(main())
+
+
+def test_a_queue_in_front_of_the_agent_disarms_too() -> None:
+    # FEEDs that reach the agent late are stamped when it handles them, so its uptime
+    # says nothing of that queue; the round trip does, up to 256 frames (a review found the
+    # uptime-only version blind to it: 602 ms round trips, the drive armed).
+    async def main() -> None:
+        sa = await _ScriptedAgent.start(ack_timeout_s=0.2, heartbeat_s=0.1)
+        drive, w = sa.drive, sa.writer
+        t0 = time.monotonic()
+
+        def uptime_ms() -> int:
+            return int((time.monotonic() - t0) * 1e3) + 1000
+
+        seq = await sa.arm()
+        w.write(encode_status(1, _status(seq, MsgType.FEED, AgentState.RUNNING,
+                                         uptime_ms=uptime_ms())))
+        drive.send(AREA_MM2, 0.0)
+        seq, _cmd = await asyncio.wait_for(sa.feeds.get(), 1.0)
+        for i in range(8):  # fresh unsolicited statuses: the way back is on time
+            w.write(encode_status(2 + i, _status(seq, 0, AgentState.RUNNING,
+                                                 uptime_ms=uptime_ms())))
+            await asyncio.sleep(0.05)
+        assert drive.armed
+        # The agent handles that FEED only now, 0.4 s after it was sent, and answers at once.
+        w.write(encode_status(20, _status(seq, MsgType.FEED, AgentState.RUNNING,
+                                          uptime_ms=uptime_ms())))
+        await wait_for(lambda: not drive.armed, what="the round trip to disarm")
+        assert drive.self_disarmed.startswith("the stepper agent's answers come")
+        await sa.close()
 
     run(main())
 

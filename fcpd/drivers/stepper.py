@@ -76,6 +76,11 @@ class StepperCounters:
     rtt_samples: list[float] = field(default_factory=list)  # bounded, newest last
 
 
+# How fast the map of the agent's uptime may follow the two clocks drifting apart: 1 %.
+# (The sensor's 500 ppm is the kernel's own slew limit, but chrony slews faster through
+# tick adjustments, and a real backlog grows far faster than 1 %: at 1 kHz over 115200 baud,
+# 1.7 s a second.) A slower rise of lateness is not seen.
+AGENT_CLOCK_SLEW = 0.01
 _RTT_KEEP_N = 4096
 
 
@@ -117,7 +122,7 @@ class StepperFeedDrive(FeedDrive):
         self._silent = False
         self._told_deadman_cap = False  # warned that the agent caps our dead-man
         # The agent's uptime mapped onto our clock, to see how late its answers arrive.
-        self._agent_clock = SensorClockMap(follow_slow_clock=False)
+        self._agent_clock = SensorClockMap(AGENT_CLOCK_SLEW, follow_slow_clock=False)
         self._status_waiters: list[asyncio.Event] = []
         self.last_rate_steps_s = 0.0
 
@@ -355,6 +360,7 @@ class StepperFeedDrive(FeedDrive):
         # next RESET would clear a fault latched since, unseen (a dead-man trip after a
         # heartbeat, say).
         took_reset = (answers or st.ack_type == 0) and self._after_reset[st.ack_seq]
+        round_trip_s = 0.0  # a lower bound: the answered frame may be an older use of its SEQ
         if st.ack_type == 0:
             c.unsolicited_n += 1
         elif answers:
@@ -366,20 +372,24 @@ class StepperFeedDrive(FeedDrive):
                 c.rtt_samples.append(rtt)
                 if len(c.rtt_samples) > _RTT_KEEP_N:
                     del c.rtt_samples[: _RTT_KEEP_N // 2]
+                round_trip_s = rtt
             self._sent_s[st.ack_seq] = math.nan  # one RTT per frame
         previous = self.status
         arrival_s = self.clock.now_s()
-        # How late this STATUS arrives, by the agent's own clock: mapped onto ours as the
-        # sensor's is (the least-delayed answers set the offset), its uptime says when it
-        # was sent. (Round trips cannot tell: the 8-bit SEQ wraps every 256 frames, 0.25 s
-        # at 1 kHz, and a late answer matched the newer frame that reused its SEQ.)
-        late_s = arrival_s - self._agent_clock.map(
+        # How late the answers come, two ways. The way back: this STATUS's uptime stamp,
+        # mapped onto our clock as the sensor's is (the least-delayed answers set the
+        # offset; it follows clocks drifting apart up to AGENT_CLOCK_SLEW), says when it
+        # was sent. Both ways: the round trip of the frame it answers, a lower bound, which
+        # sees a queue in front of the agent too, but only up to 256 frames (0.25 s at
+        # 1 kHz), since the 8-bit SEQ wraps and a late answer then matches a newer frame.
+        back_s = arrival_s - self._agent_clock.map(
             (st.uptime_ms * 1000) & 0xFFFFFFFF, arrival_s)
+        late_s = max(back_s, round_trip_s)
         if judge_late and self._armed and late_s > self.cfg.ack_timeout_s:
             # Answers that arrive, but late: a path too slow for the traffic (at 1 kHz the
             # STATUS frames alone are 31 kB/s; 115200 baud carries 11.5). Silence was
             # judged by when the last STATUS arrived, so a 0.5 s backlog passed as live.
-            self.self_disarmed = (f"the stepper agent's answers arrive {late_s * 1e3:.0f} ms"
+            self.self_disarmed = (f"the stepper agent's answers come {late_s * 1e3:.0f} ms"
                                   f" late (ack_timeout_s {self.cfg.ack_timeout_s:g} s): is the"
                                   " link fast enough for the control rate?")
             self.disarm(self.self_disarmed)
