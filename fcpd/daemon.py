@@ -166,6 +166,9 @@ def _worker_init(daemon_pid: int) -> None:
                      daemon=True).start()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # A SIGHUP is the daemon's too (a reload, or a terminal's hangup, which reaches the
+    # whole process group): by default it killed the worker, and the tuner fell back.
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
     with contextlib.suppress(OSError):
         os.nice(WORKER_NICE)
     from threadpoolctl import threadpool_limits

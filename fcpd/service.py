@@ -307,7 +307,6 @@ async def _run_daemon(cfg: FcpdConfig, config_path: Path | None,
             return
         reloading["task"] = loop.create_task(reload_until_current())
 
-    stopper.on_hup = reload
     server: Any = None
     if cfg.status.enabled:
         from fcpd.status import StatusServer
@@ -337,6 +336,9 @@ async def _run_daemon(cfg: FcpdConfig, config_path: Path | None,
              transfer_prior_trials=len(rec.prior), armed=daemon.guard.armed, seed=seed)
     started = time.perf_counter()
     stopper.daemon_ran = True  # from here the finally below closes the HAL and the records
+    # Reloads from here, where the finally below cancels them: set before the status
+    # server started, a SIGHUP during a start that then failed left a reload never awaited.
+    stopper.on_hup = reload
     if stopper.hup.is_set():
         log.info("SIGHUP while starting: re-reading the config now")
         reload()

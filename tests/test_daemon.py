@@ -7,6 +7,7 @@ import dataclasses
 import itertools
 import math
 import os
+import signal
 import time
 from concurrent.futures import Executor
 
@@ -15,7 +16,7 @@ import pytest
 from structlog.testing import capture_logs
 
 from fcpd.config import FcpdConfig
-from fcpd.daemon import Daemon, Hal
+from fcpd.daemon import Daemon, Hal, worker_pool
 from fcpd.hal.clock import VirtualClock
 from fcpd.hal.interfaces import FeedDrive, ForceSensor, MotionMonitor
 from fcpd.hal.sim.printer import SimulatedPrinter
@@ -95,6 +96,19 @@ def test_an_aborted_windows_partial_rmse_is_not_the_last_cost() -> None:
         assert window["last_scored"] == {"index": ok.index, "rmse_n": ok.rmse_n}
 
     asyncio.run(main())
+
+
+def _dispositions() -> dict[str, bool]:
+    return {name: signal.getsignal(getattr(signal, name)) is signal.SIG_IGN
+            for name in ("SIGINT", "SIGTERM", "SIGHUP")}
+
+
+def test_the_tuners_worker_leaves_every_stop_and_hangup_signal_to_the_daemon() -> None:
+    # SIGHUP (a terminal's hangup reaches the whole process group) killed the worker by
+    # default, and the tuner fell back to the best controller so far.
+    with worker_pool() as pool:
+        assert pool.submit(_dispositions).result(timeout=60) == {
+            "SIGINT": True, "SIGTERM": True, "SIGHUP": True}
 
 
 def test_realtime_mode_tunes_with_the_numerics_in_a_worker_process() -> None:
