@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 from fcpd import __version__
@@ -187,6 +188,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def config_folder(path: str) -> Path | None:
+    """The folder a config file's relative paths are relative to: its own, for a file
+    named by a path under /dev or /proc (``/dev/stdin`` redirected from a file) the real
+    file's; None for a pipe, whose relative paths stay the working directory's."""
+    p = Path(path)
+    if p.is_absolute() and p.parts[1:2] in (("dev",), ("proc",)):
+        p = p.resolve()  # /dev/stdin -> /proc/self/fd/0 -> the file, or pipe:[n]
+    return p.parent if p.is_file() else None
+
+
 def _simulate_config(args: argparse.Namespace) -> FcpdConfig:
     cfg = load_config(args.config) if args.config else load_default_config()
     overrides: dict[str, dict[str, Any]] = {"control": {}, "sim": {}}
@@ -205,14 +216,14 @@ def _simulate_config(args: argparse.Namespace) -> FcpdConfig:
         motion["gcode"] = str(Path(args.gcode).resolve())
         overrides["sim"]["motion"] = motion
     elif (args.config and cfg.sim.motion.gcode and not Path(cfg.sim.motion.gcode).is_absolute()
-          and Path(args.config).is_file()):
+          and (folder := config_folder(args.config)) is not None):
         # Relative to the config file, as the file is read wherever fcpd runs, and written
         # out whole: the run folder's config.toml, passed back with --config from another
         # directory, named a file that was not there (or, worse, another one that was). A
         # config through a pipe (--config <(...), /dev/stdin) has no folder: the working
         # directory, as before.
         motion = cfg.sim.motion.model_dump()
-        motion["gcode"] = str((Path(args.config).parent / motion["gcode"]).resolve())
+        motion["gcode"] = str((folder / motion["gcode"]).resolve())
         overrides["sim"]["motion"] = motion
     if cfg.with_overrides(overrides).sim.motion.gcode and cfg.context.geometry == "tower":
         # Trials of a G-code part must not be mixed with the tower's in transfer learning.
@@ -373,8 +384,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"{args.file}: note: [sim.motion] gcode is read by fcpd --simulate only",
                   file=sys.stderr)
             gcode = Path(checked.sim.motion.gcode)  # as --simulate reads it
-            if Path(args.file).is_file():
-                gcode = Path(args.file).parent / gcode
+            if (folder := config_folder(args.file)) is not None:
+                gcode = folder / gcode
             if not gcode.is_file():
                 print(f"{args.file}: note: [sim.motion] gcode {str(gcode)!r} does not exist",
                       file=sys.stderr)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -147,6 +149,12 @@ def test_comments_checksums_and_ignored_codes_are_skipped() -> None:
     assert moves[-1].end == (20.0, 0.0, 0.0)
 
 
+def test_line_numbers_are_not_bound_like_coordinates() -> None:
+    # The bound on values (1e9) had refused an N word, which is skipped.
+    (move,) = parse_gcode("N1000000001 G1 X10 F600*12", "n", A)
+    assert move.end == (10.0, 0.0, 0.0)
+
+
 def test_slicer_lines_that_carry_no_motion_are_skipped_whole() -> None:
     # Every Prusa file has M862.x; Cura's Creality end code has M84 X Y E; M117 and M486
     # carry text. Their arguments were parsed anyway, and each failed the file.
@@ -288,6 +296,12 @@ def test_a_relative_gcode_path_in_a_config_is_the_config_files(
     finally:
         os.close(read_end)
     capsys.readouterr()
+    # /dev/stdin redirected from the file is that file (it was taken for a folder /dev).
+    with (job / "c.toml").open("rb") as stdin:
+        out = subprocess.run([sys.executable, "-m", "fcpd", "check-config", "/dev/stdin"],
+                             stdin=stdin, capture_output=True, text=True, timeout=60,
+                             check=False, cwd=tmp_path / "runs")
+    assert out.returncode == 0 and "does not exist" not in out.stderr, out.stderr
     (job / "part.gcode").unlink()
     assert main(["check-config", "job/c.toml"]) == 0
     assert "gcode 'job/part.gcode' does not exist" in capsys.readouterr().err

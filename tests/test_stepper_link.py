@@ -609,10 +609,14 @@ def test_a_feed_with_a_shorter_deadman_moves_the_pending_deadline_earlier() -> N
     run(main())
 
 
-def test_a_queue_in_front_of_the_agent_disarms_too() -> None:
+@pytest.mark.parametrize("queued_n", [1, 600])
+def test_a_queue_in_front_of_the_agent_disarms_too(queued_n: int) -> None:
     # FEEDs that reach the agent late are stamped when it handles them, so its uptime
-    # says nothing of that queue; the round trip does, up to 256 frames (a review found the
-    # uptime-only version blind to it: 602 ms round trips, the drive armed).
+    # says nothing of that queue; the round trip does (a review found the uptime-only
+    # version blind to it: 602 ms round trips, the drive armed). With 600 frames queued the
+    # 8-bit SEQ has wrapped: matched by SEQ alone, the answer to the first went to the
+    # newest frame that reused its SEQ, and the round trip looked short (a review of the
+    # fix: blind above 1 kHz); the FIFO of frames outstanding finds the right one.
     async def main() -> None:
         sa = await _ScriptedAgent.start(ack_timeout_s=0.2, heartbeat_s=0.1)
         drive, w = sa.drive, sa.writer
@@ -624,9 +628,16 @@ def test_a_queue_in_front_of_the_agent_disarms_too() -> None:
         seq = await sa.arm()
         w.write(encode_status(1, _status(seq, MsgType.FEED, AgentState.RUNNING,
                                          uptime_ms=uptime_ms())))
+        await wait_for(lambda: drive.counters.acks_matched_n >= 1, what="the arm's answer")
         drive.send(AREA_MM2, 0.0)
-        seq, _cmd = await asyncio.wait_for(sa.feeds.get(), 1.0)
-        for i in range(8):  # fresh unsolicited statuses: the way back is on time
+        seq, _cmd = await asyncio.wait_for(sa.feeds.get(), 1.0)  # answered 0.4 s late
+        # The control loop goes on sending meanwhile (queued_n - 1 more FEEDs, spread over
+        # the wait, so that with 600 the first one's SEQ comes round again just before its
+        # answer), and fresh unsolicited statuses keep the way back on time.
+        per_step = (queued_n - 1) // 8
+        for i in range(8):
+            for _ in range(per_step):
+                drive.send(AREA_MM2, 0.0)
             w.write(encode_status(2 + i, _status(seq, 0, AgentState.RUNNING,
                                                  uptime_ms=uptime_ms())))
             await asyncio.sleep(0.05)

@@ -17,6 +17,7 @@ reported (``link.reconnected``, listeners), never re-armed by itself.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import math
 import threading
@@ -82,6 +83,8 @@ class StepperCounters:
 # 1.7 s a second.) A slower rise of lateness is not seen.
 AGENT_CLOCK_SLEW = 0.01
 _RTT_KEEP_N = 4096
+# Frames kept outstanding for matching answers: 16 s at 2 kHz, over any ack_timeout_s.
+_OUTSTANDING_MAX_N = 32768
 
 
 class StepperFeedDrive(FeedDrive):
@@ -123,6 +126,11 @@ class StepperFeedDrive(FeedDrive):
         self._told_deadman_cap = False  # warned that the agent caps our dead-man
         # The agent's uptime mapped onto our clock, to see how late its answers arrive.
         self._agent_clock = SensorClockMap(AGENT_CLOCK_SLEW, follow_slow_clock=False)
+        # Every frame written and not yet answered, oldest first: answers come in order, so
+        # the first entry with the answered SEQ and type is the frame answered, however far
+        # the 8-bit SEQ has wrapped since (matching by SEQ alone saw at most 256 frames).
+        self._outstanding: collections.deque[tuple[int, int, float]] = collections.deque(
+            maxlen=_OUTSTANDING_MAX_N)
         self._status_waiters: list[asyncio.Event] = []
         self.last_rate_steps_s = 0.0
 
@@ -277,9 +285,10 @@ class StepperFeedDrive(FeedDrive):
         """The SEQ of the frame about to be written, with what an answer to it is matched
         against: its send time, its type, and whether it follows this arm's RESET."""
         seq = self._seq = (self._seq + 1) & 0xFF
-        self._sent_s[seq] = time.perf_counter()
+        sent_s = self._sent_s[seq] = time.perf_counter()
         self._sent_type[seq] = msg_type
         self._after_reset[seq] = self._reset_pending and self._reset_sent
+        self._outstanding.append((seq, msg_type, sent_s))  # thread-safe: any thread sends
         return seq
 
     def _write_feed(self, rate_steps_s: float, flags: FeedFlags) -> None:
@@ -329,6 +338,7 @@ class StepperFeedDrive(FeedDrive):
             self.status_t_s = math.nan
             self._told_deadman_cap = False  # the next agent may be another one
             self._agent_clock.restart()
+            self._outstanding.clear()
         if event.state is LinkState.FAILED:
             for waiter in self._status_waiters:  # no answer will come: wait_ready says so
                 waiter.set()
@@ -349,6 +359,19 @@ class StepperFeedDrive(FeedDrive):
         for i, st in enumerate(statuses):
             self._on_status(st, judge_late=i == len(statuses) - 1)
 
+    def _round_trip(self, st: AgentStatus, now_s: float) -> float:
+        """The round trip of the frame ``st`` answers, from the FIFO of frames outstanding
+        (the frames before it were lost, or answered by a STATUS that was). 0 when it is not
+        found, with nothing outstanding; a lower bound when the FIFO no longer holds it."""
+        outstanding, oldest_s = self._outstanding, None
+        while outstanding:
+            seq, msg_type, sent_s = outstanding.popleft()
+            if oldest_s is None:
+                oldest_s = sent_s
+            if seq == st.ack_seq and msg_type == st.ack_type:
+                return now_s - sent_s
+        return 0.0 if oldest_s is None else now_s - oldest_s
+
     def _on_status(self, st: AgentStatus, judge_late: bool = True) -> None:
         c = self.counters
         c.statuses_n += 1
@@ -360,7 +383,7 @@ class StepperFeedDrive(FeedDrive):
         # next RESET would clear a fault latched since, unseen (a dead-man trip after a
         # heartbeat, say).
         took_reset = (answers or st.ack_type == 0) and self._after_reset[st.ack_seq]
-        round_trip_s = 0.0  # a lower bound: the answered frame may be an older use of its SEQ
+        round_trip_s = 0.0
         if st.ack_type == 0:
             c.unsolicited_n += 1
         elif answers:
@@ -374,14 +397,15 @@ class StepperFeedDrive(FeedDrive):
                     del c.rtt_samples[: _RTT_KEEP_N // 2]
                 round_trip_s = rtt
             self._sent_s[st.ack_seq] = math.nan  # one RTT per frame
+            round_trip_s = self._round_trip(st, now)
         previous = self.status
         arrival_s = self.clock.now_s()
         # How late the answers come, two ways. The way back: this STATUS's uptime stamp,
         # mapped onto our clock as the sensor's is (the least-delayed answers set the
         # offset; it follows clocks drifting apart up to AGENT_CLOCK_SLEW), says when it
-        # was sent. Both ways: the round trip of the frame it answers, a lower bound, which
-        # sees a queue in front of the agent too, but only up to 256 frames (0.25 s at
-        # 1 kHz), since the 8-bit SEQ wraps and a late answer then matches a newer frame.
+        # was sent. Both ways: the round trip of the frame it answers, matched in the FIFO
+        # of frames outstanding, which sees a queue in front of the agent too (the agent
+        # stamps a FEED when it handles it).
         back_s = arrival_s - self._agent_clock.map(
             (st.uptime_ms * 1000) & 0xFFFFFFFF, arrival_s)
         late_s = max(back_s, round_trip_s)

@@ -114,7 +114,7 @@ def _words(text: str, where: str) -> list[tuple[str, float]]:
             raise GcodeError(f"{where}: cannot read {text[pos:]!r} (expected a letter and"
                              " a number, e.g. X10.5)")
         value = float(m.group(2))
-        if not abs(value) <= _MAX_VALUE:
+        if not abs(value) <= _MAX_VALUE and m.group(1) not in "Nn":  # N: line numbers
             raise GcodeError(f"{where}: the number after {m.group(1)} is too large (over"
                              f" {_MAX_VALUE:g})")
         words.append((m.group(1).upper(), value))
