@@ -149,6 +149,20 @@ def test_comments_checksums_and_ignored_codes_are_skipped() -> None:
     assert moves[-1].end == (20.0, 0.0, 0.0)
 
 
+def test_klipper_extended_commands_are_skipped_and_set_velocity_limit_is_read() -> None:
+    # OrcaSlicer's Klipper flavour writes these by default; each failed the file.
+    text = "\n".join([
+        "PRINT_START EXTRUDER=215 BED=60", "EXCLUDE_OBJECT_DEFINE NAME=cube_1 CENTER=10,10",
+        "SET_VELOCITY_LIMIT ACCEL=1500 SQUARE_CORNER_VELOCITY=5", "G1 X10 F600 E1",
+        "EXCLUDE_OBJECT_START NAME=cube_1", "set_velocity_limit accel=800", "G1 X20 E2",
+        "PRINT_END"])
+    first, second = parse_gcode(text, "orca.gcode", A)
+    assert (first.line, first.accel_mm_s2) == (4, 1500.0)
+    assert (second.line, second.accel_mm_s2) == (7, 800.0)
+    with pytest.raises(GcodeError, match="orca.gcode:1: SET_VELOCITY_LIMIT ACCEL='fast'"):
+        parse_gcode("SET_VELOCITY_LIMIT ACCEL=fast\nG1 X1 F600", "orca.gcode", A)
+
+
 def test_line_numbers_are_not_bound_like_coordinates() -> None:
     # The bound on values (1e9) had refused an N word, which is skipped.
     (move,) = parse_gcode("N1000000001 G1 X10 F600*12", "n", A)

@@ -13,6 +13,9 @@ What is understood (Marlin/RepRap dialect, millimetres unless G20):
   set to 0 at once (homing is not printing; its time is not simulated).
 * ``M204`` S/P/T — accelerations (S both, P printing moves, T travel).
 
+Klipper's extended commands (``PRINT_START``, ``EXCLUDE_OBJECT_DEFINE NAME=...``, macros)
+are skipped, except ``SET_VELOCITY_LIMIT ACCEL=...``, read as M204 S.
+
 Ignored on purpose: every other M-code, with whatever follows it on its line (``M117
 Printing``, ``M862.3 P "MK3S"``, ``M84 X Y E``), and T-codes (temperatures, fans,
 messages: no head motion); ``G17``, ``G29`` and its variants (bed probing), ``G80``,
@@ -55,6 +58,11 @@ _EXPONENT = re.compile(r"(?:\d|\.)e[-+]?\d")
 # The command of a line, to skip ignored M-codes (and G29.1, G29.2) with all they carry.
 _HEAD = re.compile(r"\s*(?:[Nn]\s*\d+\s*)?([GgMm])\s*(\d+)(\.\d+)?")
 _AXIS_LETTERS = re.compile(r"[XYZxyz]")
+# Klipper's extended commands (PRINT_START, EXCLUDE_OBJECT_DEFINE NAME=..., a macro): a
+# name of two or more letters before any digit, which no G/M/T code has. OrcaSlicer's
+# Klipper flavour writes them by default.
+_EXTENDED = re.compile(r"([A-Za-z_][A-Za-z_][A-Za-z0-9_.]*)(?:\s+(.*))?$")
+_KEY_VALUE = re.compile(r"([A-Za-z_]+)\s*=\s*(\S+)")
 _COMMENT = re.compile(r"\([^)]*\)")
 
 Vec3 = tuple[float, float, float]
@@ -164,6 +172,9 @@ def parse_gcode(lines: str | Iterable[str], source: str, accel_mm_s2: float,
         code_text = _code_text(raw.rstrip("\r\n"))
         if not code_text or _skipped(code_text):
             continue
+        if (extended := _EXTENDED.match(code_text)) is not None:
+            _extended(extended.group(1).upper(), extended.group(2) or "", st, where)
+            continue
         homed = _homed_axes(code_text)
         if homed is not None:
             for i in homed:
@@ -216,6 +227,24 @@ def _m_code(code: int, params: dict[str, float], st: _State, where: str) -> None
             st.accel_print_mm_s2 = params["P"]
         if "T" in params:
             st.accel_travel_mm_s2 = params["T"]
+
+
+def _extended(name: str, args: str, st: _State, where: str) -> None:
+    """A Klipper extended command: ``SET_VELOCITY_LIMIT ACCEL=...`` sets the acceleration
+    of every move, as M204 S does; every other one is skipped (no head motion)."""
+    if name != "SET_VELOCITY_LIMIT":
+        return
+    for key, value in _KEY_VALUE.findall(args):
+        if key.upper() != "ACCEL":
+            continue
+        try:
+            accel = float(value)
+        except ValueError:
+            raise GcodeError(f"{where}: SET_VELOCITY_LIMIT ACCEL={value!r} is no number"
+                             ) from None
+        if not 0 < accel <= _MAX_VALUE:
+            raise GcodeError(f"{where}: SET_VELOCITY_LIMIT ACCEL must be > 0 (got {value})")
+        st.accel_print_mm_s2 = st.accel_travel_mm_s2 = accel
 
 
 def _target(params: dict[str, float], st: _State) -> tuple[list[float], float]:
