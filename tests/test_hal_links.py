@@ -124,8 +124,11 @@ def test_daemon_over_real_links_completes_windows_and_tunes() -> None:
         rmse = [r.rmse_n for r in ok]
         assert all(x < 0.9 * f_r for x in rmse) and min(rmse) < 0.6 * f_r, (rmse, f_r)
         assert max(r.force_max_n for r in ok) < cfg.guard.hard_limit_n
-        # The plant really was fed through the agent, and the PLC reported the tower.
-        assert printer.emulator.agent.counters.feeds_n > 1000
+        # The plant really was fed through the agent, and the PLC reported the tower. (About
+        # one FEED a control tick: 1,562 arrived with two benchmark jobs running, 912 with
+        # the whole suite as well, on this VM's two cores, 2026-12-21, the rest missed
+        # cycles: the bound says fed, not fast.)
+        assert printer.emulator.agent.counters.feeds_n > 500
         assert any(r.head_speed_mean_mm_s > 1.0 for r in ok)
         links_st = status["links"]
         assert links_st["sensor"]["up"] and links_st["sensor"]["bad_frames"] == 0
