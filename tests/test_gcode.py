@@ -159,7 +159,7 @@ def test_klipper_extended_commands_are_skipped_and_set_velocity_limit_is_read() 
     first, second = parse_gcode(text, "orca.gcode", A)
     assert (first.line, first.accel_mm_s2) == (4, 1500.0)
     assert (second.line, second.accel_mm_s2) == (7, 800.0)
-    with pytest.raises(GcodeError, match="orca.gcode:1: SET_VELOCITY_LIMIT ACCEL='fast'"):
+    with pytest.raises(GcodeError, match=r"orca\.gcode:1: SET_VELOCITY_LIMIT ACCEL='fast'"):
         parse_gcode("SET_VELOCITY_LIMIT ACCEL=fast\nG1 X1 F600", "orca.gcode", A)
 
 
