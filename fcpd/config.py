@@ -11,7 +11,7 @@ import math
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any, Literal, Self
+from typing import Annotated, Any, BinaryIO, Literal, Self
 
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -674,13 +674,23 @@ def load_config(path: str | Path) -> FcpdConfig:
     """Load and validate a TOML config file (a pipe too: ``--config <(...)``)."""
     p = Path(path)
     try:
-        with p.open("rb") as f:
-            data = f.read(MAX_CONFIG_BYTES + 1)
+        f = p.open("rb")
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read: {exc.strerror}") from exc
+    with f:
+        return read_config(f, str(p))
+
+
+def read_config(f: BinaryIO, source: str) -> FcpdConfig:
+    """Read, cap at MAX_CONFIG_BYTES and parse an open config file; ``source`` names it."""
+    try:
+        data = f.read(MAX_CONFIG_BYTES + 1)
+    except OSError as exc:
+        raise ConfigError(f"{source}: cannot read: {exc.strerror}") from exc
     if len(data) > MAX_CONFIG_BYTES:
-        raise ConfigError(f"{p}: over {MAX_CONFIG_BYTES // 1024} KiB: is it a config file?")
-    return parse_config_bytes(data, str(p))
+        raise ConfigError(f"{source}: over {MAX_CONFIG_BYTES // 1024} KiB: is it a config"
+                          " file?")
+    return parse_config_bytes(data, source)
 
 
 def parse_config_bytes(data: bytes, source: str) -> FcpdConfig:

@@ -32,7 +32,7 @@ from typing import Any, TypeVar
 
 import structlog
 
-from fcpd.config import MAX_CONFIG_BYTES, ConfigError, FcpdConfig, parse_config_bytes
+from fcpd.config import ConfigError, FcpdConfig, read_config
 from fcpd.daemon import Daemon, Hal, TaskCrashError, run_or_crash
 from fcpd.hal.clock import MonotonicClock
 from fcpd.interlock import InterlockError, RestartInterlock, default_interlock_path
@@ -422,13 +422,7 @@ def _load_for_reload(path: Path) -> FcpdConfig:
     with os.fdopen(fd, "rb") as f:
         if not stat.S_ISREG(os.fstat(fd).st_mode):
             raise ConfigError(f"{path}: not a regular file, so it is not read on a reload")
-        try:
-            data = f.read(MAX_CONFIG_BYTES + 1)
-        except OSError as exc:
-            raise ConfigError(f"{path}: cannot read: {exc.strerror}") from exc
-    if len(data) > MAX_CONFIG_BYTES:
-        raise ConfigError(f"{path}: over {MAX_CONFIG_BYTES // 1024} KiB: is it a config file?")
-    return parse_config_bytes(data, str(path))
+        return read_config(f, str(path))
 
 
 def run_service(cfg: FcpdConfig, config_path: Path | None,
