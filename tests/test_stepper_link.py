@@ -222,6 +222,11 @@ class _ScriptedAgent:
                  writer: asyncio.StreamWriter,
                  feeds: asyncio.Queue[tuple[int, FeedCommand]]) -> None:
         self.server, self.drive, self.writer, self.feeds = server, drive, writer, feeds
+        self._t0 = time.monotonic()
+
+    def uptime_ms(self) -> int:
+        """An uptime stamp for a STATUS sent now: the agent's clock, running with ours."""
+        return int((time.monotonic() - self._t0) * 1e3) + 1000
 
     @classmethod
     async def start(cls, ack_timeout_s: float = 5.0, heartbeat_s: float = 1.0
@@ -433,11 +438,7 @@ def test_late_answers_disarm_like_silence(feeds_n: int) -> None:
     async def main() -> None:
         sa = await _ScriptedAgent.start(ack_timeout_s=0.2, heartbeat_s=0.1)
         drive, w = sa.drive, sa.writer
-        t0 = time.monotonic()
-
-        def uptime_ms() -> int:
-            return int((time.monotonic() - t0) * 1e3) + 1000
-
+        uptime_ms = sa.uptime_ms
         seq = await sa.arm()
         for i in range(6):  # fresh answers: on time, and the drive not silent
             w.write(encode_status(10 + i, _status(seq, MsgType.FEED, AgentState.RUNNING,
@@ -620,11 +621,7 @@ def test_a_queue_in_front_of_the_agent_disarms_too(queued_n: int) -> None:
     async def main() -> None:
         sa = await _ScriptedAgent.start(ack_timeout_s=0.2, heartbeat_s=0.1)
         drive, w = sa.drive, sa.writer
-        t0 = time.monotonic()
-
-        def uptime_ms() -> int:
-            return int((time.monotonic() - t0) * 1e3) + 1000
-
+        uptime_ms = sa.uptime_ms
         seq = await sa.arm()
         w.write(encode_status(1, _status(seq, MsgType.FEED, AgentState.RUNNING,
                                          uptime_ms=uptime_ms())))
