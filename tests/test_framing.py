@@ -190,3 +190,10 @@ def test_fuzz_frames_in_garbage_are_all_recovered(
 def test_fuzz_payload_parsers_never_raise(payload: bytes) -> None:
     for parse in (parse_sensor_sample, parse_feed, parse_heartbeat, parse_status):
         parse(payload)
+
+
+def test_agent_faults_are_described_by_name() -> None:
+    assert AgentFault.NONE.describe() == "none"
+    assert (AgentFault.DEADMAN | AgentFault.RATE_LIMITED).describe() == "DEADMAN|RATE_LIMITED"
+    # A bit a newer agent sets is still shown, not dropped.
+    assert AgentFault(0x8002).describe() == "LINK_LOST|0x8000"

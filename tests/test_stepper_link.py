@@ -112,6 +112,9 @@ def test_deadman_stops_the_motor_within_its_time_and_needs_a_rearm() -> None:
         assert agent.faults & AgentFault.DEADMAN and agent.state is AgentState.FAULT
         await wait_for(lambda: not drive.armed, what="the driver to disarm on the fault")
         assert any(e.kind is StepperEventKind.AGENT_FAULT for e in events)
+        # Named, not numbered: the operator read "agent fault 1".
+        assert drive.self_disarmed == "agent fault DEADMAN", drive.self_disarmed
+        assert drive.link_status()["agent_faults"] == "DEADMAN"
         # Commands resume without a re-arm: the motor stays stopped.
         for _ in range(5):
             drive.send(2 * AREA_MM2, 0.0)
@@ -337,6 +340,32 @@ def test_a_fault_from_before_the_reset_does_not_disarm() -> None:
         await wait_for(lambda: drive.status is not None
                        and drive.status.state is AgentState.RUNNING, what="RUNNING")
         assert drive.armed
+        await sa.close()
+
+    run(main())
+
+
+def test_an_old_fault_answered_after_the_seq_wrapped_does_not_disarm() -> None:
+    # The same rule across the 8-bit SEQ's wrap: the answer to a frame sent before the arm
+    # arrives after 256 more, the last of which, written after the RESET, reused its SEQ.
+    # Looked up by SEQ, the answer seemed to come from an agent that had taken the RESET,
+    # and its old FAULT disarmed the drive; the FIFO of frames outstanding finds the frame.
+    async def main() -> None:
+        sa = await _ScriptedAgent.start()
+        drive, w, feeds = sa.drive, sa.writer, sa.feeds
+        drive.send(0.0, 0.0)  # disarmed: no ENABLE, no RESET
+        seq0, _cmd0 = await asyncio.wait_for(feeds.get(), 1.0)
+        reset_seq = await sa.arm()
+        while drive._seq != seq0:  # the SEQ comes round to seq0 again, after the RESET
+            drive.send(AREA_MM2, 0.0)
+            await asyncio.wait_for(feeds.get(), 1.0)
+        w.write(encode_status(1, _status(seq0, MsgType.FEED, AgentState.FAULT,
+                                         AgentFault.DEADMAN, uptime_ms=sa.uptime_ms())))
+        w.write(encode_status(2, _status(reset_seq, MsgType.FEED, AgentState.RUNNING,
+                                         uptime_ms=sa.uptime_ms())))
+        await wait_for(lambda: drive.status is not None
+                       and drive.status.state is AgentState.RUNNING, what="RUNNING")
+        assert drive.armed, drive.self_disarmed
         await sa.close()
 
     run(main())
@@ -644,6 +673,10 @@ def test_a_queue_in_front_of_the_agent_disarms_too(queued_n: int) -> None:
                                           uptime_ms=uptime_ms())))
         await wait_for(lambda: not drive.armed, what="the round trip to disarm")
         assert drive.self_disarmed.startswith("the stepper agent's answers come")
+        # The operator's figure is that frame's round trip too: per-SEQ send times gave
+        # the newest frame that reused its SEQ, a few ms old.
+        assert 0.35 <= drive.counters.rtt_last_s <= drive.counters.rtt_max_s
+        assert float(drive.link_status()["ack_rtt_last_ms"]) >= 350
         await sa.close()
 
     run(main())

@@ -105,6 +105,16 @@ class AgentFault(IntFlag):
     BAD_COMMAND = 0x0008  # a FEED with a non-finite rate or a zero dead-man (latched)
     RATE_LIMITED = 0x0100  # informational: the last command exceeded max rate, clamped
 
+    def describe(self) -> str:
+        """The faults by name, for people: ``"DEADMAN|RATE_LIMITED"``, ``"none"``; a bit
+        this version does not know is shown in hex. (``str()`` of an IntFlag is its number,
+        and "agent fault 1" told an operator nothing.)"""
+        names = [f.name for f in AgentFault if f and f in self and f.name]
+        unknown = int(self) & ~sum(int(f) for f in AgentFault)
+        if unknown:
+            names.append(f"0x{unknown:04x}")
+        return "|".join(names) or "none"
+
 
 LATCHED_FAULTS = AgentFault.DEADMAN | AgentFault.LINK_LOST | AgentFault.BACKEND | (
     AgentFault.BAD_COMMAND)

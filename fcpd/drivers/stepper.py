@@ -25,6 +25,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import NamedTuple
 
 import structlog
 
@@ -87,6 +88,15 @@ _RTT_KEEP_N = 4096
 _OUTSTANDING_MAX_N = 32768
 
 
+class _Sent(NamedTuple):
+    """A frame written and not yet answered."""
+
+    seq: int
+    msg_type: int
+    sent_s: float  # time.perf_counter() when written
+    after_reset: bool  # written after a FEED that carried this arm's RESET
+
+
 class StepperFeedDrive(FeedDrive):
     """The stepper agent behind a :class:`Link`; build it with
     :func:`fcpd.drivers.factory.open_feed_drive`."""
@@ -110,12 +120,10 @@ class StepperFeedDrive(FeedDrive):
         # the guard must hear of it, or the loop would go on commanding a stopped motor.
         self.self_disarmed = ""
         self._seq = 0
-        # Send time per SEQ (perf_counter), for the round-trip time of each ack.
-        self._sent_s: list[float] = [math.nan] * 256
-        self._sent_type: list[int] = [0] * 256
-        # The frame of this seq was written after a FEED that carried this arm's RESET:
-        # a STATUS naming it (an answer, or an unsolicited one's "last frame received")
-        # comes from an agent that has taken the RESET, the link being ordered.
+        # The newest frame of each SEQ was written after a FEED that carried this arm's
+        # RESET: an unsolicited STATUS naming it as the last frame received comes from an
+        # agent that has taken the RESET, the link being ordered. (An answer is looked up
+        # in the FIFO of frames outstanding instead, which the SEQ's wrap cannot alias.)
         self._after_reset: list[bool] = [False] * 256
         self._reset_sent = False  # a FEED with RESET has gone out since the arm
         self._listeners: list[Callable[[StepperEvent], None]] = []
@@ -129,7 +137,7 @@ class StepperFeedDrive(FeedDrive):
         # Every frame written and not yet answered, oldest first: answers come in order, so
         # the first entry with the answered SEQ and type is the frame answered, however far
         # the 8-bit SEQ has wrapped since (matching by SEQ alone saw at most 256 frames).
-        self._outstanding: collections.deque[tuple[int, int, float]] = collections.deque(
+        self._outstanding: collections.deque[_Sent] = collections.deque(
             maxlen=_OUTSTANDING_MAX_N)
         self._status_waiters: list[asyncio.Event] = []
         self.last_rate_steps_s = 0.0
@@ -218,7 +226,7 @@ class StepperFeedDrive(FeedDrive):
             "last_error": self.link.last_error, "armed": self._armed,
             "self_disarmed": self.self_disarmed, "agent_answering": self.agent_answering,
             "agent_state": st.state.name.lower() if st is not None else "unknown",
-            "agent_faults": str(st.faults) if st is not None else "",
+            "agent_faults": st.faults.describe() if st is not None else "",
             "connects": lc.connects_n, "reconnects": lc.reconnects_n, "losses": lc.losses_n,
             "tx_bytes": lc.tx_bytes_n, "tx_dropped": lc.tx_dropped_n,
             "feeds": c.feeds_n, "heartbeats": c.heartbeats_n, "acks": c.acks_matched_n,
@@ -285,10 +293,9 @@ class StepperFeedDrive(FeedDrive):
         """The SEQ of the frame about to be written, with what an answer to it is matched
         against: its send time, its type, and whether it follows this arm's RESET."""
         seq = self._seq = (self._seq + 1) & 0xFF
-        sent_s = self._sent_s[seq] = time.perf_counter()
-        self._sent_type[seq] = msg_type
-        self._after_reset[seq] = self._reset_pending and self._reset_sent
-        self._outstanding.append((seq, msg_type, sent_s))  # thread-safe: any thread sends
+        after_reset = self._after_reset[seq] = self._reset_pending and self._reset_sent
+        # deque.append is thread-safe: any thread sends.
+        self._outstanding.append(_Sent(seq, msg_type, time.perf_counter(), after_reset))
         return seq
 
     def _write_feed(self, rate_steps_s: float, flags: FeedFlags) -> None:
@@ -359,45 +366,48 @@ class StepperFeedDrive(FeedDrive):
         for i, st in enumerate(statuses):
             self._on_status(st, judge_late=i == len(statuses) - 1)
 
-    def _round_trip(self, st: AgentStatus, now_s: float) -> float:
-        """The round trip of the frame ``st`` answers, from the FIFO of frames outstanding
-        (the frames before it were lost, or answered by a STATUS that was). 0 when it is not
-        found, with nothing outstanding; a lower bound when the FIFO no longer holds it."""
+    def _answered(self, st: AgentStatus, now_s: float) -> tuple[_Sent | None, float]:
+        """The frame the answer ``st`` answers, taken from the FIFO of frames outstanding
+        (the frames before it were lost, or answered by a STATUS that was), and its round
+        trip. Not found (a second answer to one frame, or the FIFO cleared by a reconnect):
+        None, and as round trip a lower bound, the oldest frame's wait, or 0 with nothing
+        outstanding."""
         outstanding, oldest_s = self._outstanding, None
         while outstanding:
-            seq, msg_type, sent_s = outstanding.popleft()
+            sent = outstanding.popleft()
             if oldest_s is None:
-                oldest_s = sent_s
-            if seq == st.ack_seq and msg_type == st.ack_type:
-                return now_s - sent_s
-        return 0.0 if oldest_s is None else now_s - oldest_s
+                oldest_s = sent.sent_s
+            if sent.seq == st.ack_seq and sent.msg_type == st.ack_type:
+                return sent, now_s - sent.sent_s
+        return None, 0.0 if oldest_s is None else now_s - oldest_s
 
     def _on_status(self, st: AgentStatus, judge_late: bool = True) -> None:
         c = self.counters
         c.statuses_n += 1
         now = time.perf_counter()
-        answers = st.ack_type != 0 and self._sent_type[st.ack_seq] == st.ack_type
+        answered: _Sent | None = None
+        round_trip_s = 0.0
+        if st.ack_type == 0:
+            c.unsolicited_n += 1
+        else:
+            answered, round_trip_s = self._answered(st, now)
+        answers = answered is not None
+        if answered is not None:
+            # The round trip of the frame answered, however often the SEQ wrapped while it
+            # waited (per-SEQ send times, as before, gave the newest frame's and read short).
+            c.acks_matched_n += 1
+            c.rtt_last_s = round_trip_s
+            c.rtt_max_s = max(c.rtt_max_s, round_trip_s)
+            c.rtt_samples.append(round_trip_s)
+            if len(c.rtt_samples) > _RTT_KEEP_N:
+                del c.rtt_samples[: _RTT_KEEP_N // 2]
         # An answer to a frame written after the RESET, or an unsolicited STATUS whose
         # last frame received was one: the agent has taken the RESET, so its state counts.
         # Unsolicited FAULTs matter most: with the STATUS answering the RESET lost, the
         # next RESET would clear a fault latched since, unseen (a dead-man trip after a
         # heartbeat, say).
-        took_reset = (answers or st.ack_type == 0) and self._after_reset[st.ack_seq]
-        round_trip_s = 0.0
-        if st.ack_type == 0:
-            c.unsolicited_n += 1
-        elif answers:
-            rtt = now - self._sent_s[st.ack_seq]
-            if math.isfinite(rtt) and rtt >= 0:
-                c.acks_matched_n += 1
-                c.rtt_last_s = rtt
-                c.rtt_max_s = max(c.rtt_max_s, rtt)
-                c.rtt_samples.append(rtt)
-                if len(c.rtt_samples) > _RTT_KEEP_N:
-                    del c.rtt_samples[: _RTT_KEEP_N // 2]
-                round_trip_s = rtt
-            self._sent_s[st.ack_seq] = math.nan  # one RTT per frame
-            round_trip_s = self._round_trip(st, now)
+        took_reset = (answered.after_reset if answered is not None
+                      else st.ack_type == 0 and self._after_reset[st.ack_seq])
         previous = self.status
         arrival_s = self.clock.now_s()
         # How late the answers come, two ways. The way back: this STATUS's uptime stamp,
@@ -452,11 +462,11 @@ class StepperFeedDrive(FeedDrive):
         # unnoticed, the drive staying armed while the agent held the motor.
         disarms = faulted and self._armed and not self._reset_pending
         if disarms or (faulted and (previous is None or previous.state is not AgentState.FAULT)):
-            log.error("stepper agent fault", faults=str(st.faults), state=st.state.name)
+            log.error("stepper agent fault", faults=st.faults.describe(), state=st.state.name)
             if disarms:
-                self.self_disarmed = f"agent fault {st.faults!s}"
+                self.self_disarmed = f"agent fault {st.faults.describe()}"
                 self.disarm(self.self_disarmed)
-            self._emit(StepperEventKind.AGENT_FAULT, str(st.faults))
+            self._emit(StepperEventKind.AGENT_FAULT, st.faults.describe())
 
 
 def _restarted(before_ms: int, now_ms: int, elapsed_s: float) -> bool:

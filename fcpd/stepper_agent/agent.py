@@ -152,12 +152,12 @@ class StepperAgent:
             # re-latched (a generic pigpio error then sent one nonzero rate per RESET).
             problem = self.backend.fault()
             if problem is None:
-                log.info("faults reset by the PC", faults=str(self.faults))
+                log.info("faults reset by the PC", faults=self.faults.describe())
                 self.faults = AgentFault.NONE
                 self.state = AgentState.STOPPED
             else:
                 log.warning("reset refused: the backend still reports a fault",
-                            faults=str(self.faults), problem=problem)
+                            faults=self.faults.describe(), problem=problem)
                 self.faults = (self.faults & ~LATCHED_FAULTS) | AgentFault.BACKEND
                 self.state = AgentState.FAULT
         if FeedFlags.ENABLE in cmd.flags and (
