@@ -85,6 +85,8 @@ def test_commands_are_acked_converted_and_run() -> None:
         assert drive.status is not None and drive.status.state is AgentState.RUNNING
         assert drive.status.target_steps_s == 400.0
         assert 0 < drive.counters.rtt_last_s < 0.1
+        assert drive.counters.acks_unmatched_n == 0
+        assert drive.link._read_size_n == 256 * 1024  # asyncio's TCP transport
         pc.cancel()
         drive.stop()
         await wait_for(lambda: agent.state is AgentState.STOPPED and motor.rate_steps_s == 0,
@@ -582,6 +584,9 @@ def test_deadman_over_a_pty_and_the_pc_side_conversion(tmp_path: Path) -> None:
         drive.arm()
         pc = asyncio.create_task(_keep_sending(drive, AREA_MM2 / 2))
         await wait_for(lambda: motor.rate_steps_s == -200.0)  # inverted, 0.5 mm/s
+        # What one read of the serial transport hands over at most, for the rule that a
+        # full read (more bytes waiting) is not judged late; 0 would turn the rule off.
+        assert drive.link._read_size_n == 1024
         pc.cancel()
         await asyncio.wait_for(agent.tripped.wait(), 1.0)
         assert agent.stopped_s - agent.last_run_feed_s < 0.010 + 0.030
@@ -702,6 +707,68 @@ def test_a_stall_of_the_daemons_own_loop_is_not_a_late_link() -> None:
         drive._on_bytes(batch)  # as one read after it
         assert drive.armed, drive.self_disarmed
         assert time.monotonic() - t0 >= 0.5
+        await sa.close()
+
+    run(main())
+
+
+def test_a_stall_read_back_in_serial_sized_chunks_is_not_a_late_link() -> None:
+    # The same stall, with the backlog handed over as a serial transport reads it, 1 kB at
+    # a time (serial_asyncio_fast): the newest STATUS of a full read is as old as the
+    # stall, and judging it disarmed the drive, "answers come 465 ms late" (a review).
+    # Only a read that emptied the port is judged.
+    async def main() -> None:
+        sa = await _ScriptedAgent.start(ack_timeout_s=0.2, heartbeat_s=0.1)
+        drive, w, link = sa.drive, sa.writer, sa.drive.link
+        seq = await sa.arm()
+        w.write(encode_status(1, _status(seq, MsgType.FEED, AgentState.RUNNING,
+                                         uptime_ms=1000)))
+        await wait_for(lambda: drive.status is not None and drive.status.uptime_ms == 1000,
+                       what="the first answer")
+        # 0.5 s of answers at 1 kHz (15.5 kB), the last one fresh.
+        batch = b"".join(
+            encode_status(2 + k, _status(seq, MsgType.FEED, AgentState.RUNNING,
+                                         uptime_ms=1000 + k + 1)) for k in range(500))
+        link._read_size_n = 1024  # as a serial transport reads
+        time.sleep(0.5)  # noqa: ASYNC251 - the stall under test: this event loop runs nothing
+        proto = link._proto
+        assert proto is not None
+        for i in range(0, len(batch), 1024):
+            link._received(proto, batch[i:i + 1024])
+        assert drive.armed, drive.self_disarmed
+        # A backlog the link itself holds still shows in the short read that ends it.
+        stale = encode_status(9, _status(seq, MsgType.FEED, AgentState.RUNNING,
+                                         uptime_ms=1000 + 500))
+        time.sleep(0.5)  # noqa: ASYNC251 - the answer above was sent 0.5 s before this read
+        link._received(proto, stale)
+        assert not drive.armed
+        assert drive.self_disarmed.startswith("the stepper agent's answers come")
+        await sa.close()
+
+    run(main())
+
+
+def test_an_answer_to_an_earlier_arms_reset_does_not_count_for_this_one() -> None:
+    # Disarmed and armed again within one round trip: the answer to the first arm's RESET
+    # FEED was taken for the second's, RESET stopped going out, and the second arm's RESET
+    # being lost, a fault the agent latched in between disarmed it (a review).
+    async def main() -> None:
+        sa = await _ScriptedAgent.start()
+        drive, w, feeds = sa.drive, sa.writer, sa.feeds
+        first_reset = await sa.arm()
+        drive.disarm("the operator's stop")
+        stop_seq, _ = await asyncio.wait_for(feeds.get(), 1.0)
+        await sa.arm()  # this RESET is lost: never answered
+        w.write(encode_status(1, _status(first_reset, MsgType.FEED, AgentState.RUNNING,
+                                         uptime_ms=sa.uptime_ms())))
+        w.write(encode_status(2, _status(stop_seq, MsgType.FEED, AgentState.FAULT,
+                                         AgentFault.DEADMAN, uptime_ms=sa.uptime_ms())))
+        await wait_for(lambda: drive.counters.acks_matched_n >= 2, what="both answers")
+        await asyncio.sleep(0.02)
+        assert drive.armed, drive.self_disarmed
+        drive.send(AREA_MM2, 0.0)  # the next FEED carries this arm's RESET again
+        _seq, cmd = await asyncio.wait_for(feeds.get(), 1.0)
+        assert FeedFlags.RESET in cmd.flags
         await sa.close()
 
     run(main())

@@ -128,6 +128,11 @@ class Link:
         # A serial open the connect timeout gave up on, still running in its thread.
         self._late_open: asyncio.Future[serial.Serial] | None = None
         self._transport: asyncio.WriteTransport | None = None
+        # The most one read of this transport hands over, and whether the last read was
+        # that full (more bytes were waiting): serial_asyncio_fast reads 1 kB at a time,
+        # asyncio's TCP transport 256 kB. 0 when unknown: no read counts as full.
+        self._read_size_n = 0
+        self.last_read_full = False
         self._paused = False
         self._pending: deque[bytes] = deque()
         self._pending_n = 0
@@ -327,6 +332,8 @@ class Link:
                 raise
             transport, _ = await connection_for_serial(loop, lambda: proto, port)
         assert isinstance(transport, asyncio.WriteTransport)
+        self._read_size_n = _read_size(transport)
+        self.last_read_full = False
         transport.set_write_buffer_limits(high=self.cfg.write_buffer_bytes,
                                           low=self.cfg.write_buffer_bytes // 4)
         self._transport = transport
@@ -378,6 +385,7 @@ class Link:
         if proto is not self._proto:
             return
         self.counters.rx_bytes_n += len(data)
+        self.last_read_full = 0 < self._read_size_n <= len(data)
         assert self._loop is not None
         self._last_rx_s = self._loop.time()
         self._on_data(data)
@@ -441,6 +449,17 @@ def _describe(exc: BaseException) -> str:
         return "timed out connecting"
     text = str(exc) or type(exc).__name__
     return text
+
+
+def _read_size(transport: asyncio.BaseTransport) -> int:
+    """How many bytes one read of ``transport`` hands over at most; 0 if it does not say.
+    (Neither transport publishes it: serial_asyncio_fast's ``_max_read_size``, asyncio's
+    selector transport's ``max_size``.)"""
+    for name in ("_max_read_size", "max_size"):
+        size = getattr(transport, name, None)
+        if isinstance(size, int) and size > 0:
+            return size
+    return 0
 
 
 def _close_late_port(opening: asyncio.Future[serial.Serial]) -> None:

@@ -71,6 +71,7 @@ class StepperCounters:
     heartbeats_n: int = 0
     statuses_n: int = 0
     acks_matched_n: int = 0
+    acks_unmatched_n: int = 0  # answers to no frame outstanding (duplicates, stale ones)
     unsolicited_n: int = 0
     bad_status_n: int = 0  # right CRC, wrong payload
     rtt_last_s: float = math.nan
@@ -94,7 +95,8 @@ class _Sent(NamedTuple):
     seq: int
     msg_type: int
     sent_s: float  # time.perf_counter() when written
-    after_reset: bool  # written after a FEED that carried this arm's RESET
+    arm_n: int  # the arm it was written in (0 before the first)
+    after_reset: bool  # written after a FEED that carried that arm's RESET
 
 
 class StepperFeedDrive(FeedDrive):
@@ -126,6 +128,7 @@ class StepperFeedDrive(FeedDrive):
         # in the FIFO of frames outstanding instead, which the SEQ's wrap cannot alias.)
         self._after_reset: list[bool] = [False] * 256
         self._reset_sent = False  # a FEED with RESET has gone out since the arm
+        self._arm_n = 0  # arms so far: an answer to a frame of an earlier arm is not this one's
         self._listeners: list[Callable[[StepperEvent], None]] = []
         self._heartbeat: asyncio.Task[None] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -182,6 +185,7 @@ class StepperFeedDrive(FeedDrive):
         if not self.link.connected:
             raise RuntimeError("cannot arm the stepper: its link is not connected")
         self._armed = True
+        self._arm_n += 1
         self._reset_pending = True
         self._reset_sent = False
         self._after_reset = [False] * 256  # nothing of an earlier arm counts
@@ -230,6 +234,7 @@ class StepperFeedDrive(FeedDrive):
             "connects": lc.connects_n, "reconnects": lc.reconnects_n, "losses": lc.losses_n,
             "tx_bytes": lc.tx_bytes_n, "tx_dropped": lc.tx_dropped_n,
             "feeds": c.feeds_n, "heartbeats": c.heartbeats_n, "acks": c.acks_matched_n,
+            "acks_unmatched": c.acks_unmatched_n,
             "bad_status": c.bad_status_n,
             "ack_rtt_last_ms": c.rtt_last_s * 1e3, "ack_rtt_max_ms": c.rtt_max_s * 1e3,
             "rate_steps_s": self.last_rate_steps_s,
@@ -289,28 +294,35 @@ class StepperFeedDrive(FeedDrive):
             flags |= FeedFlags.RESET
         self._write_feed(rate, flags)
 
-    def _next_seq(self, msg_type: MsgType) -> int:
-        """The SEQ of the frame about to be written, with what an answer to it is matched
-        against: its send time, its type, and whether it follows this arm's RESET."""
+    def _write(self, msg_type: MsgType, encode: Callable[[int], bytes],
+               carries_reset: bool = False) -> bool:
+        """Write the frame ``encode(seq)`` under the next SEQ, and keep it outstanding with
+        what an answer to it is matched against: its type, send time, arm, and whether it
+        follows this arm's RESET (a RESET FEED counts as following itself). Only a frame the
+        link took is kept, and only a RESET it took marks later frames: a refused write had
+        marked them for an agent that never saw the RESET, and left an entry in the FIFO
+        that no answer would ever match. (On the event loop only, like every write.)"""
         seq = self._seq = (self._seq + 1) & 0xFF
-        after_reset = self._after_reset[seq] = self._reset_pending and self._reset_sent
-        # deque.append is thread-safe: any thread sends.
-        self._outstanding.append(_Sent(seq, msg_type, time.perf_counter(), after_reset))
-        return seq
+        after_reset = self._reset_pending and (self._reset_sent or carries_reset)
+        sent_s = time.perf_counter()
+        written = self.link.write(encode(seq))
+        self._after_reset[seq] = written and after_reset
+        if written:
+            if carries_reset:
+                self._reset_sent = True
+            self._outstanding.append(_Sent(seq, msg_type, sent_s, self._arm_n, after_reset))
+        return written
 
     def _write_feed(self, rate_steps_s: float, flags: FeedFlags) -> None:
-        if FeedFlags.RESET in flags:
-            self._reset_sent = True  # before the SEQ: this FEED is marked too
-        seq = self._next_seq(MsgType.FEED)
-        frame = encode_feed(seq, FeedCommand(rate_steps_s, self.cfg.deadman_ms, flags))
+        cmd = FeedCommand(rate_steps_s, self.cfg.deadman_ms, flags)
         self.last_rate_steps_s = rate_steps_s
-        if self.link.write(frame):
+        if self._write(MsgType.FEED, lambda seq: encode_feed(seq, cmd),
+                       carries_reset=FeedFlags.RESET in flags):
             self.counters.feeds_n += 1
 
     def _write_heartbeat(self) -> None:
-        seq = self._next_seq(MsgType.HEARTBEAT)
-        frame = encode_heartbeat(seq, int(self.clock.now_s() * 1e3))
-        if self.link.write(frame):
+        uptime_ms = int(self.clock.now_s() * 1e3)
+        if self._write(MsgType.HEARTBEAT, lambda seq: encode_heartbeat(seq, uptime_ms)):
             self.counters.heartbeats_n += 1
 
     async def _beat(self) -> None:
@@ -361,25 +373,30 @@ class StepperFeedDrive(FeedDrive):
                 self.counters.bad_status_n += 1
                 continue
             statuses.append(st)
-        # Lateness is judged on the newest STATUS of a read only: after a stall of this
-        # event loop the older ones of the batch waited in our own buffer, not on the link.
+        # Lateness is judged on the newest STATUS of a read only, and only of a read that
+        # emptied the port: after a stall of this event loop the older ones waited in our
+        # own buffer, not on the link, and a serial transport hands that backlog over 1 kB
+        # at a time, whose newest frame is as old as the stall.
+        judge = not self.link.last_read_full
         for i, st in enumerate(statuses):
-            self._on_status(st, judge_late=i == len(statuses) - 1)
+            self._on_status(st, judge_late=judge and i == len(statuses) - 1)
 
     def _answered(self, st: AgentStatus, now_s: float) -> tuple[_Sent | None, float]:
         """The frame the answer ``st`` answers, taken from the FIFO of frames outstanding
-        (the frames before it were lost, or answered by a STATUS that was), and its round
-        trip. Not found (a second answer to one frame, or the FIFO cleared by a reconnect):
-        None, and as round trip a lower bound, the oldest frame's wait, or 0 with nothing
-        outstanding."""
-        outstanding, oldest_s = self._outstanding, None
-        while outstanding:
-            sent = outstanding.popleft()
-            if oldest_s is None:
-                oldest_s = sent.sent_s
+        with the frames before it (lost, or answered by a STATUS that was), and its round
+        trip. Not found (a second answer to one frame, a stale answer, an unknown type):
+        None and 0, and the FIFO is left as it was. Emptying it on a miss made the answers
+        to the frames still on their way miss too, each emptying it again: with round trips
+        longer than the FEED period, no answer matched again, so none took the RESET, no
+        FAULT in an answer disarmed, and round trips were no longer seen."""
+        outstanding = self._outstanding
+        for i, sent in enumerate(outstanding):
             if sent.seq == st.ack_seq and sent.msg_type == st.ack_type:
+                for _ in range(i + 1):
+                    outstanding.popleft()
                 return sent, now_s - sent.sent_s
-        return None, 0.0 if oldest_s is None else now_s - oldest_s
+        self.counters.acks_unmatched_n += 1
+        return None, 0.0
 
     def _on_status(self, st: AgentStatus, judge_late: bool = True) -> None:
         c = self.counters
@@ -406,7 +423,8 @@ class StepperFeedDrive(FeedDrive):
         # Unsolicited FAULTs matter most: with the STATUS answering the RESET lost, the
         # next RESET would clear a fault latched since, unseen (a dead-man trip after a
         # heartbeat, say).
-        took_reset = (answered.after_reset if answered is not None
+        took_reset = (answered.after_reset and answered.arm_n == self._arm_n
+                      if answered is not None
                       else st.ack_type == 0 and self._after_reset[st.ack_seq])
         previous = self.status
         arrival_s = self.clock.now_s()
