@@ -112,7 +112,9 @@ def prior_selection(store: TrialStore, cfg: FcpdConfig, source: Source = "simula
     at any reference force; and how many trials of this material, nozzle and geometry
     were left out and why: ``other_source``, ``not_ok`` (aborted or partial windows),
     ``temperature`` (more than TRANSFER_TEMPERATURE_TOL_C away), ``no_cost`` (an ok trial
-    without a positive RMSE). A trial stored before sources were recorded (2026-12-20)
+    without a positive RMSE whose ratio to F_r is finite, or with a reference that is not
+    a force > 0: a store another version or tool wrote may hold one, and the Tuner would
+    refuse the whole prior for it). A trial stored before sources were recorded (2026-12-20)
     has none: it is a simulation's when its print id says so (``fcpd --simulate`` names
     its run folders ``...-sim-...``), else it counts for either."""
     ctx = cfg.context
@@ -126,7 +128,8 @@ def prior_selection(store: TrialStore, cfg: FcpdConfig, source: Source = "simula
             left["not_ok"] += 1
         elif abs(t.temperature_c - ctx.temperature_c) > TRANSFER_TEMPERATURE_TOL_C:
             left["temperature"] += 1
-        elif t.rmse_n is None or t.rmse_n <= 0:
+        elif (t.rmse_n is None or not t.rmse_n > 0 or not t.reference_n > 0
+              or not 0 < t.rmse_n / t.reference_n < math.inf):
             left["no_cost"] += 1
         else:
             used.append(PriorTrial(Gains(t.kp, t.ki, t.kd, t.kdd), t.reference_n,

@@ -44,16 +44,74 @@ def _export(store: TrialStore, args: argparse.Namespace) -> int:
         print(f"{args.output}: that is the trial store itself (or one of its files);"
               " export to another file", file=sys.stderr)
         return 2
+    if args.output and _is_sqlite_file(Path(args.output)):
+        # Another store, say: an export used to replace it without a word.
+        print(f"{args.output}: that is an SQLite database (another trial store?);"
+              " export to another file", file=sys.stderr)
+        return 2
     text = store.export(args.format)
-    if args.output:
-        try:
-            Path(args.output).write_text(text, encoding="utf-8")
-        except OSError as exc:
-            print(f"{args.output}: cannot write: {exc.strerror}", file=sys.stderr)
-            return 2
-    else:
-        sys.stdout.write(text)
+    try:
+        if args.output:
+            _replace_file(Path(args.output), text.encode("utf-8"))
+        else:
+            _write_stdout(text)
+    except BrokenPipeError:
+        raise  # `fcpd trials export | head`: run_trials ends quietly
+    except OSError as exc:
+        print(f"{args.output or 'stdout'}: cannot write: {exc.strerror or exc}",
+              file=sys.stderr)
+        return 2
     return 0
+
+
+def _write_stdout(text: str) -> None:
+    """``text`` to stdout, all of it or an OSError."""
+    try:
+        fd = sys.stdout.fileno()
+    except (OSError, ValueError):  # no descriptor (a caller's capture): its own write
+        sys.stdout.write(text)
+        sys.stdout.flush()
+        return
+    sys.stdout.flush()
+    _write_all(fd, text.encode("utf-8"))
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    """Write all of ``data`` to ``fd``, or raise. (Python's buffered stdout let a short
+    write pass: an export into a full disk or past `ulimit -f` was cut short, exit 0.)"""
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view):]
+
+
+def _replace_file(path: Path, data: bytes) -> None:
+    """Put ``data`` at ``path`` whole or not at all: written beside it, synced, then
+    renamed over it. (Writing in place, a full disk left a cut export where a whole one
+    had been.)"""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        mode = path.stat().st_mode & 0o7777  # an export replaced keeps its permissions
+    except OSError:
+        mode = 0o644  # less the umask, as any new file
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
+        try:
+            _write_all(fd, data)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _is_sqlite_file(path: Path) -> bool:
+    try:
+        with path.open("rb") as f:
+            return f.read(16) == b"SQLite format 3\x00"
+    except OSError:
+        return False
 
 
 def _is_store_file(out: Path, store: Path) -> bool:

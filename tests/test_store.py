@@ -11,8 +11,10 @@ import sqlite3
 import subprocess
 import sys
 import textwrap
+import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any, cast
 
 import pytest
 
@@ -389,6 +391,87 @@ def test_the_store_refuses_an_infinite_cost_and_an_ok_trial_without_one(tmp_path
     with pytest.raises(StoreError, match="an ok trial needs its rmse_n"):
         store.add(trial(1, rmse_n=None))
     assert store.trials() == []
+
+
+def test_the_store_refuses_a_cost_whose_ratio_to_the_reference_is_not_finite(
+        tmp_path: Path) -> None:
+    # Finite each, but RMSE / F_r overflowed: stored with cost_norm Infinity, the trial
+    # made every later print with transfer refuse its whole prior and stop (a review).
+    store = SqliteTrialStore(tmp_path / "t.sqlite")
+    store.add(trial(1))
+    with pytest.raises(StoreError, match=r"record 1 .*rmse_n / reference_n.*not finite"):
+        store.add(trial(2, rmse_n=1e308, reference_n=0.001))
+    with pytest.raises(StoreError, match=r"record 1 .*reference_n must be a force > 0"):
+        store.add(trial(2, reference_n=0.0))
+    assert [t.window_index for t in store.trials()] == [1]
+
+
+def test_the_prior_leaves_out_a_stored_trial_the_tuner_cannot_use(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # A store written by another version or tool may hold one: the print goes on with the
+    # rest of the prior instead of stopping.
+    path = tmp_path / "farm.sqlite"
+    SqliteTrialStore(path).add_many([trial(i, reference_n=0.2) for i in range(1, 4)])
+    with sqlite3.connect(path) as db:
+        db.execute("UPDATE trials SET rmse_n = 1e308, reference_n = 1e-300,"
+                   " cost_norm = 9e999 WHERE window_index = 2")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[store]\npath = "{path}"\n[context]\nmaterial = "LCP"\n'
+                   'geometry = "tower"\nnozzle_mm = 0.4\ntemperature_c = 300.0\n'
+                   "[window]\nduration_s = 2.0\nsettle_s = 0.5\n")
+    assert main(["--simulate", "--json", "--out", str(tmp_path), "--config", str(cfg),
+                 "--reference", "0.3", "--windows", "1", "--transfer", "--no-report"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["transfer_prior_trials"] == 2
+    assert s["transfer_prior_left_out"] == {"no_cost": 1}
+
+
+def test_a_store_this_user_cannot_write_stops_a_print_before_it_starts(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # SQLite opens a file it may not write read-only, without a word; the print then ran
+    # to its end with every window failing to be stored (a review, 2026-12-21). The file
+    # is opened as SQLite would open it for a user without write access (root writes any
+    # file, so permissions cannot show it here).
+    path = tmp_path / "trials.sqlite"
+    SqliteTrialStore(path).add(trial(1))
+    connect = sqlite3.connect
+
+    def read_only(database: str, *args: Any, **kw: Any) -> sqlite3.Connection:
+        if Path(database) == path:
+            kw["uri"] = True
+            return cast(sqlite3.Connection, connect(f"{path.as_uri()}?mode=ro", *args, **kw))
+        return cast(sqlite3.Connection, connect(database, *args, **kw))
+
+    monkeypatch.setattr(sqlite3, "connect", read_only)
+    with pytest.raises(StoreError, match=r"cannot write the trial store \(attempt to write"
+                       r" a readonly database\): give this user write access"):
+        SqliteTrialStore(path)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[store]\npath = "{path}"\n')
+    runs = tmp_path / "runs"
+    assert main(["--simulate", "--config", str(cfg), "--windows", "1", "--no-report",
+                 "--out", str(runs)]) == 2
+    err = capsys.readouterr().err
+    assert "cannot write the trial store" in err and "Traceback" not in err
+    assert not runs.exists() or not any(runs.iterdir())
+    monkeypatch.undo()
+    assert [t.window_index for t in SqliteTrialStore(path).trials()] == [1]
+
+
+def test_opening_a_store_does_not_wait_for_a_writer(tmp_path: Path) -> None:
+    # The write check is skipped while another process holds the write lock: a daemon
+    # starting during a long import starts at once, as before.
+    path = tmp_path / "trials.sqlite"
+    SqliteTrialStore(path).add(trial(1))
+    with sqlite3.connect(path, isolation_level=None) as other:
+        other.execute("BEGIN IMMEDIATE")
+        t0 = time.monotonic()
+        store = SqliteTrialStore(path)
+        assert time.monotonic() - t0 < 2.0
+        other.execute("ROLLBACK")
+    store.add(trial(2))
+    assert len(store.trials()) == 2
 
 
 # -- bad input and damaged stores (found by review, 2026-12-20) -------------------------
@@ -908,3 +991,49 @@ def test_a_long_run_of_digits_is_refused_at_once() -> None:
         parse_trials(json.dumps([dict(good, kp="1" * 20000 + "x")]), "x.json")
     assert time.perf_counter() - t0 < 0.5
 
+
+
+def _fcpd_limited(args: list[str], cwd: Path, limit_bytes: int,
+                  stdout: int | None = None) -> subprocess.CompletedProcess[str]:
+    """``fcpd ARGS`` in a process whose files may grow to ``limit_bytes`` (a full disk)."""
+    import resource
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+
+    return subprocess.run([sys.executable, "-m", "fcpd", *args], cwd=cwd, text=True,
+                          stdout=stdout, stderr=subprocess.PIPE, preexec_fn=limit,
+                          timeout=120, check=False)
+
+
+def test_an_export_that_cannot_be_written_whole_says_so_and_keeps_the_last_one(
+        tmp_path: Path) -> None:
+    # To stdout a short write passed and the command said nothing, exit 0; with -o a full
+    # disk left a cut file where a whole export had been (a review, 2026-12-21).
+    store = tmp_path / "big.sqlite"
+    SqliteTrialStore(store).add_many(
+        [trial(i, stats={"pad": "x" * 2000}) for i in range(1, 200)])
+    good = tmp_path / "good.json"
+    assert main(["trials", "--store", str(store), "export", "--format", "json",
+                 "-o", str(good)]) == 0
+    whole = good.read_bytes()
+    assert len(whole) > 300_000
+    args = ["trials", "--store", str(store), "export", "--format", "json"]
+    with (tmp_path / "cut.json").open("w") as out:
+        r = _fcpd_limited(args, tmp_path, 100_000, stdout=out.fileno())
+    assert r.returncode == 2 and "stdout: cannot write: File too large" in r.stderr
+    r = _fcpd_limited([*args, "-o", str(good)], tmp_path, 100_000)
+    assert r.returncode == 2 and f"{good}: cannot write: File too large" in r.stderr
+    assert good.read_bytes() == whole
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")) == []
+
+
+def test_an_export_onto_another_database_is_refused(tmp_path: Path) -> None:
+    store, other = tmp_path / "a.sqlite", tmp_path / "b.sqlite"
+    for path, i in ((store, 1), (other, 2)):
+        s = SqliteTrialStore(path)
+        s.add(trial(i))
+        s.close()
+    before = _sha(other)
+    assert main(["trials", "--store", str(store), "export", "-o", str(other)]) == 2
+    assert _sha(other) == before

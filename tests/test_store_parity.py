@@ -141,12 +141,14 @@ def test_nan_inf_and_missing_costs_are_refused_and_nothing_changes(
         (trial(2, reference_n=float("inf")), "reference_n must be a finite number"),
         (trial(2, stats={"x": float("nan")}), "Out of range float"),
         (trial(2, rmse_n=None), "an ok trial needs its rmse_n"),
+        (trial(2, reference_n=-1.0), r"reference_n must be a force > 0 N \(got -1.0\)"),
+        (trial(2, rmse_n=1e308, reference_n=1e-3), r"rmse_n / reference_n.*not finite"),
     ]
     for t, message in bad:
         with pytest.raises(StoreError, match=message):
             store.add_many([trial(3), t])
     with pytest.raises(StoreError, match="nothing stored"):  # the database's own check
-        store.add(trial(2, reference_n=-1.0))
+        store.add(trial(2, status="bogus"))
     assert [t.window_index for t in store.trials()] == [1]
 
 

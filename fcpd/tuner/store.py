@@ -173,6 +173,13 @@ def trial_row(t: Trial) -> dict[str, Any]:
             raise ValueError(f"{f} must be a finite number (got {v!r})")
     if t.rmse_n is not None and not (math.isfinite(t.rmse_n) and t.rmse_n >= 0):
         raise ValueError(f"rmse_n must be a finite number >= 0 or None (got {t.rmse_n})")
+    if not t.reference_n > 0:
+        raise ValueError(f"reference_n must be a force > 0 N (got {t.reference_n!r})")
+    if t.rmse_n is not None and not math.isfinite(t.rmse_n / t.reference_n):
+        # Finite each, but RMSE / F_r overflows (1e308 / 0.001): stored as cost_norm
+        # Infinity, it made every later print with transfer refuse its prior and stop.
+        raise ValueError(f"rmse_n / reference_n, the cost transfer compares, is not finite"
+                         f" ({t.rmse_n!r} / {t.reference_n!r})")
     if t.status == "ok" and t.rmse_n is None:
         raise ValueError("an ok trial needs its rmse_n")
     if (isinstance(t.window_index, bool) or not isinstance(t.window_index, int)
@@ -396,6 +403,7 @@ class SqliteTrialStore(TrialStore):
                     self._db.execute("PRAGMA synchronous = FULL")
                     if version < SCHEMA_VERSION:
                         self._migrate()
+                    self._check_writable()
             except BaseException:
                 self._db.close()
                 raise
@@ -422,6 +430,33 @@ class SqliteTrialStore(TrialStore):
             raise StoreError(f"{self.path}: not an fcpd trial store (schema version"
                              f" {version}, but no trials table)")
         return version
+
+    def _check_writable(self) -> None:
+        """Raise if this process cannot write the store: a file or folder it may not write
+        (made by `sudo fcpd trials import`, say), which SQLite opens read-only without a
+        word. Until 2026-12-21 that was found only once the print ran, every window failing
+        to be stored. A write of the schema version as it is, rolled back; skipped while
+        another process holds the write lock (it is not waited for)."""
+        db = self._db
+        db.execute("PRAGMA busy_timeout = 0")
+        try:
+            db.execute("BEGIN IMMEDIATE")
+        except sqlite3.OperationalError as exc:
+            if "locked" in str(exc) or "busy" in str(exc):
+                return  # a writer holds it now; the store is found as it is
+            raise
+        finally:
+            db.execute("PRAGMA busy_timeout = 10000")
+        try:
+            version = int(db.execute("PRAGMA user_version").fetchone()[0])
+            db.execute(f"PRAGMA user_version = {version}")
+        except sqlite3.OperationalError as exc:
+            raise StoreError(f"{self.path}: cannot write the trial store ({exc}): give this"
+                             " user write access to the file and its folder, or name"
+                             " another store") from exc
+        finally:
+            if db.in_transaction:
+                db.execute("ROLLBACK")
 
     def _migrate(self) -> None:
         # Under the write lock, and reading the version only once holding it, so several
