@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
 import re
 import signal
 import sqlite3
@@ -1037,3 +1038,25 @@ def test_an_export_onto_another_database_is_refused(tmp_path: Path) -> None:
     before = _sha(other)
     assert main(["trials", "--store", str(store), "export", "-o", str(other)]) == 2
     assert _sha(other) == before
+
+
+def test_a_store_in_a_folder_nobody_may_write_is_explained(tmp_path: Path) -> None:
+    # SQLite reads a WAL store through a -shm file it must create beside it; in a
+    # read-only folder `fcpd trials list` said only "unable to open database file".
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    store = SqliteTrialStore(folder / "t.sqlite")
+    store.add(trial(1))
+    store.close()
+    if os.geteuid() != 0:
+        folder.chmod(0o555)
+    elif subprocess.run(["chattr", "+i", str(folder)], capture_output=True,
+                        check=False).returncode != 0:
+        pytest.skip("root, and chattr +i is not available: no folder is read-only")
+    try:
+        with pytest.raises(StoreError, match=r"unable to open database file \(its folder"
+                           r" .* is not writable, and reading a WAL store needs its -shm"):
+            SqliteTrialStore(folder / "t.sqlite", read_only=True)
+    finally:
+        subprocess.run(["chattr", "-i", str(folder)], capture_output=True, check=False)
+        folder.chmod(0o755)

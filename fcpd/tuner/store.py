@@ -24,6 +24,7 @@ import csv
 import io
 import json
 import math
+import os
 import re
 import sqlite3
 import threading
@@ -408,7 +409,17 @@ class SqliteTrialStore(TrialStore):
                 self._db.close()
                 raise
         except (OSError, sqlite3.Error) as exc:
-            raise StoreError(f"{self.path}: cannot open the trial store: {exc}") from exc
+            hint = ""
+            folder = self.path.parent
+            if (read_only and isinstance(exc, sqlite3.OperationalError)
+                    and not os.access(folder, os.W_OK)
+                    and not self.path.with_name(self.path.name + "-shm").exists()):
+                # SQLite reads a WAL store through its -shm file, which it must create.
+                hint = (f" (its folder {folder} is not writable, and reading a WAL store"
+                        " needs its -shm file there: copy the store to a folder you may"
+                        " write, or let this user write the folder)")
+            raise StoreError(f"{self.path}: cannot open the trial store: {exc}{hint}"
+                             ) from exc
 
     def _check_version(self) -> int:
         """The store's schema version; a StoreError for one newer than this fcpd's, or for
