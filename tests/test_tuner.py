@@ -126,9 +126,27 @@ def test_first_controller_is_the_manual_one_then_design_points_in_bounds() -> No
 def test_tell_refuses_costs_that_say_nothing(cost: float) -> None:
     tuner = Tuner(TunerConfig(), seed=0)
     tuner.tell(Gains(1, 1, 1, 1), 0.05)
-    with pytest.raises(ValueError, match=r"cost must be a number >= 0.*nothing was told"):
+    # With the log cost 0 is refused too, and the message says > 0 (it said >= 0).
+    with pytest.raises(ValueError, match=r"cost must be a number > 0.*nothing was told"):
         tuner.tell(Gains(2, 2, 2, 2), cost)
+    linear = Tuner(TunerConfig(cost_model="linear"), seed=0)
+    with pytest.raises(ValueError, match=r"cost must be a number >= 0.*nothing was told"):
+        linear.tell(Gains(2, 2, 2, 2), cost)
     assert tuner.n_observations == 1
+
+
+@pytest.mark.parametrize("gains", [(20.0, 20.0, 10.0, 0.0), np.array([20.0, 20, 10, 0])])
+def test_tell_names_gains_that_are_not_gains(gains: object) -> None:
+    # A tuple or an array failed deep inside with "'tuple' object has no attribute
+    # 'as_tuple'" (an outside review of the Python API).
+    tuner = Tuner(TunerConfig(), seed=0)
+    for tell in (lambda: tuner.tell(gains, 0.05),  # type: ignore[arg-type]
+                 lambda: tuner.tell(gains, math.inf),  # type: ignore[arg-type]
+                 lambda: tuner.tell_aborted(gains)):  # type: ignore[arg-type]
+        with pytest.raises(TypeError, match=r"gains must be fcpd.loop.gains.Gains\(kp, ki,"
+                           r" kd, kdd\), got .*Gains\(\*values\); nothing was told"):
+            tell()
+    assert tuner.n_observations == 0
 
 
 @pytest.mark.parametrize(("gains", "named"), [

@@ -659,7 +659,8 @@ class Tuner:
             return
         self._check_inside(gains)
         if not math.isfinite(cost) or cost < 0:
-            raise ValueError(f"cost must be a number >= 0 (math.inf for a window that"
+            least = "> 0" if self._log_cost else ">= 0"
+            raise ValueError(f"cost must be a number {least} (math.inf for a window that"
                              f" diverged), got {cost!r}; nothing was told")
         # What the model takes (per F_r with transfer, as _observed divides), checked
         # before anything is told: it may overflow or underflow where the cost does not.
@@ -686,6 +687,11 @@ class Tuner:
         """Refuse gains the GP cannot place: outside the search box (``cfg.bounds``) or not
         finite. Clipped onto the box's face, their cost would be filed under gains that
         never ran."""
+        if not isinstance(gains, Gains):
+            # A tuple or an array failed deep inside with "no attribute 'as_tuple'".
+            raise TypeError(f"gains must be fcpd.loop.gains.Gains(kp, ki, kd, kdd), got"
+                            f" {type(gains).__name__} {gains!r}: build one with"
+                            " Gains(*values); nothing was told")
         bad = self.space.outside(gains)
         if bad:
             raise ValueError(f"gains outside the search box: {'; '.join(bad)} (widen"
