@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import stat
 import sys
 from pathlib import Path
 
@@ -52,7 +54,7 @@ def _export(store: TrialStore, args: argparse.Namespace) -> int:
     text = store.export(args.format)
     try:
         if args.output:
-            _replace_file(Path(args.output), text.encode("utf-8"))
+            _write_export(Path(args.output), text.encode("utf-8"))
         else:
             _write_stdout(text)
     except BrokenPipeError:
@@ -84,30 +86,52 @@ def _write_all(fd: int, data: bytes) -> None:
         view = view[os.write(fd, view):]
 
 
-def _replace_file(path: Path, data: bytes) -> None:
-    """Put ``data`` at ``path`` whole or not at all: written beside it, synced, then
-    renamed over it. (Writing in place, a full disk left a cut export where a whole one
-    had been.)"""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+def _write_export(path: Path, data: bytes) -> None:
+    """Put ``data`` at ``path``. A regular file (or a new one) gets it whole or not at all:
+    written beside it, synced, then renamed over it, with the old file's mode and (where
+    this user may) owner; through a symlink, at its target. (Writing in place, a full disk
+    left a cut export where a whole one had been.) Anything else, a FIFO or a device
+    (`-o >(gzip > x.gz)`, `/dev/stdout`), is written in place, as before."""
     try:
-        mode = path.stat().st_mode & 0o7777  # an export replaced keeps its permissions
-    except OSError:
-        mode = 0o644  # less the umask, as any new file
+        st: os.stat_result | None = path.stat()  # through any symlink
+    except FileNotFoundError:
+        st = None
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        # By its own name: /dev/stdout resolves to /proc/self/fd/pipe:[…], which is no path.
+        with path.open("wb", buffering=0) as f:
+            _write_all(f.fileno(), data)
+        return
+    target = path.resolve()
+    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
     try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)  # less the umask
         try:
+            if st is not None:
+                os.fchmod(fd, stat.S_IMODE(st.st_mode))  # not less the umask: as it was
+                with contextlib.suppress(OSError):
+                    os.fchown(fd, st.st_uid, st.st_gid)
             _write_all(fd, data)
             os.fsync(fd)
         finally:
             os.close(fd)
-        os.replace(tmp, path)
+        os.replace(tmp, target)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    with contextlib.suppress(OSError):  # the rename itself, on disk
+        dir_fd = os.open(target.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
 
 
 def _is_sqlite_file(path: Path) -> bool:
+    """Whether ``path`` is a regular file that starts as an SQLite database does (a FIFO is
+    not opened: that waited for a writer, for ever)."""
     try:
+        if not stat.S_ISREG(path.stat().st_mode):
+            return False
         with path.open("rb") as f:
             return f.read(16) == b"SQLite format 3\x00"
     except OSError:

@@ -772,3 +772,47 @@ def test_an_answer_to_an_earlier_arms_reset_does_not_count_for_this_one() -> Non
         await sa.close()
 
     run(main())
+
+
+def test_a_backlog_that_never_drains_is_judged_late_all_the_same() -> None:
+    # Judging only reads that emptied the port left a backlog the event loop never drains
+    # unjudged: every read full, its newest answer ever older, 1.4 s late with the drive
+    # armed (a review of the rule). Full reads for longer than ack_timeout_s count.
+    async def main() -> None:
+        sa = await _ScriptedAgent.start(ack_timeout_s=0.2, heartbeat_s=0.1)
+        drive, w, link = sa.drive, sa.writer, sa.drive.link
+        seq = await sa.arm()
+        w.write(encode_status(1, _status(seq, MsgType.FEED, AgentState.RUNNING,
+                                         uptime_ms=sa.uptime_ms())))
+        await wait_for(lambda: drive.counters.acks_matched_n >= 1, what="the arm's answer")
+        link._read_size_n = 1024  # as a serial transport reads
+        proto = link._proto
+        assert proto is not None
+        backlog, n, t0 = bytearray(), 2, time.monotonic()
+        while drive.armed and time.monotonic() - t0 < 3.0:
+            for _ in range(60):  # the agent answers 1.9 kB per 30 ms; we read 1 kB of it
+                backlog += encode_status(n & 0xFF, _status(
+                    seq, MsgType.FEED, AgentState.RUNNING, uptime_ms=sa.uptime_ms()))
+                n += 1
+            link._received(proto, bytes(backlog[:1024]))
+            del backlog[:1024]
+            await asyncio.sleep(0.03)
+        assert not drive.armed, "a backlog that never drained was never judged"
+        assert drive.self_disarmed.startswith("the stepper agent's answers come")
+        assert time.monotonic() - t0 < 1.5
+        await sa.close()
+
+    run(main())
+
+
+def test_frames_sent_to_a_silent_agent_are_not_waited_for() -> None:
+    # With the link up and the agent silent, the frames sent meanwhile stayed outstanding,
+    # and the first answer after more than 256 of them matched one 256·k frames older.
+    async def main() -> None:
+        sa = await _ScriptedAgent.start(ack_timeout_s=0.2, heartbeat_s=0.05)
+        drive = sa.drive
+        await wait_for(lambda: not drive.agent_answering, 2.0, "the agent to fall silent")
+        assert len(drive._outstanding) <= 2  # at most the heartbeats since
+        await sa.close()
+
+    run(main())

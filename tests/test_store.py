@@ -1060,3 +1060,37 @@ def test_a_store_in_a_folder_nobody_may_write_is_explained(tmp_path: Path) -> No
     finally:
         subprocess.run(["chattr", "-i", str(folder)], capture_output=True, check=False)
         folder.chmod(0o755)
+
+
+def test_an_export_goes_through_symlinks_fifos_and_keeps_mode_and_owner(
+        tmp_path: Path) -> None:
+    # The whole-or-nothing rename (a review, 2026-12-21): it turned a symlink into a file
+    # and left its target as it was, hung for ever on a FIFO (the SQLite check opened it
+    # to read), and gave a 0666 file the umask's 0644.
+    import threading
+
+    store = tmp_path / "s.sqlite"
+    SqliteTrialStore(store).add(trial(1))
+    args = ["trials", "--store", str(store), "export", "-o"]
+    target, link = tmp_path / "real.csv", tmp_path / "link.csv"
+    target.write_text("old\n")
+    link.symlink_to(target.name)
+    assert main([*args, str(link)]) == 0
+    assert link.is_symlink() and target.read_text().startswith("print_id,")
+    kept = tmp_path / "kept.csv"
+    kept.write_text("old\n")
+    kept.chmod(0o666)
+    owner = 65534 if os.geteuid() == 0 else os.getuid()  # root can keep another's owner
+    os.chown(kept, owner, -1)
+    assert main([*args, str(kept)]) == 0
+    assert kept.stat().st_mode & 0o777 == 0o666 and kept.read_text().startswith("print_id,")
+    assert kept.stat().st_uid == owner
+    fifo = tmp_path / "ff"
+    os.mkfifo(fifo)
+    got: list[bytes] = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_bytes()), daemon=True)
+    reader.start()
+    assert main([*args, str(fifo)]) == 0
+    reader.join(10)
+    assert got and got[0].startswith(b"print_id,")
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")) == []

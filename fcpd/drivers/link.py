@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import socket
 from collections import deque
 from collections.abc import Callable
@@ -133,6 +134,9 @@ class Link:
         # asyncio's TCP transport 256 kB. 0 when unknown: no read counts as full.
         self._read_size_n = 0
         self.last_read_full = False
+        # When (event-loop time) the current run of full reads began; NaN after a short
+        # read. A run that lasts is a backlog that never drains, not a stall read back.
+        self.full_reads_since_s = math.nan
         self._paused = False
         self._pending: deque[bytes] = deque()
         self._pending_n = 0
@@ -334,6 +338,7 @@ class Link:
         assert isinstance(transport, asyncio.WriteTransport)
         self._read_size_n = _read_size(transport)
         self.last_read_full = False
+        self.full_reads_since_s = math.nan
         transport.set_write_buffer_limits(high=self.cfg.write_buffer_bytes,
                                           low=self.cfg.write_buffer_bytes // 4)
         self._transport = transport
@@ -381,6 +386,13 @@ class Link:
             self._set_state(LinkState.DISCONNECTED, self._error or "connection closed")
 
     # -- protocol callbacks -----------------------------------------------------------
+    @property
+    def full_reads_for_s(self) -> float:
+        """How long reads have come full, up to the last one (0 after a short read)."""
+        if not self.last_read_full:
+            return 0.0
+        return self._last_rx_s - self.full_reads_since_s
+
     def _received(self, proto: _Protocol, data: bytes) -> None:
         if proto is not self._proto:
             return
@@ -388,6 +400,10 @@ class Link:
         self.last_read_full = 0 < self._read_size_n <= len(data)
         assert self._loop is not None
         self._last_rx_s = self._loop.time()
+        if not self.last_read_full:
+            self.full_reads_since_s = math.nan
+        elif math.isnan(self.full_reads_since_s):
+            self.full_reads_since_s = self._last_rx_s
         self._on_data(data)
 
     def _lost(self, proto: _Protocol, exc: Exception | None) -> None:

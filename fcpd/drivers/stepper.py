@@ -336,6 +336,9 @@ class StepperFeedDrive(FeedDrive):
             silent = not age <= cfg.ack_timeout_s  # NaN (never heard) counts as silent
             if silent and not self._silent:
                 self._silent = True
+                # What it was sent meanwhile will not be answered: kept, an answer after
+                # more than 256 of them matched a frame 256·k older (a bogus round trip).
+                self._outstanding.clear()
                 if self._armed:
                     self.self_disarmed = "the stepper agent stopped answering"
                     self.disarm(self.self_disarmed)
@@ -376,8 +379,11 @@ class StepperFeedDrive(FeedDrive):
         # Lateness is judged on the newest STATUS of a read only, and only of a read that
         # emptied the port: after a stall of this event loop the older ones waited in our
         # own buffer, not on the link, and a serial transport hands that backlog over 1 kB
-        # at a time, whose newest frame is as old as the stall.
-        judge = not self.link.last_read_full
+        # at a time, whose newest frame is as old as the stall. Full reads for longer than
+        # ack_timeout_s are judged too: a backlog that never drains (this loop reading
+        # slower than the agent answers) had never been judged at all.
+        link = self.link
+        judge = not link.last_read_full or link.full_reads_for_s > self.cfg.ack_timeout_s
         for i, st in enumerate(statuses):
             self._on_status(st, judge_late=judge and i == len(statuses) - 1)
 
