@@ -475,10 +475,13 @@ def test_late_answers_disarm_like_silence(feeds_n: int) -> None:
             w.write(encode_status(10 + i, _status(seq, MsgType.FEED, AgentState.RUNNING,
                                                   uptime_ms=uptime_ms())))
             await asyncio.sleep(0.05)
-        for _ in range(feeds_n - 1):  # the SEQ wraps
+        for k in range(feeds_n - 1):  # the SEQ wraps
             drive.send(AREA_MM2, 0.0)
             seq, _cmd = await asyncio.wait_for(sa.feeds.get(), 1.0)
-        assert drive.armed
+            if k % 50 == 49:  # fresh news meanwhile: on a loaded host 600 sends outlast
+                w.write(encode_status(30, _status(  # ack_timeout_s, and silence disarmed
+                    seq, 0, AgentState.RUNNING, uptime_ms=uptime_ms())))
+        assert drive.armed, drive.self_disarmed
         # From here a growing backlog: each answer was sent half as far back as it took to
         # arrive (the agent's stamps advance at half the speed they come in).
         t_switch, up_switch = time.monotonic(), uptime_ms()

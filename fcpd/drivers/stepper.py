@@ -331,14 +331,18 @@ class StepperFeedDrive(FeedDrive):
             await asyncio.sleep(cfg.heartbeat_s)
             if not self.link.connected:
                 continue
-            self._write_heartbeat()
             age = self.clock.now_s() - self.status_t_s
             silent = not age <= cfg.ack_timeout_s  # NaN (never heard) counts as silent
+            if silent:
+                # What it was sent meanwhile will not be answered: kept, the first answer
+                # after more than 256 of them matched a frame 256·k older (a bogus round
+                # trip). Forgotten at every beat while it is silent (before this beat's
+                # heartbeat, whose answer may come), so fewer than heartbeat_s of frames
+                # wait when it answers again.
+                self._outstanding.clear()
+            self._write_heartbeat()
             if silent and not self._silent:
                 self._silent = True
-                # What it was sent meanwhile will not be answered: kept, an answer after
-                # more than 256 of them matched a frame 256·k older (a bogus round trip).
-                self._outstanding.clear()
                 if self._armed:
                     self.self_disarmed = "the stepper agent stopped answering"
                     self.disarm(self.self_disarmed)
