@@ -33,7 +33,7 @@ from typing import IO, Any
 import structlog
 
 from fcpd.loop.guard import Fault, FaultKind
-from fcpd.statedir import state_dir
+from fcpd.statedir import fsync_dir, state_dir
 
 log = structlog.get_logger("fcpd.interlock")
 
@@ -139,11 +139,7 @@ def write_state(path: Path, state: InterlockState) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
+    fsync_dir(path.parent)
 
 
 def _lock_path(path: Path) -> Path:

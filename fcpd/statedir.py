@@ -13,3 +13,13 @@ def state_dir() -> Path:
     changed environment (tests, a service's) is followed."""
     state = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
     return Path(state) / "fcpd"
+
+
+def fsync_dir(folder: Path) -> None:
+    """Make a rename or a new file in ``folder`` durable: fsync the folder itself (a
+    crash after ``os.replace`` may otherwise leave the old name on disk)."""
+    dir_fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)

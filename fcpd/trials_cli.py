@@ -9,6 +9,7 @@ import stat
 import sys
 from pathlib import Path
 
+from fcpd.statedir import fsync_dir
 from fcpd.tuner.store import (
     SqliteTrialStore,
     StoreError,
@@ -119,11 +120,7 @@ def _write_export(path: Path, data: bytes) -> None:
         tmp.unlink(missing_ok=True)
         raise
     with contextlib.suppress(OSError):  # the rename itself, on disk
-        dir_fd = os.open(target.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
+        fsync_dir(target.parent)
 
 
 def _is_sqlite_file(path: Path) -> bool:
