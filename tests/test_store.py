@@ -1094,3 +1094,21 @@ def test_an_export_goes_through_symlinks_fifos_and_keeps_mode_and_owner(
     reader.join(10)
     assert got and got[0].startswith(b"print_id,")
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")) == []
+
+
+def test_a_row_another_program_changed_is_named_not_a_traceback(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # Text in a REAL column (SQLite keeps it): `fcpd trials list` crashed with "Unknown
+    # format code 'f'", and a print's transfer prior would have with a TypeError (a review).
+    path = tmp_path / "t.sqlite"
+    SqliteTrialStore(path).add_many([trial(1), trial(2)])
+    with sqlite3.connect(path) as db:
+        db.execute("UPDATE trials SET kp = 'fifty' WHERE window_index = 2")
+    assert main(["trials", "--store", str(path), "list"]) == 2
+    err = capsys.readouterr().err
+    assert "its kp holds 'fifty', not a number" in err and "Traceback" not in err
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[store]\npath = "{path}"\n[window]\nduration_s = 2.0\nsettle_s = 0.5\n')
+    assert main(["--simulate", "--json", "--out", str(tmp_path), "--config", str(cfg),
+                 "--reference", "0.2", "--windows", "1", "--transfer", "--no-report"]) == 0
+    assert json.loads(capsys.readouterr().out).get("transfer_prior_trials", 0) == 0

@@ -263,10 +263,32 @@ def duplicate_message(location: str, n: int, row: dict[str, Any]) -> str:
             " window)")
 
 
+# Stored columns that hold numbers (may be NULL: rmse_n), the rest of _COLUMNS being text.
+_NUMBER_COLUMNS = (*_FINITE, "rmse_n", "window_index")
+
+
 def trial_from_row(r: Any) -> Trial:
-    """A trial from a stored row (anything indexable by column name)."""
+    """A trial from a stored row (anything indexable by column name). A row another
+    program changed so that a column holds the wrong kind of value (text in ``kp``) is a
+    :class:`StoreError` naming it: `fcpd trials list` had crashed on it with a traceback,
+    and a print's transfer prior with it."""
     values = {c: r[c] for c in _COLUMNS}
-    return Trial(**values, stats=json.loads(r["stats_json"]), id=int(r["id"]))
+    for c, v in values.items():
+        number = c in _NUMBER_COLUMNS
+        ok = (v is None and c == "rmse_n") or (
+            not isinstance(v, bool) and isinstance(v, int | float) if number
+            else isinstance(v, str))
+        if not ok:
+            raise StoreError(f"trial id {r['id']}: its {c} holds {v!r}, not"
+                             f" {'a number' if number else 'text'}: the store was changed"
+                             " by another program; correct or delete that row")
+    try:
+        stats = json.loads(r["stats_json"])
+    except (TypeError, ValueError) as exc:
+        raise StoreError(f"trial id {r['id']}: its stats_json is not JSON ({exc}): the store"
+                         " was changed by another program; correct or delete that row"
+                         ) from None
+    return Trial(**values, stats=stats, id=int(r["id"]))
 
 
 class TrialStore(ABC):
