@@ -270,6 +270,15 @@ class _ScriptedAgent:
         assert FeedFlags.RESET in cmd.flags
         return seq
 
+    async def arm_answered(self) -> int:
+        """:meth:`arm`, and the agent answers that RESET FEED at once, RUNNING; its SEQ."""
+        seq = await self.arm()
+        self.writer.write(encode_status(1, _status(seq, MsgType.FEED, AgentState.RUNNING,
+                                                   uptime_ms=self.uptime_ms())))
+        await wait_for(lambda: self.drive.counters.acks_matched_n >= 1,
+                       what="the arm's answer")
+        return seq
+
     async def close(self) -> None:
         await self.drive.close()
         self.server.close()
@@ -659,10 +668,7 @@ def test_a_queue_in_front_of_the_agent_disarms_too(queued_n: int) -> None:
         sa = await _ScriptedAgent.start(ack_timeout_s=0.2, heartbeat_s=0.1)
         drive, w = sa.drive, sa.writer
         uptime_ms = sa.uptime_ms
-        seq = await sa.arm()
-        w.write(encode_status(1, _status(seq, MsgType.FEED, AgentState.RUNNING,
-                                         uptime_ms=uptime_ms())))
-        await wait_for(lambda: drive.counters.acks_matched_n >= 1, what="the arm's answer")
+        await sa.arm_answered()
         drive.send(AREA_MM2, 0.0)
         seq, _cmd = await asyncio.wait_for(sa.feeds.get(), 1.0)  # answered 0.4 s late
         # The control loop goes on sending meanwhile (queued_n - 1 more FEEDs, spread over
@@ -783,11 +789,8 @@ def test_a_backlog_that_never_drains_is_judged_late_all_the_same() -> None:
     # armed (a review of the rule). Full reads for longer than ack_timeout_s count.
     async def main() -> None:
         sa = await _ScriptedAgent.start(ack_timeout_s=0.2, heartbeat_s=0.1)
-        drive, w, link = sa.drive, sa.writer, sa.drive.link
-        seq = await sa.arm()
-        w.write(encode_status(1, _status(seq, MsgType.FEED, AgentState.RUNNING,
-                                         uptime_ms=sa.uptime_ms())))
-        await wait_for(lambda: drive.counters.acks_matched_n >= 1, what="the arm's answer")
+        drive, link = sa.drive, sa.drive.link
+        seq = await sa.arm_answered()
         link._read_size_n = 1024  # as a serial transport reads
         proto = link._proto
         assert proto is not None

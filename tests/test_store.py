@@ -448,14 +448,7 @@ def test_a_store_this_user_cannot_write_stops_a_print_before_it_starts(
     with pytest.raises(StoreError, match=r"cannot write the trial store \(attempt to write"
                        r" a readonly database\): give this user write access"):
         SqliteTrialStore(path)
-    cfg = tmp_path / "c.toml"
-    cfg.write_text(f'[store]\npath = "{path}"\n')
-    runs = tmp_path / "runs"
-    assert main(["--simulate", "--config", str(cfg), "--windows", "1", "--no-report",
-                 "--out", str(runs)]) == 2
-    err = capsys.readouterr().err
-    assert "cannot write the trial store" in err and "Traceback" not in err
-    assert not runs.exists() or not any(runs.iterdir())
+    assert "cannot write the trial store" in _refused_print(tmp_path, path, capsys)
     monkeypatch.undo()
     assert [t.window_index for t in SqliteTrialStore(path).trials()] == [1]
 
@@ -613,20 +606,27 @@ def test_a_damaged_store_is_a_clear_error(tmp_path: Path,
     assert f"{path}: cannot read the trials" in capsys.readouterr().err
 
 
+def _refused_print(tmp_path: Path, store: Path, capsys: pytest.CaptureFixture[str]) -> str:
+    """A one-window print on ``store`` that must stop before it starts (exit 2, no run
+    folder, no traceback); what it said."""
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[store]\npath = "{store}"\n')
+    runs = tmp_path / "runs"
+    assert main(["--simulate", "--config", str(cfg), "--windows", "1", "--no-report",
+                 "--out", str(runs)]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert not runs.exists() or not any(runs.iterdir())
+    return err
+
+
 def test_a_store_that_cannot_be_opened_stops_a_print_before_it_starts(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "trials.sqlite"
     with sqlite3.connect(path) as db:
         db.execute("PRAGMA user_version = 99")
-    cfg = tmp_path / "c.toml"
-    cfg.write_text(f'[store]\npath = "{path}"\n')
-    runs = tmp_path / "runs"
-    assert main(["--simulate", "--config", str(cfg), "--windows", "1", "--no-report",
-                 "--out", str(runs)]) == 2
-    err = capsys.readouterr().err
+    err = _refused_print(tmp_path, path, capsys)
     assert "fcpd: cannot open the trial store" in err and "schema version 99" in err
-    assert "Traceback" not in err
-    assert not runs.exists() or not any(runs.iterdir())
 
 
 def test_trials_list_into_a_closed_pipe_is_quiet(tmp_path: Path) -> None:
