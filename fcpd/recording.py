@@ -128,12 +128,11 @@ def prior_selection(store: TrialStore, cfg: FcpdConfig, source: Source = "simula
             left["not_ok"] += 1
         elif abs(t.temperature_c - ctx.temperature_c) > TRANSFER_TEMPERATURE_TOL_C:
             left["temperature"] += 1
-        elif (t.rmse_n is None or not t.rmse_n > 0 or not t.reference_n > 0
-              or not 0 < t.rmse_n / t.reference_n < math.inf):
+        elif (cost := t.cost_norm if t.reference_n > 0 else None) is None or not (
+                0 < cost < math.inf):
             left["no_cost"] += 1
         else:
-            used.append(PriorTrial(Gains(t.kp, t.ki, t.kd, t.kdd), t.reference_n,
-                                   t.rmse_n / t.reference_n))
+            used.append(PriorTrial(Gains(t.kp, t.ki, t.kd, t.kdd), t.reference_n, cost))
     return used, left
 
 

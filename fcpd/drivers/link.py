@@ -129,11 +129,10 @@ class Link:
         # A serial open the connect timeout gave up on, still running in its thread.
         self._late_open: asyncio.Future[serial.Serial] | None = None
         self._transport: asyncio.WriteTransport | None = None
-        # The most one read of this transport hands over, and whether the last read was
-        # that full (more bytes were waiting): serial_asyncio_fast reads 1 kB at a time,
-        # asyncio's TCP transport 256 kB. 0 when unknown: no read counts as full.
+        # The most one read of this transport hands over: serial_asyncio_fast reads 1 kB
+        # at a time, asyncio's TCP transport 256 kB. 0 when unknown: no read counts as
+        # full (as long as that: more bytes were waiting).
         self._read_size_n = 0
-        self.last_read_full = False
         # When (event-loop time) the current run of full reads began; NaN after a short
         # read. A run that lasts is a backlog that never drains, not a stall read back.
         self.full_reads_since_s = math.nan
@@ -337,7 +336,6 @@ class Link:
             transport, _ = await connection_for_serial(loop, lambda: proto, port)
         assert isinstance(transport, asyncio.WriteTransport)
         self._read_size_n = _read_size(transport)
-        self.last_read_full = False
         self.full_reads_since_s = math.nan
         transport.set_write_buffer_limits(high=self.cfg.write_buffer_bytes,
                                           low=self.cfg.write_buffer_bytes // 4)
@@ -387,6 +385,11 @@ class Link:
 
     # -- protocol callbacks -----------------------------------------------------------
     @property
+    def last_read_full(self) -> bool:
+        """Whether the last read was as long as the transport's largest."""
+        return not math.isnan(self.full_reads_since_s)
+
+    @property
     def full_reads_for_s(self) -> float:
         """How long reads have come full, up to the last one (0 after a short read)."""
         if not self.last_read_full:
@@ -397,12 +400,11 @@ class Link:
         if proto is not self._proto:
             return
         self.counters.rx_bytes_n += len(data)
-        self.last_read_full = 0 < self._read_size_n <= len(data)
         assert self._loop is not None
         self._last_rx_s = self._loop.time()
-        if not self.last_read_full:
+        if not 0 < self._read_size_n <= len(data):
             self.full_reads_since_s = math.nan
-        elif math.isnan(self.full_reads_since_s):
+        elif not self.last_read_full:
             self.full_reads_since_s = self._last_rx_s
         self._on_data(data)
 

@@ -176,7 +176,7 @@ def trial_row(t: Trial) -> dict[str, Any]:
         raise ValueError(f"rmse_n must be a finite number >= 0 or None (got {t.rmse_n})")
     if not t.reference_n > 0:
         raise ValueError(f"reference_n must be a force > 0 N (got {t.reference_n!r})")
-    if t.rmse_n is not None and not math.isfinite(t.rmse_n / t.reference_n):
+    if t.cost_norm is not None and not math.isfinite(t.cost_norm):
         # Finite each, but RMSE / F_r overflows (1e308 / 0.001): stored as cost_norm
         # Infinity, it made every later print with transfer refuse its prior and stop.
         raise ValueError(f"rmse_n / reference_n, the cost transfer compares, is not finite"
@@ -262,6 +262,9 @@ def duplicate_message(location: str, n: int, row: dict[str, Any]) -> str:
             f" {row['window_index']}): already in the store (same printer, print and"
             " window)")
 
+
+# How long a store call waits for another process's write lock before it gives up.
+_BUSY_TIMEOUT_S = 10.0
 
 # Stored columns that hold numbers (may be NULL: rmse_n), the rest of _COLUMNS being text.
 _NUMBER_COLUMNS = (*_FINITE, "rmse_n", "window_index")
@@ -407,13 +410,13 @@ class SqliteTrialStore(TrialStore):
             if read_only:
                 # mode=ro: a missing file is an error, never a new empty store.
                 uri = f"{self.path.resolve().as_uri()}?mode=ro"
-                self._db = sqlite3.connect(uri, uri=True, timeout=10.0, isolation_level=None,
-                                           check_same_thread=False)
+                self._db = sqlite3.connect(uri, uri=True, timeout=_BUSY_TIMEOUT_S,
+                                           isolation_level=None, check_same_thread=False)
             else:
                 self.path.parent.mkdir(parents=True, exist_ok=True)
                 # The daemon calls the store from worker threads (asyncio.to_thread), one
                 # call at a time; the lock below keeps it that way even if callers overlap.
-                self._db = sqlite3.connect(self.path, timeout=10.0, isolation_level=None,
+                self._db = sqlite3.connect(self.path, timeout=_BUSY_TIMEOUT_S, isolation_level=None,
                                            check_same_thread=False)
             self._db.row_factory = sqlite3.Row
             try:
@@ -471,7 +474,7 @@ class SqliteTrialStore(TrialStore):
         to be stored. A write of the schema version as it is, rolled back; skipped while
         another process holds the write lock (it is not waited for)."""
         db = self._db
-        db.execute("PRAGMA busy_timeout = 0")
+        db.execute("PRAGMA busy_timeout = 0")  # restored to _BUSY_TIMEOUT_S below
         try:
             db.execute("BEGIN IMMEDIATE")
         except sqlite3.OperationalError as exc:
@@ -479,7 +482,7 @@ class SqliteTrialStore(TrialStore):
                 return  # a writer holds it now; the store is found as it is
             raise
         finally:
-            db.execute("PRAGMA busy_timeout = 10000")
+            db.execute(f"PRAGMA busy_timeout = {int(_BUSY_TIMEOUT_S * 1000)}")
         try:
             version = int(db.execute("PRAGMA user_version").fetchone()[0])
             db.execute(f"PRAGMA user_version = {version}")
