@@ -22,6 +22,7 @@ cost averaged over 16 realisations, polished by Nelder–Mead and re-scored on 6
 ``--find-f-star`` repeats it (a few minutes).
 
     python -m bench.foreign                           # fcpd and random search, both modes
+    python -m bench.foreign --methods optuna-tpe skopt-gp bayes-opt   # the peers (9 min)
     python -m bench.foreign --modes fresh --seeds 16 --methods fcpd random \\
         --set derivative_log_knee=0 model_drift=false
 """
@@ -39,7 +40,9 @@ import numpy as np
 from numba import njit
 from scipy.signal import lfilter
 
-from fcpd.config import TunerConfig
+from bench import methods
+from bench.fastplant import WindowResult
+from fcpd.config import FcpdConfig, TunerConfig
 from fcpd.loop.gains import Gains
 from fcpd.tuner.bo import Tuner
 
@@ -147,9 +150,45 @@ def true_cost(gains: Sequence[float] | np.ndarray, mode: str, m: int = 64,
     return total / m
 
 
+# The peers of the peer benchmark (bench.methods), as a user would script them: the same
+# box and first controller as fcpd's defaults, ln(RMSE) as their cost, and the best
+# window seen as their incumbent. A window that diverged is told as this RMSE (as
+# find_f_star scores it): ln of an infinite cost breaks their models.
+PEERS = ("optuna-tpe", "skopt-gp", "bayes-opt")
+DIVERGED_COST = 10.0
+
+
+def _window_result(rmse: float) -> WindowResult:
+    nan = math.nan
+    return WindowResult(rmse_n=rmse, max_abs_error_n=nan, force_max_n=nan, mean_error_n=nan)
+
+
+def tune_peer(mode: str, method: str, seed: int, windows_n: int) -> list[float]:
+    """:func:`tune` for a peer of :data:`PEERS`."""
+    peer = methods.make(method, FcpdConfig(), seed)
+    assert not isinstance(peer, methods.RelayAutotune | methods.FcpdRelay)
+    true: dict[tuple[float, ...], float] = {}
+    state = np.zeros(STATE_N)
+    out: list[float] = []
+    for w in range(windows_n):
+        g = peer.ask().as_tuple()
+        cost, state = run_window(g, state, np.random.default_rng([seed, w]), mode)
+        if not math.isfinite(cost):
+            state = np.zeros(STATE_N)
+            cost = DIVERGED_COST
+        peer.tell(Gains(*g), _window_result(cost))
+        key = tuple(round(v, 9) for v in peer.incumbent().as_tuple())
+        if key not in true:
+            true[key] = true_cost(key, mode)
+        out.append(true[key])
+    return out
+
+
 def tune(mode: str, method: str, seed: int, windows_n: int,
          overrides: dict[str, Any]) -> list[float]:
     """One run: the incumbent's true cost after each window (inf before there is one)."""
+    if method in PEERS:
+        return tune_peer(mode, method, seed, windows_n)
     true: dict[tuple[float, ...], float] = {}
     rng_random = np.random.default_rng(10_000 + seed)
     tuner = None if method == "random" else Tuner(TunerConfig(**overrides), seed=seed)
@@ -234,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--modes", nargs="+", default=["carry", "fresh"],
                     choices=["carry", "fresh"])
     ap.add_argument("--methods", nargs="+", default=["fcpd", "random"],
-                    choices=["fcpd", "random"])
+                    choices=["fcpd", "random", *PEERS])
     ap.add_argument("--seeds", type=int, default=16)
     ap.add_argument("--windows", type=int, default=40)
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON",

@@ -8,7 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from bench import foreign
+from bench import foreign, methods
+from bench.fastplant import WindowResult
+from fcpd.config import TunerConfig
+from fcpd.loop.gains import Gains
 
 
 def test_settled_is_the_first_window_from_which_the_incumbent_stays_in_the_band() -> None:
@@ -37,3 +40,35 @@ def test_the_benchmark_prints_one_line_per_mode_and_method(
     assert [line.split(":")[0] for line in lines] == ["fresh fcpd", "fresh random"]
     assert all("regret at 5: median" in line for line in lines)
     assert foreign.main(["--set", "nonsense=1"]) == 2
+
+
+def test_the_peers_tune_the_plant_as_the_peer_benchmark_scripts_them(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # Each peer starts on fcpd's first controller and reports the best window it saw;
+    # a diverged window reaches it as DIVERGED_COST, so its model stays finite.
+    first = TunerConfig().first_gains()
+    for name in foreign.PEERS:
+        curve = foreign.tune_peer("fresh", name, seed=1, windows_n=3)
+        assert len(curve) == 3 and all(math.isfinite(c) and c > 0 for c in curve)
+        assert curve[0] == pytest.approx(foreign.true_cost(
+            (first.kp, first.ki, first.kd, first.kdd), "fresh"))
+    assert foreign.main(["--modes", "carry", "--seeds", "1", "--windows", "3",
+                         "--methods", "optuna-tpe"]) == 0
+    assert capsys.readouterr().out.startswith("carry optuna-tpe: to 10 %")
+
+
+def test_a_diverged_window_reaches_a_peer_as_the_capped_cost(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    told: list[float] = []
+    real = methods.RandomSearch.tell
+
+    def spy(self: methods.RandomSearch, gains: Gains, result: WindowResult) -> None:
+        told.append(result.rmse_n)
+        real(self, gains, result)
+
+    monkeypatch.setattr(methods.RandomSearch, "tell", spy)
+    monkeypatch.setattr(foreign, "PEERS", ("random",))
+    monkeypatch.setattr(foreign, "run_window", lambda g, state, rng, mode: (math.inf, state))
+    monkeypatch.setattr(foreign, "true_cost", lambda g, mode: 1.0)
+    foreign.tune("carry", "random", seed=1, windows_n=2, overrides={})
+    assert told == [foreign.DIVERGED_COST, foreign.DIVERGED_COST]
