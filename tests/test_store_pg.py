@@ -307,9 +307,10 @@ def test_store_config_validation() -> None:
 
 
 @contextlib.contextmanager
-def read_insert_role(pg_url: str) -> Iterator[str]:
+def read_insert_role(pg_url: str, tables: str = "SELECT, INSERT") -> Iterator[str]:
     """A login role that may only read and insert in the test's schema (a farm printer's,
-    docs/store.md); yields its URL and drops the role afterwards."""
+    docs/store.md), or do what ``tables`` grants on its tables; yields its URL and drops
+    the role afterwards."""
     role = f"fcpd_app_{uuid.uuid4().hex[:8]}"
     password = uuid.uuid4().hex
     schema = dict(parse_qsl(urlsplit(pg_url).query))["options"].split("=", 1)[1]
@@ -320,7 +321,7 @@ def read_insert_role(pg_url: str) -> Iterator[str]:
             pytest.skip("the test server's role may not create roles (.ci/postgres-start's"
                         " may)")
         conn.execute(f"GRANT USAGE ON SCHEMA {schema} TO {role}")
-        conn.execute(f"GRANT SELECT, INSERT ON ALL TABLES IN SCHEMA {schema} TO {role}")
+        conn.execute(f"GRANT {tables} ON ALL TABLES IN SCHEMA {schema} TO {role}")
         conn.execute(f"GRANT USAGE ON ALL SEQUENCES IN SCHEMA {schema} TO {role}")
     parts = urlsplit(pg_url)
     try:
@@ -425,3 +426,45 @@ def test_a_role_that_may_not_migrate_an_older_schema_queues_rather_than_loses(
         store = open_trial_store(app_url)
         assert store.add(trial(1))
         store.close()
+
+
+def test_a_role_that_may_not_insert_keeps_the_windows_in_the_outbox(
+        pg_url: str, tmp_path: Path) -> None:
+    # Granted SELECT only: every window used to fail as bad data, kept by neither store.
+    # It is unavailable now, with the grant that mends it, and delivered once granted.
+    owner = open_trial_store(pg_url)
+    assert owner.schema_version == SCHEMA_VERSION  # its owner's connection migrates it
+    owner.close()
+    with read_insert_role(pg_url, tables="SELECT") as app_url:
+        store = open_trial_store(app_url)
+        with pytest.raises(StoreUnavailableError,
+                           match=r"this role may not insert trials .*GRANT INSERT ON trials"):
+            store.add(trial(1))
+        store.close()
+        outbox = tmp_path / "outbox.sqlite"
+
+        async def denied() -> None:
+            writer = TrialWriter(open_trial_store(app_url), SqliteTrialStore(outbox),
+                                 retry_s=10.0)
+            assert [await writer.add(trial(i)) for i in (1, 2)] == ["queued"] * 2
+            await writer.close()
+
+        asyncio.run(denied())
+        assert [t.window_index for t in SqliteTrialStore(outbox).trials()] == [1, 2]
+        role = urlsplit(app_url).username
+        schema = dict(parse_qsl(urlsplit(pg_url).query))["options"].split("=", 1)[1]
+        with psycopg.connect(pg_url, autocommit=True) as conn:
+            # The grant the message names, and no other: the id column is an identity,
+            # whose sequence needs none (docs/store.md).
+            conn.execute(f"REVOKE ALL ON ALL SEQUENCES IN SCHEMA {schema} FROM {role}")
+            conn.execute(f"GRANT INSERT ON trials TO {role}")
+
+        async def granted() -> None:
+            writer = TrialWriter(open_trial_store(app_url), SqliteTrialStore(outbox),
+                                 retry_s=0.05)
+            await writer.start()
+            await _wait_delivered(writer)
+            assert await writer.close() == 0
+
+        asyncio.run(granted())
+    assert [t.window_index for t in open_trial_store(pg_url).trials()] == [1, 2]

@@ -305,6 +305,16 @@ class PostgresTrialStore(TrialStore):
                 if not n:
                     raise self._failure(exc, "nothing stored") from exc
                 raise StoreError(duplicate_message(self._location, n, rows[n - 1])) from exc
+            except psycopg.errors.InsufficientPrivilege as exc:
+                # A printer's role that may read but not insert (granted SELECT only):
+                # unavailable, not bad data, so the daemon's windows wait in the outbox
+                # until the owner grants it (until 2026-12-21 each was a StoreError, and
+                # no window of the print reached either store).
+                raise StoreUnavailableError(
+                    f"{self._location}: nothing stored: this role may not insert trials"
+                    f" ({_one_line(exc)}); as the database's owner, GRANT INSERT ON trials"
+                    " TO it (an identity column: no grant on a sequence is needed)"
+                    ) from exc
             except psycopg.Error as exc:
                 where = (f"record {n} ({rows[n - 1]['print_id']} window"
                          f" {rows[n - 1]['window_index']})" if n else "store unwritable")
