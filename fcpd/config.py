@@ -139,6 +139,14 @@ class RelayConfig(_Section):
 PAPER_HAND_TUNING = GainsConfig(kp=50.0, ki=50.0, kd=0.0, kdd=0.0)
 
 
+# TunerConfig.without_plant_assumptions: the settings measured on fcpd's plants that cost
+# most on a plant unlike them (docs/tuner.md, "An independent plant"), turned off.
+PLANT_ASSUMPTIONS_OFF: dict[str, Any] = {
+    "derivative_log_knee": 0.0, "model_drift": False, "min_ki_fraction": 0.0,
+    "integral_time_max_s": None, "incumbent_margin": 0.0,
+}
+
+
 class TunerConfig(_Section):
     """Continuous Bayesian optimisation of the four gains."""
 
@@ -262,6 +270,17 @@ class TunerConfig(_Section):
                         f" [{low}, {high}]{why}"
                     )
         return self
+
+    @classmethod
+    def without_plant_assumptions(cls, **fields: Any) -> TunerConfig:
+        """The defaults with the four settings that encode what fcpd's own plants are like
+        turned off (:data:`PLANT_ASSUMPTIONS_OFF`: the derivative gains' log scale, the
+        drift model, the integral rule and the incumbent margin), and any ``fields`` given:
+        for a harness whose plant is known to be unlike docs/plant-model.md's. On an
+        independent plant they end among the peers instead of behind them, and on fcpd's
+        own plant they settle 34-38 windows later (docs/tuner.md, "An independent
+        plant")."""
+        return cls(**{**PLANT_ASSUMPTIONS_OFF, **fields})
 
     def first_gains(self) -> GainsConfig:
         """The controller a print starts on before the tuner's first choice: the warm-up's,

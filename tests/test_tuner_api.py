@@ -184,3 +184,20 @@ def test_the_prior_cap_breaks_a_tie_in_f_r_by_age_not_by_float_error() -> None:
                   prior=old + new)
     assert tuner.prior_references_n == [0.2, 0.4]
     assert tuner.prior_used == 10
+
+
+def test_the_plant_agnostic_config_searches_the_whole_box_without_a_drift_model() -> None:
+    cfg = TunerConfig.without_plant_assumptions(xi=0.01)
+    assert cfg.xi == 0.01  # other fields as given
+    tuner = Tuner(cfg, seed=1)
+    assert not tuner.time_aware
+    # Kd = 50 lies mid-axis on the linear scale (0.73 of it on the default log scale).
+    mid = tuner.space.to_unit(Gains(25, 25, 50, 50))
+    np.testing.assert_allclose(mid, [0.5, 0.5, 0.5, 0.5])
+    # No integral rule: a controller without integral action may be proposed and judged.
+    assert tuner.rule.ok(np.array([[1.0, 0.0, 0.5, 0.5]]))[0]
+    assert cfg.incumbent_margin == 0.0
+    default = Tuner(TunerConfig(), seed=1)
+    assert default.time_aware and not default.rule.ok(np.array([[1.0, 0.0, 0.5, 0.5]]))[0]
+    with pytest.raises(ValueError, match="xi"):
+        TunerConfig.without_plant_assumptions(xi=-1.0)

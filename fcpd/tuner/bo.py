@@ -12,6 +12,9 @@ Use it with or without the daemon::
         tuner.tell(gains, rmse_n)
     print(tuner.best())                  # incumbent by posterior mean
 
+The defaults encode what fcpd's own plants are like (docs/tuner.md, "An independent
+plant"); for a plant known to be unlike them, ``TunerConfig.without_plant_assumptions()``.
+
 By default the GP models ln(cost) (``cost_model = "log"``): window RMSEs span more than an
 order of magnitude between good and unstable controllers; on a log scale the window noise is
 roughly constant and one bad window does not flatten the model everywhere else. EI's ξ is in
