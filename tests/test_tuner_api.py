@@ -201,3 +201,18 @@ def test_the_plant_agnostic_config_searches_the_whole_box_without_a_drift_model(
     assert default.time_aware and not default.rule.ok(np.array([[1.0, 0.0, 0.5, 0.5]]))[0]
     with pytest.raises(ValueError, match="xi"):
         TunerConfig.without_plant_assumptions(xi=-1.0)
+
+
+@pytest.mark.parametrize("bad", ["0.2", np.array([0.2]), True, [0.2]])
+def test_a_refused_abort_tells_nothing_and_leaves_the_next_window_alone(bad: object) -> None:
+    # The provisional mark went in before the RMSE's check failed: the next window told
+    # was then capped at 1.5 x its own cost, as if it had aborted (found by review).
+    tuner = Tuner(TunerConfig(), seed=1)
+    g = tuner.ask()
+    with pytest.raises(TypeError, match="rmse_so_far_n must be a number"):
+        tuner.tell_aborted(g, bad)  # type: ignore[arg-type]
+    assert tuner.n_observations == 0
+    tuner.tell(g, 0.05)
+    tuner.tell(tuner.ask(), 0.04)
+    assert tuner._costs == [0.05, 0.04]
+    assert tuner.tell_aborted(tuner.ask(), np.float64(0.3)) == pytest.approx(1.5 * 0.05)

@@ -730,22 +730,31 @@ class Tuner:
         capped cost: ``abort_cost_factor`` × the worst *complete* window so far — clearly
         bad to the GP, never so large that it flattens the model elsewhere. Before any
         complete window, the RMSE it measured (or 1 N when there is none). Returns the
-        cost told. Gains outside the search box raise ``ValueError``, as in :meth:`tell`.
+        cost told. Gains outside the search box raise ``ValueError``, as in :meth:`tell`,
+        and an ``rmse_so_far_n`` that is not a number ``TypeError``; either way nothing is
+        told.
         """
         self._check_inside(gains)
+        if rmse_so_far_n is not None and (
+                isinstance(rmse_so_far_n, bool | np.bool_ | str | bytes)
+                or not isinstance(rmse_so_far_n, int | float | np.integer | np.floating)):
+            # Checked before anything changes: a failure after the provisional mark had
+            # left it on the next window told, which was then capped as if aborted.
+            raise TypeError(f"rmse_so_far_n must be a number (N) or None, got"
+                            f" {rmse_so_far_n!r}; nothing was told")
         worst = max(self._complete_costs, default=0.0)
-        if worst > 0:
+        provisional = worst <= 0
+        if not provisional:
             cost = self.cfg.abort_cost_factor * worst
+        elif rmse_so_far_n is not None and math.isfinite(rmse_so_far_n) and rmse_so_far_n > 0:
+            cost = float(rmse_so_far_n)
         else:
+            cost = 1.0
+        if provisional:
             # No complete window to cap by yet: a stand-in, which follows the cap (factor
             # x the worst complete window so far) as complete windows come, so the cost's
             # unit does not matter.
             self._provisional.append(self.n_observations)
-            if (rmse_so_far_n is not None and math.isfinite(rmse_so_far_n)
-                    and rmse_so_far_n > 0):
-                cost = rmse_so_far_n
-            else:
-                cost = 1.0
         self._aborted.append(self.n_observations)
         self._tell(gains, cost)
         return cost
