@@ -414,8 +414,12 @@ class Daemon:
         return Incumbent(rec.gains, i, rec.rmse_n, rec.rmse_n)
 
     def _fallback_gains(self) -> Gains:
+        """The incumbent, or before there is one the last controller that completed a
+        window (the warm-up's at first). Not the loop's current gains: after a fault they
+        are the faulting window's, which a re-arm would then have deployed again as "the
+        best controller so far" (until 2026-12-21)."""
         best = self._best(refit=False)
-        return best.gains if best is not None else self.loop.gains
+        return best.gains if best is not None else self.loop.last_good_gains
 
     async def _next_gains(self) -> Gains:
         """The tuner's next proposal; on any tuner error, the best controller so far."""

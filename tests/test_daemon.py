@@ -493,3 +493,72 @@ def test_a_failing_tick_in_push_mode_stops_the_feed_and_raises() -> None:
     asyncio.run(main())
     assert sent[-1] == 0.0
     assert 0.0 in sent[-3:]
+
+
+class _SpikeOnce(ForceSensor):
+    """The simulated sensor, reporting ``force_n`` once in each window of ``windows``
+    (a few samples in), as a blob on the nozzle would."""
+
+    def __init__(self, inner: ForceSensor, windows: set[int], force_n: float) -> None:
+        self.inner, self.windows, self.force_n = inner, set(windows), force_n
+        self.daemon: Daemon | None = None
+
+    @property
+    def period_s(self) -> float:
+        return self.inner.period_s
+
+    async def read(self) -> ForceSample:
+        s = await self.inner.read()
+        loop = self.daemon.loop if self.daemon is not None else None
+        if loop is not None and loop.window_open and loop.window_index in self.windows \
+                and loop._acc is not None and loop._acc._n > 5:
+            self.windows.discard(loop.window_index)
+            return dataclasses.replace(s, force_n=self.force_n)
+        return s
+
+    @property
+    def bad_frames_in_row(self) -> int:
+        return self.inner.bad_frames_in_row
+
+    @property
+    def link_up(self) -> bool:
+        return self.inner.link_up
+
+
+def test_a_tuner_failure_after_a_fault_never_deploys_the_faulting_gains() -> None:
+    # No window complete yet, window 2's controller trips the hard force limit, the
+    # operator re-arms, and the next proposal fails (a worker crash): the fallback was the
+    # loop's current gains, the ones that had just faulted (found by review).
+    cfg = FcpdConfig().with_overrides(SHORT_WINDOWS)
+    printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+    sensor = _SpikeOnce(printer.sensor, {1, 2}, 3.0)  # above the 2.5 N hard limit
+    hal = Hal(sensor, printer.feed, printer.motion, printer.clock)
+    daemon = Daemon(cfg, hal, virtual_time=True, max_windows=3, seed=1, stop_on_fault=False)
+    sensor.daemon = daemon
+    tuner = daemon.tuner
+    assert tuner is not None
+    real_ask, asks = tuner.ask, {"n": 0}
+
+    def ask() -> Gains:
+        asks["n"] += 1
+        if asks["n"] == 2:
+            raise RuntimeError("a worker crash")
+        return real_ask()
+
+    tuner.ask = ask  # type: ignore[method-assign]
+
+    async def rearmer() -> None:
+        while True:
+            await asyncio.sleep(0)
+            if daemon.guard.fault is not None and daemon.loop._pending is not None:
+                daemon.rearm()
+
+    daemon.add_task("rearmer", rearmer())
+    with capture_logs() as logs:
+        result = asyncio.run(daemon.run())
+    faulted = result.records[1]
+    assert faulted.status == "aborted" and faulted.gains != daemon.loop.last_good_gains
+    failed = [e for e in logs if e["event"].startswith("tuner failed")]
+    warmup = Gains(**cfg.tuner.first_gains().model_dump())
+    assert [e["gains"] for e in failed] == [str(warmup)]
+    assert result.records[2].gains == warmup
