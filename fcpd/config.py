@@ -251,25 +251,31 @@ class TunerConfig(_Section):
     @model_validator(mode="after")
     def _manual_inside_bounds(self) -> Self:
         # The GP sees points of the box only; a first controller outside it would be
-        # recorded at the wrong place. The relay falls back to its warm-up gains.
+        # recorded at the wrong place. The relay falls back to its warm-up gains. ("random"
+        # gives the Tuner a random first point; the daemon's warm-up on first_gains() is
+        # checked in FcpdConfig, so a harness's box in other units still runs.)
         checked = {"manual": ("manual_gains", self.hand_gains),
                    "auto": ("manual_gains" if self.manual_gains is not None
                             else "relay.warmup_gains", self.first_gains()),
                    "relay": ("relay.warmup_gains", self.relay.warmup_gains)}.get(self.initial)
         if checked is not None:
-            label, gains = checked
-            for name in ("kp", "ki", "kd", "kdd"):
-                low, high = getattr(self.bounds, name)
-                value = getattr(gains, name)
-                if not low <= value <= high:
-                    why = (" (initial = \"auto\" without manual_gains starts on these;"
-                           " give manual_gains or warmup_gains inside the box)"
-                           if self.initial == "auto" and self.manual_gains is None else "")
-                    raise ValueError(
-                        f"{label}: {name} = {value} is outside bounds.{name}"
-                        f" [{low}, {high}]{why}"
-                    )
+            self._check_in_box(*checked)
         return self
+
+    def _check_in_box(self, label: str, gains: GainsConfig) -> None:
+        """Raise naming ``label`` when ``gains`` lie outside the search box."""
+        for name in ("kp", "ki", "kd", "kdd"):
+            low, high = getattr(self.bounds, name)
+            value = getattr(gains, name)
+            if not low <= value <= high:
+                why = (f" (initial = \"{self.initial}\" without manual_gains starts on these;"
+                       " give manual_gains or warmup_gains inside the box)"
+                       if self.initial in ("auto", "random") and self.manual_gains is None
+                       else "")
+                raise ValueError(
+                    f"{label}: {name} = {value} is outside bounds.{name}"
+                    f" [{low}, {high}]{why}"
+                )
 
     @classmethod
     def without_plant_assumptions(cls, **fields: Any) -> TunerConfig:
@@ -284,10 +290,13 @@ class TunerConfig(_Section):
 
     def first_gains(self) -> GainsConfig:
         """The controller a print starts on before the tuner's first choice: the warm-up's,
-        and the cold start's first design point (a relay's fallback): ``manual_gains``,
-        or ``relay.warmup_gains`` with ``initial = "relay"`` (no manual gains assumed),
-        and with ``"auto"`` ``manual_gains`` if given, else ``relay.warmup_gains``."""
-        if self.initial == "relay" or (self.initial == "auto" and self.manual_gains is None):
+        the recovery's until a window completes, and the cold start's first design point (a
+        relay's fallback): ``manual_gains``, or ``relay.warmup_gains`` with ``initial =
+        "relay"`` (no manual gains assumed), and with ``"auto"`` and ``"random"``
+        ``manual_gains`` if given, else ``relay.warmup_gains``. (``"random"`` without them
+        warmed up on the paper's aggressive hand tuning until 2026-12-21.)"""
+        if self.initial == "relay" or (self.initial in ("auto", "random")
+                                       and self.manual_gains is None):
             return self.relay.warmup_gains
         return self.hand_gains
 
@@ -613,6 +622,18 @@ class FcpdConfig(_Section):
                 f" {2 * period_ms:g} ms at [control] rate_hz = {self.control.rate_hz:g}, or"
                 f" the agent stops the motor between FEEDs; 5 periods"
                 f" ({math.ceil(5 * period_ms)} ms) is the rule (got {stepper.deadman_ms})")
+        return self
+
+    @model_validator(mode="after")
+    def _warmup_inside_the_box(self) -> Self:
+        # With initial = "random" the daemon still warms up, and recovers until a window
+        # completes, on first_gains(): unchecked until 2026-12-21, so manual gains far
+        # outside the box ran on the machine (found by review).
+        t = self.tuner
+        if t.initial == "random":
+            first = t.first_gains()
+            label = "relay.warmup_gains" if first is t.relay.warmup_gains else "manual_gains"
+            t._check_in_box(f"tuner.{label}", first)
         return self
 
     @model_validator(mode="after")

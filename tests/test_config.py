@@ -10,6 +10,7 @@ import pytest
 
 from fcpd.config import (
     PAPER_HAND_TUNING,
+    BoundsConfig,
     ConfigError,
     FcpdConfig,
     TunerConfig,
@@ -249,3 +250,20 @@ def test_a_deadman_shorter_than_two_control_periods_is_refused(tmp_path: Path) -
     assert stepper is not None and stepper.deadman_ms == 50
     path.write_text(link)  # 1 kHz and 5 ms: 5 periods
     assert load_config(path).links.stepper is not None
+
+
+def test_with_a_random_first_point_the_daemon_still_warms_up_on_gains_inside_the_box() -> None:
+    # "random" was left out of the box check, and without manual gains it warmed up and
+    # recovered on the paper's Kp = Ki = 50 (found by review).
+    text = '[tuner]\ninitial = "random"\n[tuner.manual_gains]\nkp = 400.0\nki = 900.0\n'
+    with pytest.raises(ConfigError) as info:
+        parse_config(text, "c.toml")
+    assert "[tuner] manual_gains: kp = 400.0 is outside bounds.kp [0.0, 50.0]" in str(info.value)
+    cfg = parse_config('[tuner]\ninitial = "random"\n', "c.toml")
+    assert cfg.tuner.first_gains() == cfg.tuner.relay.warmup_gains
+    with pytest.raises(ConfigError, match=r"warmup_gains: kp = 5.0 is outside bounds.kp"
+                                          r" \[10.0, 50.0\] \(initial = \"random\""):
+        parse_config('[tuner]\ninitial = "random"\n[tuner.bounds]\nkp = [10.0, 50.0]\n',
+                     "c.toml")
+    # The Tuner on its own takes any box with a random first point (a harness's units).
+    TunerConfig(initial="random", bounds=BoundsConfig(kp=(10.0, 50.0)))
