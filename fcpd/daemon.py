@@ -124,6 +124,10 @@ WORKER_NICE = 10
 # How long the daemon waits at start-up for the tuner's worker to import the GP stack
 # before it starts controlling anyway (the tuner's fallback then handles a dead worker).
 WORKER_START_TIMEOUT_S = 30.0
+# How long a proposal from the worker may take before it counts as a tuner failure and
+# the worker is replaced. A GP step takes 0.1-0.3 s (docs/tuner.md); a worker that hangs
+# (stopped, swapping) held the next window back for ever, and a stop with it (review).
+ASK_TIMEOUT_S = 30.0
 # After a crash, how long the window handler under way may take to finish (a slow disk).
 WRITE_AFTER_CRASH_TIMEOUT_S = 10.0
 
@@ -421,6 +425,36 @@ class Daemon:
         best = self._best(refit=False)
         return best.gains if best is not None else self.loop.last_good_gains
 
+    async def _ask_worker(self, tuner: Tuner, executor: Executor) -> Gains | None:
+        """The worker's proposal, or None when a stop is requested first; TimeoutError
+        after ``ASK_TIMEOUT_S`` (the tuner is left as it was: it takes a proposal only
+        when one arrives)."""
+        ask = asyncio.ensure_future(tuner.ask_async(executor))
+        stopping = asyncio.ensure_future(self._stopping.wait())
+        try:
+            done, _ = await asyncio.wait({ask, stopping}, timeout=ASK_TIMEOUT_S,
+                                         return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stopping.cancel()
+        if ask in done:
+            return ask.result()
+        ask.cancel()
+        if stopping in done:
+            return None
+        raise TimeoutError(f"the tuner's worker gave no proposal in {ASK_TIMEOUT_S:g} s")
+
+    def _replace_worker(self, old: Executor) -> None:
+        """A new worker for one that died or hung. A hung one would keep the pool's only
+        process for ever, so it is ended (ProcessPoolExecutor has no public way to before
+        Python 3.14)."""
+        # (Read before shutdown, which forgets them.)
+        processes = list((getattr(old, "_processes", None) or {}).values())
+        old.shutdown(wait=False, cancel_futures=True)
+        for proc in processes:
+            with contextlib.suppress(Exception):  # already gone
+                proc.terminate()
+        self._executor = worker_pool()
+
     async def _next_gains(self) -> Gains:
         """The tuner's next proposal; on any tuner error, the best controller so far."""
         tuner = self.tuner
@@ -430,7 +464,10 @@ class Daemon:
             if self._executor is None:
                 gains = tuner.ask()
             else:
-                gains = await tuner.ask_async(self._executor)
+                asked = await self._ask_worker(tuner, self._executor)
+                if asked is None:  # a stop came first: no proposal, and no failure
+                    return self._fallback_gains()
+                gains = asked
             # Not finite, or off the box: a tuner failure like any other (the loop refuses
             # non-finite gains itself, but that ended the daemon as a crashed task, and
             # nothing stopped a gain below the box: a negative Kp feeds the force back).
@@ -444,9 +481,8 @@ class Daemon:
             log.error("tuner failed; deploying the best controller so far",
                       error=repr(exc), failures=self.tuner_failures,
                       gains=str(fallback), giving_up=self.tuner_failures >= MAX_TUNER_FAILURES)
-            if isinstance(exc, BrokenProcessPool) and self._executor is not None:
-                self._executor.shutdown(wait=False, cancel_futures=True)
-                self._executor = worker_pool()
+            if isinstance(exc, BrokenProcessPool | TimeoutError) and self._executor is not None:
+                self._replace_worker(self._executor)
             return fallback
         if not self._refused:
             self.tuner_failures = 0

@@ -9,7 +9,8 @@ import math
 import os
 import signal
 import time
-from concurrent.futures import Executor
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
+from typing import Any
 
 import numpy as np
 import pytest
@@ -562,3 +563,69 @@ def test_a_tuner_failure_after_a_fault_never_deploys_the_faulting_gains() -> Non
     warmup = Gains(**cfg.tuner.first_gains().model_dump())
     assert [e["gains"] for e in failed] == [str(warmup)]
     assert result.records[2].gains == warmup
+
+
+class _HungExecutor(Executor):
+    """A worker that never answers (stopped, swapping)."""
+
+    def __init__(self) -> None:
+        self.submitted = 0
+        self.asked = asyncio.Event()  # run_in_executor submits on the event loop
+
+    def submit(self, fn: object, /, *args: object, **kwargs: object) -> Future[Any]:
+        self.submitted += 1
+        self.asked.set()
+        return Future()  # never completes
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        pass
+
+
+def _hung_daemon() -> tuple[Daemon, _HungExecutor]:
+    cfg = FcpdConfig().with_overrides({**SHORT_WINDOWS, "tuner": {"n_initial": 1}})
+    daemon = virtual_daemon(cfg, max_windows=6)
+    hung = _HungExecutor()
+    daemon._executor = hung
+    return daemon, hung
+
+
+def test_a_stop_does_not_wait_for_a_hung_tuner_worker() -> None:
+    # The tuner task waited on the worker for ever, and the daemon with it: only systemd's
+    # SIGKILL ended it, and the interlock then latched an unclean exit (found by review).
+    daemon, hung = _hung_daemon()
+
+    async def main() -> float:
+        run = asyncio.create_task(daemon.run())
+        await hung.asked.wait()
+        t0 = time.perf_counter()
+        daemon.request_stop()
+        await asyncio.wait_for(run, timeout=5.0)
+        return time.perf_counter() - t0
+
+    assert asyncio.run(main()) < 2.0
+    assert daemon.tuner_failures == 0  # a stop is no failure
+
+
+def test_a_hung_tuner_worker_is_a_failure_and_is_replaced(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import fcpd.daemon as daemon_module
+
+    monkeypatch.setattr(daemon_module, "ASK_TIMEOUT_S", 0.2)
+    replacements: list[ThreadPoolExecutor] = []
+
+    def fresh_pool() -> ThreadPoolExecutor:
+        replacements.append(ThreadPoolExecutor(1))
+        return replacements[-1]
+
+    monkeypatch.setattr(daemon_module, "worker_pool", fresh_pool)
+    daemon, hung = _hung_daemon()
+    with capture_logs() as logs:
+        result = asyncio.run(daemon.run())
+    for pool in replacements:
+        pool.shutdown()
+    assert hung.submitted == 1 and len(replacements) == 1
+    failed = [e for e in logs if e["event"].startswith("tuner failed")]
+    assert len(failed) == 1 and "gave no proposal in 0.2 s" in failed[0]["error"]
+    ok = [r for r in result.records if r.status == "ok"]
+    assert len(ok) == 6  # the print went on, on the new worker's proposals
+    assert daemon.tuner_failures == 0
