@@ -14,7 +14,15 @@ from pathlib import Path
 from typing import Annotated, Any, BinaryIO, Literal, Self
 
 import tomli_w
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from fcpd.drivers.config import LinkConfig, LinksConfig
 from fcpd.drivers.messages import SENSOR_FRAME_BYTES, STATUS_FRAME_BYTES
@@ -98,13 +106,15 @@ class BoundsConfig(_Section):
     kd: tuple[float, float] = (0.0, 100.0)
     kdd: tuple[float, float] = (0.0, 100.0)
 
-    @model_validator(mode="after")
-    def _ordered(self) -> Self:
-        for name in ("kp", "ki", "kd", "kdd"):
-            low, high = getattr(self, name)
-            if not 0.0 <= low < high:
-                raise ValueError(f"{name}: need 0 <= low < high (got [{low}, {high}])")
-        return self
+    # Per field, so that check-config names every bad bound, not only the first (until
+    # 2026-12-21 one model check stopped at the first; found by review).
+    @field_validator("kp", "ki", "kd", "kdd")
+    @classmethod
+    def _ordered(cls, bounds: tuple[float, float], info: ValidationInfo) -> tuple[float, float]:
+        low, high = bounds
+        if not 0.0 <= low < high:
+            raise ValueError(f"{info.field_name}: need 0 <= low < high (got [{low}, {high}])")
+        return bounds
 
 
 class RelayConfig(_Section):
@@ -676,6 +686,8 @@ def _format_errors(source: str, err: ValidationError) -> str:
         if e["type"] == "value_error":
             # A check across fields, raised by the section; its message starts "field: ".
             section_loc, (field, _, msg) = loc, msg.partition(": ")
+            if section_loc and section_loc[-1] == field:  # a field's own check
+                section_loc = section_loc[:-1]
             if not section_loc and "." in field:  # a check across sections names its own
                 *section_loc, field = field.split(".")
         else:

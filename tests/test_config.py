@@ -151,6 +151,20 @@ def test_bad_config_names_file_section_and_field(
     assert lines[1] == "  " + message
 
 
+def test_every_bad_bound_is_named(tmp_path: Path) -> None:
+    # One check over the box stopped at the first bad gain (found by review).
+    path = tmp_path / "box.toml"
+    path.write_text("[tuner.bounds]\nkp = [10, 5]\nkd = [0, 0]\nkdd = [-1, 3]\n")
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert str(info.value).splitlines() == [
+        f"{path}: 3 error(s) in configuration",
+        "  [tuner.bounds] kp: need 0 <= low < high (got [10.0, 5.0])",
+        "  [tuner.bounds] kd: need 0 <= low < high (got [0.0, 0.0])",
+        "  [tuner.bounds] kdd: need 0 <= low < high (got [-1.0, 3.0])",
+    ]
+
+
 def test_every_error_is_reported_at_once(tmp_path: Path) -> None:
     path = tmp_path / "many.toml"
     path.write_text("[control]\nrate_hz = 1\nfoo = 2\n[window]\nduration_s = 0\n")
