@@ -4,6 +4,7 @@ bad earlier prints and bad arguments (found by review, 2026-12-20)."""
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -216,3 +217,30 @@ def test_a_refused_abort_tells_nothing_and_leaves_the_next_window_alone(bad: obj
     tuner.tell(tuner.ask(), 0.04)
     assert tuner._costs == [0.05, 0.04]
     assert tuner.tell_aborted(tuner.ask(), np.float64(0.3)) == pytest.approx(1.5 * 0.05)
+
+
+@pytest.mark.parametrize(("make", "what"), [
+    (lambda: Tuner(TunerConfig(), 1, reference_n="0.3",  # type: ignore[arg-type]
+                   prior=[PriorTrial(Gains(20, 20, 5, 5), 0.2, 0.1)]),
+     "reference_n must be a finite force > 0"),
+    (lambda: Tuner(TunerConfig(), 1, reference_n=0.3,
+                   prior=[PriorTrial(Gains(20, 20, 5, 5), "0.2", 0.1)]),  # type: ignore[arg-type]
+     "prior trial 0: gains, reference_n and cost_norm must be numbers"),
+    (lambda: Tuner(TunerConfig(), 1, reference_n=0.3,
+                   prior=[PriorTrial((20, 20, 5, 5), 0.2, 0.1)]),  # type: ignore[arg-type]
+     r"prior trial 0: gains must be Gains\(kp, ki, kd, kdd\)"),
+])
+def test_arguments_of_the_wrong_type_are_named(make: Any, what: str) -> None:
+    # They failed as a bare "must be real number, not str" or an AttributeError (review).
+    with pytest.raises(ValueError, match=what):
+        make()
+
+
+@pytest.mark.parametrize("bad", ["10", None, True])
+def test_gains_that_are_not_numbers_are_refused_by_name(bad: object) -> None:
+    tuner = Tuner(TunerConfig(), seed=1)
+    with pytest.raises(TypeError, match="gains must be numbers"):
+        tuner.tell(Gains(bad, 10.0, 0.0, 0.0), 0.1)  # type: ignore[arg-type]
+    assert tuner.n_observations == 0
+    tuner.tell(Gains(np.float32(5.0), 10, 0.0, 0.0), 0.1)  # type: ignore[arg-type]  # numpy: a number
+    assert tuner.n_observations == 1

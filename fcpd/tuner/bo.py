@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import numbers
 import os
 from collections.abc import Iterable, Sequence
 from concurrent.futures import Executor
@@ -464,6 +465,12 @@ def _reference_unit(reference_n: float, scale_n: float = REFERENCE_SCALE_N) -> f
     return reference_n / scale_n
 
 
+def _is_number(v: object) -> bool:
+    """A real number a gain, a force or a cost can be: not a bool (True is not 1 N), not
+    text (``"0.2"`` failed deep in numpy, or as a bare TypeError)."""
+    return isinstance(v, numbers.Real) and not isinstance(v, bool | np.bool_)
+
+
 @dataclass(frozen=True)
 class PriorTrial:
     """A trial from an earlier print, for transfer learning."""
@@ -506,7 +513,8 @@ class Tuner:
         self.seed = seed
         self.space = space or SearchSpace(cfg.bounds, cfg.derivative_log_knee)
         self._rng = np.random.default_rng(seed)
-        if reference_n is not None and not (math.isfinite(reference_n) and reference_n > 0):
+        if reference_n is not None and not (_is_number(reference_n)
+                                            and math.isfinite(reference_n) and reference_n > 0):
             raise ValueError(f"reference_n must be a finite force > 0 (N), got"
                              f" {reference_n!r}")
         for i, p in enumerate(prior):
@@ -594,7 +602,13 @@ class Tuner:
     def _check_prior(self, i: int, p: PriorTrial) -> None:
         """Refuse an earlier print's trial the GP cannot use, naming it (0-based)."""
         what = None
-        if not all(math.isfinite(g) for g in p.gains.as_tuple()):
+        if not isinstance(p.gains, Gains):
+            what = f"gains must be Gains(kp, ki, kd, kdd) (got {p.gains!r})"
+        elif not all(_is_number(v) for v in (*p.gains.as_tuple(), p.reference_n,
+                                             p.cost_norm)):
+            what = (f"gains, reference_n and cost_norm must be numbers (got {p.gains!r},"
+                    f" {p.reference_n!r}, {p.cost_norm!r})")
+        elif not all(math.isfinite(g) for g in p.gains.as_tuple()):
             what = f"gains must be finite (got {p.gains})"
         elif not (math.isfinite(p.reference_n) and p.reference_n > 0):
             what = f"reference_n must be a finite force > 0 (got {p.reference_n!r})"
@@ -695,6 +709,8 @@ class Tuner:
             raise TypeError(f"gains must be fcpd.loop.gains.Gains(kp, ki, kd, kdd), got"
                             f" {type(gains).__name__} {gains!r}: build one with"
                             " Gains(*values); nothing was told")
+        if not all(_is_number(v) for v in gains.as_tuple()):
+            raise TypeError(f"gains must be numbers, got {gains!r}; nothing was told")
         bad = self.space.outside(gains)
         if bad:
             raise ValueError(f"gains outside the search box: {'; '.join(bad)} (widen"
