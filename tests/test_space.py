@@ -59,3 +59,16 @@ def test_tuner_uses_the_configured_scale_for_its_design() -> None:
             out += [tuner.space.from_unit(x).kd for x in tuner._design[1:]]
     assert 18.0 < np.median(kd_log) < 28.0
     assert 42.0 < np.median(kd_lin) < 58.0
+
+
+@pytest.mark.parametrize(("low", "span"), [(1e8, 0.5), (1000.0, 0.001), (0.0, 1e-6), (3.0, 0.5)])
+def test_a_narrow_range_keeps_its_resolution_wherever_it_lies(low: float, span: float) -> None:
+    # Rounded to 9 significant digits of the value, a range of 0.5 at 1e8 kept one value
+    # and [1000, 1000.001] 100 (found by review); now 1e-9 of the range.
+    space = SearchSpace(BoundsConfig(kp=(low, low + span)))
+    xs = np.random.default_rng(4).random((50, 4))
+    kps = [space.from_unit(x).kp for x in xs]
+    assert len(set(kps)) == 50
+    assert all(low <= k <= low + span for k in kps)
+    np.testing.assert_allclose([space.to_unit(Gains(k, 1, 1, 1))[0] for k in kps], xs[:, 0],
+                               atol=1e-6)

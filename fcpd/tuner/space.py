@@ -11,6 +11,8 @@ well above it. k = 0 is the linear map (docs/tuner.md, "Derivative scale").
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from fcpd.config import BoundsConfig
@@ -91,14 +93,18 @@ class SearchSpace:
 
     def from_unit(self, x: np.ndarray) -> Gains:
         """The gains at a point of the unit cube (clipped into it), rounded for logs and
-        files to 6 decimals, or to 9 significant digits for a gain whose range is under
-        1 (a box in other units, where 6 decimals would leave a few values), and always
+        files to 6 decimals, or for a gain whose range is under 1 (a box in other units,
+        where 6 decimals would leave a few values) to 1e-9 of its range, and always
         inside the box: rounding never carries a gain past its bound, where
-        :meth:`outside` (and so ``Tuner.tell``) would refuse it."""
+        :meth:`outside` (and so ``Tuner.tell``) would refuse it. (Until 2026-12-21 a
+        narrow range was rounded to 9 significant digits of the value, which left one
+        value for a range of 0.5 at 1e8; found by review.)"""
         lin = np.clip(self._unwarp(np.clip(np.asarray(x, dtype=float), 0.0, 1.0)), 0.0, 1.0)
         v = self.low + lin * (self.high - self.low)
         out = []
         for c, lo, hi in zip(v, self.low, self.high, strict=True):
-            r = float(round(c, 6)) if hi - lo >= 1.0 else float(f"{c:.9g}")
+            span = float(hi - lo)
+            decimals = 6 if span >= 1.0 else math.ceil(9 - math.log10(span))
+            r = float(round(float(c), decimals))
             out.append(min(max(r, float(lo)), float(hi)))
         return Gains(*out)
