@@ -244,3 +244,8 @@ def test_gains_that_are_not_numbers_are_refused_by_name(bad: object) -> None:
     assert tuner.n_observations == 0
     tuner.tell(Gains(np.float32(5.0), 10, 0.0, 0.0), 0.1)  # type: ignore[arg-type]  # numpy: a number
     assert tuner.n_observations == 1
+
+
+def test_small_gains_are_shown_not_rounded_to_zero() -> None:
+    # print(tuner.ask()) in a box in other units showed "Kp=0.00 Ki=0.00 ..." (review).
+    assert str(Gains(21.537, 0.0, 0.004743, 1e-7)) == "Kp=21.54 Ki=0.00 Kd=0.00474 Kdd=1e-07"

@@ -25,4 +25,11 @@ class Gains:
         return asdict(self)
 
     def __str__(self) -> str:
-        return f"Kp={self.kp:.2f} Ki={self.ki:.2f} Kd={self.kd:.2f} Kdd={self.kdd:.2f}"
+        return " ".join(f"{name}={_shown(v)}" for name, v in
+                        zip(("Kp", "Ki", "Kd", "Kdd"), self.as_tuple(), strict=True))
+
+
+def _shown(v: float) -> str:
+    """Two decimals, as the window lines show gains; a gain under 0.01 (a box in other
+    units) in three significant digits, which "0.00" hid (found by review)."""
+    return f"{v:.2f}" if v == 0 or abs(v) >= 0.01 else f"{v:.3g}"
