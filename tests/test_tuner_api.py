@@ -249,3 +249,15 @@ def test_gains_that_are_not_numbers_are_refused_by_name(bad: object) -> None:
 def test_small_gains_are_shown_not_rounded_to_zero() -> None:
     # print(tuner.ask()) in a box in other units showed "Kp=0.00 Ki=0.00 ..." (review).
     assert str(Gains(21.537, 0.0, 0.004743, 1e-7)) == "Kp=21.54 Ki=0.00 Kd=0.00474 Kdd=1e-07"
+
+
+def test_the_next_proposal_is_asked_at_the_last_window_s_time() -> None:
+    # Window k is stamped (k + 1) / 60 and the proposal after it asked at the same time:
+    # the drift model's nowcast. Stamping k / 60 (one window past the data) was measured
+    # to raise the regret (docs/tuner.md, "The drift also moves the stability edge").
+    tuner = Tuner(TunerConfig(), seed=1)
+    for k in range(3):
+        tuner.tell(tuner.ask(), 0.05 + 0.01 * k)
+        ctx = tuner._next_context()
+        assert ctx is not None
+        assert float(tuner._X[-1][-1]) == float(ctx[-1]) == (k + 1) / 60

@@ -722,6 +722,9 @@ class Tuner:
             x = np.append(x, self._context)
         self._y.append(self._observed(cost))
         if self.time_aware:
+            # Stamped after its cost is counted: window k at (k + 1) / 60, so the next
+            # proposal (asked at n / 60) is at the last window's drift. A stamp of k / 60
+            # raised the regret at 60 windows (docs/tuner.md, "The drift also moves").
             x = np.append(x, self._time_unit(self.n_observations))
         self._X.append(x)
         self._costs.append(cost)
@@ -777,7 +780,9 @@ class Tuner:
 
     @staticmethod
     def _time_unit(index: int) -> float:
-        """Window ``index`` (0-based) as the time input: a 60-window print spans [0, 1]."""
+        """Window count ``index`` as the time input: a 60-window print spans [0, 1]. A
+        told window is stamped with the count including it, the next proposal asked at
+        the count so far, the same value (:meth:`_tell`)."""
         return index / TIME_SCALE_WINDOWS
 
     @property
