@@ -192,6 +192,21 @@ def worker_pool() -> ProcessPoolExecutor:
     return pool
 
 
+def _end_worker(pool: Executor, kill: bool) -> None:
+    """Shut ``pool`` down; with ``kill``, also end its process, which is running a call
+    nobody will take (hung, or abandoned by a stop). Python joins a pool's manager thread
+    at exit, and that waits for the call: until 2026-12-21 a hung worker kept the daemon
+    from exiting. SIGKILL, since the worker ignores SIGTERM (_worker_init) and a stopped
+    process takes no other; ProcessPoolExecutor has no public way to before Python 3.14."""
+    # (Read before shutdown, which forgets them.)
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    if kill:
+        for proc in processes:
+            with contextlib.suppress(Exception):  # already gone
+                proc.kill()
+
+
 class Daemon:
     """One printer: its control loop, its tuner and whoever listens to finished windows."""
 
@@ -274,6 +289,7 @@ class Daemon:
         self._on_window = on_window
         self._on_record = on_record
         self._executor: Executor | None = None
+        self._worker_busy = False  # a call abandoned in the worker (_ask_worker)
         self.notifier = Notifier()
         # (time, peak) of each snapshot's jitter, decreasing: the peak of the last
         # JITTER_HOLD_S is at the front.
@@ -431,28 +447,29 @@ class Daemon:
         when one arrives)."""
         ask = asyncio.ensure_future(tuner.ask_async(executor))
         stopping = asyncio.ensure_future(self._stopping.wait())
+        # Busy until its answer is taken: a call abandoned here still runs in the worker,
+        # which the daemon's exit must then end (_end_worker).
+        self._worker_busy = True
         try:
             done, _ = await asyncio.wait({ask, stopping}, timeout=ASK_TIMEOUT_S,
                                          return_when=asyncio.FIRST_COMPLETED)
         finally:
             stopping.cancel()
+            if not ask.done():
+                # Also when this task is cancelled: a proposal landing later must not
+                # change the Tuner behind its caller's back (found by review).
+                ask.cancel()
         if ask in done:
+            self._worker_busy = False
             return ask.result()
-        ask.cancel()
         if stopping in done:
             return None
         raise TimeoutError(f"the tuner's worker gave no proposal in {ASK_TIMEOUT_S:g} s")
 
     def _replace_worker(self, old: Executor) -> None:
-        """A new worker for one that died or hung. A hung one would keep the pool's only
-        process for ever, so it is ended (ProcessPoolExecutor has no public way to before
-        Python 3.14)."""
-        # (Read before shutdown, which forgets them.)
-        processes = list((getattr(old, "_processes", None) or {}).values())
-        old.shutdown(wait=False, cancel_futures=True)
-        for proc in processes:
-            with contextlib.suppress(Exception):  # already gone
-                proc.terminate()
+        """A new worker for one that died or hung."""
+        _end_worker(old, kill=True)
+        self._worker_busy = False
         self._executor = worker_pool()
 
     async def _next_gains(self) -> Gains:
@@ -676,7 +693,7 @@ class Daemon:
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await task
             if self._executor is not None:
-                self._executor.shutdown(wait=False, cancel_futures=True)
+                _end_worker(self._executor, kill=self._worker_busy)
                 self._executor = None
         self.result.best = self._best(refit=True)
         return self.result

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import itertools
 import math
 import os
 import signal
+import subprocess
+import sys
 import time
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from typing import Any
@@ -629,3 +632,85 @@ def test_a_hung_tuner_worker_is_a_failure_and_is_replaced(
     ok = [r for r in result.records if r.status == "ok"]
     assert len(ok) == 6  # the print went on, on the new worker's proposals
     assert daemon.tuner_failures == 0
+
+
+_HUNG_REAL_WORKER = """
+import asyncio, sys, time
+import fcpd.daemon as dm
+from fcpd.config import FcpdConfig
+from fcpd.hal.sim.printer import SimulatedPrinter
+
+mode = sys.argv[1]
+if mode == "timeout":
+    dm.ASK_TIMEOUT_S = 5.0  # above a new worker's start-up (its import, 1-2 s)
+cfg = FcpdConfig().with_overrides({"window": {"duration_s": 1.0, "settle_s": 0.2,
+                                              "warmup_s": 0.1}, "tuner": {"n_initial": 1}})
+p = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+d = dm.Daemon(cfg, dm.Hal(p.sensor, p.feed, p.motion, p.clock), virtual_time=True,
+              max_windows=4, seed=1)
+d._executor = dm.worker_pool()
+real_ask, hung = d.tuner.ask_async, asyncio.Event()
+
+def ask_async(executor):
+    if hung.is_set():
+        return real_ask(executor)
+    hung.set()  # the first proposal never comes: the worker sleeps
+    return asyncio.get_running_loop().run_in_executor(executor, time.sleep, 600)
+
+d.tuner.ask_async = ask_async
+
+async def main():
+    run = asyncio.create_task(d.run())
+    if mode == "stop":
+        await hung.wait()
+        await asyncio.sleep(0.5)
+        d.request_stop()
+    await run
+
+asyncio.run(main())
+print("returned", d.tuner_failures, len(d.result.records), flush=True)
+"""
+
+
+@pytest.mark.parametrize("mode", ["stop", "timeout"])
+def test_a_hung_real_worker_never_keeps_the_daemon_from_exiting(mode: str) -> None:
+    # The worker ignores SIGTERM, so terminate() left it running, and Python's exit then
+    # waited for its call for ever: after a stop during a hung proposal, and after a
+    # timeout had replaced the worker (found by review).
+    out = subprocess.run([sys.executable, "-c", _HUNG_REAL_WORKER, mode], check=False,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    line = next(x for x in out.stdout.splitlines() if x.startswith("returned"))
+    failures, records = line.split()[1:]
+    if mode == "timeout":
+        # One failure, then the print went on, on the new worker.
+        assert (failures, records) == ("0", "4") and "gave no proposal in 5 s" in out.stdout
+
+
+def test_a_cancelled_ask_leaves_no_proposal_to_land_later() -> None:
+    # _ask_worker cancelled (its task, when the control task crashes) left the ask
+    # running, and the Tuner took its proposal after the caller was gone (review).
+    class SlowTuner:
+        state = "asked"
+
+        async def ask_async(self, executor: object) -> Gains:
+            try:
+                await asyncio.sleep(0.3)  # the GP step in the worker
+            except asyncio.CancelledError:
+                self.state = "cancelled"
+                raise
+            self.state = "accepted"  # Tuner._accept would run here
+            return Gains(1, 1, 1, 1)
+
+    async def main() -> str:
+        daemon = virtual_daemon(FcpdConfig().with_overrides(SHORT_WINDOWS), max_windows=1)
+        slow = SlowTuner()
+        caller = asyncio.create_task(daemon._ask_worker(slow, object()))  # type: ignore[arg-type]
+        await asyncio.sleep(0.05)
+        caller.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await caller
+        await asyncio.sleep(0.4)
+        return slow.state
+
+    assert asyncio.run(main()) == "cancelled"

@@ -4,6 +4,7 @@ bad earlier prints and bad arguments (found by review, 2026-12-20)."""
 from __future__ import annotations
 
 import math
+from fractions import Fraction
 from typing import Any
 
 import numpy as np
@@ -217,6 +218,11 @@ def test_a_refused_abort_tells_nothing_and_leaves_the_next_window_alone(bad: obj
     tuner.tell(tuner.ask(), 0.04)
     assert tuner._costs == [0.05, 0.04]
     assert tuner.tell_aborted(tuner.ask(), np.float64(0.3)) == pytest.approx(1.5 * 0.05)
+    # Any real number is an RMSE, as it is a cost for tell (a Fraction was refused when
+    # the check listed types; found by review).
+    first = Tuner(TunerConfig(), seed=1)
+    rmse: Any = Fraction(1, 5)
+    assert first.tell_aborted(first.ask(), rmse) == pytest.approx(0.2)
 
 
 @pytest.mark.parametrize(("make", "what"), [

@@ -754,9 +754,7 @@ class Tuner:
         told.
         """
         self._check_inside(gains)
-        if rmse_so_far_n is not None and (
-                isinstance(rmse_so_far_n, bool | np.bool_ | str | bytes)
-                or not isinstance(rmse_so_far_n, int | float | np.integer | np.floating)):
+        if rmse_so_far_n is not None and not _is_number(rmse_so_far_n):
             # Checked before anything changes: a failure after the provisional mark had
             # left it on the next window told, which was then capped as if aborted.
             raise TypeError(f"rmse_so_far_n must be a number (N) or None, got"
