@@ -42,19 +42,27 @@ def test_the_benchmark_prints_one_line_per_mode_and_method(
     assert foreign.main(["--set", "nonsense=1"]) == 2
 
 
-def test_the_peers_tune_the_plant_as_the_peer_benchmark_scripts_them(
-        capsys: pytest.CaptureFixture[str]) -> None:
+# The test extra installs scikit-optimize (tests/test_bench_methods.py); Optuna and
+# bayesian-optimization come with the bench extra.
+PEER_MODULES = {"optuna-tpe": "optuna", "skopt-gp": "skopt", "bayes-opt": "bayes_opt"}
+
+
+@pytest.mark.parametrize("name", foreign.PEERS)
+def test_the_peers_tune_the_plant_as_the_peer_benchmark_scripts_them(name: str) -> None:
     # Each peer starts on fcpd's first controller and reports the best window it saw;
     # a diverged window reaches it as DIVERGED_COST, so its model stays finite.
+    pytest.importorskip(PEER_MODULES[name])
     first = TunerConfig().first_gains()
-    for name in foreign.PEERS:
-        curve = foreign.tune_peer("fresh", name, seed=1, windows_n=3)
-        assert len(curve) == 3 and all(math.isfinite(c) and c > 0 for c in curve)
-        assert curve[0] == pytest.approx(foreign.true_cost(
-            (first.kp, first.ki, first.kd, first.kdd), "fresh"))
+    curve = foreign.tune_peer("fresh", name, seed=1, windows_n=3)
+    assert len(curve) == 3 and all(math.isfinite(c) and c > 0 for c in curve)
+    assert curve[0] == pytest.approx(foreign.true_cost(
+        (first.kp, first.ki, first.kd, first.kdd), "fresh"))
+
+
+def test_the_benchmark_runs_a_peer(capsys: pytest.CaptureFixture[str]) -> None:
     assert foreign.main(["--modes", "carry", "--seeds", "1", "--windows", "3",
-                         "--methods", "optuna-tpe"]) == 0
-    assert capsys.readouterr().out.startswith("carry optuna-tpe: to 10 %")
+                         "--methods", "skopt-gp"]) == 0
+    assert capsys.readouterr().out.startswith("carry skopt-gp: to 10 %")
 
 
 def test_a_diverged_window_reaches_a_peer_as_the_capped_cost(
