@@ -714,3 +714,44 @@ def test_a_cancelled_ask_leaves_no_proposal_to_land_later() -> None:
         return slow.state
 
     assert asyncio.run(main()) == "cancelled"
+
+
+class _BlipAtSwap(_SpikeOnce):
+    """A superseded sample's peak above the soft limit on a window's first tick, once per
+    window of ``windows``: what the predecessor left, which the new gains cannot have
+    caused."""
+
+    async def read(self) -> ForceSample:
+        s = await self.inner.read()
+        loop = self.daemon.loop if self.daemon is not None else None
+        if loop is not None and loop.window_open and loop.window_index in self.windows:
+            self.windows.discard(loop.window_index)
+            return dataclasses.replace(s, peak_n=self.force_n)
+        return s
+
+
+@pytest.mark.parametrize("blips", [{2}, {2, 3}])
+def test_an_abort_on_a_window_s_first_tick_is_not_charged_to_its_gains(
+        blips: set[int]) -> None:
+    # It was told with the capped cost, and the gains could never be the incumbent
+    # (found by review). Now the window is partial and its gains run again; an abort on
+    # that retry is theirs. (Later aborts stay theirs: tests/test_guard.py's oscillating
+    # controller trips 0.3-0.5 s in and is charged.)
+    cfg = FcpdConfig().with_overrides(SHORT_WINDOWS)
+    printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+    sensor = _BlipAtSwap(printer.sensor, set(blips), 1.2)  # soft limit 1.05 N, hard 2.5 N
+    hal = Hal(sensor, printer.feed, printer.motion, printer.clock)
+    daemon = Daemon(cfg, hal, virtual_time=True, max_windows=4, seed=1)
+    sensor.daemon = daemon
+    result = asyncio.run(daemon.run())
+    tuner = daemon.tuner
+    assert tuner is not None
+    recs = result.records
+    assert recs[1].status == "partial" and recs[1].extra["abort_reason"] == "soft_force_limit"
+    assert recs[2].gains == recs[1].gains  # the same gains, run again
+    assert tuner.n_observations == 4  # the partial window is not one of them
+    if blips == {2}:
+        assert recs[2].status == "ok" and tuner._aborted == []
+        assert [r.status for r in recs] == ["ok", "partial", "ok", "ok", "ok"]
+    else:
+        assert recs[2].status == "aborted" and tuner._aborted == [1]

@@ -40,6 +40,10 @@ MOTION_EVERY_N = 10
 
 # What a relay window's record carries as its gains: it ran no PID.
 RELAY_GAINS = Gains(0.0, 0.0, 0.0, 0.0)
+# An abort this many sensor periods (or fewer) after a window opened judges a sample taken
+# before its gains' first command could act: it is not charged to them (_abort_window).
+# 1.5: the first judged tick, with room for jitter.
+INHERITED_TICKS = 1.5
 
 
 @dataclass(slots=True)
@@ -141,6 +145,8 @@ class ControlLoop:
         self.last_good_gains = warmup_gains or initial_gains
         self.recover_s = recover_s
         self._retry_gains: Gains | None = None
+        # The gains whose window an abort on its first tick sent round again (once).
+        self._settle_retried: Gains | None = None
         if guard is not None:
             guard.on_fault = self._on_fault
         self._relay_cfg = relay
@@ -393,15 +399,33 @@ class ControlLoop:
         acc = self._acc
         assert acc is not None
         self._acc = None
-        self.stats.windows_n += 1
-        self.stats.aborted_windows_n += 1
         if self.guard is not None:
             counts = self.guard.aborts_n
             counts[reason] = counts.get(reason, 0) + 1
-        rec = self._finish(acc, "aborted", str(reason))
+        # On the window's first judged tick the sample was measured before the new gains'
+        # first command could reach the force: what tripped is the predecessor's doing.
+        # The abort stands, but the window is partial, not charged to gains that have not
+        # yet acted, and they run once more after the recovery; an abort on that retry is
+        # theirs. Until 2026-12-21 it was told with the capped cost (found by review).
+        # Later in the settle time the new gains have acted (a controller that oscillates
+        # trips in 0.3-0.5 s): those aborts are theirs, and a second run would only repeat
+        # a bad controller.
+        first_tick = t <= acc.t_start_s + INHERITED_TICKS * self.sensor.period_s
+        inherited = (self._relay is None and first_tick and self._pending is None
+                     and self._settle_retried != acc.gains)
+        if inherited:
+            self._settle_retried = acc.gains
+            self._pending = acc.gains
+        else:
+            self.stats.windows_n += 1
+            self.stats.aborted_windows_n += 1
+        rec = self._finish(acc, "partial" if inherited else "aborted", str(reason))
         rec = dataclasses.replace(rec, extra={**rec.extra, "abort_reason": str(reason),
-                                              "abort_force_n": tripped_n})
-        log.warning("window aborted by the guard; last good gains restored",
+                                              "abort_force_n": tripped_n,
+                                              **({"retried": True} if inherited else {})})
+        log.warning("window aborted by the guard; last good gains restored"
+                    + ("; on its first tick, so not charged to its gains, which run again"
+                       if inherited else ""),
                     window=rec.index, reason=str(reason), force_n=round(tripped_n, 4),
                     gains=str(acc.gains), restored=str(self.last_good_gains))
         self.pid.set_gains(self.last_good_gains)
