@@ -192,19 +192,19 @@ def worker_pool() -> ProcessPoolExecutor:
     return pool
 
 
-def _end_worker(pool: Executor, kill: bool) -> None:
-    """Shut ``pool`` down; with ``kill``, also end its process, which is running a call
-    nobody will take (hung, or abandoned by a stop). Python joins a pool's manager thread
-    at exit, and that waits for the call: until 2026-12-21 a hung worker kept the daemon
-    from exiting. SIGKILL, since the worker ignores SIGTERM (_worker_init) and a stopped
-    process takes no other; ProcessPoolExecutor has no public way to before Python 3.14."""
+def _end_worker(pool: Executor) -> None:
+    """Shut ``pool`` down and end its process, which may be running a call nobody will
+    take (hung, or abandoned by a stop) or still starting; an idle one loses nothing.
+    Python joins a pool's manager thread at exit, and that waits for the call: until
+    2026-12-21 a hung worker kept the daemon from exiting. SIGKILL, since the worker
+    ignores SIGTERM (_worker_init) and a stopped process takes no other;
+    ProcessPoolExecutor has no public way to before Python 3.14."""
     # (Read before shutdown, which forgets them.)
     processes = list((getattr(pool, "_processes", None) or {}).values())
     pool.shutdown(wait=False, cancel_futures=True)
-    if kill:
-        for proc in processes:
-            with contextlib.suppress(Exception):  # already gone
-                proc.kill()
+    for proc in processes:
+        with contextlib.suppress(Exception):  # already gone
+            proc.kill()
 
 
 class Daemon:
@@ -289,7 +289,6 @@ class Daemon:
         self._on_window = on_window
         self._on_record = on_record
         self._executor: Executor | None = None
-        self._worker_busy = False  # a call abandoned in the worker (_ask_worker)
         self.notifier = Notifier()
         # (time, peak) of each snapshot's jitter, decreasing: the peak of the last
         # JITTER_HOLD_S is at the front.
@@ -447,9 +446,6 @@ class Daemon:
         when one arrives)."""
         ask = asyncio.ensure_future(tuner.ask_async(executor))
         stopping = asyncio.ensure_future(self._stopping.wait())
-        # Busy until its answer is taken: a call abandoned here still runs in the worker,
-        # which the daemon's exit must then end (_end_worker).
-        self._worker_busy = True
         try:
             done, _ = await asyncio.wait({ask, stopping}, timeout=ASK_TIMEOUT_S,
                                          return_when=asyncio.FIRST_COMPLETED)
@@ -460,7 +456,6 @@ class Daemon:
                 # change the Tuner behind its caller's back (found by review).
                 ask.cancel()
         if ask in done:
-            self._worker_busy = False
             return ask.result()
         if stopping in done:
             return None
@@ -468,8 +463,7 @@ class Daemon:
 
     def _replace_worker(self, old: Executor) -> None:
         """A new worker for one that died or hung."""
-        _end_worker(old, kill=True)
-        self._worker_busy = False
+        _end_worker(old)
         self._executor = worker_pool()
 
     async def _next_gains(self) -> Gains:
@@ -636,15 +630,35 @@ class Daemon:
                         error=repr(exc))
         finally:
             stopping.cancel()
+            if not ready.done():
+                # A worker killed before it answered (replaced, or at exit) would fail it
+                # with nobody to see: "Future exception was never retrieved" (review).
+                ready.cancel()
 
     async def _run(self) -> DaemonResult:
         self._aio_loop = asyncio.get_running_loop()
         self._aio_thread = threading.get_ident()
-        if not self.virtual_time:
-            tune_for_realtime()
-            if self.tuner is not None:
-                self._executor = worker_pool()
-                await self._worker_ready(self._executor)
+        try:
+            if not self.virtual_time:
+                tune_for_realtime()
+                if self.tuner is not None:
+                    self._executor = worker_pool()
+                    await self._worker_ready(self._executor)
+            await self._supervise()
+        finally:
+            if self._executor is not None:
+                # Always killed: a worker still starting (its import) or running a call
+                # nobody will take (hung, or abandoned by a stop) would hold Python's exit,
+                # and an idle one loses nothing (found by review). Also when the start-up
+                # above raises.
+                _end_worker(self._executor)
+                self._executor = None
+        self.result.best = self._best(refit=True)
+        return self.result
+
+    async def _supervise(self) -> None:
+        """Run the control loop and the tuner (and any extra task) until the loop stops,
+        handling a crashed task (:meth:`_crash`)."""
         if self._initial_deferred and not self.result.interrupted:
             self.loop.propose(await self._next_gains())
         if self._restored is not None and self.guard.fault is self._restored:
@@ -692,11 +706,6 @@ class Daemon:
                 # A task's own error was handled above (the supervisor); here only wait.
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await task
-            if self._executor is not None:
-                _end_worker(self._executor, kill=self._worker_busy)
-                self._executor = None
-        self.result.best = self._best(refit=True)
-        return self.result
 
     async def _crash(
         self, task: asyncio.Task[None], control: asyncio.Task[None],

@@ -617,6 +617,9 @@ def test_a_hung_tuner_worker_is_a_failure_and_is_replaced(
     replacements: list[ThreadPoolExecutor] = []
 
     def fresh_pool() -> ThreadPoolExecutor:
+        # Only the hung worker's ask is to time out: the new one's real GP steps take up to
+        # 0.2 s on a loaded machine (found by review to make this test flaky).
+        monkeypatch.setattr(daemon_module, "ASK_TIMEOUT_S", 30.0)
         replacements.append(ThreadPoolExecutor(1))
         return replacements[-1]
 
@@ -646,9 +649,21 @@ if mode == "timeout":
 cfg = FcpdConfig().with_overrides({"window": {"duration_s": 1.0, "settle_s": 0.2,
                                               "warmup_s": 0.1}, "tuner": {"n_initial": 1}})
 p = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+# "starting": one window (the relay's), so the worker is never asked.
 d = dm.Daemon(cfg, dm.Hal(p.sensor, p.feed, p.motion, p.clock), virtual_time=True,
-              max_windows=4, seed=1)
+              max_windows=1 if mode == "starting" else 4, seed=1)
 d._executor = dm.worker_pool()
+if mode == "starting":
+    # Stopped while it starts (its import): nothing ever asked it, and a stop must not
+    # wait for its start-up calls either.
+    import os, signal
+    for proc in list(d._executor._processes.values()):
+        os.kill(proc.pid, signal.SIGSTOP)
+else:
+    # Past its start-up, so it ignores SIGTERM as the daemon's worker does when a
+    # proposal hangs (still importing, a SIGTERM would have ended it, and the test could
+    # not tell).
+    d._executor.submit(int).result()
 real_ask, hung = d.tuner.ask_async, asyncio.Event()
 
 def ask_async(executor):
@@ -672,7 +687,7 @@ print("returned", d.tuner_failures, len(d.result.records), flush=True)
 """
 
 
-@pytest.mark.parametrize("mode", ["stop", "timeout"])
+@pytest.mark.parametrize("mode", ["stop", "timeout", "starting"])
 def test_a_hung_real_worker_never_keeps_the_daemon_from_exiting(mode: str) -> None:
     # The worker ignores SIGTERM, so terminate() left it running, and Python's exit then
     # waited for its call for ever: after a stop during a hung proposal, and after a
@@ -682,6 +697,8 @@ def test_a_hung_real_worker_never_keeps_the_daemon_from_exiting(mode: str) -> No
     assert out.returncode == 0, out.stderr[-2000:]
     line = next(x for x in out.stdout.splitlines() if x.startswith("returned"))
     failures, records = line.split()[1:]
+    if mode == "starting":
+        assert (failures, records) == ("0", "1")  # the worker was never asked
     if mode == "timeout":
         # One failure, then the print went on, on the new worker.
         assert (failures, records) == ("0", "4") and "gave no proposal in 5 s" in out.stdout
@@ -693,9 +710,11 @@ def test_a_cancelled_ask_leaves_no_proposal_to_land_later() -> None:
     class SlowTuner:
         state = "asked"
 
+        answer = asyncio.Event()  # set only after the caller is cancelled
+
         async def ask_async(self, executor: object) -> Gains:
             try:
-                await asyncio.sleep(0.3)  # the GP step in the worker
+                await self.answer.wait()  # the GP step in the worker
             except asyncio.CancelledError:
                 self.state = "cancelled"
                 raise
@@ -710,7 +729,9 @@ def test_a_cancelled_ask_leaves_no_proposal_to_land_later() -> None:
         caller.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await caller
-        await asyncio.sleep(0.4)
+        slow.answer.set()  # the worker's answer arrives after all
+        for _ in range(5):
+            await asyncio.sleep(0)
         return slow.state
 
     assert asyncio.run(main()) == "cancelled"
