@@ -738,15 +738,17 @@ def test_a_cancelled_ask_leaves_no_proposal_to_land_later() -> None:
 
 
 class _BlipAtSwap(_SpikeOnce):
-    """A superseded sample's peak above the soft limit on a window's first tick, once per
+    """A superseded sample's peak above the soft limit on a window's first judged tick
+    (one sample lost after the one that opened it, as a late read loses it), once per
     window of ``windows``: what the predecessor left, which the new gains cannot have
-    caused."""
+    caused. (A jump of force_n itself trips the hard limit's look-ahead instead.)"""
 
     async def read(self) -> ForceSample:
         s = await self.inner.read()
         loop = self.daemon.loop if self.daemon is not None else None
         if loop is not None and loop.window_open and loop.window_index in self.windows:
             self.windows.discard(loop.window_index)
+            s = await self.inner.read()  # the one before was superseded
             return dataclasses.replace(s, peak_n=self.force_n)
         return s
 
@@ -776,3 +778,16 @@ def test_an_abort_on_a_window_s_first_tick_is_not_charged_to_its_gains(
         assert [r.status for r in recs] == ["ok", "partial", "ok", "ok", "ok"]
     else:
         assert recs[2].status == "aborted" and tuner._aborted == [1]
+
+
+def test_the_same_gains_run_again_later_are_excused_on_their_first_tick_again() -> None:
+    # The gate was "once per gains, ever": gains proposed again later (the fallback, a
+    # print without the tuner, a repeat) were charged the capped cost (review of the fix).
+    cfg = FcpdConfig().with_overrides({**SHORT_WINDOWS, "tuner": {"enabled": False}})
+    printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+    sensor = _BlipAtSwap(printer.sensor, {2, 4}, 1.2)
+    hal = Hal(sensor, printer.feed, printer.motion, printer.clock)
+    daemon = Daemon(cfg, hal, virtual_time=True, max_windows=4, seed=1)
+    sensor.daemon = daemon
+    result = asyncio.run(daemon.run())
+    assert [r.status for r in result.records] == ["ok", "partial", "ok", "partial", "ok", "ok"]

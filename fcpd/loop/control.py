@@ -40,10 +40,11 @@ MOTION_EVERY_N = 10
 
 # What a relay window's record carries as its gains: it ran no PID.
 RELAY_GAINS = Gains(0.0, 0.0, 0.0, 0.0)
-# An abort this many sensor periods (or fewer) after a window opened judges a sample taken
-# before its gains' first command could act: it is not charged to them (_abort_window).
-# 1.5: the first judged tick, with room for jitter.
-INHERITED_TICKS = 1.5
+# An abort on one of this many samples after the one that opened a window judges forces
+# measured before its gains' first command could act through the drive and the melt (the
+# simulated plant's dead time alone is 7 samples at 1 kHz): it is not charged to them
+# (_abort_window). Two, so that a superseded sample's peak (a gap of one) counts too.
+INHERITED_SAMPLES = 2
 
 
 @dataclass(slots=True)
@@ -145,8 +146,10 @@ class ControlLoop:
         self.last_good_gains = warmup_gains or initial_gains
         self.recover_s = recover_s
         self._retry_gains: Gains | None = None
-        # The gains whose window an abort on its first tick sent round again (once).
+        # The gains whose window an abort on its first tick sent round again: their retry's
+        # own abort is charged. Cleared when a window completes, and at a re-arm.
         self._settle_retried: Gains | None = None
+        self._open_seq = -2  # the sample that opened the window in progress
         if guard is not None:
             guard.on_fault = self._on_fault
         self._relay_cfg = relay
@@ -291,7 +294,8 @@ class ControlLoop:
         # abort run the last good gains, and only the hard limit applies there.
         if abort is not None and self._acc is not None:
             return self._abort_window(abort, t, sample.force_n,
-                                      max(sample.force_n, sample.peak_n), periods)
+                                      max(sample.force_n, sample.peak_n), periods,
+                                      sample.seq)
         # Never into an open window: one the loop opened itself (the first, the retry
         # after a re-arm) runs to its end, and a proposal made meanwhile waits for it.
         if self._pending is not None and self._acc is None and t >= self._t_first_window_s:
@@ -322,6 +326,7 @@ class ControlLoop:
                 self.window.duration_s, self.window.settle_s, self.sensor.period_s,
             )
             self._next_index += 1
+            self._open_seq = sample.seq
             if guard is not None:
                 guard.new_controller()
 
@@ -347,6 +352,7 @@ class ControlLoop:
             return False
         self._acc = None
         stats.windows_n += 1
+        self._settle_retried = None  # a later window on these gains may be retried again
         if relay is None:
             self.last_good_gains = acc.gains
         self._emit(self._finish(acc, "ok"))
@@ -391,7 +397,7 @@ class ControlLoop:
             self.windows.put_nowait(rec)
 
     def _abort_window(self, reason: AbortReason, t: float, force_n: float,
-                      tripped_n: float, periods: int) -> bool:
+                      tripped_n: float, periods: int, seq: int) -> bool:
         """The guard ended the window early: record it, bring the last good gains back.
         ``force_n`` is this tick's force (the PID steps on it, over ``periods``, as
         every tick does); ``tripped_n`` the force that tripped the guard (a superseded
@@ -410,13 +416,15 @@ class ControlLoop:
         # Later in the settle time the new gains have acted (a controller that oscillates
         # trips in 0.3-0.5 s): those aborts are theirs, and a second run would only repeat
         # a bad controller.
-        first_tick = t <= acc.t_start_s + INHERITED_TICKS * self.sensor.period_s
+        # By sample count, not time (a timestamp's jitter moved a time test by a tick).
+        first_tick = seq - self._open_seq <= INHERITED_SAMPLES
         inherited = (self._relay is None and first_tick and self._pending is None
                      and self._settle_retried != acc.gains)
         if inherited:
             self._settle_retried = acc.gains
             self._pending = acc.gains
         else:
+            self._settle_retried = None
             self.stats.windows_n += 1
             self.stats.aborted_windows_n += 1
         rec = self._finish(acc, "partial" if inherited else "aborted", str(reason))
@@ -521,6 +529,7 @@ class ControlLoop:
             return why
         self.pid.reset(0.0)
         self.pid.set_gains(self.last_good_gains)
+        self._settle_retried = None  # the window after a re-arm starts from rest
         self._t_first_window_s = self.stats.last_t_s + self.window.warmup_s
         self._t_ramp_s = self.stats.last_t_s
         if self._pending is None:
