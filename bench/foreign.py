@@ -33,7 +33,7 @@ import argparse
 import json
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -163,55 +163,21 @@ def _window_result(rmse: float) -> WindowResult:
     return WindowResult(rmse_n=rmse, max_abs_error_n=nan, force_max_n=nan, mean_error_n=nan)
 
 
-def tune_peer(mode: str, method: str, seed: int, windows_n: int) -> list[float]:
-    """:func:`tune` for a peer of :data:`PEERS`."""
-    peer = methods.make(method, FcpdConfig(), seed)
-    assert not isinstance(peer, methods.RelayAutotune | methods.FcpdRelay)
+def _run(mode: str, seed: int, windows_n: int, ask: Callable[[], tuple[float, ...]],
+         learn: Callable[[tuple[float, ...], float], tuple[float, ...] | None]
+         ) -> list[float]:
+    """The windows of one run: ``ask`` the gains, run the window (the harness restarts a
+    plant that blew up), ``learn`` its cost, which returns the incumbent (None before
+    there is one); the incumbent's true cost after each window (inf without one)."""
     true: dict[tuple[float, ...], float] = {}
     state = np.zeros(STATE_N)
     out: list[float] = []
     for w in range(windows_n):
-        g = peer.ask().as_tuple()
+        g = ask()
         cost, state = run_window(g, state, np.random.default_rng([seed, w]), mode)
         if not math.isfinite(cost):
             state = np.zeros(STATE_N)
-            cost = DIVERGED_COST
-        peer.tell(Gains(*g), _window_result(cost))
-        key = tuple(round(v, 9) for v in peer.incumbent().as_tuple())
-        if key not in true:
-            true[key] = true_cost(key, mode)
-        out.append(true[key])
-    return out
-
-
-def tune(mode: str, method: str, seed: int, windows_n: int,
-         overrides: dict[str, Any]) -> list[float]:
-    """One run: the incumbent's true cost after each window (inf before there is one)."""
-    if method in PEERS:
-        return tune_peer(mode, method, seed, windows_n)
-    true: dict[tuple[float, ...], float] = {}
-    rng_random = np.random.default_rng(10_000 + seed)
-    tuner = None if method == "random" else Tuner(TunerConfig(**overrides), seed=seed)
-    state = np.zeros(STATE_N)
-    best_seen: tuple[float, tuple[float, ...] | None] = (math.inf, None)
-    out: list[float] = []
-    for w in range(windows_n):
-        if tuner is None:
-            g = tuple(float(v) for v in rng_random.uniform(0.0, BOX_HIGH))
-        else:
-            gains = tuner.ask()
-            g = gains.as_tuple()
-        cost, state = run_window(g, state, np.random.default_rng([seed, w]), mode)
-        if not math.isfinite(cost):
-            state = np.zeros(STATE_N)  # the harness restarts a plant that blew up
-        if tuner is None:
-            if cost < best_seen[0]:
-                best_seen = (cost, g)
-            incumbent = best_seen[1]
-        else:
-            tuner.tell(Gains(*g), cost)
-            best = tuner.best()
-            incumbent = None if best is None else best.gains.as_tuple()
+        incumbent = learn(g, cost)
         if incumbent is None:
             out.append(math.inf)
             continue
@@ -220,6 +186,44 @@ def tune(mode: str, method: str, seed: int, windows_n: int,
             true[key] = true_cost(key, mode)
         out.append(true[key])
     return out
+
+
+def tune_peer(mode: str, method: str, seed: int, windows_n: int) -> list[float]:
+    """:func:`tune` for a peer of :data:`PEERS`."""
+    peer = methods.make(method, FcpdConfig(), seed)
+    assert not isinstance(peer, methods.RelayAutotune | methods.FcpdRelay)
+
+    def learn(g: tuple[float, ...], cost: float) -> tuple[float, ...]:
+        peer.tell(Gains(*g), _window_result(cost if math.isfinite(cost) else DIVERGED_COST))
+        return peer.incumbent().as_tuple()
+
+    return _run(mode, seed, windows_n, lambda: peer.ask().as_tuple(), learn)
+
+
+def tune(mode: str, method: str, seed: int, windows_n: int,
+         overrides: dict[str, Any]) -> list[float]:
+    """One run: the incumbent's true cost after each window (inf before there is one)."""
+    if method in PEERS:
+        return tune_peer(mode, method, seed, windows_n)
+    if method == "random":
+        rng = np.random.default_rng(10_000 + seed)
+        best_seen: list[tuple[float, tuple[float, ...]]] = []
+
+        def keep_best(g: tuple[float, ...], cost: float) -> tuple[float, ...] | None:
+            if cost < (best_seen[0][0] if best_seen else math.inf):
+                best_seen[:] = [(cost, g)]
+            return best_seen[0][1] if best_seen else None
+
+        return _run(mode, seed, windows_n,
+                    lambda: tuple(float(v) for v in rng.uniform(0.0, BOX_HIGH)), keep_best)
+    tuner = Tuner(TunerConfig(**overrides), seed=seed)
+
+    def tell(g: tuple[float, ...], cost: float) -> tuple[float, ...] | None:
+        tuner.tell(Gains(*g), cost)
+        best = tuner.best()
+        return None if best is None else best.gains.as_tuple()
+
+    return _run(mode, seed, windows_n, lambda: tuner.ask().as_tuple(), tell)
 
 
 def settled(ratios: Sequence[float], band: float = 0.10) -> int:
