@@ -264,16 +264,15 @@ class TunerConfig(_Section):
         # recorded at the wrong place. The relay falls back to its warm-up gains. ("random"
         # gives the Tuner a random first point; the daemon's warm-up on first_gains() is
         # checked in FcpdConfig, so a harness's box in other units still runs.)
-        checked = {"manual": ("manual_gains", self.hand_gains),
-                   "auto": ("manual_gains" if self.manual_gains is not None
-                            else "relay.warmup_gains", self.first_gains()),
-                   "relay": ("relay.warmup_gains", self.relay.warmup_gains)}.get(self.initial)
-        if checked is not None:
-            self._check_in_box(*checked)
+        if self.initial != "random":
+            self._check_in_box(self.first_gains())
         return self
 
-    def _check_in_box(self, label: str, gains: GainsConfig) -> None:
-        """Raise naming ``label`` when ``gains`` lie outside the search box."""
+    def _check_in_box(self, gains: GainsConfig, section: str = "") -> None:
+        """Raise, naming the field they come from (under ``section``, e.g. "tuner."), when
+        ``gains`` (``first_gains()``) lie outside the search box."""
+        field = "relay.warmup_gains" if gains is self.relay.warmup_gains else "manual_gains"
+        label = section + field
         for name in ("kp", "ki", "kd", "kdd"):
             low, high = getattr(self.bounds, name)
             value = getattr(gains, name)
@@ -639,11 +638,8 @@ class FcpdConfig(_Section):
         # With initial = "random" the daemon still warms up, and recovers until a window
         # completes, on first_gains(): unchecked until 2026-12-21, so manual gains far
         # outside the box ran on the machine (found by review).
-        t = self.tuner
-        if t.initial == "random":
-            first = t.first_gains()
-            label = "relay.warmup_gains" if first is t.relay.warmup_gains else "manual_gains"
-            t._check_in_box(f"tuner.{label}", first)
+        if self.tuner.initial == "random":
+            self.tuner._check_in_box(self.tuner.first_gains(), "tuner.")
         return self
 
     @model_validator(mode="after")
