@@ -146,9 +146,9 @@ class ControlLoop:
         self.last_good_gains = warmup_gains or initial_gains
         self.recover_s = recover_s
         self._retry_gains: Gains | None = None
-        # The gains whose window an abort on its first tick sent round again: their retry's
-        # own abort is charged. Cleared when a window completes, and at a re-arm.
-        self._settle_retried: Gains | None = None
+        # The gains whose window an abort on its first samples sent round again: their
+        # retry's own abort is charged. Cleared when a window completes, and at a re-arm.
+        self._retried_gains: Gains | None = None
         self._open_seq = -2  # the sample that opened the window in progress
         if guard is not None:
             guard.on_fault = self._on_fault
@@ -352,7 +352,7 @@ class ControlLoop:
             return False
         self._acc = None
         stats.windows_n += 1
-        self._settle_retried = None  # a later window on these gains may be retried again
+        self._retried_gains = None  # a later window on these gains may be retried again
         if relay is None:
             self.last_good_gains = acc.gains
         self._emit(self._finish(acc, "ok"))
@@ -408,23 +408,22 @@ class ControlLoop:
         if self.guard is not None:
             counts = self.guard.aborts_n
             counts[reason] = counts.get(reason, 0) + 1
-        # On the window's first judged tick the sample was measured before the new gains'
-        # first command could reach the force: what tripped is the predecessor's doing.
+        # On the window's first samples (INHERITED_SAMPLES, counted by sequence number: a
+        # timestamp's jitter moved a time test by a tick) the force was measured before
+        # the new gains' first command could act: what tripped is the predecessor's doing.
         # The abort stands, but the window is partial, not charged to gains that have not
         # yet acted, and they run once more after the recovery; an abort on that retry is
         # theirs. Until 2026-12-21 it was told with the capped cost (found by review).
-        # Later in the settle time the new gains have acted (a controller that oscillates
-        # trips in 0.3-0.5 s): those aborts are theirs, and a second run would only repeat
-        # a bad controller.
-        # By sample count, not time (a timestamp's jitter moved a time test by a tick).
-        first_tick = seq - self._open_seq <= INHERITED_SAMPLES
-        inherited = (self._relay is None and first_tick and self._pending is None
-                     and self._settle_retried != acc.gains)
+        # Later aborts are the gains' own (a controller that oscillates trips 0.3-0.5 s
+        # in), and a second run would only repeat a bad controller.
+        before_acting = seq - self._open_seq <= INHERITED_SAMPLES
+        inherited = (self._relay is None and before_acting and self._pending is None
+                     and self._retried_gains != acc.gains)
         if inherited:
-            self._settle_retried = acc.gains
+            self._retried_gains = acc.gains
             self._pending = acc.gains
         else:
-            self._settle_retried = None
+            self._retried_gains = None
             self.stats.windows_n += 1
             self.stats.aborted_windows_n += 1
         rec = self._finish(acc, "partial" if inherited else "aborted", str(reason))
@@ -432,7 +431,7 @@ class ControlLoop:
                                               "abort_force_n": tripped_n,
                                               **({"retried": True} if inherited else {})})
         log.warning("window aborted by the guard; last good gains restored"
-                    + ("; on its first tick, so not charged to its gains, which run again"
+                    + ("; on its first samples, so not charged to its gains, which run again"
                        if inherited else ""),
                     window=rec.index, reason=str(reason), force_n=round(tripped_n, 4),
                     gains=str(acc.gains), restored=str(self.last_good_gains))
@@ -529,7 +528,7 @@ class ControlLoop:
             return why
         self.pid.reset(0.0)
         self.pid.set_gains(self.last_good_gains)
-        self._settle_retried = None  # the window after a re-arm starts from rest
+        self._retried_gains = None  # the window after a re-arm starts from rest
         self._t_first_window_s = self.stats.last_t_s + self.window.warmup_s
         self._t_ramp_s = self.stats.last_t_s
         if self._pending is None:
