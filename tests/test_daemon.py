@@ -501,7 +501,8 @@ def test_a_failing_tick_in_push_mode_stops_the_feed_and_raises() -> None:
 
 class _SpikeOnce(ForceSensor):
     """The simulated sensor, reporting ``force_n`` once in each window of ``windows``
-    (a few samples in), as a blob on the nozzle would."""
+    (a few samples in), as a blob on the nozzle would. (Its link and framing are the
+    interface's defaults, as the simulated sensor's are.)"""
 
     def __init__(self, inner: ForceSensor, windows: set[int], force_n: float) -> None:
         self.inner, self.windows, self.force_n = inner, set(windows), force_n
@@ -519,14 +520,6 @@ class _SpikeOnce(ForceSensor):
             self.windows.discard(loop.window_index)
             return dataclasses.replace(s, force_n=self.force_n)
         return s
-
-    @property
-    def bad_frames_in_row(self) -> int:
-        return self.inner.bad_frames_in_row
-
-    @property
-    def link_up(self) -> bool:
-        return self.inner.link_up
 
 
 def test_a_tuner_failure_after_a_fault_never_deploys_the_faulting_gains() -> None:
