@@ -760,18 +760,18 @@ class Tuner:
             raise TypeError(f"rmse_so_far_n must be a number (N) or None, got"
                             f" {rmse_so_far_n!r}; nothing was told")
         worst = max(self._complete_costs, default=0.0)
-        provisional = worst <= 0
-        if not provisional:
+        if worst > 0:
             cost = self.cfg.abort_cost_factor * worst
-        elif rmse_so_far_n is not None and math.isfinite(rmse_so_far_n) and rmse_so_far_n > 0:
-            cost = float(rmse_so_far_n)
         else:
-            cost = 1.0
-        if provisional:
             # No complete window to cap by yet: a stand-in, which follows the cap (factor
             # x the worst complete window so far) as complete windows come, so the cost's
             # unit does not matter.
             self._provisional.append(self.n_observations)
+            if (rmse_so_far_n is not None and math.isfinite(rmse_so_far_n)
+                    and rmse_so_far_n > 0):
+                cost = float(rmse_so_far_n)
+            else:
+                cost = 1.0
         self._aborted.append(self.n_observations)
         self._tell(gains, cost)
         return cost
