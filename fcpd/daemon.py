@@ -375,6 +375,7 @@ class Daemon:
                        "completed": st.windows_n,
                        "relay_running": self.loop.relay_running,
                        "aborted": st.aborted_windows_n,
+                       "retried": st.retried_windows_n,
                        "last": None if last is None else {
                            "index": last.index, "status": last.status,
                            "relay": last.relay,

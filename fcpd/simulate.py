@@ -85,6 +85,7 @@ def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float,
         "best_window": best_rec.index if best_rec else None,
         "missed_cycles": result.stats.missed_cycles_n,
         "aborted_windows": result.stats.aborted_windows_n,
+        "retried_windows": result.stats.retried_windows_n,
         "faults": [f.as_dict() if time_origin_s is None
                    else {**f.as_dict(), "t_s": f.t_s - time_origin_s} for f in result.faults],
         "sim_s": round(result.stats.elapsed_s, 6),
@@ -229,6 +230,9 @@ class Display:
         if s.get("aborted_windows"):
             w(f"Aborted windows      {s['aborted_windows']} (ended early by the guard;"
               " last good gains restored)\n")
+        if s.get("retried_windows"):
+            w(f"Retried windows      {s['retried_windows']} (ended by the guard on their first"
+              " samples, before their gains acted: not charged to them, run again)\n")
         for note in s["notes"]:
             w(f"Note: {note}\n")
         w(f"Run folder           {run_dir}\n")

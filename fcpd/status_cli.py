@@ -215,6 +215,8 @@ def format_status(snap: Mapping[str, Any], url: str) -> str:
     running = "running" if window.get("open", True) else "next, none open"
     text = (f"  window     #{window.get('current', '-')} {running};"
             f" {window.get('completed', 0)} completed, {window.get('aborted', 0)} aborted")
+    if window.get("retried"):
+        text += f", {window['retried']} retried"
     if isinstance(last, Mapping):
         text += (f"; last #{last.get('index')} {last.get('status')}, RMSE"
                  f" {_fmt(last.get('rmse_n'), 4, ' N')}, peak"

@@ -51,8 +51,11 @@ def faulted_snapshot() -> dict[str, Any]:
     snap["fault"] = {"kind": "hard_force_limit", "message": "force 1.250 N over the hard"
                      " limit 1.200 N", "t_s": 12.5, "last_forces_n": [1.1, 1.25]}
     snap["faults_total"] = {"hard_force_limit": 2, "sensor_dropout": 1}
-    snap["aborts_total"] = {"oscillation": 4}
+    # Five windows ended by the guard: four charged to their gains, one on its first
+    # samples and run again.
+    snap["aborts_total"] = {"oscillation": 5}
     snap["window"]["aborted"] = 4
+    snap["window"]["retried"] = 1
     snap["window"]["open"] = False  # a fault closes the window
     snap["links"]["sensor"].update({"up": False, "reconnects_n": 3, "bad-frames n": 17,
                                     "state": "reconnecting", "last_error": None})

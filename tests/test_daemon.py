@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import io
 import itertools
 import math
 import os
@@ -13,6 +14,7 @@ import subprocess
 import sys
 import time
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -766,11 +768,23 @@ def test_an_abort_on_a_window_s_first_tick_is_not_charged_to_its_gains(
     assert recs[1].status == "partial" and recs[1].extra["abort_reason"] == "soft_force_limit"
     assert recs[2].gains == recs[1].gains  # the same gains, run again
     assert tuner.n_observations == 4  # the partial window is not one of them
+    # Each counted once, as what it is: the guard's aborts by reason hold both, the
+    # aborted windows only the one charged (a retried one counted in neither summary
+    # figure until 2026-12-21, so the two disagreed).
+    stats = result.stats
+    assert stats.retried_windows_n == 1
     if blips == {2}:
         assert recs[2].status == "ok" and tuner._aborted == []
         assert [r.status for r in recs] == ["ok", "partial", "ok", "ok", "ok"]
+        assert stats.aborted_windows_n == 0
     else:
         assert recs[2].status == "aborted" and tuner._aborted == [1]
+        assert stats.aborted_windows_n == 1
+    assert sum(daemon.guard.aborts_n.values()) == (stats.aborted_windows_n
+                                                   + stats.retried_windows_n)
+    snap = daemon.snapshot()
+    assert snap["window"]["retried"] == 1
+    assert snap["window"]["aborted"] == stats.aborted_windows_n
 
 
 def test_the_same_gains_run_again_later_are_excused_on_their_first_tick_again() -> None:
@@ -784,3 +798,14 @@ def test_the_same_gains_run_again_later_are_excused_on_their_first_tick_again() 
     sensor.daemon = daemon
     result = asyncio.run(daemon.run())
     assert [r.status for r in result.records] == ["ok", "partial", "ok", "partial", "ok", "ok"]
+    assert result.stats.retried_windows_n == 2 and result.stats.aborted_windows_n == 0
+    # The summary says so, and counts no aborted window.
+    from fcpd.simulate import Display, summarise
+
+    summary = summarise(result, cfg, 0.0)
+    assert summary["retried_windows"] == 2 and summary["aborted_windows"] == 0
+    out = io.StringIO()
+    Display(out, 4).summary(summary, Path("run"))
+    text = out.getvalue()
+    assert "Retried windows      2 (ended by the guard on their first samples" in text
+    assert "Aborted windows" not in text

@@ -99,6 +99,7 @@ def test_metrics_parse_back_to_the_snapshot_values() -> None:
             assert one["fcpd_loop_jitter_max_seconds"] == snap["loop"]["jitter_max_s"]
             assert one["fcpd_windows_completed_total"] == snap["window"]["completed"] == 2
             assert one["fcpd_windows_aborted_total"] == snap["window"]["aborted"]
+            assert one["fcpd_windows_retried_total"] == snap["window"]["retried"] == 0
             assert one["fcpd_force_newtons"] == snap["force"]["last_n"]
             assert one["fcpd_reference_force_newtons"] == snap["reference_n"]
             assert one["fcpd_feed_mm3_per_second"] == snap["force"]["feed_mm3_s"]
@@ -133,7 +134,8 @@ def test_metrics_of_a_faulted_daemon_and_generic_link_counters() -> None:
             assert samples["fcpd_fault_active"] == {(): 1.0}
             assert samples["fcpd_faults_total"][(("kind", "hard_force_limit"),)] == 2.0
             assert samples["fcpd_faults_total"][(("kind", "sensor_dropout"),)] == 1.0
-            assert samples["fcpd_window_aborts_total"][(("reason", "oscillation"),)] == 4.0
+            assert samples["fcpd_window_aborts_total"][(("reason", "oscillation"),)] == 5.0
+            assert samples["fcpd_windows_retried_total"][()] == 1.0
             assert samples["fcpd_link_up"][(("link", "sensor"),)] == 0.0
             assert samples["fcpd_link_reconnects_n"] == {(("link", "sensor"),): 3.0}
             assert samples["fcpd_link_bad_frames_n"] == {(("link", "sensor"),): 17.0}

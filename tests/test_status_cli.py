@@ -59,7 +59,7 @@ def test_status_of_an_armed_daemon() -> None:
     assert f"reference {snap['reference_n']:.3f} N" in out
     assert "sensor up; feed up; motion up" in out
     assert "faults     none; window aborts none" in out
-    assert "  window     #3 running; 2 completed, 0 aborted; last #2 ok" in out
+    assert "  window     #3 running; 2 completed, 0 aborted; last #2 ok" in out  # 0 retried
 
 
 def test_status_of_a_faulted_daemon_says_what_to_do() -> None:
@@ -71,10 +71,10 @@ def test_status_of_a_faulted_daemon_says_what_to_do() -> None:
     assert "clogged nozzle" in lines[2]
     assert "fcpd rearm" in lines[3]
     assert "sensor DOWN (reconnecting, reconnects_n 3, bad-frames n 17)" in out
-    assert "hard_force_limit 2, sensor_dropout 1; window aborts oscillation 4" in out
+    assert "hard_force_limit 2, sensor_dropout 1; window aborts oscillation 5" in out
     assert "period mean -" in out  # not known yet
     # No window runs while faulted ("#3 running" said one did).
-    assert "  window     #3 next, none open; 2 completed, 4 aborted" in out
+    assert "  window     #3 next, none open; 2 completed, 4 aborted, 1 retried;" in out
 
 
 def test_status_of_a_disarmed_daemon() -> None:

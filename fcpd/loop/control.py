@@ -55,6 +55,9 @@ class LoopStats:
     missed_cycles_n: int = 0
     windows_n: int = 0
     aborted_windows_n: int = 0
+    # Windows the guard ended on their first samples, before their gains could act: not
+    # charged to the gains (nor in aborted_windows_n), which run again (_abort_window).
+    retried_windows_n: int = 0
     first_t_s: float = 0.0
     last_t_s: float = 0.0
     # Tick-to-tick intervals on the loop's clock: an exponential mean, and the largest
@@ -422,6 +425,7 @@ class ControlLoop:
         if inherited:
             self._retried_gains = acc.gains
             self._pending = acc.gains
+            self.stats.retried_windows_n += 1
         else:
             self._retried_gains = None
             self.stats.windows_n += 1
