@@ -434,6 +434,74 @@ def test_a_crashing_task_stops_the_extruder_and_faults_cleanly() -> None:
     asyncio.run(main())
 
 
+def test_a_tick_racing_a_crash_leaves_zero_in_force() -> None:
+    """The supervisor latches task_crashed on the event loop, outside the tick lock, so a
+    tick in the sensor's thread already past its guard check sends its command after the
+    trip's stop. What follows the trip must fence it: the push loop's end takes the tick
+    lock (that tick has finished by then) and the loop's last stop comes after, so zero
+    is what stays in force, and no later tick commands anything."""
+    import threading
+    import time
+
+    from fcpd.daemon import TaskCrashError
+    from tests.realtime import REALTIME_GUARD
+
+    cfg = FcpdConfig().with_overrides(
+        {"window": {"duration_s": 1.0, "warmup_s": 0.2, "settle_s": 0.2},
+         "guard": REALTIME_GUARD, "tuner": {"enabled": False}})
+    printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz, realtime=True)
+    race = threading.Event()  # set by the crashing task: the next tick's send races it
+    in_send = threading.Event()  # that tick is past its guard check
+    raced: list[float] = []
+    after: list[float] = []  # every command after the racing one
+    daemon: Daemon | None = None
+
+    class RacingFeed(FeedDrive):
+        def send(self, q_mm3_s: float, t_s: float) -> None:
+            ticking = threading.current_thread().name != "MainThread"
+            if ticking and race.is_set() and not in_send.is_set():
+                assert daemon is not None
+                in_send.set()
+                # Past its check, this tick sends after the trip and after the stop the
+                # crash requests: the last tick there is, the case with no later tick's
+                # zero to overwrite it.
+                deadline = time.monotonic() + 2.0
+                while not daemon.loop._stop.is_set() and time.monotonic() < deadline:
+                    time.sleep(0.0005)
+                time.sleep(0.02)  # the event loop goes on to end the push loop meanwhile
+                raced.append(q_mm3_s)
+            elif raced:
+                after.append(q_mm3_s)
+            printer.feed.send(q_mm3_s, t_s)
+
+    async def main() -> None:
+        nonlocal daemon
+        daemon = Daemon(cfg, Hal(printer.sensor, RacingFeed(), printer.motion,
+                                 printer.clock), virtual_time=False, max_windows=20, seed=1)
+
+        async def boom() -> None:
+            while printer.command_mm3_s <= 0.0:  # noqa: ASYNC110 - until it feeds
+                await asyncio.sleep(0.01)
+            race.set()
+            while not in_send.is_set():  # noqa: ASYNC110 - a tick in the sensor's thread
+                await asyncio.sleep(0)
+            raise RuntimeError("status server died")
+
+        daemon.add_task("boom", boom())
+        with pytest.raises(TaskCrashError):
+            await daemon.run()
+
+    try:
+        asyncio.run(main())
+    finally:
+        printer.close()
+    assert daemon is not None and daemon.guard.fault is not None
+    assert daemon.guard.fault.kind is FaultKind.TASK_CRASHED
+    assert raced and raced[0] > 0.0  # the stale command was sent, after the stop request
+    assert after and after[-1] == 0.0 and set(after) == {0.0}, after[:5]
+    assert printer.command_mm3_s == 0.0
+
+
 def test_a_rearm_is_refused_while_armed_and_while_a_cause_persists() -> None:
     # A re-arm while armed reset the PID mid-print (the feed fell to 0) and dropped the
     # open window; one after a frozen sensor, a stale PLC or a run of corrupt frames was

@@ -599,7 +599,13 @@ class ControlLoop:
         try:
             await self._stop.wait()
         finally:
-            with self._push_lock:  # no tick runs past this point
+            # No tick runs past this point, and one under way (perhaps past its guard check
+            # when a fault latched from outside it, the supervisor's task_crashed) ends
+            # first, so run()'s last stop comes after its command. Unbounded on purpose: a
+            # bound would let a hung tick's late command land after that stop and stay;
+            # while it hangs the watchdog's dropout check has stopped the feed
+            # (tests/test_guard.py, the racing tick).
+            with self._push_lock:
                 self._halted = True
             self.sensor.push(None)
             self._push_loop = None
