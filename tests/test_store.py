@@ -542,6 +542,51 @@ def test_an_export_round_trips_big_stats_and_carriage_returns(
     capsys.readouterr()
 
 
+def test_a_bare_carriage_return_in_a_text_survives_a_csv_round_trip(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # csv quoted a field only for the "\n" of the row terminator, so a bare "\r" (no
+    # "\n" beside it) went out unquoted and the import read it as the end of a row: the
+    # store's own export did not import back (found by review).
+    t = trial(1, material="LCP\rblend", status="aborted", abort_reason="guard\rtrip",
+              rmse_n=None)
+    src = exported(tmp_path, [t])
+    dest = tmp_path / "back.sqlite"
+    assert main(["trials", "--store", str(dest), "import", str(src)]) == 0
+    back = SqliteTrialStore(dest).trials()
+    assert len(back) == 1 and same(back[0], t)
+    capsys.readouterr()
+
+
+def test_a_key_given_twice_in_a_json_record_or_its_stats_is_refused() -> None:
+    # json keeps the last of two values silently: Kp 7 was stored from
+    # {"kp": 50, "kp": 7}; a CSV header naming a column twice was already refused.
+    good = json.loads(export_trials([trial(1)], "json"))[0]
+    whole = json.dumps([good])
+    twice_kp = whole.replace('"kp": 21.0', '"kp": 50.0, "kp": 7.0')
+    assert twice_kp != whole
+    with pytest.raises(StoreError, match=re.escape("record 1: kp: given more than once")):
+        parse_trials(twice_kp, "x.json")
+    twice_stat = whole.replace('"force_max_n": 0.41', '"force_max_n": 9.0, "force_max_n": 0.5')
+    assert twice_stat != whole
+    with pytest.raises(StoreError, match=re.escape("stats.force_max_n: given more than once")):
+        parse_trials(twice_stat, "x.json")
+    # The same inside a CSV file's stats column.
+    csv_text = export_trials([trial(1)], "csv").replace(
+        '""force_max_n"": 0.41', '""force_max_n"": 9.0, ""force_max_n"": 0.5')
+    with pytest.raises(StoreError, match=re.escape("stats.force_max_n: given more than once")):
+        parse_trials(csv_text, "x.csv")
+    # One of each is what the export wrote, and imports.
+    assert len(parse_trials(whole, "x.json")) == 1
+
+
+def test_blank_lines_before_a_csv_header_are_skipped() -> None:
+    # The first blank line was taken for an empty header, and every record was then
+    # refused with "has more fields than the header's 0".
+    text = export_trials([trial(1), trial(2)], "csv")
+    for lead in ("\n", "\r\n", "\n\n"):
+        assert [t.window_index for t in parse_trials(lead + text, "x.csv")] == [1, 2]
+
+
 def test_a_failed_import_leaves_no_store_behind(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     dest = tmp_path / "new" / "trials.sqlite"

@@ -610,11 +610,19 @@ def export_trials(trials: Iterable[Trial], fmt: Literal["csv", "json"]) -> str:
         return json.dumps(records, indent=2) + "\n"
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=EXPORT_FIELDS, lineterminator="\n")
+    # With "\n" rows csv quotes a field only for the characters of that terminator, so a
+    # bare "\r" in a text went out unquoted and the import read it as the end of a row
+    # (found by review). A row with one has every text field quoted (quoting is per field
+    # in CSV); every other row is written as before.
+    quoted = csv.DictWriter(buf, fieldnames=EXPORT_FIELDS, lineterminator="\n",
+                            quoting=csv.QUOTE_NONNUMERIC)
     writer.writeheader()
     for d in records:
-        writer.writerow({**d, "stats": json.dumps(d["stats"]),
-                         "rmse_n": "" if d["rmse_n"] is None else d["rmse_n"],
-                         "cost_norm": "" if d["cost_norm"] is None else d["cost_norm"]})
+        row = {**d, "stats": json.dumps(d["stats"]),
+               "rmse_n": "" if d["rmse_n"] is None else d["rmse_n"],
+               "cost_norm": "" if d["cost_norm"] is None else d["cost_norm"]}
+        bare_cr = any(isinstance(v, str) and "\r" in v for v in row.values())
+        (quoted if bare_cr else writer).writerow(row)
     return buf.getvalue()
 
 
@@ -636,7 +644,7 @@ def parse_trials(text: str, source: str) -> list[Trial]:
     header: list[str] | None = None  # a CSV file's
     if stripped.startswith(("[", "{")):
         try:
-            records = json.loads(text)
+            records = json.loads(text, object_pairs_hook=_object)
         except (ValueError, RecursionError) as exc:
             # ValueError: JSONDecodeError, and an integer past Python's 4300 digits;
             # RecursionError: arrays nested past the parser's depth.
@@ -651,6 +659,9 @@ def parse_trials(text: str, source: str) -> list[Trial]:
             raise StoreError(f"{source}: no trials found (an empty list)")
     else:
         csv.field_size_limit(max(csv.field_size_limit(), CSV_FIELD_LIMIT))
+        # Blank lines before the header (an editor's, a concatenation's) are skipped: the
+        # first one was taken for an empty header, and every row then had too many fields.
+        text = text.lstrip("\r\n")
         # newline="": a quoted field keeps its own line breaks, \r included.
         reader = csv.DictReader(io.StringIO(text, newline=""))
         try:
@@ -678,6 +689,7 @@ def parse_trials(text: str, source: str) -> list[Trial]:
     seen: dict[tuple[str, str, int], int] = {}
     for n, rec in enumerate(records, start=1):
         try:
+            _check_once(rec)
             if header is not None:
                 _check_csv_row(rec, len(header))
             t = _trial_from_record(rec)
@@ -695,6 +707,47 @@ def parse_trials(text: str, source: str) -> list[Trial]:
         raise StoreError(f"{source}: {len(errors)} invalid record(s), nothing imported\n"
                          + "\n".join(errors[:20]))
     return out
+
+
+class _Object(dict[str, Any]):
+    """A JSON object that named keys more than once (refused, never stored)."""
+
+    twice: tuple[str, ...] = ()
+
+
+def _object(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    # json keeps the last value of a key given twice, silently; the import refuses it, as
+    # it refuses a CSV header that names a column twice (found by review).
+    obj = dict(pairs)
+    if len(obj) == len(pairs):
+        return obj  # a plain dict: what is stored
+    marked = _Object(obj)
+    marked.twice = tuple(k for k, n in Counter(k for k, _ in pairs).items() if n > 1)
+    return marked
+
+
+def _named_twice(value: Any, where: str = "") -> str | None:
+    """The first key some object in ``value`` (parsed with :func:`_object`) names more
+    than once, as "stats.key", or None."""
+    if isinstance(value, _Object) and value.twice:
+        return where + value.twice[0]
+    if isinstance(value, dict):
+        items: Iterable[tuple[str, Any]] = value.items()
+    elif isinstance(value, list):
+        items = ((f"[{i}]", v) for i, v in enumerate(value))
+    else:
+        return None
+    for k, v in items:
+        found = _named_twice(v, f"{where}{k}.")
+        if found is not None:
+            return found
+    return None
+
+
+def _check_once(rec: dict[Any, Any]) -> None:
+    twice = _named_twice(rec)
+    if twice is not None:
+        raise ValueError(f"{twice}: given more than once (which value is meant?)")
 
 
 def _check_csv_row(rec: dict[Any, Any], fields_n: int) -> None:
@@ -792,9 +845,12 @@ def _trial_from_record(rec: dict[str, Any]) -> Trial:
         stats = {}  # left out (a hand-made file): no statistics
     elif isinstance(stats, str):
         try:
-            stats = json.loads(stats)
+            stats = json.loads(stats, object_pairs_hook=_object)
         except (ValueError, RecursionError):
             raise ValueError("stats: not valid JSON") from None
+        twice = _named_twice(stats, "stats.")
+        if twice is not None:
+            raise ValueError(f"{twice}: given more than once (which value is meant?)")
     if not isinstance(stats, dict):
         raise ValueError(f"stats: must be an object (got {type(stats).__name__})")
     values["stats"] = stats
