@@ -431,6 +431,17 @@ class RunConfig(_Section):
     interlock_path: str = ""
 
 
+def _storable_text(v: str, info: ValidationInfo) -> str:
+    # What both trial stores keep alike (fcpd.tuner.store._check_text): PostgreSQL refuses
+    # NUL. Accepted here, such a text ran the whole print, and then no window of it could
+    # be stored (found by review).
+    # (A lone surrogate, the store's other refusal, pydantic's str already refuses.)
+    if "\x00" in v:
+        raise ValueError(f"{info.field_name}: contains a NUL character, which the trial"
+                         " store cannot keep")
+    return v
+
+
 class StoreConfig(_Section):
     """The trial store: every window of every print, for later prints to learn from."""
 
@@ -445,6 +456,8 @@ class StoreConfig(_Section):
     outbox_path: str = ""
     # Empty: this machine's host name.
     printer_id: str = ""
+
+    _printer_id_storable = field_validator("printer_id")(_storable_text)
 
     @model_validator(mode="after")
     def _one_backend(self) -> Self:
@@ -465,6 +478,8 @@ class ContextConfig(_Section):
     nozzle_mm: float = Field(default=0.4, gt=0, le=10)
     temperature_c: float = Field(default=300.0, ge=0, le=600)
     geometry: str = Field(default="tower", min_length=1, max_length=100)
+
+    _texts_storable = field_validator("material", "geometry")(_storable_text)
 
 
 class LogConfig(_Section):

@@ -281,3 +281,18 @@ def test_with_a_random_first_point_the_daemon_still_warms_up_on_gains_inside_the
                      "c.toml")
     # The Tuner on its own takes any box with a random first point (a harness's units).
     TunerConfig(initial="random", bounds=BoundsConfig(kp=(10.0, 50.0)))
+
+
+def test_a_context_or_printer_text_the_trial_store_cannot_keep_is_refused() -> None:
+    # "LCP\u0000" passed: the print ran, every window failed to be stored ("material:
+    # contains a NUL character"), and the run still exited 0 (found by review).
+    text = '[context]\nmaterial = "LCP\\u0000"\ngeometry = "tow\\u0000er"\n' \
+           '[store]\nprinter_id = "p\\u0000"\n'
+    with pytest.raises(ConfigError) as info:
+        parse_config(text, "x.toml")
+    message = str(info.value)
+    assert "3 error(s)" in message
+    for where in ("[context] material", "[context] geometry", "[store] printer_id"):
+        assert f"{where}: contains a NUL character" in message
+    assert parse_config('[context]\nmaterial = "PETG-CF"\n', "x.toml").context.material \
+        == "PETG-CF"
