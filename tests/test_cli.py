@@ -156,6 +156,11 @@ def test_bad_option_value_is_refused(capsys: pytest.CaptureFixture[str]) -> None
     with pytest.raises(SystemExit):
         main(["--simulate", "--windows", "0"])
     assert "must be >= 1" in capsys.readouterr().err
+    # Not a number at all: named as such, not as "invalid _positive_int value".
+    with pytest.raises(SystemExit):
+        main(["trials", "list", "--last", "abc"])
+    err = capsys.readouterr().err
+    assert "--last: must be a whole number >= 1, got 'abc'" in err and "_positive" not in err
 
 
 def test_ctrl_c_stops_cleanly_and_keeps_what_was_done(tmp_path: Path) -> None:
