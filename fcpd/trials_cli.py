@@ -182,7 +182,19 @@ READ_ONLY = ("list", "export")
 
 
 def run_trials(args: argparse.Namespace) -> int:
-    """Entry point of ``fcpd trials``; returns the exit code."""
+    """Entry point of ``fcpd trials``; returns the exit code (130 after Ctrl-C)."""
+    try:
+        return _run_trials(args)
+    except KeyboardInterrupt:
+        # A traceback said nothing useful (found by review). An import is one transaction,
+        # so it went in whole or not at all; which, the store says.
+        what = (" (an import adds all its trials or none: `fcpd trials list` shows which)"
+                if args.trials_command == "import" else "")
+        print(f"fcpd trials {args.trials_command}: interrupted{what}", file=sys.stderr)
+        return 130
+
+
+def _run_trials(args: argparse.Namespace) -> int:
     where: str | Path = args.store or default_store_path()
     if args.config:
         from fcpd.config import ConfigError, load_config

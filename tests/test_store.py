@@ -1157,3 +1157,24 @@ def test_a_row_another_program_changed_is_named_not_a_traceback(
     assert main(["--simulate", "--json", "--out", str(tmp_path), "--config", str(cfg),
                  "--reference", "0.2", "--windows", "1", "--transfer", "--no-report"]) == 0
     assert json.loads(capsys.readouterr().out).get("transfer_prior_trials", 0) == 0
+
+
+def test_ctrl_c_in_a_trials_command_is_said_plainly_and_adds_nothing(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # Ctrl-C printed a traceback (found by review).
+    from fcpd import trials_cli
+
+    src = exported(tmp_path, [trial(1), trial(2)])
+    dest = tmp_path / "dest.sqlite"
+    SqliteTrialStore(dest).add_many([trial(9)])
+
+    def interrupted(*_: object) -> list[Trial]:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(trials_cli, "_read_import", interrupted)
+    assert main(["trials", "--store", str(dest), "import", str(src)]) == 130
+    err = capsys.readouterr().err
+    assert err.startswith("fcpd trials import: interrupted (an import adds all its trials")
+    assert "Traceback" not in err
+    assert [t.window_index for t in SqliteTrialStore(dest).trials()] == [9]
