@@ -380,6 +380,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"{args.file}: note: fcpd run would refuse it: [run] hal = \"links\""
                   f" needs {' and '.join(f'[links.{m}]' for m in missing)} (fcpd --simulate"
                   " does not)", file=sys.stderr)
+        mismatch = checked.sensor_rate_mismatch()
+        if checked.run.hal == "links" and mismatch is not None:
+            # Config alone decides it, so it is said here, not first at start-up (found by
+            # review: check-config said OK, and fcpd run exited 4).
+            print(f"{args.file}: note: fcpd run would refuse it: {mismatch}",
+                  file=sys.stderr)
         for advice in checked.advisories():
             print(f"{args.file}: note: {advice}", file=sys.stderr)
         if checked.sim.motion.gcode:

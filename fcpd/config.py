@@ -577,6 +577,18 @@ class FcpdConfig(_Section):
             update["manual_gains"] = tuner.relay.warmup_gains.model_dump()
         return self.with_overrides({"tuner": update}, "[tuner] initial = \"auto\"")
 
+    def sensor_rate_mismatch(self) -> str | None:
+        """Why ``fcpd run`` would refuse ``[links.sensor] rate_hz`` (it must equal
+        ``[control] rate_hz``: the sensor paces the loop), or None. Said by ``fcpd
+        check-config`` as a note (fcpd --simulate does not use the links), and raised by
+        the link HAL at start-up."""
+        sensor = self.links.sensor
+        rate_hz = self.control.rate_hz
+        if sensor is None or abs(sensor.rate_hz - rate_hz) <= 1e-6 * rate_hz:
+            return None
+        return (f"[links.sensor] rate_hz ({sensor.rate_hz:g}) differs from [control]"
+                f" rate_hz ({rate_hz:g}): the sensor paces the loop, they must match")
+
     def advisories(self) -> list[str]:
         """Valid settings that probably do not do what was meant, one sentence each.
 

@@ -254,10 +254,9 @@ async def open_link_hal(
         raise LinkOpenError(
             f"[links.{missing[0]}] is not configured: fcpd run needs [links.sensor] and"
             " [links.stepper] (see docs/protocols.md and configs/emulated.toml)")
-    if abs(links.sensor.rate_hz - cfg.control.rate_hz) > 1e-6 * cfg.control.rate_hz:
-        raise LinkOpenError(
-            f"[links.sensor] rate_hz ({links.sensor.rate_hz:g}) differs from [control]"
-            f" rate_hz ({cfg.control.rate_hz:g}): the sensor paces the loop, they must match")
+    mismatch = cfg.sensor_rate_mismatch()
+    if mismatch is not None:
+        raise LinkOpenError(mismatch)
     # An average tare withholds its samples_n samples before the first one counts: the
     # wait is that much longer (1,000 samples at 100 Hz never fit in 5 s, and the hint
     # blamed a sensor that streamed fine).

@@ -55,6 +55,17 @@ def test_check_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
             " [links.stepper]") in capsys.readouterr().err
     assert main(["check-config", "configs/emulated.toml"]) == 0
     assert "note" not in capsys.readouterr().err
+    # A sensor rate unlike the loop's: decided by the file alone, so said here too (it
+    # said OK, and fcpd run exited 4: found by review).
+    text = Path("configs/emulated.toml").read_text(encoding="utf-8")
+    sensor = text.index("[links.sensor]")
+    rate = text.index("rate_hz", sensor)
+    line_end = text.index("\n", rate)
+    faster = tmp_path / "faster.toml"
+    faster.write_text(text[:rate] + "rate_hz = 1000.0" + text[line_end:], encoding="utf-8")
+    assert main(["check-config", str(faster)]) == 0
+    assert ("note: fcpd run would refuse it: [links.sensor] rate_hz (1000) differs from"
+            " [control] rate_hz (500)") in capsys.readouterr().err
 
 
 def test_check_config_notes_a_first_window_scored_on_the_ramp(

@@ -31,6 +31,24 @@ def test_embedded_default_is_the_repository_file_and_spells_out_the_defaults() -
     paper = FcpdConfig(tuner=TunerConfig(initial="manual", manual_gains=PAPER_HAND_TUNING))
     assert load_default_config() == paper
     assert FcpdConfig().first_controller == "relay"
+    # ... and spells out every key ([tuner] restarts_until_n was missing: found by review),
+    # but the links, which have no defaults.
+    from pydantic import BaseModel
+
+    raw = tomllib.loads((REPO / "configs" / "simulate.toml").read_text())
+    missing: list[str] = []
+
+    def walk(model: type[BaseModel], table: dict[str, object], where: str) -> None:
+        for name, info in model.model_fields.items():
+            if name not in table:
+                missing.append(where + name)
+            elif isinstance(info.annotation, type) and issubclass(info.annotation, BaseModel):
+                sub = table[name]
+                assert isinstance(sub, dict)
+                walk(info.annotation, sub, f"{where}{name}.")
+
+    walk(FcpdConfig, raw, "")
+    assert missing == ["links"]
 
 
 def test_dumped_config_loads_back_identically() -> None:
