@@ -267,3 +267,33 @@ def test_the_next_proposal_is_asked_at_the_last_window_s_time() -> None:
         ctx = tuner._next_context()
         assert ctx is not None
         assert float(tuner._X[-1][-1]) == float(ctx[-1]) == (k + 1) / 60
+
+
+def test_the_gp_numerics_run_on_one_blas_thread_and_give_the_callers_setting_back(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # An outside harness's tuner ran BLAS on every core: 6-9 times the CPU on a loaded
+    # machine, nothing gained (found by review).
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from fcpd.tuner import bo
+
+    def blas_threads() -> set[int]:
+        return {int(i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"}
+
+    seen: list[set[int]] = []
+    fit = getattr(bo, "fit_gp")  # noqa: B009 - not re-exported by bo, only used there
+
+    def recording_fit(*args: Any, **kwargs: Any) -> Any:
+        seen.append(blas_threads())
+        return fit(*args, **kwargs)
+
+    monkeypatch.setattr(bo, "fit_gp", recording_fit)
+    tuner = Tuner(TunerConfig(), seed=1)
+    with threadpool_limits(limits=2, user_api="blas"):
+        outside = blas_threads()
+        for k in range(7):
+            gains = tuner.ask()
+            tuner.tell(gains, 0.02 + 0.01 * k)
+        assert tuner.best() is not None
+        assert blas_threads() == outside  # given back after each call
+    assert outside == {2} and seen and all(s == {1} for s in seen), seen

@@ -39,7 +39,13 @@ from scipy.stats import qmc
 from fcpd.config import TunerConfig
 from fcpd.loop.gains import Gains
 from fcpd.tuner.acquisition import expected_improvement, maximise_ei, pareto_pick
-from fcpd.tuner.gp import FittedGp, condition_theta, fit_gp, with_noise_floor
+from fcpd.tuner.gp import (
+    FittedGp,
+    condition_theta,
+    fit_gp,
+    on_one_blas_thread,
+    with_noise_floor,
+)
 from fcpd.tuner.integral import NO_RULE, IntegralRule
 from fcpd.tuner.negtransfer import MIN_WEIGHT, GuardKind, guarded_model
 from fcpd.tuner.scaling import choose_exponent, scaled_rows
@@ -105,6 +111,7 @@ class Suggestion:
     scale_exponent: float = 0.0
 
 
+@on_one_blas_thread
 def suggest(
     X: np.ndarray,
     y: np.ndarray,
@@ -913,6 +920,7 @@ class Tuner:
         return self._accept(s)
 
     # -- results ------------------------------------------------------------------------
+    @on_one_blas_thread
     def best(self, refit: bool = True) -> Incumbent | None:
         """The incumbent: the tried gains with the lowest posterior-mean cost, unless the
         previous incumbent is within ``cfg.incumbent_margin`` of it (:func:`keep_incumbent`).

@@ -9,10 +9,12 @@ fooled into exploring where it only sees measurement noise.
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ParamSpec, TypeVar
 
 import numpy as np
 from scipy.linalg import solve_triangular
@@ -21,6 +23,33 @@ from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import ConstantKernel, Kernel, Matern, WhiteKernel
 
 from fcpd.tuner.lml import MarginalLikelihood, structure_of
+
+_P = ParamSpec("_P")
+_R = TypeVar("_R")
+_blas: Any = None  # threadpoolctl's controller, made at the first call
+
+
+def on_one_blas_thread(fn: Callable[_P, _R]) -> Callable[_P, _R]:
+    """``fn`` with BLAS held to one thread while it runs, and the caller's setting back
+    after it, as scikit-learn's KMeans does in its fit. The GP's matrices (a few hundred
+    rows at most) gain nothing from more threads: a second one doubled the CPU a tuning
+    run costs for the same wall time (40 windows of the Python API, 2.5-3.3 s of CPU with
+    one thread, 5.3-6.1 s with two, 2026-12-21), and on a loaded machine an outside
+    harness measured 6-9 times the CPU. The daemon's worker and its virtual-time runs
+    held one thread already. (threadpoolctl's limit is per process: tuners in several
+    threads of one process share it.)"""
+
+    @functools.wraps(fn)
+    def limited(*args: _P.args, **kwargs: _P.kwargs) -> _R:
+        global _blas  # noqa: PLW0603 - one controller per process, made once
+        if _blas is None:
+            from threadpoolctl import ThreadpoolController
+
+            _blas = ThreadpoolController()  # after numpy and scipy loaded their BLAS
+        with _blas.limit(limits=1, user_api="blas"):
+            return fn(*args, **kwargs)
+
+    return limited
 
 # An input a kernel component must not depend on gets a length scale pinned this far above
 # the unit cube (and the time axis' span), which makes the component constant along it.
