@@ -1178,3 +1178,32 @@ def test_ctrl_c_in_a_trials_command_is_said_plainly_and_adds_nothing(
     assert err.startswith("fcpd trials import: interrupted (an import adds all its trials")
     assert "Traceback" not in err
     assert [t.window_index for t in SqliteTrialStore(dest).trials()] == [9]
+
+
+def test_a_csv_error_names_the_file_s_line_blank_lines_before_the_header_included() -> None:
+    # The line was one short, and after the skipped blank lines short by those too
+    # (found by review).
+    from fcpd.tuner.store import CSV_FIELD_LIMIT
+
+    lines = export_trials([trial(1), trial(2)], "csv").splitlines(keepends=True)
+    bad = "".join(lines[:2]) + "x" * (CSV_FIELD_LIMIT + 10) + "\n" + "".join(lines[2:])
+    for lead, line in (("", 3), ("\n\n\n", 6)):
+        with pytest.raises(StoreError, match=re.escape(f"not valid CSV (line {line}):")):
+            parse_trials(lead + bad, "x.csv")
+
+
+def test_the_duplicate_key_check_stops_where_the_depth_check_takes_over() -> None:
+    # Unbounded, a file nested 1100 deep overflowed the stack on Python 3.12+, whose json
+    # parses deeper than 3.11's, and the import died of a RecursionError (found by review).
+    from fcpd.tuner.store import _named_twice
+
+    deep: object = 1
+    for _ in range(20_000):
+        deep = [deep]
+    assert _named_twice({"stats": {"deep": deep}}) is None
+    good = json.loads(export_trials([trial(1)], "json"))[0]
+    nested: object = 0
+    for _ in range(40):
+        nested = {"k": nested}
+    with pytest.raises(StoreError, match="nested more than 32 levels deep"):
+        parse_trials(json.dumps([dict(good, stats={"deep": nested})]), "x.json")

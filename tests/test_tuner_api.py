@@ -297,3 +297,48 @@ def test_the_gp_numerics_run_on_one_blas_thread_and_give_the_callers_setting_bac
         assert tuner.best() is not None
         assert blas_threads() == outside  # given back after each call
     assert outside == {2} and seen and all(s == {1} for s in seen), seen
+
+
+def test_overlapping_tuner_calls_in_two_threads_give_the_caller_s_blas_setting_back() -> None:
+    # A limit per call: when the first of two overlapping calls (ask_async's step in a
+    # thread, best() on the caller's) ended first, it restored two threads under the
+    # other, whose own end then left the process on one (found by review).
+    import threading
+
+    from threadpoolctl import threadpool_info
+
+    from fcpd.tuner.gp import on_one_blas_thread
+
+    def blas_threads() -> set[int]:
+        return {int(i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"}
+
+    # The process's own default (OpenBLAS may ignore a worker thread's change once the
+    # main thread has set a count itself, so the test sets none: docs/tuner.md).
+    before = blas_threads()
+    if max(before, default=1) < 2:
+        pytest.skip("BLAS runs one thread here already")
+    a_in, b_in, a_out = threading.Event(), threading.Event(), threading.Event()
+    seen: dict[str, set[int]] = {}
+
+    @on_one_blas_thread
+    def first() -> None:
+        a_in.set()
+        assert b_in.wait(5.0)
+
+    @on_one_blas_thread
+    def second() -> None:
+        b_in.set()
+        assert a_out.wait(5.0)
+        seen["after the first left"] = blas_threads()
+
+    def run_first() -> None:
+        first()
+        a_out.set()
+
+    worker = threading.Thread(target=run_first)
+    worker.start()
+    assert a_in.wait(5.0)
+    second()
+    worker.join(5.0)
+    assert seen["after the first left"] == {1}
+    assert blas_threads() == before

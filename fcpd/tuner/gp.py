@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,28 +27,46 @@ from fcpd.tuner.lml import MarginalLikelihood, structure_of
 
 _P = ParamSpec("_P")
 _R = TypeVar("_R")
+# One limit for the whole process, held while any call is under way: threadpoolctl's limit
+# is per process, and with a context per call, two calls that overlapped (ask_async's
+# step in a thread beside best() on the caller's) left the process on one thread when
+# the first to start ended first (found by review).
+_blas_lock = threading.Lock()
 _blas: Any = None  # threadpoolctl's controller, made at the first call
+_blas_limit: Any = None  # the limit in force while _blas_users > 0
+_blas_users = 0
 
 
 def on_one_blas_thread(fn: Callable[_P, _R]) -> Callable[_P, _R]:
     """``fn`` with BLAS held to one thread while it runs, and the caller's setting back
-    after it, as scikit-learn's KMeans does in its fit. The GP's matrices (a few hundred
-    rows at most) gain nothing from more threads: a second one doubled the CPU a tuning
-    run costs for the same wall time (40 windows of the Python API, 2.5-3.3 s of CPU with
-    one thread, 5.3-6.1 s with two, 2026-12-21), and on a loaded machine an outside
-    harness measured 6-9 times the CPU. The daemon's worker and its virtual-time runs
-    held one thread already. (threadpoolctl's limit is per process: tuners in several
-    threads of one process share it.)"""
+    once no such call is under way, as scikit-learn's KMeans does in its fit. The GP's
+    matrices (a few hundred rows at most) gain nothing from more threads: a second one
+    doubled the CPU a tuning run costs for the same wall time (40 windows of the Python
+    API, 2.5-3.3 s of CPU with one thread, 5.3-6.1 s with two, 2026-12-21), and on a
+    loaded machine an outside harness measured 6-9 times the CPU. The daemon's worker and
+    its virtual-time runs held one thread already. OpenBLAS (pthreads) may ignore a
+    change of its thread count from a thread other than the one that last set it, so a
+    step in a thread executor can run on the caller's setting (docs/tuner.md)."""
 
     @functools.wraps(fn)
     def limited(*args: _P.args, **kwargs: _P.kwargs) -> _R:
-        global _blas  # noqa: PLW0603 - one controller per process, made once
-        if _blas is None:
-            from threadpoolctl import ThreadpoolController
+        global _blas, _blas_limit, _blas_users  # noqa: PLW0603 - one limit per process
+        with _blas_lock:
+            if _blas is None:
+                from threadpoolctl import ThreadpoolController
 
-            _blas = ThreadpoolController()  # after numpy and scipy loaded their BLAS
-        with _blas.limit(limits=1, user_api="blas"):
+                _blas = ThreadpoolController()  # after numpy and scipy loaded their BLAS
+            if _blas_users == 0:
+                _blas_limit = _blas.limit(limits=1, user_api="blas")
+            _blas_users += 1
+        try:
             return fn(*args, **kwargs)
+        finally:
+            with _blas_lock:
+                _blas_users -= 1
+                if _blas_users == 0:
+                    _blas_limit.restore_original_limits()
+                    _blas_limit = None
 
     return limited
 

@@ -661,13 +661,18 @@ def parse_trials(text: str, source: str) -> list[Trial]:
         csv.field_size_limit(max(csv.field_size_limit(), CSV_FIELD_LIMIT))
         # Blank lines before the header (an editor's, a concatenation's) are skipped: the
         # first one was taken for an empty header, and every row then had too many fields.
-        text = text.lstrip("\r\n")
+        body = text.lstrip("\r\n")
+        skipped_n = len(text[: len(text) - len(body)].splitlines())  # for line numbers
+        text = body
         # newline="": a quoted field keeps its own line breaks, \r included.
         reader = csv.DictReader(io.StringIO(text, newline=""))
         try:
             records = list(reader)
         except csv.Error as exc:
-            raise StoreError(f"{source}: not valid CSV (line {reader.line_num}): {exc}") from exc
+            # csv's count stops at the line before the one it failed in (a field over the
+            # limit, its one error a file can still raise); the skipped lines come first.
+            line = reader.line_num + 1 + skipped_n
+            raise StoreError(f"{source}: not valid CSV (line {line}): {exc}") from exc
         if not records:
             raise StoreError(f"{source}: no trials found (expected CSV with a header or JSON)")
         header = list(reader.fieldnames or [])
@@ -726,9 +731,14 @@ def _object(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     return marked
 
 
-def _named_twice(value: Any, where: str = "") -> str | None:
+def _named_twice(value: Any, where: str = "", depth: int = 0) -> str | None:
     """The first key some object in ``value`` (parsed with :func:`_object`) names more
-    than once, as "stats.key", or None."""
+    than once, as "stats.key", or None. Looks no deeper than a trial may nest (a record,
+    its stats, and :data:`MAX_STATS_DEPTH` levels in them), where the store's own check
+    refuses the rest: unbounded, a file nested 1100 deep overflowed Python's stack on
+    3.12+, whose json parses deeper than 3.11's (found by review)."""
+    if depth > MAX_STATS_DEPTH + 2:
+        return None
     if isinstance(value, _Object) and value.twice:
         return where + value.twice[0]
     if isinstance(value, dict):
@@ -738,7 +748,7 @@ def _named_twice(value: Any, where: str = "") -> str | None:
     else:
         return None
     for k, v in items:
-        found = _named_twice(v, f"{where}{k}.")
+        found = _named_twice(v, f"{where}{k}.", depth + 1)
         if found is not None:
             return found
     return None
