@@ -45,8 +45,9 @@ def on_one_blas_thread(fn: Callable[_P, _R]) -> Callable[_P, _R]:
     API, 2.5-3.3 s of CPU with one thread, 5.3-6.1 s with two, 2026-12-21), and on a
     loaded machine an outside harness measured 6-9 times the CPU. The daemon's worker and
     its virtual-time runs held one thread already. OpenBLAS (pthreads) may ignore a
-    change of its thread count from a thread other than the one that last set it, so a
-    step in a thread executor can run on the caller's setting (docs/tuner.md)."""
+    change of its thread count made from another thread once the main thread has set a
+    count itself, so a step in a thread executor can then run on the caller's setting
+    (docs/tuner.md, "BLAS threads")."""
 
     @functools.wraps(fn)
     def limited(*args: _P.args, **kwargs: _P.kwargs) -> _R:
