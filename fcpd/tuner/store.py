@@ -754,8 +754,10 @@ def _named_twice(value: Any, where: str = "", depth: int = 0) -> str | None:
     return None
 
 
-def _check_once(rec: dict[Any, Any]) -> None:
-    twice = _named_twice(rec)
+def _check_once(value: Any, where: str = "") -> None:
+    """Raise naming the first key some object in ``value`` gives more than once (a
+    record, or a CSV record's stats parsed under ``where`` = "stats.")."""
+    twice = _named_twice(value, where)
     if twice is not None:
         raise ValueError(f"{twice}: given more than once (which value is meant?)")
 
@@ -858,9 +860,7 @@ def _trial_from_record(rec: dict[str, Any]) -> Trial:
             stats = json.loads(stats, object_pairs_hook=_object)
         except (ValueError, RecursionError):
             raise ValueError("stats: not valid JSON") from None
-        twice = _named_twice(stats, "stats.")
-        if twice is not None:
-            raise ValueError(f"{twice}: given more than once (which value is meant?)")
+        _check_once(stats, "stats.")
     if not isinstance(stats, dict):
         raise ValueError(f"stats: must be an object (got {type(stats).__name__})")
     values["stats"] = stats
