@@ -432,13 +432,14 @@ class RunConfig(_Section):
 
 
 def _storable_text(v: str, info: ValidationInfo) -> str:
-    # What both trial stores keep alike (fcpd.tuner.store._check_text): PostgreSQL refuses
-    # NUL. Accepted here, such a text ran the whole print, and then no window of it could
-    # be stored (found by review).
-    # (A lone surrogate, the store's other refusal, pydantic's str already refuses.)
-    if "\x00" in v:
-        raise ValueError(f"{info.field_name}: contains a NUL character, which the trial"
-                         " store cannot keep")
+    # The store's own check of a text (PostgreSQL refuses NUL): accepted here, such a text
+    # ran the whole print, and then no window of it could be stored (found by review).
+    from fcpd.tuner.store import _check_text  # the standard library only, no GP stack
+
+    try:
+        _check_text(str(info.field_name), v)
+    except ValueError as exc:
+        raise ValueError(f"{exc}, which the trial store cannot keep") from None
     return v
 
 
