@@ -114,14 +114,28 @@ def prior_selection(store: TrialStore, cfg: FcpdConfig, source: Source = "simula
     ``temperature`` (more than TRANSFER_TEMPERATURE_TOL_C away), ``no_cost`` (an ok trial
     without a positive RMSE whose ratio to F_r is finite, or with a reference that is not
     a force > 0: a store another version or tool wrote may hold one, and the Tuner would
-    refuse the whole prior for it). A trial stored before sources were recorded (2026-12-20)
+    refuse the whole prior for it), ``bad_gains`` (a gain that is not a finite number, which
+    the Tuner would refuse too: until 2026-12-21 one such row stopped every print of its
+    context at start-up) and ``unreadable`` (a row whose columns hold the wrong kind of
+    value: until 2026-12-21 one such row hid every other trial, and the print started
+    cold). A trial stored before sources were recorded (2026-12-20)
     has none: it is a simulation's when its print id says so (``fcpd --simulate`` names
     its run folders ``...-sim-...``), else it counts for either."""
     ctx = cfg.context
     used: list[PriorTrial] = []
-    left = {"other_source": 0, "not_ok": 0, "temperature": 0, "no_cost": 0}
-    for t in store.trials(material=ctx.material, nozzle_mm=ctx.nozzle_mm,
-                          geometry=ctx.geometry):
+    left = {"other_source": 0, "not_ok": 0, "temperature": 0, "no_cost": 0,
+            "bad_gains": 0, "unreadable": 0}
+    unreadable: list[str] = []
+    found = store.trials(material=ctx.material, nozzle_mm=ctx.nozzle_mm,
+                         geometry=ctx.geometry, unreadable=unreadable)
+    if unreadable:
+        left["unreadable"] = len(unreadable)
+        # Each message names its trial id; the first says what to correct.
+        log.warning("earlier trials left out of the transfer prior: their rows cannot be"
+                    " read", store=store.location, rows=len(unreadable),
+                    first=unreadable[0])
+    for t in found:
+        gains = (t.kp, t.ki, t.kd, t.kdd)
         if _source_of(t, source) != source:
             left["other_source"] += 1
         elif t.status != "ok":
@@ -131,6 +145,11 @@ def prior_selection(store: TrialStore, cfg: FcpdConfig, source: Source = "simula
         elif (cost := t.cost_norm if t.reference_n > 0 else None) is None or not (
                 0 < cost < math.inf):
             left["no_cost"] += 1
+        elif not all(math.isfinite(g) for g in gains):
+            left["bad_gains"] += 1
+            log.warning("an earlier trial left out of the transfer prior: a gain is not"
+                        " finite", store=store.location, trial_id=t.id,
+                        gains=str(gains))
         else:
             used.append(PriorTrial(Gains(t.kp, t.ki, t.kd, t.kdd), t.reference_n, cost))
     return used, left
@@ -164,6 +183,8 @@ class PrintRecorder:
         self._left_n = 0
         # Earlier trials of this context left out of the prior, by reason (prior_selection).
         self.prior_left_out: dict[str, int] = {}
+        # Why the transfer prior could not be read at all (the store unreachable), if so.
+        self.prior_error: str | None = None
         # Trials being stored, by the id of their window's record (the daemon hands the
         # same object to on_record and, in its event, to on_window).
         self._storing: dict[int, asyncio.Task[None]] = {}
@@ -192,6 +213,7 @@ class PrintRecorder:
             raise
         prior: list[PriorTrial] = []
         left: dict[str, int] = {}
+        prior_error: str | None = None
         if store is not None:
             await store.start()
         if transfer and store is not None:
@@ -199,9 +221,12 @@ class PrintRecorder:
                 prior, left = await asyncio.to_thread(prior_selection, store.store, cfg,
                                                       source)
             except StoreError as exc:
+                prior_error = str(exc)
                 log.warning("cannot read earlier trials; tuning without transfer",
-                            error=str(exc))
-            if not prior:
+                            error=prior_error)
+            if prior_error is not None:
+                pass  # said above; "no usable trials" would be wrong (none was read)
+            elif not prior:
                 ctx = cfg.context
                 log.warning("no usable earlier trials with this context; tuning without"
                             " transfer", store=store.location, material=ctx.material,
@@ -215,6 +240,7 @@ class PrintRecorder:
                          temperature_c=ctx.temperature_c, source=source, **left)
         recorder = cls(cfg, folder, store, prior, trace, source)
         recorder.prior_left_out = left
+        recorder.prior_error = prior_error
         return recorder
 
     def on_record(self, rec: WindowRecord) -> asyncio.Task[None] | None:

@@ -333,7 +333,10 @@ async def _run_daemon(cfg: FcpdConfig, config_path: Path | None,
                   rearm=_clear_hint(cfg, interlock))
     log.info("fcpd running", hal=cfg.run.hal, reference_n=cfg.control.reference_n,
              run_dir=str(rec.folder.path), store=rec.store.location if rec.store else None,
-             transfer_prior_trials=len(rec.prior), armed=daemon.guard.armed, seed=seed)
+             # The trials the tuner uses: after the box filter and transfer_max_prior's
+             # cap (len(rec.prior) counted before both, so a capped prior read as whole).
+             transfer_prior_trials=daemon.tuner.prior_used if daemon.tuner else 0,
+             transfer_prior_error=rec.prior_error, armed=daemon.guard.armed, seed=seed)
     started = time.perf_counter()
     stopper.daemon_ran = True  # from here the finally below closes the HAL and the records
     # Reloads from here, where the finally below cancels them: set before the status

@@ -192,10 +192,15 @@ class Display:
         if s.get("transfer_prior_outside_box"):
             w(f"Transfer             {s['transfer_prior_outside_box']} earlier trials left"
               " out: their gains lie outside [tuner.bounds]\n")
+        if s.get("transfer_prior_error"):
+            w(f"Transfer             earlier trials could not be read, tuned without"
+              f" transfer: {s['transfer_prior_error']}\n")
         left = s.get("transfer_prior_left_out") or {}
         if left:
             why = {"not_ok": "aborted or partial", "temperature": "at another temperature",
-                   "no_cost": "without a cost", "other_source": "from a real printer"}
+                   "no_cost": "without a cost", "other_source": "from a real printer",
+                   "bad_gains": "with a gain that is not a finite number",
+                   "unreadable": "whose rows cannot be read (see the log)"}
             w(f"Transfer             {sum(left.values())} earlier trials of this context left"
               " out: " + ", ".join(f"{n} {why.get(k, k)}" for k, n in left.items()) + "\n")
         if s.get("transfer_prior_trials"):
@@ -342,6 +347,8 @@ async def simulate(
     # Trials of this context the prior left out, by reason, and how many the cap
     # (transfer_max_prior, the nearest in F_r) kept of those inside the box.
     summary["transfer_prior_left_out"] = {k: v for k, v in rec.prior_left_out.items() if v}
+    # Set when --transfer was asked for and the store could not be read at all.
+    summary["transfer_prior_error"] = rec.prior_error
     inside = len(prior) - tuner.prior_outside_box if tuner is not None else 0
     summary["transfer_prior_capped_from"] = (
         inside if tuner is not None and tuner.prior_used < inside else None)

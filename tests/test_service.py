@@ -475,3 +475,31 @@ def test_fcpd_run_says_it_ignores_a_gcode_file(tmp_path: Path) -> None:
         asyncio.run(main())
     assert any(e["event"].startswith("[sim.motion] gcode is read by fcpd --simulate only")
                and e["log_level"] == "warning" for e in logs)
+
+
+def test_fcpd_run_logs_the_prior_the_tuner_uses(tmp_path: Path) -> None:
+    # "fcpd running" logged the trials read before transfer_max_prior's cap (3 here), where
+    # fcpd --simulate says how many the tuner uses (a review, 2026-12-21).
+    from fcpd.tuner.store import SqliteTrialStore
+    from tests.test_store import trial
+
+    store = tmp_path / "trials.sqlite"
+    SqliteTrialStore(store).add_many([trial(i, reference_n=0.2) for i in range(1, 4)])
+    cfg_path = tmp_path / "fcpd.toml"
+    cfg_path.write_text(CONFIG.format(out=tmp_path / "runs", store=store,
+                                      guard=REALTIME_GUARD_TOML)
+                        .replace("[tuner]\n", "[tuner]\ntransfer_max_prior = 1\n", 1))
+    proc = subprocess.Popen([sys.executable, "-m", "fcpd", "run", "--config", str(cfg_path)],
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        assert proc.stderr is not None
+        logs = LogReader(proc.stderr)
+        running = logs.wait_for("fcpd running")
+        assert running["transfer_prior_trials"] == 1
+        assert running["transfer_prior_error"] is None
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

@@ -1154,9 +1154,61 @@ def test_a_row_another_program_changed_is_named_not_a_traceback(
     assert "its kp holds 'fifty', not a number" in err and "Traceback" not in err
     cfg = tmp_path / "c.toml"
     cfg.write_text(f'[store]\npath = "{path}"\n[window]\nduration_s = 2.0\nsettle_s = 0.5\n')
+    # The prior reads past that row: until 2026-12-21 it hid the good trial too, and the
+    # print started cold with a summary that read like a warm start's (a review).
     assert main(["--simulate", "--json", "--out", str(tmp_path), "--config", str(cfg),
                  "--reference", "0.2", "--windows", "1", "--transfer", "--no-report"]) == 0
-    assert json.loads(capsys.readouterr().out).get("transfer_prior_trials", 0) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["transfer_prior_trials"] == 1
+    assert s["transfer_prior_left_out"] == {"unreadable": 1}
+    assert s["transfer_prior_error"] is None
+    assert main(["--simulate", "--out", str(tmp_path), "--config", str(cfg),
+                 "--reference", "0.2", "--windows", "1", "--transfer", "--no-report"]) == 0
+    out = capsys.readouterr().out
+    assert "1 whose rows cannot be read" in out
+
+
+def test_a_stored_trial_with_an_infinite_gain_is_left_out_not_a_crash(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # SQLite keeps an Inf in a REAL column (another program's row): the Tuner refused the
+    # whole prior for it, and every print of that context, the service's included, stopped
+    # at start-up with a traceback (a review, 2026-12-21).
+    path = tmp_path / "farm.sqlite"
+    SqliteTrialStore(path).add_many([trial(i, reference_n=0.2) for i in range(1, 4)])
+    with sqlite3.connect(path) as db:
+        db.execute("UPDATE trials SET kd = 9e999 WHERE window_index = 2")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[store]\npath = "{path}"\n[window]\nduration_s = 2.0\nsettle_s = 0.5\n')
+    assert main(["--simulate", "--json", "--out", str(tmp_path), "--config", str(cfg),
+                 "--reference", "0.3", "--windows", "1", "--transfer", "--no-report"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["transfer_prior_trials"] == 2
+    assert s["transfer_prior_left_out"] == {"bad_gains": 1}
+
+
+def test_a_store_that_cannot_be_read_says_so_in_the_summary(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # A prior that could not be read at all (a database down) left no trace in the
+    # summary, and the log added "no usable earlier trials", which was not so.
+    from fcpd import recording
+
+    def unreadable(*_: object) -> None:
+        raise StoreError("the server went away")
+
+    monkeypatch.setattr(recording, "prior_selection", unreadable)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[store]\npath = "{tmp_path / "t.sqlite"}"\n'
+                   "[window]\nduration_s = 2.0\nsettle_s = 0.5\n")
+    args = ["--simulate", "--out", str(tmp_path), "--config", str(cfg), "--reference",
+            "0.3", "--windows", "1", "--transfer", "--no-report"]
+    assert main([*args, "--json"]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["transfer_prior_error"] == "the server went away"
+    assert "no usable earlier trials" not in captured.err
+    assert main(args) == 0
+    assert ("earlier trials could not be read, tuned without transfer: the server went"
+            " away") in capsys.readouterr().out
 
 
 def test_ctrl_c_in_a_trials_command_is_said_plainly_and_adds_nothing(

@@ -294,6 +294,22 @@ def trial_from_row(r: Any) -> Trial:
     return Trial(**values, stats=stats, id=int(r["id"]))
 
 
+def trials_from_rows(rows: Iterable[Any], unreadable: list[str] | None) -> list[Trial]:
+    """The trials of stored ``rows`` (:func:`trial_from_row`). A row that cannot be read
+    raises, unless ``unreadable`` is a list: then the row is skipped and its message
+    appended, so one row another program broke does not hide every other trial (a print's
+    transfer prior reads the store this way)."""
+    out: list[Trial] = []
+    for r in rows:
+        try:
+            out.append(trial_from_row(r))
+        except (StoreError, ValueError) as exc:
+            if unreadable is None:
+                raise
+            unreadable.append(str(exc))
+    return out
+
+
 class TrialStore(ABC):
     """Where trials are kept. Every method may block (disk or network): from the event
     loop, call it through ``asyncio.to_thread`` or use :class:`~fcpd.tuner.store_writer.
@@ -329,8 +345,11 @@ class TrialStore(ABC):
         print_id: str | None = None,
         status: str | None = None,
         limit: int | None = None,
+        unreadable: list[str] | None = None,
     ) -> list[Trial]:
-        """Trials in the order they were recorded, filtered by the given fields."""
+        """Trials in the order they were recorded, filtered by the given fields. A row
+        that cannot be read (another program changed it) is a :class:`StoreError`; with
+        ``unreadable`` a list, such rows are skipped and their messages appended to it."""
 
     @abstractmethod
     def close(self) -> None:
@@ -575,14 +594,14 @@ class SqliteTrialStore(TrialStore):
         print_id: str | None = None,
         status: str | None = None,
         limit: int | None = None,
+        unreadable: list[str] | None = None,
     ) -> list[Trial]:
-        """Trials in the order they were recorded, filtered by the given fields."""
         sql, args = select_trials_sql("?", material=material, nozzle_mm=nozzle_mm,
                                       geometry=geometry, print_id=print_id, status=status,
                                       limit=limit)
         with self._lock:
             try:
-                return [trial_from_row(r) for r in self._db.execute(sql, args)]
+                return trials_from_rows(self._db.execute(sql, args), unreadable)
             except (sqlite3.Error, ValueError) as exc:
                 raise StoreError(f"{self.path}: cannot read the trials: {exc}") from exc
 

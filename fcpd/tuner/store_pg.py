@@ -43,7 +43,7 @@ from fcpd.tuner.store import (
     checked_rows,
     duplicate_message,
     select_trials_sql,
-    trial_from_row,
+    trials_from_rows,
 )
 
 _TRIALS_V1 = """
@@ -330,6 +330,7 @@ class PostgresTrialStore(TrialStore):
         print_id: str | None = None,
         status: str | None = None,
         limit: int | None = None,
+        unreadable: list[str] | None = None,
     ) -> list[Trial]:
         sql, args = select_trials_sql("%s", material=material, nozzle_mm=nozzle_mm,
                                       geometry=geometry, print_id=print_id, status=status,
@@ -338,7 +339,7 @@ class PostgresTrialStore(TrialStore):
             conn = self._connection()
             try:
                 with conn.cursor(row_factory=dict_row) as cur:
-                    return [trial_from_row(r) for r in cur.execute(sql, args)]
+                    return trials_from_rows(cur.execute(sql, args), unreadable)
             except psycopg.Error as exc:
                 raise self._failure(exc, "cannot read trials") from exc
 
