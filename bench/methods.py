@@ -208,16 +208,22 @@ RELAY_SKIP_S = RelayConfig().skip_s
 
 def relay_gains(trace_n: np.ndarray, period_s: float, reference_n: float, amp_mm3_s: float,
                 hyst_n: float, rule: RelayRule, cfg: FcpdConfig,
-                skip_s: float = RELAY_SKIP_S, fallback: Gains | None = None) -> Gains:
+                skip_s: float = RELAY_SKIP_S, fallback: Gains | None = None,
+                integral_rule: bool = False) -> Gains:
     """Ultimate gain and period from a relay trace, mapped to (Kp, Ki, Kd, 0) by ``rule``:
     the daemon's own math (fcpd.tuner.relay) run over the recorded trace. No oscillation:
-    ``fallback``, by default the config's first controller."""
+    ``fallback``, by default the config's first controller. ``integral_rule``: Ki raised to
+    the tuner's integral rule, as the daemon's relay does (the relay–Ziegler–Nichols peer
+    leaves it out: the rule is fcpd's)."""
     est = relay_estimate(trace_n[round(skip_s / period_s):], period_s, reference_n,
                          amp_mm3_s, hyst_n)
     if est is None:
         return fallback or Gains(**cfg.tuner.first_gains().model_dump())
-    return rule_gains(est.ultimate_gain, est.period_s, rule, cfg.tuner.bounds,
-                      cfg.control.derivative_scale)
+    t = cfg.tuner
+    return rule_gains(est.ultimate_gain, est.period_s, rule, t.bounds,
+                      cfg.control.derivative_scale,
+                      min_ki_fraction=t.min_ki_fraction if integral_rule else 0.0,
+                      integral_time_max_s=t.integral_time_max_s if integral_rule else None)
 
 
 def relay_swing(cfg: FcpdConfig, lane: Lane) -> tuple[float, float, float]:
@@ -286,7 +292,8 @@ class FcpdRelay(FcpdMethod):
         assert res.trace is not None
         relay = self.cfg.tuner.relay
         seed = relay_gains(res.trace, lane.period_s, lane.reference_n, amp, hyst, relay.rule,
-                           self.cfg, relay.skip_s, fallback=self.warmup_gains)
+                           self.cfg, relay.skip_s, fallback=self.warmup_gains,
+                           integral_rule=True)
         self.tuner.seed_first(seed)
         self._inc = seed  # what the daemon would run if tuning stopped after window 1
         return res

@@ -60,6 +60,22 @@ def test_sampled_sine_amplitude_and_period_and_clipping_to_the_bounds() -> None:
     assert g.kp == pytest.approx(0.6 * 4 / (math.pi * est.amplitude_n))
 
 
+def test_the_rule_gains_obey_the_integral_rule_and_the_kdd_bounds() -> None:
+    # A slow cycle gives a weak integral: ZN's Ki = 0.6 Ku / (0.5 Pu) = 1.416 at Ku 1.18,
+    # Pu 1 s, below the default rule's 5 (10 % of Ki's range); the relay deployed such a
+    # controller at 0.01 N, which the tuner itself never proposes (a review, 2026-12-21).
+    assert rule_gains(1.18, 1.0, "zn", BoundsConfig(), 1e-3).ki == pytest.approx(1.416)
+    g = rule_gains(1.18, 1.0, "zn", BoundsConfig(), 1e-3, min_ki_fraction=0.1,
+                   integral_time_max_s=2.0)
+    assert g.ki == pytest.approx(5.0) and g.kp == pytest.approx(0.708)
+    # The Ti limit: Kp 36 needs Ki >= 18, where ZN's 7.2 (Pu 10 s) is below it.
+    g = rule_gains(60.0, 10.0, "zn", BoundsConfig(), 1e-3, min_ki_fraction=0.1,
+                   integral_time_max_s=2.0)
+    assert (g.kp, g.ki) == pytest.approx((36.0, 18.0))
+    # Kdd was a hard 0, outside a box whose Kdd starts at 1.
+    assert rule_gains(1.18, 1.0, "zn", BoundsConfig(kdd=(1.0, 100.0)), 1e-3).kdd == 1.0
+
+
 def test_fewer_than_three_cycles_is_no_estimate() -> None:
     counter = CycleCounter(0.3)
     for k, f in enumerate(([0.4] * 20 + [0.2] * 20) * 4):  # three switches: two cycles
@@ -164,7 +180,9 @@ def test_relay_window_seeds_window_two_and_the_cold_design_follows() -> None:
     assert in_bounds(res.gains, cfg.tuner.bounds) and res.gains.kdd == 0.0
     # The shared math applied to what the loop measured gives the deployed gains.
     assert res.gains == rule_gains(res.estimate.ultimate_gain, res.estimate.period_s, "zn",
-                                   cfg.tuner.bounds, cfg.control.derivative_scale)
+                                   cfg.tuner.bounds, cfg.control.derivative_scale,
+                                   min_ki_fraction=cfg.tuner.min_ki_fraction,
+                                   integral_time_max_s=cfg.tuner.integral_time_max_s)
     # (The tuner hands gains out rounded to 1e-6.)
     assert seed.gains.as_tuple() == pytest.approx(res.gains.as_tuple(), abs=1e-6)
     assert not seed.relay and seed.scored
@@ -180,6 +198,19 @@ def test_relay_window_seeds_window_two_and_the_cold_design_follows() -> None:
     assert manual.records[0].gains == MANUAL
     assert result.best is not None
     assert result.best.observed_cost < 0.5 * manual.records[0].rmse_n
+
+
+def test_a_box_whose_kdd_starts_above_zero_deploys_the_relay_gains() -> None:
+    # The relay's Kdd = 0 lay outside [1, 100]: the tuner refused it, window 2 ran the
+    # warm-up gains, and the summary still reported the relay's gains as deployed.
+    cfg = relay_cfg(0.3, bounds={"kdd": [1.0, 100.0]},
+                    relay={"warmup_gains": {"kp": 5.0, "ki": 10.0, "kdd": 1.0}})
+    daemon, result, _, told = run_daemon(cfg, 2)
+    res = daemon.loop.relay_result
+    assert res is not None and res.fallback is None and res.gains.kdd == 1.0
+    seed = result.records[1]
+    assert seed.gains.as_tuple() == pytest.approx(res.gains.as_tuple(), abs=1e-6)
+    assert told == [seed.gains] and daemon.tuner_failures == 0
 
 
 @pytest.mark.parametrize("reference_n", [0.1, 0.4])

@@ -121,5 +121,6 @@ class RelayController:
                             f" {self.cfg.skip_s:g} s")
         gains = manual if est is None else rule_gains(
             est.ultimate_gain, est.period_s, self.cfg.rule, self.tuner.bounds,
-            self.control.derivative_scale)
+            self.control.derivative_scale, min_ki_fraction=self.tuner.min_ki_fraction,
+            integral_time_max_s=self.tuner.integral_time_max_s)
         return RelayResult(gains, est, fallback, self.bias, self.amp, self.hyst_n)

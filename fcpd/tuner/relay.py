@@ -7,9 +7,10 @@ with hysteresis gives the ultimate gain from the force's half peak-to-peak ampli
     Ku = 4·d / (π·sqrt(a² − h²))
 
 A tuning rule then maps (Ku, Pu) to (Kp, Ti, Td); Kdd stays 0 (the rules know one
-derivative). This is what Marlin's M303 and Klipper's PID_CALIBRATE do for heaters. The
-daemon's relay controller (fcpd.loop.relay) and the benchmark (bench/methods.py) both use
-this module, so they compute the same gains from the same force samples.
+derivative), or the search box's lower bound for it. This is what Marlin's M303 and
+Klipper's PID_CALIBRATE do for heaters. The daemon's relay controller (fcpd.loop.relay)
+and the benchmark (bench/methods.py) both use this module, so they compute the same gains
+from the same force samples.
 """
 
 from __future__ import annotations
@@ -19,8 +20,11 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
+
 from fcpd.config import BoundsConfig
 from fcpd.loop.gains import Gains
+from fcpd.tuner.integral import IntegralRule
 
 RelayRule = Literal["zn", "tl"]
 
@@ -51,11 +55,18 @@ def ultimate_gain(relay_amp_mm3_s: float, osc_amp_n: float, hyst_n: float) -> fl
 
 
 def rule_gains(ku: float, pu_s: float, rule: RelayRule, bounds: BoundsConfig,
-               derivative_scale: float) -> Gains:
-    """(Kp, Ki, Kd, 0) of ``rule`` for (Ku, Pu), each clipped to its search bounds.
+               derivative_scale: float, *, min_ki_fraction: float = 0.0,
+               integral_time_max_s: float | None = None) -> Gains:
+    """(Kp, Ki, Kd, 0) of ``rule`` for (Ku, Pu), each clipped to its search bounds (Kdd
+    too: a box whose Kdd starts above 0 gets its lower bound, where a hard 0 used to be
+    refused by the tuner, which then threw the relay's window away while the summary
+    reported its gains as deployed).
 
     Kd multiplies dF/dt in N/ms (``ControlConfig.derivative_scale``), so the rule's Kp·Td in
-    (mm³/s)/(N/s) is divided by the scale.
+    (mm³/s)/(N/s) is divided by the scale. ``min_ki_fraction`` and ``integral_time_max_s``
+    (the tuner's integral rule, fcpd.tuner.integral): Ki is raised to the rule's floor for
+    this Kp, so the relay's controller is one the tuner could have proposed (at 0.01 N
+    the relay gave Ki 4.88 where the default rule asks for 5).
     """
     kp_k, ti_k, td_k = RELAY_RULES[rule]
     kp = kp_k * ku
@@ -66,7 +77,14 @@ def rule_gains(ku: float, pu_s: float, rule: RelayRule, bounds: BoundsConfig,
         lo, hi = getattr(bounds, name)
         return float(min(max(v, lo), hi))
 
-    return Gains(clip(kp, "kp"), clip(ki, "ki"), clip(kd, "kd"), 0.0)
+    kp, ki = clip(kp, "kp"), clip(ki, "ki")
+    if min_ki_fraction > 0 or integral_time_max_s is not None:
+        (kp_lo, kp_hi), (ki_lo, ki_hi) = bounds.kp, bounds.ki
+        floor_unit = IntegralRule(kp_lo, kp_hi, ki_lo, ki_hi, min_ki_fraction,
+                                  integral_time_max_s).ki_floor_unit(
+            np.array([(kp - kp_lo) / (kp_hi - kp_lo)]))
+        ki = max(ki, float(min(ki_lo + floor_unit[0] * (ki_hi - ki_lo), ki_hi)))
+    return Gains(kp, ki, clip(kd, "kd"), clip(0.0, "kdd"))
 
 
 class CycleCounter:
