@@ -64,6 +64,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from bench.scoring import median_windows, p90
 from fcpd.config import TunerConfig
 
 # ---------------- constants (the tester's) ----------------
@@ -609,14 +610,17 @@ def summarize(method: str, records: Sequence[PrintRecord], f_star: float) -> Sum
     unstable = sum(1 for r in records for s, t in zip(r.sat, r.tripped, strict=True)
                    if t or s > SAT_UNSTABLE)
     tripped = sum(sum(r.tripped) for r in records)
-    with np.errstate(invalid="ignore"):  # nan when it falls between two infinite regrets
-        p90 = float(np.percentile(end, 90))
+    # The project's P90 ("higher": an observed print, never one interpolated between two)
+    # and median of windows (a never-settled upper middle print shows ">W"); the tester's
+    # score.py interpolated both, which put the regret P90s of the figures published until
+    # 2026-12-21 2.6-8.4 points low (a review).
+    p90_end = p90(end)
     return Summary(
         method=method, seeds=len(records), windows=n,
-        settle_median=float(np.median(settle)),
+        settle_median=median_windows(settle, n),
         settle_p90=int(np.percentile(settle, 90, method="higher")),
         regret_20_median=float(np.median(r20)), regret_end_median=float(np.median(end)),
-        regret_end_p90=math.inf if math.isnan(p90) else p90,
+        regret_end_p90=p90_end,
         unstable_share=unstable / windows, tripped_share=tripped / windows,
         cpu_s_per_print=float(np.mean([r.cpu_s for r in records])))
 

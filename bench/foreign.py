@@ -42,6 +42,7 @@ from scipy.signal import lfilter
 
 from bench import methods
 from bench.fastplant import WindowResult
+from bench.scoring import median_windows
 from fcpd.config import FcpdConfig, TunerConfig
 from fcpd.loop.gains import Gains
 from fcpd.tuner.bo import Tuner
@@ -244,7 +245,7 @@ def summary(runs: list[list[float]], f_star: float, windows_n: int) -> str:
     def shown(v: float) -> str:
         return f"> {windows_n}" if v > windows_n else f"{v:g}"
 
-    return (f"to 10 %: median {shown(float(np.median(w)))}, P90"
+    return (f"to 10 %: median {shown(median_windows(w, windows_n))}, P90"
             f" {shown(float(np.percentile(w, 90, method='higher')))}; regret at"
             f" {windows_n}: median {100 * np.median(end):.1f} % (max {100 * end.max():.0f}"
             f" %); at 20: median {100 * np.median(at20):.1f} %")

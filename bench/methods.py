@@ -154,8 +154,9 @@ class Skopt(BestObserved):
 
         super().__init__()
         b = cfg.tuner.bounds
-        # Telling it the manual window does not use up one of its initial points: with
-        # N_DESIGN - 1 its first GP step came at window 5, the others' at window 6.
+        # Telling it the manual window uses up one of its initial points (they fall from
+        # N_DESIGN to N_DESIGN - 1), so with N_DESIGN its first GP step comes at window 6,
+        # as the others' does (with N_DESIGN - 1 it came at window 5).
         self.opt = Optimizer([tuple(getattr(b, n)) for n in GAIN_NAMES], base_estimator="GP",
                              acq_func="EI", n_initial_points=N_DESIGN, random_state=seed)
         self.first: Gains | None = Gains(**cfg.tuner.first_gains().model_dump())

@@ -83,12 +83,25 @@ def load_pass(paths: Sequence[Path]) -> dict[str, Any]:
     return merged
 
 
-def median_change_ci90(wa: np.ndarray, wb: np.ndarray,
-                       rng: np.random.Generator) -> tuple[float, float]:
+def _draw_medians(values: np.ndarray, horizon: int | None) -> np.ndarray:
+    """The median of each row; with ``horizon``, by :func:`bench.scoring.median_windows`'s
+    rule (horizon + 1 when the upper middle run never settled), as the tables show it."""
+    med: np.ndarray = np.median(values, axis=1)
+    if horizon is not None:
+        upper = np.sort(values, axis=1)[:, values.shape[1] // 2]
+        med = np.where(upper > horizon, float(horizon + 1), med)
+    return med
+
+
+def median_change_ci90(wa: np.ndarray, wb: np.ndarray, rng: np.random.Generator,
+                       horizon: int | None = None) -> tuple[float, float]:
     """90 % bootstrap interval of median(wb) − median(wa), the seeds (the common index of
-    ``wa`` and ``wb``) resampled together, ``BOOTSTRAP_DRAWS`` draws from ``rng``."""
+    ``wa`` and ``wb``) resampled together, ``BOOTSTRAP_DRAWS`` draws from ``rng``. With
+    ``horizon`` (window counts, a never-settled run counted horizon + 1) each draw's median
+    follows the tables' rule (until 2026-12-21 a plain median, which could fall between a
+    count and the stand-in)."""
     draws = rng.integers(0, len(wa), (BOOTSTRAP_DRAWS, len(wa)))
-    diff = np.median(wb[draws], axis=1) - np.median(wa[draws], axis=1)
+    diff = _draw_medians(wb[draws], horizon) - _draw_medians(wa[draws], horizon)
     lo, hi = np.percentile(diff, [5, 95])
     return float(lo), float(hi)
 
@@ -111,8 +124,8 @@ def compare(a: dict[str, Any], b: dict[str, Any], method_a: str, method_b: str,
         wb = np.array([sb[s][0] for s in seeds])
         ra = np.array([sa[s][1] for s in seeds])
         rb = np.array([sb[s][1] for s in seeds])
-        lo, hi = median_change_ci90(wa, wb, rng)
         horizon = len(ga["runs"][0]["curve"])
+        lo, hi = median_change_ci90(wa, wb, rng, horizon)
         rows.append({
             "group": key, "seeds": len(seeds), "windows": horizon,
             "w10": (median_windows(wa, horizon), median_windows(wb, horizon)),

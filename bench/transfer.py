@@ -170,16 +170,19 @@ def report(runs: Path, out: Path, write: bool) -> str:
     return body
 
 
-def paired_windows(a: dict[int, int], b: dict[int, int]) -> dict[str, Any]:
-    """Windows to 10 % of two passes over the same seeds (seed → windows): medians, a
-    90 % bootstrap interval of the change in median, P90s, the share settled by window 3,
-    and the seeds B settles sooner and later than A."""
+def paired_windows(a: dict[int, int], b: dict[int, int], horizon: int) -> dict[str, Any]:
+    """Windows to 10 % of two passes over the same seeds (seed → windows, horizon + 1 for a
+    print that never settled): medians (:func:`bench.scoring.median_windows`), a 90 %
+    bootstrap interval of the change in median, P90s, the share settled by window 3, and
+    the seeds B settles sooner and later than A."""
     seeds = sorted(set(a) & set(b))
     if not seeds:
         return {"seeds": 0}
     wa, wb = np.array([a[s] for s in seeds]), np.array([b[s] for s in seeds])
-    return {"seeds": len(seeds), "median": (float(np.median(wa)), float(np.median(wb))),
-            "median_change_ci90": median_change_ci90(wa, wb, np.random.default_rng(0)),
+    return {"seeds": len(seeds),
+            "median": (median_windows(wa, horizon), median_windows(wb, horizon)),
+            "median_change_ci90": median_change_ci90(wa, wb, np.random.default_rng(0),
+                                                     horizon),
             "p90": (p90(wa), p90(wb)),
             "within_3": (float(np.mean(wa <= 3)), float(np.mean(wb <= 3))),
             "sooner": int((wb < wa).sum()), "later": int((wb > wa).sum())}
@@ -217,11 +220,14 @@ def compare(runs: Path, a: Path, b: Path) -> str:
         f_star = f_star_of(scored, plant, ref)  # LookupError names the file and the case
         tc = TrueCost(plant_config(plant, ref), ref)
         w = [seed_windows(recs, case, tc, f_star) for recs in passes]
-        c = paired_windows(w[0], w[1])
+        horizon = max(len(r["windows"]) for recs in passes for r in recs
+                      if r["case"] == case)
+        c = paired_windows(w[0], w[1], horizon)
         if not c["seeds"]:
             continue
         lo, hi = c["median_change_ci90"]
-        lines.append(f"| {case} | {c['seeds']} | {c['median'][0]:g} / {c['median'][1]:g} |"
+        lines.append(f"| {case} | {c['seeds']} | {windows_cell(c['median'][0], horizon)} /"
+                     f" {windows_cell(c['median'][1], horizon)} |"
                      f" {lo:+g} to {hi:+g} | {c['p90'][0]:g} / {c['p90'][1]:g} |"
                      f" {c['within_3'][0]:.0%} / {c['within_3'][1]:.0%} |"
                      f" {c['sooner']} / {c['later']} |")

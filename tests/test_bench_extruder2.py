@@ -135,3 +135,19 @@ def test_optuna_tpe_tells_a_diverged_window_as_ln_10(monkeypatch: pytest.MonkeyP
     rec = extruder2.run_print("optuna-tpe", 0.3, 1, 2)
     assert rec.tripped == [True, True] and rec.incumbent == [None, None]
     assert told[-2:] == [math.log(10.0)] * 2
+
+
+def test_the_summary_uses_the_project_s_p90_and_median_of_windows(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # The tester's score.py interpolated the P90 (0.81 here, between two prints) and took a
+    # plain median of windows (2.5, between a settled print and a never-settled one); the
+    # project's tables use numpy's "higher" P90 and show such a median as ">W" (a review).
+    finals = [0.0] * 5 + [0.5, 0.6, 0.7, 0.8, 0.9]
+    records = [extruder2.PrintRecord("fcpd", 0.3, seed, rmse=[0.01] * 3, sat=[0.0] * 3,
+                                     tripped=[False] * 3, incumbent=[None] * 3)
+               for seed in range(len(finals))]
+    by_seed = {r.seed: [x] * 3 for r, x in zip(records, finals, strict=True)}
+    monkeypatch.setattr(extruder2, "regrets", lambda rec, f_star: by_seed[rec.seed])
+    s = extruder2.summarize("fcpd", records, 1.0)
+    assert s.regret_end_p90 == pytest.approx(0.9)
+    assert s.settle_median == 4 and extruder2.row(s).split()[2] == ">3"

@@ -80,3 +80,10 @@ def test_a_diverged_window_reaches_a_peer_as_the_capped_cost(
     monkeypatch.setattr(foreign, "true_cost", lambda g, mode: 1.0)
     foreign.tune("carry", "random", seed=1, windows_n=2, overrides={})
     assert told == [foreign.DIVERGED_COST, foreign.DIVERGED_COST]
+
+
+def test_the_summary_s_median_of_windows_is_past_the_horizon_when_its_upper_middle_is() -> None:
+    # Two prints settled at window 1 and two never: the median was 2.5, a count no print
+    # had; the project's tables show it as past the horizon (a review, 2026-12-21).
+    runs = [[1.0] * 3, [1.0] * 3, [2.0] * 3, [2.0] * 3]
+    assert foreign.summary(runs, 1.0, 3).startswith("to 10 %: median > 3, P90 > 3;")

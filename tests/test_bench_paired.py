@@ -90,3 +90,13 @@ def test_the_command_names_a_pass_it_cannot_read(tmp_path: Path, monkeypatch: py
     with pytest.raises(SystemExit):
         main()
     assert "missing.json" in capsys.readouterr().err
+
+
+def test_the_bootstrap_takes_each_draw_s_median_as_the_tables_do() -> None:
+    # A draw of 5, 5, never, never (31 of 30) has the median 31 (">30"), as the tables
+    # show it; a plain median gave 18, a count no print had (a review, 2026-12-21).
+    from bench.paired import _draw_medians
+
+    draws = np.array([[5.0, 5.0, 31.0, 31.0], [5.0, 5.0, 5.0, 31.0]])
+    assert list(_draw_medians(draws, 30)) == [31.0, 5.0]
+    assert list(_draw_medians(draws, None)) == [18.0, 5.0]

@@ -87,12 +87,21 @@ def test_a_soft_case_takes_its_prior_from_the_soft_plants_prints(
 def test_two_passes_pair_by_seed() -> None:
     a = {1: 2, 2: 5, 3: 31, 4: 1}
     b = {1: 1, 2: 5, 3: 12, 5: 9}  # seed 4 and 5 are in one pass only
-    c = transfer.paired_windows(a, b)
+    c = transfer.paired_windows(a, b, 30)
     assert c["seeds"] == 3
     assert c["median"] == (5.0, 5.0)
     assert c["sooner"] == 2 and c["later"] == 0
     assert c["within_3"] == pytest.approx((1 / 3, 1 / 3))
-    assert transfer.paired_windows(a, {9: 1}) == {"seeds": 0}
+    assert transfer.paired_windows(a, {9: 1}, 30) == {"seeds": 0}
+
+
+def test_a_median_whose_upper_middle_never_settled_is_past_the_horizon() -> None:
+    # 8 prints at 5 windows and 8 that never settled (31 of 30): the median was 18, a
+    # count no print had; the tables say ">30" (a review, 2026-12-21).
+    a = {s: (5 if s <= 8 else 31) for s in range(1, 17)}
+    c = transfer.paired_windows(a, dict(a), 30)
+    assert c["median"] == (31.0, 31.0)
+    assert c["median_change_ci90"] == (0.0, 0.0)
 
 
 def test_a_seed_twice_in_one_pass_is_refused() -> None:
