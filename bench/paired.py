@@ -106,6 +106,17 @@ def median_change_ci90(wa: np.ndarray, wb: np.ndarray, rng: np.random.Generator,
     return float(lo), float(hi)
 
 
+def one_horizon(lengths: set[int], what: str) -> int:
+    """The one number of windows of the runs compared; a ValueError naming ``what`` when
+    they differ. A never-settled print counts horizon + 1, so counts of different horizons
+    do not compare (a pass of 10 windows read as settling at 11 against one of 20)."""
+    if len(lengths) != 1:
+        raise ValueError(f"{what}: the passes' runs have different numbers of windows"
+                         f" ({', '.join(map(str, sorted(lengths)))}): compare passes of"
+                         " one length")
+    return next(iter(lengths))
+
+
 def compare(a: dict[str, Any], b: dict[str, Any], method_a: str, method_b: str,
             seed: int = 0) -> list[dict[str, Any]]:
     """One row per (plant, reference) the two scored passes share."""
@@ -124,7 +135,7 @@ def compare(a: dict[str, Any], b: dict[str, Any], method_a: str, method_b: str,
         wb = np.array([sb[s][0] for s in seeds])
         ra = np.array([sa[s][1] for s in seeds])
         rb = np.array([sb[s][1] for s in seeds])
-        horizon = len(ga["runs"][0]["curve"])
+        horizon = one_horizon({len(r["curve"]) for g in (ga, gb) for r in g["runs"]}, key)
         lo, hi = median_change_ci90(wa, wb, rng, horizon)
         rows.append({
             "group": key, "seeds": len(seeds), "windows": horizon,

@@ -33,7 +33,7 @@ import numpy as np
 from bench import methods
 from bench.benchmarks_md import ROOT, write_section
 from bench.incumbent_gap import f_star_of
-from bench.paired import median_change_ci90
+from bench.paired import median_change_ci90, one_horizon
 from bench.peers import DEFAULT_RUNS, load
 from bench.plants import plant_config
 from bench.scoring import median_windows, p90, windows_cell, windows_to
@@ -220,8 +220,8 @@ def compare(runs: Path, a: Path, b: Path) -> str:
         f_star = f_star_of(scored, plant, ref)  # LookupError names the file and the case
         tc = TrueCost(plant_config(plant, ref), ref)
         w = [seed_windows(recs, case, tc, f_star) for recs in passes]
-        horizon = max(len(r["windows"]) for recs in passes for r in recs
-                      if r["case"] == case)
+        horizon = one_horizon({len(r["windows"]) for recs in passes for r in recs
+                               if r["case"] == case}, case)
         c = paired_windows(w[0], w[1], horizon)
         if not c["seeds"]:
             continue

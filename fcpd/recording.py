@@ -140,7 +140,8 @@ def prior_selection(store: TrialStore, cfg: FcpdConfig, source: Source = "simula
             left["other_source"] += 1
         elif t.status != "ok":
             left["not_ok"] += 1
-        elif abs(t.temperature_c - ctx.temperature_c) > TRANSFER_TEMPERATURE_TOL_C:
+        elif not abs(t.temperature_c - ctx.temperature_c) <= TRANSFER_TEMPERATURE_TOL_C:
+            # (Written so: a NaN temperature, which PostgreSQL can hold, is no match.)
             left["temperature"] += 1
         elif (cost := t.cost_norm if t.reference_n > 0 else None) is None or not (
                 0 < cost < math.inf):

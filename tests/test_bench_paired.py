@@ -100,3 +100,16 @@ def test_the_bootstrap_takes_each_draw_s_median_as_the_tables_do() -> None:
     draws = np.array([[5.0, 5.0, 31.0, 31.0], [5.0, 5.0, 5.0, 31.0]])
     assert list(_draw_medians(draws, 30)) == [31.0, 5.0]
     assert list(_draw_medians(draws, None)) == [18.0, 5.0]
+
+
+def test_passes_of_different_lengths_are_refused() -> None:
+    # A never-settled print counts windows + 1, so a pass of 10 windows read against one of
+    # 20 as settling at window 11 (a review, 2026-12-21).
+    with pytest.raises(ValueError, match="different numbers of windows \\(10, 20\\)"):
+        compare(scored([3, 3, 11], 0.02, windows=10), scored([15, 15, 15], 0.02), "fcpd",
+                "fcpd")
+    from bench.paired import one_horizon
+
+    assert one_horizon({20}, "x") == 20  # bench.transfer's compare checks its cases so too
+    with pytest.raises(ValueError, match=r"0\.3 from 0\.2: the passes' runs"):
+        one_horizon({10, 20}, "0.3 from 0.2")

@@ -1168,6 +1168,42 @@ def test_a_row_another_program_changed_is_named_not_a_traceback(
     assert "1 whose rows cannot be read" in out
 
 
+def test_rows_broken_in_other_ways_are_left_out_of_the_prior_too(tmp_path: Path) -> None:
+    # A stats_json that is JSON but no object stopped every print of its context with an
+    # AttributeError; a text that is not UTF-8 failed SQLite's cursor, which hid every
+    # trial of the store (a review of the first fix, 2026-12-21).
+    from fcpd.config import FcpdConfig
+    from fcpd.recording import prior_selection
+
+    path = tmp_path / "farm.sqlite"
+    SqliteTrialStore(path).add_many([trial(i) for i in range(1, 6)])
+    with sqlite3.connect(path) as db:
+        db.execute("UPDATE trials SET stats_json = 'null' WHERE window_index = 2")
+        db.execute("UPDATE trials SET stats_json = '[1]' WHERE window_index = 3")
+        db.execute("UPDATE trials SET fcpd_version = CAST(X'80FF' AS TEXT)"
+                   " WHERE window_index = 4")
+    store = SqliteTrialStore(path)
+    with pytest.raises(StoreError) as info:
+        store.trials()
+    assert "trial id 2: its stats_json holds a JSON NoneType, not an object" in str(info.value)
+    unreadable: list[str] = []
+    assert [t.window_index for t in store.trials(unreadable=unreadable)] == [1, 5]
+    assert "trial id 3: its stats_json holds a JSON list" in unreadable[1]
+    assert "trial id 4: its fcpd_version is not valid UTF-8 text" in unreadable[2]
+    used, left = prior_selection(store, FcpdConfig())
+    assert len(used) == 2 and left["unreadable"] == 3
+
+
+def test_a_long_bad_value_is_shortened_in_the_message(tmp_path: Path) -> None:
+    path = tmp_path / "t.sqlite"
+    SqliteTrialStore(path).add(trial(1))
+    with sqlite3.connect(path) as db:
+        db.execute("UPDATE trials SET kp = ?", ("x" * 100_000,))
+    with pytest.raises(StoreError) as info:
+        SqliteTrialStore(path).trials()
+    assert len(str(info.value)) < 300 and "its kp holds 'xxx" in str(info.value)
+
+
 def test_a_stored_trial_with_an_infinite_gain_is_left_out_not_a_crash(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     # SQLite keeps an Inf in a REAL column (another program's row): the Tuner refused the

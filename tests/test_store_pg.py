@@ -468,3 +468,18 @@ def test_a_role_that_may_not_insert_keeps_the_windows_in_the_outbox(
 
         asyncio.run(granted())
     assert [t.window_index for t in open_trial_store(pg_url).trials()] == [1, 2]
+
+
+def test_a_nan_temperature_is_no_match_for_the_prior(pg_url: str) -> None:
+    # PostgreSQL holds a NaN in double precision (SQLite makes it NULL, an unreadable row):
+    # abs(NaN - T) > tol is false, so such a trial entered every print's prior (a review).
+    from fcpd.config import FcpdConfig
+    from fcpd.recording import prior_selection
+
+    store = open_trial_store(pg_url)
+    store.add_many([trial(1), trial(2), trial(3)])
+    with psycopg.connect(pg_url, autocommit=True) as conn:
+        conn.execute("UPDATE trials SET temperature_c = 'NaN' WHERE window_index = 2")
+    used, left = prior_selection(store, FcpdConfig())
+    assert len(used) == 2 and left["temperature"] == 1
+    store.close()

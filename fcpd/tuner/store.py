@@ -276,22 +276,45 @@ def trial_from_row(r: Any) -> Trial:
     :class:`StoreError` naming it: `fcpd trials list` had crashed on it with a traceback,
     and a print's transfer prior with it."""
     values = {c: r[c] for c in _COLUMNS}
-    for c, v in values.items():
+    changed = ": the store was changed by another program; correct or delete that row"
+    for c, v in [*values.items(), ("stats_json", r["stats_json"])]:
         number = c in _NUMBER_COLUMNS
         ok = (v is None and c == "rmse_n") or (
             not isinstance(v, bool) and isinstance(v, int | float) if number
             else isinstance(v, str))
         if not ok:
-            raise StoreError(f"trial id {r['id']}: its {c} holds {v!r}, not"
-                             f" {'a number' if number else 'text'}: the store was changed"
-                             " by another program; correct or delete that row")
+            shown = repr(v)
+            shown = shown if len(shown) <= 60 else shown[:57] + "..."  # a log line, not a dump
+            raise StoreError(f"trial id {r['id']}: its {c} holds {shown}, not"
+                             f" {'a number' if number else 'text'}{changed}")
+        if isinstance(v, str) and not _is_utf8(v):
+            # SQLite's bytes, decoded with surrogateescape by the store's text_factory.
+            raise StoreError(f"trial id {r['id']}: its {c} is not valid UTF-8 text{changed}")
     try:
         stats = json.loads(r["stats_json"])
     except (TypeError, ValueError) as exc:
-        raise StoreError(f"trial id {r['id']}: its stats_json is not JSON ({exc}): the store"
-                         " was changed by another program; correct or delete that row"
+        raise StoreError(f"trial id {r['id']}: its stats_json is not JSON ({exc}){changed}"
                          ) from None
+    if not isinstance(stats, dict):
+        # Valid JSON but no object ("null", "[1]"): every reader takes stats as a mapping.
+        raise StoreError(f"trial id {r['id']}: its stats_json holds a JSON"
+                         f" {type(stats).__name__}, not an object{changed}")
     return Trial(**values, stats=stats, id=int(r["id"]))
+
+
+def _is_utf8(text: str) -> bool:
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
+def _decode_text(data: bytes) -> str:
+    """SQLite's text_factory: a TEXT value that is not UTF-8 (another program's row) keeps
+    its bytes as surrogates, so :func:`trial_from_row` can name that row instead of the
+    cursor failing the whole read ("Could not decode to UTF-8 column")."""
+    return data.decode("utf-8", "surrogateescape")
 
 
 def trials_from_rows(rows: Iterable[Any], unreadable: list[str] | None) -> list[Trial]:
@@ -438,6 +461,7 @@ class SqliteTrialStore(TrialStore):
                 self._db = sqlite3.connect(self.path, timeout=_BUSY_TIMEOUT_S, isolation_level=None,
                                            check_same_thread=False)
             self._db.row_factory = sqlite3.Row
+            self._db.text_factory = _decode_text
             try:
                 # Checked before anything is written: a store from a newer fcpd, or another
                 # program's database, is refused untouched (until 2026-12-20 WAL mode was
