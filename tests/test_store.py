@@ -46,6 +46,16 @@ def trial(i: int, **kw: object) -> Trial:
     return replace(base, **kw)  # type: ignore[arg-type]
 
 
+def one_window_transfer(tmp_path: Path, store: Path, extra_toml: str = "") -> list[str]:
+    """The arguments of a one-window `fcpd --simulate --transfer` at 0.3 N on ``store``
+    (short windows; ``extra_toml`` appended to its config)."""
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[store]\npath = "{store}"\n[window]\nduration_s = 2.0\nsettle_s = 0.5\n'
+                   + extra_toml)
+    return ["--simulate", "--out", str(tmp_path), "--config", str(cfg), "--reference",
+            "0.3", "--windows", "1", "--transfer", "--no-report"]
+
+
 def same(a: Trial, b: Trial) -> bool:
     return replace(a, id=None, recorded_at="") == replace(b, id=None, recorded_at="")
 
@@ -321,11 +331,7 @@ def test_transfer_says_which_trials_of_this_context_it_left_out_and_why(
            for i in range(1, 4)]
         + [trial(i, reference_n=0.2, print_id="pp", stats={"source": "printer"})
            for i in range(1, 2)])
-    cfg = tmp_path / "c.toml"
-    cfg.write_text(f'[store]\npath = "{store}"\n[window]\nduration_s = 2.0\nsettle_s = 0.5\n'
-                   "[tuner]\ntransfer_max_prior = 5\n")
-    args = ["--simulate", "--out", str(tmp_path), "--config", str(cfg), "--reference",
-            "0.3", "--windows", "1", "--transfer", "--no-report"]
+    args = one_window_transfer(tmp_path, store, "[tuner]\ntransfer_max_prior = 5\n")
     assert main([*args, "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
     assert s["transfer_prior_left_out"] == {"not_ok": 2, "temperature": 3, "other_source": 1}
@@ -407,15 +413,21 @@ def test_the_store_refuses_a_cost_whose_ratio_to_the_reference_is_not_finite(
     assert [t.window_index for t in store.trials()] == [1]
 
 
+@pytest.mark.parametrize(("update", "reason"), [
+    ("rmse_n = 1e308, reference_n = 1e-300, cost_norm = 9e999", "no_cost"),
+    # SQLite keeps an Inf in a REAL column: the Tuner refused the whole prior for it, and
+    # every print of that context, the service's included, stopped at start-up with a
+    # traceback (a review, 2026-12-21).
+    ("kd = 9e999", "bad_gains"),
+])
 def test_the_prior_leaves_out_a_stored_trial_the_tuner_cannot_use(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], update: str, reason: str) -> None:
     # A store written by another version or tool may hold one: the print goes on with the
     # rest of the prior instead of stopping.
     path = tmp_path / "farm.sqlite"
     SqliteTrialStore(path).add_many([trial(i, reference_n=0.2) for i in range(1, 4)])
     with sqlite3.connect(path) as db:
-        db.execute("UPDATE trials SET rmse_n = 1e308, reference_n = 1e-300,"
-                   " cost_norm = 9e999 WHERE window_index = 2")
+        db.execute(f"UPDATE trials SET {update} WHERE window_index = 2")
     cfg = tmp_path / "c.toml"
     cfg.write_text(f'[store]\npath = "{path}"\n[context]\nmaterial = "LCP"\n'
                    'geometry = "tower"\nnozzle_mm = 0.4\ntemperature_c = 300.0\n'
@@ -424,7 +436,7 @@ def test_the_prior_leaves_out_a_stored_trial_the_tuner_cannot_use(
                  "--reference", "0.3", "--windows", "1", "--transfer", "--no-report"]) == 0
     s = json.loads(capsys.readouterr().out)
     assert s["transfer_prior_trials"] == 2
-    assert s["transfer_prior_left_out"] == {"no_cost": 1}
+    assert s["transfer_prior_left_out"] == {reason: 1}
 
 
 def test_a_store_this_user_cannot_write_stops_a_print_before_it_starts(
@@ -1204,24 +1216,6 @@ def test_a_long_bad_value_is_shortened_in_the_message(tmp_path: Path) -> None:
     assert len(str(info.value)) < 300 and "its kp holds 'xxx" in str(info.value)
 
 
-def test_a_stored_trial_with_an_infinite_gain_is_left_out_not_a_crash(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    # SQLite keeps an Inf in a REAL column (another program's row): the Tuner refused the
-    # whole prior for it, and every print of that context, the service's included, stopped
-    # at start-up with a traceback (a review, 2026-12-21).
-    path = tmp_path / "farm.sqlite"
-    SqliteTrialStore(path).add_many([trial(i, reference_n=0.2) for i in range(1, 4)])
-    with sqlite3.connect(path) as db:
-        db.execute("UPDATE trials SET kd = 9e999 WHERE window_index = 2")
-    cfg = tmp_path / "c.toml"
-    cfg.write_text(f'[store]\npath = "{path}"\n[window]\nduration_s = 2.0\nsettle_s = 0.5\n')
-    assert main(["--simulate", "--json", "--out", str(tmp_path), "--config", str(cfg),
-                 "--reference", "0.3", "--windows", "1", "--transfer", "--no-report"]) == 0
-    s = json.loads(capsys.readouterr().out)
-    assert s["transfer_prior_trials"] == 2
-    assert s["transfer_prior_left_out"] == {"bad_gains": 1}
-
-
 def test_a_store_that_cannot_be_read_says_so_in_the_summary(
         tmp_path: Path, capsys: pytest.CaptureFixture[str],
         monkeypatch: pytest.MonkeyPatch) -> None:
@@ -1233,11 +1227,7 @@ def test_a_store_that_cannot_be_read_says_so_in_the_summary(
         raise StoreError("the server went away")
 
     monkeypatch.setattr(recording, "prior_selection", unreadable)
-    cfg = tmp_path / "c.toml"
-    cfg.write_text(f'[store]\npath = "{tmp_path / "t.sqlite"}"\n'
-                   "[window]\nduration_s = 2.0\nsettle_s = 0.5\n")
-    args = ["--simulate", "--out", str(tmp_path), "--config", str(cfg), "--reference",
-            "0.3", "--windows", "1", "--transfer", "--no-report"]
+    args = one_window_transfer(tmp_path, tmp_path / "t.sqlite")
     assert main([*args, "--json"]) == 0
     captured = capsys.readouterr()
     assert json.loads(captured.out)["transfer_prior_error"] == "the server went away"
