@@ -446,10 +446,18 @@ def test_a_role_that_may_not_insert_keeps_the_windows_in_the_outbox(
         async def denied() -> None:
             writer = TrialWriter(open_trial_store(app_url), SqliteTrialStore(outbox),
                                  retry_s=10.0)
+            await writer.start()
             assert [await writer.add(trial(i)) for i in (1, 2)] == ["queued"] * 2
             await writer.close()
 
-        asyncio.run(denied())
+        from structlog.testing import capture_logs
+
+        with capture_logs() as logs:
+            asyncio.run(denied())
+        # Said when the writer starts, not only at the first window (until 2026-12-21).
+        (said,) = [e for e in logs if e["event"].startswith("the trial store will refuse")]
+        assert said["log_level"] == "warning" and "GRANT INSERT ON trials" in said["error"]
+        assert "wait in the outbox" in said["event"]
         assert [t.window_index for t in SqliteTrialStore(outbox).trials()] == [1, 2]
         role = urlsplit(app_url).username
         schema = dict(parse_qsl(urlsplit(pg_url).query))["options"].split("=", 1)[1]
@@ -466,7 +474,9 @@ def test_a_role_that_may_not_insert_keeps_the_windows_in_the_outbox(
             await _wait_delivered(writer)
             assert await writer.close() == 0
 
-        asyncio.run(granted())
+        with capture_logs() as logs:
+            asyncio.run(granted())
+        assert not [e for e in logs if e["event"].startswith("the trial store will refuse")]
     assert [t.window_index for t in open_trial_store(pg_url).trials()] == [1, 2]
 
 

@@ -378,6 +378,12 @@ class TrialStore(ABC):
     def close(self) -> None:
         """Close the connection; safe to call twice."""
 
+    def insert_denied(self) -> str | None:
+        """Why this store would refuse to insert a trial, when that can be known without
+        writing one, else None (also when it cannot be asked now). SQLite's write access
+        is checked when the store opens; :class:`PostgresTrialStore` asks the server."""
+        return None
+
     def add(self, trial: Trial) -> int:
         """Store one trial in its own transaction; returns its id."""
         return self.add_many([trial])[0]

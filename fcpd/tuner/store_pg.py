@@ -282,6 +282,22 @@ class PostgresTrialStore(TrialStore):
                 raise self._failure(exc, "cannot read the schema version") from exc
             return 0 if row is None else int(row[0])
 
+    def insert_denied(self) -> str | None:
+        """The INSERT privilege on ``trials`` this role lacks, asked of the server (a farm
+        printer's role granted SELECT only): its windows then wait in the outbox until the
+        owner grants it, and a daemon says so when it starts instead of at its first window.
+        None when the role may insert or the server cannot be asked now."""
+        with self._lock:
+            try:
+                conn = self._connection()
+                row = conn.execute("SELECT has_table_privilege('trials', 'INSERT')").fetchone()
+            except (StoreError, psycopg.Error):
+                return None  # unreachable or not migrated: the first write will say why
+        if row is None or row[0]:
+            return None
+        return (f"{self._location}: this role may not insert trials; as the database's owner,"
+                " GRANT INSERT ON trials TO it")
+
     def add_many(self, trials: Sequence[Trial], *,
                  on_duplicate: OnDuplicate = "error") -> list[int]:
         rows = checked_rows(trials, self._location)

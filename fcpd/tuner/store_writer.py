@@ -53,6 +53,7 @@ class TrialWriter:
         self.retry_max_s = retry_max_s
         self._pending = False
         self._flusher: asyncio.Task[None] | None = None
+        self._checker: asyncio.Task[None] | None = None
         # One delivery at a time: a direct write never overtakes a flush in progress.
         self._lock = asyncio.Lock()
 
@@ -66,7 +67,10 @@ class TrialWriter:
         return self._pending
 
     async def start(self) -> None:
-        """Deliver what an earlier run left in the outbox (in the background)."""
+        """Deliver what an earlier run left in the outbox (in the background), and ask the
+        store whether it will take trials at all (in the background too: a daemon starts
+        without its database)."""
+        self._checker = asyncio.create_task(self._check_insert())
         if self.outbox is None:
             return
         left = await asyncio.to_thread(self.outbox.trials, limit=1)
@@ -133,9 +137,21 @@ class TrialWriter:
             log.info("outbox delivered", trials=moved, store=self.store.location)
         return moved
 
+    async def _check_insert(self) -> None:
+        denied = await asyncio.to_thread(self.store.insert_denied)
+        if denied is not None:
+            log.warning("the trial store will refuse this print's windows"
+                        + ("; they wait in the outbox until it takes them"
+                           if self.outbox is not None else ""),
+                        store=self.store.location, error=denied)
+
     async def close(self) -> int:
         """Stop retrying, try one last delivery, close both stores. Returns how many
         trials stay in the outbox for the next start (0 when all were delivered)."""
+        if self._checker is not None:
+            # Waited for, not cancelled: its thread holds the store until it answers.
+            with contextlib.suppress(Exception):
+                await self._checker
         if self._flusher is not None:
             self._flusher.cancel()
             with contextlib.suppress(asyncio.CancelledError):
