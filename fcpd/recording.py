@@ -216,7 +216,14 @@ class PrintRecorder:
         left: dict[str, int] = {}
         prior_error: str | None = None
         if store is not None:
-            await store.start()
+            try:
+                await store.start()
+            except BaseException:
+                with contextlib.suppress(Exception):
+                    await store.close()
+                with contextlib.suppress(OSError):
+                    await asyncio.to_thread(folder.remove_if_unused)
+                raise
         if transfer and store is not None:
             try:
                 prior, left = await asyncio.to_thread(prior_selection, store.store, cfg,
@@ -239,6 +246,9 @@ class PrintRecorder:
                          trials=len(prior), store=store.location, material=ctx.material,
                          nozzle_mm=ctx.nozzle_mm, geometry=ctx.geometry,
                          temperature_c=ctx.temperature_c, source=source, **left)
+        if store is not None:
+            # After the prior's read, whose connection it asks on (none is opened for it).
+            store.check_insert()
         recorder = cls(cfg, folder, store, prior, trace, source)
         recorder.prior_left_out = left
         recorder.prior_error = prior_error

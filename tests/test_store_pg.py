@@ -447,6 +447,9 @@ def test_a_role_that_may_not_insert_keeps_the_windows_in_the_outbox(
             writer = TrialWriter(open_trial_store(app_url), SqliteTrialStore(outbox),
                                  retry_s=10.0)
             await writer.start()
+            assert writer.store.insert_denied() is None  # no connection open: not asked
+            assert await asyncio.to_thread(writer.store.trials) == []  # the prior's read
+            writer.check_insert()
             assert [await writer.add(trial(i)) for i in (1, 2)] == ["queued"] * 2
             await writer.close()
 
@@ -472,6 +475,7 @@ def test_a_role_that_may_not_insert_keeps_the_windows_in_the_outbox(
                                  retry_s=0.05)
             await writer.start()
             await _wait_delivered(writer)
+            writer.check_insert()
             assert await writer.close() == 0
 
         with capture_logs() as logs:
@@ -493,3 +497,72 @@ def test_a_nan_temperature_is_no_match_for_the_prior(pg_url: str) -> None:
     used, left = prior_selection(store, FcpdConfig())
     assert len(used) == 2 and left["temperature"] == 1
     store.close()
+
+
+def test_insert_granted_column_by_column_is_no_refusal(pg_url: str) -> None:
+    # has_table_privilege sees table grants only: a role granted INSERT on each column the
+    # store writes was warned at every start, and told to make a broader grant (a review).
+    from fcpd.tuner.store import INSERT_COLUMNS
+
+    owner = open_trial_store(pg_url)
+    assert owner.schema_version == SCHEMA_VERSION
+    owner.close()
+    with read_insert_role(pg_url, tables="SELECT") as app_url:
+        role = urlsplit(app_url).username
+        with psycopg.connect(pg_url, autocommit=True) as conn:
+            conn.execute(f"GRANT INSERT ({', '.join(INSERT_COLUMNS)}) ON trials TO {role}")
+        store = open_trial_store(app_url)
+        assert store.trials() == []
+        assert store.insert_denied() is None
+        assert store.add(trial(1))
+        store.close()
+
+
+def test_an_outbox_row_another_program_broke_does_not_keep_the_stores_open(
+        pg_url: str, tmp_path: Path) -> None:
+    # close() re-read the outbox through the broken row, raised, and left both stores
+    # open; the flusher's error did not name the outbox (a review, 2026-12-21).
+    import sqlite3
+
+    outbox = tmp_path / "outbox.sqlite"
+    SqliteTrialStore(outbox).add_many([trial(1), trial(2)])
+    with sqlite3.connect(outbox) as db:
+        db.execute("UPDATE trials SET stats_json = '[1]' WHERE window_index = 2")
+
+    async def run() -> tuple[int, TrialWriter]:
+        writer = TrialWriter(open_trial_store(pg_url), SqliteTrialStore(outbox),
+                             retry_s=0.01, retry_max_s=0.05)
+        await writer.start()
+        await asyncio.sleep(0.3)  # the flusher fails on the broken row and waits
+        return await writer.close(), writer
+
+    from structlog.testing import capture_logs
+
+    with capture_logs() as logs:
+        left, writer = asyncio.run(run())
+    assert left >= 1
+    assert writer.outbox is not None and writer.outbox._db is None  # closed
+    failed = [e for e in logs if e["event"] == "cannot deliver the outbox; will retry"]
+    assert failed and failed[0]["outbox"] == str(outbox)
+    assert f"{outbox}: trial id 2: its stats_json holds a JSON list" in failed[0]["error"]
+
+
+def test_an_outbox_that_cannot_be_read_at_start_leaves_no_run_folder(
+        pg_url: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # The writer's start read the outbox's first row, raised, and the print stopped with
+    # its run folder made and both stores left open (a review, 2026-12-21).
+    import sqlite3
+
+    outbox = tmp_path / "outbox.sqlite"
+    SqliteTrialStore(outbox).add(trial(1))
+    with sqlite3.connect(outbox) as db:
+        db.execute("UPDATE trials SET stats_json = 'null'")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[store]\nurl = "{pg_url}"\noutbox_path = "{outbox}"\n'
+                   "[window]\nduration_s = 2.0\nsettle_s = 0.5\n")
+    runs = tmp_path / "runs"
+    assert main(["--simulate", "--out", str(runs), "--config", str(cfg), "--windows", "1",
+                 "--no-report"]) == 2
+    assert f"{outbox}: trial id 1: its stats_json holds a JSON NoneType" in (
+        capsys.readouterr().err)
+    assert not runs.exists() or not any(runs.iterdir())

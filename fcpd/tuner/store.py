@@ -317,18 +317,20 @@ def _decode_text(data: bytes) -> str:
     return data.decode("utf-8", "surrogateescape")
 
 
-def trials_from_rows(rows: Iterable[Any], unreadable: list[str] | None) -> list[Trial]:
+def trials_from_rows(rows: Iterable[Any], unreadable: list[str] | None,
+                     location: str) -> list[Trial]:
     """The trials of stored ``rows`` (:func:`trial_from_row`). A row that cannot be read
-    raises, unless ``unreadable`` is a list: then the row is skipped and its message
-    appended, so one row another program broke does not hide every other trial (a print's
-    transfer prior reads the store this way)."""
+    raises a StoreError naming ``location`` (an outbox's row is not the primary store's),
+    unless ``unreadable`` is a list: then the row is skipped and its message appended, so
+    one row another program broke does not hide every other trial (a print's transfer
+    prior reads the store this way)."""
     out: list[Trial] = []
     for r in rows:
         try:
             out.append(trial_from_row(r))
         except (StoreError, ValueError) as exc:
             if unreadable is None:
-                raise
+                raise StoreError(f"{location}: {exc}") from exc
             unreadable.append(str(exc))
     return out
 
@@ -631,7 +633,8 @@ class SqliteTrialStore(TrialStore):
                                       limit=limit)
         with self._lock:
             try:
-                return trials_from_rows(self._db.execute(sql, args), unreadable)
+                return trials_from_rows(self._db.execute(sql, args), unreadable,
+                                        str(self.path))
             except (sqlite3.Error, ValueError) as exc:
                 raise StoreError(f"{self.path}: cannot read the trials: {exc}") from exc
 

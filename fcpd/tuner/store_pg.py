@@ -283,17 +283,24 @@ class PostgresTrialStore(TrialStore):
             return 0 if row is None else int(row[0])
 
     def insert_denied(self) -> str | None:
-        """The INSERT privilege on ``trials`` this role lacks, asked of the server (a farm
-        printer's role granted SELECT only): its windows then wait in the outbox until the
-        owner grants it, and a daemon says so when it starts instead of at its first window.
-        None when the role may insert or the server cannot be asked now."""
+        """The INSERT privilege on ``trials`` this role lacks, asked of the server on the
+        connection already open (a farm printer's role granted SELECT only): its windows
+        then wait in the outbox until the owner grants it, and a daemon says so when it
+        starts instead of at its first window. None when the role may insert every column
+        the store writes (granted on the table or column by column), when no connection is
+        open (it does not connect: a server that hangs would hold the store's lock for a
+        connect timeout), or when the server cannot answer."""
         with self._lock:
+            conn = self._conn
+            if conn is None or conn.closed or conn.broken:
+                return None
             try:
-                conn = self._connection()
-                row = conn.execute("SELECT has_table_privilege('trials', 'INSERT')").fetchone()
-            except (StoreError, psycopg.Error):
-                return None  # unreachable or not migrated: the first write will say why
-        if row is None or row[0]:
+                row = conn.execute(
+                    "SELECT bool_and(has_column_privilege('trials', c, 'INSERT'))"
+                    " FROM unnest(%s::text[]) AS c", (list(INSERT_COLUMNS),)).fetchone()
+            except psycopg.Error:
+                return None  # the first write will say why
+        if row is None or row[0] is None or row[0]:
             return None
         return (f"{self._location}: this role may not insert trials; as the database's owner,"
                 " GRANT INSERT ON trials TO it")
@@ -355,7 +362,8 @@ class PostgresTrialStore(TrialStore):
             conn = self._connection()
             try:
                 with conn.cursor(row_factory=dict_row) as cur:
-                    return trials_from_rows(cur.execute(sql, args), unreadable)
+                    return trials_from_rows(cur.execute(sql, args), unreadable,
+                                            self._location)
             except psycopg.Error as exc:
                 raise self._failure(exc, "cannot read trials") from exc
 

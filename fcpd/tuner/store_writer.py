@@ -67,10 +67,7 @@ class TrialWriter:
         return self._pending
 
     async def start(self) -> None:
-        """Deliver what an earlier run left in the outbox (in the background), and ask the
-        store whether it will take trials at all (in the background too: a daemon starts
-        without its database)."""
-        self._checker = asyncio.create_task(self._check_insert())
+        """Deliver what an earlier run left in the outbox (in the background)."""
         if self.outbox is None:
             return
         left = await asyncio.to_thread(self.outbox.trials, limit=1)
@@ -114,7 +111,8 @@ class TrialWriter:
             except StoreError as exc:
                 # Bad data cannot get into the outbox (it is checked on the way in); a
                 # disk error there is not ours to fix by retrying fast.
-                log.error("cannot deliver the outbox; will retry", error=str(exc))
+                log.error("cannot deliver the outbox; will retry", error=str(exc),
+                          outbox=self.outbox.location if self.outbox else None)
                 await asyncio.sleep(self.retry_max_s)
 
     async def flush(self) -> int:
@@ -137,6 +135,13 @@ class TrialWriter:
             log.info("outbox delivered", trials=moved, store=self.store.location)
         return moved
 
+    def check_insert(self) -> None:
+        """Ask the store, in the background, whether it will take trials at all, and warn
+        if not (:meth:`TrialStore.insert_denied`: a PostgreSQL role without INSERT, asked
+        on the connection a read has opened). Once per writer; :meth:`close` waits for it."""
+        if self._checker is None:
+            self._checker = asyncio.create_task(self._check_insert())
+
     async def _check_insert(self) -> None:
         denied = await asyncio.to_thread(self.store.insert_denied)
         if denied is not None:
@@ -157,14 +162,22 @@ class TrialWriter:
             with contextlib.suppress(asyncio.CancelledError):
                 await self._flusher
         left = 0
-        if self._pending and self.outbox is not None:
-            try:
-                await self.flush()
-            except StoreError as exc:
-                left = len(await asyncio.to_thread(self.outbox.trials))
-                log.warning("trials left in the outbox for the next start", trials=left,
-                            outbox=self.outbox.location, error=str(exc))
-        await asyncio.to_thread(self.store.close)
-        if self.outbox is not None:
-            await asyncio.to_thread(self.outbox.close)
+        try:
+            if self._pending and self.outbox is not None:
+                try:
+                    await self.flush()
+                except StoreError as exc:
+                    try:
+                        left = len(await asyncio.to_thread(self.outbox.trials))
+                    except StoreError:
+                        # A row another program broke: counted as one at least, and the
+                        # stores are closed all the same (until 2026-12-21 this raised and
+                        # left both open).
+                        left = max(left, 1)
+                    log.warning("trials left in the outbox for the next start", trials=left,
+                                outbox=self.outbox.location, error=str(exc))
+        finally:
+            await asyncio.to_thread(self.store.close)
+            if self.outbox is not None:
+                await asyncio.to_thread(self.outbox.close)
         return left
