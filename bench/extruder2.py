@@ -612,8 +612,8 @@ def summarize(method: str, records: Sequence[PrintRecord], f_star: float) -> Sum
     tripped = sum(sum(r.tripped) for r in records)
     # The project's P90 ("higher": an observed print, never one interpolated between two)
     # and median of windows (a never-settled upper middle print shows ">W"); the tester's
-    # score.py interpolated both, which put the regret P90s of the figures published until
-    # 2026-12-21 0.2-8.4 points low (a review).
+    # score.py interpolated the P90, which put the regret P90s published until 2026-12-21
+    # 0.2-8.4 points low, and took a plain median (a review).
     p90_end = p90(end)
     return Summary(
         method=method, seeds=len(records), windows=n,

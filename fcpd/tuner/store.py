@@ -628,6 +628,8 @@ class SqliteTrialStore(TrialStore):
         limit: int | None = None,
         unreadable: list[str] | None = None,
     ) -> list[Trial]:
+        """Trials in the order they were recorded, filtered by the given fields (rows that
+        cannot be read: :meth:`TrialStore.trials`)."""
         sql, args = select_trials_sql("?", material=material, nozzle_mm=nozzle_mm,
                                       geometry=geometry, print_id=print_id, status=status,
                                       limit=limit)
