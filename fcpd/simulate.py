@@ -306,23 +306,31 @@ async def simulate(
             # Off the event loop: a slow terminal or pipe must not stall the control loop.
             await asyncio.to_thread(display.window, ev)
 
-    daemon = Daemon(
-        cfg,
-        Hal(trace.sensor, trace.feed, motion, printer.clock),
-        virtual_time=not sim.realtime,
-        max_windows=sim.windows,
-        seed=sim.seed,
-        on_window=on_window,
-        on_record=rec.on_record,
-        prior=prior,
-        # A simulation serves no status endpoint, so nothing could re-arm a fault: it ends
-        # the run, whatever [status] says. (It waited when [status] was on, for good:
-        # simulating the service's template, which turns the endpoint on, hung there.)
-        stop_on_fault=True,
-    )
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, daemon.request_stop)
+    try:
+        daemon = Daemon(
+            cfg,
+            Hal(trace.sensor, trace.feed, motion, printer.clock),
+            virtual_time=not sim.realtime,
+            max_windows=sim.windows,
+            seed=sim.seed,
+            on_window=on_window,
+            on_record=rec.on_record,
+            prior=prior,
+            # A simulation serves no status endpoint, so nothing could re-arm a fault: it
+            # ends the run, whatever [status] says. (It waited when [status] was on, for
+            # good: simulating the service's template, which turns the endpoint on, hung
+            # there.)
+            stop_on_fault=True,
+        )
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, daemon.request_stop)
+    except BaseException:
+        # The records were open and nothing closed them (the store's background check,
+        # the writer, the run folder), as the service's start does with abandon().
+        printer.close()
+        await rec.abandon()
+        raise
     log.info("simulation started", reference_n=cfg.control.reference_n, seed=sim.seed,
              windows=sim.windows, realtime=sim.realtime, run_dir=str(rec.folder.path))
     started = time.perf_counter()

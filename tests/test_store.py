@@ -1285,3 +1285,29 @@ def test_the_duplicate_key_check_stops_where_the_depth_check_takes_over() -> Non
         nested = {"k": nested}
     with pytest.raises(StoreError, match="nested more than 32 levels deep"):
         parse_trials(json.dumps([dict(good, stats={"deep": nested})]), "x.json")
+
+
+def test_a_simulation_that_fails_before_its_print_closes_its_records(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A failure between opening the records and the print (the daemon's construction)
+    # left the writer and its background check unclosed and the run folder kept (a review).
+    from fcpd import simulate
+    from fcpd.tuner.store_writer import TrialWriter
+
+    closed: list[bool] = []
+    close = TrialWriter.close
+
+    async def spy_close(self: TrialWriter) -> int:
+        closed.append(True)
+        return await close(self)
+
+    def broken(*_: object, **__: object) -> None:
+        raise RuntimeError("no daemon")
+
+    monkeypatch.setattr(TrialWriter, "close", spy_close)
+    monkeypatch.setattr(simulate, "Daemon", broken)
+    args = one_window_transfer(tmp_path, tmp_path / "t.sqlite")
+    with pytest.raises(RuntimeError, match="no daemon"):
+        main(args)
+    assert closed == [True]
+    assert not [p for p in tmp_path.iterdir() if p.is_dir() and "-sim-" in p.name]

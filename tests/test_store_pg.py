@@ -525,7 +525,7 @@ def test_an_outbox_row_another_program_broke_does_not_keep_the_stores_open(
     import sqlite3
 
     outbox = tmp_path / "outbox.sqlite"
-    SqliteTrialStore(outbox).add_many([trial(1), trial(2)])
+    SqliteTrialStore(outbox).add_many([trial(i) for i in range(1, 6)])
     with sqlite3.connect(outbox) as db:
         db.execute("UPDATE trials SET stats_json = '[1]' WHERE window_index = 2")
 
@@ -540,8 +540,11 @@ def test_an_outbox_row_another_program_broke_does_not_keep_the_stores_open(
 
     with capture_logs() as logs:
         left, writer = asyncio.run(run())
-    assert left >= 1
+    # All five wait (the count once said 1 whatever the number), and the row is named.
+    assert left == 5
     assert writer.outbox is not None and writer.outbox._db is None  # closed
+    (kept,) = [e for e in logs if e["event"] == "trials left in the outbox for the next start"]
+    assert "trial id 2: its stats_json holds a JSON list" in kept["blocked_by"]
     failed = [e for e in logs if e["event"] == "cannot deliver the outbox; will retry"]
     assert failed and failed[0]["outbox"] == str(outbox)
     assert f"{outbox}: trial id 2: its stats_json holds a JSON list" in failed[0]["error"]

@@ -167,15 +167,19 @@ class TrialWriter:
                 try:
                     await self.flush()
                 except StoreError as exc:
+                    # Counted past a row another program broke, which is named: it blocks
+                    # the delivery until it is corrected or deleted (until 2026-12-21 this
+                    # count raised on it and left both stores open).
+                    broken: list[str] = []
                     try:
-                        left = len(await asyncio.to_thread(self.outbox.trials))
-                    except StoreError:
-                        # A row another program broke: counted as one at least, and the
-                        # stores are closed all the same (until 2026-12-21 this raised and
-                        # left both open).
+                        left = len(await asyncio.to_thread(self.outbox.trials,
+                                                           unreadable=broken)) + len(broken)
+                    except StoreError as count_exc:
+                        broken.append(str(count_exc))  # the file itself cannot be read
                         left = max(left, 1)
                     log.warning("trials left in the outbox for the next start", trials=left,
-                                outbox=self.outbox.location, error=str(exc))
+                                outbox=self.outbox.location, error=str(exc),
+                                **({"blocked_by": broken[0]} if broken else {}))
         finally:
             await asyncio.to_thread(self.store.close)
             if self.outbox is not None:
