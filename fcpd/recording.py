@@ -334,9 +334,13 @@ class PrintRecorder:
                          " has them all.")
         store = self.store
         if self._left_n:
-            notes.append(f"{self._left_n} trial(s) wait in the outbox"
-                         f" {store.outbox.location if store and store.outbox else ''}"
-                         " for the trial store to come back; the next start delivers them.")
+            where = store.outbox.location if store and store.outbox else ""
+            blocked = store.blocked_by if store is not None else None
+            notes.append(f"{self._left_n} trial(s) wait in the outbox {where}"
+                         + (f", held back by a row no start can deliver ({blocked}):"
+                            " correct or delete it with sqlite3" if blocked else
+                            " for the trial store to come back; the next start delivers"
+                            " them") + ".")
         if self.folder_failures:
             notes.append(f"{len(self.folder_failures)} window(s) could not be written to"
                          f" this folder (first: {self.folder_failures[0]}); the trial store"

@@ -569,3 +569,26 @@ def test_an_outbox_that_cannot_be_read_at_start_leaves_no_run_folder(
     assert f"{outbox}: trial id 1: its stats_json holds a JSON NoneType" in (
         capsys.readouterr().err)
     assert not runs.exists() or not any(runs.iterdir())
+
+
+def test_the_summary_says_which_outbox_row_holds_the_trials_back(
+        pg_url: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # The note said "the next start delivers them", which no start could while a row
+    # another program broke sat in the outbox (a review, 2026-12-21).
+    import sqlite3
+
+    outbox = tmp_path / "outbox.sqlite"
+    SqliteTrialStore(outbox).add_many([trial(1), trial(2)])
+    with sqlite3.connect(outbox) as db:
+        db.execute("UPDATE trials SET stats_json = '[1]' WHERE window_index = 2")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[store]\nurl = "{pg_url}"\noutbox_path = "{outbox}"\n'
+                   "[window]\nduration_s = 2.0\nsettle_s = 0.5\n")
+    assert main(["--simulate", "--json", "--out", str(tmp_path / "runs"), "--config",
+                 str(cfg), "--windows", "1", "--no-report"]) == 0
+    notes = json.loads(capsys.readouterr().out)["notes"]
+    (note,) = [n for n in notes if "wait in the outbox" in n]
+    assert note.startswith("3 trial(s) wait in the outbox")
+    assert "held back by a row no start can deliver" in note
+    assert "trial id 2: its stats_json holds a JSON list" in note
+    assert "the next start delivers" not in note

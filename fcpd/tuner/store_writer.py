@@ -54,6 +54,8 @@ class TrialWriter:
         self._pending = False
         self._flusher: asyncio.Task[None] | None = None
         self._checker: asyncio.Task[None] | None = None
+        # Set by close(): the outbox row another program broke that blocks its delivery.
+        self.blocked_by: str | None = None
         # One delivery at a time: a direct write never overtakes a flush in progress.
         self._lock = asyncio.Lock()
 
@@ -177,6 +179,7 @@ class TrialWriter:
                     except StoreError as count_exc:
                         broken.append(str(count_exc))  # the file itself cannot be read
                         left = max(left, 1)
+                    self.blocked_by = broken[0] if broken else None
                     log.warning("trials left in the outbox for the next start", trials=left,
                                 outbox=self.outbox.location, error=str(exc),
                                 **({"blocked_by": broken[0]} if broken else {}))
