@@ -391,6 +391,29 @@ def test_a_new_store_opened_by_several_processes_at_once_is_migrated_once(
     assert SqliteTrialStore(path).schema_version == SCHEMA_VERSION
 
 
+def test_the_switch_to_wal_is_retried_while_another_process_holds_the_file() -> None:
+    # The switch failed at once with "database is locked" (the busy handler does not wait
+    # there), so one of four processes opening a new store failed, now and then.
+    from fcpd.tuner.store import wal_mode
+
+    class Locked:
+        def __init__(self, failures: int, message: str = "database is locked") -> None:
+            self.failures, self.message, self.calls = failures, message, 0
+
+        def execute(self, sql: str) -> None:
+            self.calls += 1
+            if self.calls <= self.failures:
+                raise sqlite3.OperationalError(self.message)
+
+    db = Locked(3)
+    wal_mode(db)
+    assert db.calls == 4
+    with pytest.raises(sqlite3.OperationalError, match="locked"):
+        wal_mode(Locked(10**6), timeout_s=0.05)
+    with pytest.raises(sqlite3.OperationalError, match="disk I/O error"):
+        wal_mode(Locked(1, "disk I/O error"))
+
+
 def test_the_store_refuses_an_infinite_cost_and_an_ok_trial_without_one(tmp_path: Path) -> None:
     store = SqliteTrialStore(tmp_path / "t.sqlite")
     with pytest.raises(StoreError, match=r"record 1 .*rmse_n must be a finite"):

@@ -28,6 +28,7 @@ import os
 import re
 import sqlite3
 import threading
+import time
 from abc import ABC, abstractmethod
 from collections import Counter
 from collections.abc import Iterable, Sequence
@@ -443,6 +444,24 @@ def select_trials_sql(
     return sql, args
 
 
+def wal_mode(db: Any, timeout_s: float = _BUSY_TIMEOUT_S) -> None:
+    """Put ``db`` (a sqlite3 connection) in WAL mode. The switch can fail at once with
+    "database is locked" while another process is switching the same new file, without
+    SQLite's busy handler waiting (seen in 3 of 12 runs of tests/test_store.py beside the
+    PostgreSQL tests, four processes opening one new store): retried until
+    ``timeout_s``, as the busy timeout would."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            db.execute("PRAGMA journal_mode = WAL")
+            return
+        except sqlite3.OperationalError as exc:
+            if not ("locked" in str(exc) or "busy" in str(exc)) or (
+                    time.monotonic() > deadline):
+                raise
+            time.sleep(0.01)
+
+
 class SqliteTrialStore(TrialStore):
     """Trials in one SQLite file. Safe to share between processes on one machine.
 
@@ -476,7 +495,7 @@ class SqliteTrialStore(TrialStore):
                 # set first, and any file got fcpd's tables).
                 version = self._check_version()
                 if not read_only:
-                    self._db.execute("PRAGMA journal_mode = WAL")
+                    wal_mode(self._db)
                     self._db.execute("PRAGMA synchronous = FULL")
                     if version < SCHEMA_VERSION:
                         self._migrate()
