@@ -337,8 +337,8 @@ class PrintRecorder:
             where = store.outbox.location if store and store.outbox else ""
             blocked = store.blocked_by if store is not None else None
             notes.append(f"{self._left_n} trial(s) wait in the outbox {where}"
-                         + (f", held back by a row no start can deliver ({blocked}):"
-                            " correct or delete it with sqlite3" if blocked else
+                         + (f", held back by what no start can read there ({blocked}):"
+                            " correct or delete that row with sqlite3" if blocked else
                             " for the trial store to come back; the next start delivers"
                             " them") + ".")
         if self.folder_failures:

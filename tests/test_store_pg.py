@@ -589,6 +589,6 @@ def test_the_summary_says_which_outbox_row_holds_the_trials_back(
     notes = json.loads(capsys.readouterr().out)["notes"]
     (note,) = [n for n in notes if "wait in the outbox" in n]
     assert note.startswith("3 trial(s) wait in the outbox")
-    assert "held back by a row no start can deliver" in note
+    assert "held back by what no start can read there" in note
     assert "trial id 2: its stats_json holds a JSON list" in note
     assert "the next start delivers" not in note
