@@ -50,6 +50,13 @@ class IntegralRule:
         out: np.ndarray = np.minimum(floor, 1.0)
         return out
 
+    def ki_floor(self, kp: float) -> float:
+        """The smallest allowed Ki for ``kp``, both in the gains' own units (at most the
+        box's top, as :meth:`ki_floor_unit`)."""
+        kp_unit = (kp - self.kp_low) / (self.kp_high - self.kp_low)
+        floor_unit = float(self.ki_floor_unit(np.array([kp_unit]))[0])
+        return self.ki_low + floor_unit * (self.ki_high - self.ki_low)
+
     def unmet(self) -> str | None:
         """Why the rule allows no Ki at all within the box (the least Kp already needs
         more than Ki's upper bound), or None. Where it fails only for the larger Kp, the

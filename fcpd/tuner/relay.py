@@ -20,8 +20,6 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Literal
 
-import numpy as np
-
 from fcpd.config import BoundsConfig
 from fcpd.loop.gains import Gains
 from fcpd.tuner.integral import IntegralRule
@@ -80,10 +78,9 @@ def rule_gains(ku: float, pu_s: float, rule: RelayRule, bounds: BoundsConfig,
     kp, ki = clip(kp, "kp"), clip(ki, "ki")
     if min_ki_fraction > 0 or integral_time_max_s is not None:
         (kp_lo, kp_hi), (ki_lo, ki_hi) = bounds.kp, bounds.ki
-        floor_unit = IntegralRule(kp_lo, kp_hi, ki_lo, ki_hi, min_ki_fraction,
-                                  integral_time_max_s).ki_floor_unit(
-            np.array([(kp - kp_lo) / (kp_hi - kp_lo)]))
-        ki = max(ki, float(min(ki_lo + floor_unit[0] * (ki_hi - ki_lo), ki_hi)))
+        integral = IntegralRule(kp_lo, kp_hi, ki_lo, ki_hi, min_ki_fraction,
+                                integral_time_max_s)
+        ki = max(ki, integral.ki_floor(kp))
     return Gains(kp, ki, clip(kd, "kd"), clip(0.0, "kdd"))
 
 
