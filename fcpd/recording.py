@@ -152,7 +152,7 @@ def prior_selection(store: TrialStore, cfg: FcpdConfig, source: Source = "simula
                         " finite", store=store.location, trial_id=t.id,
                         gains=str(gains))
         else:
-            used.append(PriorTrial(Gains(t.kp, t.ki, t.kd, t.kdd), t.reference_n, cost))
+            used.append(PriorTrial(Gains(*gains), t.reference_n, cost))
     return used, left
 
 
@@ -232,15 +232,14 @@ class PrintRecorder:
                 prior_error = str(exc)
                 log.warning("cannot read earlier trials; tuning without transfer",
                             error=prior_error)
-            if prior_error is not None:
-                pass  # said above; "no usable trials" would be wrong (none was read)
-            elif not prior:
+            # (After a read that failed, said above: "no usable trials" would be wrong.)
+            if prior_error is None and not prior:
                 ctx = cfg.context
                 log.warning("no usable earlier trials with this context; tuning without"
                             " transfer", store=store.location, material=ctx.material,
                             nozzle_mm=ctx.nozzle_mm, geometry=ctx.geometry,
                             temperature_c=ctx.temperature_c, source=source, **left)
-            else:
+            elif prior:
                 ctx = cfg.context
                 log.info("transfer: warm start from earlier prints of this context",
                          trials=len(prior), store=store.location, material=ctx.material,
