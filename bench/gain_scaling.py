@@ -57,7 +57,7 @@ def main() -> None:
     cfg = plant_config(args.plant, args.target)
     tc = TrueCost(cfg, args.target)
     t = scaled_costs([r["windows"][-1]["incumbent"] for r in prints], args.factors, tc,
-                     SearchSpace(cfg.tuner.bounds).high) / f_star
+                     SearchSpace(cfg.tuner.bounds, 0.0).high) / f_star
     print(f"{len(prints)} prints at {args.source:g} N, their final incumbents scored at"
           f" {args.target:g} N (f* = {f_star:.4f} N), gains × factor:")
     print("| factor | true cost / f*, median | within 10 % |")

@@ -107,7 +107,7 @@ class FcpdMethod:
 class RandomSearch(BestObserved):
     def __init__(self, cfg: FcpdConfig, seed: int) -> None:
         super().__init__()
-        self.space = SearchSpace(cfg.tuner.bounds)
+        self.space = SearchSpace(cfg.tuner.bounds, 0.0)
         self.rng = np.random.default_rng(seed)
         self.first: Gains | None = Gains(**cfg.tuner.first_gains().model_dump())
 

@@ -56,7 +56,7 @@ class TrueCost:
         (bench.incumbent_gap's in-print oracle)."""
         self.cfg = cfg.with_overrides({"control": {"reference_n": reference_n}})
         self.reference_n = reference_n
-        self.space = SearchSpace(cfg.tuner.bounds)
+        self.space = SearchSpace(cfg.tuner.bounds, 0.0)
         self.settle_windows = settle_windows
         self._bases: list[Lane] = []
         for c in range(n_contexts):

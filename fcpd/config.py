@@ -147,6 +147,8 @@ class RelayConfig(_Section):
 # The paper's starting controller, a practitioner's aggressive hand tuning: what
 # ``initial = "manual"`` runs when no ``manual_gains`` are given.
 PAPER_HAND_TUNING = GainsConfig(kp=50.0, ki=50.0, kd=0.0, kdd=0.0)
+# Kd and Kdd on a log scale above this fraction of their range (TunerConfig, SearchSpace).
+DERIVATIVE_LOG_KNEE = 0.1
 
 
 # TunerConfig.without_plant_assumptions: the settings measured on fcpd's plants that cost
@@ -254,7 +256,7 @@ class TunerConfig(_Section):
     # Kd and Kdd are searched on a log scale above this fraction of their range
     # (fcpd.tuner.space): their small values, where the cost changes fastest, get as much
     # of the GP's cube as the large ones (docs/tuner.md). 0 is the linear scale.
-    derivative_log_knee: float = Field(default=0.1, ge=0.0, le=10.0)
+    derivative_log_knee: float = Field(default=DERIVATIVE_LOG_KNEE, ge=0.0, le=10.0)
     bounds: BoundsConfig = BoundsConfig()
     relay: RelayConfig = RelayConfig()
 
@@ -277,6 +279,14 @@ class TunerConfig(_Section):
             low, high = getattr(self.bounds, name)
             value = getattr(gains, name)
             if not low <= value <= high:
+                if field == "manual_gains" and self.manual_gains is None:
+                    # None given: the paper's hand tuning stands in for them (the message
+                    # named a field the user never set; a review, 2026-12-21).
+                    raise ValueError(
+                        f"{section}manual_gains is not given, so initial ="
+                        f" \"{self.initial}\" starts on the paper's hand tuning (Kp = Ki ="
+                        f" 50, Kd = Kdd = 0): {name} = {value} is outside bounds.{name}"
+                        f" [{low}, {high}]; give manual_gains inside the box")
                 why = (f" (initial = \"{self.initial}\" without manual_gains starts on these;"
                        " give manual_gains or warmup_gains inside the box)"
                        if self.initial in ("auto", "random") and self.manual_gains is None

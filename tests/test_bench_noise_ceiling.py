@@ -14,7 +14,7 @@ from fcpd.loop.gains import Gains
 from fcpd.tuner.space import SearchSpace
 
 CFG = load_default_config()
-SPACE = SearchSpace(CFG.tuner.bounds)
+SPACE = SearchSpace(CFG.tuner.bounds, 0.0)
 OPTIMUM = np.array([0.45, 0.3, 0.1, 0.05])
 
 

@@ -331,7 +331,7 @@ def test_with_earlier_prints_the_first_fit_runs_in_the_worker_not_at_constructio
         return real(*args, **kwargs)  # type: ignore[arg-type]
 
     monkeypatch.setattr(bo, "suggest", counting)
-    space = SearchSpace(FcpdConfig().tuner.bounds)
+    space = SearchSpace(FcpdConfig().tuner.bounds, 0.0)
     prior = [bo.PriorTrial(space.from_unit(x), 0.2, 0.1 + 0.1 * float(x[0]))
              for x in np.random.default_rng(0).random((30, 4))]
     cfg = FcpdConfig().with_overrides({**SHORT_WINDOWS, "sim": {"realtime": True},

@@ -65,7 +65,7 @@ def test_tuner_uses_the_configured_scale_for_its_design() -> None:
 def test_a_narrow_range_keeps_its_resolution_wherever_it_lies(low: float, span: float) -> None:
     # Rounded to 9 significant digits of the value, a range of 0.5 at 1e8 kept one value
     # and [1000, 1000.001] 100 (found by review); now 1e-9 of the range.
-    space = SearchSpace(BoundsConfig(kp=(low, low + span)))
+    space = SearchSpace(BoundsConfig(kp=(low, low + span)), 0.0)
     xs = np.random.default_rng(4).random((50, 4))
     kps = [space.from_unit(x).kp for x in xs]
     assert len(set(kps)) == 50

@@ -13,7 +13,7 @@ from fcpd.loop.gains import Gains
 from fcpd.tuner.bo import REFERENCE_SCALE_N, PriorTrial, Tuner
 from fcpd.tuner.space import SearchSpace
 
-SPACE = SearchSpace(TunerConfig().bounds)
+SPACE = SearchSpace(TunerConfig().bounds, 0.0)
 
 
 def linear_cfg(**overrides: Any) -> TunerConfig:

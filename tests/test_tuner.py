@@ -62,7 +62,7 @@ def test_predict_mean_is_predicts_mean_exactly(time_aware: bool, interaction: bo
 
 
 def test_space_maps_bounds_to_unit_cube_and_back() -> None:
-    space = SearchSpace(BoundsConfig())
+    space = SearchSpace(BoundsConfig(), 0.0)
     g = Gains(kp=25.0, ki=0.0, kd=100.0, kdd=50.0)
     assert space.to_unit(g) == pytest.approx([0.5, 0.0, 1.0, 0.5])
     assert space.from_unit(space.to_unit(g)) == g
@@ -256,9 +256,11 @@ def test_a_cost_that_is_not_a_number_is_refused_and_one_of_numpy_s_comes_back_a_
         tuner.tell(g, True)  # was told as a cost of 1
     with pytest.raises(ValueError, match=r"cost must be a number, got '0\.03'"):
         tuner.tell(g, "0.03")  # type: ignore[arg-type]
-    for odd in (0.03 + 1j, np.complex128(0.03), np.array([0.03]), 10**400):
+    for odd in (0.03 + 1j, np.complex128(0.03), np.array([0.03])):
         with pytest.raises(ValueError, match="cost must be a number"):
             tuner.tell(g, odd)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="too large for a float"):
+        tuner.tell(g, 10**400)
     from decimal import Decimal as Dec
 
     with pytest.raises(ValueError, match="too large for a float"):
@@ -281,7 +283,7 @@ def test_a_subnormal_cost_with_transfer_is_refused_and_nothing_is_told() -> None
              PriorTrial(Gains(30.0, 25.0, 20.0, 5.0), 4.0, 0.12)]
     tuner = Tuner(TunerConfig(), seed=5, reference_n=3.0, prior=prior)  # 5e-324 / 3 == 0
     g = tuner.ask()
-    with pytest.raises(ValueError, match="must be > 0"):
+    with pytest.raises(ValueError, match=r"divided by F_r \(3.0 N\) underflows to 0"):
         tuner.tell(g, 5e-324)
     assert tuner.n_observations == 0
     tuner.tell(g, 0.03)  # and the tuner goes on

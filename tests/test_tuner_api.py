@@ -94,7 +94,7 @@ def test_a_zero_cost_is_refused_with_the_log_cost() -> None:
 
 def prior_at(reference_n: float, n: int = 12, seed: int = 0) -> list[PriorTrial]:
     rng = np.random.default_rng(seed)
-    space = SearchSpace(BoundsConfig())
+    space = SearchSpace(BoundsConfig(), 0.0)
     out = []
     for _ in range(n):
         g = space.from_unit(rng.random(4))
@@ -166,7 +166,7 @@ def test_an_integral_rule_the_box_cannot_meet_is_an_error() -> None:
     TunerConfig(bounds=box, initial="random", integral_time_max_s=None)
     # A space= narrower than the config's box is checked by the tuner itself.
     with pytest.raises(ValueError, match="integral rule needs Ki"):
-        Tuner(TunerConfig(initial="random"), seed=1, space=SearchSpace(box))
+        Tuner(TunerConfig(initial="random"), seed=1, space=SearchSpace(box, 0.0))
 
 
 def test_the_integral_rule_follows_the_space_searched() -> None:
@@ -342,3 +342,65 @@ def test_overlapping_tuner_calls_in_two_threads_give_the_caller_s_blas_setting_b
     worker.join(5.0)
     assert seen["after the first left"] == {1}
     assert blas_threads() == before
+
+
+# -- a review of the API as an outside tester, 2026-12-21 -------------------------------
+
+def test_a_space_built_from_the_box_alone_searches_as_the_tuner_s_own() -> None:
+    # SearchSpace defaulted to the linear map while the tuner's default is the log scale,
+    # so space=SearchSpace(cfg.bounds) proposed differently (Kd 23.8 against 13.5 at the
+    # sixth proposal).
+    cfg = TunerConfig()
+    own, given = Tuner(cfg, seed=7), Tuner(cfg, seed=7, space=SearchSpace(cfg.bounds))
+    for i in range(8):
+        a, b = own.ask(), given.ask()
+        assert a == b, i
+        own.tell(a, bowl(own.space, a))
+        given.tell(b, bowl(own.space, b))
+
+
+def test_gains_outside_a_given_space_name_that_space_not_the_config() -> None:
+    tuner = Tuner(TunerConfig(), seed=1, space=SearchSpace(BoundsConfig(kp=(10.0, 40.0))))
+    with pytest.raises(ValueError, match=r"kp = 45 outside \[10, 40\] \(widen the Tuner's"
+                                         r" space= box"):
+        tuner.tell(Gains(45.0, 30.0, 0.0, 0.0), 0.05)
+    with pytest.raises(ValueError, match=r"widen \[tuner.bounds\]"):
+        Tuner(TunerConfig(), seed=1).tell(Gains(60.0, 30.0, 0.0, 0.0), 0.05)
+
+
+def test_a_cost_that_underflows_per_reference_is_named_as_such() -> None:
+    tuner = Tuner(TunerConfig(), 1, reference_n=1e10,
+                  prior=[PriorTrial(Gains(20.0, 20.0, 0.0, 0.0), 0.2, 0.1)])
+    with pytest.raises(ValueError, match=r"divided by F_r \(10000000000.0 N\) underflows"):
+        tuner.tell(tuner.ask(), 1e-320)
+    assert tuner.n_observations == 0
+
+
+@pytest.mark.parametrize(("cost", "message"), [
+    (None, "cost must be a number, got None"),
+    (10**400, r"cost 10+\.\.\. \(401 characters\) is too large"),
+], ids=["None", "10**400"])
+def test_a_cost_that_is_no_float_says_which(cost: Any, message: str) -> None:
+    tuner = Tuner(TunerConfig(), seed=1)
+    with pytest.raises(ValueError, match=message):
+        tuner.tell(tuner.ask(), cost)
+
+
+@pytest.mark.parametrize("rmse", [math.nan, -5.0])
+def test_an_aborted_window_s_rmse_is_checked_as_a_cost_is(rmse: float) -> None:
+    tuner = Tuner(TunerConfig(), seed=1)
+    with pytest.raises(ValueError, match="rmse_so_far_n must be an RMSE >= 0"):
+        tuner.tell_aborted(tuner.ask(), rmse)
+    assert tuner.n_observations == 0
+    # A diverged window's inf and a 0 are taken, with the stand-in cost.
+    assert tuner.tell_aborted(tuner.ask(), math.inf) == 1.0
+    assert tuner.tell_aborted(tuner.ask(), 0.0) == 1.0
+
+
+def test_the_paper_s_hand_tuning_outside_the_box_is_named_not_manual_gains() -> None:
+    with pytest.raises(ValueError, match=r"manual_gains is not given, so initial = \"manual\""
+                                         r" starts on the paper's hand tuning"):
+        TunerConfig(bounds=BoundsConfig(kp=(10.0, 40.0)), initial="manual")
+    with pytest.raises(ValueError, match=r"manual_gains: kp = 45.0 is outside bounds.kp"):
+        TunerConfig(bounds=BoundsConfig(kp=(10.0, 40.0)), initial="manual",
+                    manual_gains={"kp": 45.0, "ki": 20.0, "kd": 0.0, "kdd": 0.0})

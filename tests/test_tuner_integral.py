@@ -162,7 +162,7 @@ def test_a_step_that_would_re_measure_a_controller_run_twice_explores_instead() 
     assert repeats(best + 0.005, np.array([best, best + 0.01, [0.9, 0.9, 0.9, 0.9]]))
     assert not repeats(best, np.array([best, [0.9, 0.9, 0.9, 0.9]]))  # run once only
     assert not repeats(best + 0.05, np.array([best, best]))
-    space = SearchSpace(TunerConfig().bounds)
+    space = SearchSpace(TunerConfig().bounds, 0.0)
     X = np.array([space.to_unit(Gains(*r[:4])) for r in STUCK_PRINT])
     y = np.log([r[4] * 0.02836 for r in STUCK_PRINT])
     n = len(X)

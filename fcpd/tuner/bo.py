@@ -50,6 +50,7 @@ from fcpd.tuner.integral import NO_RULE, IntegralRule
 from fcpd.tuner.negtransfer import MIN_WEIGHT, GuardKind, guarded_model
 from fcpd.tuner.scaling import choose_exponent, scaled_rows
 from fcpd.tuner.space import SearchSpace
+from fcpd.tuner.store import short_repr
 
 # Zero-shot: how far (in the unit cube) the first controller may move from the best
 # controller an earlier print ran.
@@ -519,6 +520,7 @@ class Tuner:
             raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
         self.seed = seed
         self.space = space or SearchSpace(cfg.bounds, cfg.derivative_log_knee)
+        self._space_given = space is not None
         self._rng = np.random.default_rng(seed)
         if reference_n is not None and not (_is_number(reference_n)
                                             and math.isfinite(reference_n) and reference_n > 0):
@@ -672,12 +674,16 @@ class Tuner:
             raise ValueError(f"cost must be a number, got {cost!r}; nothing was told")
         try:
             told, cost = cost, float(cost)
-        except (TypeError, ValueError, OverflowError):
-            raise ValueError(f"cost must be a number a float can hold, got {cost!r};"
-                             " nothing was told") from None
+        except OverflowError:
+            raise ValueError(f"cost {short_repr(cost)} is too large for a float; nothing"
+                             " was told") from None
+        except (TypeError, ValueError):
+            raise ValueError(f"cost must be a number, got {short_repr(cost)}; nothing"
+                             " was told") from None
         if math.isinf(cost) and told not in (math.inf, -math.inf):
             # Decimal("1e400") became inf: it would have been told as a diverged window.
-            raise ValueError(f"cost {told!r} is too large for a float; nothing was told")
+            raise ValueError(f"cost {short_repr(told)} is too large for a float; nothing was"
+                             " told")
         if cost == math.inf:
             self.tell_aborted(gains)
             return
@@ -697,9 +703,11 @@ class Tuner:
                              " was told (math.inf says the window diverged)")
         if self._log_cost and per_fr == 0:
             # (A subnormal cost divided by F_r is 0 too: ln failed after it was counted.)
-            raise ValueError(f"cost {cost!r}: with cost_model = \"log\" the cost must be > 0"
-                             " (a window's RMSE is never exactly 0; ln 0 would outweigh every"
-                             " other window); nothing was told")
+            why = ("the cost must be > 0" if cost == 0 else
+                   f"the cost divided by F_r ({self.reference_n!r} N) underflows to 0")
+            raise ValueError(f"cost {cost!r}: with cost_model = \"log\" {why} (a window's"
+                             " RMSE is never exactly 0; ln 0 would outweigh every other"
+                             " window); nothing was told")
         self._complete_costs.append(cost)
         self._tell(gains, cost)
         if self._provisional:
@@ -720,8 +728,11 @@ class Tuner:
             raise TypeError(f"gains must be numbers, got {gains!r}; nothing was told")
         bad = self.space.outside(gains)
         if bad:
+            # The box is the ``space`` given to the Tuner when there is one, not the
+            # config's (whose advice sent a harness to widen a box that was not the one).
+            widen = "the Tuner's space= box" if self._space_given else "[tuner.bounds]"
             raise ValueError(f"gains outside the search box: {'; '.join(bad)} (widen"
-                             f" [tuner.bounds] to tune there); nothing was told")
+                             f" {widen} to tune there); nothing was told")
 
     def _tell(self, gains: Gains, cost: float) -> None:
         x = self.space.to_unit(gains)
@@ -757,8 +768,8 @@ class Tuner:
         bad to the GP, never so large that it flattens the model elsewhere. Before any
         complete window, the RMSE it measured (or 1 N when there is none). Returns the
         cost told. Gains outside the search box raise ``ValueError``, as in :meth:`tell`,
-        and an ``rmse_so_far_n`` that is not a number ``TypeError``; either way nothing is
-        told.
+        an ``rmse_so_far_n`` that is not a number ``TypeError``, and a NaN or negative one
+        ``ValueError``; either way nothing is told.
         """
         self._check_inside(gains)
         if rmse_so_far_n is not None and not _is_number(rmse_so_far_n):
@@ -766,6 +777,12 @@ class Tuner:
             # left it on the next window told, which was then capped as if aborted.
             raise TypeError(f"rmse_so_far_n must be a number (N) or None, got"
                             f" {rmse_so_far_n!r}; nothing was told")
+        if rmse_so_far_n is not None and (math.isnan(rmse_so_far_n) or rmse_so_far_n < 0):
+            # As tell refuses them: no RMSE is NaN or negative (taken without a word until
+            # 2026-12-21; a review). math.inf (it diverged) and 0 are taken: the stand-in
+            # below then counts 1.
+            raise ValueError(f"rmse_so_far_n must be an RMSE >= 0 (N), math.inf or None,"
+                             f" got {rmse_so_far_n!r}; nothing was told")
         worst = max(self._complete_costs, default=0.0)
         if worst > 0:
             cost = self.cfg.abort_cost_factor * worst

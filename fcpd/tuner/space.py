@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from fcpd.config import BoundsConfig
+from fcpd.config import DERIVATIVE_LOG_KNEE, BoundsConfig
 from fcpd.loop.gains import Gains
 
 GAIN_NAMES = ("kp", "ki", "kd", "kdd")
@@ -26,9 +26,13 @@ BOUND_TOLERANCE = 1e-9
 
 
 class SearchSpace:
-    """Maps gain sets to points of [0, 1]^4 and back."""
+    """Maps gain sets to points of [0, 1]^4 and back. ``derivative_log_knee`` defaults to
+    the tuner's (``TunerConfig.derivative_log_knee``), so a ``space=`` built from a box
+    alone searches as the Tuner's own would (until 2026-12-21 it defaulted to the linear
+    map, 0, and such a Tuner proposed differently: a review)."""
 
-    def __init__(self, bounds: BoundsConfig, derivative_log_knee: float = 0.0) -> None:
+    def __init__(self, bounds: BoundsConfig,
+                 derivative_log_knee: float = DERIVATIVE_LOG_KNEE) -> None:
         if not 0.0 <= derivative_log_knee <= 10.0:
             raise ValueError(f"derivative_log_knee must be in [0, 10], got"
                              f" {derivative_log_knee!r}")

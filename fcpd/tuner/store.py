@@ -858,18 +858,18 @@ def _number(f: str, v: Any) -> float:
     if isinstance(v, bool) or v is None or isinstance(v, list | dict):
         raise ValueError(f"{f}: not a number ({v!r})")
     if isinstance(v, str) and not _DECIMAL.fullmatch(v):
-        raise ValueError(f"{f}: not a number ({_short(v)})")
+        raise ValueError(f"{f}: not a number ({short_repr(v)})")
     try:
         x = float(v)
     except (TypeError, ValueError, OverflowError):
         # OverflowError: an integer too large for a float (JSON allows any number of digits)
-        raise ValueError(f"{f}: not a number ({_short(v)})") from None
+        raise ValueError(f"{f}: not a number ({short_repr(v)})") from None
     if not math.isfinite(x):
         raise ValueError(f"{f}: not finite ({v!r})")
     return x
 
 
-def _short(v: Any) -> str:
+def short_repr(v: Any) -> str:
     """``repr(v)``, cut to a readable length (a 5000-digit number, say)."""
     text = repr(v)
     return text if len(text) <= 40 else f"{text[:30]}... ({len(text)} characters)"
@@ -879,7 +879,7 @@ def _text_or_empty(f: str, v: Any) -> str:
     if v is None:
         return ""
     if not isinstance(v, str):
-        raise ValueError(f"{f}: must be a string (got {_short(v)})")
+        raise ValueError(f"{f}: must be a string (got {short_repr(v)})")
     return v
 
 
@@ -912,7 +912,7 @@ def _trial_from_record(rec: dict[str, Any]) -> Trial:
             raise ValueError
         values["window_index"] = int(index)
     except (TypeError, ValueError, OverflowError):
-        raise ValueError(f"window_index: not an integer ({_short(index)})") from None
+        raise ValueError(f"window_index: not an integer ({short_repr(index)})") from None
     if rec["status"] not in STATUSES:
         raise ValueError(f"status: must be one of {', '.join(STATUSES)} (got {rec['status']!r})")
     values["status"] = rec["status"]
