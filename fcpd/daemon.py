@@ -516,7 +516,10 @@ class Daemon:
             elif rec.scored:
                 tuner.tell(rec.gains, rec.cost)
             elif rec.status == "aborted":
-                tuner.tell_aborted(rec.gains, rec.rmse_n)
+                # NaN: aborted before its settle time ended, nothing scored (None to the
+                # tuner, which refuses a NaN RMSE since 2026-12-21).
+                tuner.tell_aborted(rec.gains,
+                                   rec.rmse_n if math.isfinite(rec.rmse_n) else None)
         except Exception as exc:
             # Counted until a window is told again: a proposal that succeeds in between
             # does not reset it (_next_gains), so refusals alone reach the limit.
