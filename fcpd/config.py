@@ -508,6 +508,13 @@ class GuardConfig(_Section):
     # The hard trip fires early by the force's rise over this time, so that the force that
     # is already on its way (sensor and drive delays, a few ms) stays under the limit.
     lookahead_s: float = Field(default=0.01, ge=0.0, le=1.0)
+    # A sample beyond +-this multiple of hard_limit_n is no force the extruder can see (a
+    # scale or frame error: a decoded -1e306 N): a sensor fault, not the gains'.
+    sensor_range_factor: float = Field(default=10.0, gt=1.0, le=1e6)
+    # The drive, melt and sensor delay before a new controller's commands show in the
+    # force: an abort (or a hard-limit fault) this soon after a window opens judges its
+    # predecessor, so it is not charged to the new gains, which run again.
+    dead_time_s: float = Field(default=0.01, ge=0.0, le=1.0)
     # Soft limit, as a multiple of F_r: a controller that pushes the force past it loses
     # its window (aborted, capped cost) and the last good gains come back. Measured peak of
     # the paper's manual controller: 2.7 x F_r; of a good one: 1.5 x F_r.
@@ -525,8 +532,10 @@ class GuardConfig(_Section):
     bad_frames_in_row: int = Field(default=20, ge=1, le=100_000)
     # Missed cycles in one gap that count as a loop overrun burst.
     overrun_burst_cycles: int = Field(default=10, ge=2, le=100_000)
-    # Motion state older than this means the PLC link is lost.
-    motion_timeout_s: float = Field(default=0.2, gt=0.0, le=60.0)
+    # Motion state older than this means the PLC link is lost. The watchdog checks it at
+    # least every 20 ms, so the feed stops within this + 20 ms: 0.18 s keeps that within
+    # the design's 200 ms (0.2 s stopped it 210 ms after the last update; a review).
+    motion_timeout_s: float = Field(default=0.18, gt=0.0, le=60.0)
     # Start armed (extrude as soon as the loop runs) or wait for `fcpd rearm`.
     arm_on_start: bool = True
 

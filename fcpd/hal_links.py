@@ -116,6 +116,10 @@ class TolerantSensor(ForceSensor):
         return self.driver.bad_frames_in_row
 
     @property
+    def frozen_in_row(self) -> int:
+        return self.driver.frozen_in_row
+
+    @property
     def link_up(self) -> bool:
         return self.driver.link_up
 

@@ -29,6 +29,8 @@ from fcpd.hal.sim.printer import SimulatedPrinter
 from fcpd.hal.types import ForceSample, MotionState
 from fcpd.loop.control import ControlLoop
 from fcpd.loop.gains import Gains
+from fcpd.loop.guard import FaultKind
+from fcpd.loop.window import WindowRecord
 from fcpd.tuner.space import SearchSpace
 from tests.realtime import REALTIME_GUARD
 
@@ -785,6 +787,62 @@ def test_an_abort_on_a_window_s_first_tick_is_not_charged_to_its_gains(
     snap = daemon.snapshot()
     assert snap["window"]["retried"] == 1
     assert snap["window"]["aborted"] == stats.aborted_windows_n
+
+
+class _PeakAt(_SpikeOnce):
+    """A sample ``k`` after the one that opened window 2 carries a peak of ``force_n``."""
+
+    def __init__(self, inner: ForceSensor, k: int, force_n: float) -> None:
+        super().__init__(inner, {2}, force_n)
+        self.k = k
+
+    async def read(self) -> ForceSample:
+        s = await self.inner.read()
+        loop = self.daemon.loop if self.daemon is not None else None
+        if (loop is not None and loop.window_open and loop.window_index in self.windows
+                and s.seq - loop._open_seq == self.k):
+            self.windows.discard(loop.window_index)
+            return dataclasses.replace(s, peak_n=self.force_n)
+        return s
+
+
+def _peak_at(k: int, force_n: float) -> tuple[list[WindowRecord], Daemon]:
+    cfg = FcpdConfig().with_overrides(SHORT_WINDOWS)
+    printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+    sensor = _PeakAt(printer.sensor, k, force_n)
+    hal = Hal(sensor, printer.feed, printer.motion, printer.clock)
+    daemon = Daemon(cfg, hal, virtual_time=True, max_windows=3, seed=1)
+    sensor.daemon = daemon
+    return asyncio.run(daemon.run()).records, daemon
+
+
+@pytest.mark.parametrize(("k", "charged"), [(2, False), (6, False), (10, False),
+                                            (11, True), (30, True)])
+def test_an_abort_within_the_dead_time_is_not_charged_and_one_after_it_is(
+        k: int, charged: bool) -> None:
+    # Only 2 samples were excused whatever the dead time: the simulated plant's force does
+    # not show a new controller for 7 samples, and an abort 3-7 samples in was charged
+    # to gains whose commands had not reached it (a review, 2026-12-21). [guard]
+    # dead_time_s = 0.01 s is 10 samples at 1 kHz.
+    recs, daemon = _peak_at(k, 1.2)  # above the soft limit (1.05 N), below the hard
+    assert recs[1].extra["abort_reason"] == "soft_force_limit"
+    assert recs[1].status == ("aborted" if charged else "partial")
+    assert bool(recs[1].extra.get("retried")) is not charged
+    tuner = daemon.tuner
+    assert tuner is not None and (tuner._aborted == [1]) is charged
+
+
+def test_a_hard_limit_within_the_dead_time_is_not_charged_to_the_new_gains() -> None:
+    # The fault path charged a hard limit on the window's first samples to its gains
+    # (aborted, capped cost) where the abort path retried them (a review, 2026-12-21).
+    recs, daemon = _peak_at(1, 3.0)  # above the 2.5 N hard limit: a latched fault
+    assert daemon.guard is not None and daemon.guard.fault is not None
+    assert daemon.guard.fault.kind is FaultKind.HARD_FORCE_LIMIT
+    assert recs[1].status == "partial" and recs[1].extra["fault"] == "hard_force_limit"
+    assert recs[1].extra["retried"] is True
+    assert daemon.tuner is not None and daemon.tuner._aborted == []
+    recs, daemon = _peak_at(30, 3.0)  # well after it: the gains' own
+    assert recs[1].status == "aborted" and "retried" not in recs[1].extra
 
 
 def test_the_same_gains_run_again_later_are_excused_on_their_first_tick_again() -> None:

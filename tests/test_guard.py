@@ -86,7 +86,7 @@ def test_bad_frames_link_loss_and_stale_motion_are_faults() -> None:
     ):
         g, faults = _guard()
         _feed(g, 300)
-        g.poll(300 * P, bad_frames_in_row=19, motion_t_s=300 * P - 0.19)
+        g.poll(300 * P, bad_frames_in_row=19, motion_t_s=300 * P - 0.17)
         assert not faults
         g.poll(300.5 * P, **kwargs)
         assert [f.kind for f in faults] == [kind]
@@ -106,6 +106,34 @@ def test_a_non_finite_force_is_a_fault_and_non_finite_gains_are_refused() -> Non
     with pytest.raises(ValueError, match="gains must be finite"):
         loop.propose(Gains(20, math.nan, 10, 0))
     loop.propose(Gains(20, 40, 10, 0))
+
+
+@pytest.mark.parametrize("absurd_n", [-1e306, 26.0, -26.0, 1e306])
+def test_a_force_beyond_the_sensor_s_range_is_a_sensor_fault_not_the_gains(
+        absurd_n: float) -> None:
+    # Finite, so it passed the decoders: the look-ahead read the jump back from -1e306 as
+    # a rise and latched the hard limit at 0.3 N, charged to the gains (a review).
+    g, faults = _guard()  # range: 10 x the 2.5 N hard limit
+    _feed(g, 10)
+    g.check_sample(11 * P, 11, absurd_n)
+    assert [f.kind for f in faults] == [FaultKind.SENSOR_BAD_FRAMES]
+    assert "beyond what the sensor can measure (±25 N" in faults[0].message
+    g, faults = _guard()
+    _feed(g, 10)
+    g.check_sample(11 * P, 11, -24.0)  # inside the range: not a sensor fault
+    assert FaultKind.SENSOR_BAD_FRAMES not in [f.kind for f in faults]
+
+
+def test_frames_that_repeat_the_counter_through_a_silence_are_a_frozen_sensor() -> None:
+    g, faults = _guard()
+    _feed(g, 100)
+    g.poll(100 * P + 4 * P, frozen_in_row=4)  # a frame a period, each dropped
+    assert [f.kind for f in faults] == [FaultKind.SENSOR_FROZEN]
+    assert "4 frames in a row with the same counter" in faults[0].message
+    g, faults = _guard()
+    _feed(g, 100)
+    g.poll(100 * P + 4 * P, frozen_in_row=1)  # one such frame before the cable was cut
+    assert [f.kind for f in faults] == [FaultKind.SENSOR_DROPOUT]
 
 
 def test_a_sensor_silent_from_the_start_is_a_dropout_after_the_start_up_allowance() -> None:
@@ -284,7 +312,9 @@ def test_injected_faults_stop_the_feed(kind: str) -> None:
         # Detected within 3 periods of the first missing sample.
         assert t_fault - onset <= 3 * printer.period_s + 1e-9
     if kind == "plc":
-        assert t_fault - onset <= cfg.guard.motion_timeout_s + 0.02
+        # Within the design's 200 ms of the last motion update (210 ms with a timeout of
+        # 0.2 s and the 10-sample check: a review, 2026-12-21).
+        assert t_fault - onset <= 0.2 + 1e-9
     if kind == "frozen":
         assert t_fault - onset <= cfg.guard.frozen_samples * printer.period_s + 1e-9
 

@@ -416,6 +416,64 @@ def test_a_force_that_overflows_its_scaling_is_a_bad_frame_never_a_nan() -> None
     run(main())
 
 
+def test_an_absurd_but_finite_force_is_a_sensor_fault_and_never_a_nan_command() -> None:
+    # An ASCII line reading -1e306 N passed the decoder (finite); the PID's derivative
+    # made a NaN command of it (0 x inf), its integral went to 1e304, and the look-ahead
+    # latched a hard-limit fault at 0.3 N, charged to the gains (a review, 2026-12-21).
+    async def main() -> None:
+        dev = TcpServerEndpoint("127.0.0.1", 0)
+        await dev.start()
+        ll = await _link_loop(dev, {"dropout_periods": 1000}, format="ascii",
+                              tare={"mode": "none"})
+        dev.write(b"junk\n")
+        for i in range(150):
+            dev.write(b"-1e306\n" if i == 100 else b"0.29%d\n" % (i % 7))
+            await asyncio.sleep(0.001)
+        await wait_for(lambda: ll.guard.fault is not None, 3.0, "the fault")
+        fault = ll.guard.fault
+        assert fault is not None and fault.kind is FaultKind.SENSOR_BAD_FRAMES, fault
+        assert "beyond what the sensor can measure" in fault.message
+        assert all(math.isfinite(q) for q in ll.feed.sent)
+        assert math.isfinite(ll.loop.pid.integral) and abs(ll.loop.pid.integral) < 100
+        await ll.close()
+        await dev.close()
+
+    run(main())
+
+
+@pytest.mark.parametrize("value_changes", [True, False])
+def test_a_counter_that_stops_advancing_over_the_link_is_a_frozen_sensor(
+        value_changes: bool) -> None:
+    # The driver drops frames that repeat the counter, so no sample reached the guard and
+    # the fault was sensor_dropout, "check the sensor and its link", while frames kept
+    # coming (the simulation's frozen counter was sensor_frozen; a review, 2026-12-21).
+    async def main() -> None:
+        dev = TcpServerEndpoint("127.0.0.1", 0)
+        await dev.start()
+        ll = await _link_loop(dev, {"dropout_periods": 50})  # loose, for a loaded box
+        watchdog = Watchdog(ll.loop, ll.loop.clock)
+        watchdog.start()
+        try:
+            k = 1
+            while ll.guard.fault is None and k < 3000:
+                counter = min(k, 200)  # the counter stops at 200, the frames go on
+                force_n = 0.3 + 1e-4 * (k % 7) if value_changes or k <= 200 else 0.3003
+                dev.write(encode_sensor_sample(k & 0xFF,
+                                               SensorSample(counter, k * 1000, force_n)))
+                k += 1
+                await asyncio.sleep(0.001)
+        finally:
+            watchdog.stop()
+        fault = ll.guard.fault
+        assert fault is not None and fault.kind is FaultKind.SENSOR_FROZEN, fault
+        assert "frames in a row with the same counter" in fault.message
+        assert ll.sensor.stats.frozen_n >= 25
+        await ll.close()
+        await dev.close()
+
+    run(main())
+
+
 def test_in_pull_mode_a_sample_not_read_in_time_leaves_its_peak_to_the_next() -> None:
     # The one-slot mailbox replaced a sample nobody read by the next one: a spike in it
     # never met the force limits (pull mode: benchmarks, virtual time).

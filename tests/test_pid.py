@@ -121,7 +121,11 @@ gain = st.floats(min_value=0.0, max_value=200.0)
 @settings(max_examples=200, deadline=None)
 @given(
     gains=st.tuples(gain, gain, gain, gain),
-    forces=st.lists(st.floats(min_value=-1.0, max_value=5.0), min_size=1, max_size=60),
+    # Absurd but finite samples too: they made NaN commands until 2026-12-21 (the range
+    # was [-1, 5], so this test could not see it; a review).
+    forces=st.lists(st.floats(min_value=-1.0, max_value=5.0)
+                    | st.sampled_from([-1e306, 1e306, -1.7e308, 1.7e308]),
+                    min_size=1, max_size=60),
     periods=st.lists(st.integers(min_value=1, max_value=5), min_size=60, max_size=60),
 )
 def test_output_always_within_clamp_and_slew_whatever_the_input(
@@ -146,3 +150,29 @@ def test_missed_samples_scale_the_derivative_and_integral_by_elapsed_time() -> N
     pid_a.step(0.3, 0.2)  # three periods, one tick each
     pid_b.step(0.3, 0.2, periods=3)  # the same three periods in one late tick
     assert pid_b.integral == pytest.approx(pid_a.integral)
+
+
+@pytest.mark.parametrize("gains", [Gains(50.0, 50.0, 0.0, 0.0), Gains(10.0, 20.0, 5.0, 5.0)])
+@pytest.mark.parametrize("absurd_n", [-1e306, 1e306, 1.7e308])
+def test_an_absurd_sample_sends_no_nan_and_leaves_the_state_as_it_was(
+        gains: Gains, absurd_n: float) -> None:
+    # -1e306 N with Kd = Kdd = 0: 0 x inf in the derivative term made a NaN command,
+    # which passed the clamp, and the integral went to 5e304 (a review, 2026-12-21).
+    pid = make(gains, slew_mm3_s2=2000.0)
+    for _ in range(200):
+        pid.step(0.3, 0.25)
+    before = (pid.integral, pid.u, pid._fast, pid._slow)
+    u = pid.step(0.3, absurd_n)
+    assert u == pytest.approx(max(0.0, before[1] - 2000.0 * PERIOD_S))  # towards 0
+    assert (pid.integral, pid._fast, pid._slow) == (before[0], before[2], before[3])
+    # Finite and within the clamp on the next sound samples.
+    for _ in range(5):
+        v = pid.step(0.3, 0.25)
+        assert 0.0 <= v <= pid.u_max
+
+
+def test_an_absurd_first_sample_does_not_start_the_filters_on_it() -> None:
+    pid = make(Gains(50.0, 50.0, 10.0, 10.0))
+    assert pid.step(0.3, 1.7e308) == 0.0
+    assert pid._fast is None
+    assert 0.0 < pid.step(0.3, 0.25) <= pid.u_max

@@ -84,11 +84,17 @@ def test_a_wall_clock_step_of_an_hour_changes_nothing(monkeypatch: pytest.Monkey
 
 
 def test_control_code_never_reads_the_wall_clock() -> None:
-    """Static check: the loop, the guard, the HAL and the daemon use the clock object."""
+    """Static check: the loop, the guard, the HAL, the drivers, the Pi's agent and the
+    daemon use the clock object. (The drivers were not checked until 2026-12-21: a sensor
+    driver stamping arrivals with time.time() passed every test; a review.) The fake PLC
+    stamps its notifications with the wall clock, as TwinCAT does: a test peer."""
     banned = {("time", "time"), ("time", "time_ns"), ("datetime", "now"),
               ("datetime", "utcnow"), ("datetime", "today")}
     files = [*ROOT.joinpath("fcpd", "loop").glob("*.py"),
-             *ROOT.joinpath("fcpd", "hal").rglob("*.py"), ROOT / "fcpd" / "daemon.py"]
+             *ROOT.joinpath("fcpd", "hal").rglob("*.py"), ROOT / "fcpd" / "daemon.py",
+             *(f for f in ROOT.joinpath("fcpd", "drivers").rglob("*.py")
+               if f.name != "fakeplc.py"),
+             *ROOT.joinpath("fcpd", "stepper_agent").rglob("*.py")]
     found = []
     for f in files:
         for node in ast.walk(ast.parse(f.read_text())):

@@ -108,6 +108,9 @@ class LinkForceSensor(ForceSensor):
         self._seq = 0
         self._last_t_s: float | None = None
         self._last_counter: int | None = None
+        # Frames in a row whose counter did not advance (dropped as not news): the guard
+        # names a silence full of them sensor_frozen, not a dropout.
+        self._frozen_in_row = 0
         self._last_arrival_s: float | None = None
         self._new_connection = True
         self._latest: ForceSample | None = None
@@ -230,6 +233,11 @@ class LinkForceSensor(ForceSensor):
         """Corrupt frames (or unparsable lines) since the last good one."""
         return self.decoder.counters.consecutive_bad_n
 
+    @property
+    def frozen_in_row(self) -> int:
+        """Frames since the last new sample whose counter did not advance."""
+        return self._frozen_in_row
+
     def link_status(self) -> dict[str, float | int | str]:
         """The link's state and counters as plain data, for ``links_status``."""
         lc, dc, st = self.link.counters, self.decoder.counters, self.stats
@@ -254,6 +262,7 @@ class LinkForceSensor(ForceSensor):
     def _before_connect(self) -> None:
         self.decoder.reset()
         self._last_counter = None
+        self._frozen_in_row = 0
         self._new_connection = True
         self.clock_map.restart()
 
@@ -304,6 +313,7 @@ class LinkForceSensor(ForceSensor):
             d = (counter - last) % modulo
             if d == 0:  # the same sample again: not news
                 stats.frozen_n += 1
+                self._frozen_in_row += 1
                 return None
             if d <= modulo // 2:
                 step = d
@@ -316,6 +326,7 @@ class LinkForceSensor(ForceSensor):
         else:
             step = 1
         self._new_connection = False
+        self._frozen_in_row = 0
         self._last_counter = counter
         self._last_arrival_s = arrival_s
         # Time.

@@ -53,6 +53,13 @@ class ForceSensor(ABC):
         return 0
 
     @property
+    def frozen_in_row(self) -> int:
+        """Frames received since the last new sample that repeated its counter (0 for a
+        sensor without one): such frames are dropped, so the guard sees no sample, and
+        names that silence ``sensor_frozen`` rather than a dropout."""
+        return 0
+
+    @property
     def link_up(self) -> bool:
         """False while the link to the device is down (the guard faults on it)."""
         return True

@@ -40,11 +40,20 @@ MOTION_EVERY_N = 10
 
 # What a relay window's record carries as its gains: it ran no PID.
 RELAY_GAINS = Gains(0.0, 0.0, 0.0, 0.0)
-# An abort on one of this many samples after the one that opened a window judges forces
-# measured before its gains' first command could act through the drive and the melt (the
-# simulated plant's dead time alone is 7 samples at 1 kHz): it is not charged to them
-# (_abort_window). Two, so that a superseded sample's peak (a gap of one) counts too.
+# An abort on one of the samples after the one that opened a window, within the loop's
+# dead time ([guard] dead_time_s), judges forces measured before its gains' first command
+# could act through the drive and the melt (the simulated plant's dead time alone is 7
+# samples at 1 kHz): it is not charged to them (_abort_window). At least this many, so
+# that a superseded sample's peak (a gap of one) counts too.
 INHERITED_SAMPLES = 2
+
+
+def inherited_samples(dead_time_s: float, period_s: float) -> int:
+    """How many samples after a window's opening one its gains cannot yet have shaped:
+    the dead time in sample periods, rounded up, and at least :data:`INHERITED_SAMPLES`.
+    (Until 2026-12-21 it was 2 whatever the dead time: an abort 3-7 samples in was charged
+    to gains whose commands had not reached the force yet; a review.)"""
+    return max(INHERITED_SAMPLES, math.ceil(dead_time_s / period_s - 1e-9))
 
 
 @dataclass(slots=True)
@@ -153,6 +162,8 @@ class ControlLoop:
         # retry's own abort is charged. Cleared when a window completes, and at a re-arm.
         self._retried_gains: Gains | None = None
         self._open_seq = -2  # the sample that opened the window in progress
+        self._inherited_n = inherited_samples(
+            guard.cfg.dead_time_s if guard is not None else 0.0, sensor.period_s)
         if guard is not None:
             guard.on_fault = self._on_fault
         self._relay_cfg = relay
@@ -242,7 +253,7 @@ class ControlLoop:
             if self._acc is not None:
                 if self.guard is not None and self.guard.fault is not None:
                     self._push_loop = None
-                    self._close_for_fault(self.stats.last_t_s)
+                    self._close_for_fault(self.stats.last_t_s, self._last_seq)
                 else:
                     rec = self._finish(self._acc, "partial", "stopped")
                     self._acc = None
@@ -290,7 +301,7 @@ class ControlLoop:
                 # stopped; no controller runs, no window is open.
                 self.feed.send(0.0, t)
                 stats.last_feed_mm3_s = 0.0
-                return self._close_for_fault(t)
+                return self._close_for_fault(t, sample.seq)
 
         pid = self.pid
         # Soft limits judge trial controllers only: the warm-up and the recovery after an
@@ -419,7 +430,7 @@ class ControlLoop:
         # theirs. Until 2026-12-21 it was told with the capped cost (found by review).
         # Later aborts are the gains' own (a controller that oscillates trips 0.3-0.5 s
         # in), and a second run would only repeat a bad controller.
-        before_acting = seq - self._open_seq <= INHERITED_SAMPLES
+        before_acting = seq - self._open_seq <= self._inherited_n
         inherited = (self._relay is None and before_acting and self._pending is None
                      and self._retried_gains != acc.gains)
         if inherited:
@@ -446,8 +457,10 @@ class ControlLoop:
         self._emit(rec)
         return True
 
-    def _close_for_fault(self, t: float) -> bool:
-        """While not armed: end the open window (once) and keep its gains for a retry."""
+    def _close_for_fault(self, t: float, seq: int | None) -> bool:
+        """While not armed: end the open window (once) and keep its gains for a retry.
+        ``seq``: the last sample's sequence number (a hard limit tripped within the dead
+        time after the window opened is its predecessor's doing, as in _abort_window)."""
         acc = self._acc
         if acc is None:
             return False
@@ -455,10 +468,18 @@ class ControlLoop:
         fault = self.guard.fault if self.guard is not None else None
         by_gains = fault is not None and fault.kind in GAIN_FAULTS
         relay = self._relay is not None
+        inherited = (by_gains and not relay and seq is not None
+                     and seq - self._open_seq <= self._inherited_n)
+        if inherited:
+            # Charged to the gains until 2026-12-21 (a review): they run again once
+            # re-armed, as after any fault that is not theirs.
+            by_gains = False
+            self.stats.retried_windows_n += 1
         rec = self._finish(acc, "aborted" if by_gains else "partial",
                            str(fault.kind) if fault is not None else "fault")
         if fault is not None:
-            rec = dataclasses.replace(rec, extra={**rec.extra, "fault": str(fault.kind)})
+            rec = dataclasses.replace(rec, extra={**rec.extra, "fault": str(fault.kind),
+                                                  **({"retried": True} if inherited else {})})
         if by_gains:
             self.stats.windows_n += 1
             self.stats.aborted_windows_n += 1
@@ -553,7 +574,7 @@ class ControlLoop:
             return
         guard.poll(now_s, motion_t_s=self.motion.state().t_s,
                    bad_frames_in_row=self.sensor.bad_frames_in_row,
-                   links_down=self.links_down())
+                   links_down=self.links_down(), frozen_in_row=self.sensor.frozen_in_row)
 
     def links_down(self, for_arming: bool = False) -> tuple[str, ...]:
         """Names of the HAL links that report themselves down; ``for_arming``: judge the

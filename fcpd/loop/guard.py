@@ -161,9 +161,20 @@ class Guard:
                       f"a non-finite force ({force_n}) reached the loop (sequence {seq}):"
                       " check the sensor's scale and frame format")
             return None
+        cfg = self.cfg
+        range_n = cfg.sensor_range_factor * cfg.hard_limit_n
+        if abs(force_n) > range_n:
+            # Finite but absurd (an ASCII line reading -1e306): the PID's derivative made a
+            # NaN command of one, and the look-ahead then blamed the gains with a hard-limit
+            # fault at 0.3 N (a review, 2026-12-21). No extruder force is this large.
+            self.trip(FaultKind.SENSOR_BAD_FRAMES, now_s,
+                      f"a force of {force_n:.4g} N reached the loop (sequence {seq}), beyond"
+                      f" what the sensor can measure (±{range_n:g} N = sensor_range_factor"
+                      f" × hard_limit_n): check the sensor's scale and frame format",
+                      force_n=force_n)
+            return None
         self.last_arrival_s = now_s
         self.history.append((now_s, force_n))
-        cfg = self.cfg
 
         # Frozen: a counter that does not advance, or a value that does not change.
         frozen = False
@@ -253,10 +264,11 @@ class Guard:
     # -- from the watchdog ---------------------------------------------------------------
     def poll(
         self, now_s: float, *, motion_t_s: float | None = None, bad_frames_in_row: int = 0,
-        links_down: tuple[str, ...] = (),
+        links_down: tuple[str, ...] = (), frozen_in_row: int = 0,
     ) -> None:
         """Faults that show as something *not* happening: no sample, no motion update, a
-        link down, a run of corrupt frames."""
+        link down, a run of corrupt frames, or of frames that repeat the last sample's
+        counter (``frozen_in_row``, which the driver drops)."""
         if self.state is not GuardState.ARMED:
             return
         last = self.last_arrival_s
@@ -288,6 +300,16 @@ class Guard:
                       f"no sound force sample for {silent_s / self.period_s:.1f} periods:"
                       f" {bad_frames_in_row} corrupt sensor frames in a row; check the baud"
                       " rate, the cable and the frame format", silent_s=silent_s)
+        elif silent and frozen_in_row >= max(2, int(silent_s / self.period_s) // 2):
+            # Frames arrive, but each repeats the last sample's counter: the sensor has
+            # stopped sampling. The driver drops them, so this was reported as a dropout
+            # over the links, where the simulation's frozen counter was sensor_frozen (a
+            # review, 2026-12-21). At least half a frame per silent period, as above.
+            self.trip(FaultKind.SENSOR_FROZEN, now_s,
+                      f"the force sensor repeats itself: no new sample for"
+                      f" {silent_s / self.period_s:.1f} periods, {frozen_in_row} frames in a"
+                      " row with the same counter; check the sensor (its ADC or firmware"
+                      " has stopped sampling)", silent_s=silent_s)
         elif silent:
             self.trip(FaultKind.SENSOR_DROPOUT, now_s,
                       f"no force sample reached the loop for {silent_s / self.period_s:.1f}"

@@ -72,26 +72,31 @@ class DualDerivativePid:
         # and commanded a retract). The guard latches sensor_frozen for those anyway.
         periods = max(1, periods)
         g = self.gains
-        if self._fast is None:  # first sample: start the filters at rest on it
-            self._fast = self._slow = measured_n
+        prev_fast, prev_slow = self._fast, self._slow
+        if prev_fast is None:  # first sample: start the filters at rest on it
+            prev_fast = prev_slow = measured_n
         dt = self.period_s
         a_fast, a_slow = self.a_fast, self.a_slow
         if periods != 1:
             dt *= periods
             a_fast = over_periods(a_fast, periods)
             a_slow = over_periods(a_slow, periods)
-        prev_fast, prev_slow = self._fast, self._slow
         fast = prev_fast + a_fast * (measured_n - prev_fast)
         slow = prev_slow + a_slow * (measured_n - prev_slow)
-        self._fast, self._slow = fast, slow
         d_fast = (fast - prev_fast) / dt
         d_slow = (slow - prev_slow) / dt
-        self.d_fast_n_s, self.d_slow_n_s = d_fast, d_slow
-
         e = reference_n - measured_n
         pd = g.kp * e - self.scale * (g.kd * d_fast + g.kdd * d_slow)
         candidate_i = self.integral + g.ki * e * dt
         raw = pd + candidate_i
+        if not math.isfinite(raw):
+            # A sample no arithmetic can use (-1e306 N: 0 x inf in a derivative term) would
+            # send a NaN command past the clamp and leave the integral at 1e304 (a review,
+            # 2026-12-21). Nothing of it is kept: the state stays as it was and the feed
+            # runs down to 0 within the slew limit. The guard faults on such a sample.
+            return self._slew(0.0, periods)
+        self._fast, self._slow = fast, slow
+        self.d_fast_n_s, self.d_slow_n_s = d_fast, d_slow
         # Conditional integration: the integral may grow only as far as the output limit
         # (never past it, never back from where it already was), so it cannot wind up.
         if raw > self.u_max and e > 0:
@@ -101,7 +106,10 @@ class DualDerivativePid:
         else:
             self.integral = candidate_i
         raw = pd + self.integral
-        u = min(max(raw, 0.0), self.u_max)
+        return self._slew(min(max(raw, 0.0), self.u_max), periods)
+
+    def _slew(self, u: float, periods: int) -> float:
+        """Move the output towards ``u`` by at most the slew limit over ``periods``."""
         du = u - self.u
         du_max = self.du_max * periods
         if du > du_max:
