@@ -236,7 +236,7 @@ def _simulate_config(args: argparse.Namespace) -> FcpdConfig:
     return cfg.with_overrides(overrides)
 
 
-def _simulate(args: argparse.Namespace) -> int:
+def _simulate(args: argparse.Namespace) -> int:  # noqa: PLR0911 - one exit code per outcome
     from fcpd.daemon import TaskCrashError
     from fcpd.gcode import GcodeError
     from fcpd.hal.sim.faults import FaultSpecError, InjectedFault
@@ -265,10 +265,17 @@ def _simulate(args: argparse.Namespace) -> int:
     except TaskCrashError as exc:
         print(f"fcpd: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        # Ctrl-C (or SIGTERM) outside the print, whose own handler stops it cleanly: the
+        # start cleans up after itself (a traceback, and a run folder with its config
+        # only, until 2026-12-21).
+        print("fcpd: interrupted (a print that had not begun left no run folder)",
+              file=sys.stderr)
+        return 130
     if summary["faults"]:
         return EXIT_FAULT
     # 130: the shell's code for "stopped by Ctrl-C"; what was done is kept.
-    if summary["interrupted"]:
+    if summary["interrupted"] or summary.get("report_interrupted"):
         return 130
     return EXIT_INJECT_UNSEEN if summary.get("inject_unseen") else 0
 

@@ -212,18 +212,30 @@ class PrintRecorder:
             if store is not None:
                 await store.close()
             raise
+        try:
+            recorder = await cls._open_store(cfg, folder, store, transfer, trace, source)
+        except BaseException:
+            # A store that cannot start, or a start interrupted (Ctrl-C while the prior
+            # was read left a run folder with its config only, which `fcpd report`
+            # refused, and the store open; a review, 2026-12-21).
+            if store is not None:
+                with contextlib.suppress(Exception):
+                    await store.close()
+            with contextlib.suppress(OSError):
+                await asyncio.to_thread(folder.remove_if_unused)
+            raise
+        return recorder
+
+    @classmethod
+    async def _open_store(cls, cfg: FcpdConfig, folder: RunFolder, store: TrialWriter | None,
+                          transfer: bool, trace: TraceRecorder | None,
+                          source: Source) -> PrintRecorder:
+        """The rest of :meth:`open`: start the writer, read the transfer prior."""
         prior: list[PriorTrial] = []
         left: dict[str, int] = {}
         prior_error: str | None = None
         if store is not None:
-            try:
-                await store.start()
-            except BaseException:
-                with contextlib.suppress(Exception):
-                    await store.close()
-                with contextlib.suppress(OSError):
-                    await asyncio.to_thread(folder.remove_if_unused)
-                raise
+            await store.start()
         if transfer and store is not None:
             try:
                 prior, left = await asyncio.to_thread(prior_selection, store.store, cfg,

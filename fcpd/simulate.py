@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -406,6 +408,16 @@ def add_report(summary: dict[str, Any]) -> None:
 
     try:
         report = render_report(run_dir)
+    except KeyboardInterrupt:
+        # Ctrl-C while drawing: the print is done and its summary must still be shown (a
+        # traceback out of matplotlib hid it; a review, 2026-12-21).
+        log.warning("report not drawn: interrupted")
+        summary["report_interrupted"] = True
+        summary["report_hint"] = f"not drawn (interrupted); fcpd report {run_dir} draws it"
+        with contextlib.suppress(OSError):
+            (run_dir / "report").rmdir()  # only if nothing reached it
+        RunFolder.rewrite_summary(run_dir, summary)
+        return
     except Exception as exc:  # a failed plot must not cost the run's results
         log.error("report not drawn", error=repr(exc))
         summary["report_hint"] = f"the report could not be drawn ({exc}); try fcpd report"
@@ -413,6 +425,14 @@ def add_report(summary: dict[str, Any]) -> None:
     summary["report"] = str(report.html_path)
     log.info("report drawn", path=str(report.html_path), render_s=round(report.render_s, 3))
     RunFolder.rewrite_summary(run_dir, summary)
+
+
+def _sigterm_as_interrupt() -> Any:
+    """Make SIGTERM raise KeyboardInterrupt, as SIGINT does; return the handler before
+    (only the main thread may set one: elsewhere nothing changes)."""
+    if threading.current_thread() is not threading.main_thread():
+        return signal.getsignal(signal.SIGTERM)
+    return signal.signal(signal.SIGTERM, signal.default_int_handler)
 
 
 def run_simulation(
@@ -426,9 +446,19 @@ def run_simulation(
     """
     root = Path(out_dir or cfg.run.out_dir or default_runs_dir())
     display = Display(sys.stderr if json_out else sys.stdout, cfg.sim.windows)
-    summary = asyncio.run(simulate(cfg, root, display, transfer, inject))
-    if report:
-        add_report(summary)
+    # SIGTERM as Ctrl-C outside the print (the start-up, the report), where the event
+    # loop's own handlers are not installed: by default it killed the process, leaving a
+    # run folder with its config only (a review, 2026-12-21). The asyncio runner cancels
+    # the start, which cleans up after itself.
+    as_interrupt = _sigterm_as_interrupt()
+    try:
+        summary = asyncio.run(simulate(cfg, root, display, transfer, inject))
+        _sigterm_as_interrupt()  # the print's handlers put the default back
+        if report:
+            add_report(summary)
+    finally:
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, as_interrupt)
     if json_out:
         import json
 

@@ -382,3 +382,50 @@ def test_an_injected_fault_the_guard_never_latched_is_said(
     assert main([*base, "--inject", "dropout@16"]) == 3
     assert "NOT SEEN" not in capsys.readouterr().out
 
+
+
+def test_ctrl_c_while_the_report_is_drawn_still_shows_the_summary(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A KeyboardInterrupt out of matplotlib was a traceback, and the finished print's
+    # summary was never shown (a review, 2026-12-21).
+    pytest.importorskip("matplotlib")
+    import fcpd.report.render
+
+    def interrupted(run_dir: Path) -> None:
+        (run_dir / "report").mkdir()
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(fcpd.report.render, "render_report", interrupted)
+    assert main(["--simulate", "--windows", "2", "--out", str(tmp_path)]) == 130
+    out = capsys.readouterr().out
+    assert "Windows " in out and "not drawn (interrupted); fcpd report" in out
+    (run_dir,) = tmp_path.iterdir()
+    assert not (run_dir / "report").exists()  # the empty folder it had begun
+    assert json.loads((run_dir / "summary.json").read_text())["report_interrupted"] is True
+
+
+def test_ctrl_c_while_the_start_reads_earlier_trials_leaves_no_run_folder(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A CancelledError traceback, and a run folder with its config only, which `fcpd
+    # report` refused as "not a run folder" (a review, 2026-12-21).
+    import os
+    import signal
+    import time
+
+    import fcpd.recording
+
+    def slow_read(*args: Any) -> tuple[list[Any], dict[str, int]]:
+        os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C while the prior is read
+        time.sleep(0.3)
+        return [], {}
+
+    monkeypatch.setattr(fcpd.recording, "prior_selection", slow_read)
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    out_dir = tmp_path / "runs"
+    assert main(["--simulate", "--transfer", "--windows", "2", "--no-report",
+                 "--out", str(out_dir)]) == 130
+    err = capsys.readouterr().err
+    assert "interrupted (a print that had not begun left no run folder)" in err
+    assert not out_dir.exists() or list(out_dir.iterdir()) == []
