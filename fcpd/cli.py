@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -58,9 +59,13 @@ EXIT_INJECT_UNSEEN = 4
 
 
 def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    try:
+        value = float(text)
+    except ValueError:
+        # (argparse's own message named this function: "invalid _positive_float value".)
+        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}") from None
+    if not (value > 0 and math.isfinite(value)):  # nan: "must be > 0, got nan" misled
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
     return value
 
 
@@ -102,7 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--config", metavar="FILE",
                      help="TOML config (default: the embedded configs/simulate.toml)")
     sim.add_argument("--reference", type=_positive_float, metavar="N",
-                     help="reference force F_r in newtons (config: control.reference_n)")
+                     help="reference force F_r in newtons (config: control.reference_n);"
+                          " below [guard] hard_limit_n / soft_limit_factor, 0.71 N by"
+                          " default")
     sim.add_argument("--windows", type=_positive_int, metavar="N",
                      help="number of tuning windows (config: sim.windows)")
     sim.add_argument("--seed", type=int, metavar="N", help="random seed (config: sim.seed)")
@@ -260,6 +267,8 @@ def _simulate(args: argparse.Namespace) -> int:  # noqa: PLR0911 - one exit code
         # run folder; here they are bad input, like the config's).
         what = ("bad G-code: " if isinstance(exc, GcodeError) else
                 "cannot open the trial store: " if isinstance(exc, StoreError) else "")
+        if "cannot open the trial store" in str(exc):
+            what = ""  # the store's own message says it (it was said twice)
         print(f"fcpd: {what}{exc}", file=sys.stderr)
         return 2
     except TaskCrashError as exc:

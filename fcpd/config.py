@@ -693,9 +693,15 @@ class FcpdConfig(_Section):
     def _soft_below_hard(self) -> Self:
         soft_n = self.guard.soft_limit_factor * self.control.reference_n
         if soft_n >= self.guard.hard_limit_n:
+            # The reference is what a user changes (--reference 1.0), and the message named
+            # only the hard limit they never set (a review, 2026-12-21): say what to change.
+            top_n = self.guard.hard_limit_n / self.guard.soft_limit_factor
             raise ValueError(
                 f"guard.hard_limit_n: must be above the soft limit, soft_limit_factor x"
-                f" [control] reference_n = {soft_n:g} N (got {self.guard.hard_limit_n})"
+                f" [control] reference_n = {soft_n:g} N (got {self.guard.hard_limit_n}):"
+                f" with these limits the reference must stay below {top_n:.3g} N; for a"
+                " larger one raise [guard] hard_limit_n (to what the hot end and the sensor"
+                " safely take) or lower [guard] soft_limit_factor"
             )
         return self
 

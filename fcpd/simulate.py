@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import signal
 import sys
 import threading
@@ -133,8 +134,11 @@ class Display:
     def window(self, ev: WindowEvent) -> None:
         r, b = ev.record, ev.best
         best = f"best {b.observed_cost:.4f} N (w{ev.best_window})" if b else ""
+        # A window aborted or cut before its settle time ended scored no sample: its RMSE
+        # is NaN, shown as such until 2026-12-21 ("RMSE nan N"; a review).
+        rmse = f"{r.rmse_n:.4f} N" if math.isfinite(r.rmse_n) else "   —    "
         line = (f"window {r.index:>3}/{self.planned}  {r.gains}  "
-                f"RMSE {r.rmse_n:.4f} N  {best}")
+                f"RMSE {rmse}  {best}")
         if r.relay:
             seed = r.extra.get("relay", {})
             line = (f"window {r.index:>3}/{self.planned}  relay autotune  "
@@ -164,7 +168,10 @@ class Display:
             w("\r\033[K")
         w("\n")
         if s["interrupted"]:
-            w(f"Interrupted after {s['windows']} of {s['windows_planned']} windows.\n")
+            # The plan counts aborted windows too (a retried one does not): "after 11 of
+            # 60" for 13 run, 2 of them aborted, until 2026-12-21 (a review).
+            run_n = s["windows"] + (s.get("aborted_windows") or 0)
+            w(f"Interrupted after {run_n} of {s['windows_planned']} windows.\n")
         relay = s.get("relay")
         if relay:
             if relay.get("fallback"):
@@ -189,8 +196,10 @@ class Display:
             w(f"Reduction            {s['reduction_pct']:.1f} %\n")
             w(f"Best gains           Kp={bg['kp']:.3f} Ki={bg['ki']:.3f} "
               f"Kd={bg['kd']:.3f} Kdd={bg['kdd']:.3f}\n")
-            w(f"Windows              {s['windows']} ({s['sim_s']:.0f} s printed,"
-              f" {s['wall_s']:.1f} s wall)\n")
+            aborted = (f", {s['aborted_windows']} aborted" if s.get("aborted_windows")
+                       else "")
+            w(f"Windows              {s['windows']} scored{aborted} ({s['sim_s']:.0f} s"
+              f" printed, {s['wall_s']:.1f} s wall)\n")
         if s.get("transfer_prior_outside_box"):
             w(f"Transfer             {s['transfer_prior_outside_box']} earlier trials left"
               " out: their gains lie outside [tuner.bounds]\n")

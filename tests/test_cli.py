@@ -172,6 +172,24 @@ def test_bad_option_value_is_refused(capsys: pytest.CaptureFixture[str]) -> None
         main(["trials", "list", "--last", "abc"])
     err = capsys.readouterr().err
     assert "--last: must be a whole number >= 1, got 'abc'" in err and "_positive" not in err
+    # The same for a force (a review, 2026-12-21: "invalid _positive_float value"; and
+    # "must be > 0, got nan").
+    for text, said in (("abc", "must be a number > 0, got 'abc'"),
+                       ("nan", "must be a finite number > 0, got 'nan'")):
+        with pytest.raises(SystemExit):
+            main(["--simulate", "--reference", text])
+        err = capsys.readouterr().err
+        assert f"--reference: {said}" in err and "_positive" not in err
+
+
+def test_a_reference_above_what_the_limits_allow_says_what_to_change(
+    capsys: pytest.CaptureFixture[str]
+) -> None:
+    # It blamed only [guard] hard_limit_n, which the user never set (a review).
+    assert main(["--simulate", "--reference", "1.0", "--windows", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "the reference must stay below 0.714 N" in err
+    assert "raise [guard] hard_limit_n" in err and "lower [guard] soft_limit_factor" in err
 
 
 def test_ctrl_c_stops_cleanly_and_keeps_what_was_done(tmp_path: Path) -> None:
@@ -429,3 +447,18 @@ def test_ctrl_c_while_the_start_reads_earlier_trials_leaves_no_run_folder(
     err = capsys.readouterr().err
     assert "interrupted (a print that had not begun left no run folder)" in err
     assert not out_dir.exists() or list(out_dir.iterdir()) == []
+
+
+def test_a_state_folder_that_cannot_be_made_is_said_once_with_what_to_check(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # "fcpd: cannot open the trial store: ...: cannot open the trial store: [Errno 20]
+    # Not a directory", with no word on what to change (a review, 2026-12-21).
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    monkeypatch.setenv("XDG_STATE_HOME", str(afile))
+    assert main(["--simulate", "--windows", "1", "--no-report",
+                 "--out", str(tmp_path / "runs")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("cannot open the trial store") == 1
+    assert "check XDG_STATE_HOME, or [store] path / --store" in err

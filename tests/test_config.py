@@ -115,7 +115,9 @@ def test_empty_file_means_all_defaults(tmp_path: Path) -> None:
 BAD_CONFIGS = [
     ("[guard]\nhard_limit_n = 1.0\n",
      "[guard] hard_limit_n: must be above the soft limit, soft_limit_factor x [control]"
-     " reference_n = 1.05 N (got 1.0)"),
+     " reference_n = 1.05 N (got 1.0): with these limits the reference must stay below"
+     " 0.286 N; for a larger one raise [guard] hard_limit_n (to what the hot end and the"
+     " sensor safely take) or lower [guard] soft_limit_factor"),
     ("[guard]\ndropout_periods = 0\n",
      "[guard] dropout_periods: Input should be greater than or equal to 1 (got 0)"),
     ("[guard]\nsoft_limit_factor = 1.0\n",

@@ -867,3 +867,30 @@ def test_the_same_gains_run_again_later_are_excused_on_their_first_tick_again() 
     text = out.getvalue()
     assert "Retried windows      2 (ended by the guard on their first samples" in text
     assert "Aborted windows" not in text
+
+
+def test_an_aborted_window_with_nothing_scored_shows_no_nan_and_counts_in_the_plan() -> None:
+    # The live line said "RMSE nan N", and "Interrupted after N of P" and "Windows N"
+    # left aborted windows out of a plan that counts them (a review, 2026-12-21).
+    from fcpd.daemon import WindowEvent
+    from fcpd.simulate import Display, summarise
+
+    cfg = FcpdConfig().with_overrides(SHORT_WINDOWS)
+    printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+    sensor = _PeakAt(printer.sensor, 30, 1.2)  # aborted 30 ms in: before its settle time
+    hal = Hal(sensor, printer.feed, printer.motion, printer.clock)
+    daemon = Daemon(cfg, hal, virtual_time=True, max_windows=3, seed=1)
+    sensor.daemon = daemon
+    result = asyncio.run(daemon.run())
+    aborted = result.records[1]
+    assert aborted.status == "aborted" and math.isnan(aborted.rmse_n)
+    out = io.StringIO()
+    display = Display(out, 3)
+    display.window(WindowEvent(aborted, None, None))
+    assert "nan" not in out.getvalue() and "RMSE    —" in out.getvalue()
+    summary = summarise(result, cfg, 0.0, windows_planned=3)
+    summary["interrupted"] = True  # as if stopped here
+    display.summary(summary, Path("run"))
+    text = out.getvalue()
+    assert "Interrupted after 3 of 3 windows." in text
+    assert "Windows              2 scored, 1 aborted" in text

@@ -547,8 +547,8 @@ def test_what_postgresql_would_refuse_is_refused_by_every_backend(tmp_path: Path
     # add_many as OverflowError / UnicodeEncodeError with its transaction left open, so
     # the next good window could not be stored either; a NUL the outbox took blocked it.
     store = SqliteTrialStore(tmp_path / "t.sqlite")
-    for bad, what in [(replace(trial(1), window_index=2**31), "window_index must be"),
-                      (replace(trial(1), window_index=0), "window_index must be"),
+    for bad, what in [(replace(trial(1), window_index=2**31), "window_index: must be"),
+                      (replace(trial(1), window_index=0), "window_index: must be"),
                       (replace(trial(1), material="LCP\ud800"), "material: not valid Unicode"),
                       (replace(trial(1), geometry="tow\x00er"), "geometry: contains a NUL"),
                       (replace(trial(1), stats={"note": "a\x00"}), "stats: contains a NUL")]:
@@ -558,7 +558,7 @@ def test_what_postgresql_would_refuse_is_refused_by_every_backend(tmp_path: Path
     store.add(trial(2))  # the store is not left locked or mid-transaction
     assert [t.window_index for t in store.trials()] == [2]
     with pytest.raises(StoreError, match=r"f.json: 1 invalid record\(s\)[\s\S]*record 1:"
-                                         " window_index must be"):
+                                         " window_index: must be"):
         parse_trials(export_trials([trial(1)], "json").replace('"window_index": 1',
                                                                '"window_index": 9e18'), "f.json")
 

@@ -286,7 +286,7 @@ def test_the_same_operations_give_the_same_results_on_both(
 
 
 @pytest.mark.parametrize(("bad", "what"), [
-    ({"window_index": 2**31}, "window_index must be an integer from 1 to 2147483647"),
+    ({"window_index": 2**31}, "window_index: must be an integer from 1 to 2147483647"),
     ({"material": "LCP\x00"}, "material: contains a NUL character"),
     ({"stats": {"note": "a\x00"}}, "stats: contains a NUL character"),
     ({"geometry": "tower\ud800"}, "geometry: not valid Unicode"),

@@ -186,7 +186,7 @@ def trial_row(t: Trial) -> dict[str, Any]:
         raise ValueError("an ok trial needs its rmse_n")
     if (isinstance(t.window_index, bool) or not isinstance(t.window_index, int)
             or not 1 <= t.window_index <= MAX_WINDOW_INDEX):
-        raise ValueError(f"window_index must be an integer from 1 to {MAX_WINDOW_INDEX}"
+        raise ValueError(f"window_index: must be an integer from 1 to {MAX_WINDOW_INDEX}"
                          f" (got {t.window_index!r})")
     row = {c: getattr(t, c) for c in _COLUMNS}
     row["recorded_at"] = t.recorded_at or _now()
@@ -513,6 +513,12 @@ class SqliteTrialStore(TrialStore):
                 hint = (f" (its folder {folder} is not writable, and reading a WAL store"
                         " needs its -shm file there: copy the store to a folder you may"
                         " write, or let this user write the folder)")
+            elif not read_only and not self.path.exists():
+                # A new store in a folder that cannot be made or written: "unable to open
+                # database file" alone gave no reason (a review, 2026-12-21).
+                hint = (" (the folder cannot be made or written by this user: check"
+                        " XDG_STATE_HOME, or [store] path / --store, names a folder this"
+                        " user may write)")
             raise StoreError(f"{self.path}: cannot open the trial store: {exc}{hint}"
                              ) from exc
 
