@@ -353,9 +353,11 @@ class PrintRecorder:
                             " for the trial store to come back; the next start delivers"
                             " them") + ".")
         if self.folder_failures:
+            # (Said of the trial store when there was none too, until 2026-12-21.)
+            stored = ("; the trial store has those it could store"
+                      if store is not None and self.cfg.store.enabled else "")
             notes.append(f"{len(self.folder_failures)} window(s) could not be written to"
-                         f" this folder (first: {self.folder_failures[0]}); the trial store"
-                         " has those it could store.")
+                         f" this folder whole (first: {self.folder_failures[0]}){stored}.")
         summary["run_dir"] = str(self.folder.path)
         summary["store"] = store.location if store is not None else None
         try:

@@ -7,6 +7,7 @@ window it completed.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections.abc import Callable
@@ -15,6 +16,7 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 from fcpd.config import FcpdConfig, dump_config
+from fcpd.fileio import replace_atomically
 from fcpd.loop.window import WindowRecord
 from fcpd.statedir import state_dir
 
@@ -70,9 +72,21 @@ class RunFolder:
             row["t_start_s"] -= origin_s
             row["t_end_s"] -= origin_s
         line = (json.dumps(row, allow_nan=True) + "\n").encode("utf-8")
-        with self.windows_path.open("a+b") as f:
+        # Unbuffered: a buffer would try the failed bytes again at close, after the cut.
+        with self.windows_path.open("a+b", buffering=0) as f:
             _drop_cut_line(f)
-            f.write(line)
+            end = f.seek(0, os.SEEK_END)
+            try:
+                view = memoryview(line)
+                while view:  # a full disk may take part of it, then refuse the rest
+                    view = view[f.write(view):]
+            except OSError:
+                # Cut the part it took now, so the file stays whole lines even if no
+                # later window is written (it ended in a cut line, which `fcpd report`
+                # blamed on a kill; a review, 2026-12-21).
+                with contextlib.suppress(OSError):
+                    f.truncate(end)
+                raise
 
     def write_summary(self, summary: dict[str, Any]) -> None:
         self.rewrite_summary(self.path, summary)
@@ -80,10 +94,8 @@ class RunFolder:
     @staticmethod
     def rewrite_summary(run_dir: Path, summary: dict[str, Any]) -> None:
         """Replace ``run_dir/summary.json`` atomically (e.g. to add the report's path)."""
-        path = run_dir / "summary.json"
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-        tmp.replace(path)
+        replace_atomically(run_dir / "summary.json",
+                           (json.dumps(summary, indent=2) + "\n").encode("utf-8"))
 
 
 def _drop_cut_line(f: BinaryIO) -> None:

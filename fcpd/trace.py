@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from fcpd.fileio import replace_atomically
 from fcpd.hal.interfaces import FeedDrive, ForceSensor, MotionMonitor
 from fcpd.hal.types import ForceSample
 
@@ -147,9 +148,7 @@ def write_window(run_dir: Path, window_index: int, rows: list[Row]) -> Path:
     buf = io.BytesIO()
     arrays: dict[str, Any] = rows_to_arrays(rows)
     np.savez_compressed(buf, **arrays)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_bytes(buf.getvalue())
-    tmp.replace(path)
+    replace_atomically(path, buf.getvalue())
     return path
 
 

@@ -101,7 +101,7 @@ def test_a_full_disk_under_the_run_folder_does_not_stop_the_print(
     assert result.faults == [] and len(result.records) == 4
     assert appended == [1]
     assert rec.windows_n == 4 and len(rec.folder_failures) == 3
-    assert any("3 window(s) could not be written to this folder" in n
+    assert any("3 window(s) could not be written to this folder whole" in n
                for n in summary["notes"])
     with sqlite3.connect(store_path) as db:
         assert db.execute("SELECT count(*) FROM trials").fetchone() == (4,)
@@ -161,3 +161,35 @@ def test_a_failed_window_write_keeps_its_trace_rows_out_of_the_next_window(
     rows = {i: len(w["t_s"]) for i in (1, 3, 4) if (w := read_window(run_dir, i)) is not None}
     assert set(rows) == {1, 3, 4}
     assert rows[3] <= 1.1 * rows[4], rows  # window 3 holds its own rows only
+
+
+def test_a_print_on_a_disk_that_fills_leaves_whole_lines_and_no_temporary_files(
+        tmp_path: Path) -> None:
+    # windows.jsonl ended in a cut line, which `fcpd report` blamed on a kill; 0-byte
+    # summary.tmp and traces/*.tmp stayed; and the note spoke of a trial store there was
+    # none of (a review, 2026-12-21). A file limit of 6 kB stands in for a full disk.
+    import json
+    import os
+    import resource
+    import subprocess
+    import sys
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (6000, 6000))
+
+    (tmp_path / "c.toml").write_text("[store]\nenabled = false\n")
+    r = subprocess.run([sys.executable, "-m", "fcpd", "--simulate", "--config", "c.toml",
+                        "--windows", "10", "--no-report", "--json", "--out", "runs"],
+                       cwd=tmp_path, text=True, capture_output=True, preexec_fn=limit,
+                       env={**os.environ, "XDG_STATE_HOME": str(tmp_path / "state")},
+                       timeout=120, check=False)
+    assert r.returncode == 0, r.stderr[-2000:]
+    summary = json.loads(r.stdout)
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    text = (run_dir / "windows.jsonl").read_text()
+    assert text.endswith("\n") and 1 <= len(text.splitlines()) < 10  # the disk filled
+    for line in text.splitlines():
+        json.loads(line)
+    assert [p.name for p in run_dir.rglob("*.tmp")] == []
+    (note,) = [n for n in summary["notes"] if "could not be written" in n]
+    assert "trial store" not in note

@@ -70,7 +70,8 @@ def incomplete_notes(runs: Sequence[RunData]) -> list[str]:
     scored windows than its summary counted (an emptied or truncated file: the figures
     then show less than the summary table)."""
     notes = [f"the last record of {r.path / 'windows.jsonl'} (line {r.incomplete_line}) is"
-             " incomplete, the run was likely killed while writing it; it is left out"
+             " incomplete (the run was killed while writing it, or the disk was full);"
+             " it is left out"
              for r in runs if r.incomplete_line is not None]
     for r in runs:
         counted = r.summary.get("windows")
