@@ -249,7 +249,7 @@ def _simulate(args: argparse.Namespace) -> int:  # noqa: PLR0911 - one exit code
     from fcpd.hal.sim.faults import FaultSpecError, InjectedFault
     from fcpd.logs import configure_logging
     from fcpd.runfolder import RunFolderCreateError
-    from fcpd.simulate import run_simulation
+    from fcpd.simulate import StartInterruptedError, run_simulation
     from fcpd.tuner.store import StoreError
 
     try:
@@ -274,11 +274,11 @@ def _simulate(args: argparse.Namespace) -> int:  # noqa: PLR0911 - one exit code
     except TaskCrashError as exc:
         print(f"fcpd: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        # Ctrl-C (or SIGTERM) outside the print, whose own handler stops it cleanly: the
-        # start cleans up after itself (a traceback, and a run folder with its config
-        # only, until 2026-12-21).
-        print("fcpd: interrupted (a print that had not begun left no run folder)",
+    except StartInterruptedError:
+        # Ctrl-C (or SIGTERM) during the start, before the print's own handlers (which
+        # stop it cleanly and keep the summary) are in place: the start cleans up after
+        # itself (a traceback, and a run folder with its config only, until 2026-12-21).
+        print("fcpd: interrupted before the print started; it left no run folder",
               file=sys.stderr)
         return 130
     if summary["faults"]:

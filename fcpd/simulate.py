@@ -170,7 +170,8 @@ class Display:
         if s["interrupted"]:
             # The plan counts aborted windows too (a retried one does not): "after 11 of
             # 60" for 13 run, 2 of them aborted, until 2026-12-21 (a review).
-            run_n = s["windows"] + (s.get("aborted_windows") or 0)
+            run_n = (s["windows"] + (s.get("aborted_windows") or 0)
+                     + (1 if s.get("relay") else 0))  # the relay's window is in the plan
             w(f"Interrupted after {run_n} of {s['windows_planned']} windows.\n")
         relay = s.get("relay")
         if relay:
@@ -346,13 +347,30 @@ async def simulate(
              windows=sim.windows, realtime=sim.realtime, run_dir=str(rec.folder.path))
     started = time.perf_counter()
     try:
+        return await _print_and_record(daemon, printer, rec, cfg, prior, origin, started,
+                                       inject, faulty)
+    finally:
+        # Kept through the records' close and summary: a Ctrl-C then only asks the
+        # stopped daemon to stop (a KeyboardInterrupt there left a folder without its
+        # summary, said to be a start's; a review, 2026-12-21).
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+        _sigterm_as_interrupt()  # remove_signal_handler put SIGTERM's default back
+
+
+async def _print_and_record(daemon: Daemon, printer: SimulatedPrinter, rec: PrintRecorder,
+                            cfg: FcpdConfig, prior: Sequence[Any],
+                            origin: Callable[[], float] | None, started: float,
+                            inject: Sequence[InjectedFault],
+                            faulty: FaultySensor | None) -> dict[str, Any]:
+    """The print, then its records closed and its summary written (:func:`simulate`)."""
+    sim = cfg.sim
+    try:
         # After a crash (the extruder stopped) the run folder still gets its summary
         # (below); then the crash goes on up: exit status 1 (and, for the service,
         # systemd's restart policy).
         result, crash = await run_or_crash(daemon)
     finally:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.remove_signal_handler(sig)
         printer.close()
         await rec.close()
     summary = summarise(result, cfg, time.perf_counter() - started, crash,
@@ -436,6 +454,11 @@ def add_report(summary: dict[str, Any]) -> None:
     RunFolder.rewrite_summary(run_dir, summary)
 
 
+class StartInterruptedError(Exception):
+    """Ctrl-C or SIGTERM during a simulation's start: nothing was printed, and the start
+    removed the run folder it had begun."""
+
+
 def _sigterm_as_interrupt() -> Any:
     """Make SIGTERM raise KeyboardInterrupt, as SIGINT does; return the handler before
     (only the main thread may set one: elsewhere nothing changes)."""
@@ -461,8 +484,12 @@ def run_simulation(
     # the start, which cleans up after itself.
     as_interrupt = _sigterm_as_interrupt()
     try:
-        summary = asyncio.run(simulate(cfg, root, display, transfer, inject))
-        _sigterm_as_interrupt()  # the print's handlers put the default back
+        try:
+            summary = asyncio.run(simulate(cfg, root, display, transfer, inject))
+        except KeyboardInterrupt:
+            # The print's own handlers stop it cleanly, through its summary: this one
+            # came during the start, which cleaned up after itself.
+            raise StartInterruptedError from None
         if report:
             add_report(summary)
     finally:

@@ -445,7 +445,7 @@ def test_ctrl_c_while_the_start_reads_earlier_trials_leaves_no_run_folder(
     assert main(["--simulate", "--transfer", "--windows", "2", "--no-report",
                  "--out", str(out_dir)]) == 130
     err = capsys.readouterr().err
-    assert "interrupted (a print that had not begun left no run folder)" in err
+    assert "interrupted before the print started; it left no run folder" in err
     assert not out_dir.exists() or list(out_dir.iterdir()) == []
 
 
@@ -462,3 +462,49 @@ def test_a_state_folder_that_cannot_be_made_is_said_once_with_what_to_check(
     err = capsys.readouterr().err
     assert err.count("cannot open the trial store") == 1
     assert "check XDG_STATE_HOME, or [store] path / --store" in err
+
+
+def test_interrupted_counts_the_relay_s_window_as_the_plan_does(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # "Interrupted after N of P": P counts the relay's window, N did not (a review).
+    import io
+
+    from fcpd.simulate import Display
+
+    cfg = tmp_path / "relay.toml"
+    cfg.write_text('[tuner]\ninitial = "relay"\n[store]\nenabled = false\n')
+    summary = run_json(capsys, "--config", str(cfg), "--windows", "3",
+                       "--no-report", "--out", str(tmp_path))
+    assert summary["relay"] and summary["windows"] + summary["aborted_windows"] == 2
+    summary["interrupted"] = True  # as if stopped after its third window
+    out = io.StringIO()
+    Display(out, 3).summary(summary, Path("run"))
+    assert "Interrupted after 3 of 3 windows." in out.getvalue()
+
+
+def test_ctrl_c_while_the_records_are_closed_still_writes_the_summary(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The print's handlers were removed before its records were closed: a Ctrl-C there
+    # left a folder without summary.json and said the print had not begun (a review).
+    import os
+    import signal
+
+    from fcpd.recording import PrintRecorder
+
+    finish = PrintRecorder.finish
+
+    async def interrupted_finish(self: PrintRecorder, summary: dict[str, Any]) -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+        import asyncio
+
+        await asyncio.sleep(0.05)  # the handler runs: it asks the stopped daemon to stop
+        await finish(self, summary)
+
+    monkeypatch.setattr(PrintRecorder, "finish", interrupted_finish)
+    assert main(["--simulate", "--windows", "2", "--no-report", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "Windows " in out
+    (run_dir,) = tmp_path.iterdir()
+    assert (run_dir / "summary.json").exists()

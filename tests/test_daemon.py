@@ -835,7 +835,7 @@ def test_an_abort_within_the_dead_time_is_not_charged_and_one_after_it_is(
 def test_a_hard_limit_within_the_dead_time_is_not_charged_to_the_new_gains() -> None:
     # The fault path charged a hard limit on the window's first samples to its gains
     # (aborted, capped cost) where the abort path retried them (a review, 2026-12-21).
-    recs, daemon = _peak_at(1, 3.0)  # above the 2.5 N hard limit: a latched fault
+    recs, daemon = _peak_at(5, 3.0)  # above the 2.5 N hard limit: a latched fault
     assert daemon.guard is not None and daemon.guard.fault is not None
     assert daemon.guard.fault.kind is FaultKind.HARD_FORCE_LIMIT
     assert recs[1].status == "partial" and recs[1].extra["fault"] == "hard_force_limit"

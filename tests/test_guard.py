@@ -12,6 +12,7 @@ import dataclasses
 import math
 import random
 from collections.abc import Callable
+from typing import Any
 
 import pytest
 
@@ -122,6 +123,25 @@ def test_a_force_beyond_the_sensor_s_range_is_a_sensor_fault_not_the_gains(
     _feed(g, 10)
     g.check_sample(11 * P, 11, -24.0)  # inside the range: not a sensor fault
     assert FaultKind.SENSOR_BAD_FRAMES not in [f.kind for f in faults]
+
+
+def test_a_superseded_sample_beyond_the_range_is_a_sensor_fault_too() -> None:
+    # Only the newest sample's force was checked: 30 N in a superseded one was latched as
+    # the gains' hard-limit fault (a review of the fix, 2026-12-21).
+    g, faults = _guard()
+    _feed(g, 10)
+    g.check_sample(11 * P, 11, 0.3, peak_n=30.0)
+    assert [f.kind for f in faults] == [FaultKind.SENSOR_BAD_FRAMES]
+
+
+def test_a_faulted_guard_counts_no_fault_per_bad_sample() -> None:
+    # One second of a stuck -1e306 counted 1000 faults in fcpd_faults_total, which says
+    # "faults latched" (a review of the fix).
+    g, faults = _guard()
+    _feed(g, 10)
+    for seq in range(11, 1011):
+        g.check_sample(seq * P, seq, -1e306 if seq % 2 else math.nan)
+    assert len(faults) == 1 and g.faults_n == {"sensor_bad_frames": 1}
 
 
 def test_frames_that_repeat_the_counter_through_a_silence_are_a_frozen_sensor() -> None:
@@ -901,3 +921,66 @@ def test_a_new_controller_starts_with_a_clean_oscillation_detector() -> None:
                        guard=guard, max_windows=3)
     records = asyncio.run(run_with_tuner(loop))
     assert len(records) == 3 and len(opened) == 3
+
+
+def test_a_hard_limit_within_the_dead_time_is_excused_once_per_gains_not_at_every_rearm(
+) -> None:
+    # The excuse (the window partial, its gains run again once re-armed) came at every
+    # re-arm, so gains that tripped the hard limit 3 samples into each of their windows
+    # were never charged (a review of the fix, 2026-12-21). Their retry's fault is theirs.
+    g0, g1 = Gains(10, 20, 10, 10), Gains(80, 5, 0, 0)
+
+    class Spiky(ForceSensor):
+        def __init__(self, inner: ForceSensor) -> None:
+            self.inner = inner
+            self.loop_: ControlLoop | None = None
+
+        @property
+        def period_s(self) -> float:
+            return self.inner.period_s
+
+        async def read(self) -> ForceSample:
+            s = await self.inner.read()
+            lp = self.loop_
+            if (lp is not None and lp._acc is not None and lp._acc.gains == g1
+                    and s.seq - lp._open_seq == 3):
+                return dataclasses.replace(s, peak_n=3.0)  # above the 2.5 N hard limit
+            return s
+
+    cfg = FcpdConfig().with_overrides({"window": {"duration_s": 1.0, "settle_s": 0.2,
+                                                  "warmup_s": 0.2}})
+    printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+    sensor = Spiky(printer.sensor)
+    guard = Guard(cfg.guard, cfg.control.reference_n, printer.period_s)
+    loop = ControlLoop(cfg.control, cfg.window, sensor, printer.feed, printer.motion,
+                       printer.clock, g0, wait_for_gains=False, guard=guard)
+    sensor.loop_ = loop
+    watchdog = Watchdog(loop, printer.clock)
+    faults: list[Fault] = []
+    loop.fault_listeners.append(faults.append)
+
+    async def main() -> list[Any]:
+        recs: list[Any] = []
+        watchdog.start()
+        task = asyncio.create_task(loop.run())
+        loop.propose(g1)
+        rearms = 0
+        while rearms < 4 and printer.clock.now_s() < 20:
+            await asyncio.sleep(0)
+            while not loop.windows.empty():
+                recs.append(loop.windows.get_nowait())
+            if (guard.fault is not None and printer.clock.now_s() > faults[-1].t_s + 0.1
+                    and loop.rearm() is None):
+                rearms += 1
+        loop.request_stop()
+        await task
+        watchdog.stop()
+        while not loop.windows.empty():
+            recs.append(loop.windows.get_nowait())
+        return [r for r in recs if r is not None]
+
+    recs = asyncio.run(main())
+    g1_recs = [(r.status, bool(r.extra.get("retried"))) for r in recs if r.gains == g1]
+    assert g1_recs == [("partial", True), ("aborted", False)]
+    assert [str(f.kind) for f in faults] == ["hard_force_limit"] * 2
+    assert loop.stats.aborted_windows_n == 1 and loop.stats.retried_windows_n == 1

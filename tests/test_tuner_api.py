@@ -392,6 +392,8 @@ def test_an_aborted_window_s_rmse_is_checked_as_a_cost_is(rmse: float) -> None:
     with pytest.raises(ValueError, match="rmse_so_far_n must be an RMSE >= 0"):
         tuner.tell_aborted(tuner.ask(), rmse)
     assert tuner.n_observations == 0
+    with pytest.raises(ValueError, match=r"rmse_so_far_n 10+.* is too large for a float"):
+        tuner.tell_aborted(tuner.ask(), 10**400)  # was a bare OverflowError (a review)
     # A diverged window's inf and a 0 are taken, with the stand-in cost.
     assert tuner.tell_aborted(tuner.ask(), math.inf) == 1.0
     assert tuner.tell_aborted(tuner.ask(), 0.0) == 1.0

@@ -161,6 +161,10 @@ class ControlLoop:
         # The gains whose window an abort on its first samples sent round again: their
         # retry's own abort is charged. Cleared when a window completes, and at a re-arm.
         self._retried_gains: Gains | None = None
+        # The same for a hard-limit fault within the dead time: kept across the re-arm it
+        # needs, so gains that trip it again soon after their retry opens are charged (an
+        # excuse at every re-arm left them never charged; a review of the fix).
+        self._fault_excused_gains: Gains | None = None
         self._open_seq = -2  # the sample that opened the window in progress
         self._inherited_n = inherited_samples(
             guard.cfg.dead_time_s if guard is not None else 0.0, sensor.period_s)
@@ -367,6 +371,7 @@ class ControlLoop:
         self._acc = None
         stats.windows_n += 1
         self._retried_gains = None  # a later window on these gains may be retried again
+        self._fault_excused_gains = None
         if relay is None:
             self.last_good_gains = acc.gains
         self._emit(self._finish(acc, "ok"))
@@ -469,11 +474,14 @@ class ControlLoop:
         by_gains = fault is not None and fault.kind in GAIN_FAULTS
         relay = self._relay is not None
         inherited = (by_gains and not relay and seq is not None
-                     and seq - self._open_seq <= self._inherited_n)
+                     and seq - self._open_seq <= self._inherited_n
+                     and self._fault_excused_gains != acc.gains)
         if inherited:
             # Charged to the gains until 2026-12-21 (a review): they run again once
-            # re-armed, as after any fault that is not theirs.
+            # re-armed, as after any fault that is not theirs, once; a second such fault
+            # on their retry is theirs.
             by_gains = False
+            self._fault_excused_gains = acc.gains
             self.stats.retried_windows_n += 1
         rec = self._finish(acc, "aborted" if by_gains else "partial",
                            str(fault.kind) if fault is not None else "fault")
@@ -570,7 +578,8 @@ class ControlLoop:
         if not slow:
             # The sensor's link state is one attribute read: enough to name an unplugged
             # sensor as such in the fast check too.
-            guard.poll(now_s, links_down=() if self.sensor.link_up else ("sensor",))
+            guard.poll(now_s, links_down=() if self.sensor.link_up else ("sensor",),
+                       frozen_in_row=self.sensor.frozen_in_row)
             return
         guard.poll(now_s, motion_t_s=self.motion.state().t_s,
                    bad_frames_in_row=self.sensor.bad_frames_in_row,

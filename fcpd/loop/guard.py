@@ -156,22 +156,28 @@ class Guard:
         """
         if not math.isfinite(force_n):
             # Every comparison below is False for NaN: it would pass every limit and
-            # poison the PID's filters. A driver should never hand one over.
-            self.trip(FaultKind.SENSOR_BAD_FRAMES, now_s,
-                      f"a non-finite force ({force_n}) reached the loop (sequence {seq}):"
-                      " check the sensor's scale and frame format")
+            # poison the PID's filters. A driver should never hand one over. (Tripped only
+            # while armed: a faulted guard counted one more fault per such sample, and
+            # while not armed nothing runs on it.)
+            if self.state is GuardState.ARMED:
+                self.trip(FaultKind.SENSOR_BAD_FRAMES, now_s,
+                          f"a non-finite force ({force_n}) reached the loop (sequence"
+                          f" {seq}): check the sensor's scale and frame format")
             return None
         cfg = self.cfg
         range_n = cfg.sensor_range_factor * cfg.hard_limit_n
-        if abs(force_n) > range_n:
+        absurd = force_n if abs(force_n) > range_n else peak_n if peak_n > range_n else None
+        if absurd is not None:
             # Finite but absurd (an ASCII line reading -1e306): the PID's derivative made a
             # NaN command of one, and the look-ahead then blamed the gains with a hard-limit
-            # fault at 0.3 N (a review, 2026-12-21). No extruder force is this large.
-            self.trip(FaultKind.SENSOR_BAD_FRAMES, now_s,
-                      f"a force of {force_n:.4g} N reached the loop (sequence {seq}), beyond"
-                      f" what the sensor can measure (±{range_n:g} N = sensor_range_factor"
-                      f" × hard_limit_n): check the sensor's scale and frame format",
-                      force_n=force_n)
+            # fault at 0.3 N (a review, 2026-12-21). No extruder force is this large; a
+            # superseded sample's peak counts too. Tripped only while armed, as above.
+            if self.state is GuardState.ARMED:
+                self.trip(FaultKind.SENSOR_BAD_FRAMES, now_s,
+                          f"a force of {absurd:.4g} N reached the loop (sequence {seq}),"
+                          f" beyond what the sensor can measure (±{range_n:g} N ="
+                          " sensor_range_factor × hard_limit_n): check the sensor's scale"
+                          " and frame format", force_n=absurd)
             return None
         self.last_arrival_s = now_s
         self.history.append((now_s, force_n))
