@@ -346,12 +346,18 @@ class PrintRecorder:
         store = self.store
         if self._left_n:
             where = store.outbox.location if store and store.outbox else ""
-            blocked = store.blocked_by if store is not None else None
-            notes.append(f"{self._left_n} trial(s) wait in the outbox {where}"
-                         + (f", held back by what no start can read there ({blocked}):"
-                            " correct or delete that row with sqlite3" if blocked else
-                            " for the trial store to come back; the next start delivers"
-                            " them") + ".")
+            bad = store.unreadable if store is not None else {}
+            waiting_n = self._left_n - len(bad)
+            parts = []
+            if waiting_n > 0:
+                parts.append(f"{waiting_n} trial(s) wait in the outbox {where} for the trial"
+                             " store to come back; the next start delivers them")
+            if bad:
+                # They hold nothing back since 2026-12-21, but stay until someone acts.
+                parts.append(f"{len(bad)} row(s) of the outbox {where} cannot be read and"
+                             f" stay there (first: {next(iter(bad.values()))}): correct or"
+                             " delete them with sqlite3")
+            notes.append("; ".join(parts) + ".")
         if self.folder_failures:
             # (Said of the trial store when there was none too, until 2026-12-21.)
             stored = ("; the trial store has those it could store"

@@ -1334,3 +1334,43 @@ def test_a_simulation_that_fails_before_its_print_closes_its_records(
         main(args)
     assert closed == [True]
     assert not [p for p in tmp_path.iterdir() if p.is_dir() and "-sim-" in p.name]
+
+
+def test_a_broken_outbox_row_is_named_beside_the_trials_that_wait_for_the_store(
+        tmp_path: Path) -> None:
+    # With the farm's store down, a row another program broke is passed over and named;
+    # the others wait. The note says which is which: it once said that the broken row
+    # held every trial back, and before that, that the next start delivered them all.
+    import asyncio
+
+    from fcpd.runfolder import RunFolder
+    from fcpd.tuner.store import StoreUnavailableError
+    from fcpd.tuner.store_writer import TrialWriter
+
+    class Down(SqliteTrialStore):
+        def add_many(self, trials: Any, **kw: Any) -> list[int]:
+            raise StoreUnavailableError("the farm's store is down")
+
+    outbox = tmp_path / "outbox.sqlite"
+    SqliteTrialStore(outbox).add_many([trial(1), trial(2), trial(3)])
+    with sqlite3.connect(outbox) as db:
+        db.execute("UPDATE trials SET stats_json = '[1]' WHERE window_index = 2")
+
+    async def run() -> dict[str, Any]:
+        writer = TrialWriter(Down(tmp_path / "primary.sqlite"), SqliteTrialStore(outbox),
+                             retry_s=0.01, retry_max_s=0.05)
+        await writer.start()  # it failed here when the first row was the broken one
+        await asyncio.sleep(0.1)
+        assert writer.pending and list(writer.unreadable) == [2]
+        rec = PrintRecorder(FcpdConfig(), RunFolder(tmp_path / "runs", "x"), writer, [],
+                            None, "simulated")
+        await rec.close()
+        summary: dict[str, Any] = {}
+        await rec.finish(summary)
+        return summary
+
+    (note,) = asyncio.run(run())["notes"]
+    assert note.startswith(f"2 trial(s) wait in the outbox {outbox} for the trial store to"
+                           " come back; the next start delivers them; 1 row(s) of the"
+                           f" outbox {outbox} cannot be read and stay there (first:")
+    assert "trial id 2: its stats_json holds a JSON list" in note

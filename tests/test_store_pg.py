@@ -518,10 +518,11 @@ def test_insert_granted_column_by_column_is_no_refusal(pg_url: str) -> None:
         store.close()
 
 
-def test_an_outbox_row_another_program_broke_does_not_keep_the_stores_open(
+def test_an_outbox_row_another_program_broke_holds_nothing_back_and_stays(
         pg_url: str, tmp_path: Path) -> None:
     # close() re-read the outbox through the broken row, raised, and left both stores
-    # open; the flusher's error did not name the outbox (a review, 2026-12-21).
+    # open; then the row held back every later trial until fixed by hand (reviews,
+    # 2026-12-21). Now the others are delivered past it, and it stays, named once.
     import sqlite3
 
     outbox = tmp_path / "outbox.sqlite"
@@ -533,27 +534,33 @@ def test_an_outbox_row_another_program_broke_does_not_keep_the_stores_open(
         writer = TrialWriter(open_trial_store(pg_url), SqliteTrialStore(outbox),
                              retry_s=0.01, retry_max_s=0.05)
         await writer.start()
-        await asyncio.sleep(0.3)  # the flusher fails on the broken row and waits
+        await asyncio.sleep(0.3)  # the flusher delivers past the broken row
+        assert not writer.pending
+        assert await writer.add(trial(6)) == "stored"  # straight to the farm's store
         return await writer.close(), writer
 
     from structlog.testing import capture_logs
 
     with capture_logs() as logs:
         left, writer = asyncio.run(run())
-    # All five wait (the count once said 1 whatever the number), and the row is named.
-    assert left == 5
+    assert left == 1
     assert writer.outbox is not None and writer.outbox._db is None  # closed
+    primary = open_trial_store(pg_url)
+    assert sorted(t.window_index for t in primary.trials()) == [1, 3, 4, 5, 6]
+    primary.close()
+    (named,) = [e for e in logs if e["event"].startswith("an outbox row cannot be read")]
+    assert named["outbox"] == str(outbox)
+    assert f"{outbox}: trial id 2: its stats_json holds a JSON list" in named["error"]
     (kept,) = [e for e in logs if e["event"] == "trials left in the outbox for the next start"]
-    assert "trial id 2: its stats_json holds a JSON list" in kept["blocked_by"]
-    failed = [e for e in logs if e["event"] == "cannot deliver the outbox; will retry"]
-    assert failed and failed[0]["outbox"] == str(outbox)
-    assert f"{outbox}: trial id 2: its stats_json holds a JSON list" in failed[0]["error"]
+    assert kept["unreadable"] == 1 and "trial id 2" in kept["first_unreadable"]
+    with sqlite3.connect(outbox) as db:
+        assert db.execute("SELECT window_index FROM trials").fetchall() == [(2,)]
 
 
-def test_an_outbox_that_cannot_be_read_at_start_leaves_no_run_folder(
+def test_an_outbox_whose_first_row_is_broken_no_longer_stops_the_start(
         pg_url: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    # The writer's start read the outbox's first row, raised, and the print stopped with
-    # its run folder made and both stores left open (a review, 2026-12-21).
+    # The writer's start read the outbox's first row and raised: every start of that
+    # printer failed (exit 2), until someone fixed the row (reviews, 2026-12-21).
     import sqlite3
 
     outbox = tmp_path / "outbox.sqlite"
@@ -564,31 +571,12 @@ def test_an_outbox_that_cannot_be_read_at_start_leaves_no_run_folder(
     cfg.write_text(f'[store]\nurl = "{pg_url}"\noutbox_path = "{outbox}"\n'
                    "[window]\nduration_s = 2.0\nsettle_s = 0.5\n")
     runs = tmp_path / "runs"
-    assert main(["--simulate", "--out", str(runs), "--config", str(cfg), "--windows", "1",
-                 "--no-report"]) == 2
-    assert f"{outbox}: trial id 1: its stats_json holds a JSON NoneType" in (
-        capsys.readouterr().err)
-    assert not runs.exists() or not any(runs.iterdir())
+    assert main(["--simulate", "--json", "--out", str(runs), "--config", str(cfg),
+                 "--windows", "1", "--no-report"]) == 0
+    captured = capsys.readouterr()
+    notes = json.loads(captured.out)["notes"]
+    (note,) = [n for n in notes if "outbox" in n]
+    assert note.startswith(f"1 row(s) of the outbox {outbox} cannot be read and stay there")
+    assert "its stats_json holds a JSON NoneType" in note and "wait" not in note
 
 
-def test_the_summary_says_which_outbox_row_holds_the_trials_back(
-        pg_url: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    # The note said "the next start delivers them", which no start could while a row
-    # another program broke sat in the outbox (a review, 2026-12-21).
-    import sqlite3
-
-    outbox = tmp_path / "outbox.sqlite"
-    SqliteTrialStore(outbox).add_many([trial(1), trial(2)])
-    with sqlite3.connect(outbox) as db:
-        db.execute("UPDATE trials SET stats_json = '[1]' WHERE window_index = 2")
-    cfg = tmp_path / "c.toml"
-    cfg.write_text(f'[store]\nurl = "{pg_url}"\noutbox_path = "{outbox}"\n'
-                   "[window]\nduration_s = 2.0\nsettle_s = 0.5\n")
-    assert main(["--simulate", "--json", "--out", str(tmp_path / "runs"), "--config",
-                 str(cfg), "--windows", "1", "--no-report"]) == 0
-    notes = json.loads(capsys.readouterr().out)["notes"]
-    (note,) = [n for n in notes if "wait in the outbox" in n]
-    assert note.startswith("3 trial(s) wait in the outbox")
-    assert "held back by what no start can read there" in note
-    assert "trial id 2: its stats_json holds a JSON list" in note
-    assert "the next start delivers" not in note

@@ -642,6 +642,35 @@ class SqliteTrialStore(TrialStore):
                     self._db.execute("ROLLBACK")
                 raise StoreError(f"{self.path}: nothing deleted: {exc}") from exc
 
+    def outbox_batch(self, limit: int, after_id: int = 0
+                     ) -> tuple[list[Trial], list[tuple[int, str]]]:
+        """The next ``limit`` rows after ``after_id``, oldest first, as the outbox of
+        :class:`~fcpd.tuner.store_writer.TrialWriter` delivers them: the trials, and the
+        rows among them that cannot be read (another program broke them) as (id,
+        message). Those stay where they are, and the caller goes on past them."""
+        with self._lock:
+            try:
+                rows = self._db.execute("SELECT * FROM trials WHERE id > ? ORDER BY id"
+                                        " LIMIT ?", (after_id, int(limit))).fetchall()
+            except sqlite3.Error as exc:
+                raise StoreError(f"{self.path}: cannot read the trials: {exc}") from exc
+        good: list[Trial] = []
+        broken: list[tuple[int, str]] = []
+        for r in rows:
+            try:
+                good.append(trial_from_row(r))
+            except (StoreError, ValueError) as exc:
+                broken.append((int(r["id"]), f"{self.path}: {exc}"))
+        return good, broken
+
+    def count(self) -> int:
+        """How many rows the store holds, readable or not."""
+        with self._lock:
+            try:
+                return int(self._db.execute("SELECT count(*) FROM trials").fetchone()[0])
+            except sqlite3.Error as exc:
+                raise StoreError(f"{self.path}: cannot read the trials: {exc}") from exc
+
     def trials(
         self,
         *,

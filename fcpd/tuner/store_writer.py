@@ -54,8 +54,11 @@ class TrialWriter:
         self._pending = False
         self._flusher: asyncio.Task[None] | None = None
         self._checker: asyncio.Task[None] | None = None
-        # Set by close(): the outbox row another program broke that blocks its delivery.
-        self.blocked_by: str | None = None
+        # Outbox rows another program broke, by id: they cannot be delivered, so they stay
+        # in the outbox (named once in the log) and later trials are delivered past them.
+        # Until 2026-12-21 the first such row held back every later one, and as the
+        # outbox's first row it stopped every start.
+        self.unreadable: dict[int, str] = {}
         # One delivery at a time: a direct write never overtakes a flush in progress.
         self._lock = asyncio.Lock()
 
@@ -69,11 +72,11 @@ class TrialWriter:
         return self._pending
 
     async def start(self) -> None:
-        """Deliver what an earlier run left in the outbox (in the background)."""
+        """Deliver what an earlier run left in the outbox (in the background). An outbox
+        that cannot be read at all raises :class:`StoreError`."""
         if self.outbox is None:
             return
-        left = await asyncio.to_thread(self.outbox.trials, limit=1)
-        if left:
+        if await asyncio.to_thread(self.outbox.count):
             self._pending = True
             self._ensure_flusher()
 
@@ -111,8 +114,9 @@ class TrialWriter:
                 await asyncio.sleep(delay_s)
                 delay_s = min(2.0 * delay_s, self.retry_max_s)
             except StoreError as exc:
-                # Bad data cannot get into the outbox (it is checked on the way in); a
-                # disk error there is not ours to fix by retrying fast.
+                # Bad data cannot get into the outbox (it is checked on the way in, and a
+                # row broken there later is passed over); a disk error there, or a row
+                # the primary refuses, is not ours to fix by retrying fast.
                 log.error("cannot deliver the outbox; will retry", error=str(exc),
                           outbox=self.outbox.location if self.outbox else None)
                 await asyncio.sleep(self.retry_max_s)
@@ -124,15 +128,27 @@ class TrialWriter:
             return 0
         outbox = self.outbox
         moved = 0
+        after_id = 0
         async with self._lock:
             while True:
-                batch = await asyncio.to_thread(outbox.trials, limit=FLUSH_BATCH_N)
-                if not batch:
+                batch, broken = await asyncio.to_thread(outbox.outbox_batch, FLUSH_BATCH_N,
+                                                        after_id)
+                if not batch and not broken:
                     self._pending = False
                     break
-                await asyncio.to_thread(self.store.add_many, batch, on_duplicate="skip")
-                await asyncio.to_thread(outbox.delete, [t.id for t in batch if t.id is not None])
-                moved += len(batch)
+                for row_id, message in broken:
+                    if row_id not in self.unreadable:
+                        log.error("an outbox row cannot be read and stays in the outbox;"
+                                  " the trials after it are delivered: correct or delete"
+                                  " it with sqlite3", outbox=outbox.location, error=message)
+                        self.unreadable[row_id] = message
+                if batch:
+                    await asyncio.to_thread(self.store.add_many, batch,
+                                            on_duplicate="skip")
+                    await asyncio.to_thread(outbox.delete,
+                                            [t.id for t in batch if t.id is not None])
+                    moved += len(batch)
+                after_id = max([t.id or 0 for t in batch] + [i for i, _ in broken])
         if moved:
             log.info("outbox delivered", trials=moved, store=self.store.location)
         return moved
@@ -165,24 +181,25 @@ class TrialWriter:
                 await self._flusher
         left = 0
         try:
-            if self._pending and self.outbox is not None:
-                try:
-                    await self.flush()
-                except StoreError as exc:
-                    # Counted past a row another program broke, which is named: it blocks
-                    # the delivery until it is corrected or deleted (until 2026-12-21 this
-                    # count raised on it and left both stores open).
-                    broken: list[str] = []
+            if self.outbox is not None and (self._pending or self.unreadable):
+                error: str | None = None
+                if self._pending:
                     try:
-                        left = len(await asyncio.to_thread(self.outbox.trials,
-                                                           unreadable=broken)) + len(broken)
-                    except StoreError as count_exc:
-                        broken.append(str(count_exc))  # the file itself cannot be read
-                        left = max(left, 1)
-                    self.blocked_by = broken[0] if broken else None
+                        await self.flush()
+                    except StoreError as exc:
+                        error = str(exc)
+                try:
+                    left = await asyncio.to_thread(self.outbox.count)
+                except StoreError as count_exc:  # the file itself cannot be read
+                    error, left = error or str(count_exc), max(left, 1)
+                if left:
+                    # Until 2026-12-21 this count raised on a row another program broke
+                    # and left both stores open.
                     log.warning("trials left in the outbox for the next start", trials=left,
-                                outbox=self.outbox.location, error=str(exc),
-                                **({"blocked_by": broken[0]} if broken else {}))
+                                outbox=self.outbox.location, error=error,
+                                unreadable=len(self.unreadable),
+                                **({"first_unreadable": next(iter(self.unreadable.values()))}
+                                   if self.unreadable else {}))
         finally:
             await asyncio.to_thread(self.store.close)
             if self.outbox is not None:
