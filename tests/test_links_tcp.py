@@ -7,6 +7,7 @@ import contextlib
 import math
 import socket
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,7 +24,7 @@ from fcpd.hal.interfaces import FeedDrive, MotionMonitor
 from fcpd.hal.types import MotionState
 from fcpd.loop.control import ControlLoop
 from fcpd.loop.gains import Gains
-from fcpd.loop.guard import FaultKind, Guard
+from fcpd.loop.guard import Fault, FaultKind, Guard
 from fcpd.loop.watchdog import Watchdog
 from tests.linkkit import FAST, closed_port, run, wait_for
 
@@ -296,6 +297,23 @@ async def _link_loop(dev: TcpServerEndpoint, guard: dict[str, int],
     return _LinkLoop(link_sensor, loop, g, feed, asyncio.create_task(loop.run()))
 
 
+async def _stream_until_fault(ll: _LinkLoop, dev: TcpServerEndpoint,
+                              frame: Callable[[int], bytes], most: int) -> Fault | None:
+    """Write ``frame(k)`` for k = 1, 2, ... a millisecond apart, with the watchdog running,
+    until the guard latches a fault or ``most`` frames went out; return the fault."""
+    watchdog = Watchdog(ll.loop, ll.loop.clock)
+    watchdog.start()
+    try:
+        k = 1
+        while ll.guard.fault is None and k < most:
+            dev.write(frame(k))
+            k += 1
+            await asyncio.sleep(0.001)
+    finally:
+        watchdog.stop()
+    return ll.guard.fault
+
+
 def test_samples_that_queued_up_reach_the_loop_as_one_tick_and_a_burst_is_an_overrun() -> None:
     # The event loop was late to read (a stall): the samples that queued up in the socket
     # arrive in one read. The loop gets the newest as one tick, the sequence gap counts the
@@ -369,17 +387,8 @@ def test_a_stream_of_corrupt_frames_is_bad_frames_not_a_dropout() -> None:
         # A 50-period deadline, so that this writer's own jitter on a loaded box is no
         # dropout, and a threshold of bad frames the stream never reaches first.
         ll = await _link_loop(dev, {"dropout_periods": 50, "bad_frames_in_row": 100_000})
-        watchdog = Watchdog(ll.loop, ll.loop.clock)
-        watchdog.start()
-        try:
-            k = 1
-            while ll.guard.fault is None and k < 2000:
-                dev.write(_frames(k, 1, corrupt=k > 200))
-                k += 1
-                await asyncio.sleep(0.001)
-        finally:
-            watchdog.stop()
-        fault = ll.guard.fault
+        fault = await _stream_until_fault(ll, dev, lambda k: _frames(k, 1, corrupt=k > 200),
+                                          2000)
         assert fault is not None and fault.kind is FaultKind.SENSOR_BAD_FRAMES, fault
         assert "no sound force sample for" in fault.message
         assert "corrupt sensor frames in a row" in fault.message
@@ -451,20 +460,13 @@ def test_a_counter_that_stops_advancing_over_the_link_is_a_frozen_sensor(
         dev = TcpServerEndpoint("127.0.0.1", 0)
         await dev.start()
         ll = await _link_loop(dev, {"dropout_periods": 50})  # loose, for a loaded box
-        watchdog = Watchdog(ll.loop, ll.loop.clock)
-        watchdog.start()
-        try:
-            k = 1
-            while ll.guard.fault is None and k < 3000:
-                counter = min(k, 200)  # the counter stops at 200, the frames go on
-                force_n = 0.3 + 1e-4 * (k % 7) if value_changes or k <= 200 else 0.3003
-                dev.write(encode_sensor_sample(k & 0xFF,
-                                               SensorSample(counter, k * 1000, force_n)))
-                k += 1
-                await asyncio.sleep(0.001)
-        finally:
-            watchdog.stop()
-        fault = ll.guard.fault
+
+        def frame(k: int) -> bytes:
+            counter = min(k, 200)  # the counter stops at 200, the frames go on
+            force_n = 0.3 + 1e-4 * (k % 7) if value_changes or k <= 200 else 0.3003
+            return encode_sensor_sample(k & 0xFF, SensorSample(counter, k * 1000, force_n))
+
+        fault = await _stream_until_fault(ll, dev, frame, 3000)
         assert fault is not None and fault.kind is FaultKind.SENSOR_FROZEN, fault
         assert "frames in a row with the same counter" in fault.message
         assert ll.sensor.stats.frozen_n >= 25
