@@ -284,7 +284,8 @@ def _simulate(args: argparse.Namespace) -> int:  # noqa: PLR0911 - one exit code
     if summary["faults"]:
         return EXIT_FAULT
     # 130: the shell's code for "stopped by Ctrl-C"; what was done is kept.
-    if summary["interrupted"] or summary.get("report_interrupted"):
+    if (summary["interrupted"] or summary.get("report_interrupted")
+            or summary.get("output_interrupted")):
         return 130
     return EXIT_INJECT_UNSEEN if summary.get("inject_unseen") else 0
 

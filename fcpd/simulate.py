@@ -423,10 +423,26 @@ async def _print_and_record(daemon: Daemon, printer: SimulatedPrinter, rec: Prin
 
 def add_report(summary: dict[str, Any]) -> None:
     """Draw the run's report if matplotlib is there; record its path (or why not) in the
-    summary and in summary.json."""
+    summary and in summary.json. A Ctrl-C (or SIGTERM) meanwhile leaves the report to
+    ``fcpd report`` and marks the summary ``report_interrupted``."""
+    run_dir = Path(summary["run_dir"])
+    try:
+        _draw_report(summary, run_dir)
+    except KeyboardInterrupt:
+        # The print is done and its summary must still be shown: a traceback out of
+        # matplotlib (or its import, 0.9 s) hid it (reviews, 2026-12-21).
+        log.warning("report not drawn: interrupted")
+        summary["report"] = None
+        summary["report_interrupted"] = True
+        summary["report_hint"] = f"not drawn (interrupted); fcpd report {run_dir} draws it"
+        with contextlib.suppress(OSError):
+            (run_dir / "report").rmdir()  # only if nothing reached it
+        RunFolder.rewrite_summary(run_dir, summary)
+
+
+def _draw_report(summary: dict[str, Any], run_dir: Path) -> None:
     from fcpd.report import INSTALL_HINT, matplotlib_available
 
-    run_dir = Path(summary["run_dir"])
     if not matplotlib_available():
         summary["report_hint"] = (f"for a report with plots: {INSTALL_HINT}, then"
                                   f" fcpd report {run_dir}")
@@ -435,16 +451,6 @@ def add_report(summary: dict[str, Any]) -> None:
 
     try:
         report = render_report(run_dir)
-    except KeyboardInterrupt:
-        # Ctrl-C while drawing: the print is done and its summary must still be shown (a
-        # traceback out of matplotlib hid it; a review, 2026-12-21).
-        log.warning("report not drawn: interrupted")
-        summary["report_interrupted"] = True
-        summary["report_hint"] = f"not drawn (interrupted); fcpd report {run_dir} draws it"
-        with contextlib.suppress(OSError):
-            (run_dir / "report").rmdir()  # only if nothing reached it
-        RunFolder.rewrite_summary(run_dir, summary)
-        return
     except Exception as exc:  # a failed plot must not cost the run's results
         log.error("report not drawn", error=repr(exc))
         summary["report_hint"] = f"the report could not be drawn ({exc}); try fcpd report"
@@ -492,13 +498,18 @@ def run_simulation(
             raise StartInterruptedError from None
         if report:
             add_report(summary)
+        try:
+            if json_out:
+                import json
+
+                sys.stdout.write(json.dumps(summary) + "\n")
+            else:
+                display.summary(summary, Path(summary["run_dir"]))
+        except KeyboardInterrupt:
+            # While the summary is shown: summary.json has it already (a traceback, a
+            # review).
+            summary["output_interrupted"] = True
     finally:
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, as_interrupt)
-    if json_out:
-        import json
-
-        sys.stdout.write(json.dumps(summary) + "\n")
-    else:
-        display.summary(summary, Path(summary["run_dir"]))
     return summary

@@ -508,3 +508,28 @@ def test_ctrl_c_while_the_records_are_closed_still_writes_the_summary(
     assert "Windows " in out
     (run_dir,) = tmp_path.iterdir()
     assert (run_dir / "summary.json").exists()
+
+
+@pytest.mark.parametrize("where", ["matplotlib_available", "summary"])
+def test_ctrl_c_just_after_the_print_is_no_traceback(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
+    where: str
+) -> None:
+    # The first fix caught a Ctrl-C only while the report was drawn: in matplotlib's
+    # import (0.9 s) or while the summary was shown it was a traceback (a review).
+    import fcpd.report
+    from fcpd.simulate import Display
+
+    def interrupted(*args: Any) -> bool:
+        raise KeyboardInterrupt
+
+    if where == "matplotlib_available":
+        monkeypatch.setattr(fcpd.report, "matplotlib_available", interrupted)
+    else:
+        monkeypatch.setattr(Display, "summary", interrupted)
+    assert main(["--simulate", "--windows", "2", "--out", str(tmp_path)]) == 130
+    (run_dir,) = tmp_path.iterdir()
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["windows"] == 2
+    if where == "matplotlib_available":
+        assert "not drawn (interrupted)" in capsys.readouterr().out

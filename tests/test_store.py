@@ -1374,3 +1374,98 @@ def test_a_broken_outbox_row_is_named_beside_the_trials_that_wait_for_the_store(
                            " come back; the next start delivers them; 1 row(s) of the"
                            f" outbox {outbox} cannot be read and stay there (first:")
     assert "trial id 2: its stats_json holds a JSON list" in note
+
+
+@pytest.mark.parametrize("edit", [
+    "kp = 9e999",                                   # Inf: readable, refused by the store
+    "window_index = 0",
+    "stats_json = '" + "[" * 100_000 + "]" * 100_000 + "'",  # a RecursionError in json
+], ids=["kp-inf", "window-0", "deep-json"])
+def test_an_outbox_row_the_store_would_refuse_is_passed_over_too(
+        tmp_path: Path, edit: str) -> None:
+    # Rows readable but invalid (an edited kp = inf) were refused by the primary with
+    # their whole batch, for good; JSON nested too deep killed the flusher with a
+    # RecursionError and then the stop (a review, 2026-12-21).
+    import asyncio
+
+    from fcpd.tuner.store_writer import TrialWriter
+
+    outbox = tmp_path / "outbox.sqlite"
+    SqliteTrialStore(outbox).add_many([trial(1), trial(2), trial(3)])
+    with sqlite3.connect(outbox) as db:
+        db.execute(f"UPDATE trials SET {edit} WHERE window_index = 2")
+    primary_path = tmp_path / "primary.sqlite"
+
+    async def run() -> tuple[int, TrialWriter]:
+        writer = TrialWriter(SqliteTrialStore(primary_path), SqliteTrialStore(outbox),
+                             retry_s=0.01, retry_max_s=0.05)
+        await writer.start()
+        await asyncio.sleep(0.2)
+        assert not writer.pending
+        return await writer.close(), writer
+
+    left, writer = asyncio.run(run())
+    assert left == 1 and len(writer.unreadable) == 1
+    assert sorted(t.window_index for t in SqliteTrialStore(primary_path).trials()) == [1, 3]
+
+
+def test_a_row_only_the_primary_refuses_is_left_and_the_batch_delivered(
+        tmp_path: Path) -> None:
+    # One refused row failed its whole batch, and every later one, for good (a review).
+    import asyncio
+
+    from fcpd.tuner.store_writer import TrialWriter
+
+    class Picky(SqliteTrialStore):
+        def add_many(self, trials: Any, **kw: Any) -> list[int]:
+            if any(t.window_index == 2 for t in trials):
+                raise StoreError("record 2: refused by the farm's store")
+            return super().add_many(trials, **kw)
+
+    outbox = tmp_path / "outbox.sqlite"
+    SqliteTrialStore(outbox).add_many([trial(i) for i in range(1, 6)])
+
+    async def run() -> tuple[int, TrialWriter]:
+        writer = TrialWriter(Picky(tmp_path / "primary.sqlite"), SqliteTrialStore(outbox),
+                             retry_s=0.01, retry_max_s=0.05)
+        await writer.start()
+        await asyncio.sleep(0.2)
+        assert not writer.pending
+        assert await writer.add(trial(6)) == "stored"
+        return await writer.close(), writer
+
+    left, writer = asyncio.run(run())
+    assert left == 1 and "refused by the farm's store" in next(iter(writer.unreadable.values()))
+    primary = SqliteTrialStore(tmp_path / "primary.sqlite")
+    assert sorted(t.window_index for t in primary.trials()) == [1, 3, 4, 5, 6]
+
+
+def test_the_stop_counts_the_outbox_as_it_is_not_as_this_run_saw_it(tmp_path: Path) -> None:
+    # The note counted the unreadable rows this run had met: one behind an outage went
+    # unsaid, and one deleted by hand during the run still counted (a review).
+    import asyncio
+
+    from fcpd.tuner.store import StoreUnavailableError
+    from fcpd.tuner.store_writer import TrialWriter
+
+    class Down(SqliteTrialStore):
+        def add_many(self, trials: Any, **kw: Any) -> list[int]:
+            raise StoreUnavailableError("down")
+
+    outbox = tmp_path / "outbox.sqlite"
+    SqliteTrialStore(outbox).add_many([trial(i) for i in range(1, 251)])
+    with sqlite3.connect(outbox) as db:
+        db.execute("UPDATE trials SET stats_json = '[1]' WHERE window_index IN (5, 240)")
+
+    async def run() -> tuple[int, TrialWriter]:
+        writer = TrialWriter(Down(tmp_path / "p.sqlite"), SqliteTrialStore(outbox),
+                             retry_s=0.01, retry_max_s=0.05)
+        await writer.start()
+        await asyncio.sleep(0.1)  # the first batch failed: row 240 not met
+        with sqlite3.connect(outbox) as db:  # the operator deletes row 5
+            db.execute("DELETE FROM trials WHERE window_index = 5")
+        return await writer.close(), writer
+
+    left, writer = asyncio.run(run())
+    assert left == 249
+    assert list(writer.unreadable) == [240]

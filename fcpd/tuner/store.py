@@ -293,7 +293,9 @@ def trial_from_row(r: Any) -> Trial:
             raise StoreError(f"trial id {r['id']}: its {c} is not valid UTF-8 text{changed}")
     try:
         stats = json.loads(r["stats_json"])
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, RecursionError) as exc:
+        # (RecursionError: JSON nested deeper than the parser's stack, which crashed the
+        # outbox's flusher and then the print's stop; a review, 2026-12-21.)
         raise StoreError(f"trial id {r['id']}: its stats_json is not JSON ({exc}){changed}"
                          ) from None
     if not isinstance(stats, dict):
@@ -658,9 +660,14 @@ class SqliteTrialStore(TrialStore):
         broken: list[tuple[int, str]] = []
         for r in rows:
             try:
-                good.append(trial_from_row(r))
+                t = trial_from_row(r)
+                trial_row(t)  # what the primary store would refuse (an edited kp = inf)
             except (StoreError, ValueError) as exc:
-                broken.append((int(r["id"]), f"{self.path}: {exc}"))
+                broken.append((int(r["id"]), f"{self.path}: trial id {r['id']}: {exc}"
+                               if not str(exc).startswith("trial id") else
+                               f"{self.path}: {exc}"))
+            else:
+                good.append(t)
         return good, broken
 
     def count(self) -> int:

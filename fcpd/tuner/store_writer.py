@@ -12,8 +12,10 @@ one left. A background task retries with exponential backoff (``retry_s`` doubli
 ``retry_max_s``) and moves the outbox to the primary in batches: insert with
 ``on_duplicate="skip"``, commit, then delete from the outbox. A crash between the two
 delivers the batch again, and the skip makes that harmless, so each window is stored
-exactly once. While the outbox is not empty, new windows join its end, which keeps them in
-order. The outbox is bounded by the disk only; a window that neither store takes raises
+exactly once. While the outbox holds trials to deliver, new windows join its end, which
+keeps them in order. A row another program broke, or one the primary store refuses, is
+passed over and left in the outbox, named in the log, and holds nothing back. The outbox
+is bounded by the disk only; a window that neither store takes raises
 :class:`StoreError` and the caller carries on (the run folder keeps every window).
 
 Without an outbox (the SQLite store) the writer is a plain thread offload: each window is
@@ -120,6 +122,12 @@ class TrialWriter:
                 log.error("cannot deliver the outbox; will retry", error=str(exc),
                           outbox=self.outbox.location if self.outbox else None)
                 await asyncio.sleep(self.retry_max_s)
+            except Exception:
+                # Anything else (a RecursionError out of a row's JSON killed this task, and
+                # every later window then waited in the outbox): logged, retried slowly.
+                log.exception("outbox delivery failed; will retry",
+                              outbox=self.outbox.location if self.outbox else None)
+                await asyncio.sleep(self.retry_max_s)
 
     async def flush(self) -> int:
         """Move every trial from the outbox to the primary store; return how many were
@@ -138,20 +146,69 @@ class TrialWriter:
                     break
                 for row_id, message in broken:
                     if row_id not in self.unreadable:
-                        log.error("an outbox row cannot be read and stays in the outbox;"
-                                  " the trials after it are delivered: correct or delete"
-                                  " it with sqlite3", outbox=outbox.location, error=message)
-                        self.unreadable[row_id] = message
-                if batch:
-                    await asyncio.to_thread(self.store.add_many, batch,
-                                            on_duplicate="skip")
-                    await asyncio.to_thread(outbox.delete,
-                                            [t.id for t in batch if t.id is not None])
-                    moved += len(batch)
+                        self._name_unreadable(row_id, message)
                 after_id = max([t.id or 0 for t in batch] + [i for i, _ in broken])
+                batch = [t for t in batch if t.id not in self.unreadable]  # refused once
+                if batch:
+                    delivered = await self._deliver(batch)
+                    await asyncio.to_thread(outbox.delete,
+                                            [t.id for t in delivered if t.id is not None])
+                    moved += len(delivered)
         if moved:
             log.info("outbox delivered", trials=moved, store=self.store.location)
         return moved
+
+    async def _deliver(self, batch: list[Trial]) -> list[Trial]:
+        """Give ``batch`` to the primary store in one transaction; if it refuses one of
+        them (a row edited into something it will not take), one by one, leaving the
+        refused ones in the outbox, named. Returns the trials delivered. Raises
+        :class:`StoreUnavailableError` when the store is down."""
+        try:
+            await asyncio.to_thread(self.store.add_many, batch, on_duplicate="skip")
+            return batch
+        except StoreUnavailableError:
+            raise
+        except StoreError:
+            pass  # which one: below (a refused row held back every trial, a review)
+        delivered: list[Trial] = []
+        for t in batch:
+            try:
+                await asyncio.to_thread(self.store.add_many, [t], on_duplicate="skip")
+            except StoreUnavailableError:
+                raise
+            except StoreError as exc:
+                if t.id is not None and t.id not in self.unreadable:
+                    self._name_unreadable(t.id, str(exc))
+                continue
+            delivered.append(t)
+        return delivered
+
+    def _recount(self) -> int:
+        """Every row left in the outbox, and :attr:`unreadable` made exactly those of them
+        that cannot be read or stored: the rows this run saw were all the note counted,
+        so a broken row behind an outage went unsaid and one deleted by hand still
+        counted (a review). Blocking; the outbox is small."""
+        assert self.outbox is not None
+        left, after_id = 0, 0
+        found: dict[int, str] = {}
+        while True:
+            good, broken = self.outbox.outbox_batch(FLUSH_BATCH_N, after_id)
+            if not good and not broken:
+                break
+            left += len(good) + len(broken)
+            found.update(broken)
+            found.update((t.id, self.unreadable[t.id]) for t in good
+                         if t.id is not None and t.id in self.unreadable)
+            after_id = max([t.id or 0 for t in good] + [i for i, _ in broken])
+        self.unreadable = found
+        return left
+
+    def _name_unreadable(self, row_id: int, message: str) -> None:
+        assert self.outbox is not None
+        log.error("an outbox row cannot be read or stored and stays in the outbox; the"
+                  " trials after it are delivered: correct or delete it with sqlite3",
+                  outbox=self.outbox.location, error=message)
+        self.unreadable[row_id] = message
 
     def check_insert(self) -> None:
         """Ask the store, in the background, whether it will take trials at all, and warn
@@ -181,7 +238,7 @@ class TrialWriter:
                 await self._flusher
         left = 0
         try:
-            if self.outbox is not None and (self._pending or self.unreadable):
+            if self.outbox is not None:
                 error: str | None = None
                 if self._pending:
                     try:
@@ -189,7 +246,7 @@ class TrialWriter:
                     except StoreError as exc:
                         error = str(exc)
                 try:
-                    left = await asyncio.to_thread(self.outbox.count)
+                    left = await asyncio.to_thread(self._recount)
                 except StoreError as count_exc:  # the file itself cannot be read
                     error, left = error or str(count_exc), max(left, 1)
                 if left:
