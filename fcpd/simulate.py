@@ -431,12 +431,16 @@ def add_report(summary: dict[str, Any]) -> None:
     except KeyboardInterrupt:
         # The print is done and its summary must still be shown: a traceback out of
         # matplotlib (or its import, 0.9 s) hid it (reviews, 2026-12-21).
-        log.warning("report not drawn: interrupted")
-        summary["report"] = None
         summary["report_interrupted"] = True
-        summary["report_hint"] = f"not drawn (interrupted); fcpd report {run_dir} draws it"
-        with contextlib.suppress(OSError):
-            (run_dir / "report").rmdir()  # only if nothing reached it
+        if summary.get("report"):  # drawn: the interrupt came as summary.json was written
+            log.warning("report drawn; interrupted while its path was recorded")
+        else:
+            log.warning("report not drawn: interrupted")
+            summary["report"] = None
+            summary["report_hint"] = (f"not drawn (interrupted); fcpd report {run_dir}"
+                                      " draws it")
+            with contextlib.suppress(OSError):
+                (run_dir / "report").rmdir()  # only if nothing reached it
         RunFolder.rewrite_summary(run_dir, summary)
 
 

@@ -533,3 +533,29 @@ def test_ctrl_c_just_after_the_print_is_no_traceback(
     assert summary["windows"] == 2
     if where == "matplotlib_available":
         assert "not drawn (interrupted)" in capsys.readouterr().out
+
+
+def test_ctrl_c_as_a_drawn_report_is_recorded_keeps_its_path(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The interrupt came as summary.json was rewritten with the report's path: the note
+    # then said "not drawn" of a report whose files were there (a review).
+    pytest.importorskip("matplotlib")
+    from fcpd.runfolder import RunFolder
+
+    rewrite = RunFolder.rewrite_summary
+    calls = {"n": 0}
+
+    def interrupted_once(run_dir: Path, summary: dict[str, Any]) -> None:
+        if summary.get("report") and calls["n"] == 0:
+            calls["n"] += 1
+            raise KeyboardInterrupt
+        rewrite(run_dir, summary)
+
+    monkeypatch.setattr(RunFolder, "rewrite_summary", staticmethod(interrupted_once))
+    assert main(["--simulate", "--windows", "2", "--out", str(tmp_path)]) == 130
+    out = capsys.readouterr().out
+    assert "not drawn" not in out
+    (run_dir,) = tmp_path.iterdir()
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["report"] and Path(summary["report"]).exists()

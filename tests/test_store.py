@@ -1409,35 +1409,80 @@ def test_an_outbox_row_the_store_would_refuse_is_passed_over_too(
     assert sorted(t.window_index for t in SqliteTrialStore(primary_path).trials()) == [1, 3]
 
 
-def test_a_row_only_the_primary_refuses_is_left_and_the_batch_delivered(
+def test_a_store_that_refuses_every_batch_for_a_while_gets_every_trial_afterwards(
         tmp_path: Path) -> None:
-    # One refused row failed its whole batch, and every later one, for good (a review).
+    # A first version went one by one through a refused batch and filed every good trial
+    # as unreadable, for good, when the store refused everything (a trigger, a schema
+    # changed under it): its note told the operator to delete good trials (a review).
     import asyncio
 
     from fcpd.tuner.store_writer import TrialWriter
 
-    class Picky(SqliteTrialStore):
+    class Refusing(SqliteTrialStore):
+        refusing = True
+
         def add_many(self, trials: Any, **kw: Any) -> list[int]:
-            if any(t.window_index == 2 for t in trials):
-                raise StoreError("record 2: refused by the farm's store")
+            if Refusing.refusing:
+                raise StoreError('nothing stored: column "stats_json" does not exist')
             return super().add_many(trials, **kw)
 
     outbox = tmp_path / "outbox.sqlite"
     SqliteTrialStore(outbox).add_many([trial(i) for i in range(1, 6)])
 
     async def run() -> tuple[int, TrialWriter]:
-        writer = TrialWriter(Picky(tmp_path / "primary.sqlite"), SqliteTrialStore(outbox),
+        writer = TrialWriter(Refusing(tmp_path / "primary.sqlite"), SqliteTrialStore(outbox),
                              retry_s=0.01, retry_max_s=0.05)
         await writer.start()
+        await asyncio.sleep(0.1)
+        assert writer.pending and writer.unreadable == {}
+        Refusing.refusing = False  # the store is put right
         await asyncio.sleep(0.2)
         assert not writer.pending
-        assert await writer.add(trial(6)) == "stored"
         return await writer.close(), writer
 
     left, writer = asyncio.run(run())
-    assert left == 1 and "refused by the farm's store" in next(iter(writer.unreadable.values()))
+    assert left == 0 and writer.unreadable == {}
     primary = SqliteTrialStore(tmp_path / "primary.sqlite")
-    assert sorted(t.window_index for t in primary.trials()) == [1, 3, 4, 5, 6]
+    assert sorted(t.window_index for t in primary.trials()) == [1, 2, 3, 4, 5]
+
+
+def test_a_row_corrected_by_hand_during_the_print_is_delivered_and_not_named(
+        tmp_path: Path) -> None:
+    # It stayed "unreadable" in the note once named, inviting its deletion (a review).
+    import asyncio
+
+    from fcpd.tuner.store import StoreUnavailableError
+    from fcpd.tuner.store_writer import TrialWriter
+
+    class Flaky(SqliteTrialStore):
+        down = True
+
+        def add_many(self, trials: Any, **kw: Any) -> list[int]:
+            if Flaky.down:
+                raise StoreUnavailableError("down")
+            return super().add_many(trials, **kw)
+
+    outbox = tmp_path / "outbox.sqlite"
+    SqliteTrialStore(outbox).add_many([trial(1), trial(2), trial(3)])
+    with sqlite3.connect(outbox) as db:
+        db.execute("UPDATE trials SET stats_json = '[1]' WHERE window_index = 2")
+
+    async def run() -> tuple[int, TrialWriter]:
+        writer = TrialWriter(Flaky(tmp_path / "primary.sqlite"), SqliteTrialStore(outbox),
+                             retry_s=0.01, retry_max_s=0.05)
+        await writer.start()
+        await asyncio.sleep(0.1)
+        assert list(writer.unreadable) == [2]
+        with sqlite3.connect(outbox) as db:  # the operator corrects it
+            db.execute("UPDATE trials SET stats_json = '{}' WHERE window_index = 2")
+        Flaky.down = False
+        await asyncio.sleep(0.2)
+        return await writer.close(), writer
+
+    left, writer = asyncio.run(run())
+    assert left == 0 and writer.unreadable == {}
+    primary = SqliteTrialStore(tmp_path / "primary.sqlite")
+    assert sorted(t.window_index for t in primary.trials()) == [1, 2, 3]
 
 
 def test_the_stop_counts_the_outbox_as_it_is_not_as_this_run_saw_it(tmp_path: Path) -> None:

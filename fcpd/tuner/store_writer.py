@@ -13,8 +13,8 @@ one left. A background task retries with exponential backoff (``retry_s`` doubli
 ``on_duplicate="skip"``, commit, then delete from the outbox. A crash between the two
 delivers the batch again, and the skip makes that harmless, so each window is stored
 exactly once. While the outbox holds trials to deliver, new windows join its end, which
-keeps them in order. A row another program broke, or one the primary store refuses, is
-passed over and left in the outbox, named in the log, and holds nothing back. The outbox
+keeps them in order. A row another program broke (unreadable, or one fcpd would not
+store) is passed over and left in the outbox, named in the log, and holds nothing back. The outbox
 is bounded by the disk only; a window that neither store takes raises
 :class:`StoreError` and the caller carries on (the run folder keeps every window).
 
@@ -148,46 +148,29 @@ class TrialWriter:
                     if row_id not in self.unreadable:
                         self._name_unreadable(row_id, message)
                 after_id = max([t.id or 0 for t in batch] + [i for i, _ in broken])
-                batch = [t for t in batch if t.id not in self.unreadable]  # refused once
                 if batch:
-                    delivered = await self._deliver(batch)
+                    # A store that refuses the batch for a reason of its own (a trigger, a
+                    # schema changed under it) is retried later with every row: a first
+                    # version went one by one and filed every good trial as unreadable,
+                    # for good (a review). Rows fcpd itself would refuse are above.
+                    await asyncio.to_thread(self.store.add_many, batch,
+                                            on_duplicate="skip")
                     await asyncio.to_thread(outbox.delete,
-                                            [t.id for t in delivered if t.id is not None])
-                    moved += len(delivered)
+                                            [t.id for t in batch if t.id is not None])
+                    moved += len(batch)
+                    for t in batch:  # corrected by hand since it was named
+                        if t.id is not None:
+                            self.unreadable.pop(t.id, None)
         if moved:
             log.info("outbox delivered", trials=moved, store=self.store.location)
         return moved
 
-    async def _deliver(self, batch: list[Trial]) -> list[Trial]:
-        """Give ``batch`` to the primary store in one transaction; if it refuses one of
-        them (a row edited into something it will not take), one by one, leaving the
-        refused ones in the outbox, named. Returns the trials delivered. Raises
-        :class:`StoreUnavailableError` when the store is down."""
-        try:
-            await asyncio.to_thread(self.store.add_many, batch, on_duplicate="skip")
-            return batch
-        except StoreUnavailableError:
-            raise
-        except StoreError:
-            pass  # which one: below (a refused row held back every trial, a review)
-        delivered: list[Trial] = []
-        for t in batch:
-            try:
-                await asyncio.to_thread(self.store.add_many, [t], on_duplicate="skip")
-            except StoreUnavailableError:
-                raise
-            except StoreError as exc:
-                if t.id is not None and t.id not in self.unreadable:
-                    self._name_unreadable(t.id, str(exc))
-                continue
-            delivered.append(t)
-        return delivered
-
     def _recount(self) -> int:
         """Every row left in the outbox, and :attr:`unreadable` made exactly those of them
-        that cannot be read or stored: the rows this run saw were all the note counted,
-        so a broken row behind an outage went unsaid and one deleted by hand still
-        counted (a review). Blocking; the outbox is small."""
+        that cannot be read or that fcpd would not store (a row corrected by hand reads
+        again, and is no longer one): the rows this run saw were all the note counted, so
+        a broken row behind an outage went unsaid and one deleted by hand still counted
+        (a review). Blocking; 10 000 rows take under a second."""
         assert self.outbox is not None
         left, after_id = 0, 0
         found: dict[int, str] = {}
@@ -197,16 +180,14 @@ class TrialWriter:
                 break
             left += len(good) + len(broken)
             found.update(broken)
-            found.update((t.id, self.unreadable[t.id]) for t in good
-                         if t.id is not None and t.id in self.unreadable)
             after_id = max([t.id or 0 for t in good] + [i for i, _ in broken])
         self.unreadable = found
         return left
 
     def _name_unreadable(self, row_id: int, message: str) -> None:
         assert self.outbox is not None
-        log.error("an outbox row cannot be read or stored and stays in the outbox; the"
-                  " trials after it are delivered: correct or delete it with sqlite3",
+        log.error("an outbox row cannot be read and stays in the outbox; the trials after"
+                  " it are delivered: correct or delete it with sqlite3",
                   outbox=self.outbox.location, error=message)
         self.unreadable[row_id] = message
 
