@@ -374,6 +374,8 @@ class Daemon:
             "window": {"current": self.loop.window_index, "open": self.loop.window_open,
                        "completed": st.windows_n,
                        "relay_running": self.loop.relay_running,
+                       # Window 1 was a relay autotune that ended (measured or not).
+                       "relay_done": self.loop.relay_result is not None,
                        "aborted": st.aborted_windows_n,
                        "retried": st.retried_windows_n,
                        "last": None if last is None else {

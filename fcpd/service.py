@@ -38,6 +38,7 @@ from fcpd.hal.clock import MonotonicClock
 from fcpd.interlock import InterlockError, RestartInterlock, default_interlock_path
 from fcpd.logs import configure_logging
 from fcpd.loop.guard import Fault
+from fcpd.printer_lock import PrinterBusyError, hold_printer
 from fcpd.recording import PrintRecorder
 from fcpd.runfolder import default_runs_dir
 from fcpd.status_cookie import default_cookie_path
@@ -202,6 +203,22 @@ async def _serve(cfg: FcpdConfig, config_path: Path | None,
     # Until the daemon runs, the fault to keep is the one this start inherited (open()
     # has written it already).
     restored = interlock.restored if interlock is not None else None
+    try:
+        printer_lock = hold_printer(cfg)
+    except PrinterBusyError as exc:
+        log.error("cannot drive the printer", error=str(exc))
+        return EXIT_INTERLOCK
+    try:
+        return await _serve_locked(cfg, config_path, interlock, stopper, restored)
+    finally:
+        if printer_lock is not None:
+            printer_lock.close()
+
+
+async def _serve_locked(cfg: FcpdConfig, config_path: Path | None,
+                        interlock: RestartInterlock | None, stopper: _Stopper,
+                        restored: Fault | None) -> int:
+    """:func:`_serve` with the printer's lock held."""
     try:
         opened = await open_hal(cfg)
     except HalOpenError as exc:

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
+from fcpd.fileio import stdout_gone
 from fcpd.status_cookie import CookieError, candidate_paths, read_cookie
 
 DEFAULT_URL = "http://127.0.0.1:8767"
@@ -173,8 +174,8 @@ def _link(name: str, info: Any) -> str:
     return text + (f" ({', '.join(extra)})" if extra else "")
 
 
-def _best(best: Any, last: Any) -> str:
-    """The best controller, or why there is none without contradicting the last window."""
+def _best(best: Any, last: Any, window: Mapping[str, Any] | None = None) -> str:
+    """The best controller, or why there is none without contradicting the window line."""
     if isinstance(best, Mapping):
         return (f"{_gains(best.get('gains'))}, RMSE {_fmt(best.get('rmse_n'), 4, ' N')}"
                 f" (window {best.get('window', '-')})")
@@ -184,6 +185,10 @@ def _best(best: Any, last: Any) -> str:
         # The daemon names the best once the window is told (with a tuner, after its
         # next proposal), so for a moment a scored window has no judgement yet.
         return f"not judged yet (window #{last.get('index')} has just ended)"
+    if window is not None and window.get("relay_done") and window.get("completed") == 1:
+        # "1 completed" beside "no window scored" read as a contradiction once later
+        # windows were partial (a review, 2026-12-21): the completed one was the relay.
+        return "none yet (the window completed was the relay autotune; no PID window scored)"
     return "none yet (no window scored)"
 
 
@@ -223,7 +228,7 @@ def format_status(snap: Mapping[str, Any], url: str) -> str:
                  f" {_fmt(last.get('force_max_n'), unit=' N')}")
     lines.append(text)
     lines.append(f"  gains now  {_gains(snap.get('gains'))}")
-    lines.append(f"  best       {_best(snap.get('best'), last)}")
+    lines.append(f"  best       {_best(snap.get('best'), last, window)}")
     loop = snap.get("loop") or {}
     period_ms, jitter_ms = (_ms(loop.get(k)) for k in ("period_mean_s", "jitter_max_s"))
     lines.append(f"  loop       {_fmt(loop.get('rate_hz'), 0, ' Hz')}, {loop.get('ticks', 0)}"
@@ -341,10 +346,17 @@ def _status(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     except ValueError as exc:
         print(f"fcpd: {url} did not answer with a status ({exc}); is it fcpd?", file=err)
         return EXIT_UNREACHABLE
-    if args.json:
-        print(json.dumps(snap, indent=2), file=out)
-    else:
-        print(format_status(snap, base), file=out)
+    try:
+        if args.json:
+            print(json.dumps(snap, indent=2), file=out)
+        else:
+            print(format_status(snap, base), file=out)
+        out.flush()
+    except BrokenPipeError:
+        # `fcpd status | head`: a traceback until 2026-12-21 (a review); the exit code
+        # still says the state, which is what a script piping it wants.
+        if out is sys.stdout:
+            stdout_gone()
     state = snap.get("state")
     return {"armed": EXIT_ARMED, "faulted": EXIT_FAULTED}.get(str(state), EXIT_DISARMED)
 

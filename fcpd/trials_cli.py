@@ -9,6 +9,7 @@ import stat
 import sys
 from pathlib import Path
 
+from fcpd.fileio import stdout_gone
 from fcpd.statedir import fsync_dir
 from fcpd.tuner.store import (
     SqliteTrialStore,
@@ -226,9 +227,7 @@ def _run_trials(args: argparse.Namespace) -> int:
         print(exc, file=sys.stderr)
         return 2
     except BrokenPipeError:
-        # `fcpd trials list | head`: the reader has what it wanted. Point stdout at
-        # nothing, so the interpreter's own flush at exit does not fail again.
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        stdout_gone()  # `fcpd trials list | head`
         return 0
     finally:
         store.close()

@@ -503,3 +503,46 @@ def test_fcpd_run_logs_the_prior_the_tuner_uses(tmp_path: Path) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="abstract sockets: Linux")
+def test_a_second_daemon_on_the_printer_s_links_is_refused_before_touching_them(
+        tmp_path: Path) -> None:
+    # A second `fcpd run` from a shell keeps its interlock in its own state directory, so
+    # the interlock let it start: its connections knocked the running print's sensor and
+    # stepper links down (link_lost) before it found the status port taken (a review).
+    from fcpd.config import FcpdConfig
+    from fcpd.printer_lock import PrinterBusyError, hold_printer
+
+    with socket.socket() as sensor, socket.socket() as stepper:
+        for s in (sensor, stepper):
+            s.bind(("127.0.0.1", 0))
+            s.listen()
+            s.settimeout(0.5)
+        text = (f'[links.sensor]\nurl = "tcp://127.0.0.1:{sensor.getsockname()[1]}"\n'
+                f'rate_hz = 1000.0\n[links.stepper]\n'
+                f'url = "tcp://127.0.0.1:{stepper.getsockname()[1]}"\n[log]\nformat = "json"\n')
+        cfg_path = tmp_path / "fcpd.toml"
+        cfg_path.write_text(f'[run]\ninterlock_path = "{tmp_path / "il.json"}"\n' + text)
+        cfg = FcpdConfig.model_validate({"links": {
+            "sensor": {"url": f"tcp://127.0.0.1:{sensor.getsockname()[1]}", "rate_hz": 1000.0},
+            "stepper": {"url": f"tcp://127.0.0.1:{stepper.getsockname()[1]}"}}})
+        held = hold_printer(cfg)  # the running daemon, as it holds the printer
+        assert held is not None
+        try:
+            with pytest.raises(PrinterBusyError, match="another fcpd on this machine drives"):
+                hold_printer(cfg)
+            out = subprocess.run([sys.executable, "-m", "fcpd", "run", "--config",
+                                  str(cfg_path)], capture_output=True, text=True,
+                                 timeout=60, check=False, start_new_session=True,
+                                 env={**os.environ, "XDG_STATE_HOME": str(tmp_path / "st")})
+            assert out.returncode == 6, out.stderr
+            assert "another fcpd on this machine drives this printer" in out.stderr
+            for s in (sensor, stepper):  # neither link was touched
+                with pytest.raises(TimeoutError):
+                    s.accept()
+        finally:
+            held.close()
+        again = hold_printer(cfg)  # freed with its holder
+        assert again is not None
+        again.close()

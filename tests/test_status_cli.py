@@ -102,6 +102,31 @@ def test_a_window_not_judged_yet_is_not_called_unscored() -> None:
     last.update(index=1, relay=True)
     _, out, _ = cli(FakeDaemon(snap), ["status", "--url", "{url}"])
     assert "best       none yet (window #1 was the relay autotune)" in out
+    # ... and once later windows were partial: "1 completed" beside "no window scored"
+    # read as a contradiction (a review, 2026-12-21).
+    last.update(index=3, relay=False, status="partial")
+    snap["window"].update(completed=1, relay_done=True)
+    _, out, _ = cli(FakeDaemon(snap), ["status", "--url", "{url}"])
+    assert ("best       none yet (the window completed was the relay autotune; no PID"
+            " window scored)") in out
+
+
+class _ClosedPipe(io.StringIO):
+    def write(self, text: str) -> int:
+        raise BrokenPipeError(32, "Broken pipe")
+
+
+def test_status_into_a_closed_pipe_still_exits_with_the_state() -> None:
+    # `fcpd status | head -5` ended in a BrokenPipeError traceback (a review).
+    snap = faulted_snapshot()
+
+    async def main() -> int:
+        async with serving(FakeDaemon(snap).snapshot, FakeDaemon(snap).rearm) as (_, port):
+            args = parse(["status", "--url", f"http://127.0.0.1:{port}"])
+            return await asyncio.to_thread(run_status_command, args, _ClosedPipe(),
+                                           io.StringIO())
+
+    assert asyncio.run(main()) == 3
 
 
 def test_status_json_is_the_snapshot() -> None:

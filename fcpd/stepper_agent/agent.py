@@ -219,7 +219,9 @@ class StepperAgent:
         self.faults |= fault
         self.state = AgentState.FAULT
         self._stop_now()
-        log.error("stepper stopped: fault latched", fault=str(fault), reason=reason)
+        # describe(): the name ("LINK_LOST"), as the other lines give it; str() of the flag
+        # is its number in Python 3.11 (the log said "fault": "2"; a review).
+        log.error("stepper stopped: fault latched", fault=fault.describe(), reason=reason)
         self.tripped.set()
         self._send_status(self._last_seq, 0)
 
