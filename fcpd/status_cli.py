@@ -185,10 +185,15 @@ def _best(best: Any, last: Any, window: Mapping[str, Any] | None = None) -> str:
         # The daemon names the best once the window is told (with a tuner, after its
         # next proposal), so for a moment a scored window has no judgement yet.
         return f"not judged yet (window #{last.get('index')} has just ended)"
-    if window is not None and window.get("relay_done") and window.get("completed") == 1:
+    if window is not None and window.get("completed"):
         # "1 completed" beside "no window scored" read as a contradiction once later
-        # windows were partial (a review, 2026-12-21): the completed one was the relay.
-        return "none yet (the window completed was the relay autotune; no PID window scored)"
+        # windows were partial (a review, 2026-12-21): the completed windows count the
+        # relay's, which is measured, not scored, and aborted ones, never best.
+        why = [w for w, on in (("the relay autotune's is measured, not scored",
+                                window.get("relay_done")),
+                               ("aborted ones are never best", window.get("aborted")))
+               if on]
+        return "none yet (no PID window scored" + (": " + "; ".join(why) if why else "") + ")"
     return "none yet (no window scored)"
 
 

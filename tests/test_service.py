@@ -532,12 +532,19 @@ def test_a_second_daemon_on_the_printer_s_links_is_refused_before_touching_them(
         try:
             with pytest.raises(PrinterBusyError, match="another fcpd on this machine drives"):
                 hold_printer(cfg)
+            # Sharing only the sensor is refused too (one lock for the pair let it connect
+            # and knock the sensor link down; a review of the fix).
+            only_sensor = cfg.model_copy(update={"links": cfg.links.model_copy(update={
+                "stepper": cfg.links.stepper.model_copy(  # type: ignore[union-attr]
+                    update={"url": "tcp://127.0.0.1:1"})})})
+            with pytest.raises(PrinterBusyError, match="this printer's sensor link"):
+                hold_printer(only_sensor)
             out = subprocess.run([sys.executable, "-m", "fcpd", "run", "--config",
                                   str(cfg_path)], capture_output=True, text=True,
                                  timeout=60, check=False, start_new_session=True,
                                  env={**os.environ, "XDG_STATE_HOME": str(tmp_path / "st")})
             assert out.returncode == 6, out.stderr
-            assert "another fcpd on this machine drives this printer" in out.stderr
+            assert "another fcpd on this machine drives this printer's sensor link" in out.stderr
             for s in (sensor, stepper):  # neither link was touched
                 with pytest.raises(TimeoutError):
                     s.accept()

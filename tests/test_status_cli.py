@@ -105,10 +105,17 @@ def test_a_window_not_judged_yet_is_not_called_unscored() -> None:
     # ... and once later windows were partial: "1 completed" beside "no window scored"
     # read as a contradiction (a review, 2026-12-21).
     last.update(index=3, relay=False, status="partial")
-    snap["window"].update(completed=1, relay_done=True)
+    snap["window"].update(completed=1, relay_done=True, aborted=0)
     _, out, _ = cli(FakeDaemon(snap), ["status", "--url", "{url}"])
-    assert ("best       none yet (the window completed was the relay autotune; no PID"
-            " window scored)") in out
+    assert ("best       none yet (no PID window scored: the relay autotune's is measured,"
+            " not scored)") in out
+    # A relay cut short (partial, not counted), then window #2 aborted: "1 completed" is
+    # the aborted one (the first wording called it the relay's; a review of the fix).
+    last.update(index=2, status="aborted")
+    snap["window"].update(completed=1, relay_done=True, aborted=1)
+    _, out, _ = cli(FakeDaemon(snap), ["status", "--url", "{url}"])
+    assert ("best       none yet (no PID window scored: the relay autotune's is measured,"
+            " not scored; aborted ones are never best)") in out
 
 
 class _ClosedPipe(io.StringIO):
