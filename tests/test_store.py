@@ -13,6 +13,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, cast
@@ -1409,80 +1410,79 @@ def test_an_outbox_row_the_store_would_refuse_is_passed_over_too(
     assert sorted(t.window_index for t in SqliteTrialStore(primary_path).trials()) == [1, 3]
 
 
+class _Switched(SqliteTrialStore):
+    """A primary store whose add_many raises ``error`` until ``failing`` is set False."""
+
+    def __init__(self, path: Path, error: Exception) -> None:
+        super().__init__(path)
+        self.error, self.failing = error, True
+
+    def add_many(self, trials: Any, **kw: Any) -> list[int]:
+        if self.failing:
+            raise self.error
+        return super().add_many(trials, **kw)
+
+
+def _outbox_through_a_recovery(tmp_path: Path, error: Exception, rows: int,
+                               between: Callable[[Path], None] | None = None
+                               ) -> tuple[list[int], int, dict[int, str], list[int]]:
+    """An outbox of ``rows`` trials delivered by a writer whose store fails with
+    ``error``, then (after ``between(outbox)``) is put right: the rows named unreadable
+    while it failed, what close() returns, the rows named at the end, and the window
+    indices the store holds."""
+    import asyncio
+
+    from fcpd.tuner.store_writer import TrialWriter
+
+    outbox = tmp_path / "outbox.sqlite"
+    if not outbox.exists():
+        SqliteTrialStore(outbox).add_many([trial(i) for i in range(1, rows + 1)])
+    primary = _Switched(tmp_path / "primary.sqlite", error)
+
+    async def run() -> tuple[list[int], int, dict[int, str]]:
+        writer = TrialWriter(primary, SqliteTrialStore(outbox), retry_s=0.01,
+                             retry_max_s=0.05)
+        await writer.start()
+        await asyncio.sleep(0.1)
+        assert writer.pending
+        named = list(writer.unreadable)
+        if between is not None:
+            between(outbox)
+        primary.failing = False  # the store is put right
+        await asyncio.sleep(0.2)
+        assert not writer.pending
+        return named, await writer.close(), dict(writer.unreadable)
+
+    named, left, unreadable = asyncio.run(run())
+    held = SqliteTrialStore(tmp_path / "primary.sqlite")
+    return named, left, unreadable, sorted(t.window_index for t in held.trials())
+
+
 def test_a_store_that_refuses_every_batch_for_a_while_gets_every_trial_afterwards(
         tmp_path: Path) -> None:
     # A first version went one by one through a refused batch and filed every good trial
     # as unreadable, for good, when the store refused everything (a trigger, a schema
     # changed under it): its note told the operator to delete good trials (a review).
-    import asyncio
-
-    from fcpd.tuner.store_writer import TrialWriter
-
-    class Refusing(SqliteTrialStore):
-        refusing = True
-
-        def add_many(self, trials: Any, **kw: Any) -> list[int]:
-            if Refusing.refusing:
-                raise StoreError('nothing stored: column "stats_json" does not exist')
-            return super().add_many(trials, **kw)
-
-    outbox = tmp_path / "outbox.sqlite"
-    SqliteTrialStore(outbox).add_many([trial(i) for i in range(1, 6)])
-
-    async def run() -> tuple[int, TrialWriter]:
-        writer = TrialWriter(Refusing(tmp_path / "primary.sqlite"), SqliteTrialStore(outbox),
-                             retry_s=0.01, retry_max_s=0.05)
-        await writer.start()
-        await asyncio.sleep(0.1)
-        assert writer.pending and writer.unreadable == {}
-        Refusing.refusing = False  # the store is put right
-        await asyncio.sleep(0.2)
-        assert not writer.pending
-        return await writer.close(), writer
-
-    left, writer = asyncio.run(run())
-    assert left == 0 and writer.unreadable == {}
-    primary = SqliteTrialStore(tmp_path / "primary.sqlite")
-    assert sorted(t.window_index for t in primary.trials()) == [1, 2, 3, 4, 5]
+    refusal = StoreError('nothing stored: column "stats_json" does not exist')
+    assert _outbox_through_a_recovery(tmp_path, refusal, 5) == ([], 0, {}, [1, 2, 3, 4, 5])
 
 
 def test_a_row_corrected_by_hand_during_the_print_is_delivered_and_not_named(
         tmp_path: Path) -> None:
     # It stayed "unreadable" in the note once named, inviting its deletion (a review).
-    import asyncio
-
     from fcpd.tuner.store import StoreUnavailableError
-    from fcpd.tuner.store_writer import TrialWriter
-
-    class Flaky(SqliteTrialStore):
-        down = True
-
-        def add_many(self, trials: Any, **kw: Any) -> list[int]:
-            if Flaky.down:
-                raise StoreUnavailableError("down")
-            return super().add_many(trials, **kw)
 
     outbox = tmp_path / "outbox.sqlite"
     SqliteTrialStore(outbox).add_many([trial(1), trial(2), trial(3)])
     with sqlite3.connect(outbox) as db:
         db.execute("UPDATE trials SET stats_json = '[1]' WHERE window_index = 2")
 
-    async def run() -> tuple[int, TrialWriter]:
-        writer = TrialWriter(Flaky(tmp_path / "primary.sqlite"), SqliteTrialStore(outbox),
-                             retry_s=0.01, retry_max_s=0.05)
-        await writer.start()
-        await asyncio.sleep(0.1)
-        assert list(writer.unreadable) == [2]
-        with sqlite3.connect(outbox) as db:  # the operator corrects it
+    def correct(path: Path) -> None:  # the operator corrects it while the store is down
+        with sqlite3.connect(path) as db:
             db.execute("UPDATE trials SET stats_json = '{}' WHERE window_index = 2")
-        Flaky.down = False
-        await asyncio.sleep(0.2)
-        return await writer.close(), writer
 
-    left, writer = asyncio.run(run())
-    assert left == 0 and writer.unreadable == {}
-    primary = SqliteTrialStore(tmp_path / "primary.sqlite")
-    assert sorted(t.window_index for t in primary.trials()) == [1, 2, 3]
+    assert _outbox_through_a_recovery(tmp_path, StoreUnavailableError("down"), 3,
+                                      correct) == ([2], 0, {}, [1, 2, 3])
 
 
 def test_the_stop_counts_the_outbox_as_it_is_not_as_this_run_saw_it(tmp_path: Path) -> None:
