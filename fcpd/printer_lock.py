@@ -61,7 +61,11 @@ def hold_printer(cfg: FcpdConfig) -> PrinterLock | None:
     if cfg.run.hal != "links" or not links or not sys.platform.startswith("linux"):
         return None
     held: list[socket.socket] = []
+    seen: set[str] = set()
     for name, url in links:
+        if url in seen:  # one config naming one URL twice locks it once (a test does)
+            continue
+        seen.add(url)
         digest = hashlib.sha256(url.encode("utf-8")).hexdigest()[:24]
         lock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:

@@ -553,3 +553,18 @@ def test_a_second_daemon_on_the_printer_s_links_is_refused_before_touching_them(
         again = hold_printer(cfg)  # freed with its holder
         assert again is not None
         again.close()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="abstract sockets: Linux")
+def test_one_url_named_for_two_links_locks_once_and_does_not_refuse_itself() -> None:
+    # With a lock per link, a config naming one URL for the sensor and the stepper (as a
+    # test of a stop during start-up does) refused itself, exit 6 (found by CI).
+    from fcpd.config import FcpdConfig
+    from fcpd.printer_lock import hold_printer
+
+    url = f"tcp://127.0.0.1:{closed_port()}"
+    cfg = FcpdConfig.model_validate({"links": {"sensor": {"url": url, "rate_hz": 1000.0},
+                                               "stepper": {"url": url}}})
+    lock = hold_printer(cfg)
+    assert lock is not None
+    lock.close()
