@@ -224,7 +224,9 @@ def _simulate_config(args: argparse.Namespace) -> FcpdConfig:
 
     if args.gcode is not None:
         motion = cfg.sim.motion.model_dump()
-        motion["gcode"] = str(Path(args.gcode).resolve())
+        # absolute(), not resolve(): /dev/stdin (a pipe, <(...)) resolved to
+        # /proc/PID/fd/pipe:[N], which cannot be opened (a review, 2026-12-21).
+        motion["gcode"] = str(Path(args.gcode).absolute())
         overrides["sim"]["motion"] = motion
     elif (args.config and cfg.sim.motion.gcode and not Path(cfg.sim.motion.gcode).is_absolute()
           and (folder := config_folder(args.config)) is not None):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import subprocess
@@ -192,7 +193,9 @@ def test_lines_end_at_lf_only_and_a_byte_order_mark_is_skipped(tmp_path: Path) -
     path.write_bytes(text.encode("utf-8"))
     assert [mv.line for mv in load_gcode(path, A)] == [2, 3]
     path.write_bytes(b"G1 X10 F600\n" * 2000 + b"G1 X\xff\n")
-    with pytest.raises(GcodeError, match=r"bom.gcode: not UTF-8 text \(after line \d+\)"):
+    # Named by its line and byte (it said "after line N", N from 8 kB chunks: a review).
+    with pytest.raises(GcodeError, match=r"bom.gcode:2001: not UTF-8 text \(byte 0xff at"
+                                         r" column 5\)"):
         load_gcode(path, A)
 
 
@@ -319,3 +322,60 @@ def test_a_relative_gcode_path_in_a_config_is_the_config_files(
     (job / "part.gcode").unlink()
     assert main(["check-config", "job/c.toml"]) == 0
     assert "gcode 'job/part.gcode' does not exist" in capsys.readouterr().err
+
+
+# -- a review with real slicers' habits, 2026-12-21 --------------------------------------
+
+def test_m204_after_g20_is_in_inches_as_marlin_reads_it() -> None:
+    # It was taken as mm/s² while X and F were scaled by 25.4.
+    (move,) = parse_gcode("G20\nG90\nM83\nM204 S100\nG1 X1 Y0 F600 E0.01", "t", A)
+    assert move.accel_mm_s2 == pytest.approx(2540.0)
+    assert move.feed_mm_s == pytest.approx(254.0)
+
+
+def test_g4_with_a_word_it_does_not_take_is_refused() -> None:
+    # A CNC-style G4 X2 (2 s) planned a dwell of 0 without a word.
+    with pytest.raises(GcodeError, match=r"t:2: G4 takes P \(ms\) or S \(s\), not X"):
+        parse_gcode("G1 X10 Y0 F1800 E1\nG4 X2\nG1 X20 E2", "t", A)
+    moves = parse_gcode("G1 X10 Y0 F1800 E1\nG4 P500\nG1 X20 E2", "t", A)
+    assert [m.dwell_s for m in moves] == [0.0, 0.5, 0.0]
+
+
+def test_a_semicolon_inside_a_parenthesis_comment_is_part_of_it() -> None:
+    # The line was cut at the ";" and "(note" failed it.
+    (move,) = parse_gcode("G1 X10 (note; see below) Y10 F1800 E1", "t", A)
+    assert move.end == (10.0, 10.0, 0.0)
+    with pytest.raises(GcodeError, match=r"cannot read '\(open"):
+        parse_gcode("G1 X10 (open Y10 F1800 E1", "t", A)
+
+
+def test_an_r_arc_short_by_a_slicer_s_rounding_is_a_half_circle() -> None:
+    # Chord 5.001 mm for R2.5 was refused (Marlin takes it as a half circle); the same arc
+    # as I/J was accepted, with 0.01 mm of tolerance.
+    moves = parse_gcode("G1 X0 Y0 F1800\nG2 X3 Y4.001 R2.5 E1", "t", A)
+    assert moves[-1].end == (3.0, 4.001, 0.0)
+    with pytest.raises(GcodeError, match="cannot reach the end point"):
+        parse_gcode("G1 X0 Y0 F1800\nG2 X3 Y4.1 R2.5 E1", "t", A)
+
+
+def test_a_byte_that_is_not_utf8_is_named_by_its_line(tmp_path: Path) -> None:
+    # "after line 230" for line 251, "after line 0" for line 4: the file was decoded in
+    # 8 kB chunks.
+    path = tmp_path / "latin1.gcode"
+    path.write_bytes(b"G21\nG90\nM83\n; caf\xe9\nG1 X1 F600 E1\n")
+    with pytest.raises(GcodeError, match=r"latin1.gcode:4: not UTF-8 text \(byte 0xe9 at"
+                                         r" column 6\)"):
+        load_gcode(path, A)
+
+
+def test_gcode_through_a_pipe_is_read(tmp_path: Path) -> None:
+    # --gcode /dev/stdin (or <(...)) was resolved to /proc/PID/fd/pipe:[N], which cannot
+    # be opened: "cannot read: No such file or directory".
+    gcode = "G21\nG90\nM83\n" + "".join(f"G1 X{i % 2 * 20} Y0 F1800 E0.5\n" for i in range(400))
+    out = subprocess.run([sys.executable, "-m", "fcpd", "--simulate", "--gcode", "/dev/stdin",
+                          "--windows", "1", "--no-report", "--json", "--out", str(tmp_path)],
+                         input=gcode, capture_output=True, text=True, timeout=120,
+                         check=False, env={**os.environ,
+                                           "XDG_STATE_HOME": str(tmp_path / "state")})
+    assert out.returncode == 0, out.stderr[-1500:]
+    assert json.loads(out.stdout)["gcode"] == "/dev/stdin"

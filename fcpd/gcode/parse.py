@@ -63,7 +63,6 @@ _AXIS_LETTERS = re.compile(r"[XYZxyz]")
 # Klipper flavour writes them by default.
 _EXTENDED = re.compile(r"([A-Za-z_][A-Za-z_][A-Za-z0-9_.]*)(?:\s+(.*))?$")
 _KEY_VALUE = re.compile(r"([A-Za-z_]+)\s*=\s*(\S+)")
-_COMMENT = re.compile(r"\([^)]*\)")
 
 Vec3 = tuple[float, float, float]
 
@@ -103,9 +102,27 @@ class _State:
 
 
 def _code_text(text: str) -> str:
-    """A line without its comments and checksum."""
-    text = _COMMENT.sub(" ", text.split(";", 1)[0])
-    return text.split("*", 1)[0].strip()
+    """A line without its comments and checksum. Read left to right: a ``;`` inside a
+    ``( )`` comment is part of that comment (the line was cut at it, and the rest of the
+    parenthesis failed the line; a review, 2026-12-21); an unclosed ``(`` stays, for
+    :func:`_words` to refuse."""
+    out: list[str] = []
+    i = 0
+    while i < len(text):
+        ch = text[i]
+        if ch == ";":
+            break
+        if ch == "(":
+            close = text.find(")", i)
+            if close < 0:
+                out.append(text[i:])
+                break
+            out.append(" ")
+            i = close + 1
+            continue
+        out.append(ch)
+        i += 1
+    return "".join(out).split("*", 1)[0].strip()
 
 
 def _words(text: str, where: str) -> list[tuple[str, float]]:
@@ -221,12 +238,14 @@ def _m_code(code: int, params: dict[str, float], st: _State, where: str) -> None
         for key in ("S", "P", "T"):
             if key in params and not params[key] > 0:
                 raise GcodeError(f"{where}: M204 {key} must be > 0 (got {params[key]:g})")
+        # In the units G20/G21 set, as Marlin reads them (value_linear_units): after G20
+        # they were taken as mm/s² while X and F were scaled (a review, 2026-12-21).
         if "S" in params:
-            st.accel_print_mm_s2 = st.accel_travel_mm_s2 = params["S"]
+            st.accel_print_mm_s2 = st.accel_travel_mm_s2 = params["S"] * st.scale
         if "P" in params:
-            st.accel_print_mm_s2 = params["P"]
+            st.accel_print_mm_s2 = params["P"] * st.scale
         if "T" in params:
-            st.accel_travel_mm_s2 = params["T"]
+            st.accel_travel_mm_s2 = params["T"] * st.scale
 
 
 def _extended(name: str, args: str, st: _State, where: str) -> None:
@@ -300,6 +319,10 @@ def _g_code(code: int, params: dict[str, float], st: _State, where: str,
             prev = p
         return out
     if code == 4:
+        bad = sorted(set(params) - {"P", "S"})
+        if bad:
+            # A CNC-style G4 X2 (2 s) planned a dwell of 0 without a word (a review).
+            raise GcodeError(f"{where}: G4 takes P (ms) or S (s), not {', '.join(bad)}")
         dwell = params["S"] if "S" in params else params.get("P", 0.0) / 1000.0
         if dwell < 0:
             raise GcodeError(f"{where}: G4 dwell must be >= 0")
@@ -333,7 +356,10 @@ def _arc_points(code: int, params: dict[str, float], st: _State, end: list[float
             raise GcodeError(f"{where}: G{code} takes either R or I/J, not both")
         r = params["R"] * st.scale
         chord = math.hypot(x1 - x0, y1 - y0)
-        if chord == 0 or abs(r) < chord / 2 - 1e-9:
+        # Within the end-point tolerance of I/J arcs (0.01 mm, or 1e-3 of the radius) a
+        # radius a little short of half the chord is a half circle, as Marlin takes it:
+        # a slicer's rounding (R2.5 to X3 Y4.001) was refused (a review, 2026-12-21).
+        if chord == 0 or abs(r) < chord / 2 - max(0.01, 1e-3 * abs(r)):
             raise GcodeError(f"{where}: G{code} R{params['R']:g} cannot reach the end point"
                              f" (chord {chord:.4g} mm)")
         h = math.sqrt(max(r * r - chord * chord / 4, 0.0))
@@ -377,21 +403,23 @@ def load_gcode(path: str | Path, accel_mm_s2: float,
     """Read and parse a G-code file, line by line and as far as ``max_time_s`` of motion
     reaches (see :func:`parse_gcode`); errors name ``file:line``."""
     p = Path(path)
-    lines_read = 0
 
-    def counted(f: Iterable[str]) -> Iterator[str]:
-        nonlocal lines_read
-        for line in f:
-            lines_read += 1
-            yield line
+    def decoded(f: Iterable[bytes]) -> Iterator[str]:
+        # Line by line, so a byte that is not UTF-8 is named by its line (decoded in
+        # 8 kB chunks it was "after line 230" for line 251; a review, 2026-12-21).
+        for lineno, raw in enumerate(f, 1):
+            try:
+                text = raw.decode("utf-8-sig" if lineno == 1 else "utf-8")
+            except UnicodeDecodeError as exc:
+                raise GcodeError(f"{p}:{lineno}: not UTF-8 text (byte 0x{raw[exc.start]:02x}"
+                                 f" at column {exc.start + 1}): is it a G-code file?"
+                                 ) from None
+            yield text
 
     try:
-        # newline="\n": lines end at LF only (a CR before it is stripped), never at the
-        # form feeds or U+2028 that str.splitlines() also split on.
-        with p.open(encoding="utf-8-sig", errors="strict", newline="\n") as f:
-            return parse_gcode(counted(f), str(p), accel_mm_s2, max_time_s)
+        # Lines end at LF only (a CR before it is stripped), never at the form feeds or
+        # U+2028 that str.splitlines() also split on: a binary file's lines are split so.
+        with p.open("rb") as f:
+            return parse_gcode(decoded(f), str(p), accel_mm_s2, max_time_s)
     except OSError as exc:
         raise GcodeError(f"{p}: cannot read: {exc.strerror}") from exc
-    except UnicodeDecodeError as exc:
-        raise GcodeError(f"{p}: not UTF-8 text (after line {lines_read}): is it a G-code"
-                         " file?") from exc
