@@ -224,9 +224,13 @@ def _simulate_config(args: argparse.Namespace) -> FcpdConfig:
 
     if args.gcode is not None:
         motion = cfg.sim.motion.model_dump()
-        # absolute(), not resolve(): /dev/stdin (a pipe, <(...)) resolved to
-        # /proc/PID/fd/pipe:[N], which cannot be opened (a review, 2026-12-21).
-        motion["gcode"] = str(Path(args.gcode).absolute())
+        # Resolved, so the run's config.toml names the file itself (not a symlink that
+        # may point elsewhere later, nor a "..", under a folder that may go), except under
+        # /dev and /proc: /dev/stdin (a pipe, <(...)) resolved to /proc/PID/fd/pipe:[N],
+        # which cannot be opened (a review, 2026-12-21).
+        given = Path(args.gcode).absolute()
+        special = given.parts[1:2] in (("dev",), ("proc",))
+        motion["gcode"] = str(given if special else given.resolve())
         overrides["sim"]["motion"] = motion
     elif (args.config and cfg.sim.motion.gcode and not Path(cfg.sim.motion.gcode).is_absolute()
           and (folder := config_folder(args.config)) is not None):

@@ -195,7 +195,7 @@ def test_lines_end_at_lf_only_and_a_byte_order_mark_is_skipped(tmp_path: Path) -
     path.write_bytes(b"G1 X10 F600\n" * 2000 + b"G1 X\xff\n")
     # Named by its line and byte (it said "after line N", N from 8 kB chunks: a review).
     with pytest.raises(GcodeError, match=r"bom.gcode:2001: not UTF-8 text \(byte 0xff at"
-                                         r" column 5\)"):
+                                         r" byte 5 of the line\)"):
         load_gcode(path, A)
 
 
@@ -356,6 +356,11 @@ def test_an_r_arc_short_by_a_slicer_s_rounding_is_a_half_circle() -> None:
     assert moves[-1].end == (3.0, 4.001, 0.0)
     with pytest.raises(GcodeError, match="cannot reach the end point"):
         parse_gcode("G1 X0 Y0 F1800\nG2 X3 Y4.1 R2.5 E1", "t", A)
+    # A tolerance of 0.01 mm took R0 and R0.001 for half circles of a 0.02 mm chord (a
+    # review of the fix): it is 10⁻³ of the chord.
+    for r in ("0", "-0", "0.001"):
+        with pytest.raises(GcodeError, match="cannot reach the end point"):
+            parse_gcode(f"G1 X0 Y0 F600\nG2 X0.02 Y0 R{r} E1", "t", A)
 
 
 def test_a_byte_that_is_not_utf8_is_named_by_its_line(tmp_path: Path) -> None:
@@ -364,7 +369,13 @@ def test_a_byte_that_is_not_utf8_is_named_by_its_line(tmp_path: Path) -> None:
     path = tmp_path / "latin1.gcode"
     path.write_bytes(b"G21\nG90\nM83\n; caf\xe9\nG1 X1 F600 E1\n")
     with pytest.raises(GcodeError, match=r"latin1.gcode:4: not UTF-8 text \(byte 0xe9 at"
-                                         r" column 6\)"):
+                                         r" byte 6 of the line\)"):
+        load_gcode(path, A)
+    # After a byte-order mark on line 1, the byte named is the bad one (its position was
+    # counted past the mark and looked up before it: a review of the fix).
+    path.write_bytes(b"\xef\xbb\xbfG1 X10 F600 \xff\nG1 X20\n")
+    with pytest.raises(GcodeError, match=r"latin1.gcode:1: not UTF-8 text \(byte 0xff at"
+                                         r" byte 13 of the line\)"):
         load_gcode(path, A)
 
 
@@ -379,3 +390,23 @@ def test_gcode_through_a_pipe_is_read(tmp_path: Path) -> None:
                                            "XDG_STATE_HOME": str(tmp_path / "state")})
     assert out.returncode == 0, out.stderr[-1500:]
     assert json.loads(out.stdout)["gcode"] == "/dev/stdin"
+
+
+def test_a_gcode_path_is_stored_as_the_file_it_names(tmp_path: Path) -> None:
+    # The first fix for pipes stored the path as given (absolute, not resolved): a symlink
+    # later repointed, or a ".." under a folder since removed, changed or broke the run's
+    # config.toml passed back with --config (a review of the fix).
+    real = tmp_path / "real"
+    real.mkdir()
+    part = real / "part.gcode"
+    part.write_text("G21\nG90\nM83\n" + "G1 X20 Y0 F1800 E1\nG1 X0 Y0 E1\n" * 200)
+    (tmp_path / "link.gcode").symlink_to(part)
+    for given in (str(tmp_path / "link.gcode"), str(tmp_path / "real" / ".." / "real" /
+                                                    "part.gcode")):
+        out = subprocess.run([sys.executable, "-m", "fcpd", "--simulate", "--gcode", given,
+                              "--windows", "1", "--no-report", "--json", "--out",
+                              str(tmp_path / "runs")], capture_output=True, text=True,
+                             timeout=120, check=False,
+                             env={**os.environ, "XDG_STATE_HOME": str(tmp_path / "state")})
+        assert out.returncode == 0, out.stderr[-1500:]
+        assert json.loads(out.stdout)["gcode"] == str(part.resolve())

@@ -51,6 +51,8 @@ _SKIPPED_G = {29, 80}
 # Larger than any coordinate or feedrate (1000 km, or mm/min): past it a value overflowed
 # the arc and junction arithmetic, and the control task crashed on the NaN.
 _MAX_VALUE = 1e9
+# A ( ) comment, or a ; comment to the end of the line: the first that starts wins.
+_COMMENTS = re.compile(r"\([^)]*\)|;.*")
 _WORD = re.compile(r"([A-Za-z])\s*([-+]?(?:\d+\.?\d*|\.\d+))\s*")
 # A number followed at once by a lowercase exponent (1e3, 2.5e-4): G-code has none, and
 # read word by word it was X1 and E3, an extrusion.
@@ -102,27 +104,12 @@ class _State:
 
 
 def _code_text(text: str) -> str:
-    """A line without its comments and checksum. Read left to right: a ``;`` inside a
-    ``( )`` comment is part of that comment (the line was cut at it, and the rest of the
-    parenthesis failed the line; a review, 2026-12-21); an unclosed ``(`` stays, for
-    :func:`_words` to refuse."""
-    out: list[str] = []
-    i = 0
-    while i < len(text):
-        ch = text[i]
-        if ch == ";":
-            break
-        if ch == "(":
-            close = text.find(")", i)
-            if close < 0:
-                out.append(text[i:])
-                break
-            out.append(" ")
-            i = close + 1
-            continue
-        out.append(ch)
-        i += 1
-    return "".join(out).split("*", 1)[0].strip()
+    """A line without its comments and checksum. Read left to right (one regex, whichever
+    comes first): a ``;`` inside a ``( )`` comment is part of that comment (the line was
+    cut at it, and the rest of the parenthesis failed the line; a review, 2026-12-21); an
+    unclosed ``(`` stays, for :func:`_words` to refuse."""
+    text = _COMMENTS.sub(lambda m: " " if m.group(0)[0] == "(" else "", text)
+    return text.split("*", 1)[0].strip()
 
 
 def _words(text: str, where: str) -> list[tuple[str, float]]:
@@ -356,10 +343,10 @@ def _arc_points(code: int, params: dict[str, float], st: _State, end: list[float
             raise GcodeError(f"{where}: G{code} takes either R or I/J, not both")
         r = params["R"] * st.scale
         chord = math.hypot(x1 - x0, y1 - y0)
-        # Within the end-point tolerance of I/J arcs (0.01 mm, or 1e-3 of the radius) a
-        # radius a little short of half the chord is a half circle, as Marlin takes it:
-        # a slicer's rounding (R2.5 to X3 Y4.001) was refused (a review, 2026-12-21).
-        if chord == 0 or abs(r) < chord / 2 - max(0.01, 1e-3 * abs(r)):
+        # A radius short of half the chord by 10⁻³ of the chord or less (a slicer's
+        # rounding: R2.5 to X3 Y4.001) is a half circle, as Marlin takes it; it was refused
+        # (a review, 2026-12-21). R0 is no arc at all.
+        if chord == 0 or r == 0 or abs(r) < chord / 2 - 1e-3 * chord:
             raise GcodeError(f"{where}: G{code} R{params['R']:g} cannot reach the end point"
                              f" (chord {chord:.4g} mm)")
         h = math.sqrt(max(r * r - chord * chord / 4, 0.0))
@@ -407,13 +394,14 @@ def load_gcode(path: str | Path, accel_mm_s2: float,
     def decoded(f: Iterable[bytes]) -> Iterator[str]:
         # Line by line, so a byte that is not UTF-8 is named by its line (decoded in
         # 8 kB chunks it was "after line 230" for line 251; a review, 2026-12-21).
-        for lineno, raw in enumerate(f, 1):
+        for lineno, line in enumerate(f, 1):
+            raw = line.removeprefix(b"\xef\xbb\xbf") if lineno == 1 else line  # a BOM
             try:
-                text = raw.decode("utf-8-sig" if lineno == 1 else "utf-8")
+                text = raw.decode("utf-8")
             except UnicodeDecodeError as exc:
                 raise GcodeError(f"{p}:{lineno}: not UTF-8 text (byte 0x{raw[exc.start]:02x}"
-                                 f" at column {exc.start + 1}): is it a G-code file?"
-                                 ) from None
+                                 f" at byte {exc.start + 1} of the line): is it a G-code"
+                                 " file?") from None
             yield text
 
     try:
