@@ -168,12 +168,21 @@ def parse_gcode(lines: str | Iterable[str], source: str, accel_mm_s2: float,
     moves: list[Move] = []
     if isinstance(lines, str):
         lines = lines.removeprefix("\ufeff").split("\n")
-    time_s, moved = 0.0, False
+    time_s, moved, cr_only = 0.0, False, False
     for lineno, raw in enumerate(lines, start=1):
         if time_s > max_time_s and moved:
             break  # (not before a head move: a long dwell first is not the whole program)
         where = f"{source}:{lineno}"
-        code_text = _code_text(raw.rstrip("\r\n"))
+        line = raw.rstrip("\r\n")
+        code_text = _code_text(line)
+        if "\r" in code_text:
+            # Lines ended by CR alone (a classic Mac's) read as one line: "one command
+            # per line, found G90 and M83", or "no head moves" when it began with a
+            # comment (a review, 2026-12-21). Say what the file is.
+            raise GcodeError(f"{where}: a carriage return inside the line: does the file"
+                             " end its lines with CR alone (a classic Mac's)? Convert them"
+                             " to LF or CRLF")
+        cr_only = cr_only or "\r" in line  # inside a comment: said if nothing moves
         if not code_text or _skipped(code_text):
             continue
         if (extended := _EXTENDED.match(code_text)) is not None:
@@ -212,7 +221,9 @@ def parse_gcode(lines: str | Iterable[str], source: str, accel_mm_s2: float,
             time_s += sum(m.length_mm / m.feed_mm_s + m.dwell_s for m in new)
             moved = moved or any(m.length_mm > 0 for m in new)
     if not moved:
-        raise GcodeError(f"{source}: no head moves (G0/G1/G2/G3) found")
+        raise GcodeError(f"{source}: no head moves (G0/G1/G2/G3) found" + (
+            "; a comment held a carriage return: does the file end its lines with CR"
+            " alone (a classic Mac's)? Convert them to LF or CRLF" if cr_only else ""))
     return moves
 
 
