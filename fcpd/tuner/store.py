@@ -645,11 +645,12 @@ class SqliteTrialStore(TrialStore):
                 raise StoreError(f"{self.path}: nothing deleted: {exc}") from exc
 
     def outbox_batch(self, limit: int, after_id: int = 0
-                     ) -> tuple[list[Trial], list[tuple[int, str]]]:
+                     ) -> tuple[list[Trial], list[tuple[int, str]], int]:
         """The next ``limit`` rows after ``after_id``, oldest first, as the outbox of
-        :class:`~fcpd.tuner.store_writer.TrialWriter` delivers them: the trials, and the
-        rows among them that cannot be read (another program broke them) as (id,
-        message). Those stay where they are, and the caller goes on past them."""
+        :class:`~fcpd.tuner.store_writer.TrialWriter` delivers them: the trials, the rows
+        among them that cannot be read (another program broke them) as (id, message),
+        and the last id read (``after_id`` when none), to go on from. The broken rows stay
+        where they are, and the caller goes on past them."""
         with self._lock:
             try:
                 rows = self._db.execute("SELECT * FROM trials WHERE id > ? ORDER BY id"
@@ -659,16 +660,19 @@ class SqliteTrialStore(TrialStore):
         good: list[Trial] = []
         broken: list[tuple[int, str]] = []
         for r in rows:
+            row_id = int(r["id"])
             try:
-                t = trial_from_row(r)
-                trial_row(t)  # what the primary store would refuse (an edited kp = inf)
+                t = trial_from_row(r)  # its messages name the trial
             except (StoreError, ValueError) as exc:
-                broken.append((int(r["id"]), f"{self.path}: trial id {r['id']}: {exc}"
-                               if not str(exc).startswith("trial id") else
-                               f"{self.path}: {exc}"))
-            else:
-                good.append(t)
-        return good, broken
+                broken.append((row_id, f"{self.path}: {exc}"))
+                continue
+            try:
+                trial_row(t)  # what the primary store would refuse (an edited kp = inf)
+            except ValueError as exc:
+                broken.append((row_id, f"{self.path}: trial id {row_id}: {exc}"))
+                continue
+            good.append(t)
+        return good, broken, int(rows[-1]["id"]) if rows else after_id
 
     def count(self) -> int:
         """How many rows the store holds, readable or not."""

@@ -139,15 +139,15 @@ class TrialWriter:
         after_id = 0
         async with self._lock:
             while True:
-                batch, broken = await asyncio.to_thread(outbox.outbox_batch, FLUSH_BATCH_N,
-                                                        after_id)
-                if not batch and not broken:
+                batch, broken, last_id = await asyncio.to_thread(
+                    outbox.outbox_batch, FLUSH_BATCH_N, after_id)
+                if last_id == after_id:  # nothing more to read
                     self._pending = False
                     break
+                after_id = last_id
                 for row_id, message in broken:
                     if row_id not in self.unreadable:
                         self._name_unreadable(row_id, message)
-                after_id = max([t.id or 0 for t in batch] + [i for i, _ in broken])
                 if batch:
                     # A store that refuses the batch for a reason of its own (a trigger, a
                     # schema changed under it) is retried later with every row: a first
@@ -175,12 +175,12 @@ class TrialWriter:
         left, after_id = 0, 0
         found: dict[int, str] = {}
         while True:
-            good, broken = self.outbox.outbox_batch(FLUSH_BATCH_N, after_id)
-            if not good and not broken:
+            good, broken, last_id = self.outbox.outbox_batch(FLUSH_BATCH_N, after_id)
+            if last_id == after_id:  # nothing more to read
                 break
             left += len(good) + len(broken)
             found.update(broken)
-            after_id = max([t.id or 0 for t in good] + [i for i, _ in broken])
+            after_id = last_id
         self.unreadable = found
         return left
 
