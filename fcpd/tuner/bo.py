@@ -779,16 +779,16 @@ class Tuner:
                             f" {rmse_so_far_n!r}; nothing was told")
         if rmse_so_far_n is not None:
             try:
-                float(rmse_so_far_n)
+                value = float(rmse_so_far_n)
             except OverflowError:  # 10**400: an OverflowError from isnan (a review)
                 raise ValueError(f"rmse_so_far_n {short_repr(rmse_so_far_n)} is too large"
                                  " for a float; nothing was told") from None
-        if rmse_so_far_n is not None and (math.isnan(rmse_so_far_n) or rmse_so_far_n < 0):
-            # As tell refuses them: no RMSE is NaN or negative (taken without a word until
-            # 2026-12-21; a review). math.inf (it diverged) and 0 are taken: the stand-in
-            # below then counts 1.
-            raise ValueError(f"rmse_so_far_n must be an RMSE >= 0 (N), math.inf or None,"
-                             f" got {rmse_so_far_n!r}; nothing was told")
+            if math.isnan(value) or value < 0:
+                # As tell refuses them: no RMSE is NaN or negative (taken without a word
+                # until 2026-12-21; a review). math.inf (it diverged) and 0 are taken: the
+                # stand-in below then counts 1.
+                raise ValueError(f"rmse_so_far_n must be an RMSE >= 0 (N), math.inf or None,"
+                                 f" got {rmse_so_far_n!r}; nothing was told")
         worst = max(self._complete_costs, default=0.0)
         if worst > 0:
             cost = self.cfg.abort_cost_factor * worst
