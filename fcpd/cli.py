@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import hashlib
 import math
 import sys
 from collections.abc import Sequence
@@ -10,7 +11,13 @@ from pathlib import Path
 from typing import Any
 
 from fcpd import __version__
-from fcpd.config import ConfigError, FcpdConfig, load_config, load_default_config
+from fcpd.config import (
+    GEOMETRY_MAX_CHARS,
+    ConfigError,
+    FcpdConfig,
+    load_config,
+    load_default_config,
+)
 
 DESCRIPTION = """\
 fcpd holds the extrusion force of a force-controlled FFF printer at a reference with a
@@ -245,8 +252,20 @@ def _simulate_config(args: argparse.Namespace) -> FcpdConfig:
     if cfg.with_overrides(overrides).sim.motion.gcode and cfg.context.geometry == "tower":
         # Trials of a G-code part must not be mixed with the tower's in transfer learning.
         gcode = args.gcode or cfg.sim.motion.gcode
-        overrides["context"] = {"geometry": f"gcode:{Path(gcode).stem}"}
+        overrides["context"] = {"geometry": gcode_geometry(Path(gcode).stem)}
     return cfg.with_overrides(overrides)
+
+
+def gcode_geometry(stem: str) -> str:
+    """The ``[context] geometry`` of a G-code part: ``gcode:<file stem>``, a long stem cut
+    to fit the field's 100 characters with a hash of the whole, so two long names stay
+    two contexts (a 120-character file name failed the print with an error about
+    ``[context] geometry``, which the user never set: a review, 2026-12-21)."""
+    label = f"gcode:{stem}"
+    if len(label) <= GEOMETRY_MAX_CHARS:
+        return label
+    digest = hashlib.sha256(stem.encode("utf-8", "surrogatepass")).hexdigest()[:10]
+    return f"{label[:GEOMETRY_MAX_CHARS - 11]}~{digest}"
 
 
 def _simulate(args: argparse.Namespace) -> int:  # noqa: PLR0911 - one exit code per outcome

@@ -16,6 +16,7 @@ from typing import Annotated, Any, BinaryIO, Literal, Self
 import tomli_w
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     ValidationError,
@@ -24,16 +25,29 @@ from pydantic import (
     model_validator,
 )
 
+from fcpd.drivers.ads.config import as_tuple
 from fcpd.drivers.config import LinkConfig, LinksConfig
 from fcpd.drivers.messages import SENSOR_FRAME_BYTES, STATUS_FRAME_BYTES
 from fcpd.drivers.url import SerialUrl
 
 PositiveFloat = Annotated[float, Field(gt=0)]
+GEOMETRY_MAX_CHARS = 100  # [context] geometry
+# A TOML array is a list, which strict validation (parse_config) refuses for a tuple.
+Interval = Annotated[tuple[float, float], BeforeValidator(as_tuple)]
 
 
 class _Section(BaseModel):
     # allow_inf_nan=False: a NaN is "not a finite number", not "above the upper bound".
+    # (Files and overrides are validated in strict mode: parse_config.)
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+def _path_text(v: str, info: ValidationInfo) -> str:
+    # No file name holds a NUL: check-config said OK, and the print then died of
+    # "ValueError: embedded null byte" with a traceback (a review, 2026-12-21).
+    if "\x00" in v:
+        raise ValueError(f"{info.field_name}: a path cannot contain a NUL character")
+    return v
 
 
 class GainsConfig(_Section):
@@ -101,10 +115,10 @@ class WindowConfig(_Section):
 class BoundsConfig(_Section):
     """Search box for each gain: [low, high]."""
 
-    kp: tuple[float, float] = (0.0, 50.0)
-    ki: tuple[float, float] = (0.0, 50.0)
-    kd: tuple[float, float] = (0.0, 100.0)
-    kdd: tuple[float, float] = (0.0, 100.0)
+    kp: Interval = (0.0, 50.0)
+    ki: Interval = (0.0, 50.0)
+    kd: Interval = (0.0, 100.0)
+    kdd: Interval = (0.0, 100.0)
 
     # Per field, so that check-config names every bad bound, not only the first (until
     # 2026-12-21 one model check stopped at the first; found by review).
@@ -211,9 +225,12 @@ class TunerConfig(_Section):
     # Proposals, the incumbent and the zero-shot controller keep enough integral action
     # for a window to judge them: Ki >= max(min_ki_fraction x range, Kp / integral_time_
     # max_s). Within a print a weak-integral controller scores on the integral its
-    # predecessors built, not on its own (docs/tuner.md). 0 and none search the whole box.
+    # predecessors built, not on its own (docs/tuner.md). Both 0 search the whole box.
     min_ki_fraction: float = Field(default=0.1, ge=0.0, lt=1.0)
-    integral_time_max_s: float | None = Field(default=2.0, gt=0.0, le=3600.0)
+    # 0 (None in Python): no Kp-dependent floor. TOML has no null, so 0 is how a file says
+    # it, and how a config made in Python with None is written back (it was left out and
+    # read back as 2 s: a review, 2026-12-21).
+    integral_time_max_s: float | None = Field(default=2.0, ge=0.0, le=3600.0)
     # Model a slow change shared by every controller (the sensor's zero drifting under a
     # fixed reference) as a separate function of time in the print, so it is not read as
     # a difference between controllers (docs/tuner.md). Cold start only.
@@ -259,6 +276,11 @@ class TunerConfig(_Section):
     derivative_log_knee: float = Field(default=DERIVATIVE_LOG_KNEE, ge=0.0, le=10.0)
     bounds: BoundsConfig = BoundsConfig()
     relay: RelayConfig = RelayConfig()
+
+    @field_validator("integral_time_max_s")
+    @classmethod
+    def _no_time_floor(cls, v: float | None) -> float | None:
+        return None if v == 0 else v
 
     @model_validator(mode="after")
     def _manual_inside_bounds(self) -> Self:
@@ -396,6 +418,8 @@ class MotionConfig(_Section):
     # Its moves use accel_mm_s2 (until an M204) and take a 90° corner at corner_speed_mm_s.
     gcode: str = Field(default="", max_length=4096)
 
+    _paths = field_validator("gcode")(_path_text)
+
     @model_validator(mode="after")
     def _corner_below_speed(self) -> Self:
         if self.corner_speed_mm_s >= self.speed_mm_s:
@@ -440,6 +464,8 @@ class RunConfig(_Section):
     # service). One file per daemon: a second daemon on the same file refuses to start.
     interlock_path: str = ""
 
+    _paths = field_validator("out_dir", "interlock_path")(_path_text)
+
 
 def _storable_text(v: str, info: ValidationInfo) -> str:
     # The store's own check of a text (PostgreSQL refuses NUL): accepted here, such a text
@@ -469,6 +495,7 @@ class StoreConfig(_Section):
     printer_id: str = ""
 
     _printer_id_storable = field_validator("printer_id")(_storable_text)
+    _paths = field_validator("path", "outbox_path")(_path_text)
 
     @model_validator(mode="after")
     def _one_backend(self) -> Self:
@@ -488,7 +515,7 @@ class ContextConfig(_Section):
     material: str = Field(default="LCP", min_length=1, max_length=100)
     nozzle_mm: float = Field(default=0.4, gt=0, le=10)
     temperature_c: float = Field(default=300.0, ge=0, le=600)
-    geometry: str = Field(default="tower", min_length=1, max_length=100)
+    geometry: str = Field(default="tower", min_length=1, max_length=GEOMETRY_MAX_CHARS)
 
     _texts_storable = field_validator("material", "geometry")(_storable_text)
 
@@ -553,6 +580,8 @@ class StatusConfig(_Section):
     # Empty: $XDG_STATE_HOME/fcpd/status-<port>.cookie (/var/lib/fcpd/... for the
     # service).
     cookie_path: str = ""
+
+    _paths = field_validator("cookie_path")(_path_text)
 
 
 class FcpdConfig(_Section):
@@ -625,6 +654,16 @@ class FcpdConfig(_Section):
                 f" [control] start_ramp_s = {ramp_s:g} s: the first window (and the first"
                 " after a re-arm) is scored while the reference still ramps up, and its"
                 " cost blames the gains for the ramp")
+        warmup_s = self.window.warmup_s
+        if self.first_controller == "relay" and warmup_s < ramp_s:
+            # The relay swings around the feed level the warm-up found; before the ramp
+            # is over it has none (0 s: no feed at all), and window 1 quietly ran the
+            # warm-up gains instead (a review, 2026-12-21; skipped at 0, 0.2 and 0.5 s,
+            # run at 1 s on the simulated printer).
+            notes.append(
+                f"[window] warmup_s = {warmup_s:g} s is shorter than [control]"
+                f" start_ramp_s = {ramp_s:g} s: the relay autotune has no settled feed"
+                " level to swing around, is skipped, and window 1 runs the warm-up gains")
         notes += self._serial_links_too_slow()
         return notes
 
@@ -713,7 +752,7 @@ class FcpdConfig(_Section):
         for section, fields in overrides.items():
             data[section].update(fields)
         try:
-            return FcpdConfig.model_validate(data)
+            return FcpdConfig.model_validate(data, strict=True)
         except ValidationError as exc:
             raise ConfigError(_format_errors(source, exc)) from exc
 
@@ -762,7 +801,12 @@ def parse_config(text: str, source: str) -> FcpdConfig:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: not valid TOML: {exc}") from exc
     try:
-        return FcpdConfig.model_validate(raw)
+        # Strict: TOML has real booleans and numbers, so `frozen_samples = true` or `port =
+        # "8767"` is a mistake to name, not a value to convert (lax mode read true as 1 and
+        # faulted sensor_frozen at once, false as 0 and turned a detector off: a review,
+        # 2026-12-21). An integer is still taken for a float. (The models themselves stay
+        # lax for Python callers, who may pass a dict for a section.)
+        return FcpdConfig.model_validate(raw, strict=True)
     except ValidationError as exc:
         raise ConfigError(_format_errors(source, exc)) from exc
 
@@ -824,4 +868,7 @@ def dump_config(cfg: FcpdConfig) -> str:
     ``initial = "auto"`` resolved, so the file reruns the same first controller."""
     # TOML has no null: an unset optional section (a link not configured, manual gains
     # not given) is left out, which reads back as the same None.
-    return tomli_w.dumps(cfg.resolved().model_dump(mode="json", exclude_none=True))
+    data = cfg.resolved().model_dump(mode="json", exclude_none=True)
+    if cfg.tuner.integral_time_max_s is None:
+        data["tuner"]["integral_time_max_s"] = 0.0  # None's TOML spelling (TunerConfig)
+    return tomli_w.dumps(data)

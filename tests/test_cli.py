@@ -84,6 +84,14 @@ def test_check_config_notes_a_first_window_scored_on_the_ramp(
     assert FcpdConfig().advisories() == []
     cfg.write_text("[window]\nwarmup_s = 0.0\nsettle_s = 1.0\n")
     assert main(["check-config", str(cfg)]) == 0
+    err = capsys.readouterr().err
+    assert "warmup_s + settle_s" not in err
+    # But the relay autotune (the first controller without manual gains) has no feed level
+    # to swing around before the ramp is over, and was skipped without a word.
+    assert ("note: [window] warmup_s = 0 s is shorter than [control] start_ramp_s = 1 s:"
+            " the relay autotune has no settled feed level") in err
+    cfg.write_text("[window]\nwarmup_s = 0.0\nsettle_s = 1.0\n[tuner]\ninitial = \"manual\"\n")
+    assert main(["check-config", str(cfg)]) == 0
     assert "start_ramp_s" not in capsys.readouterr().err
 
 
@@ -559,3 +567,15 @@ def test_ctrl_c_as_a_drawn_report_is_recorded_keeps_its_path(
     (run_dir,) = tmp_path.iterdir()
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["report"] and Path(summary["report"]).exists()
+
+
+def test_a_long_gcode_file_name_makes_a_geometry_that_fits_and_stays_distinct() -> None:
+    # A 120-character file name failed the print with an error about [context] geometry,
+    # which the user never set (a review, 2026-12-21).
+    from fcpd.cli import gcode_geometry
+
+    assert gcode_geometry("part") == "gcode:part"
+    a, b = gcode_geometry("p" * 120), gcode_geometry("p" * 119 + "q")
+    assert len(a) == len(b) == 100 and a != b
+    assert a.startswith("gcode:pppp")
+    assert FcpdConfig().with_overrides({"context": {"geometry": a}}).context.geometry == a

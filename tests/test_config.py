@@ -57,6 +57,28 @@ def test_dumped_config_loads_back_identically() -> None:
     assert parse_config(dump_config(cfg), "dumped") == cfg
 
 
+def test_no_time_floor_is_zero_in_toml_and_written_back_as_zero() -> None:
+    # TOML has no null: a Python config without the Kp-dependent floor (None) was written
+    # out without the key, and its run folder's config.toml read back as 2 s (a review).
+    cfg = FcpdConfig(tuner=TunerConfig.without_plant_assumptions())
+    assert cfg.tuner.integral_time_max_s is None
+    text = dump_config(cfg)
+    assert "integral_time_max_s = 0.0" in text
+    assert parse_config(text, "dumped") == cfg.resolved()
+    assert parse_config("[tuner]\nintegral_time_max_s = 0\n", "c").tuner \
+        .integral_time_max_s is None
+    assert parse_config(dump_config(FcpdConfig()), "d").tuner.integral_time_max_s == 2.0
+
+
+def test_a_path_with_a_nul_character_is_refused_by_the_check() -> None:
+    # check-config said OK, and the print died of "embedded null byte" (a review).
+    for section, key in (("run", "out_dir"), ("run", "interlock_path"), ("store", "path"),
+                         ("store", "outbox_path"), ("status", "cookie_path"),
+                         ("sim.motion", "gcode")):
+        with pytest.raises(ConfigError, match=f"{key}: a path cannot contain a NUL"):
+            parse_config(f'[{section}]\n{key} = "/tmp/a\\u0000b"\n', "c.toml")
+
+
 def test_a_dumped_auto_config_records_the_first_controller_it_resolved_to() -> None:
     # A run folder's config.toml reruns the same print: "auto" is written as what it ran.
     for cfg, first in [(FcpdConfig(), "relay"),
@@ -142,13 +164,21 @@ BAD_CONFIGS = [
      "[tuner] derivative_log_knee: Input should be greater than or equal to 0 (got -0.1)"),
     ("[tuner]\ninitial = \"best\"\n",
      "[tuner] initial: Input should be 'auto', 'manual', 'random' or 'relay' (got 'best')"),
-    ("[sim.plant]\nn = \"abc\"\n",
-     "[sim.plant] n: Input should be a valid number, unable to parse string as a number"
-     " (got 'abc')"),
+    ("[sim.plant]\nn = \"abc\"\n", "[sim.plant] n: Input should be a valid number (got 'abc')"),
+    # A TOML type mistake is named, not converted: lax mode read true as 1 (a fault at
+    # once), false as 0 (the oscillation detector off), "8767" as a port.
+    ("[guard]\nfrozen_samples = true\n",
+     "[guard] frozen_samples: Input should be a valid integer (got True)"),
+    ("[guard]\noscillation_rms_factor = false\n",
+     "[guard] oscillation_rms_factor: Input should be a valid number (got False)"),
+    ("[status]\nport = \"8767\"\n",
+     "[status] port: Input should be a valid integer (got '8767')"),
+    ("[store]\nenabled = 0\n", "[store] enabled: Input should be a valid boolean (got 0)"),
+    ("[tuner.bounds]\nkp = [0, true]\n",
+     "[tuner.bounds] kp[1]: Input should be a valid number (got True)"),
     ("[bogus]\nx = 1\n", "[top level] bogus: unknown key (check the spelling)"),
     ("[tuner.bounds]\nki = [0, \"fifty\"]\n",
-     "[tuner.bounds] ki[1]: Input should be a valid number, unable to parse string as a"
-     " number (got 'fifty')"),
+     "[tuner.bounds] ki[1]: Input should be a valid number (got 'fifty')"),
     ("[tuner.manual_gains]\nkp = 80\n",
      "[tuner] manual_gains: kp = 80.0 is outside bounds.kp [0.0, 50.0]"),
     ("[tuner.manual_gains]\nkp = -1\n",
@@ -255,7 +285,9 @@ def test_a_nan_or_an_infinity_is_named_as_not_finite() -> None:
     # It used to be reported against the bound it happened to fail first ("less than or
     # equal to 600 (got nan)").
     for text in ("[tuner.relay]\nskip_s = nan\n", "[control]\nreference_n = inf\n",
-                 "[links.sensor]\nurl = \"tcp://127.0.0.1:9\"\nconnect_timeout_s = nan\n"):
+                 "[links.sensor]\nurl = \"tcp://127.0.0.1:9\"\nconnect_timeout_s = nan\n",
+                 # The PLC link's section lacked the setting until 2026-12-21 (a review).
+                 "[links.plc]\nrequest_timeout_s = nan\n"):
         with pytest.raises(ConfigError, match="Input should be a finite number"):
             parse_config(text, "c.toml")
 

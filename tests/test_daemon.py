@@ -57,7 +57,8 @@ def test_daemon_warns_of_a_first_window_scored_on_the_ramp() -> None:
             Daemon(cfg, hal, virtual_time=True, max_windows=1, seed=1)
         return [e["advice"] for e in logs if e["log_level"] == "warning"]
 
-    short = FcpdConfig().with_overrides({"window": {"warmup_s": 0.1, "settle_s": 0.1}})
+    short = FcpdConfig().with_overrides({"window": {"warmup_s": 0.1, "settle_s": 0.1},
+                                         "tuner": {"initial": "manual"}})
     (advice,) = warnings(short)
     assert advice.startswith("[window] warmup_s + settle_s = 0.2 s is shorter than"
                              " [control] start_ramp_s = 1 s")

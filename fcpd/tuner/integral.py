@@ -68,8 +68,8 @@ class IntegralRule:
             return None
         return (f"the integral rule needs Ki >= Kp / integral_time_max_s = {need:g} at the"
                 f" least Kp ({self.kp_low:g}), above Ki's upper bound {self.ki_high:g}:"
-                " raise [tuner.bounds] ki, lower kp, raise integral_time_max_s, or leave it"
-                " out to turn the rule off")
+                " raise [tuner.bounds] ki, lower kp, raise integral_time_max_s, or set it to 0"
+                " to turn this floor off")
 
     def ok(self, X: np.ndarray) -> np.ndarray:
         """Which rows of ``X`` (gains first, in unit coordinates) obey the rule."""

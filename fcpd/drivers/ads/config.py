@@ -7,9 +7,9 @@ do not import :mod:`fcpd.config`, so that module can embed :class:`PlcConfig` fr
 from __future__ import annotations
 
 import re
-from typing import Literal, Self
+from typing import Annotated, Literal, Self
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 
 from fcpd.drivers.ads.ams import AMS_TCP_PORT, NetId
 from fcpd.drivers.ads.plctypes import PlcType, StructLayout
@@ -30,8 +30,16 @@ def _check_symbol(name: str) -> str:
     return name
 
 
+def as_tuple(v: object) -> object:
+    """A list as a tuple, anything else as it is: TOML's arrays are lists, and fcpd
+    validates files in strict mode (fcpd.config.parse_config), which takes a tuple only."""
+    return tuple(v) if isinstance(v, list) else v
+
+
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # As fcpd/config.py's sections: NaN is "not a finite number" (it read "less than or
+    # equal to 30": a review, 2026-12-21).
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class AdsLinkConfig(_Section):
@@ -119,7 +127,10 @@ class PlcMotionConfig(_Section):
     # snapshot per PLC cycle). "symbols": one variable per field.
     source: Literal["struct", "symbols"] = "struct"
     struct_symbol: str = Field(default="GVL_Fcpd.stMotion", min_length=1, max_length=255)
-    struct_fields: tuple[tuple[MotionField, PlcType], ...] = DEFAULT_STRUCT_FIELDS
+    # A TOML array of arrays is lists, which strict validation refuses for tuples.
+    struct_fields: Annotated[
+        tuple[Annotated[tuple[MotionField, PlcType], BeforeValidator(as_tuple)], ...],
+        BeforeValidator(as_tuple)] = DEFAULT_STRUCT_FIELDS
     printing: SymbolRef | None = None
     head_speed_mm_s: SymbolRef | None = None
     x_mm: SymbolRef | None = None
