@@ -25,6 +25,7 @@ from fcpd.trace import TraceRecorder, write_window
 from fcpd.tuner.bo import PriorTrial
 from fcpd.tuner.store import (
     SqliteTrialStore,
+    StoredContext,
     StoreError,
     Trial,
     TrialStore,
@@ -186,6 +187,10 @@ class PrintRecorder:
         self.prior_left_out: dict[str, int] = {}
         # Why the transfer prior could not be read at all (the store unreachable), if so.
         self.prior_error: str | None = None
+        # Whether transfer was asked for, and, when the store held no trial of this
+        # context at all, the contexts it does hold (the fullest first).
+        self.transfer = False
+        self.prior_other_contexts: list[StoredContext] = []
         # Trials being stored, by the id of their window's record (the daemon hands the
         # same object to on_record and, in its event, to on_window).
         self._storing: dict[int, asyncio.Task[None]] = {}
@@ -234,6 +239,7 @@ class PrintRecorder:
         prior: list[PriorTrial] = []
         left: dict[str, int] = {}
         prior_error: str | None = None
+        others: list[StoredContext] = []
         if store is not None:
             await store.start()
         if transfer and store is not None:
@@ -247,10 +253,20 @@ class PrintRecorder:
             # (After a read that failed, said above: "no usable trials" would be wrong.)
             if prior_error is None and not prior:
                 ctx = cfg.context
+                if not any(left.values()):
+                    # Nothing of this context at all: name what the store does hold, so
+                    # "lcp" against the store's "LCP" is seen (a review, 2026-12-21).
+                    try:
+                        others = await asyncio.to_thread(store.store.contexts)
+                    except StoreError as exc:
+                        log.warning("cannot list the store's contexts", error=str(exc))
                 log.warning("no usable earlier trials with this context; tuning without"
                             " transfer", store=store.location, material=ctx.material,
                             nozzle_mm=ctx.nozzle_mm, geometry=ctx.geometry,
-                            temperature_c=ctx.temperature_c, source=source, **left)
+                            temperature_c=ctx.temperature_c, source=source,
+                            other_contexts=[f"{c.material} / {c.nozzle_mm:g} mm /"
+                                            f" {c.geometry}: {c.trials}" for c in others[:3]],
+                            **left)
             elif prior:
                 ctx = cfg.context
                 log.info("transfer: warm start from earlier prints of this context",
@@ -263,6 +279,8 @@ class PrintRecorder:
         recorder = cls(cfg, folder, store, prior, trace, source)
         recorder.prior_left_out = left
         recorder.prior_error = prior_error
+        recorder.transfer = transfer
+        recorder.prior_other_contexts = others
         return recorder
 
     def on_record(self, rec: WindowRecord) -> asyncio.Task[None] | None:
@@ -365,7 +383,11 @@ class PrintRecorder:
             notes.append(f"{len(self.folder_failures)} window(s) could not be written to"
                          f" this folder whole (first: {self.folder_failures[0]}){stored}.")
         summary["run_dir"] = str(self.folder.path)
-        summary["store"] = store.location if store is not None else None
+        # A store opened only to read the transfer prior ([store] enabled = false) stored
+        # nothing: "Trials stored in" it was false (a review, 2026-12-21).
+        location = store.location if store is not None else None
+        summary["store"] = location if self.cfg.store.enabled else None
+        summary["transfer_store"] = location if self.transfer else None
         try:
             await asyncio.to_thread(self.folder.write_summary, summary)
         except OSError as exc:  # the print is over: say so, and let the exit code stand

@@ -10,6 +10,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -95,6 +96,20 @@ def summarise(result: DaemonResult, cfg: FcpdConfig, wall_s: float,
         "wall_s": round(wall_s, 3),
         "notes": notes,
     }
+
+
+def transfer_found_nothing(ctx: dict[str, Any], others: list[dict[str, Any]]) -> str:
+    """The summary's line for a --transfer print whose context the store holds no trial
+    of: what it looked for, and the fullest contexts the store does hold."""
+    where = (f"{ctx.get('material')}, {ctx.get('nozzle_mm', 0):g} mm nozzle,"
+             f" {ctx.get('geometry')}" if ctx else "this context")
+    text = (f"Transfer             no earlier trials of {where}: tuned without transfer"
+            " (the context must match exactly, the material's case included)\n")
+    if others:
+        shown = "; ".join(f"{o['material']} / {o['nozzle_mm']:g} mm / {o['geometry']}:"
+                          f" {o['trials']}" for o in others[:3])
+        text += f"                     the store holds: {shown}\n"
+    return text
 
 
 def print_time_origin(printer: SimulatedPrinter) -> Callable[[], float] | None:
@@ -215,6 +230,11 @@ class Display:
                    "unreadable": "whose rows cannot be read (see the log)"}
             w(f"Transfer             {sum(left.values())} earlier trials of this context left"
               " out: " + ", ".join(f"{n} {why.get(k, k)}" for k, n in left.items()) + "\n")
+        if (s.get("transfer") and not s.get("transfer_prior_trials") and not left
+                and not s.get("transfer_prior_error")
+                and not s.get("transfer_prior_outside_box")):
+            w(transfer_found_nothing(s.get("transfer_context") or {},
+                                     s.get("transfer_other_contexts") or []))
         if s.get("transfer_prior_trials"):
             refs = ", ".join(f"{r:g}" for r in s["transfer_references_n"])
             capped = s.get("transfer_prior_capped_from")
@@ -259,6 +279,9 @@ class Display:
             w(f"Report               {s['report_hint']}\n")
         if s.get("store"):
             w(f"Trials stored in     {s['store']}  (fcpd trials list)\n")
+        elif s.get("transfer_store"):
+            w(f"Trials read from     {s['transfer_store']}  (for transfer; [store] enabled ="
+              " false stored none of this print's)\n")
         self.out.flush()
 
 
@@ -386,6 +409,10 @@ async def _print_and_record(daemon: Daemon, printer: SimulatedPrinter, rec: Prin
     summary["transfer_prior_left_out"] = {k: v for k, v in rec.prior_left_out.items() if v}
     # Set when --transfer was asked for and the store could not be read at all.
     summary["transfer_prior_error"] = rec.prior_error
+    # Asked for, so a print that found nothing says so (it looked like one without).
+    summary["transfer"] = rec.transfer
+    summary["transfer_context"] = cfg.context.model_dump() if rec.transfer else None
+    summary["transfer_other_contexts"] = [asdict(c) for c in rec.prior_other_contexts]
     inside = len(prior) - tuner.prior_outside_box if tuner is not None else 0
     summary["transfer_prior_capped_from"] = (
         inside if tuner is not None and tuner.prior_used < inside else None)

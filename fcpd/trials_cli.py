@@ -23,9 +23,18 @@ from fcpd.tuner.store import (
 )
 
 
+def _shown(text: str) -> str:
+    """``text`` on one line: a line break or other control character (an imported
+    material may hold one) is shown escaped, so each trial stays one line."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 def _line(t: Trial) -> str:
     rmse = "   —   " if t.rmse_n is None else f"{t.rmse_n:.4f}"
-    return (f"{t.id:>6}  {t.print_id:<36} w{t.window_index:<4} {t.material}/{t.geometry}"
+    return (f"{t.id:>6}  {_shown(t.print_id):<36} w{t.window_index:<4}"
+            f" {_shown(t.material)}/{_shown(t.geometry)}"
             f"  F_r {t.reference_n:.3f} N  Kp={t.kp:.2f} Ki={t.ki:.2f} Kd={t.kd:.2f}"
             f" Kdd={t.kdd:.2f}  RMSE {rmse} N  {t.status}")
 

@@ -241,6 +241,15 @@ def test_trials_cli_list_export_import(tmp_path: Path,
     assert main(["trials", "--store", str(tmp_path / "none.sqlite"), "list"]) == 2
 
 
+def test_trials_list_keeps_each_trial_on_one_line(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    store = tmp_path / "s.sqlite"
+    SqliteTrialStore(store).add_many([trial(1, material="LCP\nblue"), trial(2)])
+    assert main(["trials", "--store", str(store), "list"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2 and "LCP\\nblue/tower" in lines[0]
+
+
 def test_simulate_transfer_warm_starts_from_earlier_prints_in_the_store(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -358,6 +367,59 @@ def test_transfer_without_earlier_trials_tunes_as_usual(
     assert s["transfer_prior_trials"] == 0
     assert "transfer_guard" not in s
     assert s["initial_gains"] == {"kp": 50.0, "ki": 50.0, "kd": 0.0, "kdd": 0.0}
+
+
+def test_transfer_that_finds_no_trial_of_its_context_says_so_and_names_what_is_there(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A material spelt "lcp" against the store's "LCP" gave a summary like a print without
+    # --transfer: no Transfer line, and nothing recorded that transfer was asked for.
+    store = tmp_path / "farm.sqlite"
+    SqliteTrialStore(store).add_many(
+        [trial(i, reference_n=0.2, print_id="p2") for i in range(1, 4)]
+        + [trial(1, print_id="pg", material="PETG", nozzle_mm=0.6)])
+    args = one_window_transfer(tmp_path, store, '[context]\nmaterial = "lcp"\n')
+    assert main([*args, "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["transfer"] is True and s["transfer_prior_trials"] == 0
+    assert s["transfer_context"]["material"] == "lcp"
+    assert s["transfer_other_contexts"] == [
+        {"material": "LCP", "nozzle_mm": 0.4, "geometry": "tower", "trials": 3},
+        {"material": "PETG", "nozzle_mm": 0.6, "geometry": "tower", "trials": 1}]
+    # The first run's window, under "lcp", is in the store now: the next run finds it.
+    assert main([*args, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["transfer_prior_trials"] == 1
+    args = one_window_transfer(tmp_path, store, '[context]\nmaterial = "pla"\n')
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert ("Transfer             no earlier trials of pla, 0.4 mm nozzle, tower: tuned"
+            " without transfer (the context must match exactly, the material's case"
+            " included)\n                     the store holds: LCP / 0.4 mm / tower: 3;"
+            " lcp / 0.4 mm / tower: 2; PETG / 0.6 mm / tower: 1\n") in out
+    # Without --transfer nothing of this is said.
+    assert main(["--simulate", "--out", str(tmp_path), "--config", str(tmp_path / "c.toml"),
+                 "--windows", "1", "--no-report", "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["transfer"] is False and s["transfer_other_contexts"] == []
+
+
+def test_transfer_with_the_store_off_reads_it_and_does_not_claim_to_store(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    store = tmp_path / "farm.sqlite"
+    SqliteTrialStore(store).add_many([trial(i, reference_n=0.2) for i in range(1, 4)])
+    args = one_window_transfer(tmp_path, store, "")
+    (tmp_path / "c.toml").write_text((tmp_path / "c.toml").read_text().replace(
+        "[store]\n", "[store]\nenabled = false\n"))
+    assert main([*args, "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["transfer_prior_trials"] == 3
+    assert s["store"] is None and s["transfer_store"] == str(store)
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "Trials stored in" not in out
+    assert f"Trials read from     {store}  (for transfer; [store] enabled = false" in out
+    assert len(SqliteTrialStore(store).trials()) == 3
 
 
 def test_import_rejects_what_json_would_coerce(tmp_path: Path) -> None:

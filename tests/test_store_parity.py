@@ -269,6 +269,7 @@ def observe(store: TrialStore) -> list[Any]:
     for kw in ({}, {"material": "PETG"}, {"status": "ok", "limit": 3}, {"nozzle_mm": 0.4}):
         seen.append([replace(t, id=None) for t in store.trials(**kw)])
     seen.append(json.loads(store.export("json")))
+    seen.append(store.contexts())
     return seen
 
 

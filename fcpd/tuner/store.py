@@ -380,6 +380,12 @@ class TrialStore(ABC):
         ``unreadable`` a list, such rows are skipped and their messages appended to it."""
 
     @abstractmethod
+    def contexts(self) -> list[StoredContext]:
+        """How many trials each context (material, nozzle, geometry) holds, the fullest
+        first, at most :data:`CONTEXTS_LISTED`: what a print that found none of its own
+        can name (a material spelt "lcp" against the store's "LCP")."""
+
+    @abstractmethod
     def close(self) -> None:
         """Close the connection; safe to call twice."""
 
@@ -425,6 +431,29 @@ def is_postgres_url(where: str) -> bool:
 def default_store_path() -> Path:
     """``$XDG_STATE_HOME/fcpd/trials.sqlite`` (``~/.local/state/...``) for a user."""
     return state_dir() / "trials.sqlite"
+
+
+@dataclass(frozen=True)
+class StoredContext:
+    """One context of :meth:`TrialStore.contexts` and its number of trials."""
+
+    material: str
+    nozzle_mm: float
+    geometry: str
+    trials: int
+
+
+CONTEXTS_LISTED = 20
+# Both backends run it; the ORDER BY makes the list the same on both.
+CONTEXTS_SQL = ("SELECT material, nozzle_mm, geometry, COUNT(*) AS n FROM trials"
+                " GROUP BY material, nozzle_mm, geometry"
+                f" ORDER BY n DESC, material, nozzle_mm, geometry LIMIT {CONTEXTS_LISTED}")
+
+
+def contexts_from_rows(rows: Iterable[Sequence[Any]]) -> list[StoredContext]:
+    """:class:`StoredContext` of each row of :data:`CONTEXTS_SQL` (values as stored: a
+    row another program changed is shown as it is, never refused here)."""
+    return [StoredContext(str(m), float(nz), str(g), int(n)) for m, nz, g, n in rows]
 
 
 def select_trials_sql(
@@ -704,6 +733,13 @@ class SqliteTrialStore(TrialStore):
                                         str(self.path))
             except (sqlite3.Error, ValueError) as exc:
                 raise StoreError(f"{self.path}: cannot read the trials: {exc}") from exc
+
+    def contexts(self) -> list[StoredContext]:
+        with self._lock:
+            try:
+                return contexts_from_rows(self._db.execute(CONTEXTS_SQL))
+            except (sqlite3.Error, ValueError, TypeError) as exc:
+                raise StoreError(f"{self.path}: cannot read the contexts: {exc}") from exc
 
     def close(self) -> None:
         with self._lock:

@@ -33,14 +33,17 @@ from psycopg.conninfo import conninfo_to_dict, make_conninfo
 from psycopg.rows import dict_row
 
 from fcpd.tuner.store import (
+    CONTEXTS_SQL,
     INSERT_COLUMNS,
     SCHEMA_VERSION,
     OnDuplicate,
+    StoredContext,
     StoreError,
     StoreUnavailableError,
     Trial,
     TrialStore,
     checked_rows,
+    contexts_from_rows,
     duplicate_message,
     select_trials_sql,
     trials_from_rows,
@@ -366,6 +369,17 @@ class PostgresTrialStore(TrialStore):
                                             self._location)
             except psycopg.Error as exc:
                 raise self._failure(exc, "cannot read trials") from exc
+
+    def contexts(self) -> list[StoredContext]:
+        with self._lock:
+            conn = self._connection()
+            try:
+                with conn.cursor() as cur:
+                    return contexts_from_rows(cur.execute(CONTEXTS_SQL))
+            except (ValueError, TypeError) as exc:
+                raise StoreError(f"{self._location}: cannot read the contexts: {exc}") from exc
+            except psycopg.Error as exc:
+                raise self._failure(exc, "cannot read the contexts") from exc
 
     def close(self) -> None:
         with self._lock:
