@@ -182,3 +182,18 @@ def test_a_step_that_would_re_measure_a_controller_run_twice_explores_instead() 
     explored = step(True)
     assert np.min(np.linalg.norm(X - explored, axis=1)) > REPEAT_RADIUS
     assert RULE.ok(explored.reshape(1, -1)).all()
+
+
+def test_a_point_lifted_onto_the_floor_and_rounded_is_still_deployable() -> None:
+    # from_unit rounds a gain to 6 decimals (1e-8 of a 0-50 range): the rule's tolerance of
+    # 1e-9 then called such a point off the rule, and the judge passed over it (found with
+    # the trace model, which lifts many candidates onto the floor).
+    from fcpd.config import BoundsConfig
+    from fcpd.tuner.space import SearchSpace
+
+    space = SearchSpace(BoundsConfig())
+    rule = IntegralRule(0.0, 50.0, 0.0, 50.0)
+    lifted = rule.lift(np.array([[0.47169606, 0.0, 0.25, 0.23]]))[0]  # Kp 23.584803
+    rounded = space.to_unit(space.from_unit(lifted))
+    assert rounded[1] < rule.ki_floor_unit(np.array([rounded[0]]))[0]  # just below it
+    assert rule.ok(rounded[None])[0]

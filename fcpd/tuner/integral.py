@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 KP_COLUMN, KI_COLUMN = 0, 1  # (kp, ki, kd, kdd) in the unit cube
+ROUNDING_TOL = 1e-6  # in unit coordinates
 
 
 @dataclass(frozen=True)
@@ -74,7 +75,10 @@ class IntegralRule:
     def ok(self, X: np.ndarray) -> np.ndarray:
         """Which rows of ``X`` (gains first, in unit coordinates) obey the rule."""
         X = np.atleast_2d(X)
-        ok: np.ndarray = X[:, KI_COLUMN] >= self.ki_floor_unit(X[:, KP_COLUMN]) - 1e-9
+        # The tolerance covers SearchSpace.from_unit's rounding (6 decimals of a gain, 1e-8
+        # of a 0-50 range): a point lifted onto the floor and rounded landed 1e-8 below it
+        # and was then no deployable incumbent (the trace model lifts many onto it).
+        ok: np.ndarray = X[:, KI_COLUMN] >= self.ki_floor_unit(X[:, KP_COLUMN]) - ROUNDING_TOL
         return ok
 
     def lift(self, X: np.ndarray) -> np.ndarray:
