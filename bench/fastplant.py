@@ -203,8 +203,13 @@ def _kernel_py(  # one flat loop on purpose: it is compiled
             u = st[P_U] - du_max
         st[P_U] = u
         st[CMD] = u
-        if len(trace) >= k:
-            trace[k - 1] = y
+        if len(trace) >= 3 * k:
+            # The measured force, the command sent after it and the head speed at the
+            # tick (the trace model's inputs, fcpd.tuner.tracemodel).
+            trace[3 * (k - 1)] = y
+            trace[3 * (k - 1) + 1] = u
+            rem_t = st[T] % layer_s
+            trace[3 * (k - 1) + 2] = speed[min(int(rem_t / 1e-4), n_speed - 1)]
         if t_stop <= 0.0:
             if t >= t_score:
                 n_scored += 1.0
@@ -259,6 +264,9 @@ class WindowResult:
     force_max_n: float
     mean_error_n: float
     trace: np.ndarray | None = None  # measured force per tick, when asked for
+    feed_trace: np.ndarray | None = None  # the command sent after each sample (mm³/s)
+    speed_trace: np.ndarray | None = None  # the head speed at each tick (mm/s)
+    score_from: int = 0  # the first scored tick (the settle time)
 
 
 class Lane:
@@ -310,14 +318,14 @@ class Lane:
     def _run(self, mode: int, gains: Gains, relay: np.ndarray, t_stop: float,
              keep_trace: bool) -> np.ndarray:
         noise, walk = self.noise.peek(self._max_ticks)
-        trace = np.empty(self._max_ticks if keep_trace else 0)
+        trace = np.empty(3 * self._max_ticks if keep_trace else 0)
         out = _kernel(mode, np.array(gains.as_tuple(), dtype=float), relay, self.reference_n,
                       self.pp, self.ap, self.sp, self.cp, self.speed, self.layer_s,
                       self.st, self.a_ring, self.s_ring, noise, walk, t_stop,
                       self.duration_s, self.settle_s, trace)
         used = int(out[0])
         self.noise.consume(used)
-        self._trace = trace[:used] if keep_trace else None
+        self._trace = trace[:3 * used].reshape(used, 3) if keep_trace else None
         return out
 
     def warmup(self, gains: Gains | None = None) -> None:
@@ -349,7 +357,13 @@ class Lane:
     def _result(self, out: np.ndarray) -> WindowResult:
         n = out[2] or math.nan
         return WindowResult(math.sqrt(out[1] / n), float(out[3]), float(out[4]),
-                            float(out[5] / n), self._trace)
+                            float(out[5] / n), *self._columns(),
+                            round(self.settle_s / self.period_s))
+
+    def _columns(self) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+        if self._trace is None:
+            return None, None, None
+        return self._trace[:, 0], self._trace[:, 1], self._trace[:, 2]
 
     @property
     def feed_mm3_s(self) -> float:

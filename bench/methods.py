@@ -30,6 +30,7 @@ from fcpd.loop.gains import Gains
 from fcpd.tuner.bo import PriorTrial, Tuner
 from fcpd.tuner.relay import RelayRule, relay_estimate, rule_gains
 from fcpd.tuner.space import GAIN_NAMES, SearchSpace
+from fcpd.tuner.tracemodel import WindowTrace
 
 N_DESIGN = 5  # manual + 4 space-filling points, as fcpd's default (n_initial = 4)
 
@@ -79,10 +80,14 @@ class FcpdMethod:
     """fcpd's Tuner, as the daemon drives it (its incumbent: ``Tuner.best()``)."""
 
     def __init__(self, cfg: FcpdConfig, seed: int, prior: list[PriorTrial] | None = None,
-                 tuner_overrides: dict[str, Any] | None = None) -> None:
+                 tuner_overrides: dict[str, Any] | None = None, traces: bool = False) -> None:
         tcfg = cfg.tuner.model_copy(update=tuner_overrides or {})
         self.tuner = Tuner(tcfg, seed, reference_n=cfg.control.reference_n, prior=prior or [])
         self._inc: Gains | None = None
+        # Tell each window with its trace (the trace model, fcpd.tuner.tracemodel), as the
+        # daemon does; without, the Tuner sees the costs alone, as a Python API caller.
+        self.wants_trace = traces
+        self._control = cfg.control
 
     def ask(self) -> Gains:
         g = self.tuner.ask()
@@ -93,7 +98,13 @@ class FcpdMethod:
         return g
 
     def tell(self, gains: Gains, result: WindowResult) -> None:
-        self.tuner.tell(gains, result.rmse_n)
+        trace = None
+        if self.wants_trace and result.trace is not None:
+            assert result.feed_trace is not None and result.speed_trace is not None
+            trace = WindowTrace.of(result.trace, result.feed_trace, result.speed_trace,
+                                   result.score_from, self._control.reference_n,
+                                   self._control)
+        self.tuner.tell(gains, result.rmse_n, trace)
         self._inc = None
 
     def incumbent(self) -> Gains:
@@ -317,6 +328,9 @@ FACTORIES: dict[str, Callable[[FcpdConfig, int], Method | RelayAutotune | FcpdRe
     "fcpd-no-drift-model": lambda cfg, seed: FcpdMethod(cfg, seed,
                                                         tuner_overrides=NO_DRIFT_MODEL),
     "fcpd-relay": FcpdRelay,
+    # The trace model (docs/tuner.md, "The window's trace as a model"): each window told
+    # with its force, feed and head-speed trace.
+    "fcpd-trace": lambda cfg, seed: FcpdMethod(cfg, seed, traces=True),
     "random": RandomSearch,
     "optuna-tpe": OptunaTpe,
     "skopt-gp": Skopt,
@@ -365,7 +379,8 @@ def run(method: Method | RelayAutotune | FcpdRelay, cfg: FcpdConfig, seed: int,
             # just fitted the GP to everything told so far, so it costs no extra fit.
             if out:
                 out[-1]["incumbent"] = list(method.incumbent().as_tuple())
-            res = window(g)
+            res = (lane.window(g, keep_trace=True)
+                   if lane is not None and getattr(method, "wants_trace", False) else window(g))
             method.tell(g, res)
         out.append({"gains": list(g.as_tuple()), "rmse_n": res.rmse_n,
                     "max_abs_error_n": res.max_abs_error_n, "incumbent": None})

@@ -247,6 +247,18 @@ class TunerConfig(_Section):
     # ran at least twice (within REPEAT_RADIUS, fcpd.tuner.bo) explores instead. Under
     # window noise EI re-measured one controller for the rest of the print (docs/tuner.md).
     explore_on_repeat: bool = True
+    # The window's trace as a model of the loop (fcpd.tuner.tracemodel; docs/tuner.md):
+    # once trace_model_after windows came with their force, feed and head-speed traces, a
+    # cold start proposes and judges by replaying candidates on an ARX model identified
+    # from every trace, instead of by GP + EI. Windows told without a trace (the Python
+    # API without one) leave the GP tuner as it was.
+    trace_model: bool = True
+    trace_model_after: int = Field(default=3, ge=1, le=50)
+    trace_model_candidates: int = Field(default=1024, ge=16, le=100_000)
+    # "linear": candidates scored by the loop without its clamp and slew limit (a filter
+    # per candidate); "clamped": by replaying fcpd's PID, clamp and slew included, on the
+    # model (slower; docs/tuner.md compares them).
+    trace_model_replay: Literal["linear", "clamped"] = "linear"
     # A tried controller replaces the incumbent only when the model judges it at least this
     # fraction cheaper. Near the optimum the judged means of many controllers differ by
     # less than a window's noise, and the incumbent changed hands among them (docs/tuner.md).

@@ -51,7 +51,19 @@ from fcpd.tuner.negtransfer import MIN_WEIGHT, GuardKind, guarded_model
 from fcpd.tuner.scaling import choose_exponent, scaled_rows
 from fcpd.tuner.space import SearchSpace
 from fcpd.tuner.store import short_repr
+from fcpd.tuner.tracemodel import (
+    TraceSuggestion,
+    WindowTrace,
+    chosen_windows,
+    normal_equations,
+    trace_judge,
+    trace_suggest,
+    window_rmse,
+)
 
+# The trace model keeps the newest this many windows' traces (fcpd.tuner.tracemodel;
+# 240 kB each at 1 kHz): a 60-window print keeps them all.
+TRACES_KEPT = 120
 # Zero-shot: how far (in the unit cube) the first controller may move from the best
 # controller an earlier print ran.
 ZERO_SHOT_STEP = 0.15
@@ -607,6 +619,12 @@ class Tuner:
         # The exponent of the gain scaling that carries earlier prints' controllers to this
         # reference (fcpd.tuner.scaling), as the last GP step chose it.
         self._scale_exponent = 0.0
+        # Windows told with their trace, by observation index, and the normal equations
+        # of those a trace-model step has already reduced (fcpd.tuner.tracemodel).
+        self._traces: dict[int, WindowTrace] = {}
+        self._equations: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._trace_rmse: dict[int, float] = {}  # each kept trace's own RMSE
+        self._trace_rmse_n = math.nan  # the trace model's RMSE of its incumbent (N)
 
     def _check_prior(self, i: int, p: PriorTrial) -> None:
         """Refuse an earlier print's trial the GP cannot use, naming it (0-based)."""
@@ -656,8 +674,17 @@ class Tuner:
         ``best(refit=False)`` needs no fit to be up to date."""
         return self._incumbent_at_n == self.n_observations
 
-    def tell(self, gains: Gains, cost: float) -> None:
-        """Report the cost of a window run with ``gains``.
+    @property
+    def trace_model_on(self) -> bool:
+        """Whether the next step proposes and judges by the window traces' model
+        (``cfg.trace_model``: a cold start with at least ``trace_model_after`` traces)."""
+        return (self.cfg.trace_model and not self.transfer
+                and len(self._traces) >= self.cfg.trace_model_after
+                and len(self._complete_costs) > 0)
+
+    def tell(self, gains: Gains, cost: float, trace: WindowTrace | None = None) -> None:
+        """Report the cost of a window run with ``gains``; ``trace``, if given, is the
+        window's force, feed and head speed tick by tick (fcpd.tuner.tracemodel).
 
         ``math.inf`` means the window diverged (a harness whose simulation blew up, an
         RMSE that overflowed): it is told as :meth:`tell_aborted` tells an aborted window,
@@ -684,6 +711,9 @@ class Tuner:
             # Decimal("1e400") became inf: it would have been told as a diverged window.
             raise ValueError(f"cost {short_repr(told)} is too large for a float; nothing was"
                              " told")
+        if trace is not None and not isinstance(trace, WindowTrace):
+            raise TypeError(f"trace must be a fcpd.tuner.tracemodel.WindowTrace or None, got"
+                            f" {type(trace).__name__}; nothing was told")
         if cost == math.inf:
             self.tell_aborted(gains)
             return
@@ -710,6 +740,12 @@ class Tuner:
                              " window); nothing was told")
         self._complete_costs.append(cost)
         self._tell(gains, cost)
+        if trace is not None and self.cfg.trace_model and not self.transfer:
+            # (Not kept where no trace-model step will use it: they piled up unreduced.)
+            i = self.n_observations - 1
+            self._traces[i] = trace
+            self._trace_rmse[i] = window_rmse(trace)
+            self._forget_old_traces()
         if self._provisional:
             capped = self.cfg.abort_cost_factor * max(self._complete_costs)
             for i in self._provisional:
@@ -926,8 +962,56 @@ class Tuner:
                 return design
         return self.space.from_unit(s.x)
 
+    def _forget_old_traces(self) -> None:
+        """Keep the newest TRACES_KEPT traces: a service prints one endless "print" (a
+        window every 10 s), and 240 kB a window grew without bound. A dropped window's
+        normal equations stay in the model, summed under key -1 (it is identified from
+        every window ever told); the judge then judges the kept windows' controllers."""
+        while len(self._traces) > TRACES_KEPT:
+            oldest = min(self._traces)
+            trace = self._traces.pop(oldest)
+            del self._trace_rmse[oldest]
+            # Reduced by a step already, or (every step failing) here: a few ms.
+            eq = self._equations.pop(oldest) if oldest in self._equations else None
+            g, h = eq if eq is not None else normal_equations(trace)
+            if -1 in self._equations:
+                g0, h0 = self._equations[-1]
+                g, h = g0 + g, h0 + h
+            self._equations[-1] = (g, h)
+
+    def _trace_args(self) -> tuple[Any, ...]:
+        # The controllers of the kept windows (all of a print up to TRACES_KEPT) and the
+        # incumbent: a service's endless print would otherwise judge every window ever.
+        first = min(self._traces) if self._traces else 0
+        aborted = set(self._aborted)
+        judged = [i for i in range(first, self.n_observations) if i not in aborted]
+        inc = self._incumbent
+        if inc is not None and 0 <= inc < first and inc not in aborted:
+            judged.insert(0, inc)
+        # Only the traces the step replays or has to reduce cross to the worker: all of
+        # them were 29 MB of pickle a window, in the daemon's process, beside the ticks.
+        windows = chosen_windows(self._trace_rmse)
+        needed = {*windows[0], *windows[1], *(i for i in self._traces
+                                              if i not in self._equations)}
+        return ({i: self._traces[i] for i in sorted(needed)}, dict(self._equations),
+                np.array(self._X)[:, :self.space.dim], judged, self.space, self.rule,
+                self.cfg.trace_model_candidates, self.seed * 100_003 + self.n_observations,
+                self._incumbent if self._incumbent is not None and self._incumbent >= 0
+                else None, self.cfg.trace_model_replay, windows)
+
+    def _accept_trace(self, s: TraceSuggestion) -> Gains:
+        self._equations.update(s.equations)
+        self._incumbent = s.incumbent_index
+        self._incumbent_at_n = self.n_observations
+        self._trace_rmse_n = math.exp(s.incumbent_log_cost)
+        self.last_ei = None
+        self.last_suggest_pid = s.pid
+        return self.space.from_unit(s.x)
+
     def ask(self) -> Gains:
         """The next gains to deploy (computed inline)."""
+        if self.trace_model_on:
+            return self._accept_trace(on_one_blas_thread(trace_suggest)(*self._trace_args()))
         design = self._next_design()
         if design is not None:
             return design
@@ -935,10 +1019,13 @@ class Tuner:
 
     async def ask_async(self, executor: Executor | None) -> Gains:
         """Like :meth:`ask`, with the GP numerics in ``executor`` (off the event loop)."""
+        loop = asyncio.get_running_loop()
+        if self.trace_model_on:
+            t = await loop.run_in_executor(executor, trace_suggest, *self._trace_args())
+            return self._accept_trace(t)
         design = self._next_design()
         if design is not None:
             return design
-        loop = asyncio.get_running_loop()
         s = await loop.run_in_executor(executor, suggest, *self._suggest_args())
         return self._accept(s)
 
@@ -959,6 +1046,19 @@ class Tuner:
             return None
         fresh = (self._incumbent is not None and self._incumbent >= 0
                  and self.incumbent_current)
+        if self.trace_model_on and (refit or fresh):
+            if refit:
+                traces, equations, tried, judged, space, rule, *_, windows = (
+                    self._trace_args())
+                j = on_one_blas_thread(trace_judge)(traces, equations, tried, judged, space,
+                                                    rule, self.cfg.trace_model_replay,
+                                                    windows[0])
+                self._equations.update(j.equations)
+                self._incumbent, self._incumbent_at_n = j.incumbent_index, n
+                self._trace_rmse_n = math.exp(j.incumbent_log_cost)
+            inc = self._incumbent
+            assert inc is not None
+            return Incumbent(self._gains[inc], inc, self._costs[inc], self._trace_rmse_n)
         if (n < 3 and not self.transfer) or (not refit and not fresh):
             i = deployable_argmin(without_aborted(np.array(self._y), self._aborted),
                                   np.array(self._X), self.rule)

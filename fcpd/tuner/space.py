@@ -95,6 +95,13 @@ class SearchSpace:
         x: np.ndarray = np.clip(self._warp(lin), 0.0, 1.0)
         return x
 
+    def gains_of(self, X: np.ndarray) -> np.ndarray:
+        """The gains (Kp, Ki, Kd, Kdd) at rows of unit-cube points, unrounded (clipped into
+        the cube, as :meth:`from_unit`), as an array of rows."""
+        lin = np.clip(self._unwarp(np.clip(np.asarray(X, dtype=float), 0.0, 1.0)), 0.0, 1.0)
+        out: np.ndarray = self.low + lin * (self.high - self.low)
+        return out
+
     def from_unit(self, x: np.ndarray) -> Gains:
         """The gains at a point of the unit cube (clipped into it), rounded for logs and
         files to 6 decimals, or for a gain whose range is under 1 (a box in other units,

@@ -1,0 +1,534 @@
+"""A window's trace as a model of the loop: the cost of any gains, predicted by replay.
+
+A window's RMSE is one noisy number, but the window also recorded, at every control tick,
+the force the sensor measured, the feed the PID commanded and the head's speed. From the
+traces of every window so far this module identifies a linear ARX model of the plant
+
+    y[k] = Σ a_i y[k−i] + Σ b_j u[k−j] + Σ c_j·φ(v[k−j]) + c_0 + r[k]
+
+(y the measured force, u the feed command, v the head speed with φ(v) = (v, √v), r the
+equation error: what the feed and the motion do not explain, the sensor's noise and
+drift included), and predicts any gains' RMSE by running fcpd's PID — its clamp, slew
+limit and anti-windup included — against the model with the *recorded* head speed and
+residual of a window. Every candidate then meets the same disturbance (common random
+numbers), so candidates are compared without the window-to-window noise that holds the
+GP's judgement back (docs/tuner.md, "The window's trace as a model").
+
+Nothing here knows fcpd's simulated plant: the model's orders and the basis φ are generic
+choices, and the model is fitted to whatever the traces hold. It needs the traces, which
+the daemon passes with each window (``Tuner.tell(..., trace=)``); a caller of the Python
+API that passes none gets the GP tuner alone.
+
+Plain numpy, vectorised over the candidates: 1024 candidates over a 10 s window at 1 kHz
+take about a second, so it runs where the GP runs, off the event loop.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+from scipy.signal import lfilter as _lfilter
+from scipy.signal import lfiltic as _lfiltic
+
+from fcpd.config import ControlConfig
+from fcpd.tuner.integral import IntegralRule
+from fcpd.tuner.space import SearchSpace
+
+# Model orders: force lags (the plant's own dynamics), feed lags (the actuator and sensor
+# delays, 5 + 2 + 1 ms on a typical extruder: 16 taps at 1 kHz cover them with room), head
+# speed lags (the motion's effect through the same sensor path).
+FORCE_LAGS, FEED_LAGS, SPEED_LAGS = 4, 16, 8
+HISTORY = max(FORCE_LAGS, FEED_LAGS, SPEED_LAGS)
+# The clamped replay holds each tick's force to [0, this × F_r] (the plant's own floor at
+# 0; the cap keeps a controller gone unstable on the model finite, and large).
+REPLAY_FORCE_CAP = 30.0
+
+
+@dataclass(frozen=True)
+class LoopConstants:
+    """What the replay needs to know of the PID (fcpd.loop.pid.DualDerivativePid)."""
+
+    period_s: float
+    u_max_mm3_s: float
+    du_max_mm3_s: float  # slew per period
+    derivative_scale: float
+    a_fast: float
+    a_slow: float
+
+    @classmethod
+    def of(cls, control: ControlConfig) -> LoopConstants:
+        period_s = 1.0 / control.rate_hz
+        return cls(period_s, control.u_max_mm3_s, control.slew_mm3_s2 * period_s,
+                   control.derivative_scale,
+                   1.0 - math.exp(-period_s / control.fast_tau_s),
+                   1.0 - math.exp(-period_s / control.slow_tau_s))
+
+
+@dataclass(frozen=True)
+class WindowTrace:
+    """One window, tick by tick: ``force_n`` the measured force, ``feed_mm3_s`` the command
+    the controller sent after that sample, ``head_speed_mm_s`` the head's speed; the
+    window is scored from tick ``score_from`` (its settle time) against ``reference_n``,
+    by the PID of ``loop``."""
+
+    force_n: np.ndarray
+    feed_mm3_s: np.ndarray
+    head_speed_mm_s: np.ndarray
+    score_from: int
+    reference_n: float
+    loop: LoopConstants
+
+    def __post_init__(self) -> None:
+        # Coerced and checked here, so a bad trace is refused when told, naming what is
+        # wrong (three 2-D traces were taken, and every later step failed in numpy).
+        for name in ("force_n", "feed_mm3_s", "head_speed_mm_s"):
+            try:
+                a = np.asarray(getattr(self, name), dtype=float)
+            except (TypeError, ValueError):
+                raise ValueError(f"trace: {name} must be numbers, one per tick") from None
+            if a.ndim != 1:
+                raise ValueError(f"trace: {name} must be one value per tick (1-D), got"
+                                 f" shape {a.shape}")
+            object.__setattr__(self, name, a)
+        if isinstance(self.score_from, bool) or not isinstance(self.score_from,
+                                                                int | np.integer):
+            raise ValueError(f"trace: score_from must be a tick index (an int), got"
+                             f" {self.score_from!r}")
+        if not isinstance(self.loop, LoopConstants):
+            raise ValueError(f"trace: loop must be LoopConstants (LoopConstants.of(control)),"
+                             f" got {type(self.loop).__name__}")
+        if isinstance(self.reference_n, bool) or not isinstance(self.reference_n,
+                                                                 int | float | np.floating):
+            raise ValueError(f"trace: reference_n must be a force in N, got"
+                             f" {self.reference_n!r}")
+        n = len(self.force_n)
+        if not len(self.feed_mm3_s) == len(self.head_speed_mm_s) == n:
+            raise ValueError(f"trace: force, feed and head speed differ in length"
+                             f" ({n}, {len(self.feed_mm3_s)}, {len(self.head_speed_mm_s)})")
+        if not HISTORY <= self.score_from < n - HISTORY:
+            raise ValueError(f"trace: score_from must be in [{HISTORY}, {n - HISTORY})"
+                             f" for {n} ticks (got {self.score_from})")
+        for name in ("force_n", "feed_mm3_s", "head_speed_mm_s"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                raise ValueError(f"trace: {name} holds a value that is not finite")
+        if not (math.isfinite(self.reference_n) and self.reference_n > 0):
+            raise ValueError(f"trace: reference_n must be a force > 0 (got"
+                             f" {self.reference_n!r})")
+
+    @classmethod
+    def of(cls, force_n: Sequence[float] | np.ndarray, feed_mm3_s: Sequence[float] | np.ndarray,
+           head_speed_mm_s: Sequence[float] | np.ndarray, score_from: int,
+           reference_n: float, control: ControlConfig) -> WindowTrace:
+        """A trace of float64 copies of the three series, for the PID ``control``
+        configures."""
+        return cls(np.array(force_n, dtype=float), np.array(feed_mm3_s, dtype=float),
+                   np.array(head_speed_mm_s, dtype=float), int(score_from),
+                   float(reference_n), LoopConstants.of(control))
+
+
+def lfilter(b: np.ndarray | list[float], a: np.ndarray | list[float],
+            x: np.ndarray, zi: np.ndarray | None = None) -> np.ndarray:
+    """scipy.signal.lfilter, typed (the output alone, also with an initial state)."""
+    if zi is None:
+        out: np.ndarray = _lfilter(b, a, x)
+        return out
+    y, _ = _lfilter(b, a, x, zi=zi)
+    out = y
+    return out
+
+
+def lfiltic(b: np.ndarray | list[float], a: np.ndarray | list[float],
+            y: np.ndarray | list[float], x: np.ndarray) -> np.ndarray:
+    """scipy.signal.lfiltic, typed."""
+    out: np.ndarray = _lfiltic(b, a, y, x)
+    return out
+
+
+def _speed_basis(v: np.ndarray) -> np.ndarray:
+    v = np.maximum(v, 0.0)
+    return np.stack([v, np.sqrt(v)], axis=1)
+
+
+def regressors(trace: WindowTrace) -> tuple[np.ndarray, np.ndarray]:
+    """The ARX regressor rows of ``trace`` (one per tick from :data:`HISTORY` on) and the
+    force each row explains."""
+    y, u = trace.force_n, trace.feed_mm3_s
+    phi = _speed_basis(trace.head_speed_mm_s)
+    n = len(y)
+    k = np.arange(HISTORY, n)
+    # Column blocks, newest lag first: y[k-1..k-NA], u[k-1..k-NB], phi[k..k-NV+1], 1.
+    ylags = sliding_window_view(y, FORCE_LAGS)[k - FORCE_LAGS][:, ::-1]
+    ulags = sliding_window_view(u, FEED_LAGS)[k - FEED_LAGS][:, ::-1]
+    vlags = sliding_window_view(phi, SPEED_LAGS, axis=0)[k - SPEED_LAGS + 1]  # (m, 2, NV)
+    vlags = vlags[:, :, ::-1].transpose(0, 2, 1).reshape(len(k), -1)
+    X = np.hstack([ylags, ulags, vlags, np.ones((len(k), 1))])
+    return X, y[HISTORY:]
+
+
+@dataclass(frozen=True)
+class ArxModel:
+    """The identified coefficients (see the module's docstring)."""
+
+    theta: np.ndarray
+
+    @classmethod
+    def identify(cls, traces: list[WindowTrace]) -> ArxModel:
+        """Least squares over every row of every trace."""
+        if not traces:
+            raise ValueError("identify: no traces")
+        X = np.vstack([regressors(t)[0] for t in traces])
+        T = np.concatenate([regressors(t)[1] for t in traces])
+        theta, *_ = np.linalg.lstsq(X, T, rcond=None)
+        return cls(theta)
+
+    def residual(self, trace: WindowTrace) -> np.ndarray:
+        """The equation error of ``trace`` under this model, tick by tick from HISTORY."""
+        X, y = regressors(trace)
+        out: np.ndarray = y - X @ self.theta
+        return out
+
+    def replay_rmse(self, gains: np.ndarray, trace: WindowTrace) -> np.ndarray:
+        """The force RMSE each row of ``gains`` (Kp, Ki, Kd, Kdd) would score over
+        ``trace``'s scored part, run against this model with the trace's head speed and
+        residual, from the trace's first :data:`HISTORY` ticks as they were recorded."""
+        return self.replay_many([(gains, trace)])[0]
+
+    def _exogenous(self, trace: WindowTrace, n: int) -> np.ndarray:
+        """The part of each tick's force that no controller changes: the motion's, the
+        constant and the residual (the first ``n`` ticks)."""
+        theta = self.theta
+        c = theta[FORCE_LAGS + FEED_LAGS:-1].reshape(SPEED_LAGS, 2)
+        phi = _speed_basis(trace.head_speed_mm_s[:n])
+        exo = np.full(n, theta[-1])
+        for j in range(SPEED_LAGS):
+            exo[HISTORY:] += phi[HISTORY - j:n - j] @ c[j]
+        exo[HISTORY:] += self.residual(trace)[:n - HISTORY]
+        return exo
+
+    def linear_rmse(self, gains: np.ndarray, trace: WindowTrace) -> np.ndarray:
+        """The RMSE each row of ``gains`` would score over ``trace``'s scored part, as
+        :meth:`replay_rmse` but with the loop linear (no clamp, slew or anti-windup) and
+        settled on the trace's first disturbance before its first tick: one recursive
+        filter per row (1024 rows in about half the clamped replay's time, and few rows
+        in far less: the replay's cost is per tick, this one's per row).
+
+        With A(q)y = B(q)u + w and the PID as u = −(N(q)/D(q))·y about F_r (derivatives
+        and integral on their filters; the integral makes the offset 0), the error is
+        y − F_r = D·w / (A·D + B·N), linear in the gains through N. An unstable row's
+        filter diverges: it scores as not finite, that is infinite."""
+        g = np.atleast_2d(np.asarray(gains, dtype=float))
+        d_poly, base, per_gain = self._loop_polynomials(trace.loop)
+        char = base + g @ per_gain  # each row's A·D + B·N
+        w = self._exogenous(trace, len(trace.force_n))[HISTORY:]
+        # D's filter starts with a history of the first disturbance, constant, so D·w is 0
+        # before it and the loop's filter starts at rest there: exactly the settled loop.
+        # (A lead-in of 2 s of that constant instead left a step's transient, up to 0.7 %
+        # of a candidate's RMSE: a review, 2026-12-21.)
+        zi = lfiltic(d_poly, [1.0], [], np.full(len(d_poly) - 1, w[0]))
+        x = lfilter(d_poly, [1.0], w, zi)
+        start = trace.score_from - HISTORY
+        out = np.empty(len(g))
+        with np.errstate(over="ignore", invalid="ignore"):
+            for i, c in enumerate(char):
+                e = lfilter([1.0], c, x)[start:]
+                out[i] = math.sqrt(float(np.mean(e * e)))
+        out[~np.isfinite(out)] = math.inf
+        return out
+
+    def _loop_polynomials(self, loop: LoopConstants) -> tuple[np.ndarray, np.ndarray,
+                                                              np.ndarray]:
+        """D (the PID's denominator), A·D and B·N's four per-gain parts, as coefficient
+        arrays in q⁻¹ of one length (see :meth:`linear_rmse`)."""
+        theta = self.theta
+        a_poly = np.concatenate([[1.0], -theta[:FORCE_LAGS]])
+        b_poly = np.concatenate([[0.0], theta[FORCE_LAGS:FORCE_LAGS + FEED_LAGS]])
+        one = np.array([1.0, -1.0])
+        fast = np.array([1.0, -(1.0 - loop.a_fast)])
+        slow = np.array([1.0, -(1.0 - loop.a_slow)])
+        d_poly = np.convolve(np.convolve(one, fast), slow)
+        twice = np.convolve(one, one)
+        parts = [d_poly, loop.period_s * np.convolve(fast, slow),
+                 loop.derivative_scale / loop.period_s * loop.a_fast
+                 * np.convolve(twice, slow),
+                 loop.derivative_scale / loop.period_s * loop.a_slow
+                 * np.convolve(twice, fast)]
+        size = len(b_poly) + len(d_poly) - 1
+
+        def pad(c: np.ndarray) -> np.ndarray:
+            out: np.ndarray = np.pad(c, (0, size - len(c)))
+            return out
+
+        base = pad(np.convolve(a_poly, d_poly))
+        per_gain = np.stack([pad(np.convolve(b_poly, c)) for c in parts])  # (4, size)
+        return d_poly, base, per_gain
+
+    def replay_many(self, jobs: Sequence[tuple[np.ndarray, WindowTrace]]) -> list[np.ndarray]:
+        """:meth:`replay_rmse` of several (gains, trace) pairs in one pass over the ticks
+        (the per-tick cost is numpy's call overhead, so one pass of all rows costs about
+        what one of them does). The traces must share the PID and F_r (one print's); a
+        longer one is replayed over the shortest one's ticks."""
+        if not jobs:
+            return []
+        loop, reference_n = jobs[0][1].loop, jobs[0][1].reference_n
+        if any(t.loop != loop or t.reference_n != reference_n for _, t in jobs):
+            raise ValueError("replay_many: the traces differ in their PID or F_r")
+        rows = [np.atleast_2d(np.asarray(g, dtype=float)) for g, _ in jobs]
+        g = np.vstack(rows)
+        m = len(g)
+        n = min(len(t.force_n) for _, t in jobs)
+        if any(t.score_from >= n for _, t in jobs):
+            # Nothing of it would be scored: it came out as an RMSE of 0 (a review).
+            raise ValueError(f"replay_many: a trace is scored from a tick at or past the"
+                             f" shortest trace's end ({n} ticks)")
+        theta = self.theta
+        a_rev = theta[:FORCE_LAGS][::-1].copy()
+        b_rev = theta[FORCE_LAGS:FORCE_LAGS + FEED_LAGS][::-1].copy()
+        # Each row's trace: its exogenous force, its first ticks, where it is scored.
+        traces = list(dict.fromkeys(id(t) for _, t in jobs))
+        by_id = {id(t): t for _, t in jobs}
+        exo = np.stack([self._exogenous(by_id[i], n) for i in traces], axis=1)  # (n, T)
+        column = np.concatenate([np.full(len(r), traces.index(id(t)))
+                                 for r, (_, t) in zip(rows, jobs, strict=True)])
+        score_from = np.concatenate([np.full(len(r), t.score_from)
+                                     for r, (_, t) in zip(rows, jobs, strict=True)])
+        # A rolling buffer of the last HISTORY ticks (+ a block, shifted down when full):
+        # the whole window for a thousand rows was 100 MB each for force and feed.
+        block = 1024
+        y = np.empty((HISTORY + block, m))
+        u = np.empty((HISTORY + block, m))
+        for j, i in enumerate(traces):
+            cols = column == j
+            t = by_id[i]
+            y[:HISTORY, cols] = t.force_n[:HISTORY, None]
+            u[:HISTORY, cols] = t.feed_mm3_s[:HISTORY, None]
+        kp, ki_dt = g[:, 0], g[:, 1] * loop.period_s
+        kd_s = loop.derivative_scale * g[:, 2] / loop.period_s
+        kdd_s = loop.derivative_scale * g[:, 3] / loop.period_s
+        integral = u[HISTORY - 1].copy()
+        u_prev = integral.copy()
+        fast = y[HISTORY - 1].copy()
+        slow = fast.copy()
+        sum_e2 = np.zeros(m)
+        cap = REPLAY_FORCE_CAP * reference_n
+        u_max, du_max = loop.u_max_mm3_s, loop.du_max_mm3_s
+        first_scored = int(score_from.min())
+        uniform = bool(np.all(score_from == first_scored))
+        pos = HISTORY
+        for k in range(HISTORY, n):
+            if pos == HISTORY + block:
+                y[:HISTORY] = y[block:]
+                u[:HISTORY] = u[block:]
+                pos = HISTORY
+            f = exo[k, column] + a_rev @ y[pos - FORCE_LAGS:pos] + b_rev @ u[pos - FEED_LAGS:pos]
+            np.clip(f, 0.0, cap, out=f)
+            y[pos] = f
+            d_fast = loop.a_fast * (f - fast)
+            d_slow = loop.a_slow * (f - slow)
+            fast += d_fast
+            slow += d_slow
+            e = reference_n - f
+            pd = kp * e - (kd_s * d_fast + kdd_s * d_slow)
+            candidate = integral + ki_dt * e
+            raw = pd + candidate
+            # fcpd.loop.pid's conditional integration, clamp and slew, row by row.
+            integral = np.where((raw > u_max) & (e > 0), np.maximum(integral, u_max - pd),
+                                np.where((raw < 0.0) & (e < 0), np.minimum(integral, -pd),
+                                         candidate))
+            cmd = np.clip(pd + integral, 0.0, u_max)
+            np.clip(cmd, u_prev - du_max, u_prev + du_max, out=cmd)
+            u_prev = cmd
+            u[pos] = cmd
+            pos += 1
+            if k >= first_scored:
+                sum_e2 += e * e if uniform else np.where(k >= score_from, e * e, 0.0)
+        rmse = np.sqrt(sum_e2 / (n - score_from))
+        out, start = [], 0
+        for r in rows:
+            out.append(rmse[start:start + len(r)])
+            start += len(r)
+        return out
+
+
+def predicted_log_cost(model: ArxModel, gains: np.ndarray,
+                       traces: Sequence[WindowTrace]) -> np.ndarray:
+    """The mean over ``traces`` of each row's ln(replayed RMSE), in one pass."""
+    runs = model.replay_many([(gains, t) for t in traces])
+    out: np.ndarray = np.mean([np.log(np.maximum(r, 1e-12)) for r in runs], axis=0)
+    return out
+
+
+def normal_equations(trace: WindowTrace) -> tuple[np.ndarray, np.ndarray]:
+    """``trace``'s share of the least-squares problem, XᵀX and Xᵀy: the model of many
+    windows is identified from these sums without holding every window's rows (60 windows
+    at 1 kHz are 540 000 rows of 37 numbers)."""
+    X, y = regressors(trace)
+    return X.T @ X, X.T @ y
+
+
+def identify(equations: Sequence[tuple[np.ndarray, np.ndarray]]) -> ArxModel:
+    """The model from the summed normal equations of some windows (columns scaled to
+    unit diagonal first: the force lags are nearly collinear at 1 kHz)."""
+    if not equations:
+        raise ValueError("identify: no traces")
+    G = sum(e[0] for e in equations)
+    h = sum(e[1] for e in equations)
+    d = np.sqrt(np.diag(G))
+    d[d == 0] = 1.0
+    theta_scaled, *_ = np.linalg.lstsq(G / np.outer(d, d), h / d, rcond=1e-13)
+    return ArxModel(theta_scaled / d)
+
+
+@dataclass(frozen=True)
+class TraceSuggestion:
+    """What one trace-model step produced (plain values: it crosses a process boundary)."""
+
+    x: np.ndarray  # the proposal, in the unit cube
+    incumbent_index: int  # which told observation the model judges best
+    incumbent_log_cost: float  # its predicted ln RMSE, averaged over the judging windows
+    equations: dict[int, tuple[np.ndarray, np.ndarray]]  # computed here, for the cache
+    pid: int
+
+
+# How many windows judge the tried controllers: spread over the print so far, the latest
+# included. Judged on the latest windows alone, the incumbent followed the moment's sensor
+# drift: at 0.2 N (seed 2) it moved from 1.00 to 1.27 x f* while every latest window
+# scored it best (docs/tuner.md). The proposal's search replays on SEARCH_WINDOWS of them.
+JUDGE_WINDOWS = 4
+SEARCH_WINDOWS = 2
+# The proposal's candidates: this share around the incumbent (a Gaussian cloud of this
+# std, in the unit cube), the rest uniform in the box.
+LOCAL_SHARE, LOCAL_STD = 0.2, 0.05
+ReplayMode = Literal["linear", "clamped"]
+
+
+# Only windows whose own RMSE is within this factor of the print's best judge or search:
+# a wild controller's window (the paper's hand tuning, 6 x f*, at 0.2 N) is one the linear
+# model explains worst, and with it among the judging windows its 15 % spreads between
+# controllers outweighed the 1-5 % of the others (seed 1: an incumbent at 1.13 x f* over
+# one at 1.03; docs/tuner.md).
+JUDGE_COST_RATIO = 1.5
+
+
+def window_rmse(trace: WindowTrace) -> float:
+    """The RMSE the window scored (from its settle time on)."""
+    e = trace.reference_n - trace.force_n[trace.score_from:]
+    return math.sqrt(float(np.mean(e * e)))
+
+
+def representative(rmse: Mapping[int, float]) -> list[int]:
+    """The windows fit to judge by (by index, with their own RMSE): those within
+    JUDGE_COST_RATIO of the best one's."""
+    best = min(rmse.values())
+    return [k for k in sorted(rmse) if rmse[k] <= JUDGE_COST_RATIO * best]
+
+
+def chosen_windows(rmse: Mapping[int, float]) -> tuple[list[int], list[int]]:
+    """The windows that judge (JUDGE_WINDOWS) and those the search replays on
+    (SEARCH_WINDOWS), of the traced windows whose RMSEs ``rmse`` gives."""
+    fit = representative(rmse)
+    return spread(fit, JUDGE_WINDOWS), spread(fit, SEARCH_WINDOWS)
+
+
+def spread(keys: Sequence[int], n: int) -> list[int]:
+    """``n`` of the sorted ``keys`` spread evenly over them, the last always in."""
+    keys = sorted(keys)
+    if len(keys) <= n:
+        return keys
+    picks = np.linspace(0, len(keys) - 1, n).round().astype(int)
+    return [keys[i] for i in dict.fromkeys(picks.tolist())]
+
+
+def log_costs(model: ArxModel, gains: np.ndarray, traces: Sequence[WindowTrace],
+              mode: ReplayMode) -> np.ndarray:
+    """Each row's ln RMSE on each of ``traces`` (one row of the result per trace): by the
+    linear loop or the clamped replay."""
+    if mode == "clamped":
+        runs = model.replay_many([(gains, t) for t in traces])
+    else:
+        runs = [model.linear_rmse(gains, t) for t in traces]
+    with np.errstate(divide="ignore"):
+        out: np.ndarray = np.log(np.array(runs))
+    return out
+
+
+def trace_suggest(traces: dict[int, WindowTrace],
+                  equations: dict[int, tuple[np.ndarray, np.ndarray]],
+                  tried_unit: np.ndarray, judged: Sequence[int], space: SearchSpace,
+                  rule: IntegralRule, n_candidates: int, seed: int,
+                  centre: int | None = None, mode: ReplayMode = "linear",
+                  windows: tuple[Sequence[int], Sequence[int]] | None = None,
+                  ) -> TraceSuggestion:
+    """One step of the trace model: identify it on every window's trace (``traces`` and
+    the cached ``equations`` of some, by observation index), judge the tried controllers
+    ``judged`` (indices into ``tried_unit``, unit-cube rows) on :data:`JUDGE_WINDOWS`
+    windows spread over the print, and propose the candidate that scores best on
+    :data:`SEARCH_WINDOWS` of them: uniform in the box, and a share around ``centre``
+    (the last incumbent; by default the judge's). The proposal and the candidates obey
+    the integral ``rule``. ``windows``: the judging and the search windows' indices
+    (:func:`chosen_windows`; by default chosen from ``traces``, which must then hold
+    every traced window; given, ``traces`` need hold only those and the windows whose
+    equations are not in ``equations``)."""
+    if windows is None:
+        windows = chosen_windows({k: window_rmse(t) for k, t in traces.items()})
+    j = trace_judge(traces, equations, tried_unit, judged, space, rule, mode, windows[0])
+    if centre is None or centre not in judged:
+        centre = j.incumbent_index
+    rng = np.random.default_rng(seed)
+    n_local = int(LOCAL_SHARE * n_candidates)
+    cand = rule.lift(np.vstack([
+        rng.random((n_candidates - n_local, space.dim)),
+        np.clip(tried_unit[centre] + LOCAL_STD * rng.standard_normal((n_local, space.dim)),
+                0.0, 1.0)]))
+    search = [traces[i] for i in windows[1]]
+    scores = log_costs(j.model, space.gains_of(cand), search, mode).mean(axis=0)
+    best = int(np.argmin(np.where(np.isfinite(scores), scores, np.inf)))
+    return TraceSuggestion(cand[best], j.incumbent_index, j.incumbent_log_cost, j.equations,
+                           os.getpid())
+
+
+@dataclass(frozen=True)
+class TraceJudgement:
+    """The trace model's incumbent (see :func:`trace_judge`)."""
+
+    model: ArxModel
+    incumbent_index: int
+    incumbent_log_cost: float
+    equations: dict[int, tuple[np.ndarray, np.ndarray]]  # computed here, for the cache
+
+
+def trace_judge(traces: dict[int, WindowTrace],
+                equations: dict[int, tuple[np.ndarray, np.ndarray]],
+                tried_unit: np.ndarray, judged: Sequence[int], space: SearchSpace,
+                rule: IntegralRule, mode: ReplayMode = "linear",
+                judging: Sequence[int] | None = None) -> TraceJudgement:
+    """Identify the model and judge the tried controllers ``judged`` by their mean ln
+    RMSE over :data:`JUDGE_WINDOWS` windows spread over the print; the best that obeys
+    ``rule`` (any, when none does)."""
+    if not judged:
+        raise ValueError("trace_judge: no tried controller to judge")
+    new = {i: normal_equations(t) for i, t in traces.items() if i not in equations}
+    model = identify([*equations.values(), *new.values()])
+    keys = list(judging) if judging is not None else chosen_windows(
+        {k: window_rmse(t) for k, t in traces.items()})[0]
+    judged = list(judged)
+    logs = log_costs(model, space.gains_of(tried_unit[judged]), [traces[i] for i in keys],
+                     mode)
+    # A controller is not judged on its own window: replayed there it scores what it
+    # scored (the residual carries the model's misfit), on the others what the model
+    # predicts, and that edge made each newest controller the incumbent (at 0.2 N, seed
+    # 1, the last one, 1.13 x f*, over one at 1.04: docs/tuner.md).
+    own = np.array(keys)[:, None] == np.array(judged)[None, :]
+    if len(keys) > 1:
+        logs = np.where(own, np.nan, logs)
+    with np.errstate(invalid="ignore"):
+        judge = np.nanmean(np.where(np.isfinite(logs) | np.isnan(logs), logs, np.inf), axis=0)
+    judge = np.where(np.isnan(judge) | ~np.isfinite(judge), np.inf, judge)
+    ok = rule.ok(tried_unit[judged])
+    pick = int(np.argmin(np.where(ok, judge, np.inf))) if ok.any() else int(np.argmin(judge))
+    return TraceJudgement(model, judged[pick], float(judge[pick]), new)

@@ -1,0 +1,308 @@
+"""The trace model (fcpd.tuner.tracemodel): identification, replay, and the Tuner's use."""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+import pytest
+from scipy.stats import spearmanr
+
+from fcpd.config import FcpdConfig, TunerConfig
+from fcpd.hal.sim.printer import SimulatedPrinter
+from fcpd.loop.gains import Gains
+from fcpd.loop.pid import DualDerivativePid
+from fcpd.tuner.bo import Tuner
+from fcpd.tuner.tracemodel import (
+    FEED_LAGS,
+    FORCE_LAGS,
+    HISTORY,
+    SPEED_LAGS,
+    ArxModel,
+    LoopConstants,
+    WindowTrace,
+    identify,
+    normal_equations,
+    predicted_log_cost,
+    regressors,
+    representative,
+    spread,
+    window_rmse,
+)
+
+CFG = FcpdConfig().with_overrides({"control": {"reference_n": 0.3}, "sim": {"seed": 5}})
+
+
+class Print:
+    """fcpd's simulated printer and PID, window by window, recording each window's trace
+    as the daemon would (the pure-Python plant: about 0.1 s a window)."""
+
+    def __init__(self, cfg: FcpdConfig = CFG) -> None:
+        self.cfg = cfg
+        self.printer = SimulatedPrinter(cfg.sim, cfg.control.rate_hz)
+        self.period_s = self.printer.period_s
+        self.pid = DualDerivativePid(cfg.control, Gains(5.0, 10.0, 0.0, 0.0), self.period_s)
+        self.ref = cfg.control.reference_n
+        for _ in range(round(cfg.window.warmup_s / self.period_s)):
+            self._tick()
+
+    def _tick(self) -> tuple[float, float, float]:
+        s = self.printer._tick()
+        u = self.pid.step(self.ref, s.force_n)
+        self.printer.command_mm3_s = u
+        return s.force_n, u, self.printer.motion.state().head_speed_mm_s
+
+    def window(self, gains: Gains) -> tuple[float, WindowTrace]:
+        self.pid.set_gains(gains)
+        n = round(self.cfg.window.duration_s / self.period_s)
+        rows = np.array([self._tick() for _ in range(n)])
+        score_from = round(self.cfg.window.settle_s / self.period_s)
+        rmse = float(np.sqrt(np.mean((self.ref - rows[score_from:, 0]) ** 2)))
+        return rmse, WindowTrace.of(rows[:, 0], rows[:, 1], rows[:, 2], score_from,
+                                    self.ref, self.cfg.control)
+
+    def close(self) -> None:
+        self.printer.close()
+
+
+@pytest.fixture(scope="module")
+def three_windows() -> list[tuple[Gains, float, WindowTrace]]:
+    p = Print()
+    out = []
+    for g in (Gains(5.0, 10.0, 0.0, 0.0), Gains(15.0, 10.0, 10.0, 10.0),
+              Gains(25.0, 15.0, 20.0, 0.0)):
+        rmse, trace = p.window(g)
+        out.append((g, rmse, trace))
+    p.close()
+    return out
+
+
+def test_a_trace_that_cannot_be_replayed_is_refused_with_what_is_wrong() -> None:
+    ok = np.zeros(100)
+    ctl = CFG.control
+    with pytest.raises(ValueError, match="differ in length"):
+        WindowTrace.of(ok, ok[:99], ok, 50, 0.3, ctl)
+    with pytest.raises(ValueError, match="score_from must be in"):
+        WindowTrace.of(ok, ok, ok, 95, 0.3, ctl)
+    bad = ok.copy()
+    bad[3] = math.nan
+    with pytest.raises(ValueError, match="feed_mm3_s holds a value that is not finite"):
+        WindowTrace.of(ok, bad, ok, 50, 0.3, ctl)
+    with pytest.raises(ValueError, match="reference_n must be a force > 0"):
+        WindowTrace.of(ok, ok, ok, 50, 0.0, ctl)
+    # Three 2-D traces were taken, and every later step failed inside numpy (a review).
+    with pytest.raises(ValueError, match=r"force_n must be one value per tick \(1-D\)"):
+        WindowTrace(np.zeros((100, 1)), ok, ok, 50, 0.3, LoopConstants.of(ctl))
+    with pytest.raises(ValueError, match="score_from must be a tick index"):
+        WindowTrace(ok, ok, ok, 50.5, 0.3, LoopConstants.of(ctl))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="loop must be LoopConstants"):
+        WindowTrace(ok, ok, ok, 50, 0.3, None)  # type: ignore[arg-type]
+    listed = WindowTrace(list(ok), ok, ok, 50, 0.3, LoopConstants.of(ctl))  # type: ignore[arg-type]
+    assert isinstance(listed.force_n, np.ndarray) and listed.force_n.dtype == float
+
+
+def test_the_regressors_are_the_lags_the_model_says() -> None:
+    rng = np.random.default_rng(1)
+    y, u, v = rng.random(60), rng.random(60), 100 * rng.random(60)
+    X, target = regressors(WindowTrace.of(y, u, v, 30, 0.3, CFG.control))
+    k = 40  # any tick
+    row = X[k - HISTORY]
+    expect = [*(y[k - i] for i in range(1, FORCE_LAGS + 1)),
+              *(u[k - j] for j in range(1, FEED_LAGS + 1))]
+    for j in range(SPEED_LAGS):
+        expect += [v[k - j], math.sqrt(v[k - j])]
+    assert np.allclose(row, [*expect, 1.0]) and target[k - HISTORY] == y[k]
+    assert X.shape == (60 - HISTORY, FORCE_LAGS + FEED_LAGS + 2 * SPEED_LAGS + 1)
+
+
+def test_the_normal_equations_identify_what_least_squares_on_all_rows_does(
+        three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
+    traces = [t for _, _, t in three_windows]
+    X = np.vstack([regressors(t)[0] for t in traces])
+    y = np.concatenate([regressors(t)[1] for t in traces])
+    direct = ArxModel(np.linalg.lstsq(X, y, rcond=None)[0])
+    summed = identify([normal_equations(t) for t in traces])
+    g = np.array([[20.0, 20.0, 10.0, 0.0], [25.0, 15.0, 30.0, 0.0], [5.0, 10.0, 0.0, 0.0]])
+    assert np.allclose(direct.replay_rmse(g, traces[-1]), summed.replay_rmse(g, traces[-1]),
+                       rtol=1e-6)
+    # The one-step fit explains the force to about the sensor's noise (3 mN simulated).
+    assert 1e-3 < float(np.std(summed.residual(traces[-1]))) < 6e-3
+
+
+def test_replaying_the_controller_that_ran_gives_back_its_window(
+        three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
+    # The residual carries what the model does not explain, so the controller that made
+    # the trace, replayed on it, scores (nearly) what it scored: only its state at the
+    # switch is approximated.
+    model = identify([normal_equations(t) for _, _, t in three_windows])
+    for g, rmse, trace in three_windows:
+        replayed = float(model.replay_rmse(np.array([g.as_tuple()]), trace)[0])
+        assert replayed == pytest.approx(rmse, rel=0.02)
+
+
+def test_the_model_ranks_controllers_as_the_printer_does(
+        three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
+    # Eight controllers from gentle to aggressive, each run for a window on the same
+    # simulated print, against the model's prediction from the three windows before.
+    model = identify([normal_equations(t) for _, _, t in three_windows])
+    trials = [Gains(5, 10, 0, 0), Gains(10, 10, 5, 0), Gains(15, 15, 20, 0),
+              Gains(22, 15, 35, 0), Gains(30, 20, 10, 0), Gains(40, 30, 0, 0),
+              Gains(50, 50, 0, 0), Gains(20, 40, 80, 60)]
+    p = Print()
+    measured = [p.window(g)[0] for g in trials]
+    p.close()
+    predicted = predicted_log_cost(model, np.array([g.as_tuple() for g in trials]),
+                                   [t for _, _, t in three_windows])
+    rho = spearmanr(predicted, np.log(measured)).statistic
+    assert rho > 0.8, (rho, measured, np.exp(predicted))
+
+
+def test_a_tuner_told_traces_proposes_and_judges_by_the_trace_model() -> None:
+    p = Print()
+    tuner = Tuner(TunerConfig(initial="manual", manual_gains={"kp": 5.0, "ki": 10.0}), 3,
+                  reference_n=0.3)
+    told = []
+    for w in range(6):
+        g = tuner.ask()
+        on = tuner.trace_model_on
+        assert on == (w >= 3)  # after trace_model_after = 3 windows with their traces
+        rmse, trace = p.window(g)
+        tuner.tell(g, rmse, trace)
+        told.append((g, rmse))
+        if on:
+            assert tuner.last_ei is None  # not a GP step
+            assert not tuner.space.outside(g) and tuner.rule.ok(tuner.space.to_unit(g))
+    p.close()
+    best = tuner.best()
+    assert best is not None and best.gains in [g for g, _ in told]
+    assert best.gains == tuner.best(refit=False).gains  # type: ignore[union-attr]
+    # The trace model's incumbent beats the hand-picked first controller, which ran 0.08 N.
+    assert best.observed_cost < 0.5 * told[0][1]
+    assert 0 < best.predicted_cost < 0.1
+
+
+def test_the_trace_model_step_runs_in_a_worker_process_and_agrees_with_inline() -> None:
+    p = Print()
+    windows = []
+    for g in (Gains(5.0, 10.0, 0.0, 0.0), Gains(15.0, 10.0, 10.0, 10.0),
+              Gains(25.0, 15.0, 20.0, 0.0)):
+        windows.append((g, *p.window(g)))
+    p.close()
+
+    def fresh() -> Tuner:
+        t = Tuner(TunerConfig(), 9, reference_n=0.3)
+        for g, rmse, trace in windows:
+            t.tell(g, rmse, trace)
+        return t
+
+    import asyncio
+
+    inline = fresh().ask()
+    with ProcessPoolExecutor(1) as pool:
+        remote = asyncio.run(fresh().ask_async(pool))
+    assert inline == remote
+
+
+def test_a_trace_of_the_wrong_type_is_refused_and_nothing_is_told() -> None:
+    tuner = Tuner(TunerConfig(), 1)
+    with pytest.raises(TypeError, match=r"trace must be a fcpd\.tuner\.tracemodel\.WindowTrace"):
+        tuner.tell(Gains(5, 10, 0, 0), 0.05, np.zeros((10, 3)))  # type: ignore[arg-type]
+    assert tuner.n_observations == 0
+
+
+def test_without_traces_or_with_the_model_off_the_tuner_is_the_gp_tuner(
+        three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
+    plain, off = Tuner(TunerConfig(), 4), Tuner(TunerConfig(trace_model=False), 4)
+    for g, rmse, trace in three_windows:
+        plain.tell(g, rmse)
+        off.tell(g, rmse, trace)
+    assert not plain.trace_model_on and not off.trace_model_on
+    assert plain.ask() == off.ask()
+
+
+def test_the_linear_loop_scores_as_the_clamped_replay_where_the_clamp_rests(
+        three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
+    model = identify([normal_equations(t) for _, _, t in three_windows])
+    trace = three_windows[-1][2]
+    calm = np.array([[20.0, 15.0, 10.0, 0.0], [23.0, 20.0, 30.0, 5.0], [15.0, 10.0, 10.0, 10.0]])
+    assert np.allclose(model.linear_rmse(calm, trace), model.replay_rmse(calm, trace),
+                       rtol=0.05)
+    # A loop the linear model calls unstable scores infinite, never best.
+    wild = np.array([[50.0, 50.0, 100.0, 100.0]])
+    assert model.linear_rmse(wild, trace)[0] == math.inf
+
+
+def test_the_judging_windows_are_spread_over_the_print_the_latest_in() -> None:
+    assert spread([3, 1, 2], 4) == [1, 2, 3]
+    assert spread(list(range(10)), 4) == [0, 3, 6, 9]
+    assert spread(list(range(60)), 2) == [0, 59]
+
+
+def test_a_controller_is_not_judged_on_its_own_window(
+        three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
+    # Replayed on its own window a controller scores what it scored; on the others what
+    # the model predicts. With its own window in, the newest controller kept winning.
+    from fcpd.config import BoundsConfig
+    from fcpd.tuner.integral import NO_RULE
+    from fcpd.tuner.space import SearchSpace
+    from fcpd.tuner.tracemodel import trace_judge
+
+    space = SearchSpace(BoundsConfig())
+    traces = {i: t for i, (_, _, t) in enumerate(three_windows)}
+    unit = np.array([space.to_unit(g) for g, _, _ in three_windows])
+    j = trace_judge(traces, {}, unit, [0, 1, 2], space, NO_RULE)
+    gains = space.gains_of(unit)
+    # Window 0 (0.08 N, against 0.037 N for the others) is no window to judge by.
+    assert representative({k: window_rmse(t) for k, t in traces.items()}) == [1, 2]
+    logs = {k: np.log(j.model.linear_rmse(gains, traces[k])) for k in (1, 2)}
+    expect = [np.mean([logs[k][i] for k in (1, 2) if k != i]) for i in range(3)]
+    assert j.incumbent_index == int(np.argmin(expect))
+    assert j.incumbent_log_cost == pytest.approx(min(expect), rel=1e-12)
+
+
+def test_a_long_print_keeps_a_bounded_number_of_traces_and_every_windows_equations(
+        three_windows: list[tuple[Gains, float, WindowTrace]],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # A service is one endless print: its traces (240 kB a window) must not pile up.
+    from fcpd.tuner import bo
+
+    monkeypatch.setattr(bo, "TRACES_KEPT", 4)
+    tuner = Tuner(TunerConfig(trace_model_candidates=64), 2, reference_n=0.3)
+    windows = three_windows * 3  # nine windows, the same three traces again
+    for g, rmse, trace in windows:
+        if tuner.trace_model_on:
+            tuner.ask()  # reduces the traces told so far to their normal equations
+        tuner.tell(g, rmse, trace)
+    assert len(tuner._traces) <= 5 and min(tuner._traces) >= 4
+    assert -1 in tuner._equations
+    # The folded sums plus the kept windows' equations are every window's.
+    kept = {i: normal_equations(t) for i, t in tuner._traces.items()
+            if i not in tuner._equations}
+    model = identify([*tuner._equations.values(), *kept.values()])
+    every = identify([normal_equations(t) for _, _, t in windows])
+    rows = np.array([[20.0, 15.0, 10.0, 0.0]])
+    assert model.linear_rmse(rows, windows[-1][2]) == pytest.approx(
+        every.linear_rmse(rows, windows[-1][2]), rel=1e-6)
+    assert tuner.best() is not None
+
+
+def test_a_replay_with_nothing_to_score_is_refused(
+        three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
+    model = identify([normal_equations(t) for _, _, t in three_windows])
+    long, = [t for _, _, t in three_windows[:1]]
+    n = len(long.force_n)
+    short = WindowTrace(long.force_n[:n // 2], long.feed_mm3_s[:n // 2],
+                        long.head_speed_mm_s[:n // 2], 100, 0.3, long.loop)
+    late = WindowTrace(long.force_n, long.feed_mm3_s, long.head_speed_mm_s, n - 100, 0.3,
+                       long.loop)
+    with pytest.raises(ValueError, match="scored from a tick at or past the shortest"):
+        model.replay_many([(np.array([[20.0, 15.0, 10.0, 0.0]]), t) for t in (short, late)])
+
+
+def test_traces_no_step_will_use_are_not_kept(
+        three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
+    off = Tuner(TunerConfig(trace_model=False), 1)
+    for g, rmse, trace in three_windows:
+        off.tell(g, rmse, trace)
+    assert off._traces == {} and off.n_observations == 3
