@@ -39,10 +39,11 @@ from fcpd.loop.gains import Gains
 from fcpd.loop.guard import Fault, FaultKind, Guard, GuardState
 from fcpd.loop.relay import RelayResult
 from fcpd.loop.watchdog import Watchdog
-from fcpd.loop.window import WindowRecord
+from fcpd.loop.window import WindowRecord, WindowSeries
 from fcpd.rt import tune_for_realtime
 from fcpd.sdnotify import Notifier
 from fcpd.tuner.bo import Incumbent, PriorTrial, Tuner
+from fcpd.tuner.tracemodel import WindowTrace
 
 log = structlog.get_logger("fcpd.daemon")
 
@@ -276,6 +277,9 @@ class Daemon:
             guard=self.guard, relay=cfg.tuner if relay else None,
         )
         self.loop.fault_listeners.append(self._fault_from_any_thread)
+        # The tuner's trace model learns from every window's series (a cold start only).
+        self.loop.keep_traces = (self.tuner is not None and cfg.tuner.trace_model
+                                 and not self.tuner.transfer)
         self.watchdog = Watchdog(self.loop, hal.clock)
         # A bounded run (a simulation, a test) or one on virtual time has nobody to re-arm
         # it, so a fault ends it; a service (no window budget) stays up, extruder
@@ -502,7 +506,22 @@ class Daemon:
             self.tuner_failures = 0
         return gains
 
-    def _tell(self, rec: WindowRecord, relay: RelayResult | None) -> None:
+    def _window_trace(self, rec: WindowRecord,
+                      series: WindowSeries | None) -> WindowTrace | None:
+        """The window's series as the trace model takes it, or None: not kept (a missed
+        sample, the ramp, the model off), or too short to replay (a settle time of a few
+        ticks)."""
+        if series is None:
+            return None
+        try:
+            return WindowTrace.of(series.force_n, series.feed_mm3_s, series.head_speed_mm_s,
+                                  series.score_from, rec.reference_n, self.cfg.control)
+        except ValueError as exc:
+            log.debug("window trace not used", window=rec.index, reason=str(exc))
+            return None
+
+    def _tell(self, rec: WindowRecord, relay: RelayResult | None,
+              series: WindowSeries | None = None) -> None:
         """Tell the tuner a finished window. A tuner that refuses it (or fails) counts as
         a tuner failure, as a failed proposal does: the print goes on, and after
         MAX_TUNER_FAILURES in a row on the best controller so far."""
@@ -516,7 +535,7 @@ class Daemon:
                 if relay.fallback is None:
                     tuner.seed_first(relay.gains)
             elif rec.scored:
-                tuner.tell(rec.gains, rec.cost)
+                tuner.tell(rec.gains, rec.cost, self._window_trace(rec, series))
             elif rec.status == "aborted":
                 # NaN: aborted before its settle time ended, nothing scored (None to the
                 # tuner, which refuses a NaN RMSE since 2026-12-21).
@@ -536,6 +555,10 @@ class Daemon:
 
     async def _tune(self) -> None:
         while (rec := await self.loop.windows.get()) is not None:
+            # The series goes to the tuner alone: records are kept for the whole run, and
+            # a service's run is endless (240 kB a window kept on them grew without bound:
+            # a review, 2026-12-21).
+            series, rec = rec.trace, dataclasses.replace(rec, trace=None)
             self.result.records.append(rec)
             self._unwritten = rec
             if self._on_record is not None:
@@ -553,7 +576,7 @@ class Daemon:
                 # The relay window is no PID trial: never told. Its gains (or the manual
                 # fallback) become the first PID controller.
                 finished = rec.status != "partial"
-            self._tell(rec, relay)
+            self._tell(rec, relay, series)
             more = self.max_windows is None or self.loop.stats.windows_n < self.max_windows
             if finished and more and not self.result.interrupted:
                 if relay is not None and self.tuner is None:
@@ -760,6 +783,7 @@ class Daemon:
             rec = queue.get_nowait()
             if rec is None:
                 continue
+            rec = dataclasses.replace(rec, trace=None)
             self.result.records.append(rec)
             unwritten.append(rec)
             if self._on_record is not None:

@@ -7,6 +7,7 @@ import contextlib
 import dataclasses
 import io
 import itertools
+import json
 import math
 import os
 import signal
@@ -22,7 +23,7 @@ import pytest
 from structlog.testing import capture_logs
 
 from fcpd.config import FcpdConfig
-from fcpd.daemon import Daemon, Hal, worker_pool
+from fcpd.daemon import Daemon, DaemonResult, Hal, worker_pool
 from fcpd.hal.clock import VirtualClock
 from fcpd.hal.interfaces import FeedDrive, ForceSensor, MotionMonitor
 from fcpd.hal.sim.printer import SimulatedPrinter
@@ -30,8 +31,9 @@ from fcpd.hal.types import ForceSample, MotionState
 from fcpd.loop.control import ControlLoop
 from fcpd.loop.gains import Gains
 from fcpd.loop.guard import FaultKind
-from fcpd.loop.window import WindowRecord
+from fcpd.loop.window import WindowAccumulator, WindowRecord
 from fcpd.tuner.space import SearchSpace
+from fcpd.tuner.tracemodel import WindowTrace
 from tests.realtime import REALTIME_GUARD
 
 
@@ -268,11 +270,11 @@ def test_a_window_the_tuner_refuses_does_not_stop_the_print() -> None:
         real_tell = tuner.tell
         refused: list[Gains] = []
 
-        def picky_tell(gains: Gains, cost: float) -> None:
+        def picky_tell(gains: Gains, cost: float, trace: WindowTrace | None = None) -> None:
             if len(refused) == 0 and tuner.n_observations == 2:
                 refused.append(gains)
                 raise ValueError("gains outside the search box")
-            real_tell(gains, cost)
+            real_tell(gains, cost, trace)
 
         tuner.tell = picky_tell  # type: ignore[method-assign]
         result = await daemon.run()
@@ -302,7 +304,7 @@ def test_a_tuner_that_refuses_every_window_is_given_up_after_the_limit() -> None
         asked = {"n": 0}
         real_ask = tuner.ask
 
-        def refuse(gains: Gains, cost: float) -> None:
+        def refuse(gains: Gains, cost: float, trace: WindowTrace | None = None) -> None:
             raise ValueError("no")
 
         def counting_ask() -> Gains:
@@ -895,3 +897,84 @@ def test_an_aborted_window_with_nothing_scored_shows_no_nan_and_counts_in_the_pl
     text = out.getvalue()
     assert "Interrupted after 3 of 3 windows." in text
     assert "Windows              2 scored, 1 aborted" in text
+
+
+def test_the_daemon_tells_each_window_with_its_trace_and_keeps_it_out_of_the_records(
+) -> None:
+    # The trace model (fcpd.tuner.tracemodel) learns from every window's series: the
+    # daemon keeps them and tells them, and the run folder's records stay as they were.
+    cfg = FcpdConfig().with_overrides({"window": {"duration_s": 2.0, "settle_s": 0.5,
+                                                  "warmup_s": 1.5},
+                                       "tuner": {"initial": "manual"}})
+    told: list[WindowTrace | None] = []
+
+    async def main() -> DaemonResult:
+        daemon = virtual_daemon(cfg, max_windows=5)
+        tuner = daemon.tuner
+        assert tuner is not None and daemon.loop.keep_traces
+        real_tell = tuner.tell
+
+        def spy(gains: Gains, cost: float, trace: WindowTrace | None = None) -> None:
+            told.append(trace)
+            real_tell(gains, cost, trace)
+
+        tuner.tell = spy  # type: ignore[method-assign]
+        result = await daemon.run()
+        assert tuner.trace_model_on
+        return result
+
+    result = asyncio.run(main())
+    assert len(told) == 5 and all(t is not None for t in told)
+    rec, trace = result.records[0], told[0]
+    assert trace is not None and len(trace.force_n) == 2000 and trace.score_from == 500
+    # The series is what the window scored: its RMSE from the settle time on.
+    e = rec.reference_n - trace.force_n[trace.score_from:]
+    assert math.sqrt(float(np.mean(e * e))) == pytest.approx(rec.rmse_n, rel=1e-12)
+    assert np.mean(trace.feed_mm3_s[500:]) == pytest.approx(rec.feed_mean_mm3_s, rel=1e-12)
+    assert np.mean(trace.head_speed_mm_s[500:]) == pytest.approx(rec.head_speed_mean_mm_s,
+                                                                 rel=1e-12)
+    assert "trace" not in rec.as_dict()
+    json.dumps(rec.as_dict())  # plain data still
+    # The records the run keeps (for its whole length: a service's is endless) hold no
+    # series; 240 kB a window on them grew without bound (a review).
+    assert all(r.trace is None for r in result.records)
+
+
+def test_no_trace_is_kept_on_the_ramp_or_with_the_trace_model_off() -> None:
+    # A window opened while the reference still ramps is replayed against the wrong F_r.
+    ramp = FcpdConfig().with_overrides({"window": {"duration_s": 1.0, "settle_s": 0.2,
+                                                   "warmup_s": 0.1},
+                                        "tuner": {"initial": "manual"}})
+    def told(cfg: FcpdConfig, windows: int) -> list[bool]:
+        daemon = virtual_daemon(cfg, max_windows=windows)
+        tuner = daemon.tuner
+        assert tuner is not None
+        real_tell, seen = tuner.tell, []
+
+        def spy(gains: Gains, cost: float, trace: WindowTrace | None = None) -> None:
+            seen.append(trace is not None)
+            real_tell(gains, cost, trace)
+
+        tuner.tell = spy  # type: ignore[method-assign]
+        asyncio.run(daemon.run())
+        return seen
+
+    assert told(ramp, 3) == [False, True, True]
+    off = ramp.with_overrides({"tuner": {"initial": "manual", "trace_model": False}})
+    assert not virtual_daemon(off, max_windows=2).loop.keep_traces
+    assert told(off, 2) == [False, False]
+
+
+def test_a_window_with_a_missed_sample_keeps_no_series() -> None:
+    # The replay steps one control period a row: a gap would shift every lag after it.
+    def window(missed: int) -> WindowRecord:
+        acc = WindowAccumulator(1, Gains(5, 10, 0, 0), 0.3, 0.0, 0.1, 0.02, 0.001,
+                                keep_series=True)
+        for k in range(100):
+            acc.add(k * 0.001, 0.3, 1.0, 50.0, True, 0)
+        acc.missed_cycles_n = missed
+        return acc.finish()
+
+    kept = window(0).trace
+    assert kept is not None and len(kept.force_n) == 100 and kept.score_from == 20
+    assert window(1).trace is None

@@ -22,6 +22,7 @@ from fcpd.loop.gains import Gains
 from fcpd.loop.relay import RelayController
 from fcpd.tuner.bo import PriorTrial, Tuner
 from fcpd.tuner.relay import CycleCounter, relay_estimate, rule_gains
+from fcpd.tuner.tracemodel import WindowTrace
 
 WIDE = BoundsConfig(kp=(0.0, 1000.0), ki=(0.0, 1000.0), kd=(0.0, 1000.0))
 MANUAL = Gains(50.0, 50.0, 0.0, 0.0)
@@ -146,9 +147,9 @@ def run_daemon(cfg: FcpdConfig, windows: int,
         if tuner is not None:
             tell, tell_aborted = tuner.tell, tuner.tell_aborted
 
-            def spy_tell(gains: Gains, cost: float) -> None:
+            def spy_tell(gains: Gains, cost: float, trace: WindowTrace | None = None) -> None:
                 told.append(gains)
-                tell(gains, cost)
+                tell(gains, cost, trace)
 
             def spy_aborted(gains: Gains, rmse_so_far_n: float | None = None) -> float:
                 told.append(gains)

@@ -151,6 +151,9 @@ class ControlLoop:
         self._last_seq: int | None = None
         self._t_first_window_s = 0.0
         self._t_ramp_s = 0.0  # when the reference ramp (start, re-arm) began
+        # Keep each window's series (force, feed, head speed per tick) for the tuner's
+        # trace model; the daemon sets it when the tuner uses one.
+        self.keep_traces = False
         self._last_now_s: float | None = None
         # Safety. The guard checks each sample; after an aborted window the last gains
         # that completed a window come back for recover_s before the next trial opens.
@@ -342,6 +345,10 @@ class ControlLoop:
             self._acc = WindowAccumulator(
                 self._next_index, gains, self.reference_n, t,
                 self.window.duration_s, self.window.settle_s, self.sensor.period_s,
+                # Not the relay's, and not one opened while the reference still ramps:
+                # the trace model replays against a fixed F_r.
+                keep_series=(self.keep_traces and self._relay is None
+                             and t - self._t_ramp_s >= self.control.start_ramp_s),
             )
             self._next_index += 1
             self._open_seq = sample.seq
@@ -362,7 +369,10 @@ class ControlLoop:
             return False
         # Motion only tags the window (mean head speed, printing share, layers): reading it
         # every MOTION_EVERY_N ticks is plenty and keeps the tick cheap.
-        if stats.ticks_n % MOTION_EVERY_N == 0 or self._motion is None:
+        # (Every tick when the window keeps its series: the trace model needs the head
+        # speed as the force saw it.)
+        if (stats.ticks_n % MOTION_EVERY_N == 0 or self._motion is None
+                or acc.keeps_series):
             self._motion = self.motion.state()
         m = self._motion
         acc.add(t, sample.force_n, u, m.head_speed_mm_s, m.printing, m.layer)

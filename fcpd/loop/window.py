@@ -8,7 +8,8 @@ finished window is the value the tuner learns from and the store keeps.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from array import array
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Literal
 
 from fcpd.loop.gains import Gains
@@ -46,6 +47,10 @@ class WindowRecord:
     # extra["relay"] holds what it measured, and the tuner is never told it.
     relay: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
+    # The window tick by tick, when the loop kept it for the tuner's trace model: force,
+    # feed command and head speed, and the first scored tick. Not part of the record's
+    # data (as_dict): the run folder's trace file is fcpd.trace's.
+    trace: WindowSeries | None = field(default=None, compare=False, repr=False)
 
     @property
     def scored(self) -> bool:
@@ -66,9 +71,20 @@ class WindowRecord:
     def as_dict(self) -> dict[str, Any]:
         """Plain data for JSON: NaN (a statistic of no samples) becomes None."""
         d = {k: (None if isinstance(v, float) and math.isnan(v) else v)
-             for k, v in asdict(self).items()}
+             for k, v in asdict(replace(self, trace=None)).items() if k != "trace"}
         d["gains"] = self.gains.as_dict()
         return d
+
+
+@dataclass(frozen=True, slots=True)
+class WindowSeries:
+    """A window's samples in order, from its first tick: the measured force, the feed
+    command sent after it and the head speed; ``score_from`` is the first scored one."""
+
+    force_n: array[float]
+    feed_mm3_s: array[float]
+    head_speed_mm_s: array[float]
+    score_from: int
 
 
 class WindowAccumulator:
@@ -76,8 +92,11 @@ class WindowAccumulator:
 
     def __init__(
         self, index: int, gains: Gains, reference_n: float, t_start_s: float,
-        duration_s: float, settle_s: float, period_s: float,
+        duration_s: float, settle_s: float, period_s: float, keep_series: bool = False,
     ) -> None:
+        """``keep_series``: keep every tick's force, feed and head speed for the record's
+        ``trace`` (the tuner's trace model); a window with a missed sample keeps none, as
+        the series must be evenly spaced."""
         self.index = index
         self.gains = gains
         self.reference_n = reference_n
@@ -104,14 +123,24 @@ class WindowAccumulator:
         self._n_printing = 0
         self._layer_first = -1
         self._layer_last = -1
+        self._series: tuple[array[float], array[float], array[float]] | None = (
+            (array("d"), array("d"), array("d")) if keep_series else None)
+        self._score_from = -1
 
     def add(
         self, t_s: float, force_n: float, feed_mm3_s: float, head_speed_mm_s: float,
         printing: bool, layer: int,
     ) -> None:
         self._t_last_seen_s = t_s
+        series = self._series
+        if series is not None:
+            series[0].append(force_n)
+            series[1].append(feed_mm3_s)
+            series[2].append(head_speed_mm_s)
         if t_s < self.t_score_s:
             return
+        if self._score_from < 0 and series is not None:
+            self._score_from = len(series[0]) - 1
         e = self.reference_n - force_n
         self._n += 1
         self._sum_e += e
@@ -157,4 +186,16 @@ class WindowAccumulator:
             printing_share=self._n_printing / n,
             layer_first=self._layer_first,
             layer_last=self._layer_last,
+            trace=self._series_kept(),
         )
+
+    @property
+    def keeps_series(self) -> bool:
+        """Whether this window keeps its series (``keep_series``)."""
+        return self._series is not None
+
+    def _series_kept(self) -> WindowSeries | None:
+        series = self._series
+        if series is None or self.missed_cycles_n or self._score_from < 0:
+            return None
+        return WindowSeries(*series, self._score_from)
