@@ -23,8 +23,8 @@ from fcpd.tuner.tracemodel import (
     LoopConstants,
     WindowTrace,
     identify,
+    log_costs,
     normal_equations,
-    predicted_log_cost,
     regressors,
     representative,
     spread,
@@ -152,8 +152,8 @@ def test_the_model_ranks_controllers_as_the_printer_does(
     p = Print()
     measured = [p.window(g)[0] for g in trials]
     p.close()
-    predicted = predicted_log_cost(model, np.array([g.as_tuple() for g in trials]),
-                                   [t for _, _, t in three_windows])
+    predicted = log_costs(model, np.array([g.as_tuple() for g in trials]),
+                          [t for _, _, t in three_windows], "clamped").mean(axis=0)
     rho = spearmanr(predicted, np.log(measured)).statistic
     assert rho > 0.8, (rho, measured, np.exp(predicted))
 

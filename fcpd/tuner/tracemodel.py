@@ -138,9 +138,8 @@ def lfilter(b: np.ndarray | list[float], a: np.ndarray | list[float],
     if zi is None:
         out: np.ndarray = _lfilter(b, a, x)
         return out
-    y, _ = _lfilter(b, a, x, zi=zi)
-    out = y
-    return out
+    filtered: np.ndarray = _lfilter(b, a, x, zi=zi)[0]
+    return filtered
 
 
 def lfiltic(b: np.ndarray | list[float], a: np.ndarray | list[float],
@@ -176,16 +175,6 @@ class ArxModel:
     """The identified coefficients (see the module's docstring)."""
 
     theta: np.ndarray
-
-    @classmethod
-    def identify(cls, traces: list[WindowTrace]) -> ArxModel:
-        """Least squares over every row of every trace."""
-        if not traces:
-            raise ValueError("identify: no traces")
-        X = np.vstack([regressors(t)[0] for t in traces])
-        T = np.concatenate([regressors(t)[1] for t in traces])
-        theta, *_ = np.linalg.lstsq(X, T, rcond=None)
-        return cls(theta)
 
     def residual(self, trace: WindowTrace) -> np.ndarray:
         """The equation error of ``trace`` under this model, tick by tick from HISTORY."""
@@ -355,14 +344,6 @@ class ArxModel:
         return out
 
 
-def predicted_log_cost(model: ArxModel, gains: np.ndarray,
-                       traces: Sequence[WindowTrace]) -> np.ndarray:
-    """The mean over ``traces`` of each row's ln(replayed RMSE), in one pass."""
-    runs = model.replay_many([(gains, t) for t in traces])
-    out: np.ndarray = np.mean([np.log(np.maximum(r, 1e-12)) for r in runs], axis=0)
-    return out
-
-
 def normal_equations(trace: WindowTrace) -> tuple[np.ndarray, np.ndarray]:
     """``trace``'s share of the least-squares problem, XᵀX and Xᵀy: the model of many
     windows is identified from these sums without holding every window's rows (60 windows
@@ -527,8 +508,8 @@ def trace_judge(traces: dict[int, WindowTrace],
     if len(keys) > 1:
         logs = np.where(own, np.nan, logs)
     with np.errstate(invalid="ignore"):
-        judge = np.nanmean(np.where(np.isfinite(logs) | np.isnan(logs), logs, np.inf), axis=0)
-    judge = np.where(np.isnan(judge) | ~np.isfinite(judge), np.inf, judge)
+        judge = np.nanmean(logs, axis=0)
+    judge = np.where(np.isfinite(judge), judge, np.inf)  # never an unstable or empty one
     ok = rule.ok(tried_unit[judged])
     pick = int(np.argmin(np.where(ok, judge, np.inf))) if ok.any() else int(np.argmin(judge))
     return TraceJudgement(model, judged[pick], float(judge[pick]), new)
