@@ -13,6 +13,7 @@ from fcpd.config import FcpdConfig, TunerConfig
 from fcpd.hal.sim.printer import SimulatedPrinter
 from fcpd.loop.gains import Gains
 from fcpd.loop.pid import DualDerivativePid
+from fcpd.tuner import tracemodel
 from fcpd.tuner.bo import Tuner
 from fcpd.tuner.tracemodel import (
     FEED_LAGS,
@@ -28,6 +29,9 @@ from fcpd.tuner.tracemodel import (
     regressors,
     representative,
     spread,
+    stable,
+    trace_judge,
+    trace_suggest,
     window_rmse,
 )
 
@@ -231,6 +235,68 @@ def test_the_linear_loop_scores_as_the_clamped_replay_where_the_clamp_rests(
     # A loop the linear model calls unstable scores infinite, never best.
     wild = np.array([[50.0, 50.0, 100.0, 100.0]])
     assert model.linear_rmse(wild, trace)[0] == math.inf
+
+
+def test_the_stability_test_agrees_with_the_roots() -> None:
+    rng = np.random.default_rng(7)
+    # Polynomials in q⁻¹ with roots inside, on both sides of and just outside the circle.
+    for _ in range(200):
+        radii = rng.uniform(0.2, 1.05, 10)
+        roots = radii * np.exp(1j * rng.uniform(0, np.pi, 10))
+        poly = np.real(np.poly(np.concatenate([roots, roots.conj()])))  # z-polynomial
+        assert stable(poly)[0] == bool(np.all(np.abs(np.roots(poly)) < 1.0))
+    rows = np.array([[1.0, -1.9, 0.9025], [1.0, -2.0, 1.0], [2.0, -1.0, 0.0], [1.0, 0.0, 1.2]])
+    assert stable(rows).tolist() == [True, False, True, False]
+    assert stable(np.array([[1.0, np.nan, 0.5]])).tolist() == [False]
+
+
+def test_the_linear_loop_is_infinite_exactly_where_the_model_loop_is_unstable(
+        three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
+    model = identify([normal_equations(t) for _, _, t in three_windows])
+    trace = three_windows[-1][2]
+    rng = np.random.default_rng(3)
+    gains = rng.random((300, 4)) * np.array([50.0, 50.0, 100.0, 100.0])
+    _, base, per_gain = model._loop_polynomials(trace.loop)
+    radius = np.array([np.abs(np.roots(c)).max() for c in base + gains @ per_gain])
+    assert ((radius > 1) & (radius < 1.01)).sum() >= 3  # some grow too slowly to overflow
+    assert np.array_equal(np.isinf(model.linear_rmse(gains, trace)), radius >= 1.0)
+    assert np.array_equal(np.isinf(model.spectral_rmse(gains, trace)), radius >= 1.0)
+
+
+def test_the_spectral_screen_scores_as_the_linear_loop(
+        three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
+    model = identify([normal_equations(t) for _, _, t in three_windows])
+    rng = np.random.default_rng(4)
+    gains = rng.random((300, 4)) * np.array([50.0, 50.0, 100.0, 100.0])
+    for _, _, trace in three_windows:
+        exact, screen = model.linear_rmse(gains, trace), model.spectral_rmse(gains, trace)
+        ok = np.isfinite(exact)
+        error = np.abs(screen[ok] / exact[ok] - 1.0)
+        assert np.median(error) < 0.02 and np.quantile(error, 0.9) < 0.1, np.quantile(
+            error, [0.5, 0.9])
+        assert spearmanr(screen[ok], exact[ok]).statistic > 0.98
+
+
+def test_the_screened_proposal_is_the_one_replaying_every_candidate_finds(
+        three_windows: list[tuple[Gains, float, WindowTrace]],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    tuner = Tuner(TunerConfig(), 2, reference_n=0.3)
+    traces = {i: t for i, (_, _, t) in enumerate(three_windows)}
+    tried = np.array([tuner.space.to_unit(g) for g, _, _ in three_windows])
+    rule = tuner.rule
+
+    def suggest() -> np.ndarray:
+        return trace_suggest(traces, {}, tried, [0, 1, 2], tuner.space, rule, 1024, 11).x
+
+    screened = suggest()
+    monkeypatch.setattr(tracemodel, "SCREEN_KEEP", 1024)
+    every = suggest()
+    assert np.array_equal(screened, every)
+    # And what it proposes beats every controller tried, on the model.
+    j = trace_judge(traces, {}, tried, [0, 1, 2], tuner.space, rule)
+    proposal = log_costs(j.model, tuner.space.gains_of(screened[None, :]),
+                         list(traces.values()), "linear").mean()
+    assert proposal < j.incumbent_log_cost
 
 
 def test_the_judging_windows_are_spread_over_the_print_the_latest_in() -> None:

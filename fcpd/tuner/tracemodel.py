@@ -19,8 +19,9 @@ choices, and the model is fitted to whatever the traces hold. It needs the trace
 the daemon passes with each window (``Tuner.tell(..., trace=)``); a caller of the Python
 API that passes none gets the GP tuner alone.
 
-Plain numpy, vectorised over the candidates: 1024 candidates over a 10 s window at 1 kHz
-take about a second, so it runs where the GP runs, off the event loop.
+Plain numpy and scipy. A proposal ranks its 1024 candidates by the linear loop's error
+spectrum (a matrix product) and replays only the best 64 tick by tick: a step is about
+0.1 s at 30 windows, and it runs where the GP runs, off the event loop.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -170,11 +171,34 @@ def regressors(trace: WindowTrace) -> tuple[np.ndarray, np.ndarray]:
     return X, y[HISTORY:]
 
 
+def stable(char: np.ndarray) -> np.ndarray:
+    """Whether each row of ``char``, a polynomial in q⁻¹ (leading coefficient first, not
+    0), has all its roots inside the unit circle: the Schur–Cohn step-down (reflection
+    coefficients below 1 in magnitude), vectorised over the rows."""
+    a = np.atleast_2d(np.asarray(char, dtype=float))
+    a = a / a[:, :1]
+    ok = np.all(np.isfinite(a), axis=1)
+    a = np.where(ok[:, None], a, 0.0)
+    for n in range(a.shape[1] - 1, 0, -1):
+        k = a[:, n]
+        ok &= np.abs(k) < 1.0
+        k = np.where(ok, k, 0.0)
+        a = (a[:, :n] - k[:, None] * a[:, n:0:-1]) / (1.0 - k * k)[:, None]
+    out: np.ndarray = ok
+    return out
+
+
 @dataclass(frozen=True)
 class ArxModel:
     """The identified coefficients (see the module's docstring)."""
 
     theta: np.ndarray
+    # Each trace's disturbance and spectrum under this model, by id (the trace kept with
+    # them, so an id is not reused): a step scores several batches on the same windows.
+    _cache: dict[int, tuple[WindowTrace, np.ndarray]] = field(
+        default_factory=dict, init=False, repr=False, compare=False)
+    _spectra: dict[tuple[int, int], tuple[WindowTrace, np.ndarray, np.ndarray, float]] = field(
+        default_factory=dict, init=False, repr=False, compare=False)
 
     def residual(self, trace: WindowTrace) -> np.ndarray:
         """The equation error of ``trace`` under this model, tick by tick from HISTORY."""
@@ -214,7 +238,7 @@ class ArxModel:
         g = np.atleast_2d(np.asarray(gains, dtype=float))
         d_poly, base, per_gain = self._loop_polynomials(trace.loop)
         char = base + g @ per_gain  # each row's A·D + B·N
-        w = self._exogenous(trace, len(trace.force_n))[HISTORY:]
+        w = self._disturbance(trace)
         # D's filter starts with a history of the first disturbance, constant, so D·w is 0
         # before it and the loop's filter starts at rest there: exactly the settled loop.
         # (A lead-in of 2 s of that constant instead left a step's transient, up to 0.7 %
@@ -227,7 +251,69 @@ class ArxModel:
             for i, c in enumerate(char):
                 e = lfilter([1.0], c, x)[start:]
                 out[i] = math.sqrt(float(np.mean(e * e)))
-        out[~np.isfinite(out)] = math.inf
+        # A loop with a pole just outside the unit circle grows too slowly to show in
+        # 10 s (a pole at 1.0004 scored 13 x the best, not infinite): unstable is infinite.
+        out[~np.isfinite(out) | ~stable(char)] = math.inf
+        return out
+
+    def _disturbance(self, trace: WindowTrace) -> np.ndarray:
+        """w of :meth:`linear_rmse`: the trace's exogenous force from tick HISTORY on."""
+        hit = self._cache.get(id(trace))
+        if hit is None or hit[0] is not trace:
+            hit = (trace, self._exogenous(trace, len(trace.force_n))[HISTORY:])
+            self._cache[id(trace)] = hit
+        return hit[1]
+
+    def _spectrum(self, trace: WindowTrace, bands: int) -> tuple[np.ndarray, np.ndarray,
+                                                                 float]:
+        """The scored part of D·w (:meth:`linear_rmse`) as power in ``bands`` bands of
+        frequency (log-spaced, one DFT bin each at the low end), each band's power-weighted
+        frequency (rad/tick) and w's slope (N per tick), which :meth:`spectral_rmse` takes
+        out before the transform."""
+        key = (id(trace), bands)
+        hit = self._spectra.get(key)
+        if hit is not None and hit[0] is trace:
+            return hit[1], hit[2], hit[3]
+        d_poly, _, _ = self._loop_polynomials(trace.loop)
+        w = self._disturbance(trace)[trace.score_from - HISTORY:]
+        n = len(w)
+        t = np.arange(n, dtype=float)
+        slope, intercept = np.polyfit(t, w, 1)
+        spectrum = np.fft.rfft(w - (slope * t + intercept))
+        omega = 2.0 * math.pi * np.arange(len(spectrum)) / n
+        power = np.abs(np.polyval(d_poly[::-1], np.exp(-1j * omega)) * spectrum) ** 2
+        power[1:] *= 2.0  # rfft's one side of two (the Nyquist bin, if any, is one)
+        if n % 2 == 0:
+            power[-1] /= 2.0
+        power /= float(n) * n  # Parseval: mean square = the sum
+        power[0] = 0.0  # the integral holds the mean error at 0
+        edges = np.unique(np.geomspace(1, len(power), bands).round().astype(int))
+        band = np.add.reduceat(power, np.concatenate([[0], edges[:-1]]))
+        centre = np.add.reduceat(power * omega, np.concatenate([[0], edges[:-1]]))
+        centre = centre / np.where(band > 0, band, 1.0)
+        self._spectra[key] = (trace, band, centre, float(slope))
+        return band, centre, float(slope)
+
+    def spectral_rmse(self, gains: np.ndarray, trace: WindowTrace,
+                      bands: int = 512) -> np.ndarray:
+        """:meth:`linear_rmse` approximated in the frequency domain, for a screen: the
+        error's power is each band's power of D·w times |1/(A·D + B·N)|² at the band's
+        frequency, plus the constant error w's slope leaves against the integral. One
+        matrix product for every row (1024 rows in a few ms, against about 200 ms), within
+        a few per cent of the time-domain RMSE (the window's ends are taken as periodic);
+        a loop unstable on the model is infinite."""
+        g = np.atleast_2d(np.asarray(gains, dtype=float))
+        _, base, per_gain = self._loop_polynomials(trace.loop)
+        char = base + g @ per_gain
+        band, centre, slope = self._spectrum(trace, bands)
+        response = char @ np.exp(-1j * np.outer(np.arange(char.shape[1]), centre))
+        with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+            ms = (band / np.abs(response) ** 2).sum(axis=1)
+            # D's (1 − q⁻¹) turns the slope into a constant, which the rest of D over
+            # A·D + B·N passes at DC, a_fast·a_slow / C(1): the integral's lag behind drift.
+            offset = slope * trace.loop.a_fast * trace.loop.a_slow / char.sum(axis=1)
+            out: np.ndarray = np.sqrt(ms + offset * offset)
+        out[~np.isfinite(out) | ~stable(char)] = math.inf
         return out
 
     def _loop_polynomials(self, loop: LoopConstants) -> tuple[np.ndarray, np.ndarray,
@@ -386,6 +472,11 @@ SEARCH_WINDOWS = 2
 # std, in the unit cube), the rest uniform in the box.
 LOCAL_SHARE, LOCAL_STD = 0.2, 0.05
 ReplayMode = Literal["linear", "clamped"]
+# The proposal's two stages: every candidate is ranked by the loop's error spectrum
+# (ArxModel.spectral_rmse, in this many bands), and only the best SCREEN_KEEP are
+# replayed, so the step costs what 64 replays do, not 1024. On the steps measured the
+# replay's best was within the screen's first 12 (docs/tuner.md).
+SCREEN_BANDS, SCREEN_KEEP = 512, 64
 
 
 # Only windows whose own RMSE is within this factor of the print's best judge or search:
@@ -467,8 +558,14 @@ def trace_suggest(traces: dict[int, WindowTrace],
         np.clip(tried_unit[centre] + LOCAL_STD * rng.standard_normal((n_local, space.dim)),
                 0.0, 1.0)]))
     search = [traces[i] for i in windows[1]]
-    scores = log_costs(j.model, space.gains_of(cand), search, mode).mean(axis=0)
-    best = int(np.argmin(np.where(np.isfinite(scores), scores, np.inf)))
+    gains = space.gains_of(cand)
+    # The screen ranks every candidate; the replay scores the best of them (module note).
+    with np.errstate(divide="ignore"):
+        screen = np.log([j.model.spectral_rmse(gains, t, SCREEN_BANDS)
+                         for t in search]).mean(axis=0)
+    keep = np.argsort(screen, kind="stable")[:SCREEN_KEEP]
+    scores = log_costs(j.model, gains[keep], search, mode).mean(axis=0)
+    best = int(keep[np.argmin(np.where(np.isfinite(scores), scores, np.inf))])
     return TraceSuggestion(cand[best], j.incumbent_index, j.incumbent_log_cost, j.equations,
                            os.getpid())
 
