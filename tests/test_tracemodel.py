@@ -23,6 +23,7 @@ from fcpd.tuner.tracemodel import (
     ArxModel,
     LoopConstants,
     WindowTrace,
+    clamped_share,
     identify,
     log_costs,
     normal_equations,
@@ -32,7 +33,7 @@ from fcpd.tuner.tracemodel import (
     stable,
     trace_judge,
     trace_suggest,
-    window_rmse,
+    window_stats,
 )
 
 CFG = FcpdConfig().with_overrides({"control": {"reference_n": 0.3}, "sim": {"seed": 5}})
@@ -225,6 +226,30 @@ def test_without_traces_or_with_the_model_off_the_tuner_is_the_gp_tuner(
     assert plain.ask() == off.ask()
 
 
+def test_a_model_that_can_judge_no_tried_controller_leaves_the_step_to_the_gp(
+        three_windows: list[tuple[Gains, float, WindowTrace]],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # Every tried controller unstable on the model (three wild windows, each a limit cycle
+    # the clamp held): the trace model has nothing to rank them by.
+    def unstable(model: ArxModel, gains: np.ndarray, windows: list[WindowTrace],
+                 mode: str) -> np.ndarray:
+        return np.full((len(windows), len(gains)), np.inf)
+
+    monkeypatch.setattr(tracemodel, "log_costs", unstable)
+    traced, plain = Tuner(TunerConfig(), 3, reference_n=0.3), Tuner(TunerConfig(), 3,
+                                                                     reference_n=0.3)
+    for g, rmse, trace in three_windows:
+        traced.tell(g, rmse, trace)
+        plain.tell(g, rmse)
+    assert traced.trace_model_on
+    assert traced.ask() == plain.ask()
+    best, gp = traced.best(), plain.best()
+    assert best is not None and gp is not None
+    assert best.gains == gp.gains and best.predicted_cost == gp.predicted_cost
+    assert math.isfinite(best.predicted_cost)
+    assert traced.best(refit=False) == plain.best(refit=False)
+
+
 def test_the_linear_loop_scores_as_the_clamped_replay_where_the_clamp_rests(
         three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
     model = identify([normal_equations(t) for _, _, t in three_windows])
@@ -263,6 +288,21 @@ def test_the_linear_loop_is_infinite_exactly_where_the_model_loop_is_unstable(
     assert np.array_equal(np.isinf(model.spectral_rmse(gains, trace)), radius >= 1.0)
 
 
+def test_the_linear_loop_settles_on_the_disturbance_level_not_on_one_noisy_sample(
+        three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
+    # A 10 mN spike in the first tick the model explains: the loop used to settle on that
+    # one sample, and a slow integral then spent the window rejecting it as a step.
+    model = identify([normal_equations(t) for _, _, t in three_windows])
+    trace = three_windows[-1][2]
+    force = trace.force_n.copy()
+    force[HISTORY] += 0.01
+    spiked = WindowTrace(force, trace.feed_mm3_s, trace.head_speed_mm_s, trace.score_from,
+                         trace.reference_n, trace.loop)
+    slow = np.array([[7.5, 5.0, 50.0, 20.0], [20.0, 5.0, 10.0, 0.0], [23.0, 20.0, 30.0, 5.0]])
+    assert model.linear_rmse(slow, spiked) == pytest.approx(model.linear_rmse(slow, trace),
+                                                           rel=0.02)
+
+
 def test_the_spectral_screen_scores_as_the_linear_loop(
         three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
     model = identify([normal_equations(t) for _, _, t in three_windows])
@@ -299,6 +339,28 @@ def test_the_screened_proposal_is_the_one_replaying_every_candidate_finds(
     assert proposal < j.incumbent_log_cost
 
 
+def test_windows_whose_feed_the_clamp_held_do_not_judge(
+        three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
+    trace = three_windows[1][2]
+    n = len(trace.feed_mm3_s)
+    assert clamped_share(trace) < 0.02  # a calm controller: the ripple's troughs alone
+    feed = np.full(n, 3.0)
+    feed[trace.score_from::5] = 0.0  # a fifth of the scored ticks at 0 feed
+    held = WindowTrace(trace.force_n, feed, trace.head_speed_mm_s, trace.score_from,
+                       trace.reference_n, trace.loop)
+    assert clamped_share(held) == pytest.approx(0.2, abs=1e-3)
+    # The paper's hand tuning (Kp = Ki = 50 at 0.3 N) holds the feed at 0 half the time.
+    p = Print()
+    wild = p.window(Gains(50.0, 50.0, 0.0, 0.0))[1]
+    p.close()
+    assert clamped_share(wild) > 0.3
+    rmse = {0: 0.004, 1: 0.010, 2: 0.011}  # the clamped window the easiest, as late at 0.1 N
+    assert representative(rmse, {0: clamped_share(wild), 1: 0.02, 2: 0.03}) == [1, 2]
+    # When every window is held, all of them count (the model is poor then, but it is all).
+    assert representative(rmse, {0: 0.5, 1: 0.4, 2: 0.3}) == [0]
+    assert representative({0: 0.010, 1: 0.011}, {0: 0.5, 1: 0.4}) == [0, 1]
+
+
 def test_the_judging_windows_are_spread_over_the_print_the_latest_in() -> None:
     assert spread([3, 1, 2], 4) == [1, 2, 3]
     assert spread(list(range(10)), 4) == [0, 3, 6, 9]
@@ -320,11 +382,43 @@ def test_a_controller_is_not_judged_on_its_own_window(
     j = trace_judge(traces, {}, unit, [0, 1, 2], space, NO_RULE)
     gains = space.gains_of(unit)
     # Window 0 (0.08 N, against 0.037 N for the others) is no window to judge by.
-    assert representative({k: window_rmse(t) for k, t in traces.items()}) == [1, 2]
+    assert representative(*window_stats(traces)) == [1, 2]
     logs = {k: np.log(j.model.linear_rmse(gains, traces[k])) for k in (1, 2)}
-    expect = [np.mean([logs[k][i] for k in (1, 2) if k != i]) for i in range(3)]
+    # Each window's scores against its median controller's (of those judged there).
+    level = {k: np.median([logs[k][i] for i in range(3) if i != k]) for k in (1, 2)}
+    mean_level = np.mean(list(level.values()))
+    expect = [np.mean([logs[k][i] - level[k] + mean_level for k in (1, 2) if k != i])
+              for i in range(3)]
     assert j.incumbent_index == int(np.argmin(expect))
     assert j.incumbent_log_cost == pytest.approx(min(expect), rel=1e-12)
+
+
+def test_a_controller_gains_nothing_by_the_difficulty_of_its_own_window(
+        three_windows: list[tuple[Gains, float, WindowTrace]],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # Three windows judge; the first is twice as hard as the others for every controller.
+    # Controller 0 ran it (so skips it) and is 10 % worse than controller 1 everywhere.
+    from fcpd.config import BoundsConfig
+    from fcpd.tuner.integral import NO_RULE
+    from fcpd.tuner.space import SearchSpace
+
+    space = SearchSpace(BoundsConfig())
+    traces = {i: t for i, (_, _, t) in enumerate(three_windows)}
+    unit = np.array([space.to_unit(g) for g, _, _ in three_windows])
+    table = np.log(np.array([[0.022, 0.020, 0.040], [0.011, 0.010, 0.020],
+                             [0.011, 0.010, 0.020]]))  # windows x controllers
+
+    def log_costs(model: ArxModel, gains: np.ndarray, windows: list[WindowTrace],
+                  mode: str) -> np.ndarray:
+        out: np.ndarray = table[:len(windows), :len(gains)]
+        return out
+
+    monkeypatch.setattr(tracemodel, "log_costs", log_costs)
+    j = trace_judge(traces, {}, unit, [0, 1, 2], space, NO_RULE, judging=[0, 1, 2])
+    assert j.incumbent_index == 1
+    # Its prediction stays an RMSE near what it scores over the three windows (0.0126 N
+    # as a geometric mean), not one relative to the windows' levels.
+    assert math.exp(j.incumbent_log_cost) == pytest.approx(0.0126, rel=0.1)
 
 
 def test_a_long_print_keeps_a_bounded_number_of_traces_and_every_windows_equations(

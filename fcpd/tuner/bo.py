@@ -55,6 +55,7 @@ from fcpd.tuner.tracemodel import (
     TraceSuggestion,
     WindowTrace,
     chosen_windows,
+    clamped_share,
     normal_equations,
     trace_judge,
     trace_suggest,
@@ -624,7 +625,9 @@ class Tuner:
         self._traces: dict[int, WindowTrace] = {}
         self._equations: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._trace_rmse: dict[int, float] = {}  # each kept trace's own RMSE
+        self._trace_clamped: dict[int, float] = {}  # and its clamped share
         self._trace_rmse_n = math.nan  # the trace model's RMSE of its incumbent (N)
+        self._incumbent_by_trace = False  # whether the trace model chose _incumbent
 
     def _check_prior(self, i: int, p: PriorTrial) -> None:
         """Refuse an earlier print's trial the GP cannot use, naming it (0-based)."""
@@ -745,6 +748,7 @@ class Tuner:
             i = self.n_observations - 1
             self._traces[i] = trace
             self._trace_rmse[i] = window_rmse(trace)
+            self._trace_clamped[i] = clamped_share(trace)
             self._forget_old_traces()
         if self._provisional:
             capped = self.cfg.abort_cost_factor * max(self._complete_costs)
@@ -945,6 +949,7 @@ class Tuner:
             self._judge_theta = s.judge_theta
         self._incumbent = s.incumbent_index
         self._incumbent_at_n = self.n_observations
+        self._incumbent_by_trace = False
         self._incumbent_now = (s.incumbent_now if s.incumbent_now is not None
                                else s.incumbent_mean)
         self.last_ei = s.expected_improvement
@@ -971,6 +976,7 @@ class Tuner:
             oldest = min(self._traces)
             trace = self._traces.pop(oldest)
             del self._trace_rmse[oldest]
+            del self._trace_clamped[oldest]
             # Reduced by a step already, or (every step failing) here: a few ms.
             eq = self._equations.pop(oldest) if oldest in self._equations else None
             g, h = eq if eq is not None else normal_equations(trace)
@@ -990,7 +996,7 @@ class Tuner:
             judged.insert(0, inc)
         # Only the traces the step replays or has to reduce cross to the worker: all of
         # them were 29 MB of pickle a window, in the daemon's process, beside the ticks.
-        windows = chosen_windows(self._trace_rmse)
+        windows = chosen_windows(self._trace_rmse, self._trace_clamped)
         needed = {*windows[0], *windows[1], *(i for i in self._traces
                                               if i not in self._equations)}
         return ({i: self._traces[i] for i in sorted(needed)}, dict(self._equations),
@@ -999,11 +1005,17 @@ class Tuner:
                 self._incumbent if self._incumbent is not None and self._incumbent >= 0
                 else None, self.cfg.trace_model_replay, windows)
 
-    def _accept_trace(self, s: TraceSuggestion) -> Gains:
+    def _accept_trace(self, s: TraceSuggestion) -> Gains | None:
+        """The trace step's proposal, or None when its model could judge no tried
+        controller (every one unstable on it: a model of a few wild windows, each in a
+        limit cycle the clamp held, 2026-12-21); the GP's step then proposes."""
         self._equations.update(s.equations)
+        if not math.isfinite(s.incumbent_log_cost):
+            return None
         self._incumbent = s.incumbent_index
         self._incumbent_at_n = self.n_observations
         self._trace_rmse_n = math.exp(s.incumbent_log_cost)
+        self._incumbent_by_trace = True
         self.last_ei = None
         self.last_suggest_pid = s.pid
         return self.space.from_unit(s.x)
@@ -1011,7 +1023,9 @@ class Tuner:
     def ask(self) -> Gains:
         """The next gains to deploy (computed inline)."""
         if self.trace_model_on:
-            return self._accept_trace(on_one_blas_thread(trace_suggest)(*self._trace_args()))
+            g = self._accept_trace(on_one_blas_thread(trace_suggest)(*self._trace_args()))
+            if g is not None:
+                return g
         design = self._next_design()
         if design is not None:
             return design
@@ -1022,7 +1036,9 @@ class Tuner:
         loop = asyncio.get_running_loop()
         if self.trace_model_on:
             t = await loop.run_in_executor(executor, trace_suggest, *self._trace_args())
-            return self._accept_trace(t)
+            g = self._accept_trace(t)
+            if g is not None:
+                return g
         design = self._next_design()
         if design is not None:
             return design
@@ -1046,16 +1062,17 @@ class Tuner:
             return None
         fresh = (self._incumbent is not None and self._incumbent >= 0
                  and self.incumbent_current)
-        if self.trace_model_on and (refit or fresh):
-            if refit:
-                traces, equations, tried, judged, space, rule, *_, windows = (
-                    self._trace_args())
-                j = on_one_blas_thread(trace_judge)(traces, equations, tried, judged, space,
-                                                    rule, self.cfg.trace_model_replay,
-                                                    windows[0])
-                self._equations.update(j.equations)
+        if self.trace_model_on and refit:
+            traces, equations, tried, judged, space, rule, *_, windows = self._trace_args()
+            j = on_one_blas_thread(trace_judge)(traces, equations, tried, judged, space,
+                                                rule, self.cfg.trace_model_replay, windows[0])
+            self._equations.update(j.equations)
+            # (Every tried controller unstable on the model: the GP judges, below.)
+            self._incumbent_by_trace = math.isfinite(j.incumbent_log_cost)
+            if self._incumbent_by_trace:
                 self._incumbent, self._incumbent_at_n = j.incumbent_index, n
                 self._trace_rmse_n = math.exp(j.incumbent_log_cost)
+        if self.trace_model_on and self._incumbent_by_trace and (refit or fresh):
             inc = self._incumbent
             assert inc is not None
             return Incumbent(self._gains[inc], inc, self._costs[inc], self._trace_rmse_n)

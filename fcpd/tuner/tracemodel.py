@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -227,7 +228,7 @@ class ArxModel:
     def linear_rmse(self, gains: np.ndarray, trace: WindowTrace) -> np.ndarray:
         """The RMSE each row of ``gains`` would score over ``trace``'s scored part, as
         :meth:`replay_rmse` but with the loop linear (no clamp, slew or anti-windup) and
-        settled on the trace's first disturbance before its first tick: one recursive
+        settled on the disturbance's level over the unscored lead: one recursive
         filter per row (1024 rows in about half the clamped replay's time, and few rows
         in far less: the replay's cost is per tick, this one's per row).
 
@@ -239,11 +240,16 @@ class ArxModel:
         d_poly, base, per_gain = self._loop_polynomials(trace.loop)
         char = base + g @ per_gain  # each row's A·D + B·N
         w = self._disturbance(trace)
-        # D's filter starts with a history of the first disturbance, constant, so D·w is 0
-        # before it and the loop's filter starts at rest there: exactly the settled loop.
-        # (A lead-in of 2 s of that constant instead left a step's transient, up to 0.7 %
+        # D's filter starts with a history of the disturbance's level, constant, so D·w is
+        # 0 before it and the loop's filter starts at rest there: the loop settled on that
+        # level. The level is w's mean over the unscored lead, not its first sample: that
+        # one sample carries the sensor's noise, and a loop with a slow integral then
+        # spent the window rejecting the difference as a step (0.1 N, seed 2: a 9 mN
+        # first sample scored a Ki-5 controller 0.066 N, settled on the mean 0.0086 N).
+        # (A lead-in of 2 s of the constant instead left a step's transient, up to 0.7 %
         # of a candidate's RMSE: a review, 2026-12-21.)
-        zi = lfiltic(d_poly, [1.0], [], np.full(len(d_poly) - 1, w[0]))
+        level = float(np.mean(w[:max(trace.score_from - HISTORY, 1)]))
+        zi = lfiltic(d_poly, [1.0], [], np.full(len(d_poly) - 1, level))
         x = lfilter(d_poly, [1.0], w, zi)
         start = trace.score_from - HISTORY
         out = np.empty(len(g))
@@ -479,11 +485,20 @@ ReplayMode = Literal["linear", "clamped"]
 SCREEN_BANDS, SCREEN_KEEP = 512, 64
 
 
-# Only windows whose own RMSE is within this factor of the print's best judge or search:
-# a wild controller's window (the paper's hand tuning, 6 x f*, at 0.2 N) is one the linear
-# model explains worst, and with it among the judging windows its 15 % spreads between
-# controllers outweighed the 1-5 % of the others (seed 1: an incumbent at 1.13 x f* over
-# one at 1.03; docs/tuner.md).
+# Only windows in which the loop stayed linear judge or search: the feed command at a
+# limit (0 or the drive's maximum) or moving at the slew limit on at most this share of
+# the scored ticks (1-4 % in the windows of calm controllers, the ripple's troughs). The
+# linear replay is wrong where the clamp holds the loop: the paper's hand tuning at 0.2 N
+# holds the feed at 0 for 47 % of its window; late in a 0.1 N print (seed 25) the
+# sensor's drift left the loop at a feed near 0, clamped 34-89 % of each window, and the
+# judge picked 1.36 x f* from those windows.
+CLAMPED_SHARE_MAX = 0.1
+# And of those, only windows whose own RMSE is within this factor of the best one's: a
+# wild controller's window is one the linear model explains worst, and with it among the
+# judging windows its 15 % spreads between controllers outweighed the 1-5 % of the others
+# (0.2 N, seed 1: an incumbent at 1.13 x f* over one at 1.03; docs/tuner.md). The clamp
+# test alone, without this one, let the windows of sluggish controllers judge, and the
+# 0.1 N prints settled later (a median window 13.5 against 4, seeds 11-30).
 JUDGE_COST_RATIO = 1.5
 
 
@@ -493,18 +508,40 @@ def window_rmse(trace: WindowTrace) -> float:
     return math.sqrt(float(np.mean(e * e)))
 
 
-def representative(rmse: Mapping[int, float]) -> list[int]:
-    """The windows fit to judge by (by index, with their own RMSE): those within
-    JUDGE_COST_RATIO of the best one's."""
-    best = min(rmse.values())
-    return [k for k in sorted(rmse) if rmse[k] <= JUDGE_COST_RATIO * best]
+def clamped_share(trace: WindowTrace) -> float:
+    """The share of the window's scored ticks at which the feed command sat at 0 or at
+    the drive's maximum, or moved by the slew limit: where the loop was not linear."""
+    u = trace.feed_mm3_s[trace.score_from - 1:]
+    loop = trace.loop
+    tol = 1e-9 * max(loop.u_max_mm3_s, 1.0)
+    held = (u[1:] <= tol) | (u[1:] >= loop.u_max_mm3_s - tol) \
+        | (np.abs(np.diff(u)) >= loop.du_max_mm3_s - tol)
+    return float(np.mean(held))
 
 
-def chosen_windows(rmse: Mapping[int, float]) -> tuple[list[int], list[int]]:
+def representative(rmse: Mapping[int, float], shares: Mapping[int, float]) -> list[int]:
+    """The windows fit to judge by (by index, with their own RMSE and
+    :func:`clamped_share`): of those at most CLAMPED_SHARE_MAX clamped (all, when none
+    is), the ones within JUDGE_COST_RATIO of the best one's RMSE."""
+    linear = [k for k in sorted(rmse) if shares[k] <= CLAMPED_SHARE_MAX] or sorted(rmse)
+    best = min(rmse[k] for k in linear)
+    return [k for k in linear if rmse[k] <= JUDGE_COST_RATIO * best]
+
+
+def chosen_windows(rmse: Mapping[int, float], shares: Mapping[int, float],
+                   ) -> tuple[list[int], list[int]]:
     """The windows that judge (JUDGE_WINDOWS) and those the search replays on
-    (SEARCH_WINDOWS), of the traced windows whose RMSEs ``rmse`` gives."""
-    fit = representative(rmse)
+    (SEARCH_WINDOWS), of the traced windows whose RMSE ``rmse`` and clamped share
+    ``shares`` give."""
+    fit = representative(rmse, shares)
     return spread(fit, JUDGE_WINDOWS), spread(fit, SEARCH_WINDOWS)
+
+
+def window_stats(traces: Mapping[int, WindowTrace]) -> tuple[dict[int, float],
+                                                             dict[int, float]]:
+    """Each trace's own RMSE and clamped share, the arguments of :func:`chosen_windows`."""
+    return ({k: window_rmse(t) for k, t in traces.items()},
+            {k: clamped_share(t) for k, t in traces.items()})
 
 
 def spread(keys: Sequence[int], n: int) -> list[int]:
@@ -547,7 +584,7 @@ def trace_suggest(traces: dict[int, WindowTrace],
     every traced window; given, ``traces`` need hold only those and the windows whose
     equations are not in ``equations``)."""
     if windows is None:
-        windows = chosen_windows({k: window_rmse(t) for k, t in traces.items()})
+        windows = chosen_windows(*window_stats(traces))
     j = trace_judge(traces, equations, tried_unit, judged, space, rule, mode, windows[0])
     if centre is None or centre not in judged:
         centre = j.incumbent_index
@@ -593,7 +630,7 @@ def trace_judge(traces: dict[int, WindowTrace],
     new = {i: normal_equations(t) for i, t in traces.items() if i not in equations}
     model = identify([*equations.values(), *new.values()])
     keys = list(judging) if judging is not None else chosen_windows(
-        {k: window_rmse(t) for k, t in traces.items()})[0]
+        *window_stats(traces))[0]
     judged = list(judged)
     logs = log_costs(model, space.gains_of(tried_unit[judged]), [traces[i] for i in keys],
                      mode)
@@ -604,7 +641,18 @@ def trace_judge(traces: dict[int, WindowTrace],
     own = np.array(keys)[:, None] == np.array(judged)[None, :]
     if len(keys) > 1:
         logs = np.where(own, np.nan, logs)
-    with np.errstate(invalid="ignore"):
+        # The windows differ in difficulty (the drift, the layer's phase), and a controller
+        # judged without its own window then gained by the difficulty of the window it
+        # skipped: each latest incumbent at 0.1 N (seed 2) was one whose own window was the
+        # hardest of the four, 1.11 x f* chosen over 1.02 x. So each window's scores count
+        # against its median controller's, and the windows' mean level is added back (the
+        # prediction stays an RMSE).
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a window with no finite score
+            level = np.nanmedian(np.where(np.isfinite(logs), logs, np.nan), axis=1)
+            logs = logs - level[:, None] + np.nanmean(level)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
         judge = np.nanmean(logs, axis=0)
     judge = np.where(np.isfinite(judge), judge, np.inf)  # never an unstable or empty one
     ok = rule.ok(tried_unit[judged])
