@@ -332,11 +332,47 @@ def test_the_screened_proposal_is_the_one_replaying_every_candidate_finds(
     monkeypatch.setattr(tracemodel, "SCREEN_KEEP", 1024)
     every = suggest()
     assert np.array_equal(screened, every)
-    # And what it proposes beats every controller tried, on the model.
+    # And what it proposes beats every controller tried, on the model and the same windows.
     j = trace_judge(traces, {}, tried, [0, 1, 2], tuner.space, rule)
-    proposal = log_costs(j.model, tuner.space.gains_of(screened[None, :]),
-                         list(traces.values()), "linear").mean()
-    assert proposal < j.incumbent_log_cost
+    rows = np.vstack([screened[None, :], tried])
+    scores = log_costs(j.model, tuner.space.gains_of(rows), list(traces.values()),
+                       "linear").mean(axis=0)
+    assert scores[0] < scores[1:].min()
+
+
+def test_two_controllers_judged_on_each_others_windows_do_not_tie(
+        three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
+    # Each window has one score left once its own controller's is out: nothing to centre
+    # on, so the plain mean judges (centred, both tied and the first told won).
+    from fcpd.config import BoundsConfig
+    from fcpd.tuner.integral import NO_RULE
+    from fcpd.tuner.space import SearchSpace
+
+    space = SearchSpace(BoundsConfig())
+    picks = []
+    for order in ((1, 2), (2, 1)):
+        traces = {i: three_windows[w][2] for i, w in enumerate(order)}
+        unit = np.array([space.to_unit(three_windows[w][0]) for w in order])
+        j = trace_judge(traces, {}, unit, [0, 1], space, NO_RULE, judging=[0, 1])
+        picks.append(three_windows[order[j.incumbent_index]][0])
+        # Its prediction is its own score on the other controller's window.
+        other = traces[1 - j.incumbent_index]
+        own_score = j.model.linear_rmse(space.gains_of(unit[[j.incumbent_index]]), other)
+        assert j.incumbent_log_cost == pytest.approx(math.log(own_score[0]), rel=1e-12)
+    assert picks[0] == picks[1] == Gains(15.0, 10.0, 10.0, 10.0)
+
+
+def test_a_loop_without_integral_is_not_called_unstable_for_its_cancelled_root(
+        three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
+    # With Ki = 0, A·D + B·N has a root at exactly 1 that D·w never excites.
+    model = identify([normal_equations(t) for _, _, t in three_windows])
+    trace = three_windows[1][2]
+    rows = np.array([[15.0, 0.0, 10.0, 10.0], [15.0, 1e-6, 10.0, 10.0]])
+    linear = model.linear_rmse(rows, trace)
+    assert np.all(np.isfinite(linear))
+    assert linear[0] == pytest.approx(linear[1], rel=1e-3)
+    assert model.spectral_rmse(rows[:1], trace)[0] == linear[0]  # filtered, not screened
+    assert model.replay_rmse(rows[:1], trace)[0] == pytest.approx(linear[0], rel=0.05)
 
 
 def test_windows_whose_feed_the_clamp_held_do_not_judge(

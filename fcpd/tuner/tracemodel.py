@@ -189,6 +189,18 @@ def stable(char: np.ndarray) -> np.ndarray:
     return out
 
 
+def loop_stable(char: np.ndarray, gains: np.ndarray) -> np.ndarray:
+    """:func:`stable` of each row's A·D + B·N, ``gains`` its (Kp, Ki, Kd, Kdd): with Ki = 0
+    both D and N hold the factor (1 − q⁻¹), so the polynomial has a root at exactly 1
+    that the disturbance never excites (D·w is differenced); it is divided out."""
+    ok = stable(char)
+    for i in np.flatnonzero(gains[:, 1] == 0.0):
+        # In q⁻¹, leading coefficient first; np.polydiv wants the highest power first.
+        quotient, _ = np.polydiv(char[i][::-1], np.array([-1.0, 1.0]))
+        ok[i] = bool(stable(quotient[::-1][None, :])[0])
+    return ok
+
+
 @dataclass(frozen=True)
 class ArxModel:
     """The identified coefficients (see the module's docstring)."""
@@ -234,8 +246,9 @@ class ArxModel:
 
         With A(q)y = B(q)u + w and the PID as u = −(N(q)/D(q))·y about F_r (derivatives
         and integral on their filters; the integral makes the offset 0), the error is
-        y − F_r = D·w / (A·D + B·N), linear in the gains through N. An unstable row's
-        filter diverges: it scores as not finite, that is infinite."""
+        y − F_r = D·w / (A·D + B·N), linear in the gains through N. A row whose loop is
+        unstable on the model (:func:`loop_stable`) scores infinite, also where its
+        filter would grow too slowly to overflow within the window."""
         g = np.atleast_2d(np.asarray(gains, dtype=float))
         d_poly, base, per_gain = self._loop_polynomials(trace.loop)
         char = base + g @ per_gain  # each row's A·D + B·N
@@ -259,7 +272,7 @@ class ArxModel:
                 out[i] = math.sqrt(float(np.mean(e * e)))
         # A loop with a pole just outside the unit circle grows too slowly to show in
         # 10 s (a pole at 1.0004 scored 13 x the best, not infinite): unstable is infinite.
-        out[~np.isfinite(out) | ~stable(char)] = math.inf
+        out[~np.isfinite(out) | ~loop_stable(char, g)] = math.inf
         return out
 
     def _disturbance(self, trace: WindowTrace) -> np.ndarray:
@@ -306,8 +319,10 @@ class ArxModel:
         error's power is each band's power of D·w times |1/(A·D + B·N)|² at the band's
         frequency, plus the constant error w's slope leaves against the integral. One
         matrix product for every row (1024 rows in a few ms, against about 200 ms), within
-        a few per cent of the time-domain RMSE (the window's ends are taken as periodic);
-        a loop unstable on the model is infinite."""
+        a few per cent of the time-domain RMSE for loops with an integral that settles
+        within the window (the window's ends are taken as periodic; a slower integral,
+        Ki below about 1, it overestimates, several-fold at 0.05); a loop unstable on the
+        model is infinite, and rows with Ki = 0 are filtered (:meth:`linear_rmse`)."""
         g = np.atleast_2d(np.asarray(gains, dtype=float))
         _, base, per_gain = self._loop_polynomials(trace.loop)
         char = base + g @ per_gain
@@ -319,7 +334,12 @@ class ArxModel:
             # A·D + B·N passes at DC, a_fast·a_slow / C(1): the integral's lag behind drift.
             offset = slope * trace.loop.a_fast * trace.loop.a_slow / char.sum(axis=1)
             out: np.ndarray = np.sqrt(ms + offset * offset)
-        out[~np.isfinite(out) | ~stable(char)] = math.inf
+        out[~np.isfinite(out) | ~loop_stable(char, g)] = math.inf
+        # Without an integral the mean error is not 0 and a drift is not followed: those
+        # rows (Ki = 0, possible only with the integral rule off) are filtered instead.
+        no_integral = np.flatnonzero(g[:, 1] == 0.0)
+        if len(no_integral):
+            out[no_integral] = self.linear_rmse(g[no_integral], trace)
         return out
 
     def _loop_polynomials(self, loop: LoopConstants) -> tuple[np.ndarray, np.ndarray,
@@ -463,7 +483,7 @@ class TraceSuggestion:
 
     x: np.ndarray  # the proposal, in the unit cube
     incumbent_index: int  # which told observation the model judges best
-    incumbent_log_cost: float  # its predicted ln RMSE, averaged over the judging windows
+    incumbent_log_cost: float  # its predicted ln RMSE over the judging windows (trace_judge)
     equations: dict[int, tuple[np.ndarray, np.ndarray]]  # computed here, for the cache
     pid: int
 
@@ -480,8 +500,9 @@ LOCAL_SHARE, LOCAL_STD = 0.2, 0.05
 ReplayMode = Literal["linear", "clamped"]
 # The proposal's two stages: every candidate is ranked by the loop's error spectrum
 # (ArxModel.spectral_rmse, in this many bands), and only the best SCREEN_KEEP are
-# replayed, so the step costs what 64 replays do, not 1024. On the steps measured the
-# replay's best was within the screen's first 12 (docs/tuner.md).
+# replayed, so the step costs what 64 replays do, not 1024. Over two development prints
+# (0.1 and 0.3 N, seed 2, 57 steps each) the best of all 1024 replayed was among the
+# screen's first 64 in 113 of 114 steps (docs/tuner.md).
 SCREEN_BANDS, SCREEN_KEEP = 512, 64
 
 
@@ -622,9 +643,12 @@ def trace_judge(traces: dict[int, WindowTrace],
                 tried_unit: np.ndarray, judged: Sequence[int], space: SearchSpace,
                 rule: IntegralRule, mode: ReplayMode = "linear",
                 judging: Sequence[int] | None = None) -> TraceJudgement:
-    """Identify the model and judge the tried controllers ``judged`` by their mean ln
-    RMSE over :data:`JUDGE_WINDOWS` windows spread over the print; the best that obeys
-    ``rule`` (any, when none does)."""
+    """Identify the model and judge the tried controllers ``judged`` by their predicted
+    ln RMSE over :data:`JUDGE_WINDOWS` windows spread over the print: each controller
+    without its own window, each window's scores against its median controller's and
+    the windows' mean level added back (the mean ln RMSE itself when a window has fewer
+    than two finite scores to centre on); the best that obeys ``rule`` (any, when none
+    does). Its ``incumbent_log_cost`` is infinite when no controller scores finite."""
     if not judged:
         raise ValueError("trace_judge: no tried controller to judge")
     new = {i: normal_equations(t) for i, t in traces.items() if i not in equations}
@@ -647,10 +671,13 @@ def trace_judge(traces: dict[int, WindowTrace],
         # hardest of the four, 1.11 x f* chosen over 1.02 x. So each window's scores count
         # against its median controller's, and the windows' mean level is added back (the
         # prediction stays an RMSE).
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # a window with no finite score
-            level = np.nanmedian(np.where(np.isfinite(logs), logs, np.nan), axis=1)
-            logs = logs - level[:, None] + np.nanmean(level)
+        finite = np.where(np.isfinite(logs), logs, np.nan)
+        # (A window with one finite score has that score as its median: centred, every
+        # controller would score alike there, and two controllers judged on each other's
+        # windows would tie, the first told winning. A review, 2026-12-21.)
+        if np.all(np.sum(np.isfinite(finite), axis=1) >= 2):
+            level = np.nanmedian(finite, axis=1)
+            logs = logs - level[:, None] + np.mean(level)
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         judge = np.nanmean(logs, axis=0)
