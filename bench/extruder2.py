@@ -42,8 +42,12 @@ best gains lie on the box's Ki edge, with no slow derivative; the paper's hand t
 re-derives it from this run's incumbents. Each method tunes the box [0, 50]² × [0, 100]²;
 fcpd's incumbent is ``Tuner.best()`` after each window, the others' the best observed
 window; a diverged window is told to fcpd as ``math.inf`` and to Optuna as ln(10).
+``fcpd-trace`` (fcpd's addition, 2026-12-21) tells fcpd each window with its trace, the
+measured force, feed command and head speed per period, as the daemon does; the tester's
+PID is described to the trace model by :func:`loop_constants`.
 
     python -m bench.extruder2                                  # 16 seeds × 60 windows, 0.3 N
+    python -m bench.extruder2 --methods fcpd-trace fcpd        # told the traces, and not
     python -m bench.extruder2 --reference 0.2 --methods fcpd fcpd-off random
     python -m bench.extruder2 --methods fcpd --set model_drift=false derivative_log_knee=0
     python -m bench.extruder2 --find-f-star --reference 0.2    # a few minutes
@@ -66,6 +70,7 @@ from numba import njit
 
 from bench.scoring import median_windows, p90
 from fcpd.config import TunerConfig
+from fcpd.tuner.tracemodel import HISTORY, LoopConstants, WindowTrace
 
 # ---------------- constants (the tester's) ----------------
 DT = 1e-3  # control period [s] (1 kHz)
@@ -122,7 +127,7 @@ F_STAR: dict[float, tuple[float, tuple[float, float, float, float]]] = {
     0.3: (0.008666478679219118, (30.9192346321301, 50.0, 30.00746685218168, 0.0)),
     0.2: (0.0033912209049932955, (22.828212064740494, 50.0, 3.845196817177133, 0.0)),
 }
-METHODS = ("fcpd", "fcpd-off", "random", "optuna-tpe")
+METHODS = ("fcpd", "fcpd-trace", "fcpd-off", "random", "optuna-tpe")
 Gains4 = tuple[float, float, float, float]
 
 
@@ -228,13 +233,15 @@ def settled_state(F_r: float, v_head: float = 30.0) -> np.ndarray:
 @njit(cache=False, fastmath=False)
 def run_window(state: np.ndarray, kp: float, ki: float, kd: float, kdd: float, F_r: float,
                vhead: np.ndarray, noise: np.ndarray, rw: np.ndarray,
-               t0: float) -> tuple[float, bool, float]:
+               t0: float, rec: np.ndarray) -> tuple[float, bool, float]:
     """Run len(vhead) control periods from ``state`` (modified in place).
 
     noise, rw: standard normals per period (sensor noise, drift random walk); t0: print
-    time at the window start [s] (for the hum and thermal drift phases). Returns the RMSE
-    of the measured force (inf if the guard tripped), whether it did, and the share of
-    periods the feed sat on a limit (1 if it tripped)."""
+    time at the window start [s] (for the hum and thermal drift phases); rec: (n, 3), filled
+    with each period's measured force, feed command and head speed (fcpd's addition, for
+    the trace model: it changes nothing else). Returns the RMSE of the measured force (inf
+    if the guard tripped), whether it did, and the share of periods the feed sat on a limit
+    (1 if it tripped)."""
     n = vhead.shape[0]
     F = state[0]
     Fm = state[1]
@@ -299,6 +306,9 @@ def run_window(state: np.ndarray, kp: float, ki: float, kd: float, kdd: float, F
         if u >= U_MAX - 1e-9 or u <= U_MIN + 1e-9:
             nsat += 1
         uprev = u
+        rec[k, 0] = Fmeas
+        rec[k, 1] = u
+        rec[k, 2] = vhead[k]
         # ---- actuator delay line
         ucmd = state[abuf0 + ACT_DELAY - 1]
         for j in range(ACT_DELAY - 1, 0, -1):
@@ -358,6 +368,7 @@ class Print:
         self.state = settled_state(F_r)
         self.trips = 0
         self.last_sat = 0.0
+        self.last_trace = np.zeros((WIN, 3))  # force, feed command, head speed per period
 
     def window(self, gains: Sequence[float]) -> tuple[float, bool]:
         """Run one window with ``gains`` (Kp, Ki, Kd, Kdd): its RMSE (inf if the guard
@@ -368,8 +379,9 @@ class Print:
         noise = self.rng.standard_normal(WIN)
         rw = self.rng.standard_normal(WIN)
         drift = self.state[S_DRIFT]
+        self.last_trace = np.zeros((WIN, 3))
         rmse, div, sat = run_window(self.state, float(kp), float(ki), float(kd), float(kdd),
-                                    self.F_r, vh, noise, rw, self.k * DT)
+                                    self.F_r, vh, noise, rw, self.k * DT, self.last_trace)
         self.k += WIN
         if div:
             self.trips += 1
@@ -398,12 +410,13 @@ def true_cost(gains: Sequence[float] | np.ndarray, F_r: float, n_eval: int = 12)
         st = settled_state(F_r)
         vh = head_speed(k0 - SETTLE, SETTLE)
         _, div, _s = run_window(st, kp, ki, kd, kdd, F_r, vh, rng.standard_normal(SETTLE),
-                                rng.standard_normal(SETTLE), (k0 - SETTLE) * DT)
+                                rng.standard_normal(SETTLE), (k0 - SETTLE) * DT,
+                                np.empty((SETTLE, 3)))
         if div:
             return math.inf
         vh = head_speed(k0, WIN)
         r, div, _s = run_window(st, kp, ki, kd, kdd, F_r, vh, rng.standard_normal(WIN),
-                                rng.standard_normal(WIN), k0 * DT)
+                                rng.standard_normal(WIN), k0 * DT, np.empty((WIN, 3)))
         if div:
             return math.inf
         tot += r
@@ -478,6 +491,50 @@ def _fcpd(cfg: TunerConfig, seed: int) -> tuple[Ask, Learn]:
     return ask, learn
 
 
+def loop_constants() -> LoopConstants:
+    """The tester's controller in the trace model's terms (fcpd.tuner.tracemodel's
+    LoopConstants): its derivative terms are Kd·D_UNIT·(y − f)/τ with f the filter state
+    after this period's update, that is (1 − a)·(y − f_before), so each one's scale is
+    D_UNIT·(1 − a)·T / (τ·a); the feed is clamped to [U_MIN, U_MAX], slewed at SLEW."""
+    a_fast = 1.0 - math.exp(-DT / TAU_D_FAST)
+    a_slow = 1.0 - math.exp(-DT / TAU_D_SLOW)
+    return LoopConstants(DT, U_MAX, SLEW * DT,
+                         D_UNIT * (1.0 - a_fast) * DT / (TAU_D_FAST * a_fast),
+                         a_fast, a_slow,
+                         slow_derivative_scale=D_UNIT * (1.0 - a_slow) * DT
+                         / (TAU_D_SLOW * a_slow),
+                         u_min_mm3_s=U_MIN)
+
+
+def window_trace(rec: np.ndarray, F_r: float) -> WindowTrace:
+    """A window's record as the trace model takes it: scored from HISTORY (the tester's
+    cost counts every period; the model needs HISTORY of them before its first row)."""
+    return WindowTrace(rec[:, 0].copy(), rec[:, 1].copy(), rec[:, 2].copy(), HISTORY, F_r,
+                       loop_constants())
+
+
+def _fcpd_trace(cfg: TunerConfig, seed: int, pr: Print) -> tuple[Ask, Learn]:
+    """fcpd's Tuner told each window with its trace, as the daemon tells it (a diverged
+    window without one)."""
+    from fcpd.loop.gains import Gains
+    from fcpd.tuner.bo import Tuner
+
+    tuner = Tuner(cfg, seed=seed, reference_n=pr.F_r)
+    asked: list[Gains] = []
+
+    def ask() -> Gains4:
+        asked[:] = [tuner.ask()]
+        return asked[0].as_tuple()
+
+    def learn(gains: Gains4, cost: float) -> Gains4 | None:
+        trace = window_trace(pr.last_trace, pr.F_r) if math.isfinite(cost) else None
+        tuner.tell(asked[0], cost, trace)
+        inc = tuner.best()
+        return None if inc is None else inc.gains.as_tuple()
+
+    return ask, learn
+
+
 def _best_observed() -> Learn:
     best: list[tuple[float, Gains4]] = []
 
@@ -520,13 +577,18 @@ def _optuna_tpe(seed: int) -> tuple[Ask, Learn]:
     return ask, learn
 
 
-def make_method(method: str, seed: int,
-                overrides: dict[str, Any] | None = None) -> tuple[Ask, Learn]:
+def make_method(method: str, seed: int, overrides: dict[str, Any] | None = None,
+                pr: Print | None = None) -> tuple[Ask, Learn]:
     """The ``ask`` and ``learn`` of a method of :data:`METHODS`: ``learn`` takes a window's
     gains and cost and returns the incumbent. ``overrides`` are TunerConfig fields for
-    "fcpd"; "fcpd-off" is ``TunerConfig.without_plant_assumptions()``."""
+    "fcpd" and "fcpd-trace" (which reads each window's trace from the print ``pr``);
+    "fcpd-off" is ``TunerConfig.without_plant_assumptions()``."""
     if method == "fcpd":
         return _fcpd(TunerConfig(**(overrides or {})), seed)
+    if method == "fcpd-trace":
+        if pr is None:
+            raise ValueError("fcpd-trace needs the print whose traces it is told")
+        return _fcpd_trace(TunerConfig(**(overrides or {})), seed, pr)
     if method == "fcpd-off":
         return _fcpd(TunerConfig.without_plant_assumptions(), seed)
     if method == "random":
@@ -545,8 +607,8 @@ def run_print(method: str, F_r: float, seed: int, windows_n: int = WINDOWS_N,
     t = time.process_time()
     rec = PrintRecord(method, F_r, seed)
     with threadpool_limits(1):
-        ask, learn = make_method(method, seed, overrides)
         pr = Print(seed, F_r)
+        ask, learn = make_method(method, seed, overrides, pr)
         for _ in range(windows_n):
             gains = ask()
             rmse, div = pr.window(gains)
@@ -723,14 +785,14 @@ def main(argv: list[str] | None = None) -> int:
         warnings.simplefilter("ignore")  # as the tester's run_tuning.py did
         for method in args.methods:
             runs[method] = [run_print(method, F_r, s, args.windows,
-                                      overrides if method == "fcpd" else None)
+                                      overrides if method in ("fcpd", "fcpd-trace") else None)
                             for s in range(1, args.seeds + 1)]
             if not args.find_f_star:
                 if len(runs) == 1:
                     print(f"F_r = {F_r} N, f* = {F_STAR[F_r][0]:.5f} N")
                     print(header(args.windows))
                 label = method + (f" {' '.join(args.set)}"
-                                  if method == "fcpd" and args.set else "")
+                                  if method in ("fcpd", "fcpd-trace") and args.set else "")
                 print(row(summarize(method, runs[method], F_STAR[F_r][0]), label), flush=True)
     if args.find_f_star:
         fstar, x = find_f_star([r for rs in runs.values() for r in rs], F_r)

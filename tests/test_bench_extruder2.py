@@ -151,3 +151,39 @@ def test_the_summary_uses_the_project_s_p90_and_median_of_windows(
     s = extruder2.summarize("fcpd", records, 1.0)
     assert s.regret_end_p90 == pytest.approx(0.9)
     assert s.settle_median == 4 and extruder2.row(s).split()[2] == ">3"
+
+
+def test_the_trace_model_describes_the_testers_controller_and_replays_its_windows() -> None:
+    # Its derivatives differ in form from fcpd's (on the filter's updated state, per N /
+    # 10 ms) and its feed may go to -2: LoopConstants carries both. The controller that
+    # ran a window, replayed on the model of that print's windows, scores what it scored.
+    import numpy as np
+
+    from fcpd.tuner.tracemodel import identify, normal_equations
+
+    pr = extruder2.Print(1, 0.3)
+    windows = []
+    for g in ((5.0, 10.0, 0.0, 0.0), (30.9, 50.0, 30.0, 0.0), (20.0, 30.0, 10.0, 5.0),
+              (25.0, 40.0, 40.0, 10.0)):
+        rmse, div = pr.window(g)
+        assert not div
+        windows.append((g, rmse, extruder2.window_trace(pr.last_trace, 0.3)))
+    assert windows[0][2].loop.u_min_mm3_s == extruder2.U_MIN
+    model = identify([normal_equations(t) for _, _, t in windows])
+    for g, rmse, trace in windows:
+        replayed = float(model.replay_rmse(np.array([g]), trace)[0])
+        assert replayed == pytest.approx(rmse, rel=0.05)
+
+
+def test_fcpd_told_the_testers_traces_tunes_by_the_trace_model() -> None:
+    rec = extruder2.run_print("fcpd-trace", 0.3, 1, 6)
+    assert all(math.isfinite(c) for c in rec.rmse)
+    f_star = extruder2.F_STAR[0.3][0]
+    inc = rec.incumbent[-1]
+    assert inc is not None
+    # The first controller (the relay's warm-up gains, Kp 5, Ki 10) costs 2.6 x f* here;
+    # after six windows, three of them the trace model's, the incumbent is within 10 %
+    # (the GP tuner told costs alone had 3.1 x f* then).
+    assert rec.gains[0] == (5.0, 10.0, 0.0, 0.0)
+    assert extruder2.cached_true_cost(rec.gains[0], 0.3) > 2 * f_star
+    assert extruder2.cached_true_cost(inc, 0.3) < 1.1 * f_star

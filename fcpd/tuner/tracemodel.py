@@ -54,7 +54,12 @@ REPLAY_FORCE_CAP = 30.0
 
 @dataclass(frozen=True)
 class LoopConstants:
-    """What the replay needs to know of the PID (fcpd.loop.pid.DualDerivativePid)."""
+    """What the replay needs to know of the PID: fcpd.loop.pid.DualDerivativePid's form,
+    u = Kp·e + I − Kd·(s/T)·Δf − Kdd·(s'/T)·Δs, with f and s the measured force's two
+    first-order filters (f += a_fast·(y − f), Δf that step; s likewise with a_slow), T the
+    period, s the derivative scale (s' = ``slow_derivative_scale``, by default s), I
+    integrating Ki·e·T, and u clamped to [u_min, u_max] and slew-limited. A PID of another
+    form whose derivatives are proportional to these steps maps onto it by its scales."""
 
     period_s: float
     u_max_mm3_s: float
@@ -62,6 +67,14 @@ class LoopConstants:
     derivative_scale: float
     a_fast: float
     a_slow: float
+    slow_derivative_scale: float | None = None  # None: derivative_scale
+    u_min_mm3_s: float = 0.0
+
+    @property
+    def slow_scale(self) -> float:
+        """The slow derivative's scale."""
+        return (self.derivative_scale if self.slow_derivative_scale is None
+                else self.slow_derivative_scale)
 
     @classmethod
     def of(cls, control: ControlConfig) -> LoopConstants:
@@ -261,7 +274,8 @@ class ArxModel:
         # first sample scored a Ki-5 controller 0.066 N, settled on the mean 0.0086 N).
         # (A lead-in of 2 s of the constant instead left a step's transient, up to 0.7 %
         # of a candidate's RMSE: a review, 2026-12-21.)
-        level = float(np.mean(w[:max(trace.score_from - HISTORY, 1)]))
+        # A trace scored from its first rows has no lead: a twentieth of it stands in.
+        level = float(np.mean(w[:max(trace.score_from - HISTORY, len(w) // 20, 1)]))
         zi = lfiltic(d_poly, [1.0], [], np.full(len(d_poly) - 1, level))
         x = lfilter(d_poly, [1.0], w, zi)
         start = trace.score_from - HISTORY
@@ -357,7 +371,7 @@ class ArxModel:
         parts = [d_poly, loop.period_s * np.convolve(fast, slow),
                  loop.derivative_scale / loop.period_s * loop.a_fast
                  * np.convolve(twice, slow),
-                 loop.derivative_scale / loop.period_s * loop.a_slow
+                 loop.slow_scale / loop.period_s * loop.a_slow
                  * np.convolve(twice, fast)]
         size = len(b_poly) + len(d_poly) - 1
 
@@ -410,14 +424,14 @@ class ArxModel:
             u[:HISTORY, cols] = t.feed_mm3_s[:HISTORY, None]
         kp, ki_dt = g[:, 0], g[:, 1] * loop.period_s
         kd_s = loop.derivative_scale * g[:, 2] / loop.period_s
-        kdd_s = loop.derivative_scale * g[:, 3] / loop.period_s
+        kdd_s = loop.slow_scale * g[:, 3] / loop.period_s
         integral = u[HISTORY - 1].copy()
         u_prev = integral.copy()
         fast = y[HISTORY - 1].copy()
         slow = fast.copy()
         sum_e2 = np.zeros(m)
         cap = REPLAY_FORCE_CAP * reference_n
-        u_max, du_max = loop.u_max_mm3_s, loop.du_max_mm3_s
+        u_min, u_max, du_max = loop.u_min_mm3_s, loop.u_max_mm3_s, loop.du_max_mm3_s
         first_scored = int(score_from.min())
         uniform = bool(np.all(score_from == first_scored))
         pos = HISTORY
@@ -439,9 +453,9 @@ class ArxModel:
             raw = pd + candidate
             # fcpd.loop.pid's conditional integration, clamp and slew, row by row.
             integral = np.where((raw > u_max) & (e > 0), np.maximum(integral, u_max - pd),
-                                np.where((raw < 0.0) & (e < 0), np.minimum(integral, -pd),
-                                         candidate))
-            cmd = np.clip(pd + integral, 0.0, u_max)
+                                np.where((raw < u_min) & (e < 0),
+                                         np.minimum(integral, u_min - pd), candidate))
+            cmd = np.clip(pd + integral, u_min, u_max)
             np.clip(cmd, u_prev - du_max, u_prev + du_max, out=cmd)
             u_prev = cmd
             u[pos] = cmd
@@ -530,12 +544,13 @@ def window_rmse(trace: WindowTrace) -> float:
 
 
 def clamped_share(trace: WindowTrace) -> float:
-    """The share of the window's scored ticks at which the feed command sat at 0 or at
-    the drive's maximum, or moved by the slew limit: where the loop was not linear."""
+    """The share of the window's scored ticks at which the feed command sat at its
+    minimum (0 for fcpd's drive) or maximum, or moved by the slew limit: where the loop
+    was not linear."""
     u = trace.feed_mm3_s[trace.score_from - 1:]
     loop = trace.loop
     tol = 1e-9 * max(loop.u_max_mm3_s, 1.0)
-    held = (u[1:] <= tol) | (u[1:] >= loop.u_max_mm3_s - tol) \
+    held = (u[1:] <= loop.u_min_mm3_s + tol) | (u[1:] >= loop.u_max_mm3_s - tol) \
         | (np.abs(np.diff(u)) >= loop.du_max_mm3_s - tol)
     return float(np.mean(held))
 
