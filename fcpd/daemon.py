@@ -126,7 +126,7 @@ WORKER_NICE = 10
 # before it starts controlling anyway (the tuner's fallback then handles a dead worker).
 WORKER_START_TIMEOUT_S = 30.0
 # How long a proposal from the worker may take before it counts as a tuner failure and
-# the worker is replaced. A GP step takes 0.1-0.3 s, a trace-model step about 1 s
+# the worker is replaced. A GP step takes 0.1-0.3 s, a trace-model step 0.05-0.15 s
 # (docs/tuner.md); a worker that hangs (stopped, swapping) held the next window back for
 # ever, and a stop with it (review).
 ASK_TIMEOUT_S = 30.0

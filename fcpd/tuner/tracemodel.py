@@ -255,7 +255,8 @@ class ArxModel:
         :meth:`replay_rmse` but with the loop linear (no clamp, slew or anti-windup) and
         settled on the disturbance's level over the unscored lead: one recursive
         filter per row (1024 rows in about half the clamped replay's time, and few rows
-        in far less: the replay's cost is per tick, this one's per row).
+        in far less: the replay's cost is per tick, this one's per row; the proposal's
+        screen, :meth:`spectral_rmse`, is cheaper still).
 
         With A(q)y = B(q)u + w and the PID as u = −(N(q)/D(q))·y about F_r (derivatives
         and integral on their filters; the integral makes the offset 0), the error is
