@@ -187,3 +187,65 @@ def test_fcpd_told_the_testers_traces_tunes_by_the_trace_model() -> None:
     assert rec.gains[0] == (5.0, 10.0, 0.0, 0.0)
     assert extruder2.cached_true_cost(rec.gains[0], 0.3) > 2 * f_star
     assert extruder2.cached_true_cost(inc, 0.3) < 1.1 * f_star
+
+
+def test_the_testers_commands_are_fcpd_s_pid_form_under_loop_constants() -> None:
+    # The mapping itself: fcpd's PID form (the replay's step, fcpd.tuner.tracemodel), run
+    # with loop_constants() on the measured force the tester's PID saw, gives back every
+    # command it sent (a window whose feed never reaches a limit, where the two
+    # anti-windups, deciding on the integral before and after the period's step, agree).
+    from dataclasses import replace
+
+    import numpy as np
+
+    from fcpd.tuner.tracemodel import LoopConstants
+
+    pr = extruder2.Print(2, 0.3)
+    pr.window((20.0, 30.0, 10.0, 5.0))
+    state = pr.state.copy()
+    kp, ki, kd, kdd = 25.0, 40.0, 40.0, 10.0
+    pr.window((kp, ki, kd, kdd))
+    assert pr.last_sat == 0.0
+    f_meas, u_sent = pr.last_trace[:, 0], pr.last_trace[:, 1]
+
+    def commands(loop: LoopConstants) -> np.ndarray:
+        fast, slow = state[extruder2.S_LF], state[extruder2.S_LS]
+        integral, u_prev = state[extruder2.S_I], state[extruder2.S_UPREV]
+        out = np.empty(len(f_meas))
+        for k, f in enumerate(f_meas):
+            d_fast, d_slow = loop.a_fast * (f - fast), loop.a_slow * (f - slow)
+            fast, slow = fast + d_fast, slow + d_slow
+            e = 0.3 - f
+            pd = kp * e - (loop.derivative_scale * kd * d_fast
+                           + loop.slow_scale * kdd * d_slow) / loop.period_s
+            integral += ki * loop.period_s * e
+            u = min(max(pd + integral, loop.u_min_mm3_s), loop.u_max_mm3_s)
+            u_prev = min(max(u, u_prev - loop.du_max_mm3_s), u_prev + loop.du_max_mm3_s)
+            out[k] = u_prev
+        return out
+
+    loop = extruder2.loop_constants()
+    assert np.max(np.abs(commands(loop) - u_sent)) < 1e-9
+    # Either derivative's scale 10 % off, or fcpd's one scale for both, shows.
+    for wrong in (replace(loop, derivative_scale=1.1 * loop.derivative_scale),
+                  replace(loop, slow_derivative_scale=1.1 * loop.slow_scale),
+                  replace(loop, slow_derivative_scale=None)):
+        assert np.max(np.abs(commands(wrong) - u_sent)) > 1e-4
+
+
+def test_a_diverged_window_reaches_the_trace_model_as_inf_without_a_trace(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from fcpd.tuner.bo import Tuner
+
+    told: list[object] = []
+    real = Tuner.tell
+
+    def spy(self: Tuner, gains: object, cost: float, trace: object = None) -> None:
+        told.append((cost, trace))
+        real(self, gains, cost, trace)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(Tuner, "tell", spy)
+    monkeypatch.setattr(extruder2, "run_window", lambda *a: (math.inf, True, 1.0))
+    rec = extruder2.run_print("fcpd-trace", 0.3, 1, 2)
+    assert rec.rmse == [math.inf, math.inf] and rec.tripped == [True, True]
+    assert told == [(math.inf, None), (math.inf, None)]

@@ -58,8 +58,10 @@ class LoopConstants:
     u = Kp·e + I − Kd·(s/T)·Δf − Kdd·(s'/T)·Δs, with f and s the measured force's two
     first-order filters (f += a_fast·(y − f), Δf that step; s likewise with a_slow), T the
     period, s the derivative scale (s' = ``slow_derivative_scale``, by default s), I
-    integrating Ki·e·T, and u clamped to [u_min, u_max] and slew-limited. A PID of another
-    form whose derivatives are proportional to these steps maps onto it by its scales."""
+    integrating Ki·e·T, and u clamped to [u_min, u_max] and slew-limited. A PID whose
+    derivatives are proportional to these steps maps onto it by its scales; an
+    anti-windup that decides on the integral before the period's step (fcpd's decides
+    after it) differs on the tick the command crosses a limit only."""
 
     period_s: float
     u_max_mm3_s: float
