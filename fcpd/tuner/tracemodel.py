@@ -29,9 +29,9 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
@@ -50,6 +50,7 @@ HISTORY = max(FORCE_LAGS, FEED_LAGS, SPEED_LAGS)
 # The clamped replay holds each tick's force to [0, this × F_r] (the plant's own floor at
 # 0; the cap keeps a controller gone unstable on the model finite, and large).
 REPLAY_FORCE_CAP = 30.0
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -221,12 +222,20 @@ class ArxModel:
     """The identified coefficients (see the module's docstring)."""
 
     theta: np.ndarray
-    # Each trace's disturbance and spectrum under this model, by id (the trace kept with
-    # them, so an id is not reused): a step scores several batches on the same windows.
-    _cache: dict[int, tuple[WindowTrace, np.ndarray]] = field(
+    # Each trace's disturbance and spectra under this model, by the trace's id and what
+    # (the trace kept with them, so an id is not reused): a step scores several batches
+    # on the same windows.
+    _memo: dict[tuple[int, object], tuple[WindowTrace, Any]] = field(
         default_factory=dict, init=False, repr=False, compare=False)
-    _spectra: dict[tuple[int, int], tuple[WindowTrace, np.ndarray, np.ndarray, float]] = field(
-        default_factory=dict, init=False, repr=False, compare=False)
+
+    def _cached(self, trace: WindowTrace, what: object, make: Callable[[], T]) -> T:
+        """``make()``, computed once per trace and ``what`` for this model."""
+        hit = self._memo.get((id(trace), what))
+        if hit is None or hit[0] is not trace:
+            hit = (trace, make())
+            self._memo[(id(trace), what)] = hit
+        value: T = hit[1]
+        return value
 
     def residual(self, trace: WindowTrace) -> np.ndarray:
         """The equation error of ``trace`` under this model, tick by tick from HISTORY."""
@@ -239,18 +248,6 @@ class ArxModel:
         ``trace``'s scored part, run against this model with the trace's head speed and
         residual, from the trace's first :data:`HISTORY` ticks as they were recorded."""
         return self.replay_many([(gains, trace)])[0]
-
-    def _exogenous(self, trace: WindowTrace, n: int) -> np.ndarray:
-        """The part of each tick's force that no controller changes: the motion's, the
-        constant and the residual (the first ``n`` ticks)."""
-        theta = self.theta
-        c = theta[FORCE_LAGS + FEED_LAGS:-1].reshape(SPEED_LAGS, 2)
-        phi = _speed_basis(trace.head_speed_mm_s[:n])
-        exo = np.full(n, theta[-1])
-        for j in range(SPEED_LAGS):
-            exo[HISTORY:] += phi[HISTORY - j:n - j] @ c[j]
-        exo[HISTORY:] += self.residual(trace)[:n - HISTORY]
-        return exo
 
     def linear_rmse(self, gains: np.ndarray, trace: WindowTrace) -> np.ndarray:
         """The RMSE each row of ``gains`` would score over ``trace``'s scored part, as
@@ -293,12 +290,20 @@ class ArxModel:
         return out
 
     def _disturbance(self, trace: WindowTrace) -> np.ndarray:
-        """w of :meth:`linear_rmse`: the trace's exogenous force from tick HISTORY on."""
-        hit = self._cache.get(id(trace))
-        if hit is None or hit[0] is not trace:
-            hit = (trace, self._exogenous(trace, len(trace.force_n))[HISTORY:])
-            self._cache[id(trace)] = hit
-        return hit[1]
+        """w of :meth:`linear_rmse`: the part of each tick's force from HISTORY on that no
+        controller changes (the motion's, the constant and the residual)."""
+        def make() -> np.ndarray:
+            theta = self.theta
+            c = theta[FORCE_LAGS + FEED_LAGS:-1].reshape(SPEED_LAGS, 2)
+            phi = _speed_basis(trace.head_speed_mm_s)
+            n = len(phi)
+            w = np.full(n - HISTORY, theta[-1])
+            for j in range(SPEED_LAGS):
+                w += phi[HISTORY - j:n - j] @ c[j]
+            out: np.ndarray = w + self.residual(trace)
+            return out
+
+        return self._cached(trace, "disturbance", make)
 
     def _spectrum(self, trace: WindowTrace, bands: int) -> tuple[np.ndarray, np.ndarray,
                                                                  float]:
@@ -306,10 +311,11 @@ class ArxModel:
         frequency (log-spaced, one DFT bin each at the low end), each band's power-weighted
         frequency (rad/tick) and w's slope (N per tick), which :meth:`spectral_rmse` takes
         out before the transform."""
-        key = (id(trace), bands)
-        hit = self._spectra.get(key)
-        if hit is not None and hit[0] is trace:
-            return hit[1], hit[2], hit[3]
+        return self._cached(trace, ("spectrum", bands),
+                            lambda: self._make_spectrum(trace, bands))
+
+    def _make_spectrum(self, trace: WindowTrace, bands: int) -> tuple[np.ndarray, np.ndarray,
+                                                                      float]:
         d_poly, _, _ = self._loop_polynomials(trace.loop)
         w = self._disturbance(trace)[trace.score_from - HISTORY:]
         n = len(w)
@@ -327,7 +333,6 @@ class ArxModel:
         band = np.add.reduceat(power, np.concatenate([[0], edges[:-1]]))
         centre = np.add.reduceat(power * omega, np.concatenate([[0], edges[:-1]]))
         centre = centre / np.where(band > 0, band, 1.0)
-        self._spectra[key] = (trace, band, centre, float(slope))
         return band, centre, float(slope)
 
     def spectral_rmse(self, gains: np.ndarray, trace: WindowTrace,
@@ -410,7 +415,9 @@ class ArxModel:
         # Each row's trace: its exogenous force, its first ticks, where it is scored.
         traces = list(dict.fromkeys(id(t) for _, t in jobs))
         by_id = {id(t): t for _, t in jobs}
-        exo = np.stack([self._exogenous(by_id[i], n) for i in traces], axis=1)  # (n, T)
+        exo = np.empty((n, len(traces)))  # (n, T); the first HISTORY ticks are recorded
+        for j, i in enumerate(traces):
+            exo[HISTORY:, j] = self._disturbance(by_id[i])[:n - HISTORY]
         column = np.concatenate([np.full(len(r), traces.index(id(t)))
                                  for r, (_, t) in zip(rows, jobs, strict=True)])
         score_from = np.concatenate([np.full(len(r), t.score_from)
