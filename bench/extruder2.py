@@ -472,11 +472,14 @@ def _optuna() -> Any:
     return optuna
 
 
-def _fcpd(cfg: TunerConfig, seed: int) -> tuple[Ask, Learn]:
+def _fcpd(cfg: TunerConfig, seed: int, traced: Print | None = None) -> tuple[Ask, Learn]:
+    """fcpd's Tuner told each window's cost; with ``traced``, also each window's trace
+    from that print, as the daemon tells it (a diverged window without one)."""
     from fcpd.loop.gains import Gains
     from fcpd.tuner.bo import Tuner
 
-    tuner = Tuner(cfg, seed=seed)
+    tuner = (Tuner(cfg, seed=seed) if traced is None
+             else Tuner(cfg, seed=seed, reference_n=traced.F_r))
     asked: list[Gains] = []  # the Gains the tuner asked for, told back as they were
 
     def ask() -> Gains4:
@@ -484,7 +487,9 @@ def _fcpd(cfg: TunerConfig, seed: int) -> tuple[Ask, Learn]:
         return asked[0].as_tuple()
 
     def learn(gains: Gains4, cost: float) -> Gains4 | None:
-        tuner.tell(asked[0], cost)
+        trace = (window_trace(traced.last_trace, traced.F_r)
+                 if traced is not None and math.isfinite(cost) else None)
+        tuner.tell(asked[0], cost, trace)
         inc = tuner.best()
         return None if inc is None else inc.gains.as_tuple()
 
@@ -511,28 +516,6 @@ def window_trace(rec: np.ndarray, F_r: float) -> WindowTrace:
     cost counts every period; the model needs HISTORY of them before its first row)."""
     return WindowTrace(rec[:, 0].copy(), rec[:, 1].copy(), rec[:, 2].copy(), HISTORY, F_r,
                        loop_constants())
-
-
-def _fcpd_trace(cfg: TunerConfig, seed: int, pr: Print) -> tuple[Ask, Learn]:
-    """fcpd's Tuner told each window with its trace, as the daemon tells it (a diverged
-    window without one)."""
-    from fcpd.loop.gains import Gains
-    from fcpd.tuner.bo import Tuner
-
-    tuner = Tuner(cfg, seed=seed, reference_n=pr.F_r)
-    asked: list[Gains] = []
-
-    def ask() -> Gains4:
-        asked[:] = [tuner.ask()]
-        return asked[0].as_tuple()
-
-    def learn(gains: Gains4, cost: float) -> Gains4 | None:
-        trace = window_trace(pr.last_trace, pr.F_r) if math.isfinite(cost) else None
-        tuner.tell(asked[0], cost, trace)
-        inc = tuner.best()
-        return None if inc is None else inc.gains.as_tuple()
-
-    return ask, learn
 
 
 def _best_observed() -> Learn:
@@ -588,7 +571,7 @@ def make_method(method: str, seed: int, overrides: dict[str, Any] | None = None,
     if method == "fcpd-trace":
         if pr is None:
             raise ValueError("fcpd-trace needs the print whose traces it is told")
-        return _fcpd_trace(TunerConfig(**(overrides or {})), seed, pr)
+        return _fcpd(TunerConfig(**(overrides or {})), seed, pr)
     if method == "fcpd-off":
         return _fcpd(TunerConfig.without_plant_assumptions(), seed)
     if method == "random":

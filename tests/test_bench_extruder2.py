@@ -71,9 +71,9 @@ def test_a_tripped_window_re_primes_the_print_and_reaches_fcpd_as_inf(
     told: list[float] = []
     real = Tuner.tell
 
-    def spy(self: Tuner, gains: Gains, cost: float) -> None:
+    def spy(self: Tuner, gains: Gains, cost: float, trace: object = None) -> None:
         told.append(cost)
-        real(self, gains, cost)
+        real(self, gains, cost, trace)  # type: ignore[arg-type]
 
     monkeypatch.setattr(Tuner, "tell", spy)
     monkeypatch.setattr(extruder2, "run_window", lambda *a: (math.inf, True, 1.0))
