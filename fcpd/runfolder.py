@@ -15,6 +15,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from fcpd import jsonsafe
 from fcpd.config import FcpdConfig, dump_config
 from fcpd.fileio import replace_atomically
 from fcpd.loop.window import WindowRecord
@@ -95,7 +96,7 @@ class RunFolder:
     def rewrite_summary(run_dir: Path, summary: dict[str, Any]) -> None:
         """Replace ``run_dir/summary.json`` atomically (e.g. to add the report's path)."""
         replace_atomically(run_dir / "summary.json",
-                           (json.dumps(summary, indent=2) + "\n").encode("utf-8"))
+                           (jsonsafe.dumps(summary, indent=2) + "\n").encode("utf-8"))
 
 
 def _drop_cut_line(f: BinaryIO) -> None:

@@ -531,9 +531,10 @@ def run_simulation(
             add_report(summary)
         try:
             if json_out:
-                import json
+                from fcpd import jsonsafe
 
-                sys.stdout.write(json.dumps(summary) + "\n")
+                # Strict JSON for jq and the like (a NaN or infinity as null).
+                sys.stdout.write(jsonsafe.dumps(summary) + "\n")
             else:
                 display.summary(summary, Path(summary["run_dir"]))
         except KeyboardInterrupt:

@@ -15,8 +15,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import ipaddress
-import json
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from http import HTTPStatus
@@ -25,6 +23,7 @@ from typing import Any
 
 import structlog
 
+from fcpd import jsonsafe
 from fcpd.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from fcpd.metrics import metrics_registry, render_metrics
 from fcpd.status_cookie import remove_cookie, tokens_match, write_cookie
@@ -76,19 +75,8 @@ class BadRequestError(Exception):
         self.status = status
 
 
-def _finite(value: Any) -> Any:
-    """The snapshot with NaN and infinities as null: JSON has no NaN."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {str(k): _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    return value
-
-
 def _json(status: HTTPStatus, data: Any) -> Response:
-    body = json.dumps(_finite(data), default=str, allow_nan=False).encode() + b"\n"
+    body = jsonsafe.dumps(data, default=str).encode() + b"\n"
     return Response(status, body, JSON_TYPE)
 
 

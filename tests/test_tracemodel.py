@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
@@ -248,6 +249,27 @@ def test_a_model_that_can_judge_no_tried_controller_leaves_the_step_to_the_gp(
     assert best.gains == gp.gains and best.predicted_cost == gp.predicted_cost
     assert math.isfinite(best.predicted_cost)
     assert traced.best(refit=False) == plain.best(refit=False)
+
+
+def test_a_declined_trace_step_leaves_no_stale_step_record(
+        three_windows: list[tuple[Gains, float, WindowTrace]],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # At window 4 the cold design still has a point to serve: a trace step that declines
+    # hands the window to it, and what the window reports of its step (no expected
+    # improvement, the step's process) must be this step's, not an earlier one's.
+    def unstable(model: ArxModel, gains: np.ndarray, windows: list[WindowTrace],
+                 mode: str) -> np.ndarray:
+        return np.full((len(windows), len(gains)), np.inf)
+
+    monkeypatch.setattr(tracemodel, "log_costs", unstable)
+    tuner = Tuner(TunerConfig(), 3, reference_n=0.3)
+    for g, rmse, trace in three_windows:
+        tuner.tell(g, rmse, trace)
+    tuner.last_ei, tuner.last_suggest_pid = 0.5, -1  # as an earlier step left them
+    g = tuner.ask()
+    assert g == tuner.space.from_unit(tuner._design[3])  # the design's next point
+    assert tuner.last_ei is None
+    assert tuner.last_suggest_pid == os.getpid()
 
 
 def test_the_linear_loop_scores_as_the_clamped_replay_where_the_clamp_rests(

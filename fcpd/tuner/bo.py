@@ -1010,14 +1010,16 @@ class Tuner:
         controller (every one unstable on it: a model of a few wild windows, each in a
         limit cycle the clamp held, 2026-12-21); the GP's step then proposes."""
         self._equations.update(s.equations)
+        # This step ran, whether or not its proposal is taken: a design point served
+        # after it carries no expected improvement, nor an earlier step's process.
+        self.last_ei = None
+        self.last_suggest_pid = s.pid
         if not math.isfinite(s.incumbent_log_cost):
             return None
         self._incumbent = s.incumbent_index
         self._incumbent_at_n = self.n_observations
         self._trace_rmse_n = math.exp(s.incumbent_log_cost)
         self._incumbent_by_trace = True
-        self.last_ei = None
-        self.last_suggest_pid = s.pid
         return self.space.from_unit(s.x)
 
     def ask(self) -> Gains:
