@@ -259,6 +259,11 @@ class TunerConfig(_Section):
     # per candidate); "clamped": by replaying fcpd's PID, clamp and slew included, on the
     # model (slower; docs/tuner.md compares them).
     trace_model_replay: Literal["linear", "clamped"] = "linear"
+    # Each window's weight in the trace model's identification: one over the number of
+    # windows whose controller is within about this distance of its own (a Gaussian
+    # kernel in the unit cube), so a cluster of late windows near the incumbent weighs
+    # about as one (fcpd.tuner.tracemodel.window_weights; docs/tuner.md). 0: equal weights.
+    trace_model_density_length: float = Field(default=0.1, ge=0.0, le=10.0)
     # A tried controller replaces the incumbent only when the model judges it at least this
     # fraction cheaper. Near the optimum the judged means of many controllers differ by
     # less than a window's noise, and the incumbent changed hands among them (docs/tuner.md).

@@ -35,6 +35,7 @@ from fcpd.tuner.tracemodel import (
     trace_judge,
     trace_suggest,
     window_stats,
+    window_weights,
 )
 
 CFG = FcpdConfig().with_overrides({"control": {"reference_n": 0.3}, "sim": {"seed": 5}})
@@ -486,7 +487,10 @@ def test_a_long_print_keeps_a_bounded_number_of_traces_and_every_windows_equatio
     from fcpd.tuner import bo
 
     monkeypatch.setattr(bo, "TRACES_KEPT", 4)
-    tuner = Tuner(TunerConfig(trace_model_candidates=64), 2, reference_n=0.3)
+    # Equal weights, so that the folded sums can be checked against every window's (the
+    # weights are tested on their own below).
+    tuner = Tuner(TunerConfig(trace_model_candidates=64, trace_model_density_length=0.0), 2,
+                  reference_n=0.3)
     windows = three_windows * 3  # nine windows, the same three traces again
     for g, rmse, trace in windows:
         if tuner.trace_model_on:
@@ -503,6 +507,51 @@ def test_a_long_print_keeps_a_bounded_number_of_traces_and_every_windows_equatio
     assert model.linear_rmse(rows, windows[-1][2]) == pytest.approx(
         every.linear_rmse(rows, windows[-1][2]), rel=1e-6)
     assert tuner.best() is not None
+
+
+def test_windows_at_one_controller_weigh_in_the_model_as_one_window(
+        three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
+    # Late in a print most windows ran controllers near the incumbent; weighed equally they
+    # outvoted the rest of the print in the identification (tracemodel.window_weights).
+    (_, _, a), (_, _, b), _ = three_windows
+    unit = np.array([[0.2, 0.2, 0.2, 0.2]] * 3 + [[0.8, 0.8, 0.8, 0.8]])
+    keys = [0, 1, 2, 3]
+    w = window_weights(keys, unit, 0.1)
+    assert w == pytest.approx([1 / 3, 1 / 3, 1 / 3, 1.0], rel=1e-6)
+    assert window_weights([-1, *keys], np.vstack([unit]), 0.0) == pytest.approx(np.ones(5))
+    assert window_weights([-1, 0], unit, 0.1)[0] == 1.0  # the folded sum weighs 1
+    eqs = [normal_equations(a)] * 3 + [normal_equations(b)]
+    weighted = identify(eqs, w)
+    once = identify([normal_equations(a), normal_equations(b)])
+    assert weighted.theta == pytest.approx(once.theta, rel=1e-6, abs=1e-12)
+    assert not np.allclose(identify(eqs).theta, once.theta, rtol=1e-3)  # the test can fail
+    with pytest.raises(ValueError, match="one weight > 0"):
+        identify(eqs, [1.0, 0.0, 1.0, 1.0])
+
+
+def test_the_judge_identifies_with_the_windows_weighted_as_the_tuner_configures(
+        three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
+    from fcpd.config import BoundsConfig
+    from fcpd.tuner.integral import NO_RULE
+    from fcpd.tuner.space import SearchSpace
+
+    space = SearchSpace(BoundsConfig())
+    traces = {i: t for i, (_, _, t) in enumerate(three_windows)}
+    unit = np.array([space.to_unit(g) for g, _, _ in three_windows])
+    unit[1] = unit[0]  # two windows at one controller, as late in a print
+    eqs = [normal_equations(t) for t in traces.values()]
+    j = trace_judge(traces, {}, unit, [0, 1, 2], space, NO_RULE, density_length=0.1)
+    w = window_weights([0, 1, 2], unit, 0.1)
+    assert w[0] == pytest.approx(0.5, rel=1e-3) and w[1] == w[0]
+    assert j.model.theta == pytest.approx(identify(eqs, w).theta, rel=1e-9, abs=1e-15)
+    equal = trace_judge(traces, {}, unit, [0, 1, 2], space, NO_RULE)
+    assert equal.model.theta == pytest.approx(identify(eqs).theta, rel=1e-9, abs=1e-15)
+    # The Tuner passes its config's width to every step and judgement.
+    tuner = Tuner(TunerConfig(), 3, reference_n=0.3)
+    for g, rmse, trace in three_windows:
+        tuner.tell(g, rmse, trace)
+    assert TunerConfig().trace_model_density_length == 0.1
+    assert tuner._trace_args()[-1] == 0.1
 
 
 def test_a_replay_with_nothing_to_score_is_refused(

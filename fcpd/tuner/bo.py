@@ -60,6 +60,7 @@ from fcpd.tuner.tracemodel import (
     trace_judge,
     trace_suggest,
     window_rmse,
+    window_weights,
 )
 
 # The trace model keeps the newest this many windows' traces (fcpd.tuner.tracemodel;
@@ -980,6 +981,12 @@ class Tuner:
             # Reduced by a step already, or (every step failing) here: a few ms.
             eq = self._equations.pop(oldest) if oldest in self._equations else None
             g, h = eq if eq is not None else normal_equations(trace)
+            # Summed away with the weight it has now, among the windows kept
+            # (tracemodel.window_weights; the sum then weighs 1).
+            keys = [oldest, *self._traces]
+            w = window_weights(keys, np.array(self._X)[:, :self.space.dim],
+                               self.cfg.trace_model_density_length)[0]
+            g, h = w * g, w * h
             if -1 in self._equations:
                 g0, h0 = self._equations[-1]
                 g, h = g0 + g, h0 + h
@@ -1003,7 +1010,8 @@ class Tuner:
                 np.array(self._X)[:, :self.space.dim], judged, self.space, self.rule,
                 self.cfg.trace_model_candidates, self.seed * 100_003 + self.n_observations,
                 self._incumbent if self._incumbent is not None and self._incumbent >= 0
-                else None, self.cfg.trace_model_replay, windows)
+                else None, self.cfg.trace_model_replay, windows,
+                self.cfg.trace_model_density_length)
 
     def _accept_trace(self, s: TraceSuggestion) -> Gains | None:
         """The trace step's proposal, or None when its model could judge no tried
@@ -1065,9 +1073,11 @@ class Tuner:
         fresh = (self._incumbent is not None and self._incumbent >= 0
                  and self.incumbent_current)
         if self.trace_model_on and refit:
-            traces, equations, tried, judged, space, rule, *_, windows = self._trace_args()
+            traces, equations, tried, judged, space, rule, *_, windows, density = (
+                self._trace_args())
             j = on_one_blas_thread(trace_judge)(traces, equations, tried, judged, space,
-                                                rule, self.cfg.trace_model_replay, windows[0])
+                                                rule, self.cfg.trace_model_replay, windows[0],
+                                                density)
             self._equations.update(j.equations)
             # (Every tried controller unstable on the model: the GP judges, below.)
             self._incumbent_by_trace = math.isfinite(j.incumbent_log_cost)

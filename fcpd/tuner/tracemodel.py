@@ -488,17 +488,47 @@ def normal_equations(trace: WindowTrace) -> tuple[np.ndarray, np.ndarray]:
     return X.T @ X, X.T @ y
 
 
-def identify(equations: Sequence[tuple[np.ndarray, np.ndarray]]) -> ArxModel:
+def identify(equations: Sequence[tuple[np.ndarray, np.ndarray]],
+             weights: Sequence[float] | np.ndarray | None = None) -> ArxModel:
     """The model from the summed normal equations of some windows (columns scaled to
-    unit diagonal first: the force lags are nearly collinear at 1 kHz)."""
+    unit diagonal first: the force lags are nearly collinear at 1 kHz), each window's
+    weighted by ``weights`` (by default 1)."""
     if not equations:
         raise ValueError("identify: no traces")
-    G = sum(e[0] for e in equations)
-    h = sum(e[1] for e in equations)
+    w = np.ones(len(equations)) if weights is None else np.asarray(weights, dtype=float)
+    if w.shape != (len(equations),) or not np.all(np.isfinite(w) & (w > 0)):
+        raise ValueError(f"identify: one weight > 0 per window's equations, got {w!r}")
+    G = sum(wi * e[0] for wi, e in zip(w, equations, strict=True))
+    h = sum(wi * e[1] for wi, e in zip(w, equations, strict=True))
     d = np.sqrt(np.diag(G))
     d[d == 0] = 1.0
     theta_scaled, *_ = np.linalg.lstsq(G / np.outer(d, d), h / d, rcond=1e-13)
     return ArxModel(theta_scaled / d)
+
+
+def window_weights(keys: Sequence[int], tried_unit: np.ndarray,
+                   length: float) -> np.ndarray:
+    """Each window's weight in the identification, for the windows ``keys`` (observation
+    indices; -1, the windows already summed away, weighs 1): one over the number of
+    windows whose controller (``tried_unit``'s row, in the unit cube) is near its own,
+    counted with a Gaussian kernel of width ``length``, so that a cluster of windows at
+    one controller weighs about as one window. ``length`` 0: every window weighs 1.
+
+    Why: a window identifies the plant through how its controller differs from the
+    others' (within one window, u is a fixed filter of y). Late in a print most windows
+    ran controllers near the incumbent; weighed equally, they pulled the model towards
+    what fits those controllers' data, and the incumbent drifted with it (the outside
+    tester's extruder at 0.3 N, seed 1: 3 % above f* at window 21, 7 % from window 41,
+    its Kd falling from 22 to 6 where f*'s is 30; re-judged at window 60 with these
+    weights, 2.9 %: docs/tuner.md)."""
+    w = np.ones(len(keys))
+    own = [j for j, k in enumerate(keys) if k >= 0]
+    if length <= 0.0 or not own:
+        return w
+    unit = tried_unit[[keys[j] for j in own]]
+    d2 = np.sum((unit[:, None, :] - unit[None, :, :]) ** 2, axis=-1)
+    w[own] = 1.0 / np.sum(np.exp(-0.5 * d2 / (length * length)), axis=1)
+    return w
 
 
 @dataclass(frozen=True)
@@ -618,6 +648,7 @@ def trace_suggest(traces: dict[int, WindowTrace],
                   rule: IntegralRule, n_candidates: int, seed: int,
                   centre: int | None = None, mode: ReplayMode = "linear",
                   windows: tuple[Sequence[int], Sequence[int]] | None = None,
+                  density_length: float = 0.0,
                   ) -> TraceSuggestion:
     """One step of the trace model: identify it on every window's trace (``traces`` and
     the cached ``equations`` of some, by observation index), judge the tried controllers
@@ -628,10 +659,12 @@ def trace_suggest(traces: dict[int, WindowTrace],
     the integral ``rule``. ``windows``: the judging and the search windows' indices
     (:func:`chosen_windows`; by default chosen from ``traces``, which must then hold
     every traced window; given, ``traces`` need hold only those and the windows whose
-    equations are not in ``equations``)."""
+    equations are not in ``equations``). ``density_length``: the windows' weights in the
+    identification (:func:`window_weights`)."""
     if windows is None:
         windows = chosen_windows(*window_stats(traces))
-    j = trace_judge(traces, equations, tried_unit, judged, space, rule, mode, windows[0])
+    j = trace_judge(traces, equations, tried_unit, judged, space, rule, mode, windows[0],
+                    density_length)
     if centre is None or centre not in judged:
         centre = j.incumbent_index
     rng = np.random.default_rng(seed)
@@ -667,17 +700,22 @@ def trace_judge(traces: dict[int, WindowTrace],
                 equations: dict[int, tuple[np.ndarray, np.ndarray]],
                 tried_unit: np.ndarray, judged: Sequence[int], space: SearchSpace,
                 rule: IntegralRule, mode: ReplayMode = "linear",
-                judging: Sequence[int] | None = None) -> TraceJudgement:
+                judging: Sequence[int] | None = None,
+                density_length: float = 0.0) -> TraceJudgement:
     """Identify the model and judge the tried controllers ``judged`` by their predicted
     ln RMSE over :data:`JUDGE_WINDOWS` windows spread over the print: each controller
     without its own window, each window's scores against its median controller's and
     the windows' mean level added back (the mean ln RMSE itself when a window has fewer
     than two finite scores to centre on); the best that obeys ``rule`` (any, when none
-    does). Its ``incumbent_log_cost`` is infinite when no controller scores finite."""
+    does). Its ``incumbent_log_cost`` is infinite when no controller scores finite.
+    The model is identified with each window weighted by :func:`window_weights`
+    (``density_length``)."""
     if not judged:
         raise ValueError("trace_judge: no tried controller to judge")
     new = {i: normal_equations(t) for i, t in traces.items() if i not in equations}
-    model = identify([*equations.values(), *new.values()])
+    every = {**equations, **new}
+    model = identify(list(every.values()),
+                     window_weights(list(every), tried_unit, density_length))
     keys = list(judging) if judging is not None else chosen_windows(
         *window_stats(traces))[0]
     judged = list(judged)
