@@ -264,6 +264,15 @@ class TunerConfig(_Section):
     # kernel in the unit cube), so a cluster of late windows near the incumbent weighs
     # about as one (fcpd.tuner.tracemodel.window_weights; docs/tuner.md). 0: equal weights.
     trace_model_density_length: float = Field(default=0.1, ge=0.0, le=10.0)
+
+    @field_validator("trace_model_density_length")
+    @classmethod
+    def _density_length_usable(cls, v: float) -> float:
+        # Far below the unit cube's scale every window would weigh 1 anyway, and below
+        # about 1e-162 the kernel's width squared is 0 and every weight NaN (a review).
+        if 0.0 < v < 1e-3:
+            raise ValueError(f"must be 0 (equal weights) or at least 0.001, got {v}")
+        return v
     # A tried controller replaces the incumbent only when the model judges it at least this
     # fraction cheaper. Near the optimum the judged means of many controllers differ by
     # less than a window's noise, and the incumbent changed hands among them (docs/tuner.md).

@@ -9,6 +9,7 @@ from typing import Any, TextIO
 
 import structlog
 
+from fcpd import jsonsafe
 from fcpd.config import LogConfig
 from fcpd.logs_ratelimit import RateLimitRepeats
 
@@ -33,7 +34,8 @@ def configure_logging(cfg: LogConfig, stream: TextIO | None = None) -> None:
     # under systemd/journald or `| jq`, readable text on a terminal.
     use_json = cfg.format == "json" or (cfg.format == "auto" and not sys.stdout.isatty())
     renderer: structlog.typing.Processor = (
-        structlog.processors.JSONRenderer()
+        # Strict JSON (a NaN field as null): jq and journald's JSON readers refuse NaN.
+        structlog.processors.JSONRenderer(serializer=jsonsafe.dumps)
         if use_json
         else structlog.dev.ConsoleRenderer(colors=out.isatty())
     )

@@ -33,3 +33,20 @@ def test_the_run_summary_file_is_strict_json(tmp_path: Path) -> None:
     assert strict_loads(text) == {"predicted_rmse_n": None, "windows": 3}
     with pytest.raises(ValueError):
         strict_loads(json.dumps({"x": math.inf}))  # the check itself can fail
+
+
+def test_the_json_log_lines_are_strict_json() -> None:
+    import io
+
+    import structlog
+
+    from fcpd.config import LogConfig
+    from fcpd.logs import configure_logging
+
+    out = io.StringIO()
+    configure_logging(LogConfig(format="json", level="info"), stream=out)
+    structlog.get_logger("fcpd.test").info("window", rmse_n=math.nan, cost=math.inf)
+    line, = out.getvalue().splitlines()
+    event = strict_loads(line)
+    assert isinstance(event, dict)
+    assert event["rmse_n"] is None and event["cost"] is None and event["event"] == "window"

@@ -551,7 +551,35 @@ def test_the_judge_identifies_with_the_windows_weighted_as_the_tuner_configures(
     for g, rmse, trace in three_windows:
         tuner.tell(g, rmse, trace)
     assert TunerConfig().trace_model_density_length == 0.1
-    assert tuner._trace_args()[-1] == 0.1
+    assert tuner._trace_args()[-2:] == (0.1, [0, 1, 2])
+
+
+def test_a_window_summed_away_keeps_the_weight_it_had_among_every_window_so_far(
+        three_windows: list[tuple[Gains, float, WindowTrace]],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # A service's endless print: the windows summed away must not pile up weight at the
+    # incumbent's controller without bound (counted among the kept windows only, each
+    # added about 1/121 for ever: a review).
+    from fcpd.tuner import bo
+
+    monkeypatch.setattr(bo, "TRACES_KEPT", 4)
+    tuner = Tuner(TunerConfig(trace_model_candidates=64), 2, reference_n=0.3)
+    windows = three_windows * 3  # three controllers, each run three times
+    for g, rmse, trace in windows:
+        tuner.tell(g, rmse, trace)
+    unit = np.array(tuner._X)[:, :tuner.space.dim]
+    # Windows 0-4 were summed away, each as window t + 4 was told (TRACES_KEPT = 4).
+    weights = [window_weights([k], unit, 0.1, list(range(k + 5)))[0] for k in range(5)]
+    assert weights[0] < 0.6 and weights[3] < weights[0]  # 2, then 3 windows at its controller
+    g_expected = sum(w * normal_equations(windows[k][2])[0] for k, w in enumerate(weights))
+    assert tuner._equations[-1][0] == pytest.approx(g_expected, rel=1e-9)
+    assert tuner.best() is not None
+
+
+def test_a_kernel_too_narrow_to_compute_is_refused_by_the_config() -> None:
+    with pytest.raises(ValueError, match=r"at least 0\.001"):
+        TunerConfig(trace_model_density_length=1e-200)
+    assert TunerConfig(trace_model_density_length=0.0).trace_model_density_length == 0.0
 
 
 def test_a_replay_with_nothing_to_score_is_refused(

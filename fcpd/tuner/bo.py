@@ -625,6 +625,9 @@ class Tuner:
         # of those a trace-model step has already reduced (fcpd.tuner.tracemodel).
         self._traces: dict[int, WindowTrace] = {}
         self._equations: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # Every window told with a trace, kept or summed away: its controller counts in
+        # each window's weight (tracemodel.window_weights).
+        self._traced: list[int] = []
         self._trace_rmse: dict[int, float] = {}  # each kept trace's own RMSE
         self._trace_clamped: dict[int, float] = {}  # and its clamped share
         self._trace_rmse_n = math.nan  # the trace model's RMSE of its incumbent (N)
@@ -748,6 +751,7 @@ class Tuner:
             # (Not kept where no trace-model step will use it: they piled up unreduced.)
             i = self.n_observations - 1
             self._traces[i] = trace
+            self._traced.append(i)
             self._trace_rmse[i] = window_rmse(trace)
             self._trace_clamped[i] = clamped_share(trace)
             self._forget_old_traces()
@@ -981,11 +985,13 @@ class Tuner:
             # Reduced by a step already, or (every step failing) here: a few ms.
             eq = self._equations.pop(oldest) if oldest in self._equations else None
             g, h = eq if eq is not None else normal_equations(trace)
-            # Summed away with the weight it has now, among the windows kept
-            # (tracemodel.window_weights; the sum then weighs 1).
-            keys = [oldest, *self._traces]
-            w = window_weights(keys, np.array(self._X)[:, :self.space.dim],
-                               self.cfg.trace_model_density_length)[0]
+            # Summed away with the weight it has now, among every window told with a
+            # trace so far (tracemodel.window_weights; the sum then weighs 1). Counted
+            # among the kept windows only, a service's endless cluster at the incumbent
+            # added 1/121 a window to the sum without bound, and outweighed the print
+            # again (a review): now each adds about 1/(its cluster's size so far).
+            w = window_weights([oldest], np.array(self._X)[:, :self.space.dim],
+                               self.cfg.trace_model_density_length, self._traced)[0]
             g, h = w * g, w * h
             if -1 in self._equations:
                 g0, h0 = self._equations[-1]
@@ -1011,7 +1017,7 @@ class Tuner:
                 self.cfg.trace_model_candidates, self.seed * 100_003 + self.n_observations,
                 self._incumbent if self._incumbent is not None and self._incumbent >= 0
                 else None, self.cfg.trace_model_replay, windows,
-                self.cfg.trace_model_density_length)
+                self.cfg.trace_model_density_length, list(self._traced))
 
     def _accept_trace(self, s: TraceSuggestion) -> Gains | None:
         """The trace step's proposal, or None when its model could judge no tried
@@ -1073,11 +1079,11 @@ class Tuner:
         fresh = (self._incumbent is not None and self._incumbent >= 0
                  and self.incumbent_current)
         if self.trace_model_on and refit:
-            traces, equations, tried, judged, space, rule, *_, windows, density = (
+            traces, equations, tried, judged, space, rule, *_, windows, density, among = (
                 self._trace_args())
             j = on_one_blas_thread(trace_judge)(traces, equations, tried, judged, space,
                                                 rule, self.cfg.trace_model_replay, windows[0],
-                                                density)
+                                                density, among)
             self._equations.update(j.equations)
             # (Every tried controller unstable on the model: the GP judges, below.)
             self._incumbent_by_trace = math.isfinite(j.incumbent_log_cost)

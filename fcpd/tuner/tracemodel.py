@@ -506,28 +506,32 @@ def identify(equations: Sequence[tuple[np.ndarray, np.ndarray]],
     return ArxModel(theta_scaled / d)
 
 
-def window_weights(keys: Sequence[int], tried_unit: np.ndarray,
-                   length: float) -> np.ndarray:
+def window_weights(keys: Sequence[int], tried_unit: np.ndarray, length: float,
+                   among: Sequence[int] | None = None) -> np.ndarray:
     """Each window's weight in the identification, for the windows ``keys`` (observation
     indices; -1, the windows already summed away, weighs 1): one over the number of
-    windows whose controller (``tried_unit``'s row, in the unit cube) is near its own,
-    counted with a Gaussian kernel of width ``length``, so that a cluster of windows at
-    one controller weighs about as one window. ``length`` 0: every window weighs 1.
+    windows ``among`` (by default ``keys``; every window whose equations the model holds,
+    summed away or not) whose controller (``tried_unit``'s row, in the unit cube) is near
+    its own, counted with a Gaussian kernel of width ``length``, so that a cluster of
+    windows at one controller weighs about as one window. ``length`` 0: every window
+    weighs 1.
 
     Why: a window identifies the plant through how its controller differs from the
     others' (within one window, u is a fixed filter of y). Late in a print most windows
     ran controllers near the incumbent; weighed equally, they pulled the model towards
     what fits those controllers' data, and the incumbent drifted with it (the outside
-    tester's extruder at 0.3 N, seed 1: 3 % above f* at window 21, 7 % from window 41,
+    tester's extruder at 0.3 N, seed 1: 3 % above f* at window 21, 6-7 % from window 41,
     its Kd falling from 22 to 6 where f*'s is 30; re-judged at window 60 with these
     weights, 2.9 %: docs/tuner.md)."""
     w = np.ones(len(keys))
     own = [j for j, k in enumerate(keys) if k >= 0]
     if length <= 0.0 or not own:
         return w
-    unit = tried_unit[[keys[j] for j in own]]
-    d2 = np.sum((unit[:, None, :] - unit[None, :, :]) ** 2, axis=-1)
-    w[own] = 1.0 / np.sum(np.exp(-0.5 * d2 / (length * length)), axis=1)
+    idx = [keys[j] for j in own]
+    others = sorted({*idx, *(among or ())} - {-1})
+    d2 = np.sum((tried_unit[idx][:, None, :] - tried_unit[others][None, :, :]) ** 2, axis=-1)
+    # d2 / length / length: a length below 1e-162 squared is 0 (the config refuses such).
+    w[own] = 1.0 / np.sum(np.exp(-0.5 * (d2 / length) / length), axis=1)
     return w
 
 
@@ -648,7 +652,7 @@ def trace_suggest(traces: dict[int, WindowTrace],
                   rule: IntegralRule, n_candidates: int, seed: int,
                   centre: int | None = None, mode: ReplayMode = "linear",
                   windows: tuple[Sequence[int], Sequence[int]] | None = None,
-                  density_length: float = 0.0,
+                  density_length: float = 0.0, among: Sequence[int] | None = None,
                   ) -> TraceSuggestion:
     """One step of the trace model: identify it on every window's trace (``traces`` and
     the cached ``equations`` of some, by observation index), judge the tried controllers
@@ -659,12 +663,12 @@ def trace_suggest(traces: dict[int, WindowTrace],
     the integral ``rule``. ``windows``: the judging and the search windows' indices
     (:func:`chosen_windows`; by default chosen from ``traces``, which must then hold
     every traced window; given, ``traces`` need hold only those and the windows whose
-    equations are not in ``equations``). ``density_length``: the windows' weights in the
-    identification (:func:`window_weights`)."""
+    equations are not in ``equations``). ``density_length`` and ``among``: the windows'
+    weights in the identification (:func:`window_weights`)."""
     if windows is None:
         windows = chosen_windows(*window_stats(traces))
     j = trace_judge(traces, equations, tried_unit, judged, space, rule, mode, windows[0],
-                    density_length)
+                    density_length, among)
     if centre is None or centre not in judged:
         centre = j.incumbent_index
     rng = np.random.default_rng(seed)
@@ -701,7 +705,8 @@ def trace_judge(traces: dict[int, WindowTrace],
                 tried_unit: np.ndarray, judged: Sequence[int], space: SearchSpace,
                 rule: IntegralRule, mode: ReplayMode = "linear",
                 judging: Sequence[int] | None = None,
-                density_length: float = 0.0) -> TraceJudgement:
+                density_length: float = 0.0,
+                among: Sequence[int] | None = None) -> TraceJudgement:
     """Identify the model and judge the tried controllers ``judged`` by their predicted
     ln RMSE over :data:`JUDGE_WINDOWS` windows spread over the print: each controller
     without its own window, each window's scores against its median controller's and
@@ -709,13 +714,13 @@ def trace_judge(traces: dict[int, WindowTrace],
     than two finite scores to centre on); the best that obeys ``rule`` (any, when none
     does). Its ``incumbent_log_cost`` is infinite when no controller scores finite.
     The model is identified with each window weighted by :func:`window_weights`
-    (``density_length``)."""
+    (``density_length``, ``among``)."""
     if not judged:
         raise ValueError("trace_judge: no tried controller to judge")
     new = {i: normal_equations(t) for i, t in traces.items() if i not in equations}
     every = {**equations, **new}
     model = identify(list(every.values()),
-                     window_weights(list(every), tried_unit, density_length))
+                     window_weights(list(every), tried_unit, density_length, among))
     keys = list(judging) if judging is not None else chosen_windows(
         *window_stats(traces))[0]
     judged = list(judged)
