@@ -228,16 +228,18 @@ def test_without_traces_or_with_the_model_off_the_tuner_is_the_gp_tuner(
     assert plain.ask() == off.ask()
 
 
+def every_controller_unstable(model: ArxModel, gains: np.ndarray,
+                              windows: list[WindowTrace], mode: str) -> np.ndarray:
+    """A stand-in for tracemodel.log_costs: every row unstable on every window."""
+    return np.full((len(windows), len(gains)), np.inf)
+
+
 def test_a_model_that_can_judge_no_tried_controller_leaves_the_step_to_the_gp(
         three_windows: list[tuple[Gains, float, WindowTrace]],
         monkeypatch: pytest.MonkeyPatch) -> None:
     # Every tried controller unstable on the model (three wild windows, each a limit cycle
     # the clamp held): the trace model has nothing to rank them by.
-    def unstable(model: ArxModel, gains: np.ndarray, windows: list[WindowTrace],
-                 mode: str) -> np.ndarray:
-        return np.full((len(windows), len(gains)), np.inf)
-
-    monkeypatch.setattr(tracemodel, "log_costs", unstable)
+    monkeypatch.setattr(tracemodel, "log_costs", every_controller_unstable)
     traced, plain = Tuner(TunerConfig(), 3, reference_n=0.3), Tuner(TunerConfig(), 3,
                                                                      reference_n=0.3)
     for g, rmse, trace in three_windows:
@@ -258,11 +260,7 @@ def test_a_declined_trace_step_leaves_no_stale_step_record(
     # At window 4 the cold design still has a point to serve: a trace step that declines
     # hands the window to it, and what the window reports of its step (no expected
     # improvement, the step's process) must be this step's, not an earlier one's.
-    def unstable(model: ArxModel, gains: np.ndarray, windows: list[WindowTrace],
-                 mode: str) -> np.ndarray:
-        return np.full((len(windows), len(gains)), np.inf)
-
-    monkeypatch.setattr(tracemodel, "log_costs", unstable)
+    monkeypatch.setattr(tracemodel, "log_costs", every_controller_unstable)
     tuner = Tuner(TunerConfig(), 3, reference_n=0.3)
     for g, rmse, trace in three_windows:
         tuner.tell(g, rmse, trace)
