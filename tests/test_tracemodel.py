@@ -580,6 +580,35 @@ def test_a_kernel_too_narrow_to_compute_is_refused_by_the_config() -> None:
     assert TunerConfig(trace_model_density_length=0.0).trace_model_density_length == 0.0
 
 
+def test_the_screened_judge_picks_what_replaying_every_controller_picks(
+        three_windows: list[tuple[Gains, float, WindowTrace]],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # More tried controllers than the judge replays: 60 of them on the three windows.
+    from fcpd.config import BoundsConfig
+    from fcpd.tuner.integral import NO_RULE
+    from fcpd.tuner.space import SearchSpace
+
+    space = SearchSpace(BoundsConfig())
+    traces = {i: t for i, (_, _, t) in enumerate(three_windows)}
+    rng = np.random.default_rng(4)
+    unit = np.vstack([[space.to_unit(g) for g, _, _ in three_windows],
+                      0.2 + 0.3 * rng.random((57, 4))])
+    unit[3:, 1] = np.maximum(unit[3:, 1], 0.3)  # Ki well above 1
+    judged = list(range(60))
+    screened = trace_judge(traces, {}, unit, judged, space, NO_RULE)
+    monkeypatch.setattr(tracemodel, "JUDGE_KEEP", 10 ** 6)
+    full = trace_judge(traces, {}, unit, judged, space, NO_RULE)
+    assert screened.incumbent_index == full.incumbent_index
+    # (The screened-out rows set the windows' levels by the screen: a shift well under 1 %.)
+    assert screened.incumbent_log_cost == pytest.approx(full.incumbent_log_cost, abs=0.01)
+    # The last incumbent is replayed whatever the screen says of it.
+    monkeypatch.setattr(tracemodel, "JUDGE_KEEP", 4)
+    gains = space.gains_of(unit)
+    _, replayed = tracemodel._judged_log_costs(screened.model, gains,
+                                               list(traces.values()), "linear", [59])
+    assert replayed[59] and replayed.sum() >= 4
+
+
 def test_a_replay_with_nothing_to_score_is_refused(
         three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
     model = identify([normal_equations(t) for _, _, t in three_windows])

@@ -1081,9 +1081,10 @@ class Tuner:
         if self.trace_model_on and refit:
             traces, equations, tried, judged, space, rule, *_, windows, density, among = (
                 self._trace_args())
+            last = (self._incumbent,) if self._incumbent is not None else ()
             j = on_one_blas_thread(trace_judge)(traces, equations, tried, judged, space,
                                                 rule, self.cfg.trace_model_replay, windows[0],
-                                                density, among)
+                                                density, among, last)
             self._equations.update(j.equations)
             # (Every tried controller unstable on the model: the GP judges, below.)
             self._incumbent_by_trace = math.isfinite(j.incumbent_log_cost)

@@ -562,6 +562,13 @@ ReplayMode = Literal["linear", "clamped"]
 # (0.1 and 0.3 N, seed 2, 57 steps each) the best of all 1024 replayed was among the
 # screen's first 64 in 113 of 114 steps (docs/tuner.md).
 SCREEN_BANDS, SCREEN_KEEP = 512, 64
+# The judge screens the same way once more controllers were tried than this: each is
+# ranked by the screen over the judging windows, and only the best JUDGE_KEEP (with the
+# last incumbent and any with Ki below 1, which the screen overestimates) are replayed;
+# the rest keep their screened scores, which only set each window's median level and are
+# never picked. Late in a print the judge's replays were most of a step (one filter per
+# tried controller and window: 480 of them at 120 controllers).
+JUDGE_KEEP = 32
 
 
 # Only windows in which the loop stayed linear judge or search: the feed command at a
@@ -668,7 +675,7 @@ def trace_suggest(traces: dict[int, WindowTrace],
     if windows is None:
         windows = chosen_windows(*window_stats(traces))
     j = trace_judge(traces, equations, tried_unit, judged, space, rule, mode, windows[0],
-                    density_length, among)
+                    density_length, among, () if centre is None else (centre,))
     if centre is None or centre not in judged:
         centre = j.incumbent_index
     rng = np.random.default_rng(seed)
@@ -690,6 +697,28 @@ def trace_suggest(traces: dict[int, WindowTrace],
                            os.getpid())
 
 
+def _judged_log_costs(model: ArxModel, gains: np.ndarray, windows: Sequence[WindowTrace],
+                      mode: ReplayMode, keep: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`log_costs` of the judged controllers (``gains``' rows) on ``windows``, and
+    which rows were replayed: all of them, or with the linear loop and more than
+    :data:`JUDGE_KEEP` rows, the screen's best, the rows ``keep`` and those with Ki < 1;
+    the other rows carry their screened ln RMSE."""
+    every = np.ones(len(gains), dtype=bool)
+    if mode != "linear" or len(gains) <= JUDGE_KEEP:
+        return log_costs(model, gains, windows, mode), every
+    with np.errstate(divide="ignore"):
+        screen = np.log([model.spectral_rmse(gains, t, SCREEN_BANDS) for t in windows])
+    with np.errstate(invalid="ignore"):
+        rank = np.where(np.all(np.isfinite(screen), axis=0), screen.mean(axis=0), np.inf)
+    replayed = np.zeros(len(gains), dtype=bool)
+    replayed[np.argsort(rank, kind="stable")[:JUDGE_KEEP]] = True
+    replayed[list(keep)] = True
+    replayed |= gains[:, 1] < 1.0
+    logs = screen.copy()
+    logs[:, replayed] = log_costs(model, gains[replayed], windows, mode)
+    return logs, replayed
+
+
 @dataclass(frozen=True)
 class TraceJudgement:
     """The trace model's incumbent (see :func:`trace_judge`)."""
@@ -706,7 +735,8 @@ def trace_judge(traces: dict[int, WindowTrace],
                 rule: IntegralRule, mode: ReplayMode = "linear",
                 judging: Sequence[int] | None = None,
                 density_length: float = 0.0,
-                among: Sequence[int] | None = None) -> TraceJudgement:
+                among: Sequence[int] | None = None,
+                keep: Sequence[int] = ()) -> TraceJudgement:
     """Identify the model and judge the tried controllers ``judged`` by their predicted
     ln RMSE over :data:`JUDGE_WINDOWS` windows spread over the print: each controller
     without its own window, each window's scores against its median controller's and
@@ -714,7 +744,9 @@ def trace_judge(traces: dict[int, WindowTrace],
     than two finite scores to centre on); the best that obeys ``rule`` (any, when none
     does). Its ``incumbent_log_cost`` is infinite when no controller scores finite.
     The model is identified with each window weighted by :func:`window_weights`
-    (``density_length``, ``among``)."""
+    (``density_length``, ``among``). With more than :data:`JUDGE_KEEP` controllers the
+    linear judge replays only the screen's best and ``keep`` (observation indices, the
+    last incumbent)."""
     if not judged:
         raise ValueError("trace_judge: no tried controller to judge")
     new = {i: normal_equations(t) for i, t in traces.items() if i not in equations}
@@ -724,8 +756,9 @@ def trace_judge(traces: dict[int, WindowTrace],
     keys = list(judging) if judging is not None else chosen_windows(
         *window_stats(traces))[0]
     judged = list(judged)
-    logs = log_costs(model, space.gains_of(tried_unit[judged]), [traces[i] for i in keys],
-                     mode)
+    logs, replayed = _judged_log_costs(model, space.gains_of(tried_unit[judged]),
+                                       [traces[i] for i in keys], mode,
+                                       [judged.index(k) for k in keep if k in judged])
     # A controller is not judged on its own window: replayed there it scores what it
     # scored (the residual carries the model's misfit), on the others what the model
     # predicts, and that edge made each newest controller the incumbent (at 0.2 N, seed
@@ -750,6 +783,7 @@ def trace_judge(traces: dict[int, WindowTrace],
         warnings.simplefilter("ignore", RuntimeWarning)
         judge = np.nanmean(logs, axis=0)
     judge = np.where(np.isfinite(judge), judge, np.inf)  # never an unstable or empty one
+    judge[~replayed] = np.inf  # screened out: a level, never a pick
     ok = rule.ok(tried_unit[judged])
     pick = int(np.argmin(np.where(ok, judge, np.inf))) if ok.any() else int(np.argmin(judge))
     return TraceJudgement(model, judged[pick], float(judge[pick]), new)
