@@ -601,6 +601,24 @@ def test_the_screened_judge_picks_what_replaying_every_controller_picks(
     assert screened.incumbent_index == full.incumbent_index
     # (The screened-out rows set the windows' levels by the screen: a shift well under 1 %.)
     assert screened.incumbent_log_cost == pytest.approx(full.incumbent_log_cost, abs=0.01)
+    # Where the integral rule allows only a controller the screen ranks low, that one is
+    # replayed and picked, not passed over for the 32 the judge may not pick.
+    from typing import cast
+
+    from fcpd.tuner.integral import IntegralRule
+
+    worst = int(np.argmax(tracemodel._judged_log_costs(
+        screened.model, space.gains_of(unit), list(traces.values()), "linear", [])[0].mean(
+            axis=0)))
+
+    class OnlyWorst:
+        def ok(self, rows: np.ndarray) -> np.ndarray:
+            mask: np.ndarray = np.arange(len(rows)) == worst
+            return mask
+
+    monkeypatch.setattr(tracemodel, "JUDGE_KEEP", 32)
+    only = trace_judge(traces, {}, unit, judged, space, cast(IntegralRule, OnlyWorst()))
+    assert only.incumbent_index == worst and math.isfinite(only.incumbent_log_cost)
     # The last incumbent is replayed whatever the screen says of it.
     monkeypatch.setattr(tracemodel, "JUDGE_KEEP", 4)
     gains = space.gains_of(unit)

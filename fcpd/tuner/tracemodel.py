@@ -698,11 +698,13 @@ def trace_suggest(traces: dict[int, WindowTrace],
 
 
 def _judged_log_costs(model: ArxModel, gains: np.ndarray, windows: Sequence[WindowTrace],
-                      mode: ReplayMode, keep: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+                      mode: ReplayMode, keep: Sequence[int],
+                      eligible: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`log_costs` of the judged controllers (``gains``' rows) on ``windows``, and
     which rows were replayed: all of them, or with the linear loop and more than
-    :data:`JUDGE_KEEP` rows, the screen's best, the rows ``keep`` and those with Ki < 1;
-    the other rows carry their screened ln RMSE."""
+    :data:`JUDGE_KEEP` rows, the screen's best among the ``eligible`` rows (those the
+    judge may pick; by default all), the rows ``keep`` and those with Ki < 1; the other
+    rows carry their screened ln RMSE."""
     every = np.ones(len(gains), dtype=bool)
     if mode != "linear" or len(gains) <= JUDGE_KEEP:
         return log_costs(model, gains, windows, mode), every
@@ -710,6 +712,8 @@ def _judged_log_costs(model: ArxModel, gains: np.ndarray, windows: Sequence[Wind
         screen = np.log([model.spectral_rmse(gains, t, SCREEN_BANDS) for t in windows])
     with np.errstate(invalid="ignore"):
         rank = np.where(np.all(np.isfinite(screen), axis=0), screen.mean(axis=0), np.inf)
+    if eligible is not None:
+        rank[~eligible] = np.inf  # never picked: the replays go to those that may be
     replayed = np.zeros(len(gains), dtype=bool)
     replayed[np.argsort(rank, kind="stable")[:JUDGE_KEEP]] = True
     replayed[list(keep)] = True
@@ -756,9 +760,11 @@ def trace_judge(traces: dict[int, WindowTrace],
     keys = list(judging) if judging is not None else chosen_windows(
         *window_stats(traces))[0]
     judged = list(judged)
+    ok = rule.ok(tried_unit[judged])
     logs, replayed = _judged_log_costs(model, space.gains_of(tried_unit[judged]),
                                        [traces[i] for i in keys], mode,
-                                       [judged.index(k) for k in keep if k in judged])
+                                       [judged.index(k) for k in keep if k in judged],
+                                       ok if ok.any() else None)
     # A controller is not judged on its own window: replayed there it scores what it
     # scored (the residual carries the model's misfit), on the others what the model
     # predicts, and that edge made each newest controller the incumbent (at 0.2 N, seed
@@ -784,6 +790,5 @@ def trace_judge(traces: dict[int, WindowTrace],
         judge = np.nanmean(logs, axis=0)
     judge = np.where(np.isfinite(judge), judge, np.inf)  # never an unstable or empty one
     judge[~replayed] = np.inf  # screened out: a level, never a pick
-    ok = rule.ok(tried_unit[judged])
     pick = int(np.argmin(np.where(ok, judge, np.inf))) if ok.any() else int(np.argmin(judge))
     return TraceJudgement(model, judged[pick], float(judge[pick]), new)
