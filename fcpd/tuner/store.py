@@ -556,13 +556,23 @@ class SqliteTrialStore(TrialStore):
     def _check_version(self) -> int:
         """The store's schema version; a StoreError for one newer than this fcpd's, or for
         a database of another program (no version, but tables of its own)."""
-        version = int(self._db.execute("PRAGMA user_version").fetchone()[0])
+        # Both read in one transaction: read apart, another process's migration could
+        # commit between them, and a store being created looked like another program's
+        # database (version 0, a trials table: seen on a slow CI host, 2026-12-22).
+        own = not self._db.in_transaction
+        if own:
+            self._db.execute("BEGIN")
+        try:
+            version = int(self._db.execute("PRAGMA user_version").fetchone()[0])
+            tables = [r[0] for r in self._db.execute(
+                "SELECT name FROM sqlite_master WHERE type = 'table'"
+                " AND name NOT LIKE 'sqlite_%' ORDER BY name")]
+        finally:
+            if own and self._db.in_transaction:
+                self._db.execute("COMMIT")
         if version > SCHEMA_VERSION:
             raise StoreError(f"{self.path}: schema version {version} is newer than this"
                              f" fcpd understands ({SCHEMA_VERSION}); upgrade fcpd")
-        tables = [r[0] for r in self._db.execute(
-            "SELECT name FROM sqlite_master WHERE type = 'table'"
-            " AND name NOT LIKE 'sqlite_%' ORDER BY name")]
         if version == 0 and tables:
             raise StoreError(f"{self.path}: not an fcpd trial store (no schema version, and"
                              f" tables of its own: {', '.join(tables[:5])}); name another"
