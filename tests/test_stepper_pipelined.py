@@ -121,13 +121,12 @@ def test_an_unmatched_answer_leaves_later_answers_matched(trigger: str) -> None:
         agent = _PipelinedAgent()
         drive = await agent.start()
         pc = asyncio.create_task(_control(drive))
-        # Polled, not slept for: a slow CI host matched 89 in 0.3 s (2026-12-22).
-        await wait_for(lambda: drive.counters.acks_matched_n > 100, 5.0, "100 matched answers")
+        await asyncio.sleep(0.3)
+        assert drive.counters.acks_matched_n > 100
         await _mismatch(agent, drive, trigger)
         await asyncio.sleep(0.1)
         matched_n, statuses_n = drive.counters.acks_matched_n, drive.counters.statuses_n
-        await wait_for(lambda: drive.counters.statuses_n - statuses_n > 50, 5.0,
-                       "50 answers after the mismatch")
+        await asyncio.sleep(0.3)
         assert drive.counters.acks_unmatched_n >= 1
         new_statuses_n = drive.counters.statuses_n - statuses_n
         assert drive.counters.acks_matched_n - matched_n >= 0.9 * new_statuses_n > 50
@@ -182,8 +181,8 @@ def test_frames_the_link_refused_are_not_waited_for() -> None:
         assert len(drive._outstanding) == 0
         drive.link.write = write  # type: ignore[method-assign]
         pc = asyncio.create_task(_control(drive))
-        # Polled, not slept for: a slow CI host matched 89 in 0.3 s (2026-12-22).
-        await wait_for(lambda: drive.counters.acks_matched_n > 100, 5.0, "100 matched answers")
+        await asyncio.sleep(0.3)
+        assert drive.counters.acks_matched_n > 100
         assert drive.counters.rtt_max_s < 0.15, drive.counters.rtt_max_s
         pc.cancel()
         await agent.close()
