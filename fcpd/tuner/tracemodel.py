@@ -653,6 +653,17 @@ def log_costs(model: ArxModel, gains: np.ndarray, traces: Sequence[WindowTrace],
     return out
 
 
+def screen_log_costs(model: ArxModel, gains: np.ndarray,
+                     traces: Sequence[WindowTrace]) -> np.ndarray:
+    """Each row's ln RMSE on each of ``traces`` by the spectral screen
+    (:meth:`ArxModel.spectral_rmse`; one row of the result per trace): what the proposal
+    and the judge rank by before they replay."""
+    with np.errstate(divide="ignore"):
+        out: np.ndarray = np.log([model.spectral_rmse(gains, t, SCREEN_BANDS)
+                                  for t in traces])
+    return out
+
+
 def trace_suggest(traces: dict[int, WindowTrace],
                   equations: dict[int, tuple[np.ndarray, np.ndarray]],
                   tried_unit: np.ndarray, judged: Sequence[int], space: SearchSpace,
@@ -687,9 +698,7 @@ def trace_suggest(traces: dict[int, WindowTrace],
     search = [traces[i] for i in windows[1]]
     gains = space.gains_of(cand)
     # The screen ranks every candidate; the replay scores the best of them (module note).
-    with np.errstate(divide="ignore"):
-        screen = np.log([j.model.spectral_rmse(gains, t, SCREEN_BANDS)
-                         for t in search]).mean(axis=0)
+    screen = screen_log_costs(j.model, gains, search).mean(axis=0)
     keep = np.argsort(screen, kind="stable")[:SCREEN_KEEP]
     scores = log_costs(j.model, gains[keep], search, mode).mean(axis=0)
     best = int(keep[np.argmin(np.where(np.isfinite(scores), scores, np.inf))])
@@ -708,8 +717,7 @@ def _judged_log_costs(model: ArxModel, gains: np.ndarray, windows: Sequence[Wind
     every = np.ones(len(gains), dtype=bool)
     if mode != "linear" or len(gains) <= JUDGE_KEEP:
         return log_costs(model, gains, windows, mode), every
-    with np.errstate(divide="ignore"):
-        screen = np.log([model.spectral_rmse(gains, t, SCREEN_BANDS) for t in windows])
+    screen = screen_log_costs(model, gains, windows)
     with np.errstate(invalid="ignore"):
         rank = np.where(np.all(np.isfinite(screen), axis=0), screen.mean(axis=0), np.inf)
     if eligible is not None:
