@@ -384,11 +384,14 @@ def test_a_stream_of_corrupt_frames_is_bad_frames_not_a_dropout() -> None:
     async def main() -> None:
         dev = TcpServerEndpoint("127.0.0.1", 0)
         await dev.start()
-        # A 50-period deadline, so that this writer's own jitter on a loaded box is no
-        # dropout, and a threshold of bad frames the stream never reaches first.
-        ll = await _link_loop(dev, {"dropout_periods": 50, "bad_frames_in_row": 100_000})
-        fault = await _stream_until_fault(ll, dev, lambda k: _frames(k, 1, corrupt=k > 200),
-                                          2000)
+        # A 200-period deadline, so that this writer's own jitter on a loaded box is no
+        # dropout, and a threshold of bad frames the stream never reaches first. Four
+        # corrupt frames a write: the guard calls it bad frames at half a frame per silent
+        # period, and one write a millisecond fell below that on a slow CI host.
+        ll = await _link_loop(dev, {"dropout_periods": 200, "bad_frames_in_row": 100_000})
+        fault = await _stream_until_fault(
+            ll, dev, lambda k: _frames(k, 1) if k <= 200 else _frames(k, 4, corrupt=True),
+            2000)
         assert fault is not None and fault.kind is FaultKind.SENSOR_BAD_FRAMES, fault
         assert "no sound force sample for" in fault.message
         assert "corrupt sensor frames in a row" in fault.message

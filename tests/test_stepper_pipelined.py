@@ -121,12 +121,14 @@ def test_an_unmatched_answer_leaves_later_answers_matched(trigger: str) -> None:
         agent = _PipelinedAgent()
         drive = await agent.start()
         pc = asyncio.create_task(_control(drive))
-        await asyncio.sleep(0.3)
-        assert drive.counters.acks_matched_n > 100
+        # Polled, not slept for: a slow CI host matched 89 in a fixed 0.3 s. The second
+        # poll waits for more answers than the assertion below needs (0.9 n > 50).
+        await wait_for(lambda: drive.counters.acks_matched_n > 100, 5.0, "100 matched")
         await _mismatch(agent, drive, trigger)
         await asyncio.sleep(0.1)
         matched_n, statuses_n = drive.counters.acks_matched_n, drive.counters.statuses_n
-        await asyncio.sleep(0.3)
+        await wait_for(lambda: drive.counters.statuses_n - statuses_n >= 100, 5.0,
+                       "100 answers after the mismatch")
         assert drive.counters.acks_unmatched_n >= 1
         new_statuses_n = drive.counters.statuses_n - statuses_n
         assert drive.counters.acks_matched_n - matched_n >= 0.9 * new_statuses_n > 50
@@ -181,8 +183,7 @@ def test_frames_the_link_refused_are_not_waited_for() -> None:
         assert len(drive._outstanding) == 0
         drive.link.write = write  # type: ignore[method-assign]
         pc = asyncio.create_task(_control(drive))
-        await asyncio.sleep(0.3)
-        assert drive.counters.acks_matched_n > 100
+        await wait_for(lambda: drive.counters.acks_matched_n > 100, 5.0, "100 matched")
         assert drive.counters.rtt_max_s < 0.15, drive.counters.rtt_max_s
         pc.cancel()
         await agent.close()

@@ -34,6 +34,7 @@ from fcpd.tuner.store import (
     export_trials,
     parse_trials,
 )
+from tests.linkkit import wait_for
 
 
 def trial(i: int, **kw: object) -> Trial:
@@ -1473,14 +1474,16 @@ def test_an_outbox_row_the_store_would_refuse_is_passed_over_too(
 
 
 class _Switched(SqliteTrialStore):
-    """A primary store whose add_many raises ``error`` until ``failing`` is set False."""
+    """A primary store whose add_many raises ``error`` until ``failing`` is set False;
+    ``refused_n`` counts the batches it refused."""
 
     def __init__(self, path: Path, error: Exception) -> None:
         super().__init__(path)
-        self.error, self.failing = error, True
+        self.error, self.failing, self.refused_n = error, True, 0
 
     def add_many(self, trials: Any, **kw: Any) -> list[int]:
         if self.failing:
+            self.refused_n += 1
             raise self.error
         return super().add_many(trials, **kw)
 
@@ -1505,14 +1508,14 @@ def _outbox_through_a_recovery(tmp_path: Path, error: Exception, rows: int,
         writer = TrialWriter(primary, SqliteTrialStore(outbox), retry_s=0.01,
                              retry_max_s=0.05)
         await writer.start()
-        await asyncio.sleep(0.1)
+        # Polled, not slept for: fixed sleeps of 0.1 and 0.2 s failed on a slow CI host.
+        await wait_for(lambda: primary.refused_n >= 2, 5.0, "two refused deliveries")
         assert writer.pending
         named = list(writer.unreadable)
         if between is not None:
             between(outbox)
         primary.failing = False  # the store is put right
-        await asyncio.sleep(0.2)
-        assert not writer.pending
+        await wait_for(lambda: not writer.pending, 5.0, "the outbox delivered")
         return named, await writer.close(), dict(writer.unreadable)
 
     named, left, unreadable = asyncio.run(run())
