@@ -455,6 +455,37 @@ def test_a_new_store_opened_by_several_processes_at_once_is_migrated_once(
     assert SqliteTrialStore(path).schema_version == SCHEMA_VERSION
 
 
+def test_a_migration_committed_between_the_version_and_the_tables_is_not_seen_half(
+    tmp_path: Path,
+) -> None:
+    # The version and the table list were read apart: another process's migration
+    # committing between them showed version 0 with a trials table, "not an fcpd trial
+    # store" (4 processes opening one new store, a slow CI host). The other process here
+    # commits just as the table list is read.
+    store = SqliteTrialStore(tmp_path / "own.sqlite")
+    fresh = tmp_path / "fresh.sqlite"
+    store._db.close()
+    store._db = sqlite3.connect(fresh, isolation_level=None)
+    store._db.execute("PRAGMA journal_mode = WAL")
+    other = sqlite3.connect(fresh, isolation_level=None)
+    committed: list[str] = []
+
+    def between(statement: str) -> None:
+        if "sqlite_master" in statement and not committed:
+            committed.append(statement)
+            other.execute("BEGIN IMMEDIATE")
+            other.execute("CREATE TABLE trials (id INTEGER PRIMARY KEY)")
+            other.execute("PRAGMA user_version = 1")
+            other.execute("COMMIT")
+
+    store._db.set_trace_callback(between)
+    assert store._check_version() == 0  # the store as it was before the other's commit
+    store._db.set_trace_callback(None)
+    assert committed and store._check_version() == 1  # and as it is after
+    other.close()
+    store._db.close()
+
+
 def test_the_switch_to_wal_is_retried_while_another_process_holds_the_file() -> None:
     # The switch failed at once with "database is locked" (the busy handler does not wait
     # there), so one of four processes opening a new store failed, now and then.

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 from concurrent.futures import ProcessPoolExecutor
+from typing import Any
 
 import numpy as np
 import pytest
@@ -607,9 +608,11 @@ def test_the_screened_judge_picks_what_replaying_every_controller_picks(
 
     from fcpd.tuner.integral import IntegralRule
 
-    worst = int(np.argmax(tracemodel._judged_log_costs(
+    # The worst of the rows that judge no window of their own (rows 0-2 ran the three
+    # windows): on all-infinite costs argmin says row 0, so a judging row proved nothing.
+    worst = 3 + int(np.argmax(tracemodel._judged_log_costs(
         screened.model, space.gains_of(unit), list(traces.values()), "linear", [])[0].mean(
-            axis=0)))
+            axis=0)[3:]))
 
     class OnlyWorst:
         def ok(self, rows: np.ndarray) -> np.ndarray:
@@ -619,12 +622,72 @@ def test_the_screened_judge_picks_what_replaying_every_controller_picks(
     monkeypatch.setattr(tracemodel, "JUDGE_KEEP", 32)
     only = trace_judge(traces, {}, unit, judged, space, cast(IntegralRule, OnlyWorst()))
     assert only.incumbent_index == worst and math.isfinite(only.incumbent_log_cost)
+    _, replayed = tracemodel._judged_log_costs(
+        screened.model, space.gains_of(unit), list(traces.values()), "linear", [],
+        np.arange(60) == worst)
+    assert replayed[worst]
     # The last incumbent is replayed whatever the screen says of it.
     monkeypatch.setattr(tracemodel, "JUDGE_KEEP", 4)
     gains = space.gains_of(unit)
     _, replayed = tracemodel._judged_log_costs(screened.model, gains,
                                                list(traces.values()), "linear", [59])
     assert replayed[59] and replayed.sum() >= 4
+
+
+def test_a_controller_the_judge_did_not_replay_is_never_picked(
+        three_windows: list[tuple[Gains, float, WindowTrace]],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # Its screened score only sets its windows' levels: even one far better than any
+    # replayed controller's is passed over.
+    from fcpd.config import BoundsConfig
+    from fcpd.tuner.integral import NO_RULE
+    from fcpd.tuner.space import SearchSpace
+
+    space = SearchSpace(BoundsConfig())
+    traces = {i: t for i, (_, _, t) in enumerate(three_windows)}
+    rng = np.random.default_rng(5)
+    unit = np.vstack([[space.to_unit(g) for g, _, _ in three_windows],
+                      0.2 + 0.3 * rng.random((57, 4))])
+    unit[3:, 1] = np.maximum(unit[3:, 1], 0.3)  # Ki well above 1
+    judge = tracemodel._judged_log_costs
+    screened_out: list[int] = []
+
+    def flattering(*args: Any, **kw: Any) -> tuple[np.ndarray, np.ndarray]:
+        logs, replayed = judge(*args, **kw)
+        row = int(np.flatnonzero(~replayed)[-1])
+        screened_out.append(row)
+        logs = logs.copy()
+        logs[:, row] = -50.0  # a screened score better than anything replayed
+        return logs, replayed
+
+    monkeypatch.setattr(tracemodel, "_judged_log_costs", flattering)
+    j = trace_judge(traces, {}, unit, list(range(60)), space, NO_RULE)
+    assert screened_out and j.incumbent_index != screened_out[0]
+    assert math.isfinite(j.incumbent_log_cost) and j.incumbent_log_cost > -10
+
+
+def test_the_judge_replays_every_controller_with_almost_no_integral_action(
+        three_windows: list[tuple[Gains, float, WindowTrace]],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # The screen overestimates Ki < 1 (the linear loop settled on the lead): those rows are
+    # replayed, however the screen ranks them.
+    from fcpd.config import BoundsConfig
+    from fcpd.tuner.space import SearchSpace
+
+    space = SearchSpace(BoundsConfig())
+    windows = [t for _, _, t in three_windows]
+    rng = np.random.default_rng(6)
+    unit = 0.2 + 0.3 * rng.random((40, 4))
+    low = [7, 23, 31]
+    unit[low, 1] = 0.3 / 50.0  # Ki 0.3
+    gains = space.gains_of(unit)
+    model = identify([normal_equations(t) for t in windows])
+    monkeypatch.setattr(tracemodel, "JUDGE_KEEP", 4)
+    rank = tracemodel.screen_log_costs(model, gains, windows).mean(axis=0)
+    top = set(np.argsort(rank, kind="stable")[:4].tolist())
+    assert not set(low) <= top  # the screen alone would leave one of them out
+    _, replayed = tracemodel._judged_log_costs(model, gains, windows, "linear", [])
+    assert replayed[low].all() and replayed.sum() == len(top | set(low))
 
 
 def test_a_replay_with_nothing_to_score_is_refused(
