@@ -8,11 +8,13 @@ traces of every window so far this module identifies a linear ARX model of the p
 
 (y the measured force, u the feed command, v the head speed with φ(v) = (v, √v), r the
 equation error: what the feed and the motion do not explain, the sensor's noise and
-drift included), and predicts any gains' RMSE by running fcpd's PID — its clamp, slew
-limit and anti-windup included — against the model with the *recorded* head speed and
-residual of a window. Every candidate then meets the same disturbance (common random
-numbers), so candidates are compared without the window-to-window noise that holds the
-GP's judgement back (docs/tuner.md, "The window's trace as a model").
+drift included), fitted on the ticks at which the force lay between 0 and 2 F_r (a wild
+window's limit cycle through F = 0 is no linear plant's), and predicts any gains' RMSE
+by running fcpd's PID — its clamp, slew limit and anti-windup included — against the
+model with the *recorded* head speed and residual of a window. Every candidate then meets
+the same disturbance (common random numbers), so candidates are compared without the
+window-to-window noise that holds the GP's judgement back (docs/tuner.md, "The window's
+trace as a model").
 
 Nothing here knows fcpd's simulated plant: the model's orders and the basis φ are generic
 choices, and the model is fitted to whatever the traces hold. It needs the traces, which
@@ -50,6 +52,21 @@ HISTORY = max(FORCE_LAGS, FEED_LAGS, SPEED_LAGS)
 # The clamped replay holds each tick's force to [0, this × F_r] (the plant's own floor at
 # 0; the cap keeps a controller gone unstable on the model finite, and large).
 REPLAY_FORCE_CAP = 30.0
+# The model is identified on the ticks at which the force and its lags lay within this
+# share of F_r about F_r (0 < F < 2 F_r), where the plant is near the operating point the
+# judge and the proposal care about. A wild controller's window (the first windows' design
+# points, in a limit cycle between the feed's floor and the force's) holds ticks at F = 0,
+# the filament slack, and far above F_r, where no linear model holds; weighed fully, the
+# four such windows of a print (each weighing about one, as a lone controller does) put
+# the model's stability boundary short of the plant's (family-11, window 60: f*'s gains
+# unstable on it; without those windows, their cost predicted within 3 %), and the
+# incumbent was held below the optimal Kp. With the band,
+# the stiff plant's prints (seeds 41-60) end 3.9 % above f* instead of 6.6 %, and both
+# family-11 prints settle (docs/tuner.md, the "force band" row and its measurements).
+IDENTIFY_FORCE_BAND = 1.0
+# A window with fewer ticks in the band than this (0.2 s) is taken whole: a print whose
+# every window swings wide still identifies a model.
+BAND_ROWS_MIN = 200
 T = TypeVar("T")
 
 
@@ -480,11 +497,25 @@ class ArxModel:
         return out
 
 
+def in_band(trace: WindowTrace, X: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Which of ``trace``'s regressor rows (:func:`regressors`) lie in the force band:
+    the force and each of its lags within IDENTIFY_FORCE_BAND × F_r of F_r."""
+    r = trace.reference_n
+    lim = IDENTIFY_FORCE_BAND * r
+    ok: np.ndarray = (np.abs(y - r) < lim) & np.all(np.abs(X[:, :FORCE_LAGS] - r) < lim,
+                                                    axis=1)
+    return ok
+
+
 def normal_equations(trace: WindowTrace) -> tuple[np.ndarray, np.ndarray]:
     """``trace``'s share of the least-squares problem, XᵀX and Xᵀy: the model of many
     windows is identified from these sums without holding every window's rows (60 windows
-    at 1 kHz are 540 000 rows of 37 numbers)."""
+    at 1 kHz are 540 000 rows of 37 numbers). Only the rows :func:`in_band` count, unless
+    fewer than :data:`BAND_ROWS_MIN` of them are."""
     X, y = regressors(trace)
+    ok = in_band(trace, X, y)
+    if int(ok.sum()) >= BAND_ROWS_MIN:
+        X, y = X[ok], y[ok]
     return X.T @ X, X.T @ y
 
 
@@ -562,9 +593,10 @@ ReplayMode = Literal["linear", "clamped"]
 # (0.1 and 0.3 N, seed 2, 57 steps each) the best of all 1024 replayed was among the
 # screen's first 64 in 113 of 114 steps (docs/tuner.md).
 SCREEN_BANDS, SCREEN_KEEP = 512, 64
-# The judge screens the same way once more controllers were tried than this: each is
-# ranked by the screen over the judging windows, and only the best JUDGE_KEEP (with the
-# last incumbent and any with Ki below 1, which the screen overestimates) are replayed;
+# The judge screens the same way once more controllers were tried than this: each that
+# the integral rule lets it pick is ranked by the screen over the judging windows (its
+# own left out), and only the best JUDGE_KEEP (with the last incumbent and any with Ki
+# below 1, which the screen overestimates) are replayed;
 # the rest keep their screened scores, which only set each window's median level and are
 # never picked. Late in a print the judge's replays were most of a step (one filter per
 # tried controller and window: 480 of them at 120 controllers).
@@ -708,22 +740,32 @@ def trace_suggest(traces: dict[int, WindowTrace],
 
 def _judged_log_costs(model: ArxModel, gains: np.ndarray, windows: Sequence[WindowTrace],
                       mode: ReplayMode, keep: Sequence[int],
-                      eligible: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                      eligible: np.ndarray | None = None,
+                      own: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`log_costs` of the judged controllers (``gains``' rows) on ``windows``, and
     which rows were replayed: all of them, or with the linear loop and more than
     :data:`JUDGE_KEEP` rows, the screen's best among the ``eligible`` rows (those the
-    judge may pick; by default all), the rows ``keep`` and those with Ki < 1; the other
-    rows carry their screened ln RMSE."""
+    judge may pick; by default all) that it finds stable, the rows ``keep`` and those
+    with Ki < 1; the other rows carry their screened ln RMSE. ``own`` (windows × rows):
+    where a row ran the window itself, left out of its rank as the judge leaves it out."""
     every = np.ones(len(gains), dtype=bool)
     if mode != "linear" or len(gains) <= JUDGE_KEEP:
         return log_costs(model, gains, windows, mode), every
     screen = screen_log_costs(model, gains, windows)
-    with np.errstate(invalid="ignore"):
-        rank = np.where(np.all(np.isfinite(screen), axis=0), screen.mean(axis=0), np.inf)
+    ranked = np.where(own, np.nan, screen) if own is not None and len(windows) > 1 \
+        else screen
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        rank = np.where(np.all(np.isfinite(screen), axis=0), np.nanmean(ranked, axis=0),
+                        np.inf)
+    rank = np.where(np.isfinite(rank), rank, np.inf)
     if eligible is not None:
         rank[~eligible] = np.inf  # never picked: the replays go to those that may be
     replayed = np.zeros(len(gains), dtype=bool)
-    replayed[np.argsort(rank, kind="stable")[:JUDGE_KEEP]] = True
+    best = np.argsort(rank, kind="stable")[:JUDGE_KEEP]
+    # Only those the screen finds stable: with fewer, the stable sort filled the places
+    # with rows in index order, replays of rows the judge could not pick (a review).
+    replayed[best[np.isfinite(rank[best])]] = True
     replayed[list(keep)] = True
     replayed |= gains[:, 1] < 1.0
     logs = screen.copy()
@@ -754,11 +796,14 @@ def trace_judge(traces: dict[int, WindowTrace],
     without its own window, each window's scores against its median controller's and
     the windows' mean level added back (the mean ln RMSE itself when a window has fewer
     than two finite scores to centre on); the best that obeys ``rule`` (any, when none
-    does). Its ``incumbent_log_cost`` is infinite when no controller scores finite.
+    does). Its ``incumbent_log_cost`` is infinite when no controller scores finite, and
+    its ``incumbent_index`` then means nothing (every caller falls back to the GP).
     The model is identified with each window weighted by :func:`window_weights`
     (``density_length``, ``among``). With more than :data:`JUDGE_KEEP` controllers the
-    linear judge replays only the screen's best and ``keep`` (observation indices, the
-    last incumbent)."""
+    linear judge replays only the screen's best of those ``rule`` allows (ranked, as
+    judged, without their own windows), ``keep`` (observation indices, the last
+    incumbent) and any with Ki < 1; the rest only set the windows' levels and are never
+    picked (:func:`_judged_log_costs`)."""
     if not judged:
         raise ValueError("trace_judge: no tried controller to judge")
     new = {i: normal_equations(t) for i, t in traces.items() if i not in equations}
@@ -769,15 +814,15 @@ def trace_judge(traces: dict[int, WindowTrace],
         *window_stats(traces))[0]
     judged = list(judged)
     ok = rule.ok(tried_unit[judged])
-    logs, replayed = _judged_log_costs(model, space.gains_of(tried_unit[judged]),
-                                       [traces[i] for i in keys], mode,
-                                       [judged.index(k) for k in keep if k in judged],
-                                       ok if ok.any() else None)
     # A controller is not judged on its own window: replayed there it scores what it
     # scored (the residual carries the model's misfit), on the others what the model
     # predicts, and that edge made each newest controller the incumbent (at 0.2 N, seed
     # 1, the last one, 1.13 x f*, over one at 1.04: docs/tuner.md).
     own = np.array(keys)[:, None] == np.array(judged)[None, :]
+    logs, replayed = _judged_log_costs(model, space.gains_of(tried_unit[judged]),
+                                       [traces[i] for i in keys], mode,
+                                       [judged.index(k) for k in keep if k in judged],
+                                       ok if ok.any() else None, own)
     if len(keys) > 1:
         logs = np.where(own, np.nan, logs)
         # The windows differ in difficulty (the drift, the layer's phase), and a controller
