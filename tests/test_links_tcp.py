@@ -385,13 +385,26 @@ def test_a_stream_of_corrupt_frames_is_bad_frames_not_a_dropout() -> None:
         dev = TcpServerEndpoint("127.0.0.1", 0)
         await dev.start()
         # A 200-period deadline, so that this writer's own jitter on a loaded box is no
-        # dropout, and a threshold of bad frames the stream never reaches first. Four
-        # corrupt frames a write: the guard calls it bad frames at half a frame per silent
-        # period, and one write a millisecond fell below that on a slow CI host.
+        # dropout, and a threshold of bad frames the stream never reaches first. The
+        # corrupt frames come one a period on average, as a sensor sends them: each write
+        # catches up on the periods since the stream began, since one write a millisecond
+        # fell below the guard's half a frame per silent period on a slow CI host.
         ll = await _link_loop(dev, {"dropout_periods": 200, "bad_frames_in_row": 100_000})
-        fault = await _stream_until_fault(
-            ll, dev, lambda k: _frames(k, 1) if k <= 200 else _frames(k, 4, corrupt=True),
-            2000)
+        period_s = ll.guard.period_s
+        corrupt_t0: list[float] = []
+        sent = [0]
+
+        def frames(k: int) -> bytes:
+            if k <= 200:
+                return _frames(k, 1)
+            now = time.perf_counter()
+            if not corrupt_t0:
+                corrupt_t0.append(now)
+            n = max(1, int((now - corrupt_t0[0]) / period_s) + 1 - sent[0])
+            sent[0] += n
+            return _frames(k, n, corrupt=True)
+
+        fault = await _stream_until_fault(ll, dev, frames, 4000)
         assert fault is not None and fault.kind is FaultKind.SENSOR_BAD_FRAMES, fault
         assert "no sound force sample for" in fault.message
         assert "corrupt sensor frames in a row" in fault.message

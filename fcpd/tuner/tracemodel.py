@@ -9,7 +9,8 @@ traces of every window so far this module identifies a linear ARX model of the p
 (y the measured force, u the feed command, v the head speed with φ(v) = (v, √v), r the
 equation error: what the feed and the motion do not explain, the sensor's noise and
 drift included), fitted on the ticks at which the force lay between 0 and 2 F_r (a wild
-window's limit cycle through F = 0 is no linear plant's), and predicts any gains' RMSE
+window's limit cycle, its force at several times F_r, is no linear plant's), and
+predicts any gains' RMSE
 by running fcpd's PID — its clamp, slew limit and anti-windup included — against the
 model with the *recorded* head speed and residual of a window. Every candidate then meets
 the same disturbance (common random numbers), so candidates are compared without the
@@ -54,9 +55,12 @@ HISTORY = max(FORCE_LAGS, FEED_LAGS, SPEED_LAGS)
 REPLAY_FORCE_CAP = 30.0
 # The model is identified on the ticks at which the force and its lags lay within this
 # share of F_r about F_r (0 < F < 2 F_r), where the plant is near the operating point the
-# judge and the proposal care about. A wild controller's window (the first windows' design
-# points, in a limit cycle between the feed's floor and the force's) holds ticks at F = 0,
-# the filament slack, and far above F_r, where no linear model holds; weighed fully, the
+# judge and the proposal care about. A wild controller's window (the hand tuning, the
+# design points) is a limit cycle: the feed sits at its floor for 40-67 % of it and the
+# force swings to 4-7 x F_r (0.14-2.1 N at 0.3 N, family-11 and the stiff plant), half its
+# ticks above 2 F_r, where the stiffening spring and the outflow's power law are far from
+# their slopes at F_r and no linear model holds (none went below 0.13 N: the lower edge
+# is the band's mirror, not the filament going slack); weighed fully, the
 # four such windows of a print (each weighing about one, as a lone controller does) put
 # the model's stability boundary short of the plant's (family-11, window 60: f*'s gains
 # unstable on it; without those windows, their cost predicted within 3 %), and the
