@@ -25,6 +25,7 @@ from fcpd.tuner.tracemodel import (
     ArxModel,
     LoopConstants,
     WindowTrace,
+    band_rows,
     clamped_share,
     identify,
     in_band,
@@ -143,11 +144,8 @@ def test_the_normal_equations_identify_what_least_squares_on_the_band_rows_does(
 
 def test_ticks_outside_the_force_band_are_left_out_of_the_identification(
         three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
-    # A stretch at F = 0 (the filament slack) and one at 2.5 F_r: their rows, and the rows
-    # whose force lags reach into them, count for nothing; a window with almost no tick in
-    # the band is taken whole.
-    from fcpd.tuner import tracemodel
-
+    # A stretch at F = 0 and one at 2.5 F_r: their rows, and the rows whose force lags
+    # reach into them, count for nothing; every other row counts.
     _, _, t = three_windows[0]
     force = t.force_n.copy()
     force[3000:3400] = 0.0
@@ -156,18 +154,37 @@ def test_ticks_outside_the_force_band_are_left_out_of_the_identification(
                        t.loop)
     X, y = regressors(wild)
     ok = in_band(wild, X, y)
-    out = ~ok
-    # Each stretch, its rows and the FORCE_LAGS rows after it (their lags reach into it).
-    assert out.sum() >= 400 + 200 + 2 * FORCE_LAGS
-    assert not ok[3000 - HISTORY:3400 - HISTORY + FORCE_LAGS].any()
+    r = t.reference_n
+    expected = np.array([all(abs(force[k - j] - r) < r for j in range(FORCE_LAGS + 1))
+                         for k in range(HISTORY, len(force))])
+    assert np.array_equal(ok, expected)
+    assert (~ok).sum() >= 400 + 4 + 200 + 4  # each stretch and the 4 rows after it
     G, h = normal_equations(wild)
     assert np.allclose(G, X[ok].T @ X[ok]) and np.allclose(h, X[ok].T @ y[ok])
-    slack = WindowTrace(np.zeros_like(force), t.feed_mm3_s, t.head_speed_mm_s,
-                        t.score_from, t.reference_n, t.loop)
-    Xs, ys = regressors(slack)
-    assert in_band(slack, Xs, ys).sum() < tracemodel.BAND_ROWS_MIN
-    G, h = normal_equations(slack)
-    assert np.allclose(G, Xs.T @ Xs) and np.allclose(h, Xs.T @ ys)
+    assert band_rows([(G, h)]) == ok.sum()
+
+
+def test_a_print_with_no_tick_in_the_band_is_left_to_the_gp(
+        three_windows: list[tuple[Gains, float, WindowTrace]]) -> None:
+    # Every window far above F_r: no linear model to judge or propose by, so the step
+    # declines (the Tuner then lets the GP step), rather than judging on a model of nothing.
+    from fcpd.config import BoundsConfig
+    from fcpd.tuner.integral import NO_RULE
+    from fcpd.tuner.space import SearchSpace
+
+    space = SearchSpace(BoundsConfig())
+    wide = {i: WindowTrace(np.full_like(t.force_n, 3.0 * t.reference_n), t.feed_mm3_s,
+                           t.head_speed_mm_s, t.score_from, t.reference_n, t.loop)
+            for i, (_, _, t) in enumerate(three_windows)}
+    unit = np.array([space.to_unit(g) for g, _, _ in three_windows])
+    j = trace_judge(wide, {}, unit, [0, 1, 2], space, NO_RULE)
+    assert j.incumbent_log_cost == math.inf and set(j.equations) == {0, 1, 2}
+    s = trace_suggest(wide, {}, unit, [0, 1, 2], space, NO_RULE, 64, 1)
+    assert s.incumbent_log_cost == math.inf
+    # One window near F_r is enough.
+    wide[1] = three_windows[1][2]
+    assert math.isfinite(trace_judge(wide, {}, unit, [0, 1, 2], space,
+                                     NO_RULE).incumbent_log_cost)
 
 
 def test_replaying_the_controller_that_ran_gives_back_its_window(
@@ -722,6 +739,47 @@ def test_the_judge_replays_every_controller_with_almost_no_integral_action(
     assert not set(low) <= top  # the screen alone would leave one of them out
     _, replayed = tracemodel._judged_log_costs(model, gains, windows, "linear", [])
     assert replayed[low].all() and replayed.sum() == len(top | set(low))
+
+
+def test_the_judges_screen_ranks_each_controller_as_the_judge_judges_it(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # Four windows, the first far harder (+1 in ln RMSE), 40 controllers; row 0 ran the
+    # hard window. The screen's rank leaves a row's own window out and takes each window
+    # against its median row: row 0 then ranks by its quality alone, neither lifted for
+    # skipping the hard window nor sunk by what it scored on its own.
+    n = 40
+    quality = np.linspace(0.0, 0.39, n)  # row j's true ln-cost offset; rows 1-4 the best
+    level = np.array([1.0, 0.0, 0.1, 0.05])
+    gains = np.tile([20.0, 20.0, 10.0, 0.0], (n, 1))
+    own = np.zeros((4, n), dtype=bool)
+    own[0, 0] = True
+    monkeypatch.setattr(tracemodel, "JUDGE_KEEP", 4)
+    monkeypatch.setattr(tracemodel, "log_costs",
+                        lambda model, g, windows, mode: np.zeros((len(windows), len(g))))
+
+    def replayed_with(row0_quality: float, own_extra: float) -> np.ndarray:
+        q = quality.copy()
+        q[0] = row0_quality
+        screen = level[:, None] + q[None, :]
+        screen[0, 0] += own_extra  # what row 0 scored on its own window
+        monkeypatch.setattr(tracemodel, "screen_log_costs", lambda *a: screen)
+        _, replayed = tracemodel._judged_log_costs(
+            None, gains, [None] * 4, "linear", [], None, own)  # type: ignore[arg-type,list-item]
+        return replayed
+
+    # Just worse than the best four: not replayed (uncentred, skipping the hard window
+    # would have lifted it into them).
+    assert not replayed_with(quality[4] + 0.005, 0.0)[0]
+    # Among the best, though its own window went badly: replayed (ranked with its own
+    # window, it would have sunk out of them).
+    assert replayed_with(0.0, 2.0)[0]
+    # Rows the screen calls unstable do not fill the replays' empty places.
+    unstable = level[:, None] + quality[None, :]
+    unstable[:, 2:] = np.inf
+    monkeypatch.setattr(tracemodel, "screen_log_costs", lambda *a: unstable)
+    _, replayed = tracemodel._judged_log_costs(
+        None, gains, [None] * 4, "linear", [], None, own)  # type: ignore[arg-type,list-item]
+    assert replayed.tolist() == [True, True] + [False] * (n - 2)
 
 
 def test_a_replay_with_nothing_to_score_is_refused(

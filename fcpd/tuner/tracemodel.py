@@ -68,8 +68,10 @@ REPLAY_FORCE_CAP = 30.0
 # the stiff plant's prints (seeds 41-60) end 3.9 % above f* instead of 6.6 %, and both
 # family-11 prints settle (docs/tuner.md, the "force band" row and its measurements).
 IDENTIFY_FORCE_BAND = 1.0
-# A window with fewer ticks in the band than this (0.2 s) is taken whole: a print whose
-# every window swings wide still identifies a model.
+# With fewer ticks in the band than this (0.2 s) over every window, there is no model to
+# judge by: the step is the GP's. (A window taken whole below such a count, as first
+# built, brought back the wildest windows' every tick just because they were wildest: a
+# review.)
 BAND_ROWS_MIN = 200
 T = TypeVar("T")
 
@@ -514,13 +516,18 @@ def in_band(trace: WindowTrace, X: np.ndarray, y: np.ndarray) -> np.ndarray:
 def normal_equations(trace: WindowTrace) -> tuple[np.ndarray, np.ndarray]:
     """``trace``'s share of the least-squares problem, XᵀX and Xᵀy: the model of many
     windows is identified from these sums without holding every window's rows (60 windows
-    at 1 kHz are 540 000 rows of 37 numbers). Only the rows :func:`in_band` count, unless
-    fewer than :data:`BAND_ROWS_MIN` of them are."""
+    at 1 kHz are 540 000 rows of 37 numbers). Only the rows :func:`in_band` count; the
+    constant regressor makes the last diagonal entry their number (:func:`band_rows`)."""
     X, y = regressors(trace)
     ok = in_band(trace, X, y)
-    if int(ok.sum()) >= BAND_ROWS_MIN:
-        X, y = X[ok], y[ok]
+    X, y = X[ok], y[ok]
     return X.T @ X, X.T @ y
+
+
+def band_rows(equations: Sequence[tuple[np.ndarray, np.ndarray]]) -> float:
+    """How many regressor rows the summed ``equations`` hold (the constant column's
+    square, summed over the rows: 1 each)."""
+    return float(sum(e[0][-1, -1] for e in equations))
 
 
 def identify(equations: Sequence[tuple[np.ndarray, np.ndarray]],
@@ -723,6 +730,10 @@ def trace_suggest(traces: dict[int, WindowTrace],
         windows = chosen_windows(*window_stats(traces))
     j = trace_judge(traces, equations, tried_unit, judged, space, rule, mode, windows[0],
                     density_length, among, () if centre is None else (centre,))
+    if not math.isfinite(j.incumbent_log_cost):
+        # No model to judge by, so none to propose by: the caller lets the GP step.
+        return TraceSuggestion(tried_unit[j.incumbent_index], j.incumbent_index,
+                               j.incumbent_log_cost, j.equations, os.getpid())
     if centre is None or centre not in judged:
         centre = j.incumbent_index
     rng = np.random.default_rng(seed)
@@ -751,15 +762,20 @@ def _judged_log_costs(model: ArxModel, gains: np.ndarray, windows: Sequence[Wind
     :data:`JUDGE_KEEP` rows, the screen's best among the ``eligible`` rows (those the
     judge may pick; by default all) that it finds stable, the rows ``keep`` and those
     with Ki < 1; the other rows carry their screened ln RMSE. ``own`` (windows × rows):
-    where a row ran the window itself, left out of its rank as the judge leaves it out."""
+    where a row ran the window itself, left out of its rank, and each window's screen
+    taken against its median row, as the judge judges."""
     every = np.ones(len(gains), dtype=bool)
     if mode != "linear" or len(gains) <= JUDGE_KEEP:
         return log_costs(model, gains, windows, mode), every
     screen = screen_log_costs(model, gains, windows)
-    ranked = np.where(own, np.nan, screen) if own is not None and len(windows) > 1 \
-        else screen
+    ranked = np.where(np.isfinite(screen), screen, np.nan)
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
+        if own is not None and len(windows) > 1:
+            # Ranked as the judge judges: without its own window, and each window against
+            # its median controller (left out, a hard own window would lift a row).
+            ranked = np.where(own, np.nan, ranked)
+            ranked = ranked - np.nanmedian(ranked, axis=1)[:, None]
         rank = np.where(np.all(np.isfinite(screen), axis=0), np.nanmean(ranked, axis=0),
                         np.inf)
     rank = np.where(np.isfinite(rank), rank, np.inf)
@@ -812,6 +828,10 @@ def trace_judge(traces: dict[int, WindowTrace],
         raise ValueError("trace_judge: no tried controller to judge")
     new = {i: normal_equations(t) for i, t in traces.items() if i not in equations}
     every = {**equations, **new}
+    if band_rows(list(every.values())) < BAND_ROWS_MIN:
+        # Every window so far swung wide of F_r: nothing to identify a linear model on.
+        return TraceJudgement(ArxModel(np.zeros(len(next(iter(every.values()))[1]))),
+                              judged[0], math.inf, new)
     model = identify(list(every.values()),
                      window_weights(list(every), tried_unit, density_length, among))
     keys = list(judging) if judging is not None else chosen_windows(
