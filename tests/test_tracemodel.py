@@ -17,6 +17,7 @@ from fcpd.loop.gains import Gains
 from fcpd.loop.pid import DualDerivativePid
 from fcpd.tuner import tracemodel
 from fcpd.tuner.bo import Tuner
+from fcpd.tuner.space import SearchSpace
 from fcpd.tuner.tracemodel import (
     FEED_LAGS,
     FORCE_LAGS,
@@ -632,20 +633,27 @@ def test_a_kernel_too_narrow_to_compute_is_refused_by_the_config() -> None:
     assert TunerConfig(trace_model_density_length=0.0).trace_model_density_length == 0.0
 
 
-def test_the_screened_judge_picks_what_replaying_every_controller_picks(
-        three_windows: list[tuple[Gains, float, WindowTrace]],
-        monkeypatch: pytest.MonkeyPatch) -> None:
-    # More tried controllers than the judge replays: 60 of them on the three windows.
+def _sixty_controllers(three_windows: list[tuple[Gains, float, WindowTrace]], seed: int
+                      ) -> tuple[SearchSpace, dict[int, WindowTrace], np.ndarray]:
+    """More tried controllers than the judge replays: the three windows' own and 57 more
+    (Ki well above 1), with the box's search space and the traces by index."""
     from fcpd.config import BoundsConfig
-    from fcpd.tuner.integral import NO_RULE
-    from fcpd.tuner.space import SearchSpace
 
     space = SearchSpace(BoundsConfig())
     traces = {i: t for i, (_, _, t) in enumerate(three_windows)}
-    rng = np.random.default_rng(4)
+    rng = np.random.default_rng(seed)
     unit = np.vstack([[space.to_unit(g) for g, _, _ in three_windows],
                       0.2 + 0.3 * rng.random((57, 4))])
-    unit[3:, 1] = np.maximum(unit[3:, 1], 0.3)  # Ki well above 1
+    unit[3:, 1] = np.maximum(unit[3:, 1], 0.3)
+    return space, traces, unit
+
+
+def test_the_screened_judge_picks_what_replaying_every_controller_picks(
+        three_windows: list[tuple[Gains, float, WindowTrace]],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from fcpd.tuner.integral import NO_RULE
+
+    space, traces, unit = _sixty_controllers(three_windows, 4)
     judged = list(range(60))
     screened = trace_judge(traces, {}, unit, judged, space, NO_RULE)
     monkeypatch.setattr(tracemodel, "JUDGE_KEEP", 10 ** 6)
@@ -690,16 +698,9 @@ def test_a_controller_the_judge_did_not_replay_is_never_picked(
         monkeypatch: pytest.MonkeyPatch) -> None:
     # Its screened score only sets its windows' levels: even one far better than any
     # replayed controller's is passed over.
-    from fcpd.config import BoundsConfig
     from fcpd.tuner.integral import NO_RULE
-    from fcpd.tuner.space import SearchSpace
 
-    space = SearchSpace(BoundsConfig())
-    traces = {i: t for i, (_, _, t) in enumerate(three_windows)}
-    rng = np.random.default_rng(5)
-    unit = np.vstack([[space.to_unit(g) for g, _, _ in three_windows],
-                      0.2 + 0.3 * rng.random((57, 4))])
-    unit[3:, 1] = np.maximum(unit[3:, 1], 0.3)  # Ki well above 1
+    space, traces, unit = _sixty_controllers(three_windows, 5)
     judge = tracemodel._judged_log_costs
     screened_out: list[int] = []
 
