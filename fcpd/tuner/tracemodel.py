@@ -10,12 +10,11 @@ traces of every window so far this module identifies a linear ARX model of the p
 equation error: what the feed and the motion do not explain, the sensor's noise and
 drift included), fitted on the ticks at which the force lay between 0 and 2 F_r (a wild
 window's limit cycle, its force at several times F_r, is no linear plant's), and
-predicts any gains' RMSE
-by running fcpd's PID — its clamp, slew limit and anti-windup included — against the
-model with the *recorded* head speed and residual of a window. Every candidate then meets
-the same disturbance (common random numbers), so candidates are compared without the
-window-to-window noise that holds the GP's judgement back (docs/tuner.md, "The window's
-trace as a model").
+predicts any gains' RMSE by running fcpd's PID — its clamp, slew limit and anti-windup
+included — against the model with the *recorded* head speed and residual of a window.
+Every candidate then meets the same disturbance (common random numbers), so candidates
+are compared without the window-to-window noise that holds the GP's judgement back
+(docs/tuner.md, "The window's trace as a model").
 
 Nothing here knows fcpd's simulated plant: the model's orders and the basis φ are generic
 choices, and the model is fitted to whatever the traces hold. It needs the traces, which
@@ -60,13 +59,13 @@ REPLAY_FORCE_CAP = 30.0
 # force swings to 4-7 x F_r (0.14-2.1 N at 0.3 N, family-11 and the stiff plant), half its
 # ticks above 2 F_r, where the stiffening spring and the outflow's power law are far from
 # their slopes at F_r and no linear model holds (none went below 0.13 N: the lower edge
-# is the band's mirror, not the filament going slack); weighed fully, the
-# four such windows of a print (each weighing about one, as a lone controller does) put
-# the model's stability boundary short of the plant's (family-11, window 60: f*'s gains
-# unstable on it; without those windows, their cost predicted within 3 %), and the
-# incumbent was held below the optimal Kp. With the band,
-# the stiff plant's prints (seeds 41-60) end 3.9 % above f* instead of 6.6 %, and both
-# family-11 prints settle (docs/tuner.md, the "force band" row and its measurements).
+# is the band's mirror, not the filament going slack). Weighed fully, the four such
+# windows of a print (each weighing about one, as a lone controller does) put the model's
+# stability boundary short of the plant's (family-11, window 60: f*'s gains unstable on
+# it; without those windows, their cost predicted within 3 %), and the incumbent was held
+# below the optimal Kp. With the band, the stiff plant's prints (seeds 41-60) end 3.9 %
+# above f* instead of 6.6 %, and both family-11 prints settle (docs/tuner.md, the "force
+# band" row and its measurements).
 IDENTIFY_FORCE_BAND = 1.0
 # With fewer ticks in the band than this (0.2 s) over every window, there is no model to
 # judge by: the step is the GP's. (A window taken whole below such a count, as first
@@ -605,12 +604,13 @@ ReplayMode = Literal["linear", "clamped"]
 # screen's first 64 in 113 of 114 steps (docs/tuner.md).
 SCREEN_BANDS, SCREEN_KEEP = 512, 64
 # The judge screens the same way once more controllers were tried than this: each that
-# the integral rule lets it pick is ranked by the screen over the judging windows (its
-# own left out), and only the best JUDGE_KEEP (with the last incumbent and any with Ki
-# below 1, which the screen overestimates) are replayed;
-# the rest keep their screened scores, which only set each window's median level and are
-# never picked. Late in a print the judge's replays were most of a step (one filter per
-# tried controller and window: 480 of them at 120 controllers).
+# the integral rule lets it pick is ranked by the screen over the judging windows (as the
+# judge judges: its own left out, each window against its median), and only the best
+# JUDGE_KEEP it finds stable (with the last incumbent and any with Ki below 1, which the
+# screen overestimates) are replayed; the rest keep their screened scores, which only set
+# each window's median level and are never picked. Late in a print the judge's replays
+# were most of a step (one filter per tried controller and window: 480 of them at 120
+# controllers).
 JUDGE_KEEP = 32
 
 
