@@ -753,6 +753,33 @@ def trace_suggest(traces: dict[int, WindowTrace],
                            os.getpid())
 
 
+def _against_windows(logs: np.ndarray, own: np.ndarray) -> np.ndarray:
+    """``logs`` (windows × rows, ln RMSE) as the judge compares them: each row without the
+    window it ran itself (``own``), and each window's scores against its median row's,
+    the windows' mean level added back (the prediction stays an RMSE); not centred when
+    a window has fewer than two finite scores. One window: ``logs`` as they are."""
+    if logs.shape[0] <= 1:
+        return logs
+    # A controller is not judged on its own window: replayed there it scores what it
+    # scored (the residual carries the model's misfit), on the others what the model
+    # predicts, and that edge made each newest controller the incumbent (at 0.2 N, seed
+    # 1, the last one, 1.13 x f*, over one at 1.04: docs/tuner.md).
+    logs = np.where(own, np.nan, logs)
+    # The windows differ in difficulty (the drift, the layer's phase), and a controller
+    # judged without its own window then gained by the difficulty of the window it
+    # skipped: each latest incumbent at 0.1 N (seed 2) was one whose own window was the
+    # hardest of the four, 1.11 x f* chosen over 1.02 x. So each window's scores count
+    # against its median controller's.
+    finite = np.where(np.isfinite(logs), logs, np.nan)
+    # (A window with one finite score has that score as its median: centred, every
+    # controller would score alike there, and two controllers judged on each other's
+    # windows would tie, the first told winning. A review, 2026-12-21.)
+    if np.all(np.sum(np.isfinite(finite), axis=1) >= 2):
+        level = np.nanmedian(finite, axis=1)
+        logs = logs - level[:, None] + np.mean(level)
+    return logs
+
+
 def _judged_log_costs(model: ArxModel, gains: np.ndarray, windows: Sequence[WindowTrace],
                       mode: ReplayMode, keep: Sequence[int],
                       eligible: np.ndarray | None = None,
@@ -768,14 +795,10 @@ def _judged_log_costs(model: ArxModel, gains: np.ndarray, windows: Sequence[Wind
     if mode != "linear" or len(gains) <= JUDGE_KEEP:
         return log_costs(model, gains, windows, mode), every
     screen = screen_log_costs(model, gains, windows)
-    ranked = np.where(np.isfinite(screen), screen, np.nan)
+    # Ranked as the judge judges (left out, a hard own window would lift a row).
+    ranked = screen if own is None else _against_windows(screen, own)
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        if own is not None and len(windows) > 1:
-            # Ranked as the judge judges: without its own window, and each window against
-            # its median controller (left out, a hard own window would lift a row).
-            ranked = np.where(own, np.nan, ranked)
-            ranked = ranked - np.nanmedian(ranked, axis=1)[:, None]
         rank = np.where(np.all(np.isfinite(screen), axis=0), np.nanmean(ranked, axis=0),
                         np.inf)
     rank = np.where(np.isfinite(rank), rank, np.inf)
@@ -838,30 +861,12 @@ def trace_judge(traces: dict[int, WindowTrace],
         *window_stats(traces))[0]
     judged = list(judged)
     ok = rule.ok(tried_unit[judged])
-    # A controller is not judged on its own window: replayed there it scores what it
-    # scored (the residual carries the model's misfit), on the others what the model
-    # predicts, and that edge made each newest controller the incumbent (at 0.2 N, seed
-    # 1, the last one, 1.13 x f*, over one at 1.04: docs/tuner.md).
     own = np.array(keys)[:, None] == np.array(judged)[None, :]
     logs, replayed = _judged_log_costs(model, space.gains_of(tried_unit[judged]),
                                        [traces[i] for i in keys], mode,
                                        [judged.index(k) for k in keep if k in judged],
                                        ok if ok.any() else None, own)
-    if len(keys) > 1:
-        logs = np.where(own, np.nan, logs)
-        # The windows differ in difficulty (the drift, the layer's phase), and a controller
-        # judged without its own window then gained by the difficulty of the window it
-        # skipped: each latest incumbent at 0.1 N (seed 2) was one whose own window was the
-        # hardest of the four, 1.11 x f* chosen over 1.02 x. So each window's scores count
-        # against its median controller's, and the windows' mean level is added back (the
-        # prediction stays an RMSE).
-        finite = np.where(np.isfinite(logs), logs, np.nan)
-        # (A window with one finite score has that score as its median: centred, every
-        # controller would score alike there, and two controllers judged on each other's
-        # windows would tie, the first told winning. A review, 2026-12-21.)
-        if np.all(np.sum(np.isfinite(finite), axis=1) >= 2):
-            level = np.nanmedian(finite, axis=1)
-            logs = logs - level[:, None] + np.mean(level)
+    logs = _against_windows(logs, own)
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         judge = np.nanmean(logs, axis=0)
